@@ -154,14 +154,14 @@ def run_baseline(rest, tris, inputs, anchors, repeats):
 
 
 class HostTimer:
-    """Wraps ``ctjax._poisson._host_solve`` and ``_splu`` (instrumentation only, nothing else changes) to
+    """Wraps ``ctjax._poisson._host_solve`` and ``_factorise`` (instrumentation only, nothing else changes) to
     split a pipeline call into host solve (factorisations, the rest) and everything JAX does."""
 
     def __init__(self, poisson):
         self.p = poisson
         self.solve_s = self.splu_s = 0.0
         self.splu_calls = 0
-        host, splu = poisson._host_solve, poisson._splu
+        host, factorise = poisson._host_solve, poisson._factorise
 
         def host_solve(*a):
             t0 = time.perf_counter()
@@ -170,15 +170,15 @@ class HostTimer:
             finally:
                 self.solve_s += time.perf_counter() - t0
 
-        def timed_splu(m):
+        def timed_factorise(*a):
             t0 = time.perf_counter()
             try:
-                return splu(m)
+                return factorise(*a)
             finally:
                 self.splu_s += time.perf_counter() - t0
                 self.splu_calls += 1
 
-        poisson._host_solve, poisson._splu = host_solve, timed_splu
+        poisson._host_solve, poisson._factorise = host_solve, timed_factorise
 
     def reset(self):
         self.solve_s = self.splu_s = 0.0
@@ -268,10 +268,8 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     t0 = time.perf_counter()
     run_d()
     split_warm = timer.split(time.perf_counter() - t0)
-    cache = list(_poisson._FACTOR_CACHE.values())
     res["direct"] = {"first_s": first, "cold_s": cold, "warm_s": warm, "compile_s": max(first - cold, 0.0),
                      "cold_ms_per_shape": 1e3 * cold / n_k, "warm_ms_per_shape": 1e3 * warm / n_k,
-                     "patterns_cached_after": len(cache[-1].patterns) if cache else None,
                      "split_cold": split_cold, "split_warm": split_warm}
     mark("transfer_direct")
 
@@ -347,14 +345,10 @@ def stages(model, inputs, repeats, clear, n_cg):
         out["solve_cg"]["inputs"] = int(len(k))
     # one factorisation alone (the gauge-fixed one)
     f = list(_poisson._FACTOR_CACHE.values())[-1]
-    out["one_factorisation_s"] = timed(lambda: _poisson._splu(f.lmat + _gauge(f.lmat)), repeats)[1]
+    e0 = np.zeros(f.upper.shape[0])
+    e0[0] = 1.0
+    out["one_factorisation_s"] = timed(lambda: _poisson._factorise(f.with_diagonal(e0)), repeats)[1]
     return out
-
-
-def _gauge(lmat):
-    import scipy.sparse as sp
-
-    return sp.csc_matrix((np.ones(1), ([0], [0])), shape=lmat.shape)
 
 
 def gradient(d, regions, coef, sel, solver, repeats, clear):

@@ -15,7 +15,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._rotation import quat_exp, quat_mul, quat_to_matrix, sym_exp, sym_exp_batch
+from . import _soa as soa
+from ._rotation import quat_exp, quat_mul, quat_to_matrix, sym_exp
 
 BLENDS = ("slerp", "log", "linear")
 
@@ -44,8 +45,8 @@ def _rotation_one(rot_log: Float[Array, "M 3"], w: Float[Array, "M"], blend: str
 
 # ---------------------------------------------------------------- batched path, structure of arrays
 # The per-triangle kernels above are the reference. For a whole batch, the same formulas are written
-# on component arrays (each a contiguous (..., T) array) instead of vmapping over tiny trailing axes
-# of size 3 or 4, which XLA's CPU backend vectorises poorly. Tests check both agree.
+# on component arrays (each a contiguous (..., T) array; see ctjax._soa) instead of vmapping over tiny
+# trailing axes of size 3 or 4, which XLA's CPU backend vectorises poorly. Tests check both agree.
 
 
 def _small_soa(x2):
@@ -61,16 +62,25 @@ def _quat_exp_soa(rx, ry, rz):
     return c, k * rx, k * ry, k * rz
 
 
-def _rotation_soa(rot_log, w, blend):
-    """Rotation matrices ``(..., T, 3, 3)`` of the blended quaternions; ``w`` ``(..., T, M)``."""
-    rl = jnp.moveaxis(rot_log, -1, 0)  # (3, M, T)
-    wm = jnp.moveaxis(w, -1, 0)  # (M, ..., T)
+def _wsum(wm, comp):
+    """``Σ_m wm[m] · comp[m]``: explicit sums (an einsum over the small M axis became a slow batched
+    dot on this CPU: 50 ms against 18 ms for the stretch logs of 72 inputs)."""
+    out = wm[0] * comp[0]
+    for m in range(1, len(wm)):
+        out = out + wm[m] * comp[m]
+    return out
+
+
+def _rotation_soa(rot_log, wm, blend) -> soa.Mat3:
+    """Rotation of the blended quaternion per triangle; ``rot_log`` ``(M, T, 3)``, ``wm`` M arrays
+    ``(..., T)``."""
+    rl = [[rot_log[m, :, i] for i in range(3)] for m in range(rot_log.shape[0])]
     if blend == "log":
-        q = _quat_exp_soa(*(jnp.einsum("m...t,mt->...t", wm, rl[i]) for i in range(3)))
+        q = _quat_exp_soa(*(_wsum(wm, [rl[m][i] for m in range(len(wm))]) for i in range(3)))
     else:
         q = None
-        for m in range(rl.shape[1]):
-            qm = _quat_exp_soa(*(wm[m] * rl[i, m] for i in range(3)))
+        for m in range(len(wm)):
+            qm = _quat_exp_soa(*(wm[m] * rl[m][i] for i in range(3)))
             if q is None:
                 q = qm
                 continue
@@ -80,10 +90,9 @@ def _rotation_soa(rot_log, w, blend):
                  aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
     qw, qx, qy, qz = q
     inv = 1.0 / (qw * qw + qx * qx + qy * qy + qz * qz)
-    rows = [[1 - 2 * (qy * qy + qz * qz) * inv, 2 * (qx * qy - qw * qz) * inv, 2 * (qx * qz + qw * qy) * inv],
-            [2 * (qx * qy + qw * qz) * inv, 1 - 2 * (qx * qx + qz * qz) * inv, 2 * (qy * qz - qw * qx) * inv],
-            [2 * (qx * qz - qw * qy) * inv, 2 * (qy * qz + qw * qx) * inv, 1 - 2 * (qx * qx + qy * qy) * inv]]
-    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+    return ((1 - 2 * (qy * qy + qz * qz) * inv, 2 * (qx * qy - qw * qz) * inv, 2 * (qx * qz + qw * qy) * inv),
+            (2 * (qx * qy + qw * qz) * inv, 1 - 2 * (qx * qx + qz * qz) * inv, 2 * (qy * qz - qw * qx) * inv),
+            (2 * (qx * qz - qw * qy) * inv, 2 * (qy * qz + qw * qx) * inv, 1 - 2 * (qx * qx + qy * qy) * inv))
 
 
 def _sym_mul(a, b):
@@ -96,7 +105,7 @@ def _sym_mul(a, b):
             axx * bxy + axy * byy + axz * byz, axx * bxz + axy * byz + axz * bzz, axy * bxz + ayy * byz + ayz * bzz)
 
 
-def _sym_exp_soa(a, max_squarings: int = 10):
+def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
     """``exp`` of symmetric matrices given as 6-tuples of ``(..., T)`` arrays: the algorithm of
     :func:`~ctjax._rotation.sym_exp_batch` (degree-10 Taylor on ``‖b‖ ≤ 1/4``, batch-shared number of
     squarings), in structure-of-arrays form."""
@@ -120,20 +129,31 @@ def _sym_exp_soa(a, max_squarings: int = 10):
 
     e, _ = jax.lax.scan(step, e, jnp.arange(max_squarings))
     xx, yy, zz, xy, xz, yz = e
-    return jnp.stack([jnp.stack([xx, xy, xz], -1), jnp.stack([xy, yy, yz], -1), jnp.stack([xz, yz, zz], -1)], -2)
+    return ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
+
+
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+def blend_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"], g: Float[Array, "M T 3 3"],
+                     wm, blend: str = "slerp") -> soa.Mat3:
+    """The blended mapping of every triangle as component arrays: ``wm`` is a sequence of M weight
+    arrays ``(..., T)`` (``wm[m][..., i]``: example m's weight at triangle i); returns ``G[i][j]``,
+    each ``(..., T)``. Same values as :func:`blend_one` per triangle."""
+    if blend not in BLENDS:
+        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
+    n_m = len(wm)
+    if blend == "linear":
+        return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [g[m, :, i, j] - (1.0 if i == j else 0.0)
+                                                                  for m in range(n_m)])
+                           for j in range(3)) for i in range(3))
+    r = _rotation_soa(rot_log, wm, blend)
+    a = tuple(_wsum(wm, [stretch_log[m, :, i, j] for m in range(n_m)]) for i, j in _SYM)
+    return soa.matmul(r, _sym_exp_soa(a))
 
 
 def blend_all(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"], g: Float[Array, "M T 3 3"],
               w: Float[Array, "*K T M"], blend: str = "slerp") -> Float[Array, "*K T 3 3"]:
     """Blend every triangle (of every input): ``w[..., i, :]`` are the weights of triangle ``i``'s
     region. Same result as :func:`blend_one` per triangle, computed on component arrays."""
-    if blend not in BLENDS:
-        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
-    if blend == "linear":
-        eye = jnp.eye(3, dtype=g.dtype)
-        return eye + jnp.einsum("...tm,mtij->...tij", w, g - eye)
-    r = _rotation_soa(rot_log, w, blend)
-    wm = jnp.moveaxis(w, -1, 0)  # (M, ..., T)
-    idx = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-    a = tuple(jnp.einsum("m...t,mt->...t", wm, stretch_log[:, :, i, j]) for i, j in idx)
-    return r @ _sym_exp_soa(a)
+    return soa.join(blend_components(rot_log, stretch_log, g, [w[..., m] for m in range(w.shape[-1])], blend))

@@ -87,7 +87,7 @@ from . import _validate as check
 from ._config import default_dtype
 from ._errors import InputError
 from ._gradients import frames, inv3
-from ._poisson import PoissonSystem, SolveInfo, Topology, solve, static_anchors
+from ._poisson import PoissonSystem, SolveInfo, Topology, solve, static_anchors, surfaces_host_errors
 from ._transfer import check_solve, resolve_solver
 
 KAPPA = 0.1
@@ -188,7 +188,7 @@ def ebfr_blendshapes(template_rest, template_shapes, target_rest, triangles, exa
 
     ``jax.grad`` flows to every float argument (``beta``, ``kappa`` and ``theta`` too). The
     fitted rig of :meth:`ExampleBasedRigging.fit` is this function at its converged weights and
-    final β: differentiate it with the weights held fixed. ``solver``: ``"direct"`` (SuperLU on the
+    final β: differentiate it with the weights held fixed. ``solver``: ``"direct"`` (qdldl LDLᵀ on the
     host, the CPU default), ``"cg"`` (pure JAX) or ``"auto"``.
     """
     tris = np.asarray(triangles)
@@ -271,6 +271,7 @@ class ExampleBasedRigging(eqx.Module):
         return self.neutral + np.einsum("...n,nvc->...vc", w, self.blendshapes - self.neutral)
 
     @classmethod
+    @surfaces_host_errors
     def fit(cls, template_rest, template_shapes, target_rest, triangles, examples, example_weights=None, *,
             known_weights=False, iterations=ITERATIONS, beta=BETA, gamma=GAMMA, kappa=KAPPA, theta=THETA,
             anchor_weight=1.0, bounds=(0.0, 1.0), solver="auto"):

@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from . import _soa as soa
+
 
 def triangle_frame(v: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     """Edge matrix ``E = [v2 - v1, v3 - v1, v4 - v1]`` (edges as columns) of one triangle.
@@ -58,3 +60,19 @@ def deformation_gradients(rest_inv: Float[Array, "T 3 3"], verts: Float[Array, "
                           tris: Int[Array, "T 3"]) -> Float[Array, "*K T 3 3"]:
     """``T = E_def · E_rest⁻¹`` per triangle: the gradient taking the rest triangle to ``verts``'."""
     return frames(verts, tris) @ rest_inv
+
+
+def deformation_gradient_components(rest_inv: Float[Array, "T 3 3"], verts: Float[Array, "*K V 3"],
+                                    tris: Int[Array, "T 3"]) -> soa.Mat3:
+    """:func:`deformation_gradients` as component arrays ``T[i][j]``, each ``(*K, T)`` (the batched
+    path; see ``ctjax._soa``). Same formula as :func:`triangle_frame`, entry by entry."""
+    xs = [verts[..., c] for c in range(3)]  # (*K, V) each
+    p = [[x[..., tris[:, k]] for x in xs] for k in range(3)]  # p[corner][coordinate]: (*K, T)
+    e1 = [p[1][c] - p[0][c] for c in range(3)]
+    e2 = [p[2][c] - p[0][c] for c in range(3)]
+    n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]]
+    nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]
+    ok = nn > jnp.finfo(verts.dtype).tiny
+    scale = jnp.where(ok, 1.0 / jnp.sqrt(jnp.sqrt(jnp.where(ok, nn, 1.0))), 0.0)
+    frame = tuple((e1[c], e2[c], n[c] * scale) for c in range(3))  # rows = coordinates, columns = edges
+    return soa.matmul(frame, soa.split(rest_inv))

@@ -16,7 +16,7 @@ from ._coefficients import region_membership
 from ._config import default_dtype
 from ._errors import InputError
 from ._mapping import MappingBasis, check_mappings
-from ._poisson import PoissonSystem, Topology
+from ._poisson import PoissonSystem, Topology, surfaces_host_errors
 from ._segment import segment
 from ._transfer import CTInfo, cached_topology, check_solve, ct_apply, fit_basis, resolve_solver
 
@@ -160,6 +160,7 @@ class CharacterTransfer(eqx.Module):
                         coefficients, fixed, jnp.asarray(anchor_weight, self.rest.dtype), bounds=self.bounds,
                         solver=resolve_solver(solver), blend=blend)
 
+    @surfaces_host_errors
     def transfer(self, rough_inputs, *, coefficients=None, anchors=None, anchor_weight=1.0, solver="auto", blend=None,
                  return_info=False, sharding=None):
         """Sculpt rough inputs ``(K, V, 3)`` (or one ``(V, 3)``) in the character's style.

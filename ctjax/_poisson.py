@@ -17,27 +17,32 @@ Two solvers, both differentiable with gradients from one more solve with the sam
   from the rough input, with single-anchor inputs deflated (below). The path for accelerators.
   (A vmapped ``lineax.CG`` per column was measured first: 88 s for 72 ICT inputs against a few
   seconds for the block loop, as vmap turns its periodic-restart ``cond`` into both branches.)
-- ``"direct"``: a sparse LU factorisation (SciPy SuperLU) called back from JAX inside
-  ``lax.custom_linear_solve(symmetric=True)``. Factorisations are cached by the matrix and anchor
-  pattern. An input with a single anchor needs no factorisation of its own: its solution is the
+- ``"direct"``: a sparse ``LDLᵀ`` factorisation (qdldl) called back from JAX inside
+  ``lax.custom_linear_solve(symmetric=True)``. All anchor patterns share ``L``'s structure, so one
+  symbolic analysis serves them and each pattern costs one numeric refactorisation. An input with
+  a single anchor needs no factorisation of its own: its solution is the
   anchor-free least-squares solution translated so that the anchor lands (the constants span the
   null space of ``L``), solved with one gauge-fixed factorisation shared by all such inputs.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import logging
+import threading
 from collections import OrderedDict
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import qdldl
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from jaxtyping import Array, Bool, Float, Int
 
 from ._errors import SolverError
+from . import _soa as soa
 from ._gradients import inv3, frames
 
 # ---------------------------------------------------------------- structure (NumPy, from triangles)
@@ -211,6 +216,25 @@ class PoissonSystem(eqx.Module):
             return jax.vmap(self.rhs)(t_out)
         b_loc = self.w @ jnp.swapaxes(t_out, -1, -2)  # (T, 3, 3): rows = local vertices, cols = xyz
         return self.topology.vertex_sum(b_loc)
+
+    def rhs_components(self, t_out) -> Float[Array, "*K V 3"]:
+        """:meth:`rhs` of target gradients given as component arrays ``t_out[i][j]``, each
+        ``(*K, T)`` (the batched path, see ``ctjax._soa``): the corner values stay one contiguous
+        ``(*K, 3T)`` array per coordinate, summed onto the vertices by the same gathers."""
+        w = soa.split(self.w)  # w[p][i]: (T,)
+        n_t = self.topology.triangles.shape[0]
+        inc = self.topology.incidence  # flat corner ids 3t + p, padded with 3T
+        inc = jnp.where(inc >= 3 * n_t, 3 * n_t, (inc % 3) * n_t + inc // 3)  # -> p·T + t
+        out = []
+        for c in range(3):
+            corners = [w[p][0] * t_out[c][0] + w[p][1] * t_out[c][1] + w[p][2] * t_out[c][2] for p in range(3)]
+            flat = jnp.concatenate(corners + [jnp.zeros_like(corners[0][..., :1])], axis=-1)  # (*K, 3T + 1)
+            acc = None
+            for s in range(inc.shape[1]):
+                g = flat[..., inc[:, s]]
+                acc = g if acc is None else acc + g
+            out.append(acc)
+        return jnp.stack(out, -1)
 
     def matvec(self, anchor_w: Float[Array, " V"], x: Float[Array, "V *C"]) -> Float[Array, "V *C"]:
         """``(L + diag(anchor_w)) x`` for one input (``x``: ``(V,)`` or ``(V, 3)``)."""
@@ -398,55 +422,102 @@ def solve_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], rhs: Float[Ar
 # ---------------------------------------------------------------- direct (host) solve
 
 
-def _splu(a: sp.spmatrix) -> spla.SuperLU:
-    # The matrix is symmetric positive definite: no pivoting, symmetric mode. COLAMD ordering:
-    # MMD_AT_PLUS_A was 30% faster at 6.7K vertices but did not finish in 5 minutes at 148K
-    # (COLAMD: 1.7 s), so one ordering that scales.
-    return spla.splu(a.tocsc(), permc_spec="COLAMD", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+class _LDL:
+    """A sparse ``LDLᵀ`` factorisation of a symmetric positive definite matrix given by its upper
+    triangle (qdldl: AMD ordering once, then a numeric factorisation that :meth:`refactor` redoes in
+    place for new values on the same structure). No pivoting is needed; a pivot below ``1000 ε`` of
+    the largest marks the matrix singular (a connected component without an anchor), which would
+    otherwise come back as a solution of size 1e16 and no error.
+
+    Measured on the ICT face (V = 6,706): 11 ms for the first factorisation and 4.4-5.6 ms to redo
+    it for another anchor pattern, against 24-28 ms per SuperLU ``splu`` (COLAMD; 20 ms with
+    MMD_AT_PLUS_A, which did not finish at 148K vertices); at 148K, 1.0 s / 0.8 s against 1.5-1.9 s.
+    Residuals equal SuperLU's (5e-10 / 3e-7 relative on a random right-hand side).
+    """
+
+    def __init__(self, u: sp.csc_matrix):
+        try:
+            self.solver = qdldl.Solver(u, upper=True)
+        except RuntimeError as e:  # an exactly zero pivot
+            raise _Singular() from e
+        self._check()
+
+    def refactor(self, u: sp.csc_matrix) -> "_LDL":
+        try:
+            self.solver.update(u, upper=True)
+        except RuntimeError as e:
+            raise _Singular() from e
+        self._check()
+        return self
+
+    def _check(self):
+        d = np.abs(self.solver.factors()[1])
+        if not np.all(np.isfinite(d)) or d.min() <= 1000 * np.finfo(np.float64).eps * d.max():
+            raise _Singular()
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """``b`` ``(V,)`` or ``(V, C)``."""
+        if b.ndim == 1:
+            return self.solver.solve(np.ascontiguousarray(b))
+        return np.stack([self.solver.solve(np.ascontiguousarray(b[:, j])) for j in range(b.shape[1])], axis=1)
+
+
+class _Singular(Exception):
+    pass
+
+
+def _factorise(u: sp.csc_matrix, reuse: _LDL | None = None) -> _LDL:
+    """Factorise ``u`` (the upper triangle), in place in ``reuse`` when given (same structure)."""
+    return _LDL(u) if reuse is None else reuse.refactor(u)
 
 
 class _HostFactors:
-    """Factorisations of one matrix ``L``: a gauge-fixed one for single-anchor inputs and one per
-    multi-anchor pattern (LRU)."""
+    """The factorisations one matrix ``L`` needs: a gauge-fixed ``L + e_0 e_0ᵀ`` for single-anchor
+    inputs (kept), and one ``L + diag(a)`` per multi-anchor pattern, redone in place on one
+    workspace (same structure: only the diagonal changes), so memory stays at two factors however
+    many patterns a batch has. Access is serialised by a lock (``shard_map`` may call back from
+    several device threads at once)."""
 
-    def __init__(self, lmat: sp.csc_matrix, max_patterns: int = 512):
-        self.lmat = lmat
+    def __init__(self, upper: sp.csc_matrix):
+        self.upper = upper  # upper triangle of L, every diagonal entry stored (explicit zeros kept)
+        self.diag_pos = upper.indptr[1:] - 1  # sorted columns: the diagonal is each column's last entry
         self._gauge = None
-        self.patterns: OrderedDict[bytes, spla.SuperLU] = OrderedDict()
-        self.max_patterns = max_patterns
+        self._work = None
+        self.lock = threading.Lock()
+
+    def with_diagonal(self, a: np.ndarray) -> sp.csc_matrix:
+        data = self.upper.data.copy()
+        data[self.diag_pos] += a
+        return sp.csc_matrix((data, self.upper.indices, self.upper.indptr), shape=self.upper.shape)
 
     @property
-    def gauge(self) -> spla.SuperLU:
+    def gauge(self) -> _LDL:
         """``L + e_0 e_0ᵀ`` factorised on first use (only single-anchor inputs need it). Singular when
         the mesh has several connected components: one anchor cannot hold them all."""
         if self._gauge is None:
-            gauge = sp.csc_matrix((np.ones(1), ([0], [0])), shape=self.lmat.shape)
+            e0 = np.zeros(self.upper.shape[0])
+            e0[0] = 1.0
             try:
-                self._gauge = _splu(self.lmat + gauge)
-            except RuntimeError as e:
+                self._gauge = _factorise(self.with_diagonal(e0))
+            except _Singular as e:
                 raise SolverError("direct solve: a single anchor cannot hold this mesh (is it made of several "
                                   "connected components? anchor a vertex in each)") from e
         return self._gauge
 
-    def for_pattern(self, a: np.ndarray) -> spla.SuperLU:
-        key = hashlib.blake2b(a.tobytes(), digest_size=16).digest()
-        lu = self.patterns.get(key)
-        if lu is None:
-            try:
-                lu = _splu(self.lmat + sp.diags(a))
-            except RuntimeError as e:
-                raise SolverError("direct solve: the anchored system is singular (a connected component of the "
-                                  "mesh without an anchor?)") from e
-            self.patterns[key] = lu
-            if len(self.patterns) > self.max_patterns:
-                self.patterns.popitem(last=False)
-        else:
-            self.patterns.move_to_end(key)
-        return lu
+    def for_pattern(self, a: np.ndarray) -> _LDL:
+        """``L + diag(a)`` factorised (valid until the next call)."""
+        try:
+            self._work = _factorise(self.with_diagonal(a), self._work)
+        except _Singular as e:
+            self._work = None
+            raise SolverError("direct solve: the anchored system is singular (a connected component of the "
+                              "mesh without an anchor?)") from e
+        return self._work
 
 
 _FACTOR_CACHE: OrderedDict[bytes, _HostFactors] = OrderedDict()
 _FACTOR_CACHE_SIZE = 8
+_CACHE_LOCK = threading.Lock()
 
 
 def _host_factors(diag: np.ndarray, offdiag: np.ndarray, nbr: np.ndarray) -> _HostFactors:
@@ -454,24 +525,74 @@ def _host_factors(diag: np.ndarray, offdiag: np.ndarray, nbr: np.ndarray) -> _Ho
     for arr in (diag, offdiag, nbr):
         h.update(np.ascontiguousarray(arr).tobytes())
     key = h.digest()
-    f = _FACTOR_CACHE.get(key)
-    if f is None:
-        n_v, d = offdiag.shape
-        rows = np.repeat(np.arange(n_v), d)
-        lmat = sp.coo_matrix((offdiag.reshape(-1), (rows, nbr.reshape(-1))), shape=(n_v, n_v)).tocsc()
-        lmat = (lmat + sp.diags(diag)).tocsc()
-        lmat.eliminate_zeros()
-        f = _HostFactors(lmat)
-        _FACTOR_CACHE[key] = f
-        if len(_FACTOR_CACHE) > _FACTOR_CACHE_SIZE:
-            _FACTOR_CACHE.popitem(last=False)
-    else:
-        _FACTOR_CACHE.move_to_end(key)
+    with _CACHE_LOCK:
+        f = _FACTOR_CACHE.get(key)
+        if f is None:
+            n_v, d = offdiag.shape
+            rows = np.repeat(np.arange(n_v), d)
+            cols = nbr.reshape(-1)
+            keep = cols > rows  # the upper triangle (padding slots point at the vertex itself: dropped)
+            off = sp.coo_matrix((offdiag.reshape(-1)[keep], (rows[keep], cols[keep])), shape=(n_v, n_v))
+            # the diagonal through a sparse sum with ones, minus one: every diagonal entry stays stored,
+            # so that every anchor pattern gives the same structure
+            upper = (off.tocsc() + sp.diags(diag + 1.0)).tocsc()
+            upper.sort_indices()
+            pos = upper.indptr[1:] - 1
+            assert np.array_equal(upper.indices[pos], np.arange(n_v))
+            upper.data[pos] -= 1.0
+            f = _HostFactors(upper)
+            _FACTOR_CACHE[key] = f
+            if len(_FACTOR_CACHE) > _FACTOR_CACHE_SIZE:
+                _FACTOR_CACHE.popitem(last=False)
+        else:
+            _FACTOR_CACHE.move_to_end(key)
     return f
+
+
+_HOST_ERROR: list[SolverError] = []  # the last error raised inside the callback (any thread)
+
+
+def surfaces_host_errors(fn):
+    """Decorator for public functions that may run the direct solve: JAX wraps an exception raised
+    inside a host callback in a ``JaxRuntimeError`` carrying the whole callback traceback; re-raise
+    the :class:`SolverError` itself instead (one line naming the problem)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        _HOST_ERROR.clear()
+        try:
+            return fn(*args, **kwargs)
+        except jax.errors.JaxRuntimeError:
+            if not _HOST_ERROR:
+                raise
+            err = _HOST_ERROR.pop()
+            _HOST_ERROR.clear()
+            raise err from None
+
+    return wrapper
+
+
+class _DropSolverErrorLogs(logging.Filter):
+    """JAX logs every exception raised in a callback with its traceback before re-raising it; a
+    :class:`SolverError` is re-raised cleanly by :func:`surfaces_host_errors`, so drop that log."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.exc_info and isinstance(record.exc_info[1], SolverError))
+
+
+logging.getLogger("jax._src.callback").addFilter(_DropSolverErrorLogs())
 
 
 def _host_solve(diag, offdiag, nbr, anchor_w, rhs):
     """``rhs``: (K, V, 3), ``anchor_w``: (K, V). NumPy in, NumPy out (float64 inside)."""
+    try:
+        return _host_solve_np(diag, offdiag, nbr, anchor_w, rhs)
+    except SolverError as e:
+        _HOST_ERROR.append(e)
+        raise
+
+
+def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs):
     diag, offdiag, anchor_w = (np.asarray(a, np.float64) for a in (diag, offdiag, anchor_w))
     dtype = rhs.dtype
     rhs = np.asarray(rhs, np.float64)
@@ -487,7 +608,9 @@ def _host_solve(diag, offdiag, nbr, anchor_w, rhs):
         w = anchor_w[single, a_idx]
         b_free = b.copy()
         b_free[np.arange(len(single)), a_idx] -= s
-        y = f.gauge.solve(b_free.transpose(1, 0, 2).reshape(b.shape[1], -1)).reshape(b.shape[1], len(single), 3)
+        with f.lock:
+            gauge = f.gauge
+        y = gauge.solve(b_free.transpose(1, 0, 2).reshape(b.shape[1], -1)).reshape(b.shape[1], len(single), 3)
         y = y.transpose(1, 0, 2)
         c = s / w[:, None] - y[np.arange(len(single)), a_idx]
         out[single] = y + c[:, None, :]
@@ -497,9 +620,10 @@ def _host_solve(diag, offdiag, nbr, anchor_w, rhs):
         for k in multi:
             groups.setdefault(anchor_w[k].tobytes(), []).append(int(k))
         for ks in groups.values():
-            lu = f.for_pattern(anchor_w[ks[0]])
             b = rhs[ks].transpose(1, 0, 2).reshape(rhs.shape[1], -1)
-            out[ks] = lu.solve(b).reshape(rhs.shape[1], len(ks), 3).transpose(1, 0, 2)
+            with f.lock:
+                x = f.for_pattern(anchor_w[ks[0]]).solve(b)
+            out[ks] = x.reshape(rhs.shape[1], len(ks), 3).transpose(1, 0, 2)
     return out.astype(dtype)
 
 

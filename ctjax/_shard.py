@@ -13,7 +13,7 @@ spans devices the process cannot address (CPU collectives: gloo, jaxlib's defaul
 
 Solvers under sharding: ``"auto"`` picks CG whenever the mesh has more than one device (the direct
 solve is a host callback and does not run on accelerators). ``"direct"`` works per shard: each
-device's slice calls the SuperLU callback on its own inside ``shard_map`` (the factorisation cache
+device's slice calls the direct-solve callback on its own inside ``shard_map`` (the factorisation cache
 is per process, so shards of one process share factorisations); on accelerators that is a
 device-to-host copy per shard.
 
@@ -39,6 +39,7 @@ from . import _validate as check
 from ._blend import BLENDS
 from ._coefficients import normal_equations, region_coefficients
 from ._errors import InputError
+from ._poisson import surfaces_host_errors
 from ._transfer import check_solve, resolve_solver
 
 __all__ = ["batch_sharding", "gather", "global_batch", "resolve_shard_solver", "sweep", "transfer_sharded"]
@@ -254,7 +255,7 @@ def _program(mesh: Mesh, axis, solver: str, blend: str, has_fixed: bool, sweep: 
         return one(model, x, coef, fixed, weight)
 
     in_specs = (P(), P() if sweep else spec, spec, P() if has_fixed else None, P())
-    # check_vma=False: the SuperLU callback (solver="direct") carries no varying-manual-axes type.
+    # check_vma=False: the direct-solve callback (solver="direct") carries no varying-manual-axes type.
     return jax.jit(jax.shard_map(local, mesh=mesh, in_specs=in_specs, out_specs=spec, check_vma=False))
 
 
@@ -302,6 +303,7 @@ def _prepare(model, rough_inputs, sharding, anchors, anchor_weight, solver, blen
     return dtype, mesh, axis, n_shards, x, single, fixed, weight, resolve_shard_solver(solver, mesh), blend
 
 
+@surfaces_host_errors
 def transfer_sharded(model, rough_inputs, *, sharding="auto", coefficients=None, anchors=None, anchor_weight=1.0,
                      solver="auto", blend=None, return_info=False):
     """:meth:`CharacterTransfer.transfer` with the batch axis sharded (``model.transfer(...,
@@ -314,7 +316,7 @@ def transfer_sharded(model, rough_inputs, *, sharding="auto", coefficients=None,
     a global ``jax.Array`` (e.g. from :func:`global_batch`: each process holds its own rows only).
     ``coefficients``: as in ``model.transfer`` (``None``/``"lsq"``, ``"learned"``, an Estimator,
     ``(R, M)`` or ``(K, R, M)``; a ``jax.Array`` may span processes). ``solver``: ``"auto"`` = CG on
-    a multi-device mesh; ``"direct"`` runs SuperLU per shard."""
+    a multi-device mesh; ``"direct"`` runs the host LDLᵀ per shard."""
     dtype, mesh, axis, n_shards, x, single, fixed, weight, solver, blend = _prepare(
         model, rough_inputs, sharding, anchors, anchor_weight, solver, blend)
     k = x.shape[0]
@@ -337,6 +339,7 @@ def transfer_sharded(model, rough_inputs, *, sharding="auto", coefficients=None,
     return (out, info) if return_info else out
 
 
+@surfaces_host_errors
 def sweep(model, rough_inputs, coefficient_sets, *, sharding="auto", anchors=None, anchor_weight=1.0, solver="auto",
           blend=None, return_info=False):
     """Transfer the same rough inputs ``(K, V, 3)`` (or ``(V, 3)``) with S coefficient sets

@@ -17,13 +17,14 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _validate as check
-from ._blend import BLENDS, blend_all
+from . import _soa as soa
+from ._blend import BLENDS, blend_components
 from ._coefficients import normal_equations, region_coefficients, region_membership
 from ._config import default_dtype
 from ._errors import InputError, SolverError
-from ._gradients import deformation_gradients, rest_inverse
+from ._gradients import deformation_gradient_components, deformation_gradients, rest_inverse
 from ._mapping import MappingBasis, check_mappings, decompose, mappings
-from ._poisson import PoissonSystem, SolveInfo, Topology, solve, static_anchors
+from ._poisson import PoissonSystem, SolveInfo, Topology, solve, static_anchors, surfaces_host_errors
 
 SOLVERS = ("auto", "cg", "direct")
 
@@ -76,6 +77,7 @@ def dt_apply(system: PoissonSystem, source_rest, source_poses, target_rest, fixe
     return solve(system, a, rhs + a[..., None] * p, x0, solver)
 
 
+@surfaces_host_errors
 def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, anchors=None, anchor_weight=1.0,
                          solver="auto", drop_degenerate=False, return_info=False, correspondence=None):
     """Deformation Transfer (Sumner & Popović 2004).
@@ -139,6 +141,27 @@ class CTInfo(eqx.Module):
     solve: SolveInfo
 
 
+def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, " T"], coefficients: Float[Array, "K R M"],
+                inputs: Float[Array, "K V 3"], blend: str) -> Float[Array, "K V 3"]:
+    """The solve's right-hand side ``Σ W (G_blend T_in)ᵀ`` of every input (METHOD.md §5-6).
+
+    On component arrays (``ctjax._soa``), one input at a time (``lax.map``): one input's
+    per-triangle temporaries (13K triangles: ~100 KB each) stay in cache, where all 72 at once are
+    68 MB each and page-fault on every call; measured on the ICT face, 72 inputs: 0.30 s against
+    1.1 s all at once and 0.65-0.77 s for the ``(K, T, 3, 3)`` path."""
+    tris = system.topology.triangles
+    n_m = basis.rot_log.shape[0]
+
+    def one(args):
+        c, x = args  # (R, M), (V, 3)
+        wm = [c[regions, m][None] for m in range(n_m)]  # (1, T) each
+        g = blend_components(basis.rot_log, basis.stretch_log, basis.g, wm, blend)
+        t_in = deformation_gradient_components(system.rest_inv, x[None], tris)
+        return system.rhs_components(soa.matmul(g, t_in))[0]
+
+    return jax.lax.map(one, (coefficients, inputs))
+
+
 @functools.partial(jax.jit, static_argnames=("bounds", "solver", "blend"))
 def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, membership, regions, inputs,
              coefficients, fixed_anchors, anchor_weight, *, bounds, solver, blend):
@@ -146,16 +169,12 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
 
     ``coefficients``: ``(K, R, M)`` to set them by hand, or ``None`` for the per-region box least
     squares. No input checks: this is the jit/vmap/grad core; the public functions check first."""
-    tris = system.topology.triangles
     if coefficients is None:
         h, g = normal_equations(membership, rest, rough_train, inputs)
         coefficients = region_coefficients(h, g, bounds)
-    w_tri = coefficients[:, regions, :]  # (K, T, M)
-    g_blend = blend_all(basis.rot_log, basis.stretch_log, basis.g, w_tri, blend)  # (K, T, 3, 3)
-    t_in = deformation_gradients(system.rest_inv, inputs, tris)
-    t_out = g_blend @ t_in
+    rhs = blended_rhs(system, basis, regions, coefficients, inputs, blend)
     a = anchor_weights(inputs - rest, fixed_anchors, system.topology.orphans, anchor_weight)
-    x, sinfo = solve(system, a, system.rhs(t_out) + a[..., None] * inputs, inputs, solver)
+    x, sinfo = solve(system, a, rhs + a[..., None] * inputs, inputs, solver)
     return x, CTInfo(coefficients=coefficients, anchors=a > 0, solve=sinfo)
 
 

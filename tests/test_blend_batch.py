@@ -60,3 +60,40 @@ def test_sym_exp_batch_equals_sym_exp():
     a = jnp.asarray(a + np.swapaxes(a, 1, 2))
     a = a.at[0].set(0.0)
     np.testing.assert_allclose(np.asarray(sym_exp_batch(a)), np.asarray(jax.vmap(sym_exp)(a)), rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.parametrize("blend", ["slerp", "log", "linear"])
+def test_blended_rhs_equals_the_matrix_path(blend):
+    """The pipeline's right-hand side (component arrays, one input at a time) equals blend → 3×3
+    products → ``rhs`` on ``(K, T, 3, 3)`` arrays, including a collapsed input triangle (zero third
+    frame column, no NaN) and zero coefficients (identity mappings)."""
+    from ctjax._facegen import make_source_rig
+    from ctjax._gradients import deformation_gradient_components, deformation_gradients
+    from ctjax._poisson import PoissonSystem
+    from ctjax._soa import join
+    from ctjax._transfer import blended_rhs, cached_topology
+
+    rng = np.random.default_rng(3)
+    face = make_source_rig(resolution="coarse")
+    rest, tris = jnp.asarray(face.rest), np.asarray(face.triangles)
+    n_v, n_t, m, r = rest.shape[0], tris.shape[0], 3, 5
+    system = PoissonSystem.assemble(rest, cached_topology(tris, n_v))
+    rough = rest + 0.05 * jnp.asarray(rng.normal(size=(m, n_v, 3)))
+    fine = rough + 0.05 * jnp.asarray(rng.normal(size=(m, n_v, 3)))
+    from ctjax._mapping import decompose, mappings
+    basis = decompose(mappings(rough, fine, jnp.asarray(tris)))
+    regions = jnp.asarray(rng.integers(0, r, n_t))
+    coef = rng.uniform(0, 1, (4, r, m))
+    coef[1] = 0.0
+    inputs = np.array(rest + 0.05 * jnp.asarray(rng.normal(size=(4, n_v, 3))))
+    inputs[2, tris[0]] = inputs[2, tris[0, 0]]  # triangle 0 collapsed to a point in input 2
+    inputs, coef = jnp.asarray(inputs), jnp.asarray(coef)
+    got = blended_rhs(system, basis, regions, coef, inputs, blend)
+    g = blend_all(basis.rot_log, basis.stretch_log, basis.g, coef[:, regions, :], blend)
+    t_in = deformation_gradients(system.rest_inv, inputs, jnp.asarray(tris))
+    np.testing.assert_allclose(np.asarray(join(deformation_gradient_components(system.rest_inv, inputs,
+                                                                                jnp.asarray(tris)))),
+                               np.asarray(t_in), rtol=0, atol=1e-13)
+    want = system.rhs(g @ t_in)
+    assert np.all(np.isfinite(np.asarray(got)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12, atol=1e-12 * float(jnp.abs(want).max()))

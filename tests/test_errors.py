@@ -176,3 +176,33 @@ def test_deformation_transfer_through_identity_correspondence(t):
     a = ctjax.deformation_transfer(t.rest, t.rough_train, t.rest, t.tris, correspondence=c)
     b = ctjax.deformation_transfer(t.rest, t.rough_train, t.rest, t.tris)
     np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def _two_grids(n=4):
+    """Two separate n×n grids (two connected components), and a pose bending both."""
+    xs, ys = np.meshgrid(np.arange(n, dtype=float), np.arange(n, dtype=float))
+    grid = np.stack([xs.ravel(), ys.ravel(), 0.1 * np.sin(xs.ravel() + ys.ravel())], 1)
+    tris = [[i * n + j, i * n + j + 1, (i + 1) * n + j] for i in range(n - 1) for j in range(n - 1)]
+    tris += [[i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j] for i in range(n - 1) for j in range(n - 1)]
+    tris = np.array(tris)
+    rest = np.concatenate([grid, grid + [10.0, 0.0, 0.0]])
+    tris = np.concatenate([tris, tris + n * n])
+    pose = rest.copy()
+    pose[:, 2] += 0.2 * rest[:, 0] ** 2 / 10
+    return rest, tris, pose
+
+
+@pytest.mark.parametrize("anchors, message", [
+    ([0], "a single anchor cannot hold this mesh"),
+    ([0, 1], "the anchored system is singular"),
+])
+def test_unanchored_component_is_a_clear_solver_error(anchors, message, capfd):
+    """A connected component without an anchor makes the direct solve's matrix singular: the LDLᵀ
+    pivot check turns that into one SolverError (not a JaxRuntimeError with the callback's traceback,
+    nor a solution of size 1e16), and nothing is logged to stderr."""
+    rest, tris, pose = _two_grids()
+    with pytest.raises(ctjax.SolverError, match=message) as e:
+        ctjax.deformation_transfer(rest, pose, rest, tris, anchors=anchors, solver="direct")
+    assert e.value.__cause__ is None and "Traceback" not in capfd.readouterr().err
+    out = ctjax.deformation_transfer(rest, pose, rest, tris, anchors=[0, 16], solver="direct")  # one per component
+    assert np.all(np.isfinite(out)) and np.abs(out - rest).max() < 10
