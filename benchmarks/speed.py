@@ -311,13 +311,10 @@ def stages(model, inputs, repeats, clear, n_cg):
     import jax.numpy as jnp
 
     from ctjax import _poisson
-    from ctjax._blend import blend_all
     from ctjax._coefficients import normal_equations, region_coefficients
-    from ctjax._gradients import deformation_gradients
-    from ctjax._transfer import anchor_weights
+    from ctjax._transfer import anchor_weights, blended_rhs
 
     sys_, basis, rest = model.system, model.basis, model.rest
-    tris = sys_.topology.triangles
     out = {}
 
     def bench(name, fn, *args, setup=None):
@@ -334,9 +331,9 @@ def stages(model, inputs, repeats, clear, n_cg):
     a = bench("anchors", lambda x: anchor_weights(x - rest, None, sys_.topology.orphans, 1.0), inputs)
     coef = bench("coefficients", lambda x: region_coefficients(*normal_equations(model.membership, rest, model.rough_train, x),
                                                               model.bounds), inputs)
-    g = bench("blend", lambda c: jax.vmap(lambda w: blend_all(basis.rot_log, basis.stretch_log, basis.g, w, model.blend))(
-        c[:, model.regions, :]), coef)
-    rhs = bench("rhs", lambda gb, x: sys_.rhs(gb @ deformation_gradients(sys_.rest_inv, x, tris)) + a[..., None] * x, g, inputs)
+    # blend -> input gradients -> product -> right-hand side, as the pipeline runs it (ctjax._transfer.blended_rhs)
+    rhs = bench("blended_rhs", lambda c, x: blended_rhs(sys_, basis, model.regions, c, x, model.blend) + a[..., None] * x,
+                coef, inputs)
     bench("solve_direct_cold", lambda aa, b, x0: _poisson.solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs, setup=clear)
     bench("solve_direct_warm", lambda aa, b, x0: _poisson.solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs)
     if n_cg:
@@ -551,22 +548,23 @@ def markdown(results, meta) -> str:
 
     L += _rows(results, grad_rows)
     L += ["", "Stages (each jitted alone; medians in seconds; the direct batch, CG on a few inputs):", "",
-          "| mesh | anchors | coefficients | blend | rhs | solve direct cold | solve direct warm | one factorisation | "
-          "solve CG | single-anchor inputs | distinct multi-anchor patterns |",
-          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+          "| mesh | anchors | coefficients | blend + right-hand side | solve direct cold | solve direct warm | "
+          "one factorisation | solve CG | single-anchor inputs | distinct multi-anchor patterns |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
 
     def stage_row(r):
         s, a = r["stages"], r["anchors"]
         return [f"| {r['mesh']} | {s['anchors']['median_s']:.3f} | {s['coefficients']['median_s']:.3f} | "
-                f"{s['blend']['median_s']:.3f} | {s['rhs']['median_s']:.3f} | {s['solve_direct_cold']['median_s']:.3f} | "
+                f"{s['blended_rhs']['median_s']:.3f} | {s['solve_direct_cold']['median_s']:.3f} | "
                 f"{s['solve_direct_warm']['median_s']:.3f} | {s['one_factorisation_s']:.3f} | "
                 + (f"{s['solve_cg']['median_s']:.3f} ({s['solve_cg']['inputs']} inputs)" if "solve_cg" in s else "—")
                 + f" | {a['single_anchor_inputs']} | "
                 f"{a['distinct_multi_patterns']} |"]
 
     L += _rows(results, stage_row)
-    L += ["", "Inside one `model.transfer(solver=\"direct\")` call (instrumented `_host_solve`/`_splu`): cold = "
-          "factorisation cache cleared first, warm = the same call again:", "",
+    L += ["", "Inside one `model.transfer(solver=\"direct\")` call (instrumented `_host_solve`/`_factorise`): cold = "
+          "factorisation cache cleared first, warm = the same call again (the gauge factorisation kept; each "
+          "multi-anchor pattern is refactorised in place either way):", "",
           "| mesh | inputs | cold total (s) | host solve (s) | of which factorisations (s, count) | JAX and the rest (s) | "
           "warm total (s) | warm host solve (s) | warm factorisations (s, count) |",
           "|---|---:|---:|---:|---|---:|---:|---:|---|"]
@@ -608,7 +606,7 @@ def markdown(results, meta) -> str:
         target(f"transfer ≤ {TARGETS['transfer_ms_per_shape']:.0f} ms per blendshape (direct, cold)",
                None if cold is None else 1e3 * cold / nar["n_inputs"], TARGETS["transfer_ms_per_shape"], " ms")
         warm = get("direct", "warm_ms_per_shape")
-        target("the same, factorisations cached (direct, warm)", warm, TARGETS["transfer_ms_per_shape"], " ms")
+        target("the same, gauge factorisation cached (direct, warm)", warm, TARGETS["transfer_ms_per_shape"], " ms")
         fc, dc = get("fit", "compile_s"), get("direct", "compile_s")
         target(f"compile ≤ {TARGETS['compile_s']:.0f} s (fit + transfer)", None if fc is None or dc is None else fc + dc,
                TARGETS["compile_s"], " s")

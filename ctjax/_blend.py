@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -71,16 +73,15 @@ def _wsum(wm, comp):
     return out
 
 
-def _rotation_soa(rot_log, wm, blend) -> soa.Mat3:
-    """Rotation of the blended quaternion per triangle; ``rot_log`` ``(M, T, 3)``, ``wm`` M arrays
-    ``(..., T)``."""
-    rl = [[rot_log[m, :, i] for i in range(3)] for m in range(rot_log.shape[0])]
+def _rotation_soa(rot_c, wm, blend) -> soa.Mat3:
+    """Rotation of the blended quaternion per triangle; ``rot_c[m][i]`` ``(T,)`` components of the
+    rotation logs, ``wm`` M arrays ``(..., T)``."""
     if blend == "log":
-        q = _quat_exp_soa(*(_wsum(wm, [rl[m][i] for m in range(len(wm))]) for i in range(3)))
+        q = _quat_exp_soa(*(_wsum(wm, [r[i] for r in rot_c]) for i in range(3)))
     else:
         q = None
         for m in range(len(wm)):
-            qm = _quat_exp_soa(*(wm[m] * rl[m][i] for i in range(3)))
+            qm = _quat_exp_soa(*(wm[m] * rot_c[m][i] for i in range(3)))
             if q is None:
                 q = qm
                 continue
@@ -135,8 +136,27 @@ def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
-def blend_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"], g: Float[Array, "M T 3 3"],
-                     wm, blend: str = "slerp") -> soa.Mat3:
+class BasisComponents(NamedTuple):
+    """A :class:`~ctjax._mapping.MappingBasis` split into ``(T,)`` component arrays, once, outside
+    any loop over inputs: ``rot[m][i]``, ``stretch[m][k]`` (k over xx, yy, zz, xy, xz, yz), ``g[m]``
+    (a :data:`~ctjax._soa.Mat3`). Slicing inside a ``lax.map`` body instead made the reverse pass
+    pad every slice's cotangent back to the full ``(M, T, 3, 3)`` array on every step (the gradient
+    through the fine shapes ran 5x slower)."""
+
+    rot: tuple
+    stretch: tuple
+    g: tuple
+
+
+def basis_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"],
+                     g: Float[Array, "M T 3 3"]) -> BasisComponents:
+    n_m = rot_log.shape[0]
+    return BasisComponents(rot=tuple(tuple(rot_log[m, :, i] for i in range(3)) for m in range(n_m)),
+                           stretch=tuple(tuple(stretch_log[m, :, i, j] for i, j in _SYM) for m in range(n_m)),
+                           g=tuple(soa.split(g[m]) for m in range(n_m)))
+
+
+def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Mat3:
     """The blended mapping of every triangle as component arrays: ``wm`` is a sequence of M weight
     arrays ``(..., T)`` (``wm[m][..., i]``: example m's weight at triangle i); returns ``G[i][j]``,
     each ``(..., T)``. Same values as :func:`blend_one` per triangle."""
@@ -144,11 +164,11 @@ def blend_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "
         raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
     n_m = len(wm)
     if blend == "linear":
-        return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [g[m, :, i, j] - (1.0 if i == j else 0.0)
+        return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [basis.g[m][i][j] - (1.0 if i == j else 0.0)
                                                                   for m in range(n_m)])
                            for j in range(3)) for i in range(3))
-    r = _rotation_soa(rot_log, wm, blend)
-    a = tuple(_wsum(wm, [stretch_log[m, :, i, j] for m in range(n_m)]) for i, j in _SYM)
+    r = _rotation_soa(basis.rot, wm, blend)
+    a = tuple(_wsum(wm, [basis.stretch[m][k] for m in range(n_m)]) for k in range(6))
     return soa.matmul(r, _sym_exp_soa(a))
 
 
@@ -156,4 +176,5 @@ def blend_all(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3
               w: Float[Array, "*K T M"], blend: str = "slerp") -> Float[Array, "*K T 3 3"]:
     """Blend every triangle (of every input): ``w[..., i, :]`` are the weights of triangle ``i``'s
     region. Same result as :func:`blend_one` per triangle, computed on component arrays."""
-    return soa.join(blend_components(rot_log, stretch_log, g, [w[..., m] for m in range(w.shape[-1])], blend))
+    return soa.join(blend_components(basis_components(rot_log, stretch_log, g),
+                                     [w[..., m] for m in range(w.shape[-1])], blend))

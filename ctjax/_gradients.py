@@ -62,10 +62,11 @@ def deformation_gradients(rest_inv: Float[Array, "T 3 3"], verts: Float[Array, "
     return frames(verts, tris) @ rest_inv
 
 
-def deformation_gradient_components(rest_inv: Float[Array, "T 3 3"], verts: Float[Array, "*K V 3"],
+def deformation_gradient_components(rest_inv: soa.Mat3, verts: Float[Array, "*K V 3"],
                                     tris: Int[Array, "T 3"]) -> soa.Mat3:
     """:func:`deformation_gradients` as component arrays ``T[i][j]``, each ``(*K, T)`` (the batched
-    path; see ``ctjax._soa``). Same formula as :func:`triangle_frame`, entry by entry."""
+    path; see ``ctjax._soa``; ``rest_inv`` split likewise). Same formula as :func:`triangle_frame`,
+    entry by entry."""
     xs = [verts[..., c] for c in range(3)]  # (*K, V) each
     p = [[x[..., tris[:, k]] for x in xs] for k in range(3)]  # p[corner][coordinate]: (*K, T)
     e1 = [p[1][c] - p[0][c] for c in range(3)]
@@ -75,4 +76,4 @@ def deformation_gradient_components(rest_inv: Float[Array, "T 3 3"], verts: Floa
     ok = nn > jnp.finfo(verts.dtype).tiny
     scale = jnp.where(ok, 1.0 / jnp.sqrt(jnp.sqrt(jnp.where(ok, nn, 1.0))), 0.0)
     frame = tuple((e1[c], e2[c], n[c] * scale) for c in range(3))  # rows = coordinates, columns = edges
-    return soa.matmul(frame, soa.split(rest_inv))
+    return soa.matmul(frame, rest_inv)

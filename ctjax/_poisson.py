@@ -217,14 +217,21 @@ class PoissonSystem(eqx.Module):
         b_loc = self.w @ jnp.swapaxes(t_out, -1, -2)  # (T, 3, 3): rows = local vertices, cols = xyz
         return self.topology.vertex_sum(b_loc)
 
-    def rhs_components(self, t_out) -> Float[Array, "*K V 3"]:
-        """:meth:`rhs` of target gradients given as component arrays ``t_out[i][j]``, each
-        ``(*K, T)`` (the batched path, see ``ctjax._soa``): the corner values stay one contiguous
-        ``(*K, 3T)`` array per coordinate, summed onto the vertices by the same gathers."""
-        w = soa.split(self.w)  # w[p][i]: (T,)
+    def corner_incidence(self) -> Int[Array, "V I"]:
+        """``incidence`` renumbered for corner-major values: corner ``p`` of triangle ``t`` at
+        ``p·T + t`` (padding ``3T``), the layout of :meth:`rhs_components`."""
         n_t = self.topology.triangles.shape[0]
         inc = self.topology.incidence  # flat corner ids 3t + p, padded with 3T
-        inc = jnp.where(inc >= 3 * n_t, 3 * n_t, (inc % 3) * n_t + inc // 3)  # -> p·T + t
+        return jnp.where(inc >= 3 * n_t, 3 * n_t, (inc % 3) * n_t + inc // 3)
+
+    def rhs_components(self, t_out, w=None, inc=None) -> Float[Array, "*K V 3"]:
+        """:meth:`rhs` of target gradients given as component arrays ``t_out[i][j]``, each
+        ``(*K, T)`` (the batched path, see ``ctjax._soa``): the corner values stay one contiguous
+        ``(*K, 3T)`` array per coordinate, summed onto the vertices by the same gathers. ``w``
+        (``soa.split(self.w)``) and ``inc`` (:meth:`corner_incidence`) may be given precomputed,
+        as a loop over inputs should (outside its body)."""
+        w = soa.split(self.w) if w is None else w  # w[p][i]: (T,)
+        inc = self.corner_incidence() if inc is None else inc
         out = []
         for c in range(3):
             corners = [w[p][0] * t_out[c][0] + w[p][1] * t_out[c][1] + w[p][2] * t_out[c][2] for p in range(3)]

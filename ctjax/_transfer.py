@@ -18,7 +18,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import _validate as check
 from . import _soa as soa
-from ._blend import BLENDS, blend_components
+from ._blend import BLENDS, basis_components, blend_components
 from ._coefficients import normal_equations, region_coefficients, region_membership
 from ._config import default_dtype
 from ._errors import InputError, SolverError
@@ -151,13 +151,16 @@ def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, 
     1.1 s all at once and 0.65-0.77 s for the ``(K, T, 3, 3)`` path."""
     tris = system.topology.triangles
     n_m = basis.rot_log.shape[0]
+    # split every per-triangle constant once, outside the loop (see BasisComponents)
+    bc = basis_components(basis.rot_log, basis.stretch_log, basis.g)
+    rest_inv, w, inc = soa.split(system.rest_inv), soa.split(system.w), system.corner_incidence()
 
     def one(args):
         c, x = args  # (R, M), (V, 3)
         wm = [c[regions, m][None] for m in range(n_m)]  # (1, T) each
-        g = blend_components(basis.rot_log, basis.stretch_log, basis.g, wm, blend)
-        t_in = deformation_gradient_components(system.rest_inv, x[None], tris)
-        return system.rhs_components(soa.matmul(g, t_in))[0]
+        g = blend_components(bc, wm, blend)
+        t_in = deformation_gradient_components(rest_inv, x[None], tris)
+        return system.rhs_components(soa.matmul(g, t_in), w, inc)[0]
 
     return jax.lax.map(one, (coefficients, inputs))
 

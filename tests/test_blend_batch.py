@@ -70,7 +70,7 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     from ctjax._facegen import make_source_rig
     from ctjax._gradients import deformation_gradient_components, deformation_gradients
     from ctjax._poisson import PoissonSystem
-    from ctjax._soa import join
+    from ctjax._soa import join, split
     from ctjax._transfer import blended_rhs, cached_topology
 
     rng = np.random.default_rng(3)
@@ -91,7 +91,7 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     got = blended_rhs(system, basis, regions, coef, inputs, blend)
     g = blend_all(basis.rot_log, basis.stretch_log, basis.g, coef[:, regions, :], blend)
     t_in = deformation_gradients(system.rest_inv, inputs, jnp.asarray(tris))
-    np.testing.assert_allclose(np.asarray(join(deformation_gradient_components(system.rest_inv, inputs,
+    np.testing.assert_allclose(np.asarray(join(deformation_gradient_components(split(system.rest_inv), inputs,
                                                                                 jnp.asarray(tris)))),
                                np.asarray(t_in), rtol=0, atol=1e-13)
     want = system.rhs(g @ t_in)

@@ -88,6 +88,15 @@ def introduced_flips(outs, target_rest, target_tris, poses, source_rest, source_
     return np.array(res)
 
 
+def reversed_against_reference(outs, references, tris):
+    """Per pose: triangles whose normal points away (> 90°) from the same triangle's normal in the
+    reference result (the same-topology DT resampled onto this mesh): a fold the correspondence made.
+    Unlike a test against the rest normal, a triangle that the expression itself turns by about 90°
+    (the inner lips at jawOpen) counts only if the two results disagree about its side."""
+    return np.array([int(np.sum(np.sum(_face_normals(o, tris) * _face_normals(r, tris), 1) <= 0))
+                     for o, r in zip(outs, references)])
+
+
 def grid_markers(n):
     idx = np.arange(n * n).reshape(n, n)
     m = [idx[1, 1], idx[1, -2], idx[-2, 1], idx[-2, -2], idx[n // 2, n // 2]]
@@ -260,3 +269,7 @@ def test_ict_character_remeshed():
     flips = introduced_flips(out, q, f, poses, src, tris, c.pairs)
     flips_same = introduced_flips(same, rest, tris, poses, src, tris, np.stack([np.arange(len(tris))] * 2, 1))
     assert flips.max() <= 0.002 * len(f), (flips, flips_same)
+    # Against the reference itself: triangles of the corresponded result facing away from the same
+    # triangle of the resampled same-topology DT (seen: 3, 0, 0, 0; 48 over the 52 expressions, all in
+    # the lips, where the resampled reference is itself folded tightly). Same bound.
+    assert reversed_against_reference(out, truth, f).max() <= 0.002 * len(f)
