@@ -148,7 +148,9 @@ def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, 
     On component arrays (``ctjax._soa``), one input at a time (``lax.map``): one input's
     per-triangle temporaries (13K triangles: ~100 KB each) stay in cache, where all 72 at once are
     68 MB each and page-fault on every call; measured on the ICT face, 72 inputs: 0.30 s against
-    1.1 s all at once and 0.65-0.77 s for the ``(K, T, 3, 3)`` path."""
+    1.1 s all at once and 0.65-0.77 s for the ``(K, T, 3, 3)`` path. The body is checkpointed: the
+    reverse pass recomputes one input's temporaries instead of storing every input's (hundreds of
+    MB); value-and-gradient of 24 inputs w.r.t. coefficients and fine shapes 1.3 s -> 0.88 s."""
     tris = system.topology.triangles
     n_m = basis.rot_log.shape[0]
     # split every per-triangle constant once, outside the loop (see BasisComponents)
@@ -162,7 +164,7 @@ def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, 
         t_in = deformation_gradient_components(rest_inv, x[None], tris)
         return system.rhs_components(soa.matmul(g, t_in), w, inc)[0]
 
-    return jax.lax.map(one, (coefficients, inputs))
+    return jax.lax.map(jax.checkpoint(one), (coefficients, inputs))
 
 
 @functools.partial(jax.jit, static_argnames=("bounds", "solver", "blend"))
