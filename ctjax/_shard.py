@@ -175,8 +175,9 @@ def _check_coefficients(model, coefficients, lead: tuple[int, ...], dtype):
 
 # ---------------------------------------------------------------- the sharded programs
 #
-# Two programs per call. (1) The per-region box least squares (optimistix Newton → lineax LU) is
-# jitted with the batch sharded and left to XLA's SPMD partitioner: under ``shard_map`` lineax 0.1.1
+# Two programs per call. (1) The per-region box least squares (optimistix Newton → lineax LU) runs
+# once per device on its shard (``_per_device``; an SPMD-partitioned version deadlocked on 2 CPU
+# devices, see there), not under ``shard_map``: there lineax 0.1.1
 # fails its own structure check (``pytree does not match out_structure``: a shape with a manual-mesh
 # sharding against one without; with ``check_vma=True`` a tangent/primal varying-axes mismatch in
 # the Newton linearisation; lineax issue #185). (2) Blend, right-hand side and vertex solve, with the
@@ -210,18 +211,41 @@ def _replicate(model, mesh: Mesh):
     return out
 
 
-@functools.lru_cache(maxsize=64)
-def _least_squares(sharding: NamedSharding):
-    def lsq(model, x):
-        h, g = normal_equations(model.membership, model.rest, model.rough_train, x)
-        return region_coefficients(h, g, model.bounds)
-
-    return jax.jit(lsq, out_shardings=sharding)
+@jax.jit
+def _lsq(model, x):
+    h, g = normal_equations(model.membership, model.rest, model.rough_train, x)
+    return region_coefficients(h, g, model.bounds)
 
 
-@functools.lru_cache(maxsize=64)
-def _estimated(sharding: NamedSharding):
-    return jax.jit(lambda model, estimator, x: estimator.coefficients(model, x), out_shardings=sharding)
+@jax.jit
+def _estimated(model, estimator, x):
+    return estimator.coefficients(model, x)
+
+
+def _on_device(tree, device):
+    """Each replicated ``jax.Array`` leaf of ``tree`` as its copy on ``device`` (other leaves as they are)."""
+    def pick(a):
+        if not isinstance(a, jax.Array):
+            return a
+        for sh in a.addressable_shards:
+            if sh.device == device:
+                return sh.data
+        raise ValueError(f"no copy of a model array on {device}")
+    return jax.tree.map(pick, tree)
+
+
+def _per_device(fn, trees, x: jax.Array, sharding: NamedSharding, out_tail: tuple[int, ...]):
+    """``fn(*trees, x_shard)`` on each addressable device, on that device's shard of ``x`` (the trees
+    replicated), assembled into one global array sharded like ``x`` along the batch axis.
+
+    The box least squares is an optimistix Newton loop whose stopping test reduces over the batch:
+    left to XLA's SPMD partitioner, that is an all-reduce inside a while loop, and on 2 simulated CPU
+    devices (2 cores) one device's program waited in it for the other's, which never got a thread
+    (``rendezvous.cc``: "Termination timeout for all reduce ... 40 seconds exceeded", then an abort;
+    ``benchmarks/scale.py``, session 3). Run per device, the loops are independent and need no
+    collective; dispatch is asynchronous, so the devices still run concurrently."""
+    outs = [fn(*(_on_device(t, sh.device) for t in trees), sh.data) for sh in x.addressable_shards]
+    return jax.make_array_from_single_device_arrays((x.shape[0],) + out_tail, sharding, outs)
 
 
 def _coefficient_kind(model, coefficients):
@@ -326,10 +350,11 @@ def transfer_sharded(model, rough_inputs, *, sharding="auto", coefficients=None,
     shard = NamedSharding(mesh, P(axis))
     xs = _place(x, kp, shard)
     rmodel = _replicate(model, mesh)
+    tail = (model.n_regions, model.n_examples)
     if kind == "lsq":
-        cs = _least_squares(shard)(rmodel, xs)
+        cs = _per_device(_lsq, (rmodel,), xs, shard, tail)
     elif kind == "estimator":
-        cs = _estimated(shard)(rmodel, _replicate(coefficients, mesh), xs)
+        cs = _per_device(_estimated, (rmodel, _replicate(coefficients, mesh)), xs, shard, tail)
     else:
         cs = _place(coef, kp, shard)
     fn = _program(mesh, axis, solver, blend, fixed is not None, False)
