@@ -615,9 +615,9 @@ def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs):
         w = anchor_w[single, a_idx]
         b_free = b.copy()
         b_free[np.arange(len(single)), a_idx] -= s
-        with f.lock:
-            gauge = f.gauge
-        y = gauge.solve(b_free.transpose(1, 0, 2).reshape(b.shape[1], -1)).reshape(b.shape[1], len(single), 3)
+        with f.lock:  # a qdldl Solver is not documented as thread-safe: one caller at a time
+            y = f.gauge.solve(b_free.transpose(1, 0, 2).reshape(b.shape[1], -1))
+        y = y.reshape(b.shape[1], len(single), 3)
         y = y.transpose(1, 0, 2)
         c = s / w[:, None] - y[np.arange(len(single)), a_idx]
         out[single] = y + c[:, None, :]
