@@ -23,12 +23,16 @@ def triangle_frame(v: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     e1 = v[1] - v[0]
     e2 = v[2] - v[0]
     n = jnp.cross(e1, e2)
-    nn = n @ n
-    ok = nn > jnp.finfo(v.dtype).tiny
-    # 1/sqrt(sqrt(nn)), not nn ** -0.25: the derivative of the power is formed as nn ** -1.25, which
-    # overflows to inf for nn below ~1e-247 (float64) / ~1e-31 (float32) although the product is finite.
-    scale = jnp.where(ok, 1.0 / jnp.sqrt(jnp.sqrt(jnp.where(ok, nn, 1.0))), 0.0)
-    return jnp.stack([e1, e2, n * scale], axis=1)
+    return jnp.stack([e1, e2, n * _normal_scale(n @ n)], axis=1)
+
+
+def _normal_scale(nn: Float[Array, "*B"]) -> Float[Array, "*B"]:
+    """``nn^(-1/4)`` (so that ``n · scale = n / sqrt(|n|)``), 0 where ``nn`` is 0: finite values and
+    gradients for zero-area triangles. Written 1/sqrt(sqrt(nn)), not nn ** -0.25: the derivative of the
+    power is formed as nn ** -1.25, which overflows to inf for nn below ~1e-247 (float64) / ~1e-31
+    (float32) although the product is finite."""
+    ok = nn > jnp.finfo(nn.dtype).tiny
+    return jnp.where(ok, 1.0 / jnp.sqrt(jnp.sqrt(jnp.where(ok, nn, 1.0))), 0.0)
 
 
 def inv3(a: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
@@ -72,8 +76,6 @@ def deformation_gradient_components(rest_inv: soa.Mat3, verts: Float[Array, "*K 
     e1 = [p[1][c] - p[0][c] for c in range(3)]
     e2 = [p[2][c] - p[0][c] for c in range(3)]
     n = [e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]]
-    nn = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]
-    ok = nn > jnp.finfo(verts.dtype).tiny
-    scale = jnp.where(ok, 1.0 / jnp.sqrt(jnp.sqrt(jnp.where(ok, nn, 1.0))), 0.0)
+    scale = _normal_scale(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
     frame = tuple((e1[c], e2[c], n[c] * scale) for c in range(3))  # rows = coordinates, columns = edges
     return soa.matmul(frame, rest_inv)

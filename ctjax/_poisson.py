@@ -463,9 +463,7 @@ class _LDL:
             raise _Singular()
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        """``b`` ``(V,)`` or ``(V, C)``."""
-        if b.ndim == 1:
-            return self.solver.solve(np.ascontiguousarray(b))
+        """``b`` ``(V, C)``: qdldl solves one column at a time."""
         return np.stack([self.solver.solve(np.ascontiguousarray(b[:, j])) for j in range(b.shape[1])], axis=1)
 
 

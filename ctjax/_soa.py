@@ -33,7 +33,3 @@ def matmul(a: Mat3, b: Mat3) -> Mat3:
     return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3))
                  for i in range(3))
 
-
-def identity_like(x: Float[Array, "*B"]) -> Mat3:
-    one, zero = jnp.ones_like(x), jnp.zeros_like(x)
-    return tuple(tuple(one if i == j else zero for j in range(3)) for i in range(3))
