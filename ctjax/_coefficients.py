@@ -36,6 +36,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from . import _dense as dense
+
 MAX_ENUMERATED = 6
 _REL_TIKHONOV = 1e-15
 
@@ -75,7 +77,7 @@ def _masked_solve(h, g, free, c):
     """Solve ``F(Hw − g) + (1 − F)(w − c) = 0`` directly (for the candidate search)."""
     a = free[:, None] * h * free[None, :] + jnp.diag(1.0 - free)
     rhs = free * (g - h @ c) + (1.0 - free) * c
-    return jnp.linalg.solve(a, rhs)
+    return dense.solve(a, rhs)
 
 
 def _active_set_enumerated(h, g, lo: float, hi: float):
@@ -122,7 +124,7 @@ def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, "M"], lo: float, hi: flo
     h = _regularise(h)
     finder = _active_set_enumerated if h.shape[-1] <= MAX_ENUMERATED else _active_set_descent
     free, c, w0 = jax.lax.stop_gradient(finder(h, g, lo, hi))
-    sol = optx.root_find(_kkt, optx.Newton(rtol=1e-12, atol=1e-14), w0, args=(h, g, free, c),
+    sol = optx.root_find(_kkt, optx.Newton(rtol=1e-12, atol=1e-14, linear_solver=dense.PlainLU()), w0, args=(h, g, free, c),
                          adjoint=optx.ImplicitAdjoint(), throw=False, max_steps=16)
     # The root is exact after one Newton step from w0; clip only rounding at the bounds.
     w = jnp.where(free > 0, sol.value, c)

@@ -42,6 +42,12 @@ import scipy.sparse as sp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._errors import SolverError
+
+try:  # jax >= 0.7 (experimental); without it the CPU path uses pure_callback like the others
+    from jax.experimental.buffer_callback import buffer_callback as _buffer_callback
+except ImportError:  # pragma: no cover
+    _buffer_callback = None
+from . import _dense as dense
 from . import _soa as soa
 from ._gradients import inv3, frames
 
@@ -320,7 +326,7 @@ def _two_level(system: PoissonSystem, anchor_w: Float[Array, "K V"], d: Float[Ar
     tau = jnp.mean(jnp.diagonal(ac0)) / n_a
     free = jnp.all(anchor_w == 0, axis=1)
     mats = ac0[None] + jax.vmap(jnp.diag)(a_c) + jnp.where(free, tau, 0.0)[:, None, None]
-    inv = jax.lax.stop_gradient(jnp.linalg.inv(mats))  # (K, A, A)
+    inv = dense.inv_each(mats)  # (K, A, A), stop_gradient inside; one LAPACK call per matrix (see _dense)
     dinv = 1.0 / d
 
     def apply(r):  # r (V, C)
@@ -597,6 +603,18 @@ def _host_solve(diag, offdiag, nbr, anchor_w, rhs):
         raise
 
 
+def _host_solve_into(ctx, out, diag, offdiag, nbr, anchor_w, rhs):
+    """:func:`_host_solve` as a ``buffer_callback`` on CPU: XLA's buffers are read and written in place.
+
+    Why not ``pure_callback`` there: it first ``device_put``s its arguments onto CPU device 0 and
+    waits for that copy from inside the callback, which runs on an XLA intra-op pool thread; with
+    several CPU devices solving at once (``shard_map``, 2 simulated devices on 2 cores) every pool
+    thread sat in such a wait for a copy that needed a pool thread (``gdb``, session 4: both
+    ``tf_XLAEigen`` threads in ``PyArray_bf_getbuffer`` → ``Future::Await``), and the program hung."""
+    del ctx
+    np.asarray(out)[...] = _host_solve(*(np.asarray(a) for a in (diag, offdiag, nbr, anchor_w, rhs)))
+
+
 def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs):
     diag, offdiag, anchor_w = (np.asarray(a, np.float64) for a in (diag, offdiag, anchor_w))
     dtype = rhs.dtype
@@ -641,8 +659,18 @@ def solve_direct(system: PoissonSystem, anchor_w: Float[Array, "K V"], rhs: Floa
 
     def solve(_, b):
         shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-        return jax.pure_callback(_host_solve, shape, system.diag, system.offdiag, nbr, anchor_w, b,
-                                 vmap_method="sequential")
+        args = (system.diag, system.offdiag, nbr, anchor_w, b)
+
+        def on_accelerator(*a):  # the arguments come to the host through pure_callback's device_put
+            return jax.pure_callback(_host_solve, shape, *a, vmap_method="sequential")
+
+        if _buffer_callback is None:
+            return on_accelerator(*args)
+
+        def on_cpu(*a):  # the buffers are host memory already: read and written in place
+            return _buffer_callback(_host_solve_into, shape, vmap_method="sequential")(*a)
+
+        return jax.lax.platform_dependent(*args, cpu=on_cpu, default=on_accelerator)
 
     x = jax.lax.custom_linear_solve(matvec, rhs, solve, symmetric=True)
     k = rhs.shape[0]

@@ -144,6 +144,23 @@ except ctjax.InputError as e:
 print("RESULT " + json.dumps(res), flush=True)
 """
 
+# The configuration that hung every time before session 4 (the coarse demo face, 2 devices on the 2 cores
+# CI has): each device's program ran a batched LAPACK kernel (the CG coarse inverse, the least squares'
+# LU) that blocks an XLA pool thread while it waits for chunks scheduled on the same pool, and the
+# direct solve's pure_callback waited inside a pool thread for a copy that needed one. See ctjax/_dense.py.
+_TWO_DEVICES = """
+scen = ctjax.make_demo_scenario(resolution="coarse", n_mixes=2)
+model = ctjax.CharacterTransfer.fit(scen.rest, scen.triangles, scen.rough_train, scen.fine_train)
+x = np.concatenate([scen.rough_test] * 8)[:32]
+res = {{"n_devices": jax.device_count()}}
+for solver in ("cg", "direct"):
+    ref = model.transfer(x, solver=solver)
+    out = model.transfer(x, solver=solver, sharding="auto")
+    res[solver] = dict(err=float(np.max(np.abs(np.asarray(out) - ref))), devices=len(out.sharding.device_set))
+    lap(solver)
+print("RESULT " + json.dumps(res), flush=True)
+"""
+
 _TWO_PROCESSES = """
 pid, port, out_dir = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 jax.distributed.initialize(coordinator_address=f"127.0.0.1:{{port}}", num_processes=2, process_id=pid,
@@ -224,24 +241,41 @@ def runs(tmp_path_factory):
     start = time.monotonic()
     four = _spawn(_script(_FOUR_DEVICES), _env(4), d / "four.log", str(d / "ref.npy"))
     finished = _wait_all([four], timeout=180)  # one after the other: the cores are shared
+    two_dev = _spawn(_script(_TWO_DEVICES), _env(2), d / "two_devices.log")
+    finished_two = _wait_all([two_dev], timeout=150)
     port = str(_free_port())  # free now; the coordinator (process 0) binds it within seconds
     two = [_spawn(_script(_TWO_PROCESSES), _env(2), d / f"p{pid}.log", str(pid), port, str(d)) for pid in (0, 1)]
-    finished = _wait_all(two, timeout=max(60.0, 240 - (time.monotonic() - start))) and finished
-    logs = {name: (d / f"{name}.log").read_text() for name in ("four", "p0", "p1")}
-    return dict(dir=d, finished=finished, rc={"four": four.returncode, "p0": two[0].returncode,
-                                              "p1": two[1].returncode}, logs=logs)
+    finished = _wait_all(two, timeout=max(60.0, 390 - (time.monotonic() - start))) and finished
+    logs = {name: (d / f"{name}.log").read_text() for name in ("four", "p0", "p1", "two_devices")}
+    return dict(dir=d, finished=finished, finished_two=finished_two, logs=logs,
+                rc={"four": four.returncode, "p0": two[0].returncode, "p1": two[1].returncode,
+                    "two_devices": two_dev.returncode})
 
 
 @pytest.fixture(scope="module")
 def four(runs):
     out = runs["logs"]["four"]
-    assert runs["finished"], "killed after 240 s:\n" + out[-4000:]
+    assert runs["finished"], "killed on its timeout:\n" + out[-4000:]
     lines = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
     assert runs["rc"]["four"] == 0 and lines, out[-4000:]
     res = json.loads(lines[-1][len("RESULT "):])
     assert res["n_devices"] == 4
     res["ref"] = np.load(runs["dir"] / "ref.npy")
     return res
+
+
+def test_two_devices_demo_face_finishes_and_equals_one_device(runs):
+    """2 simulated devices on the demo face (1,581 vertices, 16 regions, 32 inputs), both solvers:
+    it finishes (it used to hang every time: see ``_TWO_DEVICES``) and equals one device's result."""
+    out = runs["logs"]["two_devices"]
+    assert runs["finished_two"], "2 devices: no result within 150 s (hung?):\n" + out[-3000:]
+    lines = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
+    assert runs["rc"]["two_devices"] == 0 and lines, out[-4000:]
+    res = json.loads(lines[-1][len("RESULT "):])
+    assert res["n_devices"] == 2
+    for solver in ("cg", "direct"):
+        assert res[solver]["devices"] == 2, res
+        assert res[solver]["err"] < TOL, res
 
 
 def test_even_batch_sharded_like_input(four):
@@ -290,7 +324,7 @@ def test_bad_sharding_refused(four):
 
 
 def test_two_processes_equal_one(runs, four):
-    assert runs["finished"], "killed after 240 s"
+    assert runs["finished"], "killed on its timeout"
     for pid in ("p0", "p1"):
         assert runs["rc"][pid] == 0, f"process {pid}:\n{runs['logs'][pid][-4000:]}"
     d = runs["dir"]

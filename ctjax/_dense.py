@@ -1,0 +1,153 @@
+"""Dense linear solves that never let jaxlib split a batch over XLA's CPU thread pool.
+
+Why this module exists (measured, session 4, jaxlib 0.10.2): jaxlib's batched LAPACK kernels on CPU
+(``getrf`` behind ``jnp.linalg.solve``/``inv`` and lineax's ``LU``, ``syevd`` behind ``eigh``) cut a
+large batch into chunks, schedule them on XLA's intra-op thread pool and *block the calling pool
+thread* until they finish (``jax::ParallelBatchMap``). When as many such kernels run at once as the
+pool has threads, every thread waits for chunks that no thread is left to run: a silent deadlock.
+With 2 simulated CPU devices on a 2-core machine the two devices' programs each reached the coarse
+``inv`` of the CG preconditioner (or the ``getrf`` of the box least squares) together and hung every
+time (``gdb``: both ``tf_XLAEigen`` threads in ``ParallelBatchMap`` → ``BlockingCounter::Wait``). On a
+machine with N cores, N devices (or N independent kernels of one program) can do the same.
+
+Two remedies, one per size:
+
+- Small systems (the ``M × M`` region least squares, ``M`` = training examples): LU with partial
+  pivoting written in XLA operations (:func:`lu_factor`, :func:`lu_solve`, :func:`solve`, and the
+  lineax solver :class:`PlainLU` for optimistix's Newton step). No custom call at all; under ``vmap``
+  it is ordinary batched arithmetic. For these sizes it is as fast as LAPACK (per-call overhead
+  dominates there).
+- Large systems (the CG coarse matrices, ``A × A`` with ``A`` ≈ V / 50): :func:`inv_each` calls
+  LAPACK on one matrix at a time (``lax.map``; ``vmap`` of it still maps one matrix at a time), and
+  jaxlib runs a batch of one inline, on the calling thread. LAPACK keeps its blocked ``O(A³)`` speed.
+
+Accuracy: partial pivoting, the same algorithm as ``getrf``; a zero pivot (an exactly singular
+matrix) gives ``inf``/``nan`` like LAPACK's solve, and callers regularise first.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox.internal as eqxi
+import jax
+import jax.numpy as jnp
+import lineax as lx
+from jax import lax
+from jaxtyping import Array, Float, Int
+
+
+def lu_factor(a: Float[Array, "N N"]) -> tuple[Float[Array, "N N"], Int[Array, " N"]]:
+    """``P a = L U`` by Gaussian elimination with partial pivoting. Returns ``(lu, perm)``: ``L``
+    (unit diagonal, strictly below) and ``U`` packed in one matrix, and ``perm`` with
+    ``a[perm] = L U``. One matrix; ``vmap`` for a batch."""
+    n = a.shape[-1]
+    idx = jnp.arange(n)
+
+    def step(k, carry):
+        lu, perm = carry
+        p = jnp.argmax(jnp.where(idx >= k, jnp.abs(lu[:, k]), -1.0))
+        row_k, row_p = lu[k], lu[p]
+        lu = lu.at[k].set(row_p).at[p].set(row_k)
+        perm_k = perm[k]
+        perm = perm.at[k].set(perm[p]).at[p].set(perm_k)
+        below = idx > k
+        l_col = jnp.where(below, lu[:, k] / lu[k, k], 0.0)  # (N,)
+        lu = lu - l_col[:, None] * jnp.where(below, lu[k], 0.0)[None, :]
+        lu = lu.at[:, k].set(jnp.where(below, l_col, lu[:, k]))
+        return lu, perm
+
+    return lax.fori_loop(0, n, step, (a, idx.astype(jnp.int32)))
+
+
+def lu_solve(lu: Float[Array, "N N"], perm: Int[Array, " N"], b: Float[Array, " N"], *, transpose: bool = False):
+    """Solve ``a x = b`` (or ``aᵀ x = b``) from :func:`lu_factor`'s ``(lu, perm)``. ``b``: ``(N,)``."""
+    n = lu.shape[-1]
+    idx = jnp.arange(n)
+    lower = jnp.where(idx[:, None] > idx[None, :], lu, 0.0)
+    upper = jnp.where(idx[:, None] <= idx[None, :], lu, 0.0)
+    diag = jnp.diagonal(lu)
+
+    def forward(mat, rhs, unit):  # lower-triangular mat
+        def body(i, y):
+            yi = (rhs[i] - mat[i] @ y) / (1.0 if unit else diag[i])
+            return y.at[i].set(yi)
+        return lax.fori_loop(0, n, body, jnp.zeros_like(rhs))
+
+    def backward(mat, rhs, unit):  # upper-triangular mat (strict part used)
+        def body(j, y):
+            i = n - 1 - j
+            yi = (rhs[i] - mat[i] @ y) / (1.0 if unit else diag[i])
+            return y.at[i].set(yi)
+        return lax.fori_loop(0, n, body, jnp.zeros_like(rhs))
+
+    strict_upper = upper - jnp.diag(diag)
+    if not transpose:  # L U x = b[perm]
+        y = forward(lower, b[perm], unit=True)
+        return backward(strict_upper, y, unit=False)
+    # aᵀ = Uᵀ Lᵀ P:  Uᵀ z = b,  Lᵀ w = z,  x[perm] = w
+    z = forward(strict_upper.T, b, unit=False)
+    w = backward(lower.T, z, unit=True)
+    return jnp.zeros_like(w).at[perm].set(w)
+
+
+def solve(a: Float[Array, "N N"], b: Float[Array, " N"]) -> Float[Array, " N"]:
+    """``a⁻¹ b`` for one small square matrix, in XLA operations (see the module docstring)."""
+    lu, perm = lu_factor(a)
+    return lu_solve(lu, perm, b)
+
+
+def _inv_one(a):
+    return jnp.linalg.inv(a)
+
+
+@jax.custom_batching.custom_vmap
+def _inv_map(mats):
+    return lax.map(_inv_one, mats)
+
+
+@_inv_map.def_vmap
+def _inv_map_vmap(axis_size, in_batched, mats):
+    (batched,) = in_batched
+    if not batched:
+        return _inv_map(mats), False
+    flat = mats.reshape((-1,) + mats.shape[-2:])
+    return _inv_map(flat).reshape(mats.shape), True
+
+
+def inv_each(mats: Float[Array, "K N N"]) -> Float[Array, "K N N"]:
+    """The inverse of each matrix, LAPACK called on one matrix at a time (also under ``vmap``), so
+    that jaxlib never splits the batch over the thread pool. No derivative: callers use it under
+    ``stop_gradient`` (it is a preconditioner)."""
+    return _inv_map(lax.stop_gradient(mats))
+
+
+class PlainLU(lx.AbstractLinearSolver):
+    """lineax's ``LU`` on :func:`lu_factor`/:func:`lu_solve`: for optimistix's Newton step on small
+    systems without a LAPACK custom call (see the module docstring)."""
+
+    def init(self, operator, options: dict[str, Any]):
+        del options
+        if operator.in_size() != operator.out_size():
+            raise ValueError("PlainLU needs a square operator")
+        if jax.tree.structure(operator.in_structure()).num_leaves != 1 or \
+                jax.tree.structure(operator.out_structure()).num_leaves != 1:
+            raise ValueError("PlainLU handles operators on a single array")
+        return lu_factor(operator.as_matrix()), eqxi.Static(False)
+
+    def compute(self, state, vector, options: dict[str, Any]):
+        del options
+        (lu, perm), transpose = state
+        shape = vector.shape
+        x = lu_solve(lu, perm, vector.reshape(-1), transpose=transpose.value)
+        return x.reshape(shape), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options: dict[str, Any]):
+        factors, transpose = state
+        return (factors, eqxi.Static(not transpose.value)), {}
+
+    def conj(self, state, options: dict[str, Any]):
+        return state, {}  # real matrices only (ctjax computes in float32/float64)
+
+    def assume_full_rank(self):
+        return True

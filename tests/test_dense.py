@@ -1,0 +1,95 @@
+"""``ctjax._dense``: small dense solves in XLA operations and one-matrix-at-a-time LAPACK inverses,
+which keep jaxlib's batched LAPACK kernels from deadlocking XLA's CPU thread pool."""
+
+from __future__ import annotations
+
+import re
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import pytest
+
+import ctjax  # noqa: F401  (float64)
+from ctjax import _coefficients as coef
+from ctjax import _dense as dense
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8])
+def test_lu_solve_matches_numpy_and_needs_pivoting(n):
+    rng = np.random.default_rng(n)
+    a = rng.normal(size=(n, n))
+    if n > 1:
+        a[0, 0] = 0.0  # no elimination without a row exchange survives this
+        a[1, 1] = 1e-14
+    b = rng.normal(size=n)
+    lu, perm = dense.lu_factor(jnp.asarray(a))
+    assert np.allclose(np.asarray(a)[np.asarray(perm)],
+                       (np.tril(np.asarray(lu), -1) + np.eye(n)) @ np.triu(np.asarray(lu)), atol=1e-12)
+    x = dense.lu_solve(lu, perm, jnp.asarray(b))
+    xt = dense.lu_solve(lu, perm, jnp.asarray(b), transpose=True)
+    cond = np.linalg.cond(a)
+    assert np.allclose(x, np.linalg.solve(a, b), rtol=0, atol=1e-13 * cond)
+    assert np.allclose(xt, np.linalg.solve(a.T, b), rtol=0, atol=1e-13 * cond)
+
+
+def test_solve_vmaps_and_differentiates():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(7, 4, 4)) + 4 * np.eye(4)
+    b = rng.normal(size=(7, 4))
+    x = jax.jit(jax.vmap(dense.solve))(jnp.asarray(a), jnp.asarray(b))
+    assert np.allclose(x, np.linalg.solve(a, b[..., None])[..., 0], atol=1e-13)
+    f = lambda aa: jnp.sum(dense.solve(aa, jnp.asarray(b[0])) ** 2)  # noqa: E731
+    g = jax.grad(f)(jnp.asarray(a[0]))
+    e = np.zeros((4, 4))
+    e[1, 2] = 1e-6
+    fd = (f(jnp.asarray(a[0] + e)) - f(jnp.asarray(a[0] - e))) / 2e-6
+    assert abs(float(g[1, 2]) - float(fd)) < 1e-7 * (1 + abs(float(fd)))
+
+
+def test_plain_lu_is_a_lineax_solver_with_transpose():
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=(5, 5))
+    b = rng.normal(size=5)
+    op = lx.MatrixLinearOperator(jnp.asarray(a))
+    sol = lx.linear_solve(op, jnp.asarray(b), solver=dense.PlainLU())
+    assert np.allclose(sol.value, np.linalg.solve(a, b), atol=1e-12)
+    # reverse mode through linear_solve uses the solver's transpose: compare with lineax's own LU
+    f = lambda bb, s: jnp.sum(jnp.sin(lx.linear_solve(op, bb, solver=s).value))  # noqa: E731
+    g_plain = jax.grad(f)(jnp.asarray(b), dense.PlainLU())
+    g_lu = jax.grad(f)(jnp.asarray(b), lx.LU())
+    assert np.allclose(g_plain, g_lu, atol=1e-12)
+
+
+def test_inv_each_inverts_and_calls_lapack_one_matrix_at_a_time():
+    rng = np.random.default_rng(2)
+    m = rng.normal(size=(3, 6, 9, 9))
+    m = m @ np.swapaxes(m, -1, -2) + np.eye(9)
+    fn = jax.jit(jax.vmap(dense.inv_each))
+    assert np.allclose(fn(jnp.asarray(m)), np.linalg.inv(m), atol=1e-12)
+    text = fn.lower(jnp.asarray(m)).as_text()
+    calls = [ln for ln in text.splitlines() if "lapack_dgetrf_ffi" in ln and "custom_call" in ln]
+    assert calls, "expected a LAPACK getrf call"
+    for ln in calls:  # every getrf operand is one 9x9 matrix: nothing for jaxlib to split over its pool
+        operand_types = re.findall(r"tensor<([0-9x]+)xf64>", ln)
+        assert operand_types and all(t == "9x9" for t in operand_types), ln
+
+
+def test_box_least_squares_has_no_lapack_call_and_matches_lineax_lu(monkeypatch):
+    rng = np.random.default_rng(3)
+    b = rng.normal(size=(5, 4, 40))
+    h = jnp.asarray(np.einsum("rmi,rni->rmn", b, b))
+    g = jnp.asarray(rng.normal(size=(6, 5, 4)) * 3)
+    fn = lambda hh, gg: coef.region_coefficients(hh, gg, (0.0, 1.0))  # noqa: E731
+    text = jax.jit(fn).lower(h, g).as_text()
+    assert "lapack" not in text
+    loss = lambda hh, gg: jnp.sum(fn(hh, gg) ** 2 * jnp.arange(1.0, 5.0))  # noqa: E731
+    w, grads = fn(h, g), jax.grad(loss, argnums=(0, 1))(h, g)
+    monkeypatch.setattr(coef.dense, "PlainLU", lx.LU)
+    monkeypatch.setattr(coef.dense, "solve", jnp.linalg.solve)
+    w_lu, grads_lu = fn(h, g), jax.grad(loss, argnums=(0, 1))(h, g)
+    assert np.allclose(w, w_lu, atol=1e-12)
+    assert np.any((np.asarray(w) == 0) | (np.asarray(w) == 1)) and np.any((w > 0) & (w < 1))  # both kinds
+    for a, b_ in zip(grads, grads_lu):
+        assert np.allclose(a, b_, atol=1e-10)
