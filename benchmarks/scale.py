@@ -65,6 +65,48 @@ def worker(n_devices: int, n_shapes: int, solvers: list[str], repeats: int, reso
     return out
 
 
+def vertex_worker(n_devices: int, mesh_name: str, n_shapes: int, repeats: int) -> dict:
+    """One mesh's vertices split over the devices (``ctjax._shard.transfer_vertex_sharded``, CG) against
+    the plain one-device ``transfer_jax`` on the same coefficients: time per batch, per-device memory
+    of the compiled program (XLA's ``memory_analysis``), max |Δ|."""
+    import numpy as np
+
+    import ctjax
+    import jax
+    from ctjax import _shard
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _speeddata import make_data
+
+    d = make_data(mesh_name, n_inputs=n_shapes)
+    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
+    x = d["rough_test"][:n_shapes]
+    c = np.asarray(model.transfer(x, solver="cg", return_info=True)[1].coefficients)
+
+    def timed(fn):
+        res = jax.block_until_ready(fn())
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            times.append(time.perf_counter() - t0)
+        return res, float(np.median(times))
+
+    plain = jax.jit(lambda m, a, cc: m.transfer_jax(a, cc, solver="cg")[0])
+    ref, t_plain = timed(lambda: plain(model, jax.numpy.asarray(x), jax.numpy.asarray(c)))
+    sm = _shard.vertex_sharded(model)
+    out, t_sh = timed(lambda: _shard.transfer_vertex_sharded(sm, x, c))
+    mem = _shard._vertex_program(out.sharding.mesh, "vertex", sm.rest.shape[0], sm.system.topology.triangles.shape[0], None).lower(sm, jax.device_put(x, out.sharding),
+                                                   jax.device_put(c, _shard._replicated(out.sharding.mesh)))
+    mem = mem.compile().memory_analysis()
+    mem_plain = plain.lower(model, x, c).compile().memory_analysis()
+    mb = lambda m: (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 1e6  # noqa: E731
+    return {"devices": n_devices, "vertices": int(d["rest"].shape[0]), "shapes": n_shapes, "plain_s": t_plain,
+            "sharded_s": t_sh, "plain_mb": mb(mem_plain), "sharded_mb": mb(mem),
+            "max_diff": float(np.max(np.abs(np.asarray(out) - np.asarray(ref)))),
+            "span": len(out.sharding.device_set)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4])
@@ -74,9 +116,17 @@ def main(argv=None) -> int:
     ap.add_argument("--resolution", default="coarse", help="demo face resolution (default coarse: 1,581 vertices)")
     ap.add_argument("--real", action="store_true", help="real devices: do not simulate CPU devices")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    ap.add_argument("--vertex", metavar="MESH", help="instead: split one mesh's vertices over the devices "
+                    "(CG), e.g. full_sub2 (148,402 vertices) or narrow; --shapes inputs (default 4 here)")
+    ap.add_argument("--timeout", type=float, default=WORKER_TIMEOUT_S, help="seconds per device count before "
+                    f"its worker is killed and reported hung (default {WORKER_TIMEOUT_S})")
     ap.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
 
+    if args.worker is not None and args.vertex:
+        res = vertex_worker(args.worker, args.vertex, args.shapes, args.repeats)
+        print("RESULT " + json.dumps(res), flush=True)
+        return 0
     if args.worker is not None:
         res = worker(args.worker, args.shapes, args.solvers, args.repeats, args.resolution,
                      unsharded=args.worker == min(args.devices))
@@ -92,16 +142,16 @@ def main(argv=None) -> int:
             env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={n}"])
         cmd = [sys.executable, __file__, "--worker", str(n), "--shapes", str(args.shapes), "--repeats",
                str(args.repeats), "--resolution", args.resolution, "--devices", *map(str, args.devices),
-               "--solvers", *args.solvers]
+               "--solvers", *args.solvers] + (["--vertex", args.vertex] if args.vertex else [])
         print(f"# {n} device(s) ...", file=sys.stderr, flush=True)
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 start_new_session=True)
         try:
-            stdout, stderr = proc.communicate(timeout=WORKER_TIMEOUT_S)
+            stdout, stderr = proc.communicate(timeout=args.timeout)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.communicate()
-            print(f"{n} device(s): no result within {WORKER_TIMEOUT_S} s (killed)", file=sys.stderr)
+            print(f"{n} device(s): no result within {args.timeout:.0f} s (killed)", file=sys.stderr)
             hung.append(n)
             continue
         lines = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
@@ -112,6 +162,8 @@ def main(argv=None) -> int:
     if not results:
         return 1
 
+    if args.vertex:
+        return _vertex_table(results, hung, args)
     first = results[0]
     print(f"\nSharded transfer, demo face ({first['vertices']} vertices, {first['regions']} regions), "
           f"{first['shapes']} blendshapes per batch, median of {args.repeats}; "
@@ -128,7 +180,27 @@ def main(argv=None) -> int:
                 print(f"| {solver} | {label} | {r['compile_s']:.1f} | {r['batch_s']:.3f} | {r['shapes_per_s']:.1f} | "
                       f"{r['shapes_per_s'] / base:.2f} | {r['max_diff']:.1e} |")
     for n in hung:
-        print(f"| all | {n} | hung: killed after {WORKER_TIMEOUT_S} s | | | | |")
+        print(f"| all | {n} | hung: killed after {args.timeout:.0f} s | | | | |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=1)
+    return 0
+
+
+def _vertex_table(results, hung, args) -> int:
+    first = results[0]
+    print(f"\nOne mesh's vertices over devices (CG), {args.vertex}: {first['vertices']} vertices, "
+          f"{first['shapes']} blendshapes per batch, median of {args.repeats}; "
+          f"{'real' if args.real else 'simulated CPU'} devices on {os.cpu_count()} cores\n")
+    print("| devices | one device, unsplit (s) | vertex-split (s) | split vs unsplit | memory per device (MB) | "
+          "unsplit memory (MB) | max abs diff |")
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    for r in results:
+        print(f"| {r['devices']} | {r['plain_s']:.2f} | {r['sharded_s']:.2f} | {r['plain_s'] / r['sharded_s']:.2f} | "
+              f"{r['sharded_mb']:.0f} | {r['plain_mb']:.0f} | {r['max_diff']:.1e} |")
+    for n in hung:
+        print(f"| {n} | hung: killed after {args.timeout:.0f} s | | | | | |")
+    print("\nmemory: XLA's memory_analysis of the compiled program (arguments + outputs + temporaries) per device")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=1)

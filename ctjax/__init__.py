@@ -8,6 +8,9 @@ Public API (everything else lives in private modules and may change)::
     model = ctjax.CharacterTransfer.fit(rest, triangles, rough_train, fine_train, *, regions=None, ...)
     out = model.transfer(rough_inputs)                                 # -> (K, V, 3)
     out, info = ctjax.character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions)
+    out = model.transfer(rough_inputs, sharding="auto")                # batch over devices (docs/scale.md)
+    outs = ctjax.sweep(model, rough_inputs, coefficient_sets)          # (S, K, V, 3), S over devices
+    out = ctjax.transfer_vertex_sharded(ctjax.vertex_sharded(model), rough_inputs)   # one mesh over devices
 """
 
 from . import _config  # noqa: F401  (float64 and XLA flags, before anything touches JAX)
@@ -38,5 +41,10 @@ from ._ebfr import ExampleBasedRigging as ExampleBasedRigging
 from ._correspond import Correspondence as Correspondence
 from ._correspond import correspond as correspond
 from ._ebfr import ebfr_blendshapes as ebfr_blendshapes
+from ._shard import gather as gather
+from ._shard import global_batch as global_batch
+from ._shard import sweep as sweep
+from ._shard import transfer_vertex_sharded as transfer_vertex_sharded
+from ._shard import vertex_sharded as vertex_sharded
 
 __version__ = "0.1.0"

@@ -18,7 +18,10 @@ Two XLA:CPU flags, against hangs seen with jaxlib 0.10 on a 2-core CPU:
   pool, both threads wait for tasks that no thread is left to run. Seen: ``jax.grad`` of the pure
   pipeline with the CG solver hung in 4 of 5 runs (all threads idle in ``futex`` waits, the two pool
   threads inside ``LuDecomposition`` / ``EigenvalueDecompositionSymmetric``); with this flag, 0 of 5 (same script, same machine).
-  The same mechanism is the likely cause of the hangs once seen with 2 simulated CPU devices.
+  The flag does not stop that mechanism everywhere: with 2 simulated CPU devices it hung every run
+  (each device's program in a batched ``getrf``), so the transfer's programs no longer contain a
+  batched LAPACK call at all (``ctjax/_dense.py``; ``docs/scale.md``). The flag stays for the
+  ``eigh`` kernels of the mapping fit.
 
 When JAX has not been imported yet and the installed jaxlib is a version known to understand these
 flags, ctjax adds them to ``XLA_FLAGS`` (unless the user already set them; ``CTJAX_XLA_FLAGS=0``

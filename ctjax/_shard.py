@@ -42,7 +42,8 @@ from ._errors import InputError
 from ._poisson import surfaces_host_errors
 from ._transfer import check_solve, resolve_solver
 
-__all__ = ["batch_sharding", "gather", "global_batch", "resolve_shard_solver", "sweep", "transfer_sharded"]
+__all__ = ["batch_sharding", "gather", "global_batch", "resolve_shard_solver", "sweep", "transfer_sharded",
+           "transfer_vertex_sharded", "vertex_sharded"]
 
 AXIS = "batch"
 
@@ -420,3 +421,83 @@ def gather(x) -> np.ndarray:
     from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+# ---------------------------------------------------------------- one large mesh over devices
+
+VERTEX_AXIS = "vertex"
+
+
+def _vertex_spec(shape, n_v: int, n_t: int, axis: str) -> P:
+    """Split the first axis of length V or T, replicate the rest."""
+    spec = [None] * len(shape)
+    for i, n in enumerate(shape):
+        if n in (n_v, n_t):
+            spec[i] = axis
+            break
+    return P(*spec)
+
+
+def _constrain(tree, mesh: Mesh, n_v: int, n_t: int, axis: str):
+    return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(a, NamedSharding(mesh, _vertex_spec(a.shape, n_v, n_t, axis)))
+                        if isinstance(a, jax.Array) and a.ndim else a, tree)
+
+
+def vertex_sharded(model, mesh: Mesh | None = None, axis: str = VERTEX_AXIS):
+    """The model with its per-vertex and per-triangle arrays split over ``mesh``'s ``axis`` (every
+    array's first axis of length V or T; all else replicated), for :func:`transfer_vertex_sharded`.
+    An axis that the device count does not divide is placed whole on every device and split inside
+    the program (XLA pads it), so any V and T work; divisible sizes also save the memory of the
+    arguments. ``mesh``: default all of ``jax.devices()`` on one axis ``"vertex"``."""
+    mesh = Mesh(np.array(jax.devices()), (axis,)) if mesh is None else mesh
+    if axis not in mesh.shape:
+        raise InputError(f"vertex_sharded: the mesh has no axis {axis!r} (axes {tuple(mesh.shape)})")
+    n_v, n_t = model.rest.shape[0], model.system.topology.triangles.shape[0]
+    n = mesh.shape[axis]
+
+    def place(a):
+        if not isinstance(a, jax.Array):
+            return a
+        spec = _vertex_spec(a.shape, n_v, n_t, axis)
+        split = all(d is None or a.shape[i] % n == 0 for i, d in enumerate(spec))
+        return jax.device_put(a, NamedSharding(mesh, spec if split else P()))
+
+    return jax.tree.map(place, model)
+
+
+@functools.lru_cache(maxsize=16)
+def _vertex_program(mesh: Mesh, axis: str, n_v: int, n_t: int, blend: str | None):
+    def run(m, x, c):
+        m, x = _constrain((m, x), mesh, n_v, n_t, axis)
+        out, info = m.transfer_jax(x, c, solver="cg", blend=blend)
+        return _constrain(out, mesh, n_v, n_t, axis), info
+    return jax.jit(run)
+
+
+@surfaces_host_errors
+def transfer_vertex_sharded(sharded_model, rough_inputs, coefficients=None, *, axis: str = VERTEX_AXIS,
+                            blend=None, return_info=False):
+    """Transfer ``(K, V, 3)`` inputs with one mesh's vertices (and triangles) split over devices: the
+    pure pipeline (CG solve) under ``jax.jit`` on the arrays of :func:`vertex_sharded`, every
+    per-vertex and per-triangle array (inputs, CG state, right-hand sides) constrained to the split;
+    XLA's SPMD partitioner inserts the communication (the matvec's neighbour gathers, CG's dot
+    products). For meshes whose CG state does not fit one device comfortably;
+    ``benchmarks/scale.py --vertex MESH`` measures whether it pays off (docs/scale.md). Returns
+    ``(K, V, 3)`` as a ``jax.Array`` (split along V when the device count divides V)."""
+    m = sharded_model
+    sharding = getattr(m.rest, "sharding", None)
+    if not isinstance(sharding, NamedSharding) or axis not in sharding.mesh.shape:
+        raise InputError("transfer_vertex_sharded: pass a model from ctjax._shard.vertex_sharded(model)")
+    mesh = sharding.mesh
+    dtype = m.rest.dtype
+    n_v, n_t = m.rest.shape[0], m.system.topology.triangles.shape[0]
+    x = _check_positions(rough_inputs, "rough_inputs", n_v, dtype, batched=True)
+    k = x.shape[0]
+    split = n_v % mesh.shape[axis] == 0
+    xs = jax.device_put(x, NamedSharding(mesh, P(None, axis) if split else P()))
+    c = None
+    if coefficients is not None:
+        c = jax.device_put(_check_coefficients(m, coefficients, (k,), dtype), _replicated(mesh))
+    out, info = _vertex_program(mesh, axis, n_v, n_t, blend)(m, xs, c)
+    check_solve(jax.tree.map(np.asarray, info.solve), "transfer")
+    return (out, info) if return_info else out

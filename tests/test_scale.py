@@ -137,6 +137,20 @@ res["sweep"] = dict(err=err(out, ref_s), devices=ndev(out),
                     sharded=out.sharding.is_equivalent_to(NamedSharding(out.sharding.mesh, P("batch")), 4))
 lap("sweep")
 
+# one mesh's vertices over the 4 devices (the Toy's V and T: split in the arguments or, where 4 does
+# not divide them, inside the program), against the one-device CG on the same coefficients
+sm = ctjax.vertex_sharded(model)
+out = ctjax.transfer_vertex_sharded(sm, x, rinfo.coefficients)
+n_v, n_t = t.rest.shape[0], t.tris.shape[0]
+res["vertex"] = dict(err=err(out, ref), v=n_v, t=n_t, rest_devices=ndev(sm.rest),
+                     rest_split=not sm.rest.sharding.is_fully_replicated,
+                     offdiag_split=not sm.system.offdiag.sharding.is_fully_replicated)
+lap("vertex")
+try:
+    ctjax.transfer_vertex_sharded(model, x)
+except ctjax.InputError as e:
+    res["vertex_unsharded_model"] = str(e)
+
 try:
     model.transfer(x, sharding="everywhere")
 except ctjax.InputError as e:
@@ -317,6 +331,14 @@ def test_direct_solver_per_shard(four):
     r = four["direct"]
     assert r["err"] < TOL and r["devices"] == 4 and r["steps"] == 0  # steps = 0: it was the direct solve
     assert r["vs_cg"] < TOL
+
+
+def test_vertex_sharded_mesh_equals_one_device(four):
+    v = four["vertex"]
+    assert v["err"] < TOL, v
+    assert v["rest_devices"] == 4
+    assert v["rest_split"] == (v["v"] % 4 == 0) and v["offdiag_split"] == (v["v"] % 4 == 0), v
+    assert "vertex_sharded" in four["vertex_unsharded_model"]
 
 
 def test_bad_sharding_refused(four):
