@@ -10,7 +10,8 @@ on the original character, resampled onto the remeshed surface by barycentric pr
 
 Prints per-expression RMSE (cm), the mean, the mean as % of the inner eye-corner distance, the triangles
 turned over where no matched source triangle is (both transfers), the triangles facing away from the
-reference (the resampled same-topology DT), and timings. Needs the scenario in
+reference (the resampled same-topology DT) and from the reference surface under their corners, and
+timings. Needs the scenario in
 ``../shared`` and ``fast-simplification``.
 """
 
@@ -30,7 +31,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 import ctjax  # noqa: E402
 from ctjax._correspond import correspond, deformation_transfer_corresponded  # noqa: E402
 from conftest import SCENARIO  # noqa: E402
-from test_correspond import introduced_flips, remesh, reversed_against_reference  # noqa: E402
+from test_correspond import away_from_reference_surface, introduced_flips, remesh, reversed_against_reference  # noqa: E402
 
 
 def main() -> None:
@@ -66,6 +67,8 @@ def main() -> None:
     flips = introduced_flips(out, q, f, poses, src, tris, c.pairs)
     flips_same = introduced_flips(same, rest, tris, poses, src, tris, np.stack([np.arange(len(tris))] * 2, 1))
     flips_ref = reversed_against_reference(out, truth, f)
+    away = away_from_reference_surface(out, same, tris, face, f)
+    away_ref = away_from_reference_surface(truth, same, tris, face, f)
     eye = np.linalg.norm(rest[lm[39]] - rest[lm[42]])
     cov = c.coverage()
     print(f"target: {len(q)} vertices, {len(f)} triangles ({dropped} dropped); source {len(src)} / {len(tris)}; "
@@ -77,15 +80,17 @@ def main() -> None:
           f"{c.stats['closest_steps'][-1]['mean_distance']:.2e} cm")
     print(f"DT through it {t_dt:.1f} s for 52 poses (same-topology DT {t_same:.1f} s), average={args.average}\n")
     print("| expression | RMSE (cm) | motion RMS (cm) | flips vs rest | same-topology flips vs rest | "
-          "reversed vs reference |")
-    print("|---|---:|---:|---:|---:|---:|")
+          "reversed vs reference | away from reference surface | resampled reference away from it |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for i, k in enumerate(single):
-        print(f"| {names[k][7:]} | {rmse[i]:.4f} | {motion[i]:.4f} | {flips[i]} | {flips_same[i]} | {flips_ref[i]} |")
+        print(f"| {names[k][7:]} | {rmse[i]:.4f} | {motion[i]:.4f} | {flips[i]} | {flips_same[i]} | {flips_ref[i]} | "
+              f"{away[i]} | {away_ref[i]} |")
     print(f"| **mean** | **{rmse.mean():.4f}** | {motion.mean():.4f} | {flips.sum()} | {flips_same.sum()} | "
-          f"{flips_ref.sum()} |")
+          f"{flips_ref.sum()} | {away.sum()} | {away_ref.sum()} |")
     print("\nflips vs rest: triangles turned > 90° from their rest normal where no matched source triangle is "
           "(sums over the poses); reversed vs reference: triangles facing > 90° away from the same triangle "
-          "in the resampled same-topology DT")
+          "in the resampled same-topology DT; away from reference surface: facing > 90° away from the "
+          "same-topology DT's surface under each of the triangle's three corners")
     print(f"\nmean RMSE {rmse.mean():.4f} cm = {100 * rmse.mean() / eye:.2f} % of the inner eye-corner distance "
           f"({eye:.2f} cm); max {rmse.max():.4f} ({names[single[int(np.argmax(rmse))]]})")
     if args.png:

@@ -97,6 +97,19 @@ def reversed_against_reference(outs, references, tris):
                      for o, r in zip(outs, references)])
 
 
+def away_from_reference_surface(outs, reference_poses, reference_tris, face, tris):
+    """Per pose: triangles of the result facing away (> 90°) from the reference surface under *each*
+    of their three corners (``face``: the original-topology triangle each corner was sampled from;
+    ``reference_poses``: the same-topology DT on that topology). Unlike
+    :func:`reversed_against_reference`, this does not count a triangle that the barycentric
+    resampling of the reference folds itself, where its corners lie on surfaces turned apart."""
+    res = []
+    for o, r in zip(outs, reference_poses):
+        dots = np.einsum("fc,fkc->fk", _face_normals(o, tris), _face_normals(r, reference_tris)[face[tris]])
+        res.append(int(np.sum(np.all(dots <= 0, axis=1))))
+    return np.array(res)
+
+
 def grid_markers(n):
     idx = np.arange(n * n).reshape(n, n)
     m = [idx[1, 1], idx[1, -2], idx[-2, 1], idx[-2, -2], idx[n // 2, n // 2]]
@@ -273,3 +286,7 @@ def test_ict_character_remeshed():
     # triangle of the resampled same-topology DT (seen: 3, 0, 0, 0; 48 over the 52 expressions, all in
     # the lips, where the resampled reference is itself folded tightly). Same bound.
     assert reversed_against_reference(out, truth, f).max() <= 0.002 * len(f)
+    # Against the reference surface under all three corners (seen: 10 over the 52 expressions, max 2;
+    # the resampled reference itself: 8, max 1): at most 5 per pose (0.05 %).
+    assert away_from_reference_surface(out, same, tris, face, f).max() <= 5
+    assert away_from_reference_surface(truth, same, tris, face, f).max() <= 5
