@@ -20,8 +20,9 @@ Two XLA:CPU flags, against hangs seen with jaxlib 0.10 on a 2-core CPU:
   threads inside ``LuDecomposition`` / ``EigenvalueDecompositionSymmetric``); with this flag, 0 of 5 (same script, same machine).
   The flag does not stop that mechanism everywhere: with 2 simulated CPU devices it hung every run
   (each device's program in a batched ``getrf``), so the transfer's programs no longer contain a
-  batched LAPACK call at all (``ctjax/_dense.py``; ``docs/scale.md``). The flag stays for the
-  ``eigh`` kernels of the mapping fit.
+  batched LAPACK call at all (``ctjax/_dense.py``; ``docs/scale.md``), nor does the mapping fit
+  (its 3x3 ``eigh`` is a Jacobi solver in XLA operations since session 4). The flag stays: the EBFR
+  solve (``jax.scipy.linalg.cho_solve`` under ``vmap``) and users' own code still call batched LAPACK.
 
 When JAX has not been imported yet and the installed jaxlib is a version known to understand these
 flags, ctjax adds them to ``XLA_FLAGS`` (unless the user already set them; ``CTJAX_XLA_FLAGS=0``

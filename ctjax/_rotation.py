@@ -12,6 +12,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ._gradients import det3, inv3
+from ._dense import eigh3
 
 # ---------------------------------------------------------------- polar decomposition
 
@@ -133,19 +134,21 @@ def _divided_log(lam: Float[Array, "3"]) -> Float[Array, "3 3"]:
 
 @jax.custom_jvp
 def spd_log(s: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
-    """Matrix logarithm of a symmetric positive definite matrix, by ``eigh``.
+    """Matrix logarithm of a symmetric positive definite matrix, by an eigendecomposition (Jacobi,
+    :func:`ctjax._dense.eigh3`: XLA operations, 3.4x faster than LAPACK's batched ``eigh`` on 52K
+    matrices here, and no LAPACK call that could block XLA's CPU thread pool).
 
     The derivative is the Daleckii–Krein formula ``dlog S = U (L ∘ (Uᵀ dS U)) Uᵀ`` with the divided
     differences ``L`` written stably at repeated eigenvalues. Differentiating ``eigh`` itself gives
     ``1/(λi − λj)`` terms, NaN at the identity, which is the most common mapping in a face."""
-    lam, u = jnp.linalg.eigh(s)
+    lam, u = eigh3(s)
     return (u * jnp.log(lam)) @ u.T
 
 
 @spd_log.defjvp
 def _spd_log_jvp(primals, tangents):
     (s,), (ds,) = primals, tangents
-    lam, u = jnp.linalg.eigh(s)
+    lam, u = eigh3(s)
     out = (u * jnp.log(lam)) @ u.T
     ds = 0.5 * (ds + ds.T)
     inner = u.T @ ds @ u

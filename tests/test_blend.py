@@ -388,7 +388,9 @@ def test_nan_regression_naive_blend():
     bad_r = ~np.isfinite(np.asarray(_ad(naive_blend)(*args)[1]).reshape(len(xs), -1)).all(axis=1)
     value_nan = (q[:, :, 0] == 1.0).any(axis=1)
     lam = np.asarray(jnp.linalg.eigh(jnp.asarray(np.einsum("bm,bmij->bij", w, sl)))[0])
-    tie = (np.diff(lam, axis=1) == 0).any(axis=1)
+    # a tie to rounding: the stretch logs come from an eigendecomposition, which leaves ~1e-17 noise
+    # off the diagonal where two eigenvalues are equal
+    tie = (np.diff(lam, axis=1) <= 1e-14 * np.maximum(1.0, np.abs(lam).max(axis=1, keepdims=True))).any(axis=1)
     for key in ("identity mappings", "zero w", "repeated eigenvalues", "tiny angles"):
         assert all((value_nan | tie)[i] for i, n in enumerate(names) if key in n), key
     ours = np.stack([reference_blend(rl[i], sl[i], gs[i], w[i])[0].ravel() for i in range(len(xs))])

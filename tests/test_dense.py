@@ -93,3 +93,27 @@ def test_box_least_squares_has_no_lapack_call_and_matches_lineax_lu(monkeypatch)
     assert np.any((np.asarray(w) == 0) | (np.asarray(w) == 1)) and np.any((w > 0) & (w < 1))  # both kinds
     for a, b_ in zip(grads, grads_lu):
         assert np.allclose(a, b_, atol=1e-10)
+
+
+@pytest.mark.parametrize("spectrum", ["random", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0), (1e-4, 1.0, 1e4), (1.0, 1.0 + 1e-12, 3.0)])
+def test_eigh3_decomposes_at_ties_and_spreads(spectrum):
+    rng = np.random.default_rng(4)
+    q, _ = np.linalg.qr(rng.normal(size=(500, 3, 3)))
+    if spectrum == "random":
+        a = rng.normal(size=(500, 3, 3))
+        s = a @ np.swapaxes(a, 1, 2) + 0.1 * np.eye(3)
+    else:
+        s = np.einsum("nij,j,nkj->nik", q, np.asarray(spectrum), q)
+    lam, u = jax.jit(jax.vmap(dense.eigh3))(jnp.asarray(s))
+    lam, u = np.asarray(lam), np.asarray(u)
+    scale = np.abs(s).max(axis=(1, 2), keepdims=True)
+    assert np.all(np.abs(np.einsum("nij,nj,nkj->nik", u, lam, u) - s) <= 1e-13 * scale)
+    assert np.allclose(np.einsum("nji,njk->nik", u, u), np.eye(3), atol=1e-13)
+    assert np.all(np.abs(np.sort(lam, 1) - np.linalg.eigvalsh(s)) <= 1e-13 * scale[:, :, 0])
+
+
+def test_eigh3_is_exact_on_diagonal_matrices_and_has_no_lapack_call():
+    d = jnp.diag(jnp.array([3.0, 1.0, 2.0]))
+    lam, u = dense.eigh3(d)
+    assert np.array_equal(np.asarray(lam), [3.0, 1.0, 2.0]) and np.array_equal(np.asarray(u), np.eye(3))
+    assert "lapack" not in jax.jit(jax.vmap(dense.eigh3)).lower(jnp.zeros((4, 3, 3))).as_text()
