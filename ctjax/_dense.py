@@ -153,35 +153,48 @@ class PlainLU(lx.AbstractLinearSolver):
         return True
 
 
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_ALL = tuple((i, j) for i in range(3) for j in range(3))
+
+
+def _jacobi_sweep(carry):
+    """One cyclic sweep of the three plane rotations on the components ``(a (6,), u (9,))``."""
+    a = dict(zip(_UPPER, carry[0]))
+    u = dict(zip(_ALL, carry[1]))
+    key = lambda i, j: (i, j) if i <= j else (j, i)  # noqa: E731
+    for p, q, r in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
+        apq, app, aqq = a[p, q], a[p, p], a[q, q]
+        nz = apq != 0
+        theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
+        t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta) + jnp.sqrt(1.0 + theta * theta))
+        t = jnp.where(nz, t, 0.0)
+        c = 1.0 / jnp.sqrt(1.0 + t * t)
+        sn = t * c
+        arp, arq = a[key(r, p)], a[key(r, q)]
+        a[p, p], a[q, q], a[p, q] = app - t * apq, aqq + t * apq, jnp.zeros_like(apq)
+        a[key(r, p)], a[key(r, q)] = c * arp - sn * arq, sn * arp + c * arq
+        for k in range(3):
+            ukp, ukq = u[k, p], u[k, q]
+            u[k, p], u[k, q] = c * ukp - sn * ukq, sn * ukp + c * ukq
+    return tuple(a[k] for k in _UPPER), tuple(u[k] for k in _ALL)
+
+
 def eigh3(s: Float[Array, "3 3"], sweeps: int = 5) -> tuple[Float[Array, " 3"], Float[Array, "3 3"]]:
     """Eigenvalues and eigenvectors (columns) of one symmetric 3×3 matrix by cyclic Jacobi rotations,
     in XLA operations: ``s = u diag(lam) uᵀ``. The replacement for ``jnp.linalg.eigh`` on the
     ``(M, T, 3, 3)`` stretches of the mapping fit, a batched LAPACK ``syevd`` otherwise (see the module
     docstring). Eigenvalues unsorted. Jacobi converges quadratically: 4 sweeps of the 3 rotations
-    reached rounding level in the tests (random, repeated and 1e8-spread eigenvalues), 5 are run. A
-    zero off-diagonal entry gives no rotation, so a diagonal matrix (the identity) comes back exactly.
-    Written on scalar components (one rotation touches 5 of the 6 entries and 6 of the 9 vector
-    entries), which ``vmap`` turns into whole-array arithmetic. Not differentiated: callers write the
-    derivative from ``(lam, u)`` (``_rotation.spd_log``)."""
-    a = {(i, j): 0.5 * (s[i, j] + s[j, i]) for i in range(3) for j in range(i, 3)}
+    reached rounding level in the tests (random, repeated and 1e8-spread eigenvalues), 5 are run, in a
+    ``fori_loop`` (unrolled: about twice as fast to run, 12.5 against 23 ms on 52K matrices, but the
+    cold fit of a small model compiled in 6.1 s instead of 4.6 s; LAPACK's ``eigh``: 4.1 s). A zero off-diagonal
+    entry gives no rotation, so a diagonal matrix (the identity) comes back exactly. Written on scalar
+    components (a rotation touches 5 of the 6 entries and 6 of the 9 vector entries), which ``vmap``
+    turns into whole-array arithmetic. Not differentiated: callers write the derivative from
+    ``(lam, u)`` (``_rotation.spd_log``)."""
+    a0 = tuple(0.5 * (s[i, j] + s[j, i]) for i, j in _UPPER)
     one, zero = jnp.ones_like(s[0, 0]), jnp.zeros_like(s[0, 0])
-    u = {(i, j): one if i == j else zero for i in range(3) for j in range(3)}
-    key = lambda i, j: (i, j) if i <= j else (j, i)  # noqa: E731
-    for _ in range(sweeps):
-        for p, q, r in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
-            apq, app, aqq = a[p, q], a[p, p], a[q, q]
-            nz = apq != 0
-            theta = (aqq - app) / (2.0 * jnp.where(nz, apq, 1.0))
-            t = jnp.where(theta >= 0, 1.0, -1.0) / (jnp.abs(theta) + jnp.sqrt(1.0 + theta * theta))
-            t = jnp.where(nz, t, 0.0)
-            c = 1.0 / jnp.sqrt(1.0 + t * t)
-            sn = t * c
-            arp, arq = a[key(r, p)], a[key(r, q)]
-            a[p, p], a[q, q], a[p, q] = app - t * apq, aqq + t * apq, zero
-            a[key(r, p)], a[key(r, q)] = c * arp - sn * arq, sn * arp + c * arq
-            for k in range(3):
-                ukp, ukq = u[k, p], u[k, q]
-                u[k, p], u[k, q] = c * ukp - sn * ukq, sn * ukp + c * ukq
-    lam = jnp.stack([a[0, 0], a[1, 1], a[2, 2]])
-    vec = jnp.stack([jnp.stack([u[i, j] for j in range(3)]) for i in range(3)])
+    u0 = tuple(one if i == j else zero for i, j in _ALL)
+    a, u = lax.fori_loop(0, sweeps, lambda _, c: _jacobi_sweep(c), (a0, u0))
+    lam = jnp.stack([a[0], a[3], a[5]])
+    vec = jnp.stack([jnp.stack(u[3 * i:3 * i + 3]) for i in range(3)])
     return lam, vec
