@@ -30,6 +30,22 @@ import time
 WORKER_TIMEOUT_S = 300  # a worker seen hung (jaxlib 0.10.2, simulated devices) is killed and reported
 
 
+def _timed(fn, repeats: int):
+    """``(result, first call (s), median of the next ``repeats`` calls (s))``."""
+    import jax
+    import numpy as np
+
+    t0 = time.perf_counter()
+    res = jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return res, first, float(np.median(times))
+
+
 def worker(n_devices: int, n_shapes: int, solvers: list[str], repeats: int, resolution: str, unsharded: bool) -> dict:
     import numpy as np
 
@@ -44,16 +60,7 @@ def worker(n_devices: int, n_shapes: int, solvers: list[str], repeats: int, reso
            "rows": []}
 
     def timed(fn):
-        t0 = time.perf_counter()
-        res = fn()
-        jax.block_until_ready(res)
-        first = time.perf_counter() - t0
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            times.append(time.perf_counter() - t0)
-        med = float(np.median(times))
+        res, first, med = _timed(fn, repeats)
         return np.asarray(res), dict(compile_s=max(first - med, 0.0), batch_s=med, shapes_per_s=n_shapes / med)
 
     for solver in solvers:
@@ -83,19 +90,10 @@ def vertex_worker(n_devices: int, mesh_name: str, n_shapes: int, repeats: int) -
     x = d["rough_test"][:n_shapes]
     c = np.asarray(model.transfer(x, solver="cg", return_info=True)[1].coefficients)
 
-    def timed(fn):
-        res = jax.block_until_ready(fn())
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            times.append(time.perf_counter() - t0)
-        return res, float(np.median(times))
-
     plain = jax.jit(lambda m, a, cc: m.transfer_jax(a, cc, solver="cg")[0])
-    ref, t_plain = timed(lambda: plain(model, jax.numpy.asarray(x), jax.numpy.asarray(c)))
+    ref, _, t_plain = _timed(lambda: plain(model, jax.numpy.asarray(x), jax.numpy.asarray(c)), repeats)
     sm = _shard.vertex_sharded(model)
-    out, t_sh = timed(lambda: _shard.transfer_vertex_sharded(sm, x, c))
+    out, _, t_sh = _timed(lambda: _shard.transfer_vertex_sharded(sm, x, c), repeats)
     mem = _shard._vertex_program(out.sharding.mesh, "vertex", sm.rest.shape[0], sm.system.topology.triangles.shape[0], None).lower(sm, jax.device_put(x, out.sharding),
                                                    jax.device_put(c, _shard._replicated(out.sharding.mesh)))
     mem = mem.compile().memory_analysis()
@@ -117,7 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--real", action="store_true", help="real devices: do not simulate CPU devices")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     ap.add_argument("--vertex", metavar="MESH", help="instead: split one mesh's vertices over the devices "
-                    "(CG), e.g. full_sub2 (148,402 vertices) or narrow; --shapes inputs (default 4 here)")
+                    "(CG), e.g. full_sub2 (148,402 vertices) or narrow; --shapes inputs (4 used in docs/scale.md)")
     ap.add_argument("--timeout", type=float, default=WORKER_TIMEOUT_S, help="seconds per device count before "
                     f"its worker is killed and reported hung (default {WORKER_TIMEOUT_S})")
     ap.add_argument("--worker", type=int, help=argparse.SUPPRESS)

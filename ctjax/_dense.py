@@ -65,7 +65,7 @@ def lu_solve(lu: Float[Array, "N N"], perm: Int[Array, " N"], b: Float[Array, " 
     n = lu.shape[-1]
     idx = jnp.arange(n)
     lower = jnp.where(idx[:, None] > idx[None, :], lu, 0.0)
-    upper = jnp.where(idx[:, None] <= idx[None, :], lu, 0.0)
+    strict_upper = jnp.where(idx[:, None] < idx[None, :], lu, 0.0)
     diag = jnp.diagonal(lu)
 
     def forward(mat, rhs, unit):  # lower-triangular mat
@@ -81,7 +81,6 @@ def lu_solve(lu: Float[Array, "N N"], perm: Int[Array, " N"], b: Float[Array, " 
             return y.at[i].set(yi)
         return lax.fori_loop(0, n, body, jnp.zeros_like(rhs))
 
-    strict_upper = upper - jnp.diag(diag)
     if not transpose:  # L U x = b[perm]
         y = forward(lower, b[perm], unit=True)
         return backward(strict_upper, y, unit=False)
@@ -97,13 +96,9 @@ def solve(a: Float[Array, "N N"], b: Float[Array, " N"]) -> Float[Array, " N"]:
     return lu_solve(lu, perm, b)
 
 
-def _inv_one(a):
-    return jnp.linalg.inv(a)
-
-
 @jax.custom_batching.custom_vmap
 def _inv_map(mats):
-    return lax.map(_inv_one, mats)
+    return lax.map(jnp.linalg.inv, mats)
 
 
 @_inv_map.def_vmap

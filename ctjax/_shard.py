@@ -443,6 +443,14 @@ def _constrain(tree, mesh: Mesh, n_v: int, n_t: int, axis: str):
                         if isinstance(a, jax.Array) and a.ndim else a, tree)
 
 
+def _vertex_place(a, mesh: Mesh, n_v: int, n_t: int, axis: str):
+    """``a`` on the mesh: split by :func:`_vertex_spec` where the device count divides that axis,
+    else whole on every device (the program splits it, see :func:`vertex_sharded`)."""
+    spec = _vertex_spec(a.shape, n_v, n_t, axis)
+    split = all(d is None or a.shape[i] % mesh.shape[axis] == 0 for i, d in enumerate(spec))
+    return jax.device_put(a, NamedSharding(mesh, spec if split else P()))
+
+
 def vertex_sharded(model, mesh: Mesh | None = None, axis: str = VERTEX_AXIS):
     """The model with its per-vertex and per-triangle arrays split over ``mesh``'s ``axis`` (every
     array's first axis of length V or T; all else replicated), for :func:`transfer_vertex_sharded`.
@@ -453,16 +461,7 @@ def vertex_sharded(model, mesh: Mesh | None = None, axis: str = VERTEX_AXIS):
     if axis not in mesh.shape:
         raise InputError(f"vertex_sharded: the mesh has no axis {axis!r} (axes {tuple(mesh.shape)})")
     n_v, n_t = model.rest.shape[0], model.system.topology.triangles.shape[0]
-    n = mesh.shape[axis]
-
-    def place(a):
-        if not isinstance(a, jax.Array):
-            return a
-        spec = _vertex_spec(a.shape, n_v, n_t, axis)
-        split = all(d is None or a.shape[i] % n == 0 for i, d in enumerate(spec))
-        return jax.device_put(a, NamedSharding(mesh, spec if split else P()))
-
-    return jax.tree.map(place, model)
+    return jax.tree.map(lambda a: _vertex_place(a, mesh, n_v, n_t, axis) if isinstance(a, jax.Array) else a, model)
 
 
 @functools.lru_cache(maxsize=16)
@@ -487,14 +486,13 @@ def transfer_vertex_sharded(sharded_model, rough_inputs, coefficients=None, *, a
     m = sharded_model
     sharding = getattr(m.rest, "sharding", None)
     if not isinstance(sharding, NamedSharding) or axis not in sharding.mesh.shape:
-        raise InputError("transfer_vertex_sharded: pass a model from ctjax._shard.vertex_sharded(model)")
+        raise InputError("transfer_vertex_sharded: pass a model from ctjax.vertex_sharded(model)")
     mesh = sharding.mesh
     dtype = m.rest.dtype
     n_v, n_t = m.rest.shape[0], m.system.topology.triangles.shape[0]
     x = _check_positions(rough_inputs, "rough_inputs", n_v, dtype, batched=True)
     k = x.shape[0]
-    split = n_v % mesh.shape[axis] == 0
-    xs = jax.device_put(x, NamedSharding(mesh, P(None, axis) if split else P()))
+    xs = _vertex_place(x, mesh, n_v, n_t, axis)
     c = None
     if coefficients is not None:
         c = jax.device_put(_check_coefficients(m, coefficients, (k,), dtype), _replicated(mesh))

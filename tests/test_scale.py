@@ -266,13 +266,18 @@ def runs(tmp_path_factory):
                     "two_devices": two_dev.returncode})
 
 
+def _result(runs, name: str, finished_key: str, timeout_message: str) -> dict:
+    """The ``RESULT {json}`` line a worker printed, after checking it finished and exited 0."""
+    out = runs["logs"][name]
+    assert runs[finished_key], timeout_message + "\n" + out[-4000:]
+    lines = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
+    assert runs["rc"][name] == 0 and lines, out[-4000:]
+    return json.loads(lines[-1][len("RESULT "):])
+
+
 @pytest.fixture(scope="module")
 def four(runs):
-    out = runs["logs"]["four"]
-    assert runs["finished"], "killed on its timeout:\n" + out[-4000:]
-    lines = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
-    assert runs["rc"]["four"] == 0 and lines, out[-4000:]
-    res = json.loads(lines[-1][len("RESULT "):])
+    res = _result(runs, "four", "finished", "killed on its timeout:")
     assert res["n_devices"] == 4
     res["ref"] = np.load(runs["dir"] / "ref.npy")
     return res
@@ -281,11 +286,7 @@ def four(runs):
 def test_two_devices_demo_face_finishes_and_equals_one_device(runs):
     """2 simulated devices on the demo face (1,581 vertices, 16 regions, 32 inputs), both solvers:
     it finishes (it used to hang every time: see ``_TWO_DEVICES``) and equals one device's result."""
-    out = runs["logs"]["two_devices"]
-    assert runs["finished_two"], "2 devices: no result within 150 s (hung?):\n" + out[-3000:]
-    lines = [ln for ln in out.splitlines() if ln.startswith("RESULT ")]
-    assert runs["rc"]["two_devices"] == 0 and lines, out[-4000:]
-    res = json.loads(lines[-1][len("RESULT "):])
+    res = _result(runs, "two_devices", "finished_two", "2 devices: no result within 150 s (hung?):")
     assert res["n_devices"] == 2
     for solver in ("cg", "direct"):
         assert res[solver]["devices"] == 2, res
