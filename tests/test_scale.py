@@ -386,3 +386,26 @@ def test_manifest_errors(tmp_path, capsys):
         assert _cli.main(["transfer"] + [str(a) for a in argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and needle in err[0], (argv, err)
+
+
+def test_vertex_sharded_bad_input_is_a_clear_error():
+    """In this (one-device) process: a mesh without the axis, a model that was not placed, inputs of
+    the wrong vertex count: each an ``InputError`` naming what is wrong; on one device the split
+    program equals the plain CG transfer."""
+    import jax
+    from jax.sharding import Mesh
+
+    import ctjax
+    from conftest import Toy
+
+    t = Toy(k=2)
+    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
+    with pytest.raises(ctjax.InputError, match="no axis 'vertex'"):
+        ctjax.vertex_sharded(model, Mesh(np.array(jax.devices()), ("batch",)))
+    with pytest.raises(ctjax.InputError, match="ctjax.vertex_sharded"):
+        ctjax.transfer_vertex_sharded(model, t.inputs)
+    sm = ctjax.vertex_sharded(model)
+    with pytest.raises(ctjax.InputError, match="rough_inputs"):
+        ctjax.transfer_vertex_sharded(sm, t.inputs[:, :-1])
+    out = ctjax.transfer_vertex_sharded(sm, t.inputs)
+    assert np.max(np.abs(np.asarray(out) - model.transfer(t.inputs, solver="cg"))) < TOL
