@@ -62,6 +62,18 @@ def main() -> None:
     t0 = time.perf_counter()
     out = deformation_transfer_corresponded(src, poses, q, f, c, average=args.average)
     t_dt = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fixed, _, rep = deformation_transfer_corresponded(src, poses, q, f, c, average=args.average, repair_flips=True,
+                                                      return_info=True)
+    t_fix = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    same_fixed, _, rep_same = ctjax.deformation_transfer(src, poses, rest, tris, repair_flips=True, return_info=True)
+    t_same_fix = time.perf_counter() - t0
+    rmse_fixed = np.sqrt(np.mean(np.sum((fixed - truth) ** 2, -1), -1))
+    flips_fixed = introduced_flips(fixed, q, f, poses, src, tris, c.pairs)
+    flips_same_fixed = introduced_flips(same_fixed, rest, tris, poses, src, tris,
+                                        np.stack([np.arange(len(tris))] * 2, 1))
+    away_fixed = away_from_reference_surface(fixed, same, tris, face, f)
     rmse = np.sqrt(np.mean(np.sum((out - truth) ** 2, -1), -1))
     motion = np.sqrt(np.mean(np.sum((truth - q) ** 2, -1), -1))
     flips = introduced_flips(out, q, f, poses, src, tris, c.pairs)
@@ -78,21 +90,29 @@ def main() -> None:
           f"{len(c.pairs)} pairs, max {cov.counts.max()} per target; folded source triangles: stage 1 "
           f"{c.stats['flipped_stage1']}, final {c.stats['flipped_final']}; final mean distance "
           f"{c.stats['closest_steps'][-1]['mean_distance']:.2e} cm")
-    print(f"DT through it {t_dt:.1f} s for 52 poses (same-topology DT {t_same:.1f} s), average={args.average}\n")
+    print(f"DT through it {t_dt:.1f} s for 52 poses (same-topology DT {t_same:.1f} s), average={args.average}; "
+          f"with the flip repair {t_fix:.1f} s ({int(np.sum(rep.rounds > 0))} poses re-solved, at most "
+          f"{rep.rounds.max()} rounds, {rep.tilted.sum()} gradients tilted; same-topology {t_same_fix:.1f} s)\n")
     print("| expression | RMSE (cm) | motion RMS (cm) | flips vs rest | same-topology flips vs rest | "
-          "reversed vs reference | away from reference surface | resampled reference away from it |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+          "reversed vs reference | away from reference surface | resampled reference away from it | "
+          "repaired: RMSE (cm) | repaired: flips vs rest | repaired: away from reference surface | "
+          "repaired same-topology: flips vs rest |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for i, k in enumerate(single):
         print(f"| {names[k][7:]} | {rmse[i]:.4f} | {motion[i]:.4f} | {flips[i]} | {flips_same[i]} | {flips_ref[i]} | "
-              f"{away[i]} | {away_ref[i]} |")
+              f"{away[i]} | {away_ref[i]} | {rmse_fixed[i]:.4f} | {flips_fixed[i]} | {away_fixed[i]} | "
+              f"{flips_same_fixed[i]} |")
     print(f"| **mean** | **{rmse.mean():.4f}** | {motion.mean():.4f} | {flips.sum()} | {flips_same.sum()} | "
-          f"{flips_ref.sum()} | {away.sum()} | {away_ref.sum()} |")
+          f"{flips_ref.sum()} | {away.sum()} | {away_ref.sum()} | **{rmse_fixed.mean():.4f}** | {flips_fixed.sum()} | "
+          f"{away_fixed.sum()} | {flips_same_fixed.sum()} |")
     print("\nflips vs rest: triangles turned > 90° from their rest normal where no matched source triangle is "
           "(sums over the poses); reversed vs reference: triangles facing > 90° away from the same triangle "
           "in the resampled same-topology DT; away from reference surface: facing > 90° away from the "
-          "same-topology DT's surface under each of the triangle's three corners")
+          "same-topology DT's surface under each of the triangle's three corners; repaired: "
+          "`repair_flips=True` (ctjax._flips), RMSE still against the plain same-topology DT")
     print(f"\nmean RMSE {rmse.mean():.4f} cm = {100 * rmse.mean() / eye:.2f} % of the inner eye-corner distance "
-          f"({eye:.2f} cm); max {rmse.max():.4f} ({names[single[int(np.argmax(rmse))]]})")
+          f"({eye:.2f} cm); max {rmse.max():.4f} ({names[single[int(np.argmax(rmse))]]}); with the flip repair "
+          f"{rmse_fixed.mean():.4f} cm = {100 * rmse_fixed.mean() / eye:.2f} %, max {rmse_fixed.max():.4f}")
     if args.png:
         c.render(args.png)
 

@@ -330,9 +330,8 @@ def _cmd_dt(args: argparse.Namespace) -> int:
         _check_topology(src, args.source, tgt, args.target,
                         hint=" (or pass --markers to transfer between different topologies)")
 
-        def one(poses):
-            with _blame(args.source, **blame):
-                return deformation_transfer(src.rest, poses, tgt.rest, tgt.triangles, solver=solver)
+        def transfer(poses, **kw):
+            return deformation_transfer(src.rest, poses, tgt.rest, tgt.triangles, solver=solver, **kw)
     else:
         from ._correspond import correspond, deformation_transfer_corresponded
 
@@ -357,14 +356,28 @@ def _cmd_dt(args: argparse.Namespace) -> int:
                 _say(args, f"wrote {corr_out} (load it with ctjax.Correspondence.load, or reuse it with "
                            "--correspondence)")
 
-        def one(poses):
-            with _blame(args.source, **blame):
-                return deformation_transfer_corresponded(src.rest, poses, tgt.rest, tgt.triangles, corr, solver=solver)
+        def transfer(poses, **kw):
+            return deformation_transfer_corresponded(src.rest, poses, tgt.rest, tgt.triangles, corr, solver=solver, **kw)
+
+    repaired = []
+
+    def one(poses):
+        with _blame(args.source, **blame):
+            if not args.repair_flips:
+                return transfer(poses)
+            out, _, report = transfer(poses, repair_flips=True, return_info=True)
+            repaired.append(report)
+            return out
     _say(args, f"deformation transfer of {len(src)} shapes from {args.source} onto {args.target} "
                f"({tgt.n_vertices} vertices, solver {solver})")
 
     with _bar(args, len(src), "dt") as bar:
         shapes = np.concatenate(_chunked(one, np.asarray(src.shapes), args.chunk, bar))
+    if repaired:
+        before = np.concatenate([r.before for r in repaired])
+        after = np.concatenate([r.after for r in repaired])
+        _say(args, f"flip repair: {int(before.sum())} triangles turned over by the transfer (not by the source) in "
+                   f"{int(np.sum(before > 0))} shapes; {int(after.sum())} left")
     save_rig(tgt.with_shapes(src.names, shapes), out, force=args.force)
     _say(args, f"wrote {out}: rest of {args.target} + {len(src)} transferred shapes")
     return 0
@@ -755,6 +768,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--correspondence", metavar="FILE.npz",
                    help="use a correspondence saved by --save-correspondence instead of building one from markers "
                         "(it must have been built for these two meshes)")
+    p.add_argument("--repair-flips", action="store_true",
+                   help="repair the triangles the transfer turns over (normal > 90° from rest) where the source "
+                        "does not turn its triangle over, by reweighted re-solves (ctjax._flips)")
     p.set_defaults(handler=_cmd_dt)
 
     pair_or_manifest = argparse.ArgumentParser(add_help=False)  # transfer: the pair, or --manifest

@@ -48,6 +48,12 @@ such largest-weighted-vertex displacement). With identical meshes this is exactl
 rule (each target vertex's point is its own source vertex), so the two transfers agree. (Anchoring the
 target vertices whose matched source *triangles* are all static would erode the static set by one ring.)
 
+Turned-over triangles: ``repair_flips=True`` re-solves the poses where the transfer turns a target
+triangle over (normal > 90° from rest) while none of its matched source triangles turns over in the
+pose (:mod:`ctjax._flips`). On the ICT face remeshed to 10K triangles the plain transfer turns 75 such
+triangles over across the 52 expressions, in the inner lips (the same-topology DT: 72), and the
+repaired one none.
+
 Meshes: disconnected sources are accepted when every connected component has a marker (otherwise its
 position is undetermined: an error names the component); disconnected targets are fine (closest points
 do not care) and the transfer anchors each component as above. Non-manifold edges are accepted: the
@@ -79,6 +85,7 @@ from scipy.spatial import cKDTree
 from . import _validate as check
 from ._config import default_dtype
 from ._errors import InputError
+from ._flips import _face_normals
 from ._gradients import deformation_gradients, rest_inverse
 from ._poisson import PoissonSystem, Topology, solve
 from ._rotation import polar
@@ -93,14 +100,6 @@ _BARY_TOL = 1e-6  # barycentric weights below this are zero (a point on an edge 
 
 
 # ---------------------------------------------------------------- small geometry (NumPy, vectorised)
-
-
-def _face_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """Unit face normals (T, 3); zero for a zero-area triangle."""
-    p = verts[tris]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(norm > 0, norm, 1.0)
 
 
 def _vertex_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -619,6 +618,18 @@ def corresponded_dt_apply(system: PoissonSystem, source_triangles, pair_s, pair_
 
     ``support`` ``(Vt, 3)`` source vertices of each target vertex's point, ``support_w`` ``(Vt, 3)``
     their barycentric weights; ``components`` ``(Vt,)`` the target's connected-component labels."""
+    t_out, a, p, x0 = corresponded_dt_system(system, source_triangles, pair_s, pair_t, pair_w, support, support_w,
+                                             components, source_rest, source_poses, target_rest, fixed_anchors,
+                                             anchor_weight, n_components=n_components, average=average)
+    return solve(system, a, system.rhs(t_out) + a[..., None] * p, x0, solver)
+
+
+@functools.partial(jax.jit, static_argnames=("n_components", "average"))
+def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair_t, pair_w, support, support_w,
+                           components, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight, *,
+                           n_components: int, average: str):
+    """What :func:`corresponded_dt_apply` solves: per pose the target gradients ``t_out`` ``(K, Tt, 3, 3)``,
+    anchor weights ``(K, Vt)``, anchor positions ``(K, Vt, 3)`` and a start ``x0`` ``(K, Vt, 3)``."""
     n_t = system.topology.triangles.shape[0]
     n_v = target_rest.shape[0]
     t_src = deformation_gradients(rest_inverse(source_rest, source_triangles), source_poses, source_triangles)
@@ -645,12 +656,12 @@ def corresponded_dt_apply(system: PoissonSystem, source_triangles, pair_s, pair_
     mask = mask | system.topology.orphans
     a = anchor_weight * mask.astype(target_rest.dtype)
     p = jnp.broadcast_to(target_rest, x0.shape)
-    return solve(system, a, system.rhs(t_out) + a[..., None] * p, x0, solver)
+    return t_out, a, p, x0
 
 
 def deformation_transfer_corresponded(source_rest, source_poses, target_rest, target_triangles,
                                       correspondence: Correspondence, *, anchors=None, anchor_weight=1.0,
-                                      solver="auto", average="mean", return_info=False):
+                                      solver="auto", average="mean", return_info=False, repair_flips=False):
     """Deformation Transfer through a triangle :class:`Correspondence` (meshes of any topology).
 
     ``source_rest`` ``(Vs, 3)`` (its triangles are the correspondence's), ``source_poses`` ``(K, Vs, 3)`` or
@@ -661,6 +672,10 @@ def deformation_transfer_corresponded(source_rest, source_poses, target_rest, ta
     Sumner's) or a rotation/stretch mean (``"polar"``). Anchors default, per pose, to the target vertices
     whose source point is static (module docstring), held at the target's rest; ``anchors`` (indices or a
     ``(Vt,)`` mask) fixes one set for every pose.
+
+    ``repair_flips=True``: the triangles the transfer turns over (normal > 90° from the target's rest)
+    while none of their matched source triangles turns over in the pose are repaired (:mod:`ctjax._flips`);
+    ``return_info`` then returns ``(poses, info, flip_report)``.
     """
     from ._transfer import check_solve, resolve_solver
 
@@ -690,12 +705,25 @@ def deformation_transfer_corresponded(source_rest, source_poses, target_rest, ta
     n_comp, comp = _components(tris.astype(np.int64), n_v)
     system = PoissonSystem.assemble(jnp.asarray(tgt_rest), Topology.build(tris, n_v))
     support = c.source_triangles[c.vertex_triangle]
-    x, info = corresponded_dt_apply(
-        system, jnp.asarray(c.source_triangles), jnp.asarray(c.pairs[:, 0]), jnp.asarray(c.pairs[:, 1]),
-        jnp.asarray(pair_w, dtype), jnp.asarray(support), jnp.asarray(c.vertex_weights, dtype),
-        jnp.asarray(comp, jnp.int32), jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed,
-        jnp.asarray(weight, dtype), n_components=int(n_comp), solver=solver, average=average)
+    args = (system, jnp.asarray(c.source_triangles), jnp.asarray(c.pairs[:, 0]), jnp.asarray(c.pairs[:, 1]),
+            jnp.asarray(pair_w, dtype), jnp.asarray(support), jnp.asarray(c.vertex_weights, dtype),
+            jnp.asarray(comp, jnp.int32), jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed,
+            jnp.asarray(weight, dtype))
+    x, info = corresponded_dt_apply(*args, n_components=int(n_comp), solver=solver, average=average)
     check_solve(info, "deformation_transfer_corresponded")
     out = np.asarray(x)
+    report = None
+    if repair_flips:
+        from ._flips import turned_over
+        from ._transfer import finish_repair
+
+        t_out, a, p, _ = corresponded_dt_system(*args, n_components=int(n_comp), average=average)
+        src_flipped = turned_over(poses, src_rest, c.source_triangles)  # (K, Ts)
+        by_source = np.stack([np.bincount(c.pairs[:, 1], weights=fl[c.pairs[:, 0]], minlength=len(tris)) > 0
+                              for fl in src_flipped])
+        out, report = finish_repair(tgt_rest, system, t_out, a, p, out, by_source,
+                                    "deformation_transfer_corresponded")
     out = out[0] if single else out
-    return (out, info) if return_info else out
+    if not return_info:
+        return out
+    return (out, info, report) if repair_flips else (out, info)

@@ -206,10 +206,16 @@ class PoissonSystem(eqx.Module):
     offdiag: Float[Array, "V D"]
 
     @staticmethod
-    def assemble(rest: Float[Array, "V 3"], topology: Topology) -> "PoissonSystem":
+    def assemble(rest: Float[Array, "V 3"], topology: Topology,
+                 weights: Float[Array, " T"] | None = None) -> "PoissonSystem":
+        """The system of ``Σ_t weights_t ‖T_t(x) − T_out,t‖²`` (``weights`` default 1: METHOD.md §6's
+        unweighted sum)."""
         tris = topology.triangles
         rest_inv = jax.vmap(inv3)(frames(rest, tris))
         k_red, w = jax.vmap(local_system)(rest_inv)
+        if weights is not None:
+            k_red = weights[:, None, None] * k_red
+            w = weights[:, None, None] * w
         n_v, d = topology.neighbours.shape
         diag = topology.vertex_sum(jnp.diagonal(k_red, axis1=1, axis2=2))
         off = ~np.eye(3, dtype=bool)

@@ -68,18 +68,40 @@ def check_solve(info: SolveInfo, what: str, tol: float = 1e-6) -> None:
 def dt_apply(system: PoissonSystem, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight,
              solver: str):
     """DT core (same topology): target gradients = the source's, solved on the target."""
+    t_src, a, p, x0 = dt_system(system, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight)
+    return solve(system, a, system.rhs(t_src) + a[..., None] * p, x0, solver)
+
+
+@jax.jit
+def dt_system(system: PoissonSystem, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight):
+    """What :func:`dt_apply` solves: target gradients ``(K, T, 3, 3)``, anchor weights ``(K, V)``,
+    anchor positions ``(K, V, 3)`` and a start ``(K, V, 3)``."""
     tris = system.topology.triangles
     t_src = deformation_gradients(rest_inverse(source_rest, tris), source_poses, tris)
-    rhs = system.rhs(t_src)
     a = anchor_weights(source_poses - source_rest, fixed_anchors, system.topology.orphans, anchor_weight)
     p = jnp.broadcast_to(target_rest, source_poses.shape)
     x0 = target_rest + (source_poses - source_rest)
-    return solve(system, a, rhs + a[..., None] * p, x0, solver)
+    return t_src, a, p, x0
+
+
+def finish_repair(rest, system, t_out, a, p, x, by_source, what: str):
+    """Run :func:`ctjax._flips.repair_flips` on a DT result and warn about what it could not repair."""
+    import warnings
+
+    from ._flips import repair_flips
+
+    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source)
+    left = np.flatnonzero(report.after)
+    if len(left):
+        warnings.warn(f"{what}: triangles still turned over after the flip repair in pose(s) "
+                      f"{left.tolist()[:10]} ({int(report.after.sum())} in all)", RuntimeWarning, stacklevel=3)
+    return out, report
 
 
 @surfaces_host_errors
 def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, anchors=None, anchor_weight=1.0,
-                         solver="auto", drop_degenerate=False, return_info=False, correspondence=None):
+                         solver="auto", drop_degenerate=False, return_info=False, correspondence=None,
+                         repair_flips=False):
     """Deformation Transfer (Sumner & Popović 2004).
 
     Same topology: ``source_rest`` ``(V, 3)``, ``source_poses`` ``(K, V, 3)`` or ``(V, 3)``,
@@ -92,6 +114,12 @@ def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, a
     Anchors default to each source pose's static vertices (displacement norm below 1e-6 × its largest;
     else the least-moving vertex), held at the target's rest positions. ``anchors`` (indices or a
     ``(V,)`` mask) fixes one set for every pose instead.
+
+    ``repair_flips=True``: triangles the transfer turns over (normal > 90° from rest) where the source
+    does not turn its triangle over are repaired by reweighted re-solves (:mod:`ctjax._flips`); the
+    default is Sumner's plain transfer. With ``return_info`` the call then returns
+    ``(poses, info, flip_report)`` (a :class:`ctjax._flips.FlipReport`); triangles left turned over
+    after the repair's rounds raise a ``RuntimeWarning`` naming the poses.
     """
     if correspondence is not None:
         from ._correspond import deformation_transfer_corresponded
@@ -100,7 +128,7 @@ def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, a
             raise InputError("drop_degenerate is not supported with a correspondence (fix the target mesh)")
         return deformation_transfer_corresponded(source_rest, source_poses, target_rest, triangles, correspondence,
                                                  anchors=anchors, anchor_weight=anchor_weight, solver=solver,
-                                                 return_info=return_info)
+                                                 return_info=return_info, repair_flips=repair_flips)
     dtype = default_dtype()
     src_rest = check.vertices(source_rest, "source_rest", dtype=dtype)
     n_v = src_rest.shape[0]
@@ -115,12 +143,21 @@ def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, a
     weight = check.positive(anchor_weight, "anchor_weight")
     solver = resolve_solver(solver)
     system = PoissonSystem.assemble(jnp.asarray(tgt_rest), cached_topology(tris, n_v))
-    x, info = dt_apply(system, jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed,
-                       jnp.asarray(weight, dtype), solver)
+    args = (system, jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed, jnp.asarray(weight, dtype))
+    x, info = dt_apply(*args, solver)
     check_solve(info, "deformation_transfer")
     out = np.asarray(x)
+    report = None
+    if repair_flips:
+        from ._flips import turned_over
+
+        t_src, a, p, _ = dt_system(*args)
+        by_source = turned_over(poses, src_rest, tris)
+        out, report = finish_repair(tgt_rest, system, t_src, a, p, out, by_source, "deformation_transfer")
     out = out[0] if single else out
-    return (out, info) if return_info else out
+    if not return_info:
+        return out
+    return (out, info, report) if repair_flips else (out, info)
 
 
 # ---------------------------------------------------------------- Character Transfer core

@@ -75,6 +75,20 @@ def test_dt_output_is_target_rest_plus_library_dt(flow):
     assert not list(d.glob(".*")), "temporary files left behind"
 
 
+def test_dt_repair_flips_is_the_library_repair(flow, capsys):
+    d = flow.dir
+    assert run("dt", d / "source.npz", d / "neutral.obj", "-o", d / "rough_repaired.npz", "--repair-flips") == 0
+    said = capsys.readouterr()
+    assert "flip repair:" in said.out + said.err
+    rough, neutral, source = load_rig(d / "rough_repaired.npz"), load_rig(d / "neutral.obj"), load_rig(d / "source.npz")
+    expect = ctjax.deformation_transfer(source.rest, source.shapes, neutral.rest, neutral.triangles, repair_flips=True)
+    np.testing.assert_allclose(rough.shapes, expect, rtol=0, atol=1e-9)
+    from ctjax._flips import turned_over
+
+    by_source = turned_over(source.shapes, source.rest, source.triangles)
+    assert not np.any(turned_over(rough.shapes, neutral.rest, neutral.triangles) & ~by_source)
+
+
 def test_transfer_keeps_training_shapes_and_writes_sidecar(flow):
     d = flow.dir
     out, rough, fine = load_rig(d / "out.npz"), load_rig(d / "rough.npz"), load_rig(d / "fine.npz")

@@ -290,3 +290,13 @@ def test_ict_character_remeshed():
     # the resampled reference itself: 8, max 1): at most 5 per pose (0.05 %).
     assert away_from_reference_surface(out, same, tris, face, f).max() <= 5
     assert away_from_reference_surface(truth, same, tris, face, f).max() <= 5
+    # With the flip repair (ctjax._flips), no triangle is turned over that its source does not turn
+    # over, on either transfer, and the result moves little (seen over the 52 expressions: 75 → 0 and
+    # 72 → 0; mean RMSE against the plain reference 0.01089 → 0.01123 cm)
+    fixed, _, rep = deformation_transfer_corresponded(src, poses, q, f, c, repair_flips=True, return_info=True)
+    assert introduced_flips(fixed, q, f, poses, src, tris, c.pairs).sum() == 0
+    assert rep.after.sum() == 0 and np.array_equal(rep.before, flips)
+    fixed_same = ctjax.deformation_transfer(src, poses, rest, tris, repair_flips=True)
+    assert introduced_flips(fixed_same, rest, tris, poses, src, tris, np.stack([np.arange(len(tris))] * 2, 1)).sum() == 0
+    rmse_fixed = np.sqrt(np.mean(np.sum((fixed - truth) ** 2, -1), -1))
+    assert rmse_fixed.mean() < 0.05 * eye and rmse_fixed.mean() < 1.1 * rmse.mean(), (rmse_fixed, rmse)
