@@ -232,7 +232,8 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
     ``jax.grad`` flows to ``rest``, ``rough_train``, ``fine_train``, ``rough_inputs`` and
     ``coefficients``. Under ``jax.jit`` pass ``triangles`` and ``regions`` as static/closed-over
     NumPy arrays. Input checks run when the arrays are concrete; solver default is ``"cg"`` (pure JAX)
-    so the whole function also runs on accelerators; ``"direct"`` works too.
+    so the whole function also runs on accelerators; ``"direct"`` works too. The float arrays are
+    computed in one dtype, the widest given (a float32 ``rest`` with float64 shapes: float64).
     """
     tris = np.asarray(triangles)
     regions_np = np.asarray(regions)
@@ -245,10 +246,19 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
     bounds = check.bounds(bounds)
     solver = resolve_solver(solver)
     topo = cached_topology(tris, n_v)
-    rough_train, fine_train, rough_inputs = (jnp.asarray(a) for a in (rough_train, fine_train, rough_inputs))
+    # one float dtype for every array: the widest given (a float32 rest with float64 inputs would
+    # otherwise assemble and solve the vertex system in float32, silently: seen 0.016 cm (direct) and
+    # 0.31 cm (CG) off the float64 result on the ICT scenario, whose arrays are stored as float32)
+    arrays = [rest] + [jnp.asarray(a) for a in (rough_train, fine_train, rough_inputs)]
+    if coefficients is not None:
+        arrays.append(jnp.asarray(coefficients))
+    dtype = jnp.result_type(*arrays)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = default_dtype()
+    rest, rough_train, fine_train, rough_inputs = (a.astype(dtype) for a in arrays[:4])
     memb = jnp.asarray(region_membership(regions_np, tris, n_v, n_regions), rest.dtype)
     if coefficients is not None:
-        coefficients = jnp.asarray(coefficients)
+        coefficients = arrays[4].astype(dtype)
         if coefficients.ndim == 2:
             coefficients = jnp.broadcast_to(coefficients, (rough_inputs.shape[0],) + coefficients.shape)
     fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))

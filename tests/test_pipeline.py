@@ -139,6 +139,29 @@ def test_pure_function_matches_model(model, toy):
     np.testing.assert_allclose(np.asarray(out), out_model, atol=1e-7)
 
 
+@pytest.mark.parametrize("solver", ["direct", "cg"])
+def test_pure_function_promotes_a_float32_rest(model, toy, solver):
+    """A float32 rest (data stored as float32, like the benchmark scenario) with float64 shapes: the
+    pure function computes in float64, as with a float64 rest of the same values, eager and under jit
+    (it used to assemble and solve the vertex system in float32: outputs off by ~1e-2 on the ICT face)."""
+    rest32 = toy.rest.astype(np.float32)
+    regions = np.asarray(model.regions)
+
+    def run(rest):
+        return ctjax.character_transfer(rest, toy.tris, toy.rough_train, toy.fine_train, toy.inputs, regions,
+                                        solver=solver)[0]
+
+    want = np.asarray(run(rest32.astype(np.float64)))
+    got = run(rest32)
+    assert got.dtype == np.float64
+    np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda r: run(r))(rest32)), want, rtol=0, atol=1e-9)
+    # every array float32: the caller's dtype is kept
+    f32 = [a.astype(np.float32) for a in (toy.rough_train, toy.fine_train, toy.inputs)]
+    out32 = ctjax.character_transfer(rest32, toy.tris, *f32, regions, solver="direct")[0]
+    assert out32.dtype == np.float32
+
+
 def test_ct_beats_dt_on_toy_style():
     """With a consistent style (fine = rough + a fixed smooth exaggeration scaled by the weights),
     CT recovers much of it: its error is below the rough input's."""
