@@ -40,6 +40,8 @@ from ._render import render_regions as render_regions
 from ._ebfr import ExampleBasedRigging as ExampleBasedRigging
 from ._correspond import Correspondence as Correspondence
 from ._correspond import correspond as correspond
+from ._flips import FlipReport as FlipReport
+from ._flips import turned_over as turned_over
 from ._ebfr import ebfr_blendshapes as ebfr_blendshapes
 from ._shard import gather as gather
 from ._shard import global_batch as global_batch

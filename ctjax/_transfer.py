@@ -118,7 +118,7 @@ def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, a
     ``repair_flips=True``: triangles the transfer turns over (normal > 90° from rest) where the source
     does not turn its triangle over are repaired by reweighted re-solves (:mod:`ctjax._flips`); the
     default is Sumner's plain transfer. With ``return_info`` the call then returns
-    ``(poses, info, flip_report)`` (a :class:`ctjax._flips.FlipReport`); triangles left turned over
+    ``(poses, info, flip_report)`` (a :class:`ctjax.FlipReport`); triangles left turned over
     after the repair's rounds raise a ``RuntimeWarning`` naming the poses.
     """
     if correspondence is not None:

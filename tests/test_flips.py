@@ -137,6 +137,7 @@ def test_repair_leaves_poses_without_flips_unchanged_and_the_default_is_sumners(
     plain = ctjax.deformation_transfer(rest, poses, target, tris)
     out, info, rep = ctjax.deformation_transfer(rest, poses, target, tris, repair_flips=True, return_info=True)
     assert not turned_over(plain, target, tris).any()
+    assert isinstance(rep, ctjax.FlipReport) and ctjax.turned_over is turned_over
     assert np.array_equal(out, plain) and rep.before.tolist() == [0, 0] and rep.rounds.tolist() == [0, 0]
     # the same through an identity correspondence
     idx = np.arange(100).reshape(10, 10)
