@@ -12,7 +12,8 @@ pipeline (:meth:`CharacterTransfer.transfer_jax`):
   blending can do;
 - **learned estimator**: :func:`fit_estimator` learns the few hyper-parameters of a regularised,
   region-smoothed least squares (:class:`Estimator`) from the training pairs only, by gradient on
-  held-out training examples (see :func:`fit_estimator` for the design and the training signal).
+  held-out training examples, with a hinge on doing worse than DT (:func:`task_loss`; see
+  :func:`fit_estimator` for the design and the training signal).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ __all__ = [
     "mean_rmse",
     "optimise_coefficients",
     "region_rmse",
+    "task_loss",
     "vertex_rmse",
 ]
 
@@ -297,28 +299,37 @@ def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, s
     return tasks
 
 
+def task_loss(ratio: Float[Array, " K"], worse_weight: float) -> Float[Array, ""]:
+    """The training loss of :func:`fit_estimator` for one task: ``mean(r + worse_weight · max(r − 1, 0))``
+    over its inputs' RMSE ratios to DT ``r``: the mean ratio, plus a hinge on doing worse than DT."""
+    return jnp.mean(ratio + worse_weight * jax.nn.relu(ratio - 1.0))
+
+
 @eqx.filter_jit
-def _task_loss_and_grad(estimator, model, inputs, targets, solver):
+def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight):
     def loss(est):
         c = est.coefficients(model, inputs)
         out, _ = model.transfer_jax(inputs, c, solver=solver)
         ratio = vertex_rmse(out, targets) / vertex_rmse(inputs, targets)
-        return jnp.mean(ratio), ratio
+        return task_loss(ratio, worse_weight), ratio
 
     return eqx.filter_value_and_grad(loss, has_aux=True)(estimator)
 
 
 def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | None = None,
-                  mixes_per_fold: int = 1, local_per_fold: int = 2, seed: int = 0, solver: str = "direct",
-                  verbose: bool = False,
-                  return_history: bool = False):
+                  mixes_per_fold: int = 1, local_per_fold: int = 6, worse_weight: float = 30.0, seed: int = 0,
+                  solver: str = "direct", verbose: bool = False, return_history: bool = False):
     """Learn an :class:`Estimator` for ``model`` from its training pairs only (never from test shapes).
 
-    The loss is the mean, over the held-out tasks of :func:`held_out_tasks` (each training pair in
-    turn left out and mixed with the others), of the pipeline's RMSE divided by the rough input's
-    (DT's) RMSE: ratios, so that small expressions count as much as large ones and doing worse than
-    DT costs. Hand-written Adam on the estimator's three scalar parameters, gradients through the
-    whole pipeline (vertex solve, blend, and the box least squares' implicit adjoint).
+    The loss (:func:`task_loss`) is the mean, over the held-out tasks of :func:`held_out_tasks` (each
+    training pair in turn left out, mixed with the others and cut into local pieces), of the
+    pipeline's RMSE divided by the rough input's (DT's) RMSE: ratios, so that small expressions count
+    as much as large ones; plus ``worse_weight`` times the hinge ``max(ratio − 1, 0)``, because doing
+    worse than the DT the user already has is what makes an estimator unusable. (On ``ict_style_v1``,
+    ``worse_weight=0`` gave 0.797 × DT with 27 of 72 tests more than 5 % worse than DT, 30 gave
+    0.803 × DT with none; see ``notebooks/03_learned_coefficients.ipynb``.) Hand-written Adam on the
+    estimator's four scalar parameters, gradients through the whole pipeline (vertex solve, blend, and
+    the box least squares' implicit adjoint).
 
     Returns the estimator (and with ``return_history`` a list of ``(loss, ridge, prior, smoothing,
     confidence power)`` per step). ``init``: the starting estimator (default: ridge 1e-3, prior 0.02,
@@ -337,7 +348,7 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
         t0 = time.perf_counter()
         total, grads = 0.0, jax.tree.map(jnp.zeros_like, params)
         for sub, x, y in tasks:
-            (v, _), g = _task_loss_and_grad(est, sub, x, y, solver)
+            (v, _), g = _task_loss_and_grad(est, sub, x, y, solver, worse_weight)
             total = total + float(v) / len(tasks)
             grads = jax.tree.map(lambda a, b: a + b / len(tasks), grads, eqx.filter(g, eqx.is_inexact_array))
         history.append((total, float(est.ridge), float(est.prior((0.0, 1.0))), float(est.smoothing),

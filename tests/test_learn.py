@@ -120,6 +120,14 @@ def test_learned_estimator_beats_least_squares_on_held_out_inputs(case):
     assert float(L.mean_rmse(y, model.fine_train)) < 0.25 * float(L.mean_rmse(model.rough_train, model.fine_train))
 
 
+def test_task_loss_is_the_mean_ratio_plus_the_hinge_on_worse_than_dt():
+    r = jnp.asarray([0.5, 1.0, 1.2, 2.0])
+    np.testing.assert_allclose(float(L.task_loss(r, 0.0)), 1.175)
+    np.testing.assert_allclose(float(L.task_loss(r, 30.0)), 1.175 + 30.0 * (0.2 + 1.0) / 4)
+    g = jax.grad(lambda q: L.task_loss(q, 30.0))(r)
+    np.testing.assert_allclose(np.asarray(g), [0.25, 0.25, 31 / 4, 31 / 4])  # at r = 1: the mean's slope only
+
+
 def test_model_learned_option_matches_estimator():
     """``CharacterTransfer.learn_estimator`` + ``transfer(coefficients="learned")`` equals applying
     the estimator by hand; ``"lsq"`` equals the default; a model without an estimator refuses."""
@@ -133,7 +141,7 @@ def test_model_learned_option_matches_estimator():
     with pytest.raises(ctjax.InputError, match="no estimator"):
         model.transfer(t.inputs, coefficients="learned")
     np.testing.assert_allclose(model.transfer(t.inputs, coefficients="lsq"), model.transfer(t.inputs), atol=1e-12)
-    learned = model.learn_estimator(steps=2)
+    learned = model.learn_estimator(steps=2, local_per_fold=2)
     assert isinstance(learned.estimator, Estimator)
     by_hand = np.asarray(learned.estimator.coefficients(learned, jnp.asarray(t.inputs)))
     out, info = learned.transfer(t.inputs, coefficients="learned", return_info=True)

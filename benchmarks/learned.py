@@ -1,0 +1,72 @@
+"""How the learned coefficient estimator depends on its training signal, on ``ict_style_v1``.
+
+    python benchmarks/learned.py [--seeds 0 1 2 3 4] [--steps 10]
+
+For each seed of the held-out training tasks (``ctjax._learn.held_out_tasks``: random strengths,
+mixes and local pieces of the four training pairs, never a test shape), the estimator is learned
+with and without the hinge on doing worse than DT (``worse_weight`` 30 / 0), and scored on the 72
+tests beside the paper's least squares: mean RMSE over DT's, the worst test's ratio, how many tests
+are more than 5 % worse than DT, and the learned confidence power. Writes ``learned.md`` to
+``benchmarks/results`` and prints it. About 3 minutes on 2 cores with the defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
+
+import ctjax  # noqa: E402  (before JAX: float64 and XLA flags)
+import equinox as eqx  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from ctjax import _learn as L  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "learned.md"))
+    args = ap.parse_args()
+    if not SCENARIO.exists():
+        sys.exit(f"{SCENARIO} not present")
+    d = np.load(SCENARIO)
+    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
+    x = jnp.asarray(d["rough_test"], jnp.float64)
+    y = jnp.asarray(d["fine_test"], jnp.float64)
+    run = eqx.filter_jit(lambda m, inputs, c: m.transfer_jax(inputs, c, solver="direct")[0])
+    coefficients = eqx.filter_jit(L.Estimator.coefficients)
+    e_dt = np.asarray(L.vertex_rmse(x, y))
+
+    def score(c):
+        e = np.asarray(L.vertex_rmse(run(model, x, c), y))
+        r = e / e_dt
+        return e.mean() / e_dt.mean(), r.max(), int(np.sum(r > 1.05))
+
+    lines = ["| estimator | seed | mean / DT | worst / DT | tests > 5 % worse | confidence power | fit (s) |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    m, w, n = score(L.least_squares_coefficients(model, x))
+    lines.append(f"| paper's least squares | - | {m:.3f} | {w:.2f} | {n} | - | - |")
+    for label, worse in (("learned, hinge 30", 30.0), ("learned, no hinge", 0.0)):
+        for seed in args.seeds:
+            t0 = time.perf_counter()
+            est = L.fit_estimator(model, steps=args.steps, lr=0.3, worse_weight=worse, seed=seed)
+            fit_s = time.perf_counter() - t0
+            m, w, n = score(coefficients(est, model, x))
+            lines.append(f"| {label} | {seed} | {m:.3f} | {w:.2f} | {n} | {float(est.confidence_power):.2f} | "
+                         f"{fit_s:.0f} |")
+            print(lines[-1], flush=True)
+    text = "\n".join(lines)
+    print("\n" + text)
+    Path(args.out).write_text(f"Learned estimator on ict_style_v1 (72 tests), {args.steps} Adam steps, 6 local pieces "
+                              f"per fold\n\n{text}\n")
+
+
+if __name__ == "__main__":
+    main()
