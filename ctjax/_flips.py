@@ -107,7 +107,7 @@ def _weighted_solve(rest, topology: Topology, weights, t_out, anchor_w, anchor_p
 
 
 def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_source, *, rounds: int = 10,
-                 factor: float = 4.0, max_angle_deg: float = 80.0):
+                 factor: float = 4.0, max_angle_deg: float = 80.0, what: str = "repair_flips"):
     """Remove the triangles a Deformation Transfer turned over that its source does not (module docstring).
 
     Args:
@@ -117,6 +117,7 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
         x: the transfer's result ``(K, V, 3)``.
         by_source: ``(K, T)`` bool, the triangles whose source triangles turn over in the pose (left alone).
         rounds, factor, max_angle_deg: the repair's loop (module docstring).
+        what: the caller's name, for the error raised if a re-solve does not converge.
     Returns:
         ``(x, report)``: the repaired poses ``(K, V, 3)`` (NumPy; poses without such triangles unchanged)
         and a :class:`FlipReport`.
@@ -149,8 +150,11 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
                 g[tilt] = _tilt_back(g[tilt], n_rest[tilt], max_angle)
                 fixed_g |= tilt
             w[bad] *= factor
-            xk_j, _ = _weighted_solve(rest_j, topology, jnp.asarray(w, rest_j.dtype), jnp.asarray(g, rest_j.dtype),
-                                      jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]))
+            xk_j, info = _weighted_solve(rest_j, topology, jnp.asarray(w, rest_j.dtype), jnp.asarray(g, rest_j.dtype),
+                                         jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]))
+            from ._transfer import check_solve
+
+            check_solve(info, f"{what} (flip repair of pose {k}, round {r + 1})")
             xk = np.asarray(xk_j)
             used[k] = r + 1
             bad = turned_over(xk, rest_np, tris) & ~by_source[k]

@@ -90,7 +90,7 @@ def finish_repair(rest, system, t_out, a, p, x, by_source, what: str):
 
     from ._flips import repair_flips
 
-    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source)
+    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source, what=what)
     left = np.flatnonzero(report.after)
     if len(left):
         warnings.warn(f"{what}: triangles still turned over after the flip repair in pose(s) "

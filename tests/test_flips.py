@@ -109,6 +109,23 @@ def test_repair_unfolds_the_triangle_the_solve_turned_over():
     assert e_rep > e_plain
 
 
+def test_flips_left_after_the_rounds_are_reported_and_warned(monkeypatch):
+    import functools
+
+    import ctjax._flips as flips
+    from ctjax._transfer import finish_repair
+
+    rest, tris, g, anchor_w = stretched_fan()
+    topo, x = plain_solve(rest, tris, g, anchor_w)
+    none = np.zeros((1, len(tris)), bool)
+    y, rep = repair_flips(rest, topo, g[None], anchor_w[None], rest[None], x, none, rounds=0)
+    assert np.array_equal(y, x) and rep.after.tolist() == [1] == rep.before.tolist()
+    monkeypatch.setattr(flips, "repair_flips", functools.partial(repair_flips, rounds=0))
+    system = PoissonSystem.assemble(jnp.asarray(rest), topo)
+    with pytest.warns(RuntimeWarning, match=r"still turned over .* pose\(s\) \[0\]"):
+        finish_repair(rest, system, g[None], anchor_w[None], rest[None], x, none, "deformation_transfer")
+
+
 def test_repair_tilts_a_gradient_that_folds_its_own_triangle_and_leaves_source_flips_alone():
     rest, tris = fan()
     t = np.deg2rad(130.0)  # every target gradient turns its triangle 130° about the x axis
