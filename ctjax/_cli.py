@@ -327,8 +327,11 @@ def _cmd_dt(args: argparse.Namespace) -> int:
     solver = resolve_solver(args.solver)
     blame = {"source": args.source, "target": args.target}
     if args.markers is None and args.correspondence is None:
-        _check_topology(src, args.source, tgt, args.target,
-                        hint=" (or pass --markers to transfer between different topologies)")
+        common = [n for n in src.landmarks if n in tgt.landmarks]
+        hint = (f" (both rigs carry {len(common)} named landmarks in common: pass --markers landmarks to use them as "
+                "markers and transfer between the two topologies)" if len(common) >= 3 else
+                " (or pass --markers to transfer between different topologies)")
+        _check_topology(src, args.source, tgt, args.target, hint=hint)
 
         def transfer(poses, **kw):
             return deformation_transfer(src.rest, poses, tgt.rest, tgt.triangles, solver=solver, **kw)

@@ -376,6 +376,10 @@ def test_dt_markers_errors(flow, permuted, capsys):
     line = assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "shuffled.npz", "-o", d / "x.npz"),
                                  d / "shuffled.npz", "--markers")
     assert "different faces" in line
+    assert "12 named landmarks in common: pass --markers landmarks" in line  # both carry the same names
+    line = assert_one_line_error(capsys, run("dt", d / "source.npz", d / "shuffled.npz", "-o", d / "x.npz"),
+                                 d / "shuffled.npz", "or pass --markers")
+    assert "landmarks in common" not in line  # source.npz has none
     (d / "bad_markers.json").write_text(json.dumps([[0, 1], [2]]))
     assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "shuffled.npz", "-o", d / "x.npz",
                                       "--markers", d / "bad_markers.json"), d / "bad_markers.json", "pairs")
