@@ -5,6 +5,8 @@ alone lowers the held-out error)."""
 
 from __future__ import annotations
 
+import types
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -128,20 +130,19 @@ def test_task_loss_is_the_mean_ratio_plus_the_hinge_on_worse_than_dt():
     np.testing.assert_allclose(np.asarray(g), [0.25, 0.25, 31 / 4, 31 / 4])  # at r = 1: the mean's slope only
 
 
-def test_model_learned_option_matches_estimator():
+def test_model_learned_option_matches_estimator(case):
     """``CharacterTransfer.learn_estimator`` + ``transfer(coefficients="learned")`` equals applying
-    the estimator by hand; ``"lsq"`` equals the default; a model without an estimator refuses."""
+    the estimator by hand; ``"lsq"`` equals the default; a model without an estimator refuses. (The
+    held-out tasks have the shapes of the test above: the compiled training step is reused.)"""
     import ctjax
     from ctjax._learn import Estimator
 
-    from conftest import Toy
-
-    t = Toy(n=8, m=3, k=2, seed=21)
-    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1)
+    model = case.model
+    t = types.SimpleNamespace(inputs=np.asarray(case.inputs))
     with pytest.raises(ctjax.InputError, match="no estimator"):
         model.transfer(t.inputs, coefficients="learned")
     np.testing.assert_allclose(model.transfer(t.inputs, coefficients="lsq"), model.transfer(t.inputs), atol=1e-12)
-    learned = model.learn_estimator(steps=2, local_per_fold=2)
+    learned = model.learn_estimator(steps=1)
     assert isinstance(learned.estimator, Estimator)
     by_hand = np.asarray(learned.estimator.coefficients(learned, jnp.asarray(t.inputs)))
     out, info = learned.transfer(t.inputs, coefficients="learned", return_info=True)

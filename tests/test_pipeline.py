@@ -139,8 +139,7 @@ def test_pure_function_matches_model(model, toy):
     np.testing.assert_allclose(np.asarray(out), out_model, atol=1e-7)
 
 
-@pytest.mark.parametrize("solver", ["direct", "cg"])
-def test_pure_function_promotes_a_float32_rest(model, toy, solver):
+def test_pure_function_promotes_a_float32_rest(model, toy):
     """A float32 rest (data stored as float32, like the benchmark scenario) with float64 shapes: the
     pure function computes in float64, as with a float64 rest of the same values, eager and under jit
     (it used to assemble and solve the vertex system in float32: outputs off by ~1e-2 on the ICT face)."""
@@ -149,7 +148,7 @@ def test_pure_function_promotes_a_float32_rest(model, toy, solver):
 
     def run(rest):
         return ctjax.character_transfer(rest, toy.tris, toy.rough_train, toy.fine_train, toy.inputs, regions,
-                                        solver=solver)[0]
+                                        solver="cg")[0]  # CG: the larger error (direct was off too)
 
     want = np.asarray(run(rest32.astype(np.float64)))
     got = run(rest32)
