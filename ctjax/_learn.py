@@ -337,6 +337,7 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
     confidence power 1).
     """
     tasks = held_out_tasks(model, mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=seed)
+    weight = jnp.asarray(worse_weight, model.rest.dtype)  # an array: one compiled step for any weight
     est = init if init is not None else Estimator(log_ridge=jnp.asarray(np.log(1e-3)), prior_logit=jnp.asarray(-6.0),
                                                   smooth_logit=jnp.asarray(-2.2), log_confidence=jnp.asarray(0.0))
     params, static = eqx.partition(est, eqx.is_inexact_array)
@@ -348,7 +349,7 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
         t0 = time.perf_counter()
         total, grads = 0.0, jax.tree.map(jnp.zeros_like, params)
         for sub, x, y in tasks:
-            (v, _), g = _task_loss_and_grad(est, sub, x, y, solver, worse_weight)
+            (v, _), g = _task_loss_and_grad(est, sub, x, y, solver, weight)
             total = total + float(v) / len(tasks)
             grads = jax.tree.map(lambda a, b: a + b / len(tasks), grads, eqx.filter(g, eqx.is_inexact_array))
         history.append((total, float(est.ridge), float(est.prior((0.0, 1.0))), float(est.smoothing),
