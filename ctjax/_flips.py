@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._poisson import PoissonSystem, Topology, solve
+from ._transfer import check_solve
 
 __all__ = ["FlipReport", "repair_flips", "turned_over"]
 
@@ -64,9 +65,10 @@ def _cofactor(g: np.ndarray) -> np.ndarray:
     return c
 
 
-def _tilt_back(g: np.ndarray, n_rest: np.ndarray, max_angle: float) -> np.ndarray:
-    """``R G`` with ``R`` the smallest rotation taking ``cof(G) n_rest`` to ``max_angle`` (radians)
-    from ``n_rest``, for gradients ``(T, 3, 3)`` whose transported normal is farther than that."""
+def _tilt_back(g: np.ndarray, n_rest: np.ndarray, max_angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(R G, moved)`` for gradients ``(T, 3, 3)``: where the transported normal ``cof(G) n_rest`` is
+    farther than ``max_angle`` (radians) from ``n_rest`` (``moved``, ``(T,)`` bool), ``R`` is the
+    smallest rotation taking it back to ``max_angle``; elsewhere ``R = I`` (``G`` unchanged)."""
     m = np.einsum("tij,tj->ti", _cofactor(g), n_rest)
     m_norm = np.linalg.norm(m, axis=1, keepdims=True)
     m = np.where(m_norm > 0, m / np.where(m_norm > 0, m_norm, 1.0), -n_rest)
@@ -77,13 +79,14 @@ def _tilt_back(g: np.ndarray, n_rest: np.ndarray, max_angle: float) -> np.ndarra
     perp = np.cross(n_rest, other)
     axis = np.where((s > 1e-12)[:, None], axis, perp)
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    phi = np.arctan2(s, np.sum(m * n_rest, axis=1)) - max_angle
-    phi = np.maximum(phi, 0.0)
+    cos = np.sum(m * n_rest, axis=1)
+    moved = cos < np.cos(max_angle) - 1e-12
+    phi = np.where(moved, np.arctan2(s, cos) - max_angle, 0.0)
     k = np.zeros_like(g)
     k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
     k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = axis[:, 2], -axis[:, 1], axis[:, 0]
     r = np.eye(3) + np.sin(phi)[:, None, None] * k + (1 - np.cos(phi))[:, None, None] * (k @ k)
-    return r @ g
+    return r @ g, moved
 
 
 class FlipReport(NamedTuple):
@@ -130,7 +133,6 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
     k_poses = x.shape[0]
     before, after, tilted, used = (np.zeros(k_poses, np.int64) for _ in range(4))
     max_angle = np.deg2rad(max_angle_deg)
-    cos_max = np.cos(max_angle)
     rest_j = jnp.asarray(rest)
     for k in range(k_poses):
         bad = turned_over(x[k], rest_np, tris) & ~by_source[k]
@@ -142,18 +144,11 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
         fixed_g = np.zeros(len(tris), bool)
         xk = x[k]
         for r in range(rounds):
-            m = np.einsum("tij,tj->ti", _cofactor(g[bad]), n_rest[bad])
-            m_norm = np.maximum(np.linalg.norm(m, axis=1), np.finfo(float).tiny)
-            tilt = np.zeros(len(tris), bool)
-            tilt[np.flatnonzero(bad)[np.sum(m * n_rest[bad], axis=1) / m_norm < cos_max - 1e-12]] = True
-            if tilt.any():
-                g[tilt] = _tilt_back(g[tilt], n_rest[tilt], max_angle)
-                fixed_g |= tilt
+            g[bad], moved = _tilt_back(g[bad], n_rest[bad], max_angle)
+            fixed_g[np.flatnonzero(bad)[moved]] = True
             w[bad] *= factor
             xk_j, info = _weighted_solve(rest_j, topology, jnp.asarray(w, rest_j.dtype), jnp.asarray(g, rest_j.dtype),
                                          jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]))
-            from ._transfer import check_solve
-
             check_solve(info, f"{what} (flip repair of pose {k}, round {r + 1})")
             xk = np.asarray(xk_j)
             used[k] = r + 1

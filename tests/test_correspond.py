@@ -78,11 +78,10 @@ def remesh(verts, tris, n_triangles=10000, smooth=3):
 def introduced_flips(outs, target_rest, target_tris, poses, source_rest, source_tris, pairs):
     """Per pose: target triangles turned by more than 90° from rest while none of their matched source
     triangles is (a flip the transfer made, not one the source has)."""
-    n_t, n_s = _face_normals(target_rest, target_tris), _face_normals(source_rest, source_tris)
     res = []
     for o, p in zip(outs, poses):
-        inv_t = np.sum(_face_normals(o, target_tris) * n_t, 1) <= 0
-        inv_s = np.sum(_face_normals(p, source_tris) * n_s, 1) <= 0
+        inv_t = ctjax.turned_over(o, target_rest, target_tris)
+        inv_s = ctjax.turned_over(p, source_rest, source_tris)
         none_s = np.bincount(pairs[:, 1], weights=inv_s[pairs[:, 0]], minlength=len(target_tris)) == 0
         res.append(int((inv_t & none_s).sum()))
     return np.array(res)

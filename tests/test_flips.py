@@ -80,7 +80,8 @@ def test_tilt_back_is_the_smallest_rotation_to_the_allowed_angle(angle_deg):
         r = np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
         s = np.eye(3) + 0.3 * np.outer(n[i], n[i])  # a stretch along n keeps cof(S) n ∥ n
         g[i] = r @ s
-    out = _tilt_back(g, n, np.deg2rad(80.0))
+    out, moved = _tilt_back(g, n, np.deg2rad(80.0))
+    assert moved.all()
     m = np.einsum("tij,tj->ti", _cofactor(out), n)
     cos = np.sum(m * n, 1) / np.linalg.norm(m, axis=1)
     assert np.allclose(cos, np.cos(np.deg2rad(80.0)), atol=1e-10)
@@ -90,7 +91,8 @@ def test_tilt_back_is_the_smallest_rotation_to_the_allowed_angle(angle_deg):
     turned = np.degrees(np.arccos(np.clip((np.trace(rot, axis1=1, axis2=2) - 1) / 2, -1, 1)))
     assert np.allclose(turned, angle_deg - 80.0, atol=1e-6)
     # a gradient already within the angle is left as it is
-    assert np.allclose(_tilt_back(np.tile(np.eye(3), (8, 1, 1)), n, np.deg2rad(80.0)), np.eye(3))
+    same, moved = _tilt_back(np.tile(np.eye(3), (8, 1, 1)), n, np.deg2rad(80.0))
+    assert np.allclose(same, np.eye(3)) and not moved.any()
 
 
 def test_repair_unfolds_the_triangle_the_solve_turned_over():
