@@ -289,6 +289,19 @@ def _load_pair(args: argparse.Namespace):
     return rough, fine, list(fine.names)
 
 
+def _gain_option(text: str):
+    """``--gain``: ``none``, ``learned`` or a positive number."""
+    if text in ("none", "learned"):
+        return None if text == "none" else text
+    try:
+        k = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected none, learned or a positive number, got {text!r}") from None
+    if not np.isfinite(k) or k <= 0:
+        raise argparse.ArgumentTypeError(f"the shrink must be a positive number, got {text!r}")
+    return k
+
+
 def _fit(args: argparse.Namespace, rough, fine, train: list[str], regions: Any):
     from ._model import CharacterTransfer
 
@@ -299,7 +312,8 @@ def _fit(args: argparse.Namespace, rough, fine, train: list[str], regions: Any):
         by_prefix["regions"] = args.regions
     with _blame(args.fine, **by_prefix):
         return CharacterTransfer.fit(rough.rest, rough.triangles, rough_train, fine_train, regions=regions,
-                                     levels=args.levels, lambdas=tuple(range(1, args.levels + 1)), names=train)
+                                     levels=args.levels, lambdas=tuple(range(1, args.levels + 1)), names=train,
+                                     gain=getattr(args, "gain", None))
 
 
 # --------------------------------------------------------------------------------------------
@@ -522,8 +536,19 @@ def _transfer_one(args: argparse.Namespace) -> int:
                                      f"{len(rough.triangles)} triangles (one id per triangle needed)")
     t_load = time.perf_counter()
 
+    learned = args.coefficients == "learned" or args.gain == "learned"
+    if learned and len(train) < 2:
+        raise CLIError(args.fine, f"--gain learned and --coefficients learned learn from held-out training shapes: "
+                                  f"they need at least 2, {args.fine} has {len(train)}")
     _say(args, f"fitting on {len(train)} training shape(s) from {args.fine}: {', '.join(train)}")
     model = _fit(args, rough, fine, train, regions)
+    if model.gain is not None:
+        _say(args, f"amplitude: gain {float(np.min(model.gain)):.3f} to {float(np.max(model.gain)):.3f} "
+                   f"(shrink {model.gain_shrink:.3g}{', learned' if args.gain == 'learned' else ''})")
+    if args.coefficients == "learned":
+        _say(args, "learning the coefficient estimator on held-out training shapes")
+        with _blame(args.fine):
+            model = model.learn_estimator()
     t_fit = time.perf_counter()
     _say(args, f"{model.n_regions} region(s); sculpting {len(sculpt)} shape(s) (solver {solver})")
 
@@ -532,7 +557,8 @@ def _transfer_one(args: argparse.Namespace) -> int:
     if sculpt:
         def one(rough_inputs):
             with _blame(args.rough):
-                out_k, info = model.transfer(rough_inputs, solver=solver, return_info=True)
+                out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=args.coefficients,
+                                             return_info=True)
             return np.asarray(out_k), np.asarray(info.coefficients)
 
         with _bar(args, len(sculpt), "transfer") as bar:
@@ -571,6 +597,13 @@ def _transfer_one(args: argparse.Namespace) -> int:
         "n_regions": int(model.n_regions),
         "levels": int(args.levels),
         "bounds": [float(b) for b in model.bounds],
+        "gain": None if model.gain is None else {"mode": "learned" if args.gain == "learned" else "given",
+                                                 "shrink": float(model.gain_shrink),
+                                                 "range": [float(np.min(model.gain)), float(np.max(model.gain))]},
+        "coefficients_mode": args.coefficients,
+        "estimator": None if model.estimator is None else {
+            "ridge": float(model.estimator.ridge), "prior": float(model.estimator.prior(model.bounds)),
+            "smoothing": float(model.estimator.smoothing), "confidence_power": float(model.estimator.confidence_power)},
         "coefficients": coefficients,
         "solver": solver,
         "solver_requested": args.solver,
@@ -801,6 +834,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="automatic segmentation (default), one region, or one region id per triangle in a .npy "
                         "(e.g. from ctjax segment --save)")
     p.add_argument("--save-regions", metavar="FILE.npy", help="also write the regions used, as a .npy")
+    p.add_argument("--gain", type=_gain_option, default=None, metavar="none|learned|K",
+                   help="first estimate the character's amplitude, a per-vertex gain on the rough motion fitted to "
+                        "the training shapes (shrink K toward DT; 'learned': K from held-out training shapes), and "
+                        "sculpt the amplified shapes (default: none, the paper's method)")
+    p.add_argument("--coefficients", choices=("lsq", "learned", "none"), default="lsq",
+                   help="the region coefficients: the paper's least squares (default), an estimator learned on "
+                        "held-out training shapes (slower: tens of seconds on a 6K-vertex face), or none (no "
+                        "mapping: with --gain, the amplitude alone)")
     p.add_argument("--manifest", metavar="FILE.json",
                    help="many rigs: a JSON list of {\"rough\", \"fine\", \"out\"} objects (optionally \"regions\"; "
                         "paths relative to the file), transferred one after another in this process, reusing compiled "

@@ -18,7 +18,6 @@ pipeline (:meth:`CharacterTransfer.transfer_jax`):
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import time
 
@@ -85,7 +84,7 @@ def least_squares_coefficients(model, inputs: Float[Array, "K V 3"]) -> Float[Ar
     """The paper's estimator (per-region box least squares), ``(K, R, M)``, as the pipeline computes it."""
     from ._coefficients import normal_equations, region_coefficients
 
-    h, g = normal_equations(model.membership, model.rest, model.rough_train, inputs)
+    h, g = normal_equations(model.membership, model.rest, model.amplify(model.rough_train), model.amplify(inputs))
     return region_coefficients(h, g, model.bounds)
 
 
@@ -138,14 +137,6 @@ def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: 
 
 
 # ---------------------------------------------------------------- the learned estimator
-
-
-def _sub_model(model, keep: np.ndarray):
-    """The model restricted to the training pairs ``keep`` (same regions, same vertex system): the
-    mappings are per pair, so restricting is slicing (no refit)."""
-    keep = np.asarray(keep)
-    return dataclasses.replace(model, rough_train=model.rough_train[keep], fine_train=model.fine_train[keep],
-                               basis=jax.tree.map(lambda a: a[keep], model.basis), names=None)
 
 
 def region_adjacency(membership: Float[Array, "R V"]) -> Float[Array, "R R"]:
@@ -216,9 +207,11 @@ class Estimator(eqx.Module):
         from ._coefficients import box_lsq_one, normal_equations
 
         lo, hi = model.bounds
-        h, g = normal_equations(model.membership, model.rest, model.rough_train, rough_inputs)
+        rough_train = model.amplify(model.rough_train)  # a model with a gain works on amplified shapes
+        rough_inputs = model.amplify(rough_inputs)
+        h, g = normal_equations(model.membership, model.rest, rough_train, rough_inputs)
         n_r = jnp.sum(model.membership, axis=-1)
-        s2 = jnp.mean(jnp.sum((model.rough_train - model.rest) ** 2, axis=-1))
+        s2 = jnp.mean(jnp.sum((rough_train - model.rest) ** 2, axis=-1))
         lam = self.ridge * n_r * s2  # (R,)
         m = h.shape[-1]
         h_reg = h + lam[:, None, None] * jnp.eye(m, dtype=h.dtype)
@@ -237,12 +230,14 @@ class Estimator(eqx.Module):
         return (1.0 - beta) * u + beta * jnp.einsum("rs,ksm->krm", adj, u)
 
 
-def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, seed: int = 0, low: float = 0.05):
-    """The training signal of :func:`fit_estimator`, built from the training pairs only.
+def held_out_data(rest, rough_train, fine_train, *, mixes_per_fold: int = 1, local_per_fold: int = 2, seed: int = 0,
+                  low: float = 0.05, covered: bool = True):
+    """The training signal of :func:`fit_estimator` and :func:`ctjax._gain.learn_shrink`, built from
+    the training pairs only: NumPy ``rest`` ``(V, 3)``, ``rough_train``/``fine_train`` ``(M, V, 3)``.
 
-    Fold ``h`` holds training pair ``h`` out: its model is ``model`` restricted to the other pairs
-    (same regions), which do not cover expression ``h``, exactly the situation of a test shape the
-    training set does not cover. Its inputs (rough) and targets (fine), ``(K, V, 3)`` each:
+    Fold ``h`` holds training pair ``h`` out: its model uses the other pairs ``keep``, which do not
+    cover expression ``h``, exactly the situation of a test shape the training set does not cover.
+    Its inputs (rough) and targets (fine), ``(K, V, 3)`` each:
 
     - pair ``h`` itself at a random strength ``a``: ``X0 + a (R_h − X0)`` → ``X0 + a (F_h − X0)``;
     - ``mixes_per_fold`` mixes of pair ``h`` with the covered pairs;
@@ -260,12 +255,18 @@ def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, s
     piece of the fine shape. So the targets are targets of the rig, not outputs of the method (which
     would only teach the estimator its own errors).
 
-    Returns a list of ``(sub_model, inputs, targets)``, one per training pair.
+    ``covered=False`` leaves out the inputs made of covered pairs only (the in-span mix and the
+    covered local pieces; the random draws are the same, so the other inputs are too): those are
+    in-sample for an estimate fitted per vertex to the kept pairs, like the gain of ``ctjax._gain``,
+    and would only reward fitting them more tightly.
+
+    Returns a list of ``(keep, inputs, targets)``, one per training pair (``keep``: the indices of
+    the pairs the fold's model uses).
     """
     rng = np.random.default_rng(seed)
-    rest = np.asarray(model.rest)
-    rough = np.asarray(model.rough_train) - rest
-    fine = np.asarray(model.fine_train) - rest
+    rest = np.asarray(rest)
+    rough = np.asarray(rough_train) - rest
+    fine = np.asarray(fine_train) - rest
     n = rough.shape[0]
     size = float(np.linalg.norm(rest.max(0) - rest.min(0)))
 
@@ -280,7 +281,7 @@ def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, s
         a = strength()
         return a * bump[:, None] * rough[j], a * bump[:, None] * fine[j]
 
-    tasks = []
+    folds = []
     for h in range(n):
         keep = np.array([j for j in range(n) if j != h])
         w = np.zeros((mixes_per_fold + 2, n))
@@ -293,10 +294,21 @@ def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, s
             dx, dy = piece(h if i % 2 == 0 else int(rng.choice(keep)))
             xs.append(dx)
             ys.append(dy)
-        x = rest + np.stack(xs)
-        y = rest + np.stack(ys)
-        tasks.append((_sub_model(model, keep), jnp.asarray(x), jnp.asarray(y)))
-    return tasks
+        x, y = rest + np.stack(xs), rest + np.stack(ys)
+        if not covered:  # pair h alone, its mixes with the others, and its own local pieces
+            take = list(range(mixes_per_fold + 1)) + [mixes_per_fold + 2 + i for i in range(0, local_per_fold, 2)]
+            x, y = x[take], y[take]
+        folds.append((keep, x, y))
+    return folds
+
+
+def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, seed: int = 0, low: float = 0.05):
+    """:func:`held_out_data` of ``model``'s training pairs, each fold with its model
+    (:meth:`ctjax.CharacterTransfer.restricted` to the kept pairs: same regions; with a gain, the
+    gain of the kept pairs only). Returns a list of ``(sub_model, inputs, targets)``."""
+    folds = held_out_data(np.asarray(model.rest), np.asarray(model.rough_train), np.asarray(model.fine_train),
+                          mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=seed, low=low)
+    return [(model.restricted(keep), jnp.asarray(x), jnp.asarray(y)) for keep, x, y in folds]
 
 
 def task_loss(ratio: Float[Array, " K"], worse_weight: float) -> Float[Array, ""]:

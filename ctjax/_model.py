@@ -15,6 +15,7 @@ from ._blend import BLENDS
 from ._coefficients import region_membership
 from ._config import default_dtype
 from ._errors import InputError
+from ._gain import amplify, gain_field
 from ._mapping import MappingBasis, check_mappings
 from ._poisson import PoissonSystem, Topology, surfaces_host_errors
 from ._segment import segment
@@ -29,7 +30,9 @@ class CharacterTransfer(eqx.Module):
     ``regions`` ``(T,)``, ``region_levels`` ``(L, T)`` (the ids after each level of the automatic
     segmentation; ``L = 0`` otherwise), ``membership`` ``(R, V)``, ``basis`` (the decomposed
     mappings), ``system`` (the vertex-solve matrix), ``kept_triangles`` ``(T,)`` (indices into the
-    triangle list given to :meth:`fit`; all of them unless ``drop_degenerate`` dropped some).
+    triangle list given to :meth:`fit`; all of them unless ``drop_degenerate`` dropped some),
+    ``gain`` ``(V,)`` or ``None`` (see :meth:`fit`; ``rough_train`` stays as given, and every rough
+    shape, training or input, is amplified by :meth:`amplify` before the mappings see it).
     """
 
     rest: Float[Array, "V 3"]
@@ -45,6 +48,8 @@ class CharacterTransfer(eqx.Module):
     blend: str = eqx.field(static=True)
     names: tuple | None = eqx.field(static=True, default=None)
     estimator: object = None  # a learned ctjax._learn.Estimator, or None (see learn_estimator)
+    gain: Float[Array, " V"] | None = None  # the character's amplitude (ctjax._gain), or None (the paper)
+    gain_shrink: float | None = eqx.field(static=True, default=None)  # its shrink k (refit on held-out pairs)
 
     @property
     def triangles(self) -> np.ndarray:
@@ -61,7 +66,8 @@ class CharacterTransfer(eqx.Module):
 
     @classmethod
     def fit(cls, rest, triangles, rough_train, fine_train, *, regions=None, levels=4, lambdas=(1, 2, 3, 4),
-            segment_on="fine", bounds=(0.0, 1.0), blend="slerp", drop_degenerate=False, names=None):
+            segment_on="fine", bounds=(0.0, 1.0), blend="slerp", drop_degenerate=False, names=None, gain=None,
+            gain_options=None):
         """Fit from the rest mesh ``(V, 3)``, ``triangles`` ``(T, 3)`` and M training pairs ``(M, V, 3)``.
 
         ``regions``: ``None`` (automatic hierarchical segmentation: ``levels`` splits with geometry
@@ -69,6 +75,15 @@ class CharacterTransfer(eqx.Module):
         displacements), ``"single"`` (one region), or ``(T,)`` ids ``0..R-1``. ``bounds``: the
         coefficient box. ``blend``: ``"slerp"`` (the paper), ``"log"`` or ``"linear"`` (baselines).
         ``drop_degenerate``: drop zero-area rest triangles instead of refusing them.
+
+        ``gain``: ``None`` (the paper's method), ``"learned"`` or a number ``k > 0``: first estimate
+        the character's amplitude, a per-vertex gain on the rough displacement fitted to the pairs
+        (``ctjax._gain``: ridge toward 1 with shrink ``k``; ``"learned"`` picks ``k`` on held-out
+        training pairs by :func:`ctjax._gain.learn_shrink`, with ``gain_options`` as its keyword
+        arguments), then fit the mappings to the amplified rough shapes: they carry only the style
+        the gain misses, and every input is amplified the same way before it is transferred. The
+        amplitude is what the pairs say about expressions they do not cover, which the per-region
+        blend alone cannot transfer (``notebooks/03_learned_coefficients.ipynb``).
         """
         dtype = default_dtype()
         rest = check.vertices(rest, "rest", dtype=dtype)
@@ -91,6 +106,11 @@ class CharacterTransfer(eqx.Module):
             raise InputError(f"names: {len(names)} names for {rough.shape[0]} training pairs")
         tris, kept = check.rest_mesh(rest, tris_in, "rest", drop_degenerate=drop_degenerate)
         check_mappings(rest, rough, fine, tris, names)
+        shrink = _gain_shrink(gain, gain_options, rest, rough, fine)
+        g = None if shrink is None else gain_field(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine), shrink)
+        rough_used = rough if g is None else np.asarray(amplify(jnp.asarray(rest), jnp.asarray(rough), g))
+        if g is not None:
+            check_mappings(rest, rough_used, fine, tris, names)  # amplified rough shapes must stay invertible
 
         per_level: list[np.ndarray] = []
         if regions is None:
@@ -113,12 +133,30 @@ class CharacterTransfer(eqx.Module):
         topo = cached_topology(tris, n_v)
         rest_j = jnp.asarray(rest)
         system = PoissonSystem.assemble(rest_j, topo)
-        basis = jax.jit(fit_basis)(rest_j, jnp.asarray(rough), jnp.asarray(fine), topo.triangles)
+        basis = jax.jit(fit_basis)(rest_j, jnp.asarray(rough_used), jnp.asarray(fine), topo.triangles)
         levels_arr = np.stack(per_level) if per_level else np.zeros((0, len(tris)), np.int32)
         return cls(rest=rest_j, rough_train=jnp.asarray(rough), fine_train=jnp.asarray(fine), regions=jnp.asarray(reg),
                    region_levels=jnp.asarray(levels_arr), membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
                    basis=basis, system=system, kept_triangles=jnp.asarray(kept, jnp.int32), bounds=bounds, blend=blend,
-                   names=None if names is None else tuple(str(n) for n in names))
+                   names=None if names is None else tuple(str(n) for n in names), gain=g, gain_shrink=shrink)
+
+    def amplify(self, shapes: Float[Array, "*K V 3"]) -> Float[Array, "*K V 3"]:
+        """Rough shapes as the mappings see them: ``rest + gain ⊙ (shapes − rest)``, or unchanged
+        without a gain. jit-able and differentiable."""
+        return shapes if self.gain is None else amplify(self.rest, shapes, self.gain)
+
+    def restricted(self, keep) -> "CharacterTransfer":
+        """The model on the training pairs ``keep`` only (same regions, same vertex system): the
+        mappings are per pair, so this is slicing; with a gain, the gain is refitted to the kept
+        pairs (same shrink) and their mappings to it. Used for held-out training tasks."""
+        keep = np.asarray(keep)
+        rough, fine = self.rough_train[keep], self.fine_train[keep]
+        if self.gain is None:
+            return dataclasses.replace(self, rough_train=rough, fine_train=fine,
+                                       basis=jax.tree.map(lambda a: a[keep], self.basis), names=None)
+        g = gain_field(self.rest, rough, fine, self.gain_shrink)
+        basis = jax.jit(fit_basis)(self.rest, amplify(self.rest, rough, g), fine, self.system.topology.triangles)
+        return dataclasses.replace(self, rough_train=rough, fine_train=fine, basis=basis, gain=g, names=None)
 
     def learn_estimator(self, **kw) -> "CharacterTransfer":
         """A copy of the model with a learned coefficient estimator (``ctjax._learn.fit_estimator``:
@@ -130,19 +168,23 @@ class CharacterTransfer(eqx.Module):
 
     def _resolve_coefficients(self, coefficients, rough_inputs):
         """``None``/``"lsq"``: the paper's least squares (``None`` to ct_apply); ``"learned"``: the
-        model's estimator; an Estimator object: that one; else the array given."""
+        model's estimator; ``"none"``: zeros (no mapping); an Estimator object: that one; else the
+        array given."""
         from ._learn import Estimator
 
         if isinstance(coefficients, str):
             if coefficients == "lsq":
                 return None
+            if coefficients == "none":
+                k = rough_inputs.shape[0] if rough_inputs.ndim == 3 else 1
+                return jnp.zeros((k, self.n_regions, self.n_examples), self.rest.dtype)
             if coefficients == "learned":
                 if self.estimator is None:
                     raise InputError("coefficients='learned': this model has no estimator; "
                                      "use model = model.learn_estimator() first")
                 coefficients = self.estimator
             else:
-                raise InputError(f"coefficients: expected None, 'lsq', 'learned', an Estimator or an array, "
+                raise InputError(f"coefficients: expected None, 'lsq', 'learned', 'none', an Estimator or an array, "
                                  f"got {coefficients!r}")
         if isinstance(coefficients, Estimator):
             return coefficients.coefficients(self, rough_inputs)
@@ -152,12 +194,13 @@ class CharacterTransfer(eqx.Module):
                      *, anchors=None, anchor_weight: float = 1.0, solver: str = "cg", blend: str | None = None):
         """The differentiable core of :meth:`transfer`: JAX arrays in, ``(outputs, CTInfo)`` out, no
         checks (safe under ``jit``/``vmap``/``grad``). ``anchors``: ``None`` or a ``(V,)`` bool mask.
-        ``coefficients``: ``None``/``"lsq"``, ``"learned"``, an Estimator, or ``(K, R, M)``."""
+        ``coefficients``: ``None``/``"lsq"``, ``"learned"``, ``"none"``, an Estimator, or ``(K, R, M)``.
+        With a gain (:meth:`fit`), every rough shape is amplified first (:meth:`amplify`)."""
         coefficients = self._resolve_coefficients(coefficients, rough_inputs)
         blend = self.blend if blend is None else blend
         fixed = None if anchors is None else jnp.asarray(anchors, bool)
-        return ct_apply(self.system, self.basis, self.rest, self.rough_train, self.membership, self.regions, rough_inputs,
-                        coefficients, fixed, jnp.asarray(anchor_weight, self.rest.dtype), bounds=self.bounds,
+        return ct_apply(self.system, self.basis, self.rest, self.amplify(self.rough_train), self.membership, self.regions,
+                        self.amplify(rough_inputs), coefficients, fixed, jnp.asarray(anchor_weight, self.rest.dtype), bounds=self.bounds,
                         solver=resolve_solver(solver), blend=blend)
 
     @surfaces_host_errors
@@ -166,7 +209,8 @@ class CharacterTransfer(eqx.Module):
         """Sculpt rough inputs ``(K, V, 3)`` (or one ``(V, 3)``) in the character's style.
 
         ``coefficients``: ``None`` or ``"lsq"`` (the paper's per-region box least squares),
-        ``"learned"`` (the estimator of :meth:`learn_estimator`), an Estimator, or by hand,
+        ``"learned"`` (the estimator of :meth:`learn_estimator`), ``"none"`` (no mapping: the input
+        as it is, amplified by the model's gain if it has one), an Estimator, or by hand,
         ``(R, M)`` for every input or ``(K, R, M)``. ``anchors``: ``None`` (each input's static vertices, held at the
         input's positions), or a fixed set (vertex indices or a ``(V,)`` mask) for every input.
         ``solver``: ``"auto"`` (direct on CPU, CG on accelerators), ``"cg"`` or ``"direct"``.
@@ -211,3 +255,26 @@ class CharacterTransfer(eqx.Module):
         out = np.asarray(out)
         out = out[0] if single else out
         return (out, info) if return_info else out
+
+
+def _gain_shrink(gain, options, rest, rough, fine) -> float | None:
+    """``fit``'s ``gain`` argument as a shrink ``k`` (or ``None``): checked, or learned."""
+    if gain is None:
+        if options:
+            raise InputError("gain_options given without gain='learned'")
+        return None
+    if isinstance(gain, str):
+        if gain != "learned":
+            raise InputError(f"gain: expected None, 'learned' or a positive number, got {gain!r}")
+        from ._gain import learn_shrink
+
+        return float(learn_shrink(rest, rough, fine, **(options or {})))
+    if options:
+        raise InputError("gain_options only go with gain='learned'")
+    try:
+        k = float(gain)
+    except (TypeError, ValueError):
+        raise InputError(f"gain: expected None, 'learned' or a positive number, got {gain!r}") from None
+    if not np.isfinite(k) or k <= 0:
+        raise InputError(f"gain: the shrink must be a positive finite number, got {gain!r}")
+    return k

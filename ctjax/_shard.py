@@ -214,7 +214,7 @@ def _replicate(model, mesh: Mesh):
 
 @jax.jit
 def _lsq(model, x):
-    h, g = normal_equations(model.membership, model.rest, model.rough_train, x)
+    h, g = normal_equations(model.membership, model.rest, model.amplify(model.rough_train), model.amplify(x))
     return region_coefficients(h, g, model.bounds)
 
 
@@ -251,12 +251,14 @@ def _per_device(fn, trees, x: jax.Array, sharding: NamedSharding, out_tail: tupl
 
 def _coefficient_kind(model, coefficients):
     """``("lsq", None)``, ``("estimator", Estimator)`` or ``("array", coefficients)``, as
-    ``model.transfer`` reads its ``coefficients`` option (``None``/``"lsq"``, ``"learned"``, an
-    Estimator, or an array)."""
+    ``model.transfer`` reads its ``coefficients`` option (``None``/``"lsq"``, ``"learned"``,
+    ``"none"``, an Estimator, or an array)."""
     from ._learn import Estimator
 
     if coefficients is None or (isinstance(coefficients, str) and coefficients == "lsq"):
         return "lsq", None
+    if isinstance(coefficients, str) and coefficients == "none":
+        return "array", np.zeros((model.n_regions, model.n_examples))
     if isinstance(coefficients, str):
         if coefficients != "learned" or model.estimator is None:
             model._resolve_coefficients(coefficients, None)  # raises the InputError transfer raises

@@ -221,7 +221,7 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
 
 
 def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions, *, coefficients=None,
-                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="cg", blend="slerp"):
+                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="cg", blend="slerp", gain_shrink=None):
     """Character Transfer as one pure, differentiable function of arrays.
 
     ``rest`` ``(V, 3)``; ``triangles`` ``(T, 3)`` ints (structure: must be concrete); ``rough_train``,
@@ -234,6 +234,10 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
     NumPy arrays. Input checks run when the arrays are concrete; solver default is ``"cg"`` (pure JAX)
     so the whole function also runs on accelerators; ``"direct"`` works too. The float arrays are
     computed in one dtype, the widest given (a float32 ``rest`` with float64 shapes: float64).
+
+    ``gain_shrink``: ``None`` (the paper), or the shrink ``k > 0`` of the character's amplitude
+    (``ctjax._gain``; as ``CharacterTransfer.fit(gain=k)``): the gain is fitted to the pairs inside
+    the function, every rough shape is amplified by it, and ``jax.grad`` also flows to ``k``.
     """
     tris = np.asarray(triangles)
     regions_np = np.asarray(regions)
@@ -262,15 +266,26 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
         if coefficients.ndim == 2:
             coefficients = jnp.broadcast_to(coefficients, (rough_inputs.shape[0],) + coefficients.shape)
     fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
+    if gain_shrink is not None:
+        if not isinstance(gain_shrink, jax.core.Tracer):
+            k = np.asarray(gain_shrink)
+            if k.shape != () or not np.isfinite(k) or k <= 0:
+                raise InputError(f"gain_shrink: expected None or a positive number, got {gain_shrink!r}")
+        gain_shrink = jnp.asarray(gain_shrink, rest.dtype)
     return _ct_core(topo, rest, rough_train, fine_train, memb, jnp.asarray(regions_np), rough_inputs, coefficients,
-                    fixed, jnp.asarray(anchor_weight, rest.dtype), bounds=bounds, solver=solver, blend=blend)
+                    fixed, jnp.asarray(anchor_weight, rest.dtype), gain_shrink, bounds=bounds, solver=solver, blend=blend)
 
 
 @functools.partial(jax.jit, static_argnames=("bounds", "solver", "blend"))
-def _ct_core(topo, rest, rough_train, fine_train, memb, regions, inputs, coefficients, fixed, anchor_weight, *,
-             bounds, solver, blend):
+def _ct_core(topo, rest, rough_train, fine_train, memb, regions, inputs, coefficients, fixed, anchor_weight, gain_shrink,
+             *, bounds, solver, blend):
     """Everything after the checks, as one compiled function (so ``jax.grad`` of the pure form
     compiles once instead of dispatching the system assembly and the polar decompositions op by op)."""
+    if gain_shrink is not None:
+        from ._gain import amplify, gain_field
+
+        g = gain_field(rest, rough_train, fine_train, gain_shrink)
+        rough_train, inputs = amplify(rest, rough_train, g), amplify(rest, inputs, g)
     system = PoissonSystem.assemble(rest, topo)
     basis = fit_basis(rest, rough_train, fine_train, topo.triangles)
     return ct_apply(system, basis, rest, rough_train, memb, regions, inputs, coefficients, fixed, anchor_weight,

@@ -112,6 +112,38 @@ def test_transfer_keeps_training_shapes_and_writes_sidecar(flow):
     assert meta["inputs"] == {"rough": str(d / "rough.npz"), "fine": str(d / "fine.npz")}
 
 
+def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsys):
+    """``--gain K --coefficients none`` is the library's amplitude alone; ``--gain learned`` learns
+    the shrink as the library does; the sidecar records both; bad values are usage errors."""
+    d = flow.dir
+    rough, fine = load_rig(d / "rough.npz"), load_rig(d / "fine.npz")
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp.npz", "--gain", "0.5",
+               "--coefficients", "none", "--regions", "single") == 0
+    model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
+                                        np.stack([fine[n] for n in TRAIN]), regions="single", gain=0.5)
+    out = load_rig(d / "amp.npz")
+    expect = model.transfer(np.stack([rough[n] for n in SCULPT]), coefficients="none")
+    np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), expect, atol=1e-9)
+    x = np.stack([rough[n] for n in SCULPT])
+    np.testing.assert_allclose(expect, np.asarray(model.amplify(x)), atol=1e-8)  # no mapping: the amplified input
+    meta = json.loads((d / "amp.npz.ctjax.json").read_text())
+    assert meta["gain"]["mode"] == "given" and meta["gain"]["shrink"] == 0.5 and meta["coefficients_mode"] == "none"
+    assert all(np.max(np.abs(c)) == 0.0 for c in meta["coefficients"].values()) and meta["estimator"] is None
+    assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp2.npz", "--gain", "learned",
+               "--coefficients", "none", "--regions", "single") == 0
+    said = capsys.readouterr()
+    assert "amplitude: gain" in said.out + said.err
+    meta = json.loads((d / "amp2.npz.ctjax.json").read_text())
+    from ctjax._gain import learn_shrink
+
+    k = learn_shrink(rough.rest, np.stack([rough[n] for n in TRAIN]), np.stack([fine[n] for n in TRAIN]))
+    assert meta["gain"]["mode"] == "learned" and meta["gain"]["shrink"] == pytest.approx(k, rel=1e-9)
+    for bad in ("-1", "zero", "nan"):
+        assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "o.npz", "--gain", bad) == 2
+        assert "--gain" in capsys.readouterr().err
+    assert not (d / "o.npz").exists()
+
+
 def test_eval_matches_library_rmse(flow, capsys):
     d = flow.dir
     rough, fine = load_rig(d / "rough.npz"), load_rig(d / "fine.npz")
