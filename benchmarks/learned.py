@@ -6,8 +6,10 @@ For each seed of the held-out training tasks (``ctjax._learn.held_out_tasks``: r
 mixes and local pieces of the four training pairs, never a test shape), the estimator is learned
 with and without the hinge on doing worse than DT (``worse_weight`` 30 / 0), and scored on the 72
 tests beside the paper's least squares: mean RMSE over DT's, the worst test's ratio, how many tests
-are more than 5 % worse than DT, and the learned confidence power. Writes ``learned.md`` to
-``benchmarks/results`` and prints it. About 3 minutes on 2 cores with the defaults.
+are more than 5 % worse than DT, and the learned confidence power. Then the character's amplitude
+(``ctjax._gain``): its shrink learned on three disjoint sets of 40 seeds, the amplitude alone
+scored, and the estimator learned on top of it for each seed. Writes ``learned.md`` to
+``benchmarks/results`` and prints it. About 8 minutes on 2 cores with the defaults.
 """
 
 from __future__ import annotations
@@ -44,10 +46,13 @@ def main() -> None:
     coefficients = eqx.filter_jit(L.Estimator.coefficients)
     e_dt = np.asarray(L.vertex_rmse(x, y))
 
-    def score(c):
-        e = np.asarray(L.vertex_rmse(run(model, x, c), y))
+    def score_model(mdl, c):
+        e = np.asarray(L.vertex_rmse(run(mdl, x, c), y))
         r = e / e_dt
         return e.mean() / e_dt.mean(), r.max(), int(np.sum(r > 1.05))
+
+    def score(c):
+        return score_model(model, c)
 
     lines = ["| estimator | seed | mean / DT | worst / DT | tests > 5 % worse | confidence power | fit (s) |",
              "|---|---:|---:|---:|---:|---:|---:|"]
@@ -62,9 +67,39 @@ def main() -> None:
             lines.append(f"| {label} | {seed} | {m:.3f} | {w:.2f} | {n} | {float(est.confidence_power):.2f} | "
                          f"{fit_s:.0f} |")
             print(lines[-1], flush=True)
+    # the character's amplitude (ctjax._gain): the shrink learned on three disjoint sets of 40 seeds of
+    # held-out tasks; then the coefficient estimator on top of the first, for each seed
+    from ctjax import _gain as G
+
+    lines += ["", "| amplitude (learned gain) | seeds | shrink | mean / DT | worst / DT | tests > 5 % worse | fit (s) |",
+              "|---|---:|---:|---:|---:|---:|---:|"]
+    gained = None
+    for start in (0, 40, 80):
+        t0 = time.perf_counter()
+        k = G.learn_shrink(d["rest"], d["rough_train"], d["fine_train"], seeds=tuple(range(start, start + 40)))
+        fit_s = time.perf_counter() - t0
+        gm = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], gain=k)
+        gained = gm if gained is None else gained
+        e = np.asarray(L.vertex_rmse(gm.amplify(x), y))
+        r = e / e_dt
+        lines.append(f"| amplitude alone | {start}-{start + 39} | {k:.3f} | {e.mean() / e_dt.mean():.3f} | {r.max():.2f} | "
+                     f"{int(np.sum(r > 1.05))} | {fit_s:.1f} |")
+        print(lines[-1], flush=True)
+    lines += ["", f"| amplitude (shrink {gained.gain_shrink:.3f}) + learned estimator | seed | mean / DT | worst / DT | "
+              "tests > 5 % worse | confidence power | fit (s) |", "|---|---:|---:|---:|---:|---:|---:|"]
+    m, w, n = score_model(gained, L.least_squares_coefficients(gained, x))
+    lines.append(f"| + paper's least squares | - | {m:.3f} | {w:.2f} | {n} | - | - |")
+    for seed in args.seeds:
+        t0 = time.perf_counter()
+        est = L.fit_estimator(gained, steps=args.steps, lr=0.3, seed=seed)
+        fit_s = time.perf_counter() - t0
+        m, w, n = score_model(gained, coefficients(est, gained, x))
+        lines.append(f"| + learned, hinge 30 | {seed} | {m:.3f} | {w:.2f} | {n} | {float(est.confidence_power):.2f} | "
+                     f"{fit_s:.0f} |")
+        print(lines[-1], flush=True)
     text = "\n".join(lines)
     print("\n" + text)
-    Path(args.out).write_text(f"Learned estimator on ict_style_v1 (72 tests), {args.steps} Adam steps, 6 local pieces "
+    Path(args.out).write_text(f"Learned estimators on ict_style_v1 (72 tests), {args.steps} Adam steps, 6 local pieces "
                               f"per fold\n\n{text}\n")
 
 
