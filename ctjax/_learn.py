@@ -12,8 +12,10 @@ pipeline (:meth:`CharacterTransfer.transfer_jax`):
   blending can do;
 - **learned estimator**: :func:`fit_estimator` learns the few hyper-parameters of a regularised,
   region-smoothed least squares (:class:`Estimator`) from the training pairs only, by gradient on
-  held-out training examples, with a hinge on doing worse than DT (:func:`task_loss`; see
-  :func:`fit_estimator` for the design and the training signal).
+  held-out training examples (:func:`held_out_data`, :func:`held_out_tasks`), with a hinge on doing
+  worse than DT (:func:`task_loss`; see :func:`fit_estimator` for the design and the training signal).
+  On a model with a gain (``ctjax._gain``) it works on the amplified shapes, and its held-out folds
+  refit the gain without the held-out pair.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ from jaxtyping import Array, Float
 __all__ = [
     "Estimator",
     "fit_estimator",
+    "held_out_data",
+    "held_out_tasks",
     "mean_rmse",
     "optimise_coefficients",
     "region_rmse",
