@@ -57,8 +57,9 @@ METHODS = {
     "ct_one": "CT, one region",
     "ct_subjective": "CT, hand-made regions",
     "ct_auto": "CT, automatic regions",
+    "ct_amplitude": "CT + learned amplitude",
 }
-_STEPS = 7
+_STEPS = 8
 
 
 def file_name(test_name: str) -> str:
@@ -224,6 +225,10 @@ def _report_md(rep: dict[str, Any]) -> str:
         "## Table 1: mean RMSE (cm)", "", _table_md(rep["rmse_cm"], rep["counts"]), "",
         f"Automatic regions: {rep['regions']['levels']} levels, {rep['regions']['automatic']} regions; hand-made: "
         f"{rep['regions']['subjective']} regions.", "",
+        "CT + learned amplitude (beyond the paper, `ctjax._gain`): every rough shape is first amplified by a "
+        "per-vertex gain fitted to the training pairs (ridge toward 1 = DT, shrink "
+        f"{rep['amplitude_shrink']:.3g} learned on held-out pairs), then sculpted by CT with the automatic regions "
+        "(`CharacterTransfer.fit(..., gain=\"learned\")`).", "",
         "## Pictures", "",
         f"Error maps (Figure 5): `{_ERROR_PNG}`", "", f"![error maps]({_ERROR_PNG})", "",
         f"Regions at each level of the segmentation tree (Figure 3): `{_REGIONS_PNG}`", "",
@@ -364,7 +369,15 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
 
     ct_one, ct_subj = prog.run("sculpting them with CT one region and hand-made regions (compiled code reused)", others)
 
-    preds = {"dt": sc.rough_test, "ct_one": ct_one, "ct_subjective": ct_subj, "ct_auto": ct_auto}
+    def amplitude():  # ctjax._gain: the gain's shrink learned on held-out training pairs, the same regions
+        m = fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train, regions=np.asarray(m_auto.regions), gain="learned")
+        return m.gain_shrink, _pad_regions(m, n_reg).transfer(sc.rough_test)
+
+    shrink, ct_amp = prog.run("learning the character's amplitude on held-out training pairs, and sculpting with it",
+                              amplitude)
+
+    preds = {"dt": sc.rough_test, "ct_one": ct_one, "ct_subjective": ct_subj, "ct_auto": ct_auto,
+             "ct_amplitude": ct_amp}
     errs = {k: _rmse(np.asarray(v), sc.fine_test) for k, v in preds.items()}
     maxes = {k: np.linalg.norm(np.asarray(v) - sc.fine_test, axis=-1).max(axis=-1) for k, v in preds.items()}
     names = sc.test_names
@@ -432,6 +445,7 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
         "ct_better_than_dt": bool(table["ct_auto"]["all"] < table["dt"]["all"]),
         "regions": {"levels": int(levels.shape[0]), "automatic": m_auto.n_regions, "one": m_one.n_regions,
                     "subjective": m_subj.n_regions},
+        "amplitude_shrink": float(shrink),
         "per_expression": {n: {**{k: {"rmse_cm": float(errs[k][i]), "max_cm": float(maxes[k][i])} for k in METHODS},
                                "training_example": bool(trained[i])} for i, n in enumerate(names)},
         "error_maps": {"shapes": [names[i] for i in rows], "vmax_cm": vmax},

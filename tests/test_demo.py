@@ -75,7 +75,15 @@ def test_report_json_table_and_ct_beats_dt(demo):
     assert rep["ct_better_than_dt"] is True
     assert rep["per_expression"]["single:jawOpen"]["training_example"] is True
     assert rep["regions"] == {"levels": 4, "automatic": 16, "one": 1, "subjective": 10}
-    assert rep["timings"]["total_s"] > 0 and len(rep["timings"]["steps"]) == 7
+    assert rep["timings"]["total_s"] > 0 and len(rep["timings"]["steps"]) == 8
+    # the learned amplitude (beyond the paper): a positive shrink, training examples reproduced as well
+    # as CT does (6e-6 cm for jawOpen, against its DT error 0.83: the anchors, not the mappings), and
+    # better than CT alone on this character (0.0346 -> 0.0232 cm when measured)
+    assert rep["amplitude_shrink"] > 0
+    for name, row in rep["per_expression"].items():
+        if row["training_example"]:
+            assert row["ct_amplitude"]["rmse_cm"] < max(1e-4, 1.01 * row["ct_auto"]["rmse_cm"]), name
+    assert table["ct_amplitude"]["all"] < table["ct_auto"]["all"]
     for key in ("ctjax", "jax", "numpy", "python", "platform"):
         assert rep["versions"][key], key
     assert rep["versions"]["ctjax"] == ctjax.__version__
@@ -145,8 +153,8 @@ def test_force_replaces_only_the_demo_files(demo, tmp_path, capsys):
     assert summary["rmse_cm"] == first["rmse_cm"]  # deterministic
     # progress: one timed line per step, the table, and where everything went
     steps = [line for line in printed.splitlines() if line.startswith("[")]
-    assert len(steps) == 7 and all(line.rstrip().endswith(" s") for line in steps), printed
-    assert steps[0].startswith("[ 1/7] generating demo data") and steps[-1].startswith("[ 7/7]")
+    assert len(steps) == 8 and all(line.rstrip().endswith(" s") for line in steps), printed
+    assert steps[0].startswith("[ 1/8] generating demo data") and steps[-1].startswith("[ 8/8]")
     assert "CT, automatic regions" in printed and str(out) in printed and "report.md" in printed
     (out / "mine.txt").unlink()
     with pytest.raises(FileExistsError):  # now non-empty with the demo's own files: still needs force
