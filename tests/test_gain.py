@@ -134,6 +134,27 @@ def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
     assert e.mean() < 0.5 * e_ct.mean(), (e.mean(), e_ct.mean())
     with pytest.raises(ctjax.InputError, match="two training pairs"):
         G.learn_shrink(amp.rest, amp.rough_train[:1], amp.fine_train[:1])
+    with pytest.raises(ctjax.InputError, match="no style to learn"):  # fine = rough: no ratio to DT anywhere
+        G.learn_shrink(amp.rest, amp.rough_train, amp.rough_train, seeds=(0,))
+
+
+def test_held_out_data_without_covered_inputs_keeps_the_held_out_pairs_own(amp):
+    """``covered=False`` drops exactly the inputs made of kept pairs only (same draws otherwise): what
+    is left moves the held-out pair wherever it moves, and the in-span mix is gone."""
+    kw = dict(mixes_per_fold=1, local_per_fold=4, seed=3)
+    full = L.held_out_data(amp.rest, amp.rough_train, amp.fine_train, **kw)
+    part = L.held_out_data(amp.rest, amp.rough_train, amp.fine_train, covered=False, **kw)
+    for h, ((keep, x, y), (keep2, x2, y2)) in enumerate(zip(full, part)):
+        np.testing.assert_array_equal(keep, keep2)
+        take = [0, 1, 3, 5]  # pair h, its mix with the others, its local pieces 0 and 2
+        np.testing.assert_array_equal(x2, x[take])
+        np.testing.assert_array_equal(y2, y[take])
+        # every kept input moves along pair h's own motion more than any dropped one (the in-span mix
+        # and the kept pairs' pieces touch it only through the tails of their bumps)
+        r_h = amp.rough_train[h] - amp.rest
+        along = np.array([abs(np.sum((xi - amp.rest) * r_h)) for xi in x])
+        dropped = [i for i in range(len(x)) if i not in take]
+        assert along[take].min() > along[dropped].max(), along
 
 
 def test_model_with_gain_amplifies_before_its_mappings(amp):
