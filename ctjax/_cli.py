@@ -822,11 +822,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "of ROUGH_RIG) are the training pairs and are kept as they are; every other shape "
                                    "of ROUGH_RIG is sculpted in their style. Also writes a JSON sidecar, "
                                    "<OUT>.ctjax.json (ctjax.json inside a folder output): training names, regions, "
-                                   "levels, bounds, per-shape coefficients (regions x training shapes), solver, "
-                                   "timings and the ctjax version.",
+                                   "levels, bounds, the gain and estimator used, per-shape coefficients (regions x "
+                                   "training shapes), solver, timings and the ctjax version.",
                        epilog=_example("""
                            ctjax transfer rough.glb --fine fine.glb -o character.glb
                            ctjax transfer rough.npz --fine sculpts/ -o character/ --regions regions.npy --force
+                           ctjax transfer rough.glb --fine fine.glb -o character.glb --gain learned --coefficients learned
                            ctjax transfer --manifest characters.json      # [{"rough": ..., "fine": ..., "out": ...}, ...]
                            ctjax transfer --manifest characters.json --process-index 1 --process-count 4"""))
     p.add_argument("-o", "--output", metavar="OUT_RIG", help="the rig to write (required without --manifest)")

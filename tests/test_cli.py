@@ -141,6 +141,10 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     for bad in ("-1", "zero", "nan"):
         assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "o.npz", "--gain", bad) == 2
         assert "--gain" in capsys.readouterr().err
+    save_rig(fine.subset(TRAIN[:1]), d / "fine_one.npz")  # learning holds pairs out: one is not enough
+    for opt in (["--gain", "learned"], ["--coefficients", "learned"]):
+        code = run("transfer", d / "rough.npz", "--fine", d / "fine_one.npz", "-o", d / "o.npz", *opt)
+        assert_one_line_error(capsys, code, d / "fine_one.npz", "at least 2")
     assert not (d / "o.npz").exists()
 
 
