@@ -8,8 +8,8 @@ with and without the hinge on doing worse than DT (``worse_weight`` 30 / 0), and
 tests beside the paper's least squares: mean RMSE over DT's, the worst test's ratio, how many tests
 are more than 5 % worse than DT, and the learned confidence power. Then the character's amplitude
 (``ctjax._gain``): its shrink learned on three disjoint sets of 40 seeds, the amplitude alone
-scored, and the estimator learned on top of it for each seed. Writes ``learned.md`` to
-``benchmarks/results`` and prints it. About 8 minutes on 2 cores with the defaults.
+scored, and the estimator learned on top of it for each seed and on two pools of five seeds.
+Writes ``learned.md`` to ``benchmarks/results`` and prints it. About 12 minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -96,6 +96,14 @@ def main() -> None:
         m, w, n = score_model(gained, coefficients(est, gained, x))
         lines.append(f"| + learned, hinge 30 | {seed} | {m:.3f} | {w:.2f} | {n} | {float(est.confidence_power):.2f} | "
                      f"{fit_s:.0f} |")
+        print(lines[-1], flush=True)
+    for pool in ((0, 1, 2, 3, 4), (5, 6, 7, 8, 9)):  # the tasks of five seeds pooled (five times the cost)
+        t0 = time.perf_counter()
+        est = L.fit_estimator(gained, steps=args.steps, lr=0.3, seeds=pool)
+        fit_s = time.perf_counter() - t0
+        m, w, n = score_model(gained, coefficients(est, gained, x))
+        lines.append(f"| + learned, hinge 30, pooled | {pool[0]}-{pool[-1]} | {m:.3f} | {w:.2f} | {n} | "
+                     f"{float(est.confidence_power):.2f} | {fit_s:.0f} |")
         print(lines[-1], flush=True)
     text = "\n".join(lines)
     print("\n" + text)

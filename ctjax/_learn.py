@@ -334,7 +334,7 @@ def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight)
 
 def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | None = None,
                   mixes_per_fold: int = 1, local_per_fold: int = 6, worse_weight: float = 30.0, seed: int = 0,
-                  solver: str = "direct", verbose: bool = False, return_history: bool = False):
+                  seeds=None, solver: str = "direct", verbose: bool = False, return_history: bool = False):
     """Learn an :class:`Estimator` for ``model`` from its training pairs only (never from test shapes).
 
     The loss (:func:`task_loss`) is the mean, over the held-out tasks of :func:`held_out_tasks` (each
@@ -347,12 +347,18 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
     estimator's four scalar parameters, gradients through the whole pipeline (vertex solve, blend, and
     the box least squares' implicit adjoint).
 
+    ``seed``: the random draws of the held-out tasks; ``seeds``: several, their tasks pooled (each step
+    costs as many times more). One seed's tasks are few, and on ``ict_style_v1`` the learned confidence
+    power lands near 5-8 (no test more than 5 % worse than DT) or near 1-1.7 (6-9 such tests, in the eye
+    area) depending on the seed; pooling five seeds landed at 6.5 (none) and 2.4 (one), see
+    ``benchmarks/learned.py``.
+
     Returns the estimator (and with ``return_history`` a list of ``(loss, ridge, prior, smoothing,
     confidence power)`` per step). ``init``: the starting estimator (default: ridge 1e-3, prior 0.02,
-    smoothing 0.1,
-    confidence power 1).
+    smoothing 0.1, confidence power 1).
     """
-    tasks = held_out_tasks(model, mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=seed)
+    tasks = [t for s in ((seed,) if seeds is None else tuple(seeds))
+             for t in held_out_tasks(model, mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=s)]
     weight = jnp.asarray(worse_weight, model.rest.dtype)  # an array: one compiled step for any weight
     est = init if init is not None else Estimator(log_ridge=jnp.asarray(np.log(1e-3)), prior_logit=jnp.asarray(-6.0),
                                                   smooth_logit=jnp.asarray(-2.2), log_confidence=jnp.asarray(0.0))

@@ -144,6 +144,11 @@ def test_model_learned_option_matches_estimator(case):
     np.testing.assert_allclose(model.transfer(t.inputs, coefficients="lsq"), model.transfer(t.inputs), atol=1e-12)
     learned = model.learn_estimator(steps=1)
     assert isinstance(learned.estimator, Estimator)
+    # pooled seeds: the loss is the mean over every seed's tasks (same sizes: the mean of the seeds' losses)
+    start = [L.fit_estimator(model, steps=0, seed=s, return_history=True)[1][0][0] for s in (0, 3)]
+    pooled = L.fit_estimator(model, steps=0, seeds=(0, 3), return_history=True)[1][0][0]
+    np.testing.assert_allclose(pooled, np.mean(start), rtol=1e-12)
+    assert abs(start[0] - start[1]) > 1e-6  # the seeds do draw different tasks
     by_hand = np.asarray(learned.estimator.coefficients(learned, jnp.asarray(t.inputs)))
     out, info = learned.transfer(t.inputs, coefficients="learned", return_info=True)
     np.testing.assert_allclose(np.asarray(info.coefficients), by_hand, atol=1e-12)
