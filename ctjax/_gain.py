@@ -19,12 +19,14 @@ and an input ``x`` becomes ``rest + g ⊙ (x − rest)``. ``k`` (``shrink``, no 
 says how much training motion a vertex needs before its gain departs from 1: where no pair moves,
 ``g = 1`` exactly; ``fine = rough`` gives ``g = 1`` everywhere; ``k → ∞`` is plain DT. A blendshape
 rig is linear in its weights, so a gain on displacements is exact for mixes of expressions that
-share it. :func:`learn_shrink` picks ``k`` from the training pairs only: by gradient, on the same
-held-out tasks as the coefficient estimator (each pair left out in turn, so its motion must be
-predicted from the gains of the others), with the same hinge on doing worse than DT.
+share it. :func:`learn_shrink` picks ``k`` from the training pairs only: by gradient, on held-out
+tasks like the coefficient estimator's (each pair left out in turn, so that its motion must be
+predicted from the gains of the others; only the inputs that move the held-out pair), with the same
+hinge on doing worse than DT.
 
 Every function is pure, jit-able and differentiable in all float arguments (the gain is a ratio of
-sums with a positive denominator whenever ``k > 0``; no square roots, no branches).
+sums with a positive denominator whenever ``k > 0``; no square root; the one guard, for training
+pairs that do not move at all, keeps ``g = 1`` there with finite gradients).
 """
 
 from __future__ import annotations
