@@ -46,65 +46,59 @@ def main() -> None:
     coefficients = eqx.filter_jit(L.Estimator.coefficients)
     e_dt = np.asarray(L.vertex_rmse(x, y))
 
-    def score_model(mdl, c):
-        e = np.asarray(L.vertex_rmse(run(mdl, x, c), y))
+    def score_out(out):
+        """Mean RMSE over DT's, the worst test's ratio, how many tests are more than 5 % worse."""
+        e = np.asarray(L.vertex_rmse(out, y))
         r = e / e_dt
         return e.mean() / e_dt.mean(), r.max(), int(np.sum(r > 1.05))
 
-    def score(c):
-        return score_model(model, c)
+    def score(mdl, c):
+        return score_out(run(mdl, x, c))
+
+    def learned_row(mdl, label, tag, **fit_kw):
+        """Learn an estimator on ``mdl``, score it on the tests, add its table row and print it."""
+        t0 = time.perf_counter()
+        est = L.fit_estimator(mdl, steps=args.steps, lr=0.3, **fit_kw)
+        fit_s = time.perf_counter() - t0
+        m, w, n = score(mdl, coefficients(est, mdl, x))
+        lines.append(f"| {label} | {tag} | {m:.3f} | {w:.2f} | {n} | {float(est.confidence_power):.2f} | {fit_s:.0f} |")
+        print(lines[-1], flush=True)
 
     lines = ["| estimator | seed | mean / DT | worst / DT | tests > 5 % worse | confidence power | fit (s) |",
              "|---|---:|---:|---:|---:|---:|---:|"]
-    m, w, n = score(L.least_squares_coefficients(model, x))
+    m, w, n = score(model, L.least_squares_coefficients(model, x))
     lines.append(f"| paper's least squares | - | {m:.3f} | {w:.2f} | {n} | - | - |")
     for label, worse in (("learned, hinge 30", 30.0), ("learned, no hinge", 0.0)):
         for seed in args.seeds:
-            t0 = time.perf_counter()
-            est = L.fit_estimator(model, steps=args.steps, lr=0.3, worse_weight=worse, seed=seed)
-            fit_s = time.perf_counter() - t0
-            m, w, n = score(coefficients(est, model, x))
-            lines.append(f"| {label} | {seed} | {m:.3f} | {w:.2f} | {n} | {float(est.confidence_power):.2f} | "
-                         f"{fit_s:.0f} |")
-            print(lines[-1], flush=True)
+            learned_row(model, label, seed, worse_weight=worse, seed=seed)
     # the character's amplitude (ctjax._gain): the shrink learned on three disjoint sets of 40 seeds of
-    # held-out tasks; then the coefficient estimator on top of the first, for each seed
+    # held-out tasks, each scored alone; then the coefficient estimator on top of the first, per seed
+    # and on two pools of five seeds (five times the cost each)
     from ctjax import _gain as G
 
     lines += ["", "| amplitude (learned gain) | seeds | shrink | mean / DT | worst / DT | tests > 5 % worse | fit (s) |",
               "|---|---:|---:|---:|---:|---:|---:|"]
-    gained = None
+    rest = jnp.asarray(d["rest"], jnp.float64)
+    shrinks = []
     for start in (0, 40, 80):
         t0 = time.perf_counter()
         k = G.learn_shrink(d["rest"], d["rough_train"], d["fine_train"], seeds=tuple(range(start, start + 40)))
         fit_s = time.perf_counter() - t0
-        gm = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], gain=k)
-        gained = gm if gained is None else gained
-        e = np.asarray(L.vertex_rmse(gm.amplify(x), y))
-        r = e / e_dt
-        lines.append(f"| amplitude alone | {start}-{start + 39} | {k:.3f} | {e.mean() / e_dt.mean():.3f} | {r.max():.2f} | "
-                     f"{int(np.sum(r > 1.05))} | {fit_s:.1f} |")
+        shrinks.append(k)
+        g = G.gain_field(rest, jnp.asarray(d["rough_train"], jnp.float64), jnp.asarray(d["fine_train"], jnp.float64), k)
+        m, w, n = score_out(G.amplify(rest, x, g))
+        lines.append(f"| amplitude alone | {start}-{start + 39} | {k:.3f} | {m:.3f} | {w:.2f} | {n} | {fit_s:.1f} |")
         print(lines[-1], flush=True)
+    gained = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"],
+                                         regions=np.asarray(model.regions), gain=shrinks[0])
     lines += ["", f"| amplitude (shrink {gained.gain_shrink:.3f}) + learned estimator | seed | mean / DT | worst / DT | "
               "tests > 5 % worse | confidence power | fit (s) |", "|---|---:|---:|---:|---:|---:|---:|"]
-    m, w, n = score_model(gained, L.least_squares_coefficients(gained, x))
+    m, w, n = score(gained, L.least_squares_coefficients(gained, x))
     lines.append(f"| + paper's least squares | - | {m:.3f} | {w:.2f} | {n} | - | - |")
     for seed in args.seeds:
-        t0 = time.perf_counter()
-        est = L.fit_estimator(gained, steps=args.steps, lr=0.3, seed=seed)
-        fit_s = time.perf_counter() - t0
-        m, w, n = score_model(gained, coefficients(est, gained, x))
-        lines.append(f"| + learned, hinge 30 | {seed} | {m:.3f} | {w:.2f} | {n} | {float(est.confidence_power):.2f} | "
-                     f"{fit_s:.0f} |")
-        print(lines[-1], flush=True)
-    for pool in ((0, 1, 2, 3, 4), (5, 6, 7, 8, 9)):  # the tasks of five seeds pooled (five times the cost)
-        t0 = time.perf_counter()
-        est = L.fit_estimator(gained, steps=args.steps, lr=0.3, seeds=pool)
-        fit_s = time.perf_counter() - t0
-        m, w, n = score_model(gained, coefficients(est, gained, x))
-        lines.append(f"| + learned, hinge 30, pooled | {pool[0]}-{pool[-1]} | {m:.3f} | {w:.2f} | {n} | "
-                     f"{float(est.confidence_power):.2f} | {fit_s:.0f} |")
-        print(lines[-1], flush=True)
+        learned_row(gained, "+ learned, hinge 30", seed, seed=seed)
+    for pool in ((0, 1, 2, 3, 4), (5, 6, 7, 8, 9)):
+        learned_row(gained, "+ learned, hinge 30, pooled", f"{pool[0]}-{pool[-1]}", seeds=pool)
     text = "\n".join(lines)
     print("\n" + text)
     Path(args.out).write_text(f"Learned estimators on ict_style_v1 (72 tests), {args.steps} Adam steps, 6 local pieces "

@@ -100,23 +100,19 @@ def learn_shrink(rest, rough_train, fine_train, *, steps: int = 60, lr: float = 
     Returns ``k`` (a float), and with ``return_history`` the ``(loss, k)`` of every step.
     """
     from ._errors import InputError
-    from ._learn import held_out_data
+    from ._learn import adam_step, held_out_data
 
     rest = np.asarray(rest, np.float64)
     rough_train = np.asarray(rough_train, np.float64)
     fine_train = np.asarray(fine_train, np.float64)
     if rough_train.shape[0] < 2:
         raise InputError("learn_shrink: needs at least two training pairs (each is held out in turn)")
-    by_pair: dict[int, list] = {}
-    for seed in seeds:
-        for h, (keep, x, y) in enumerate(held_out_data(rest, rough_train, fine_train, mixes_per_fold=mixes_per_fold,
-                                                       local_per_fold=local_per_fold, seed=seed, covered=False)):
-            by_pair.setdefault(h, [keep, [], []])
-            by_pair[h][1].append(x - rest)
-            by_pair[h][2].append(y - rest)
+    per_seed = [held_out_data(rest, rough_train, fine_train, mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold,
+                              seed=seed, covered=False) for seed in seeds]
     folds = []
-    for keep, dxs, dys in by_pair.values():
-        dx, dy = np.concatenate(dxs), np.concatenate(dys)  # (N, V, 3): every seed's inputs of this fold
+    for h, (keep, _, _) in enumerate(per_seed[0]):  # fold h: pair h held out, every seed's inputs together
+        dx = np.concatenate([f[h][1] for f in per_seed]) - rest  # (N, V, 3)
+        dy = np.concatenate([f[h][2] for f in per_seed]) - rest
         dt = np.sqrt(np.mean(np.sum((dx - dy) ** 2, -1), -1))
         informative = dt > 1e-12 * max(float(np.abs(dx).max()), 1e-300)  # fine = rough: no ratio to DT
         if not informative.any():
@@ -130,13 +126,12 @@ def learn_shrink(rest, rough_train, fine_train, *, steps: int = 60, lr: float = 
     rest_j = jnp.asarray(rest)
     weight = jnp.asarray(worse_weight, rest_j.dtype)
     p = jnp.asarray(np.log(init), rest_j.dtype)
-    mu = nu = 0.0
-    b1, b2, eps = 0.9, 0.999, 1e-12
+    mu = nu = jnp.zeros_like(p)
     best, best_loss, history = float(init), np.inf, []
     for t in range(steps + 1):
         t0 = time.perf_counter()
-        v, g = _held_out_value_and_grad(p, rest_j, folds, weight)
-        total, grad = float(v), float(g)
+        v, grad = _held_out_value_and_grad(p, rest_j, folds, weight)
+        total = float(v)
         k = float(np.exp(p))
         history.append((total, k))
         if verbose:
@@ -145,7 +140,6 @@ def learn_shrink(rest, rough_train, fine_train, *, steps: int = 60, lr: float = 
             best, best_loss = k, total
         if t == steps:
             break
-        mu = b1 * mu + (1 - b1) * grad
-        nu = b2 * nu + (1 - b2) * grad**2
-        p = p - lr * (mu / (1 - b1 ** (t + 1))) / (np.sqrt(nu / (1 - b2 ** (t + 1))) + eps)
+        step, mu, nu = adam_step(grad, mu, nu, t, lr)
+        p = p - step
     return (best, history) if return_history else best

@@ -69,6 +69,21 @@ def region_rmse(membership: Float[Array, "R V"], pred: Float[Array, "*K V 3"],
     return jnp.where(msq > 0, jnp.sqrt(safe), 0.0)
 
 
+# ---------------------------------------------------------------- the optimiser
+
+
+def adam_step(grads, mu, nu, t: int, lr: float, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-12):
+    """One Adam update on a pytree (written here: no new dependency): ``(step, mu, nu)`` for step
+    number ``t`` (0-based), the caller subtracting ``step`` from its parameters (and projecting them if
+    it must). The optimiser of :func:`optimise_coefficients`, :func:`fit_estimator` and
+    :func:`ctjax._gain.learn_shrink`."""
+    mu = jax.tree.map(lambda m_, g_: b1 * m_ + (1 - b1) * g_, mu, grads)
+    nu = jax.tree.map(lambda n_, g_: b2 * n_ + (1 - b2) * g_**2, nu, grads)
+    step = jax.tree.map(lambda m_, n_: lr * (m_ / (1 - b1 ** (t + 1))) / (jnp.sqrt(n_ / (1 - b2 ** (t + 1))) + eps),
+                        mu, nu)
+    return step, mu, nu
+
+
 # ---------------------------------------------------------------- the upper bound: per-input coefficients
 
 
@@ -120,7 +135,6 @@ def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: 
     c = least_squares_coefficients(model, x) if init is None else jnp.asarray(init, model.rest.dtype)
     c = jnp.clip(c, lo, hi)
     mu, nu = jnp.zeros_like(c), jnp.zeros_like(c)
-    b1, b2, eps = 0.9, 0.999, 1e-12
     best_c, best_e, history = c, None, []
     for t in range(steps + 1):
         e, g = _rmse_and_grad(model, x, y, c, fixed, solver)
@@ -133,9 +147,7 @@ def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: 
             best_c = jnp.where(better[:, None, None], c, best_c)
         if t == steps:
             break
-        mu = b1 * mu + (1 - b1) * g
-        nu = b2 * nu + (1 - b2) * g**2
-        step = lr * (mu / (1 - b1 ** (t + 1))) / (jnp.sqrt(nu / (1 - b2 ** (t + 1))) + eps)
+        step, mu, nu = adam_step(g, mu, nu, t, lr)
         c = jnp.clip(c - step, lo, hi)
     return (best_c, np.stack(history)) if return_history else best_c
 
@@ -365,7 +377,6 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
     params, static = eqx.partition(est, eqx.is_inexact_array)
     mu = jax.tree.map(jnp.zeros_like, params)
     nu = jax.tree.map(jnp.zeros_like, params)
-    b1, b2, eps = 0.9, 0.999, 1e-12
     best, best_loss, history = est, np.inf, []
     for t in range(steps + 1):
         t0 = time.perf_counter()
@@ -384,9 +395,7 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
             best, best_loss = est, total
         if t == steps:
             break
-        mu = jax.tree.map(lambda m_, g_: b1 * m_ + (1 - b1) * g_, mu, grads)
-        nu = jax.tree.map(lambda n_, g_: b2 * n_ + (1 - b2) * g_**2, nu, grads)
-        params = jax.tree.map(lambda p, m_, n_: p - lr * (m_ / (1 - b1 ** (t + 1))) / (jnp.sqrt(n_ / (1 - b2 ** (t + 1))) + eps),
-                              params, mu, nu)
+        step, mu, nu = adam_step(grads, mu, nu, t, lr)
+        params = jax.tree.map(lambda p, s_: p - s_, params, step)
         est = eqx.combine(params, static)
     return (best, history) if return_history else best

@@ -272,9 +272,7 @@ def _gain_shrink(gain, options, rest, rough, fine) -> float | None:
     if options:
         raise InputError("gain_options only go with gain='learned'")
     try:
-        k = float(gain)
+        float(gain)
     except (TypeError, ValueError):
         raise InputError(f"gain: expected None, 'learned' or a positive number, got {gain!r}") from None
-    if not np.isfinite(k) or k <= 0:
-        raise InputError(f"gain: the shrink must be a positive finite number, got {gain!r}")
-    return k
+    return check.positive(gain, "gain")

@@ -37,7 +37,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P, SingleDeviceSh
 
 from . import _validate as check
 from ._blend import BLENDS
-from ._coefficients import normal_equations, region_coefficients
 from ._errors import InputError
 from ._poisson import surfaces_host_errors
 from ._transfer import check_solve, resolve_solver
@@ -214,8 +213,9 @@ def _replicate(model, mesh: Mesh):
 
 @jax.jit
 def _lsq(model, x):
-    h, g = normal_equations(model.membership, model.rest, model.amplify(model.rough_train), model.amplify(x))
-    return region_coefficients(h, g, model.bounds)
+    from ._learn import least_squares_coefficients  # the model's own estimator (amplified shapes and all)
+
+    return least_squares_coefficients(model, x)
 
 
 @jax.jit

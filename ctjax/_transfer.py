@@ -268,9 +268,9 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
     fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
     if gain_shrink is not None:
         if not isinstance(gain_shrink, jax.core.Tracer):
-            k = np.asarray(gain_shrink)
-            if k.shape != () or not np.isfinite(k) or k <= 0:
+            if np.shape(gain_shrink) != ():
                 raise InputError(f"gain_shrink: expected None or a positive number, got {gain_shrink!r}")
+            check.positive(gain_shrink, "gain_shrink")
         gain_shrink = jnp.asarray(gain_shrink, rest.dtype)
     return _ct_core(topo, rest, rough_train, fine_train, memb, jnp.asarray(regions_np), rough_inputs, coefficients,
                     fixed, jnp.asarray(anchor_weight, rest.dtype), gain_shrink, bounds=bounds, solver=solver, blend=blend)
