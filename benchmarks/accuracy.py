@@ -99,7 +99,7 @@ METHODS: dict[str, Callable[[Scenario], np.ndarray]] = {
 
 def _ebfr(known_weights: bool) -> Callable[[Scenario], np.ndarray]:
     def run(s: Scenario) -> np.ndarray:
-        from ctjax._ebfr import ebfr_method
+        from ctjax._research.ebfr import ebfr_method
 
         return ebfr_method(s.arrays, known_weights=known_weights)
 
@@ -110,7 +110,7 @@ def _add_ebfr(methods: dict, arrays) -> dict:
     """EBFR needs the ICT template rig (``source_rest`` + the ICT expressions, from
     ``../shared/data/ict_facekit``) and the scenario's ``train_weights``/``test_weights``: added when
     the scenario has them (ict_style_v1 does; the demo scenario does not)."""
-    from ctjax._ebfr import ICT_NARROW
+    from ctjax._research.ebfr import ICT_NARROW
 
     if not (all(k in arrays for k in ("source_rest", "expression_names", "train_weights", "test_weights"))
             and ICT_NARROW.exists()):

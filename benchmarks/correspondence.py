@@ -28,10 +28,16 @@ from scipy.spatial import cKDTree
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
-import ctjax  # noqa: E402
-from ctjax._correspond import correspond, deformation_transfer_corresponded  # noqa: E402
 from conftest import SCENARIO  # noqa: E402
-from test_correspond import away_from_reference_surface, introduced_flips, remesh, reversed_against_reference  # noqa: E402
+from test_correspond import (  # noqa: E402
+    away_from_reference_surface,
+    introduced_flips,
+    remesh,
+    reversed_against_reference,
+)
+
+import ctjax  # noqa: E402
+from ctjax._pipelines.correspond import correspond, deformation_transfer_corresponded  # noqa: E402
 
 
 def main() -> None:
@@ -109,7 +115,7 @@ def main() -> None:
           "(sums over the poses); reversed vs reference: triangles facing > 90° away from the same triangle "
           "in the resampled same-topology DT; away from reference surface: facing > 90° away from the "
           "same-topology DT's surface under each of the triangle's three corners; repaired: "
-          "`repair_flips=True` (ctjax._flips), RMSE still against the plain same-topology DT")
+          "`repair_flips=True` (ctjax._pipelines.flips), RMSE still against the plain same-topology DT")
     print(f"\nmean RMSE {rmse.mean():.4f} cm = {100 * rmse.mean() / eye:.2f} % of the inner eye-corner distance "
           f"({eye:.2f} cm); max {rmse.max():.4f} ({names[single[int(np.argmax(rmse))]]}); with the flip repair "
           f"{rmse_fixed.mean():.4f} cm = {100 * rmse_fixed.mean() / eye:.2f} %, max {rmse_fixed.max():.4f}")

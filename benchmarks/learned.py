@@ -2,12 +2,12 @@
 
     python benchmarks/learned.py [--seeds 0 1 2 3 4] [--steps 10]
 
-For each seed of the held-out training tasks (``ctjax._learn.held_out_tasks``: random strengths,
+For each seed of the held-out training tasks (``ctjax._research.learn.held_out_tasks``: random strengths,
 mixes and local pieces of the four training pairs, never a test shape), the estimator is learned
 with and without the hinge on doing worse than DT (``worse_weight`` 30 / 0), and scored on the 72
 tests beside the paper's least squares: mean RMSE over DT's, the worst test's ratio, how many tests
 are more than 5 % worse than DT, and the learned confidence power. Then the character's amplitude
-(``ctjax._gain``): its shrink learned on three disjoint sets of 40 seeds, the amplitude alone
+(``ctjax._stages.amplitude``): its shrink learned on three disjoint sets of 40 seeds, the amplitude alone
 scored, and the estimator learned on top of it for each seed and on two pools of five seeds.
 Writes ``learned.md`` to ``benchmarks/results`` and prints it. About 12 minutes on 2 cores.
 """
@@ -24,10 +24,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 
-import ctjax  # noqa: E402  (before JAX: float64 and XLA flags)
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-from ctjax import _learn as L  # noqa: E402
+
+import ctjax  # noqa: E402  (before JAX: float64 and XLA flags)
+from ctjax._research import learn as L  # noqa: E402
 
 
 def main() -> None:
@@ -71,10 +72,11 @@ def main() -> None:
     for label, worse in (("learned, hinge 30", 30.0), ("learned, no hinge", 0.0)):
         for seed in args.seeds:
             learned_row(model, label, seed, worse_weight=worse, seed=seed)
-    # the character's amplitude (ctjax._gain): the shrink learned on three disjoint sets of 40 seeds of
+    # the character's amplitude (ctjax._stages.amplitude): the shrink learned on three disjoint sets of 40 seeds of
     # held-out tasks, each scored alone; then the coefficient estimator on top of the first, per seed
     # and on two pools of five seeds (five times the cost each)
-    from ctjax import _gain as G
+    from ctjax._research.shrink import learn_shrink
+    from ctjax._stages import amplitude as G
 
     lines += ["", "| amplitude (learned gain) | seeds | shrink | mean / DT | worst / DT | tests > 5 % worse | fit (s) |",
               "|---|---:|---:|---:|---:|---:|---:|"]
@@ -82,7 +84,7 @@ def main() -> None:
     shrinks = []
     for start in (0, 40, 80):
         t0 = time.perf_counter()
-        k = G.learn_shrink(d["rest"], d["rough_train"], d["fine_train"], seeds=tuple(range(start, start + 40)))
+        k = learn_shrink(d["rest"], d["rough_train"], d["fine_train"], seeds=tuple(range(start, start + 40)))
         fit_s = time.perf_counter() - t0
         shrinks.append(k)
         g = G.gain_field(rest, jnp.asarray(d["rough_train"], jnp.float64), jnp.asarray(d["fine_train"], jnp.float64), k)

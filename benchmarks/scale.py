@@ -47,10 +47,10 @@ def _timed(fn, repeats: int):
 
 
 def worker(n_devices: int, n_shapes: int, solvers: list[str], repeats: int, resolution: str, unsharded: bool) -> dict:
+    import jax
     import numpy as np
 
     import ctjax
-    import jax
 
     assert jax.device_count() == n_devices, (jax.device_count(), n_devices)
     scen = ctjax.make_demo_scenario(resolution=resolution, n_mixes=2)
@@ -73,14 +73,14 @@ def worker(n_devices: int, n_shapes: int, solvers: list[str], repeats: int, reso
 
 
 def vertex_worker(n_devices: int, mesh_name: str, n_shapes: int, repeats: int) -> dict:
-    """One mesh's vertices split over the devices (``ctjax._shard.transfer_vertex_sharded``, CG) against
+    """One mesh's vertices split over the devices (``ctjax._scale.shard.transfer_vertex_sharded``, CG) against
     the plain one-device ``transfer_jax`` on the same coefficients: time per batch, per-device memory
     of the compiled program (XLA's ``memory_analysis``), max |Δ|."""
+    import jax
     import numpy as np
 
     import ctjax
-    import jax
-    from ctjax import _shard
+    from ctjax._scale import shard as _shard
 
     sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
     from _speeddata import make_data

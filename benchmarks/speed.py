@@ -154,7 +154,7 @@ def run_baseline(rest, tris, inputs, anchors, repeats):
 
 
 class HostTimer:
-    """Wraps ``ctjax._poisson._host_solve`` and ``_factorise`` (instrumentation only, nothing else changes) to
+    """Wraps ``ctjax._solve.direct._host_solve`` and ``_factorise`` (instrumentation only, nothing else changes) to
     split a pipeline call into host solve (factorisations, the rest) and everything JAX does."""
 
     def __init__(self, poisson):
@@ -198,12 +198,12 @@ def pick(n_total: int, n: int) -> np.ndarray:
 
 def worker(mesh: str, st: dict, save=None) -> dict:
     """Every measurement on one mesh. ``st``: the settings of :func:`plan`."""
-    import ctjax  # noqa: F401  (float64 first)
     import jax
     import jax.numpy as jnp
-
-    from ctjax import _poisson
     from _speeddata import make_data
+
+    import ctjax  # noqa: F401  (float64 first)
+    from ctjax._solve import direct as _direct
 
     repeats = st["repeats"]
     res: dict = {"mesh": mesh, "settings": st, "repeats": repeats, "jax": jax.__version__, "backend": jax.default_backend(),
@@ -242,7 +242,7 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     res["baseline"] = run_baseline(rest, tris, inputs, mask[0], st["baseline_repeats"])
     mark("baseline")
 
-    timer = HostTimer(_poisson)  # before the first trace: pure_callback captures the function then
+    timer = HostTimer(_direct)  # before the first trace: pure_callback captures the function then
 
     # ---- fit
     fit = lambda: ctjax.CharacterTransfer.fit(rest, tris, d["rough_train"], d["fine_train"])  # noqa: E731
@@ -253,7 +253,7 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     mark("fit")
 
     # ---- transfer, direct: cold (factorisation cache cleared: a new batch) and warm (cache kept)
-    clear = _poisson._FACTOR_CACHE.clear
+    clear = _direct._FACTOR_CACHE.clear
     run_d = lambda: holder.__setitem__("d", model.transfer(inputs, solver="direct", return_info=True))  # noqa: E731
     first, cold, _ = timed(run_d, repeats, setup=clear)
     _, warm, _ = timed(run_d, st["warm_repeats"])
@@ -310,9 +310,10 @@ def stages(model, inputs, repeats, clear, n_cg):
     import jax
     import jax.numpy as jnp
 
-    from ctjax import _poisson
-    from ctjax._coefficients import normal_equations, region_coefficients
-    from ctjax._transfer import anchor_weights, blended_rhs
+    from ctjax._pipelines.ct import blended_rhs
+    from ctjax._solve import direct as _direct
+    from ctjax._solve.solve import anchor_weights, solve
+    from ctjax._stages.coefficients import normal_equations, region_coefficients
 
     sys_, basis, rest = model.system, model.basis, model.rest
     out = {}
@@ -331,20 +332,20 @@ def stages(model, inputs, repeats, clear, n_cg):
     a = bench("anchors", lambda x: anchor_weights(x - rest, None, sys_.topology.orphans, 1.0), inputs)
     coef = bench("coefficients", lambda x: region_coefficients(*normal_equations(model.membership, rest, model.rough_train, x),
                                                               model.bounds), inputs)
-    # blend -> input gradients -> product -> right-hand side, as the pipeline runs it (ctjax._transfer.blended_rhs)
+    # blend -> input gradients -> product -> right-hand side, as the pipeline runs it (ctjax._pipelines.ct.blended_rhs)
     rhs = bench("blended_rhs", lambda c, x: blended_rhs(sys_, basis, model.regions, c, x, model.blend) + a[..., None] * x,
                 coef, inputs)
-    bench("solve_direct_cold", lambda aa, b, x0: _poisson.solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs, setup=clear)
-    bench("solve_direct_warm", lambda aa, b, x0: _poisson.solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs)
+    bench("solve_direct_cold", lambda aa, b, x0: solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs, setup=clear)
+    bench("solve_direct_warm", lambda aa, b, x0: solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs)
     if n_cg:
         k = jnp.asarray(pick(inputs.shape[0], n_cg))
-        bench("solve_cg", lambda aa, b, x0: _poisson.solve(sys_, aa, b, x0, "cg")[0], a[k], rhs[k], inputs[k])
+        bench("solve_cg", lambda aa, b, x0: solve(sys_, aa, b, x0, "cg")[0], a[k], rhs[k], inputs[k])
         out["solve_cg"]["inputs"] = int(len(k))
     # one factorisation alone (the gauge-fixed one)
-    f = list(_poisson._FACTOR_CACHE.values())[-1]
+    f = list(_direct._FACTOR_CACHE.values())[-1]
     e0 = np.zeros(f.upper.shape[0])
     e0[0] = 1.0
-    out["one_factorisation_s"] = timed(lambda: _poisson._factorise(f.with_diagonal(e0)), repeats)[1]
+    out["one_factorisation_s"] = timed(lambda: _direct._factorise(f.with_diagonal(e0)), repeats)[1]
     return out
 
 

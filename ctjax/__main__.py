@@ -1,5 +1,5 @@
 """``python -m ctjax ...``: the same command line as the ``ctjax`` script."""
 
-from ._cli import main
+from ._cli.main import main
 
 raise SystemExit(main())

@@ -13,8 +13,6 @@ feeds it (ctjax/_mapping.decompose_one).
 
 from __future__ import annotations
 
-import ctjax  # noqa: F401  (float64 before anything touches JAX)
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,9 +22,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from ctjax._blend import BLENDS, blend_all, blend_one
-from ctjax._mapping import decompose_one
-from ctjax._rotation import quat_to_matrix
+import ctjax  # noqa: F401  (float64 before anything touches JAX)
+from ctjax._linalg.rotation import quat_to_matrix
+from ctjax._stages.blend import BLENDS, blend_all, blend_one
+from ctjax._stages.mapping import decompose_one
 
 MMAX = 5  # every blend below is evaluated with 5 mappings; fewer are padded with zero weights (exact)
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ctjax._blend import blend_all, blend_one
-from ctjax._mapping import decompose
-from ctjax._rotation import sym_exp, sym_exp_batch
+from ctjax._linalg.rotation import sym_exp, sym_exp_batch
+from ctjax._stages.blend import blend_all, blend_one
+from ctjax._stages.mapping import decompose
 
 
 def random_mappings(rng, m, t):
@@ -67,11 +67,15 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     """The pipeline's right-hand side (component arrays, one input at a time) equals blend → 3×3
     products → ``rhs`` on ``(K, T, 3, 3)`` arrays, including a collapsed input triangle (zero third
     frame column, no NaN) and zero coefficients (identity mappings)."""
-    from ctjax._facegen import make_source_rig
-    from ctjax._gradients import deformation_gradient_components, deformation_gradients
-    from ctjax._poisson import PoissonSystem
-    from ctjax._soa import join, split
-    from ctjax._transfer import blended_rhs, cached_topology
+    from ctjax._demo.demo.facegen import make_source_rig
+
+    from ctjax._geometry.gradients import (
+        deformation_gradient_components,
+        deformation_gradients,
+    )
+    from ctjax._linalg.soa import join, split
+    from ctjax._pipelines.ct import blended_rhs, cached_topology
+    from ctjax._solve.system import PoissonSystem
 
     rng = np.random.default_rng(3)
     face = make_source_rig(resolution="coarse")
@@ -80,7 +84,7 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     system = PoissonSystem.assemble(rest, cached_topology(tris, n_v))
     rough = rest + 0.05 * jnp.asarray(rng.normal(size=(m, n_v, 3)))
     fine = rough + 0.05 * jnp.asarray(rng.normal(size=(m, n_v, 3)))
-    from ctjax._mapping import decompose, mappings
+    from ctjax._stages.mapping import decompose, mappings
     basis = decompose(mappings(rough, fine, jnp.asarray(tris)))
     regions = jnp.asarray(rng.integers(0, r, n_t))
     coef = rng.uniform(0, 1, (4, r, m))

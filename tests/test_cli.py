@@ -9,7 +9,6 @@ compiled once (the CLI pads its chunks to one shape; the library comparisons bel
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import types
@@ -19,9 +18,9 @@ import numpy as np
 import pytest
 
 import ctjax
-from ctjax import _cli
-from ctjax._io import load_rig, save_rig
-from ctjax._rig import Rig
+from ctjax._cli.main import main as _cli
+from ctjax._rigs.io import load_rig, save_rig
+from ctjax._rigs.rig import Rig
 
 ICT_NARROW = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ict_facekit" / "ict_narrow_face.npz"
 TRAIN = ["jawOpen", "mouthSmile_L", "eyeBlink_L", "browInnerUp"]
@@ -83,7 +82,7 @@ def test_dt_repair_flips_is_the_library_repair(flow, capsys):
     rough, neutral, source = load_rig(d / "rough_repaired.npz"), load_rig(d / "neutral.obj"), load_rig(d / "source.npz")
     expect = ctjax.deformation_transfer(source.rest, source.shapes, neutral.rest, neutral.triangles, repair_flips=True)
     np.testing.assert_allclose(rough.shapes, expect, rtol=0, atol=1e-9)
-    from ctjax._flips import turned_over
+    from ctjax._pipelines.flips import turned_over
 
     by_source = turned_over(source.shapes, source.rest, source.triangles)
     assert not np.any(turned_over(rough.shapes, neutral.rest, neutral.triangles) & ~by_source)
@@ -134,7 +133,7 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     said = capsys.readouterr()
     assert "amplitude: gain" in said.out + said.err
     meta = json.loads((d / "amp2.npz.ctjax.json").read_text())
-    from ctjax._gain import learn_shrink
+    from ctjax._research.shrink import learn_shrink
 
     k = learn_shrink(rough.rest, np.stack([rough[n] for n in TRAIN]), np.stack([fine[n] for n in TRAIN]))
     assert meta["gain"]["mode"] == "learned" and meta["gain"]["shrink"] == pytest.approx(k, rel=1e-9)
@@ -318,9 +317,9 @@ def test_version(capsys):
 
 def test_demo_dispatches_to_run_demo(monkeypatch, tmp_path):
     calls = []
-    fake = types.ModuleType("ctjax._demo")
+    fake = types.ModuleType("ctjax._demo.demo")
     fake.run_demo = lambda **kw: calls.append(kw)
-    monkeypatch.setitem(sys.modules, "ctjax._demo", fake)
+    monkeypatch.setitem(sys.modules, "ctjax._demo.demo", fake)
     assert run("demo", "--out", tmp_path / "demo", "--force", "--quiet") == 0
     assert calls == [{"out": tmp_path / "demo", "force": True, "quiet": True}]
     assert run("--quiet", "demo") == 0
@@ -331,7 +330,7 @@ def test_demo_refusal_is_one_line(monkeypatch, capsys):
     def refuse(out, force, quiet):
         raise FileExistsError(f"{out}: folder exists and is not empty; use --force")
 
-    monkeypatch.setitem(sys.modules, "ctjax._demo", types.SimpleNamespace(run_demo=refuse))
+    monkeypatch.setitem(sys.modules, "ctjax._demo.demo", types.SimpleNamespace(run_demo=refuse))
     assert_one_line_error(capsys, run("demo", "--out", "somewhere"), "somewhere: folder exists")
 
 

@@ -11,13 +11,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from conftest import SCENARIO, grid_mesh, smooth_field
 from scipy.spatial import cKDTree
 
 import ctjax
-from ctjax._correspond import (Correspondence, _face_normals, _vertex_normals, closest_point_on_triangles,
-                               closest_valid_points, correspond, deformation_transfer_corresponded)
-
-from conftest import SCENARIO, grid_mesh, smooth_field
+from ctjax._pipelines.correspond import (
+    Correspondence,
+    _face_normals,
+    _vertex_normals,
+    closest_point_on_triangles,
+    closest_valid_points,
+    correspond,
+    deformation_transfer_corresponded,
+)
 
 
 def remesh(verts, tris, n_triangles=10000, smooth=3):
@@ -289,7 +295,7 @@ def test_ict_character_remeshed():
     # the resampled reference itself: 8, max 1): at most 5 per pose (0.05 %).
     assert away_from_reference_surface(out, same, tris, face, f).max() <= 5
     assert away_from_reference_surface(truth, same, tris, face, f).max() <= 5
-    # With the flip repair (ctjax._flips), no triangle is turned over that its source does not turn
+    # With the flip repair (ctjax._pipelines.flips), no triangle is turned over that its source does not turn
     # over, on either transfer, and the result moves little (seen over the 52 expressions: 75 → 0 and
     # 72 → 0; mean RMSE against the plain reference 0.01089 → 0.01123 cm)
     fixed, _, rep = deformation_transfer_corresponded(src, poses, q, f, c, repair_flips=True, return_info=True)

@@ -1,4 +1,4 @@
-"""``ctjax._dense``: small dense solves in XLA operations and one-matrix-at-a-time LAPACK inverses,
+"""``ctjax._linalg.dense``: small dense solves in XLA operations and one-matrix-at-a-time LAPACK inverses,
 which keep jaxlib's batched LAPACK kernels from deadlocking XLA's CPU thread pool."""
 
 from __future__ import annotations
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import ctjax  # noqa: F401  (float64)
-from ctjax import _coefficients as coef
-from ctjax import _dense as dense
+from ctjax._linalg import dense as dense
+from ctjax._stages import coefficients as coef
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 8])

@@ -1,4 +1,4 @@
-"""Example-Based Facial Rigging (ctjax._ebfr): invariants, a brute-force check of the batched
+"""Example-Based Facial Rigging (ctjax._research.ebfr): invariants, a brute-force check of the batched
 blendshape step, the exact weight step, gradients against finite differences, and the scenario."""
 
 from __future__ import annotations
@@ -7,12 +7,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import ICT_NARROW, grid_mesh
 from scipy.optimize import lsq_linear
 
 import ctjax
-from ctjax import _ebfr as E
-from ctjax._errors import InputError
-from conftest import ICT_NARROW, grid_mesh
+from ctjax._base.errors import InputError
+from ctjax._research import ebfr as E
 
 
 def _bump(rest, centre, radius, rng, amp=0.15):

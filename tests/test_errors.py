@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import Toy
 
 import ctjax
 from ctjax import InputError
-
-from conftest import Toy
 
 
 @pytest.fixture(scope="module")

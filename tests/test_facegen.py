@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from ctjax import _facegen as fg
+from ctjax._demo import facegen as fg
 
-HAS_DT = importlib.util.find_spec("ctjax._transfer") is not None
+HAS_DT = importlib.util.find_spec("ctjax._pipelines.ct") is not None
 
 
 @pytest.fixture(scope="module")
@@ -341,7 +341,7 @@ def test_intersection_check_sees_a_lid_pushed_through():
 @pytest.fixture(scope="module")
 def scenario():
     if not HAS_DT:
-        pytest.skip("ctjax._transfer (the core's Deformation Transfer) is not available")
+        pytest.skip("ctjax._pipelines.ct (the core's Deformation Transfer) is not available")
     return fg.make_demo_scenario(0, n_mixes=3, resolution="coarse")
 
 

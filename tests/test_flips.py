@@ -5,12 +5,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import grid_mesh, smooth_field
 
 import ctjax
-from ctjax._flips import _cofactor, _tilt_back, repair_flips, turned_over
-from ctjax._poisson import PoissonSystem, Topology, solve
-
-from conftest import grid_mesh, smooth_field
+from ctjax._pipelines.flips import _cofactor, _tilt_back, repair_flips, turned_over
+from ctjax._solve.solve import solve
+from ctjax._solve.system import PoissonSystem
+from ctjax._solve.topology import Topology
 
 
 def fan(n=6):
@@ -114,8 +115,8 @@ def test_repair_unfolds_the_triangle_the_solve_turned_over():
 def test_flips_left_after_the_rounds_are_reported_and_warned(monkeypatch):
     import functools
 
-    import ctjax._flips as flips
-    from ctjax._transfer import finish_repair
+    import ctjax._pipelines.flips as flips
+    from ctjax._pipelines.flips import finish_repair
 
     rest, tris, g, anchor_w = stretched_fan()
     topo, x = plain_solve(rest, tris, g, anchor_w)

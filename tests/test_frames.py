@@ -12,16 +12,21 @@ A only the in-plane part is A's, and the normal goes to the deformed normal, sca
 
 from __future__ import annotations
 
-import ctjax  # noqa: F401  (float64 before anything touches JAX)
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from ctjax._gradients import deformation_gradients, det3, frames, inv3, rest_inverse, triangle_frame
-from ctjax._mapping import mapping_one
+import ctjax  # noqa: F401  (float64 before anything touches JAX)
+from ctjax._geometry.gradients import (
+    deformation_gradients,
+    frames,
+    rest_inverse,
+    triangle_frame,
+)
+from ctjax._linalg.mat3 import det3, inv3
+from ctjax._stages.mapping import mapping_one
 
 EPS = np.finfo(np.float64).eps
 
@@ -276,7 +281,7 @@ def test_mapping_one():
 @pytest.mark.parametrize("slots", [1, 7, 60])  # 60 > _UNROLL_MAX: the single-gather fallback
 @pytest.mark.parametrize("weighted", [False, True])
 def test_gather_sum_equals_the_dense_gather_and_differentiates(slots, weighted):
-    from ctjax._poisson import _UNROLL_MAX, gather_sum
+    from ctjax._solve.topology import _UNROLL_MAX, gather_sum
 
     assert (slots > _UNROLL_MAX) == (slots == 60)
     rng = np.random.default_rng(slots)

@@ -1,4 +1,4 @@
-"""ctjax._gain and ``CharacterTransfer.fit(gain=...)``: the per-vertex amplitude against a NumPy ridge
+"""ctjax._stages.amplitude and ``CharacterTransfer.fit(gain=...)``: the per-vertex amplitude against a NumPy ridge
 regression; its fixed points (no motion, fine = rough, k → ∞) with finite gradients there; gradients
 against finite differences; learning the shrink on held-out pairs recovers a known amplitude; the
 model amplifies every rough shape before its mappings, refits the gain on held-out pairs, and refuses
@@ -10,12 +10,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import grid_mesh, smooth_field
 
 import ctjax
-from ctjax import _gain as G
-from ctjax import _learn as L
-
-from conftest import grid_mesh, smooth_field
+from ctjax._research import learn as L
+from ctjax._research.shrink import learn_shrink
+from ctjax._stages import amplitude as G
 
 
 def numpy_gain(rest, rough, fine, k):
@@ -121,7 +121,7 @@ def test_gain_gradients_match_finite_differences(amp):
 
 
 def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
-    k, hist = G.learn_shrink(amp.rest, amp.rough_train, amp.fine_train, seeds=(0, 1), steps=30, return_history=True)
+    k, hist = learn_shrink(amp.rest, amp.rough_train, amp.fine_train, seeds=(0, 1), steps=30, return_history=True)
     assert min(h[0] for h in hist) < hist[0][0]  # the held-out loss went down from k = 1
     g = G.gain_field(jnp.asarray(amp.rest), jnp.asarray(amp.rough_train), jnp.asarray(amp.fine_train), k)
     out = G.amplify(jnp.asarray(amp.rest), jnp.asarray(amp.inputs), g)
@@ -133,9 +133,9 @@ def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
     e_ct = np.asarray(L.vertex_rmse(jnp.asarray(model.transfer(amp.inputs)), jnp.asarray(amp.truth)))
     assert e.mean() < 0.5 * e_ct.mean(), (e.mean(), e_ct.mean())
     with pytest.raises(ctjax.InputError, match="two training pairs"):
-        G.learn_shrink(amp.rest, amp.rough_train[:1], amp.fine_train[:1])
+        learn_shrink(amp.rest, amp.rough_train[:1], amp.fine_train[:1])
     with pytest.raises(ctjax.InputError, match="no style to learn"):  # fine = rough: no ratio to DT anywhere
-        G.learn_shrink(amp.rest, amp.rough_train, amp.rough_train, seeds=(0,))
+        learn_shrink(amp.rest, amp.rough_train, amp.rough_train, seeds=(0,))
 
 
 def test_held_out_data_without_covered_inputs_keeps_the_held_out_pairs_own(amp):
@@ -202,7 +202,7 @@ def test_fit_gain_learned_and_bad_options(amp):
     args = (amp.rest, amp.tris, amp.rough_train, amp.fine_train)
     opts = dict(seeds=(0,), steps=5)
     model = ctjax.CharacterTransfer.fit(*args, regions="single", gain="learned", gain_options=opts)
-    assert model.gain_shrink == pytest.approx(G.learn_shrink(amp.rest, amp.rough_train, amp.fine_train, **opts))
+    assert model.gain_shrink == pytest.approx(learn_shrink(amp.rest, amp.rough_train, amp.fine_train, **opts))
     for bad, msg in (("auto", "expected None, 'learned'"), (-1.0, "positive"), (float("nan"), "positive"),
                      (0.0, "positive"), ([1, 2], "expected None, 'learned'")):
         with pytest.raises(ctjax.InputError, match=msg):

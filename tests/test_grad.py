@@ -9,10 +9,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import Toy
 
 import ctjax
-
-from conftest import Toy
 
 EPS = 1e-6
 
@@ -81,7 +80,7 @@ def test_grad_inputs_with_lsq_coefficients(setup, solver):
 def test_grad_active_bound_coefficient_is_clamped(setup):
     """At an active bound the coefficient's derivative w.r.t. the input is zero; free ones are not."""
     t, regions, _, _ = setup
-    from ctjax._coefficients import box_lsq_one
+    from ctjax._stages.coefficients import box_lsq_one
 
     h = jnp.array([[2.0, 0.3], [0.3, 1.0]])
     g = jnp.array([-1.0, 0.5])  # unconstrained solution has w0 < 0 → clamped at 0

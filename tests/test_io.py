@@ -12,9 +12,9 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import ctjax._io as rig_io
-from ctjax._io import load_rig, save_rig
-from ctjax._rig import Rig, RigError
+import ctjax._rigs.io as rig_io
+from ctjax._rigs.io import load_rig, save_rig
+from ctjax._rigs.rig import Rig, RigError
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 NAMES = ("jawOpen", "browDown_L", "mouthSmile_R", "eyeBlink_L")  # deliberately not sorted

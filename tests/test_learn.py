@@ -1,4 +1,4 @@
-"""ctjax._learn: loss helpers (NumPy references, finite-difference gradients), the projected-Adam
+"""ctjax._research.learn: loss helpers (NumPy references, finite-difference gradients), the projected-Adam
 upper bound (box respected, known coefficients recovered), and the learned estimator (the paper's
 estimator as a special case; on a case with a known answer, learning from the training pairs
 alone lowers the held-out error)."""
@@ -12,11 +12,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import grid_mesh, smooth_field
 
 import ctjax
-from ctjax import _learn as L
-
-from conftest import grid_mesh, smooth_field
+from ctjax._research import learn as L
 
 
 class Case:
@@ -135,7 +134,7 @@ def test_model_learned_option_matches_estimator(case):
     the estimator by hand; ``"lsq"`` equals the default; a model without an estimator refuses. (The
     held-out tasks have the shapes of the test above: the compiled training step is reused.)"""
     import ctjax
-    from ctjax._learn import Estimator
+    from ctjax._research.learn import Estimator
 
     model = case.model
     t = types.SimpleNamespace(inputs=np.asarray(case.inputs))

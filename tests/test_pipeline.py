@@ -6,11 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import Toy, smooth_field
 
 import ctjax
-from ctjax._gradients import deformation_gradients, rest_inverse
-
-from conftest import Toy, grid_mesh, smooth_field
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +101,7 @@ def test_regions_options(toy):
 
 def test_blended_mappings_have_positive_det(model, toy):
     """Invariant 6: det G > 0 for every blended mapping, for any weights in the box."""
-    from ctjax._blend import blend_all
+    from ctjax._stages.blend import blend_all
 
     rng = np.random.default_rng(1)
     for _ in range(5):

@@ -11,10 +11,9 @@ import textwrap
 
 import numpy as np
 import pytest
+from conftest import ICT_NARROW, SCENARIO
 
 import ctjax
-
-from conftest import ICT_NARROW, SCENARIO
 
 
 def rmse(a, b):
@@ -165,7 +164,7 @@ XLA_SETUP = textwrap.dedent("""
     ("OPT-OUT", [], ["--xla_cpu_multi_thread_eigen", "--xla_cpu_enable_concurrency_optimized_scheduler"]),
 ])
 def test_import_sets_the_xla_flags_unless_the_user_did(given, want, absent):
-    from ctjax import _config
+    from ctjax._base import precision as _config
 
     if _config._jaxlib_version() is None or not ((0, 4, 32) <= _config._jaxlib_version() < (0, 11, 0)):
         pytest.skip("ctjax sets its XLA flags only for the jaxlib versions known to have them")

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from ctjax import _facegen as fg
-from ctjax._render import render_error_maps, render_regions
+from ctjax._base.render import render_error_maps, render_regions
+from ctjax._demo import facegen as fg
 
 
 @pytest.fixture(scope="module")

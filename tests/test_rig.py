@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ctjax._rig import Rig, RigError, triangulate
+from ctjax._rigs.rig import Rig, RigError, triangulate
 
 # Two quads sharing the edge 1-2, plus a triangle on edge 2-4 and a pentagon on edge 0-3.
 REST = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0],

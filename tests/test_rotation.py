@@ -15,8 +15,6 @@ from __future__ import annotations
 import warnings
 from decimal import Decimal, getcontext
 
-import ctjax  # noqa: F401  (float64 before anything touches JAX)
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,8 +23,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation, Slerp
 
-from ctjax._rotation import (polar, quat_exp, quat_from_matrix, quat_log, quat_mul, quat_pow, quat_to_matrix,
-                             spd_log, sym_exp)
+import ctjax  # noqa: F401  (float64 before anything touches JAX)
+from ctjax._linalg.rotation import (
+    polar,
+    quat_exp,
+    quat_from_matrix,
+    quat_log,
+    quat_mul,
+    quat_pow,
+    quat_to_matrix,
+    spd_log,
+    sym_exp,
+)
 
 EPS = np.finfo(np.float64).eps
 SEAM = EPS ** 0.25  # |v| (quat_log) and |r| (quat_exp) where the kernels switch to their Taylor branch

@@ -1,4 +1,4 @@
-"""Scale-out (``ctjax._shard``, ``model.transfer(..., sharding=...)``): sharded results equal the
+"""Scale-out (``ctjax._scale.shard``, ``model.transfer(..., sharding=...)``): sharded results equal the
 single-device ones, on 4 simulated CPU devices and on 2 processes joined by ``jax.distributed``.
 
 Each scenario runs in fresh subprocesses (``XLA_FLAGS=--xla_force_host_platform_device_count=N``
@@ -37,7 +37,7 @@ lap = lambda what: print(f"LAP {{what}} {{time.perf_counter() - _T0:.1f}} s", fl
 _FOUR_DEVICES = """
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from conftest import Toy
-from ctjax import _shard
+from ctjax._scale import shard as _shard
 
 res = {{"n_devices": jax.device_count()}}
 t = Toy(k=8)
@@ -73,7 +73,7 @@ out = model.transfer(xs, sharding=shd)
 res["given"] = dict(err=err(out, ref), devices=ndev(out), same=out.sharding.is_equivalent_to(shd, 3))
 lap("given")
 
-from ctjax._learn import Estimator                                   # an estimator (this one ~ the LSQ)
+from ctjax._research.learn import Estimator                                   # an estimator (this one ~ the LSQ)
 out = model.transfer(xs, sharding=shd, coefficients=Estimator.least_squares())
 res["estimator"] = dict(err=err(out, ref), devices=ndev(out))
 lap("estimator")
@@ -85,9 +85,9 @@ lap("jit")
 
 # many rigs: ctjax transfer --manifest (one device; the first rig is exactly `ref`'s computation)
 import os
-from ctjax import _cli
-from ctjax._io import load_rig, save_rig
-from ctjax._rig import Rig
+from ctjax._cli.main import main as _cli
+from ctjax._rigs.io import load_rig, save_rig
+from ctjax._rigs.rig import Rig
 mdir = os.path.dirname(sys.argv[1])
 train, sculpt = ["a", "b", "c"], [f"x{{i}}" for i in range(8)]
 toys = [t, Toy(k=8, seed=1)]                                         # two characters of one topology
@@ -180,7 +180,7 @@ pid, port, out_dir = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 jax.distributed.initialize(coordinator_address=f"127.0.0.1:{{port}}", num_processes=2, process_id=pid,
                            initialization_timeout=60)
 from conftest import Toy
-from ctjax import _shard
+from ctjax._scale import shard as _shard
 
 t = Toy(k=8)
 model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
@@ -371,7 +371,7 @@ def test_manifest_runs_rigs_in_turn_split_over_processes(four):
 
 
 def test_manifest_errors(tmp_path, capsys):
-    from ctjax import _cli
+    from ctjax._cli.main import main as _cli
 
     (tmp_path / "m.json").write_text(json.dumps([{"rough": "r.npz", "fine": "f.npz", "out": "o.npz"}]))
     (tmp_path / "bad.json").write_text(json.dumps([{"rough": "r.npz", "out": "o.npz", "colour": 1}]))
@@ -393,10 +393,10 @@ def test_vertex_sharded_bad_input_is_a_clear_error():
     the wrong vertex count: each an ``InputError`` naming what is wrong; on one device the split
     program equals the plain CG transfer."""
     import jax
+    from conftest import Toy
     from jax.sharding import Mesh
 
     import ctjax
-    from conftest import Toy
 
     t = Toy(k=2)
     model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")

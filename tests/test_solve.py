@@ -7,12 +7,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from ctjax import _poisson
-from ctjax._poisson import PoissonSystem
-from ctjax._transfer import cached_topology
-
 from conftest import grid_mesh
+
+from ctjax._pipelines.ct import cached_topology
+from ctjax._solve import direct as _direct
+from ctjax._solve.system import PoissonSystem
 
 
 def dense_matrix(system: PoissonSystem) -> np.ndarray:
@@ -38,14 +37,14 @@ def test_direct_solve_equals_dense_solve_for_every_anchor_pattern():
         masks.append(a)
     a = np.stack(masks)
     b = rng.normal(size=(8, n_v, 3))
-    _poisson._FACTOR_CACHE.clear()
-    x, info = _poisson.solve_direct(system, jnp.asarray(a), jnp.asarray(b))
+    _direct._FACTOR_CACHE.clear()
+    x, info = _direct.solve_direct(system, jnp.asarray(a), jnp.asarray(b))
     for k in range(8):
         want = np.linalg.solve(lmat + np.diag(a[k]), b[k])
         np.testing.assert_allclose(np.asarray(x[k]), want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
     assert float(np.max(info.residual)) < 1e-10
     # the factorisations are kept to two per matrix (gauge + one workspace), however many patterns
-    f = list(_poisson._FACTOR_CACHE.values())[-1]
+    f = list(_direct._FACTOR_CACHE.values())[-1]
     assert f._gauge is not None and f._work is not None
 
 
@@ -59,7 +58,7 @@ def test_direct_solve_gradient_is_the_transposed_solve():
     a[1, [0, 5, 9]] = 2.0
     c = jnp.asarray(rng.normal(size=(2, n_v, 3)))
     lmat = dense_matrix(system)
-    loss = lambda bb: jnp.sum(c * _poisson.solve_direct(system, jnp.asarray(a), bb)[0])  # noqa: E731
+    loss = lambda bb: jnp.sum(c * _direct.solve_direct(system, jnp.asarray(a), bb)[0])  # noqa: E731
     g = jax.grad(loss)(jnp.asarray(rng.normal(size=(2, n_v, 3))))
     for k in range(2):
         np.testing.assert_allclose(np.asarray(g[k]), np.linalg.solve(lmat + np.diag(a[k]), np.asarray(c[k])),

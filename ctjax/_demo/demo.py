@@ -1,0 +1,470 @@
+"""``ctjax demo``: the whole method on procedural faces, with a table, pictures and OBJ files, in < 90 s.
+
+:func:`run_demo` generates the demo scenario (:func:`ctjax.make_demo_scenario`: a human-like source
+rig, a stylised character, 4 training pairs, every single expression and random mixes as tests; the
+rough shapes are Deformation Transfer of the source poses), fits Character Transfer three ways
+(automatic regions, one region, the hand-made "subjective" regions), sculpts every test shape with
+each, and writes to the output folder:
+
+- ``report.md`` / ``report.json``: the paper's Table 1 (RMSE in cm against the character's own
+  shapes, mean over singles, mixes, all), per-expression errors of every method, timings, versions;
+- ``error_maps.png``: the paper's Figure 5 (DT, CT and the truth for four test shapes);
+- ``regions.png``: the paper's Figure 3 (the regions after each level of the segmentation tree);
+- ``sculpted/`` and ``rough/``: OBJ rig folders (``neutral.obj`` + ``<expression>.obj``) of the CT
+  (automatic regions) and DT shapes.
+
+The three models share one compiled transfer: their region memberships are padded with empty
+regions to the same count (an empty region gets coefficient 0 and no triangle uses it), so JAX
+compiles once instead of three times.
+
+Output safety: a non-empty existing folder is refused unless ``force``; with ``force`` only the
+files above are replaced (an existing ``sculpted/`` or ``rough/`` only when it holds nothing but
+files the demo writes). Every file is written atomically (a temporary sibling, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import re
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._base.version import __version__
+from .._model.model import CharacterTransfer
+from . import facegen
+
+__all__ = ["run_demo"]
+
+_REPORT_MD = "report.md"
+_REPORT_JSON = "report.json"
+_ERROR_PNG = "error_maps.png"
+_REGIONS_PNG = "regions.png"
+_SCULPTED = "sculpted"
+_ROUGH = "rough"
+_FILES = (_REPORT_MD, _REPORT_JSON, _ERROR_PNG, _REGIONS_PNG)
+_FOLDERS = (_SCULPTED, _ROUGH)
+_RIG_EXTRAS = ("neutral.obj", "shapes.txt")
+
+#: method key -> label, in table order.
+METHODS = {
+    "dt": "DT (rough input)",
+    "ct_one": "CT, one region",
+    "ct_subjective": "CT, hand-made regions",
+    "ct_auto": "CT, automatic regions",
+    "ct_amplitude": "CT + learned amplitude",
+}
+_STEPS = 8
+
+
+def file_name(test_name: str) -> str:
+    """A safe file stem for a test name: ``single:jawOpen`` -> ``jawOpen``, ``mix:0`` -> ``mix_0``."""
+    kind, _, rest = test_name.partition(":")
+    stem = rest if kind == "single" and rest else test_name.replace(":", "_")
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", stem).lstrip(".")
+    return stem or "shape"
+
+
+# ----------------------------------------------------------------------------------------------------
+# The output folder
+
+
+def _expected_stems(seed: int, n_mixes: int) -> set[str]:
+    from .facegen import EXPRESSION_NAMES, _demo_weights
+
+    return {file_name(n) for n in _demo_weights(EXPRESSION_NAMES, seed, n_mixes)[2]}
+
+
+def _check_out(out: Path, force: bool, stems: set[str]) -> None:
+    """Refuse an output we must not write into, before any work is done."""
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(f"{out}: exists and is not a folder")
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if not force:
+        raise FileExistsError(f"{out}: folder exists and is not empty; choose another folder, or use --force "
+                              f"(force=True) to replace the demo's own files in it (other files are left alone)")
+    for name in _FILES:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            raise IsADirectoryError(f"{p}: is a folder; the demo writes a file there and will not replace it")
+    allowed = {f"{s}.obj" for s in stems} | set(_RIG_EXTRAS)
+    for name in _FOLDERS:
+        p = out / name
+        if not (p.exists() or p.is_symlink()):
+            continue
+        if p.is_symlink() or not p.is_dir():
+            raise FileExistsError(f"{p}: exists and is not a folder the demo wrote; not replacing it")
+        foreign = sorted(c.name for c in p.iterdir() if c.name not in allowed or not c.is_file())
+        if foreign:
+            raise FileExistsError(f"{p}: holds files the demo does not write ({', '.join(foreign[:3])}"
+                                  f"{', ...' if len(foreign) > 3 else ''}); not replacing it, even with force")
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _readable(path: Path) -> None:
+    """Give a file the usual permissions (``mkstemp`` makes it 0600): ``0666 & ~umask``."""
+    os.chmod(path, 0o666 & ~_umask())
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        _readable(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _save_folder(rig, path: Path) -> None:
+    from .._rigs.io import save_rig
+
+    if path.is_dir() and not (path / "neutral.obj").is_file():
+        # checked by _check_out: only files the demo writes (or nothing) are in it; save_rig replaces
+        # only OBJ rig folders, so clear this one file by file (never the folder itself).
+        for child in path.iterdir():
+            child.unlink()
+        path.rmdir()
+    save_rig(rig, path, force=True)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Metrics, report
+
+
+def _rmse(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per-shape RMSE (cm): ``sqrt(mean_v ‖pred_v − truth_v‖²)``, shape ``(K,)``."""
+    return np.sqrt(np.mean(np.sum((pred - truth) ** 2, axis=-1), axis=-1))
+
+
+def _versions() -> dict[str, Any]:
+    import jax
+
+
+    def ver(dist: str) -> str | None:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count()
+    return {
+        "ctjax": __version__, "jax": jax.__version__, "jaxlib": ver("jaxlib"), "numpy": np.__version__,
+        "scipy": ver("scipy"), "matplotlib": ver("matplotlib"), "python": platform.python_version(),
+        "platform": platform.platform(), "machine": platform.machine(), "cpu_cores": cores,
+        "jax_backend": jax.default_backend(), "jax_x64": bool(jax.config.jax_enable_x64),
+    }  # fmt: skip
+
+
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux /proc), else None."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        start_ticks = int(stat.rsplit(")", 1)[1].split()[19])
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
+
+
+def _table_md(table: dict[str, dict[str, float]], counts: dict[str, int]) -> str:
+    dt_all = table["dt"]["all"]
+    lines = [f"| method | singles ({counts['singles']}) | mixes ({counts['mixes']}) | all ({counts['all']}) | vs DT |",
+             "|---|---:|---:|---:|---:|"]
+    for key, label in METHODS.items():
+        if key not in table:
+            continue
+        row = table[key]
+        rel = "—" if key == "dt" else f"{100.0 * (row['all'] / dt_all - 1.0):+.0f} %"
+        lines.append(f"| {label} | {row['singles']:.4f} | {row['mixes']:.4f} | {row['all']:.4f} | {rel} |")
+    return "\n".join(lines)
+
+
+def _table_text(table: dict[str, dict[str, float]], counts: dict[str, int]) -> str:
+    head = f"  {'RMSE (cm)':<24}{'singles':>9}{'mixes':>9}{'all':>9}   vs DT"
+    lines = [head, "  " + "-" * (len(head) - 2)]
+    dt_all = table["dt"]["all"]
+    for key, label in METHODS.items():
+        row = table[key]
+        rel = "" if key == "dt" else f"{100.0 * (row['all'] / dt_all - 1.0):+.0f} %"
+        lines.append(f"  {label:<24}{row['singles']:>9.4f}{row['mixes']:>9.4f}{row['all']:>9.4f}   {rel}")
+    lines.append(f"  (mean per-shape RMSE over {counts['singles']} single expressions, {counts['mixes']} mixes, all)")
+    return "\n".join(lines)
+
+
+def _report_md(rep: dict[str, Any]) -> str:
+    sc = rep["scenario"]
+    per = rep["per_expression"]
+    keys = list(METHODS)
+    lines = [
+        "# ctjax demo report", "",
+        f"Character Transfer on the procedural demo faces (seed {rep['seed']}, resolution {sc['resolution']!r}: "
+        f"{sc['vertices']} vertices, {sc['triangles']} triangles). Trained on {len(sc['training'])} pairs "
+        f"({', '.join(sc['training'])}); tested on {sc['tests']} shapes. Errors are per-shape RMSE in cm "
+        "against the character's own (fine) shapes; DT is the rough input CT starts from.", "",
+        "## Table 1: mean RMSE (cm)", "", _table_md(rep["rmse_cm"], rep["counts"]), "",
+        f"Automatic regions: {rep['regions']['levels']} levels, {rep['regions']['automatic']} regions; hand-made: "
+        f"{rep['regions']['subjective']} regions.", "",
+        "CT + learned amplitude (beyond the paper, `ctjax._stages.amplitude`): every rough shape is first amplified by a "
+        "per-vertex gain fitted to the training pairs (ridge toward 1 = DT, shrink "
+        f"{rep['amplitude_shrink']:.3g} learned on held-out pairs), then sculpted by CT with the automatic regions "
+        "(`CharacterTransfer.fit(..., gain=\"learned\")`).", "",
+        "## Pictures", "",
+        f"Error maps (Figure 5): `{_ERROR_PNG}`", "", f"![error maps]({_ERROR_PNG})", "",
+        f"Regions at each level of the segmentation tree (Figure 3): `{_REGIONS_PNG}`", "",
+        f"![regions]({_REGIONS_PNG})", "",
+        "## Per-expression RMSE (cm)", "",
+        "| test shape | " + " | ".join(METHODS[k] for k in keys) + " |",
+        "|---|" + "---:|" * len(keys),
+    ]  # fmt: skip
+    for name, row in per.items():
+        shown = [f"{row[k]['rmse_cm']:.4f}" for k in keys]
+        best = min(shown, key=float)
+        cells = [f"**{c}**" if c == best else c for c in shown]
+        label = f"{name} (training example)" if row["training_example"] else name
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "Bold: the smallest error of the row (at the precision shown). A training example is "
+              "reproduced exactly by CT with any regions, by construction."]
+    lines += ["", "## Timings (s)", "", "| step | seconds |", "|---|---:|"]
+    lines += [f"| {s['step']} | {s['seconds']:.2f} |" for s in rep["timings"]["steps"]]
+    lines.append(f"| **total (run_demo)** | **{rep['timings']['total_s']:.2f}** |")
+    if rep["timings"].get("process_s") is not None:
+        lines.append(f"| since process start (imports included) | {rep['timings']['process_s']:.2f} |")
+    lines += ["", "## Files", ""]
+    lines += [f"- `{f}`: {what}" for f, what in rep["files"].items()]
+    lines += ["", "## Versions", ""]
+    lines += [f"- {k}: {v}" for k, v in rep["versions"].items()]
+    return "\n".join(lines) + "\n"
+
+
+# ----------------------------------------------------------------------------------------------------
+# The demo
+
+
+class _Progress:
+    def __init__(self, quiet: bool, total: int):
+        self.quiet, self.total, self.steps, self.n = quiet, total, [], 0
+
+    def say(self, text: str = "") -> None:
+        if not self.quiet:
+            print(text, flush=True)
+
+    def run(self, label: str, fn: Callable[[], Any]) -> Any:
+        self.n += 1
+        if not self.quiet:
+            print(f"[{self.n:2d}/{self.total}] {label} ...", end="", flush=True)
+        t = time.perf_counter()
+        result = fn()
+        dt = time.perf_counter() - t
+        self.steps.append({"step": label, "seconds": round(dt, 3)})
+        if not self.quiet:
+            print(f" {dt:.1f} s", flush=True)
+        return result
+
+
+def _pad_regions(model, n_regions: int):
+    """The model with its membership padded by empty regions to ``n_regions`` rows (same results:
+    an empty region gets coefficient 0 and no triangle uses it), so every model's transfer has the
+    same shapes and reuses one compiled function."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    memb = model.membership
+    extra = n_regions - memb.shape[0]
+    if extra <= 0:
+        return model
+    padded = jnp.concatenate([memb, jnp.zeros((extra, memb.shape[1]), memb.dtype)])
+    return eqx.tree_at(lambda m: m.membership, model, padded)
+
+
+def _pick_rows(names: tuple[str, ...], dt_err: np.ndarray, trained: np.ndarray, n_singles: int = 2,
+               n_mixes: int = 2) -> list[int]:
+    """Rows for the error maps: the single expressions with the largest DT errors (one of each
+    mirrored pair (``_L``/``_R``, ``Left``/``Right``), none that is itself a training example, where CT is exact by
+    construction), then the mixes with the largest DT errors."""
+    singles = [i for i, n in enumerate(names) if n.startswith("single:") and not trained[i]]
+    mixes = [i for i, n in enumerate(names) if not n.startswith("single:") and not trained[i]]
+    rows, seen = [], set()
+    for i in sorted(singles, key=lambda i: -dt_err[i]):
+        family = re.sub(r"(_[LR]|Left|Right)$", "", names[i])
+        if family not in seen and len(rows) < n_singles:
+            rows.append(i)
+            seen.add(family)
+    top_mixes = sorted(mixes, key=lambda i: -dt_err[i])[:n_mixes]
+    return rows + sorted(top_mixes)
+
+
+def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quiet: bool = False, seed: int = 0,
+             _resolution: str | float = "default", _n_mixes: int = 8) -> dict[str, Any]:
+    """Run the whole method on the procedural demo faces and write a report, pictures and OBJ files.
+
+    Args:
+        out: the output folder (created if missing). A non-empty existing folder is refused unless
+            ``force``.
+        force: write into a non-empty folder, replacing only the demo's own files (``report.md``,
+            ``report.json``, ``error_maps.png``, ``regions.png``, ``sculpted/``, ``rough/``); other
+            files are left alone, and ``sculpted/`` / ``rough/`` are replaced only when they hold
+            nothing but files the demo writes.
+        quiet: print nothing (no progress, no table).
+        seed: the demo scenario's seed.
+        _resolution, _n_mixes: smaller scenarios for tests (private).
+
+    Returns:
+        The summary, the same dict as ``report.json``: ``rmse_cm`` (method -> singles/mixes/all),
+        ``per_expression``, ``timings``, ``versions``, ``files``, ``out``, ...
+
+    Raises:
+        FileExistsError: ``out`` is a non-empty folder and ``force`` is false, or (with ``force``)
+            ``sculpted/`` / ``rough/`` hold files the demo does not write.
+        NotADirectoryError, IsADirectoryError: ``out`` is a file, or a report/picture path is a folder.
+    """
+    t_start = time.perf_counter()
+    from .._base.render import render_error_maps, render_regions
+    from .._rigs.rig import Rig
+
+    out = Path(out)
+    _check_out(out, force, _expected_stems(seed, _n_mixes))
+    out.mkdir(parents=True, exist_ok=True)
+    prog = _Progress(quiet, _STEPS)
+    n_tests = len(facegen.EXPRESSION_NAMES) + _n_mixes
+    n_train = len(facegen.TRAIN_COMBINATIONS)
+    prog.say(f"ctjax demo: Character Transfer on procedural faces -> {out}/")
+
+    sc = prog.run(f"generating demo data (2 face rigs; DT of {n_train + n_tests} poses, JIT included)",
+                  lambda: facegen.make_demo_scenario(seed, n_mixes=_n_mixes, resolution=_resolution))
+    fit = CharacterTransfer.fit
+
+    def fit_all():
+        args = (sc.rest, sc.triangles, sc.rough_train, sc.fine_train)
+        return fit(*args), fit(*args, regions="single"), fit(*args, regions=sc.subjective_regions)
+
+    m_auto, m_one, m_subj = prog.run("fitting CT: automatic regions (4-level tree), one region, hand-made", fit_all)
+    n_reg = max(m.n_regions for m in (m_auto, m_one, m_subj))
+    ct_auto = prog.run(f"sculpting {len(sc.test_names)} shapes, CT automatic regions (JIT included)",
+                       lambda: _pad_regions(m_auto, n_reg).transfer(sc.rough_test))
+
+    def others():
+        return tuple(_pad_regions(m, n_reg).transfer(sc.rough_test) for m in (m_one, m_subj))
+
+    ct_one, ct_subj = prog.run("sculpting them with CT one region and hand-made regions (compiled code reused)", others)
+
+    def amplitude():  # ctjax._stages.amplitude: the gain's shrink learned on held-out training pairs, the same regions
+        m = fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train, regions=np.asarray(m_auto.regions), gain="learned")
+        return m.gain_shrink, _pad_regions(m, n_reg).transfer(sc.rough_test)
+
+    shrink, ct_amp = prog.run("learning the character's amplitude on held-out training pairs, and sculpting with it",
+                              amplitude)
+
+    preds = {"dt": sc.rough_test, "ct_one": ct_one, "ct_subjective": ct_subj, "ct_auto": ct_auto,
+             "ct_amplitude": ct_amp}
+    errs = {k: _rmse(np.asarray(v), sc.fine_test) for k, v in preds.items()}
+    maxes = {k: np.linalg.norm(np.asarray(v) - sc.fine_test, axis=-1).max(axis=-1) for k, v in preds.items()}
+    names = sc.test_names
+    is_single = np.array([n.startswith("single:") for n in names])
+    table = {k: {"singles": float(e[is_single].mean()) if is_single.any() else float("nan"),
+                 "mixes": float(e[~is_single].mean()) if (~is_single).any() else float("nan"),
+                 "all": float(e.mean())} for k, e in errs.items()}  # fmt: skip
+    counts = {"singles": int(is_single.sum()), "mixes": int((~is_single).sum()), "all": len(names)}
+
+    trained = np.array([any(np.array_equal(w, t) for t in sc.train_weights) for w in sc.test_weights])
+    rows = _pick_rows(names, errs["dt"], trained)
+    row_titles = [file_name(names[i]) for i in rows]
+
+    def error_maps():
+        shown = np.concatenate([np.asarray(preds[k])[rows] for k in ("dt", "ct_auto")])
+        err = np.linalg.norm(shown - np.concatenate([sc.fine_test[rows]] * 2), axis=-1)
+        vmax = float(np.percentile(err, 99.5))  # a single outlier vertex should not wash out the scale
+        render_error_maps(out / _ERROR_PNG, sc.triangles, sc.fine_test[rows],
+                          {"DT": preds["dt"][rows], "CT": preds["ct_auto"][rows]}, row_titles=row_titles,
+                          vmax=vmax)  # fmt: skip
+        _readable(out / _ERROR_PNG)
+        return vmax
+
+    vmax = prog.run(f"drawing error maps (DT, CT, truth for {len(rows)} shapes)", error_maps)
+    levels = np.asarray(m_auto.region_levels)
+    subj = np.asarray(sc.subjective_regions)
+
+    def regions():
+        panels = [*levels, subj]
+        titles = [f"level {i + 1}: {len(np.unique(r))} regions" for i, r in enumerate(levels)]
+        titles.append(f"hand-made: {len(np.unique(subj))} regions")
+        render_regions(out / _REGIONS_PNG, sc.rest, sc.triangles, panels, titles=titles)
+        _readable(out / _REGIONS_PNG)
+
+    prog.run(f"drawing regions ({len(levels)} tree levels + hand-made)", regions)
+
+    stems = [file_name(n) for n in names]
+
+    def write_objs():
+        for folder, shapes in ((_SCULPTED, ct_auto), (_ROUGH, sc.rough_test)):
+            _save_folder(Rig(sc.rest, sc.triangles, stems, np.asarray(shapes)), out / folder)
+
+    prog.run(f"writing {2 * (len(names) + 1)} OBJ files (sculpted/, rough/)", write_objs)
+
+    files = {
+        _REPORT_MD: "this report, readable", _REPORT_JSON: "the same numbers, for machines",
+        _ERROR_PNG: f"error maps (Figure 5): DT, CT automatic regions and the truth for {', '.join(row_titles)}",
+        _REGIONS_PNG: "regions after each level of the segmentation tree (Figure 3), and the hand-made ones",
+        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT (automatic regions)",
+        f"{_ROUGH}/": "OBJ rig folder: the same shapes as Deformation Transfer made them (CT's input)",
+    }  # fmt: skip
+    total = time.perf_counter() - t_start
+    process = _process_age()
+    report = {
+        "ctjax_demo_report": 1,
+        "out": str(out.resolve()),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "seed": seed,
+        "scenario": {"resolution": _resolution, "vertices": int(sc.rest.shape[0]), "triangles": int(len(sc.triangles)),
+                     "training": ["+".join(c) for c in facegen.TRAIN_COMBINATIONS], "tests": len(names),
+                     "mixes": _n_mixes},
+        "methods": dict(METHODS),
+        "rmse_cm": table,
+        "counts": counts,
+        "ct_better_than_dt": bool(table["ct_auto"]["all"] < table["dt"]["all"]),
+        "regions": {"levels": int(levels.shape[0]), "automatic": m_auto.n_regions, "one": m_one.n_regions,
+                    "subjective": m_subj.n_regions},
+        "amplitude_shrink": float(shrink),
+        "per_expression": {n: {**{k: {"rmse_cm": float(errs[k][i]), "max_cm": float(maxes[k][i])} for k in METHODS},
+                               "training_example": bool(trained[i])} for i, n in enumerate(names)},
+        "error_maps": {"shapes": [names[i] for i in rows], "vmax_cm": vmax},
+        "files": files,
+        "timings": {"steps": prog.steps, "total_s": round(total, 3),
+                    "process_s": None if process is None else round(process, 3)},
+        "versions": _versions(),
+        "command": " ".join(sys.argv) if sys.argv and sys.argv[0] else None,
+    }  # fmt: skip
+    _write_atomic(out / _REPORT_JSON, (json.dumps(report, indent=1) + "\n").encode("utf-8"))
+    _write_atomic(out / _REPORT_MD, _report_md(report).encode("utf-8"))
+
+    prog.say("")
+    prog.say(_table_text(table, counts))
+    prog.say("")
+    prog.say(f"done in {total:.1f} s" + ("" if process is None else f" ({process:.1f} s since the process started)")
+             + f"; everything is in {out}/:")  # fmt: skip
+    for f, what in files.items():
+        prog.say(f"  {f:<16}{what}")
+    return report

@@ -1,0 +1,35 @@
+"""3×3 matrices in structure-of-arrays form: a nested tuple ``m[i][j]`` of equally shaped component
+arrays ``(..., T)``, one per matrix entry.
+
+The per-triangle kernels (one ``(3, 3)`` matrix, vmapped) are the reference. For a whole mesh the
+batched path keeps each entry as its own contiguous array instead: XLA's CPU backend vectorises
+element-wise work on such arrays, while ``(..., T, 3, 3)`` arrays with trailing axes of size 3 cost
+it scalar loops, slow batched ``dot``s of 3×3 blocks, and (for ``stack``) a recomputation of the
+whole fused producer per entry. Measured on the ICT face (72 inputs × 13,120 triangles): blend →
+product → right-hand side went from 0.65-0.77 s to 0.30 s (with :func:`ctjax._pipelines.ct.blended_rhs`
+taking one input at a time). Tests check the two paths agree.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+Mat3 = tuple  # tuple[tuple[Array, Array, Array], ...]: rows of entries, all of one shape
+
+
+def split(a: Float[Array, "*B 3 3"]) -> Mat3:
+    """``(..., 3, 3)`` → ``m[i][j]`` of shape ``(...)``."""
+    return tuple(tuple(a[..., i, j] for j in range(3)) for i in range(3))
+
+
+def join(m: Mat3) -> Float[Array, "*B 3 3"]:
+    """``m[i][j]`` → ``(..., 3, 3)``."""
+    return jnp.stack([jnp.stack(row, -1) for row in m], -2)
+
+
+def matmul(a: Mat3, b: Mat3) -> Mat3:
+    """``a @ b`` entry by entry (the entries broadcast against each other)."""
+    return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3))
+                 for i in range(3))
+

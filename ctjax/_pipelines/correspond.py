@@ -1,0 +1,730 @@
+"""Deformation Transfer across topologies: triangle correspondence from markers (Sumner & Popović 2004 §5).
+
+The user gives marker pairs ``(source vertex, target vertex)``. The source rest mesh is deformed
+towards the target in stages, each a sparse linear least squares in the source vertices and one
+Sumner fourth vertex per triangle (METHOD.md §1), with the markers as hard constraints (their source
+vertices are eliminated as known values, so they land exactly on their target vertices):
+
+1. ``w_smooth · E_S + w_identity · E_I``: ``E_S = Σ_{i~j} ‖T_i − T_j‖²_F`` over triangles sharing an
+   edge, ``E_I = Σ_i ‖T_i − I‖²_F``, ``T_i`` the deformation gradient of source triangle ``i``;
+2. for each weight ``w_C`` of ``w_closest`` (``iterations`` times each), the same plus
+   ``w_C · E_C``, ``E_C = Σ_v ‖x_v − c_v‖²``, ``c_v`` the *closest valid point*: the point of the target
+   surface nearest to the deformed source vertex among the target triangles whose normal is within
+   90° of the vertex's normal (vertices with no valid point among ``k_candidates`` candidate triangles
+   get no term).
+
+Paper values: ``w_smooth = 1``, ``w_identity = 0.001``, ``w_closest`` rising from 1 to 5000 in four
+steps (here geometrically: 1, 17.1, 292, 5000). ``E_C`` has units of length², ``E_S`` and ``E_I`` none,
+so both meshes are first divided by the target's mean edge length (``normalise=True``): the weights
+then mean the same at any scale (a rig in metres or millimetres gives the same correspondence).
+
+The three coordinates separate (row ``c`` of ``T_i`` only involves coordinate ``c`` of its four
+vertices), so each stage is one sparse SPD system ``N x = r`` with three right-hand sides, assembled
+from index arrays (no loop over triangles) and factorised once with SuperLU. Closest points come from
+a ``scipy.spatial.cKDTree`` of the target triangle centroids (``k_candidates`` nearest, then the exact
+point-triangle distance, vectorised).
+
+Triangle correspondence (many-to-many): a pair ``(s, t)`` is kept when the centroids of the deformed
+source triangle ``s`` and the target triangle ``t`` are closer than ``radius`` × the smallest height of
+``t`` (``2·area / longest edge``) and their normals agree (< 90°). A target triangle with no such pair
+gets the nearest source centroid with a compatible normal (the *fallback*; the nearest one at all if
+none of the 16 nearest is compatible). Two flat triangles sharing an edge have centroids at least a
+third of either's height apart, so ``radius < 1/3`` (default 0.25) makes identical meshes give the
+identity correspondence; larger values average the source over a neighbourhood.
+
+Each target vertex also gets a point of the deformed source (the closest valid point, as barycentric
+weights on a source triangle): the default anchors of the transfer use it (below).
+
+Deformation Transfer with a correspondence (:func:`deformation_transfer_corresponded`): each target
+triangle takes the plain mean of the 3×3 gradients of its matched source triangles (Sumner's choice,
+``average="mean"``), or ``average="polar"``: the rotation of the mean of their polar rotations
+(projected back onto rotations by one more polar decomposition) times the mean of their stretches,
+which does not shrink where matched triangles rotate differently. The solve is the same as the
+same-topology DT (the target's :class:`~ctjax._solve.PoissonSystem`). Default anchors, per pose: the
+target vertices whose corresponding source point is static, i.e. every source vertex with a non-zero
+barycentric weight moves less than 1e-6 × the pose's largest source displacement, held at the target's
+rest; in every connected component of the target without one, its least-moving vertex (the smallest
+such largest-weighted-vertex displacement). With identical meshes this is exactly the same-topology
+rule (each target vertex's point is its own source vertex), so the two transfers agree. (Anchoring the
+target vertices whose matched source *triangles* are all static would erode the static set by one ring.)
+
+Turned-over triangles: ``repair_flips=True`` re-solves the poses where the transfer turns a target
+triangle over (normal > 90° from rest) while none of its matched source triangles turns over in the
+pose (:mod:`ctjax._pipelines.flips`). On the ICT face remeshed to 10K triangles the plain transfer turns 75 such
+triangles over across the 52 expressions, in the inner lips (the same-topology DT: 72), and the
+repaired one none.
+
+Meshes: disconnected sources are accepted when every connected component has a marker (otherwise its
+position is undetermined: an error names the component); disconnected targets are fine (closest points
+do not care) and the transfer anchors each component as above. Non-manifold edges are accepted: the
+triangles around such an edge are chained in index order as neighbours for the smoothness term.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import io
+import json
+import os
+import tempfile
+import time
+import types
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph as csgraph
+import scipy.sparse.linalg as spla
+from scipy.spatial import cKDTree
+
+from .._base import validate as check
+from .._base.errors import InputError
+from .._base.precision import default_dtype
+from .._geometry.gradients import deformation_gradients, rest_inverse
+from .._linalg.rotation import polar
+from .._solve.solve import solve
+from .._solve.system import PoissonSystem
+from .._solve.topology import Topology
+from .flips import _face_normals
+
+__all__ = ["Correspondence", "Coverage", "correspond", "deformation_transfer_corresponded"]
+
+MIN_MARKERS = 3
+W_CLOSEST = tuple(float(w) for w in np.geomspace(1.0, 5000.0, 4))
+AVERAGES = ("mean", "polar")
+_D = np.array([[-1.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 1.0]])
+_BARY_TOL = 1e-6  # barycentric weights below this are zero (a point on an edge or at a vertex)
+
+
+# ---------------------------------------------------------------- small geometry (NumPy, vectorised)
+
+
+def _vertex_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) (zero for an unused vertex)."""
+    p = verts[tris]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # |n| = 2 area
+    out = np.zeros_like(verts)
+    for c in range(3):
+        out[:, c] = np.bincount(tris.reshape(-1), weights=np.repeat(n[:, c], 3), minlength=len(verts))
+    norm = np.linalg.norm(out, axis=1, keepdims=True)
+    return out / np.where(norm > 0, norm, 1.0)
+
+
+def _mean_edge(verts: np.ndarray, tris: np.ndarray) -> float:
+    p = verts[tris]
+    return float(np.mean(np.linalg.norm(p - p[:, [1, 2, 0]], axis=2)))
+
+
+def closest_point_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closest point of triangle ``tri`` ``(..., 3, 3)`` (rows = corners) to ``p`` ``(..., 3)``.
+
+    Returns ``(q (..., 3), barycentric (..., 3))``. Ericson's region tests (Real-Time Collision
+    Detection §5.1.5), vectorised: the first region that holds wins (A, B, AB, C, AC, BC, inside), so
+    the assignments below go in reverse order. Triangles are non-degenerate (checked by the callers)."""
+    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    ab, ac = b - a, c - a
+    dot = lambda u, v: np.einsum("...i,...i->...", u, v)  # noqa: E731
+    ap, bp, cp = p - a, p - b, p - c
+    d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+
+    def safe(num, den):
+        return num / np.where(den != 0, den, 1.0)
+
+    den = va + vb + vc
+    v, w = safe(vb, den), safe(vc, den)
+    bary = np.stack([1.0 - v - w, v, w], -1)
+    regions = []
+    t = safe(d4 - d3, (d4 - d3) + (d5 - d6))  # BC
+    regions.append(((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), np.stack([0 * t, 1 - t, t], -1)))
+    t = safe(d2, d2 - d6)  # AC
+    regions.append(((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - t, 0 * t, t], -1)))
+    one, zero = np.ones_like(d1), np.zeros_like(d1)
+    regions.append(((d6 >= 0) & (d5 <= d6), np.stack([zero, zero, one], -1)))  # C
+    t = safe(d1, d1 - d3)  # AB
+    regions.append(((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - t, t, 0 * t], -1)))
+    regions.append(((d3 >= 0) & (d4 <= d3), np.stack([zero, one, zero], -1)))  # B
+    regions.append(((d1 <= 0) & (d2 <= 0), np.stack([one, zero, zero], -1)))  # A
+    for mask, value in regions:
+        bary = np.where(mask[..., None], value, bary)
+    q = np.einsum("...k,...kc->...c", bary, tri)
+    return q, bary
+
+
+def closest_valid_points(points: np.ndarray, normals: np.ndarray, verts: np.ndarray, tris: np.ndarray,
+                         face_normals: np.ndarray, tree: cKDTree, k: int):
+    """For each point, the nearest point of the surface ``(verts, tris)`` on a triangle whose normal is
+    within 90° of the point's normal, among the ``k`` triangles with the nearest centroids (``tree``).
+
+    Returns ``(q (N, 3), triangle (N,), barycentric (N, 3), valid (N,) bool)``; where no candidate is
+    valid, ``q`` is the nearest candidate's point and ``valid`` is False."""
+    k = int(min(k, len(tris)))
+    _, cand = tree.query(points, k=k)
+    cand = np.asarray(cand).reshape(len(points), k)
+    q, bary = closest_point_on_triangles(points[:, None, :], verts[tris[cand]])
+    dist2 = np.sum((q - points[:, None, :]) ** 2, axis=-1)
+    ok = np.einsum("nkc,nc->nk", face_normals[cand], normals) > 0.0
+    score = np.where(ok, dist2, np.inf)
+    valid = ok.any(axis=1)
+    j = np.where(valid, np.argmin(score, axis=1), np.argmin(dist2, axis=1))
+    rows = np.arange(len(points))
+    return q[rows, j], cand[rows, j], bary[rows, j], valid
+
+
+def _components(tris: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Connected components of the vertices through triangle edges: ``(count, labels (V,))``."""
+    e = tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
+    return csgraph.connected_components(g, directed=False)
+
+
+def _edge_neighbours(tris: np.ndarray) -> np.ndarray:
+    """Pairs ``(i, j)`` of triangles sharing an edge, ``(P, 2)``. Around a non-manifold edge the
+    triangles are chained in index order."""
+    e = np.sort(tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    owner = np.repeat(np.arange(len(tris)), 3)
+    n_v = int(tris.max()) + 1
+    key = e[:, 0].astype(np.int64) * n_v + e[:, 1]
+    order = np.lexsort((owner, key))
+    key, owner = key[order], owner[order]
+    same = key[1:] == key[:-1]
+    return np.stack([owner[:-1][same], owner[1:][same]], axis=1)
+
+
+# ---------------------------------------------------------------- the Correspondence object
+
+
+class Coverage(NamedTuple):
+    """``fraction``: target triangles with a direct match (before the fallback); ``counts`` ``(Tt,)``:
+    source triangles matched to each target triangle (fallback included, so every count is ≥ 1);
+    ``direct`` ``(Tt,)`` bool."""
+
+    fraction: float
+    counts: np.ndarray
+    direct: np.ndarray
+
+
+def _readonly(a, dtype) -> np.ndarray:
+    a = np.array(a, dtype=dtype, copy=True)
+    a.setflags(write=False)
+    return a
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Correspondence:
+    """A many-to-many triangle correspondence between a source and a target mesh (immutable).
+
+    - ``pairs`` ``(P, 2)`` int32: ``(source triangle, target triangle)``, sorted by target then source;
+      every target triangle occurs at least once;
+    - ``direct`` ``(Tt,)`` bool: the target triangle had a pair within ``radius`` (no fallback);
+    - ``deformed_source`` ``(Vs, 3)``: the source rest deformed onto the target (last stage);
+    - ``source_triangles`` ``(Ts, 3)``, ``target_rest`` ``(Vt, 3)``, ``target_triangles`` ``(Tt, 3)``;
+    - ``vertex_triangle`` ``(Vt,)`` int32 and ``vertex_weights`` ``(Vt, 3)``: each target vertex's
+      closest valid point on the deformed source, as barycentric weights on a source triangle;
+    - ``markers`` ``(M, 2)`` int32 ``(source vertex, target vertex)``;
+    - ``params`` and ``stats``: JSON-able mappings (the parameters used; timings, residuals, counts).
+    """
+
+    pairs: np.ndarray
+    direct: np.ndarray
+    deformed_source: np.ndarray
+    source_triangles: np.ndarray
+    target_rest: np.ndarray
+    target_triangles: np.ndarray
+    vertex_triangle: np.ndarray
+    vertex_weights: np.ndarray
+    markers: np.ndarray
+    params: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    stats: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    _ARRAYS = {"pairs": np.int32, "direct": bool, "deformed_source": np.float64, "source_triangles": np.int32,
+               "target_rest": np.float64, "target_triangles": np.int32, "vertex_triangle": np.int32,
+               "vertex_weights": np.float64, "markers": np.int32}
+
+    def __post_init__(self):
+        for name, dtype in self._ARRAYS.items():
+            object.__setattr__(self, name, _readonly(getattr(self, name), dtype))
+        for name in ("params", "stats"):
+            object.__setattr__(self, name, types.MappingProxyType(json.loads(json.dumps(dict(getattr(self, name))))))
+        n_s, n_t = len(self.source_triangles), len(self.target_triangles)
+        p = self.pairs
+        if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] == 0:
+            raise InputError(f"correspondence: pairs must have shape (P, 2), got {p.shape}")
+        if p.min() < 0 or p[:, 0].max() >= n_s or p[:, 1].max() >= n_t:
+            raise InputError("correspondence: a pair indexes a triangle outside the meshes")
+        if np.bincount(p[:, 1], minlength=n_t).min() == 0:
+            raise InputError("correspondence: a target triangle has no source triangle")
+        if self.direct.shape != (n_t,) or self.vertex_triangle.shape != (len(self.target_rest),):
+            raise InputError("correspondence: per-target arrays do not match the target mesh")
+        if self.vertex_triangle.min() < 0 or self.vertex_triangle.max() >= n_s:
+            raise InputError("correspondence: vertex_triangle indexes a triangle outside the source")
+
+    @property
+    def n_source_vertices(self) -> int:
+        return len(self.deformed_source)
+
+    def coverage(self) -> Coverage:
+        counts = np.bincount(self.pairs[:, 1], minlength=len(self.target_triangles))
+        return Coverage(float(self.direct.mean()), counts, self.direct.copy())
+
+    def save(self, path) -> Path:
+        """Write an ``.npz`` (no pickles), atomically: a temporary file in the same folder, then ``os.replace``."""
+        path = Path(path)
+        buf = io.BytesIO()
+        arrays = {name: getattr(self, name) for name in self._ARRAYS}
+        arrays["meta"] = np.array(json.dumps({"params": dict(self.params), "stats": dict(self.stats),
+                                              "format": "ctjax.Correspondence/1"}))
+        np.savez(buf, **arrays)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(buf.getvalue())
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Correspondence":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                data = {k: z[k] for k in z.files}
+        except (OSError, ValueError) as e:
+            raise InputError(f"{path}: cannot read a correspondence ({e})") from None
+        missing = [k for k in (*cls._ARRAYS, "meta") if k not in data]
+        if missing:
+            raise InputError(f"{path}: not a ctjax correspondence (missing {', '.join(missing)})")
+        meta = json.loads(str(data.pop("meta")))
+        return cls(**data, params=meta.get("params", {}), stats=meta.get("stats", {}))
+
+    def render(self, path, *, dpi: int = 110, panel_inches: float = 3.2) -> Path:
+        """A front view (PNG, matplotlib Agg): the target shaded with the deformed source's edges over
+        it and the markers (left), and the target coloured by coverage (right: blue = a direct match,
+        orange = fallback)."""
+        from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401  (Agg, headless)
+        from matplotlib.collections import LineCollection
+        from matplotlib.figure import Figure
+
+        from .._base.render import _GREY, _draw_mesh, _limits, _save
+
+        tv, tt = self.target_rest, self.target_triangles
+        sv, st = self.deformed_source, self.source_triangles
+        limits = _limits([tv, sv])
+        aspect = (limits[3] - limits[2]) / (limits[1] - limits[0])
+        fig = Figure(figsize=(2 * panel_inches, panel_inches * aspect + 0.5), dpi=dpi)
+        fig.patch.set_facecolor("white")
+        ax = fig.add_subplot(1, 2, 1)
+        _draw_mesh(ax, tv, tt, np.broadcast_to(_GREY, (len(tt), 3)), limits)
+        front = _face_normals(sv, st)[:, 2] > 0
+        e = np.unique(np.sort(st[front][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1), axis=0)
+        ax.add_collection(LineCollection(sv[e][:, :, :2], colors="tab:red", linewidths=0.15, alpha=0.7))
+        m_s, m_t = sv[self.markers[:, 0]], tv[self.markers[:, 1]]
+        ax.scatter(m_t[:, 0], m_t[:, 1], s=9, c="tab:blue", marker="o", zorder=3, label="target marker")
+        ax.scatter(m_s[:, 0], m_s[:, 1], s=9, c="black", marker="x", zorder=4, linewidths=0.6, label="source marker")
+        ax.set_title(f"deformed source (red) over target; {len(self.markers)} markers", fontsize=8)
+        ax = fig.add_subplot(1, 2, 2)
+        rgb = np.where(self.direct[:, None], [[0.35, 0.55, 0.85]], [[0.95, 0.55, 0.15]])
+        _draw_mesh(ax, tv, tt, rgb, limits)
+        cov = self.coverage()
+        ax.set_title(f"coverage {100 * cov.fraction:.1f} % direct, {len(self.pairs)} pairs", fontsize=8)
+        fig.subplots_adjust(left=0.01, right=0.99, top=0.9, bottom=0.01, wspace=0.03)
+        return _save(fig, path)
+
+
+# ---------------------------------------------------------------- input checks
+
+
+def _check_markers(markers, n_source: int, n_target: int) -> tuple[np.ndarray, list[str]]:
+    """Markers as ``(M, 2)`` int, with a label per marker for messages (``marker 3`` or ``marker 'nose'``)."""
+    if isinstance(markers, Mapping):
+        labels = [f"marker {k!r}" for k in markers]
+        rows = list(markers.values())
+    else:
+        rows = markers
+        labels = None
+    try:
+        m = np.asarray(rows)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"markers: cannot read as (source vertex, target vertex) pairs ({e})") from None
+    if m.size == 0:
+        raise InputError(f"markers: none given; at least {MIN_MARKERS} (source vertex, target vertex) pairs are needed")
+    if m.ndim != 2 or m.shape[1] != 2:
+        raise InputError(f"markers: expected (source vertex, target vertex) pairs, shape (M, 2), got {m.shape}")
+    if labels is None:
+        labels = [f"marker {i}" for i in range(len(m))]
+    if not np.issubdtype(m.dtype, np.integer):
+        ok = np.issubdtype(m.dtype, np.floating) and np.all(np.isfinite(m)) and np.all(m == np.round(m))
+        if not ok:
+            raise InputError(f"markers: vertex ids must be integers, got dtype {m.dtype}")
+    m = m.astype(np.int64)
+    for col, n, what in ((0, n_source, "source"), (1, n_target, "target")):
+        bad = (m[:, col] < 0) | (m[:, col] >= n)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"markers: {labels[i]} ({m[i, 0]}, {m[i, 1]}): {what} vertex {m[i, col]} is outside "
+                             f"[0, {n})")
+    for col, what, why in ((0, "source", "one vertex cannot be pinned to two places"),
+                           (1, "target", "pinning two source vertices to one point collapses the mesh between them")):
+        _, first, counts = np.unique(m[:, col], return_index=True, return_counts=True)
+        if (counts > 1).any():
+            v = int(m[first[np.argmax(counts > 1)], col])
+            i, j = np.flatnonzero(m[:, col] == v)[:2]
+            raise InputError(f"markers: {labels[i]} and {labels[j]} use the same {what} vertex {v} ({why})")
+    if len(m) < MIN_MARKERS:
+        raise InputError(f"markers: {len(m)} given, at least {MIN_MARKERS} needed (three non-collinear markers fix "
+                         "the source's rotation, scale and position relative to the target)")
+    return m, labels
+
+
+def _check_spread(points: np.ndarray, what: str) -> None:
+    s = np.linalg.svd(points - points.mean(0), compute_uv=False)
+    if s[0] == 0 or s[1] <= 1e-6 * s[0]:
+        raise InputError(f"markers: the {what} markers are all on one line (or one point); at least three "
+                         "non-collinear markers are needed")
+
+
+# ---------------------------------------------------------------- the staged least squares
+
+
+def _frame_coefficients(rest: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """``a`` ``(T, 3, 4)``: row ``c`` of ``T_i`` is ``a_i · (x1, x2, x3, x4)_c`` (``T_i = Ẽ_i E_rest,i⁻¹``)."""
+    p = rest[tris]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    n = np.cross(e1, e2)
+    e = np.stack([e1, e2, n / np.sqrt(np.linalg.norm(n, axis=1))[:, None]], axis=2)
+    q = np.linalg.inv(e)
+    return np.swapaxes(q, 1, 2) @ _D
+
+
+def _rows_matrix(a: np.ndarray, cols: np.ndarray, n_unknowns: int) -> sp.csr_matrix:
+    """Stack ``a`` ``(R, 3, 4)`` over their column ids ``cols`` ``(R, 4)``: a ``(3R, n)`` sparse matrix."""
+    r = a.shape[0]
+    rows = np.repeat(np.arange(3 * r), 4)
+    c = np.repeat(cols, 3, axis=0).reshape(-1)
+    return sp.csr_matrix((a.reshape(-1), (rows, c)), shape=(3 * r, n_unknowns))
+
+
+def _splu(a: sp.spmatrix) -> spla.SuperLU:
+    return spla.splu(a.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+
+
+def correspond(source_rest, source_triangles, target_rest, target_triangles, markers, *, w_smooth: float = 1.0,
+               w_identity: float = 0.001, w_closest: Sequence[float] = W_CLOSEST, iterations: int = 1,
+               normalise: bool = True, radius: float = 0.25, k_candidates: int = 8,
+               max_flipped: int = 0) -> Correspondence:
+    """Triangle correspondence between two meshes of any topology, from marker pairs (Sumner & Popović
+    2004 §5; see the module docstring for the method).
+
+    Args:
+        source_rest: ``(Vs, 3)``; source_triangles: ``(Ts, 3)``; target_rest: ``(Vt, 3)``;
+            target_triangles: ``(Tt, 3)``. Both counter-clockwise seen from outside.
+        markers: ``(M, 2)`` ``(source vertex, target vertex)`` pairs, or a mapping name → pair;
+            ``M ≥ 3``, not all on a line.
+        w_smooth, w_identity: weights of the smoothness and identity terms (paper: 1 and 0.001).
+        w_closest: the rising closest-point weights of stage 2 (paper: 1 → 5000 in four steps);
+            ``()`` stops after stage 1.
+        iterations: closest-point updates (and solves) per weight.
+        normalise: measure lengths in target mean edge lengths (weights independent of the scale).
+        radius: centroid distance for a direct pair, relative to the target triangle's smallest height.
+        k_candidates: triangles (nearest centroids) searched for each closest valid point.
+        max_flipped: stage-1 triangles allowed to fold (``det T_i ≤ 0``) before the markers are refused.
+
+    Raises:
+        InputError: bad meshes; markers out of range, repeated, fewer than 3, collinear, missing from a
+            connected component of the source, or folding the deformation (the message names the
+            markers nearest to the folded triangles); meshes whose normals never agree.
+    """
+    t_start = time.perf_counter()
+    src = check.vertices(source_rest, "source_rest")
+    tgt = check.vertices(target_rest, "target_rest")
+    s_tris = check.triangles(source_triangles, len(src), "source_triangles").astype(np.int64)
+    t_tris = check.triangles(target_triangles, len(tgt), "target_triangles").astype(np.int64)
+    check.rest_mesh(src, s_tris, "source_rest")
+    check.rest_mesh(tgt, t_tris, "target_rest")
+    m, labels = _check_markers(markers, len(src), len(tgt))
+    _check_spread(src[m[:, 0]], "source")
+    _check_spread(tgt[m[:, 1]], "target")
+    w_smooth = check.positive(w_smooth, "w_smooth")
+    w_identity = check.positive(w_identity, "w_identity")
+    w_closest = tuple(check.positive(w, "w_closest") for w in w_closest)
+    if int(iterations) < 1 or int(k_candidates) < 1 or int(max_flipped) < 0:
+        raise InputError("iterations and k_candidates must be ≥ 1, max_flipped ≥ 0")
+    n_s, t_s = len(src), len(s_tris)
+    used = np.zeros(n_s, bool)
+    used[s_tris.reshape(-1)] = True
+    n_comp, comp = _components(s_tris, n_s)
+    has_marker = np.zeros(n_comp, bool)
+    has_marker[comp[m[:, 0]]] = True
+    lonely = np.flatnonzero(~has_marker[comp] & used)
+    if lonely.size:
+        c = comp[lonely[0]]
+        raise InputError(f"markers: the source mesh has {n_comp} connected components and component {c} "
+                         f"({int((comp == c).sum())} vertices, vertex {lonely[0]} among them) has no marker; its "
+                         "position is undetermined (give it a marker or remove it)")
+
+    h_target = _mean_edge(tgt, t_tris)
+    unit = h_target if normalise else 1.0
+    src_n, tgt_n = src / unit, tgt / unit
+    radius = check.positive(radius, "radius")
+
+    # Unknowns: Vs vertices then Ts fourth vertices, one column each (coordinates share the matrix).
+    n_unk = n_s + t_s
+    a = _frame_coefficients(src_n, s_tris)  # (Ts, 3, 4)
+    cols = np.concatenate([s_tris, n_s + np.arange(t_s)[:, None]], axis=1)
+    nb = _edge_neighbours(s_tris)
+    a_s = _rows_matrix(a[nb[:, 0]], cols[nb[:, 0]], n_unk) - _rows_matrix(a[nb[:, 1]], cols[nb[:, 1]], n_unk)
+    a_i = _rows_matrix(a, cols, n_unk)
+    b_i = np.tile(np.eye(3), (t_s, 1))  # (3 Ts, 3): row 3t+k, coordinate c: δ_kc
+    base = (w_smooth * (a_s.T @ a_s) + w_identity * (a_i.T @ a_i)).tocsr()
+    r_base = w_identity * (a_i.T @ b_i)
+    known = m[:, 0]
+    known_val = tgt_n[m[:, 1]]
+    free = np.setdiff1d(np.arange(n_unk), known)
+    fixed_vertex_free = np.setdiff1d(np.flatnonzero(~used), known)  # unused source vertices: keep at rest
+    if fixed_vertex_free.size:
+        known = np.concatenate([known, fixed_vertex_free])
+        known_val = np.concatenate([known_val, src_n[fixed_vertex_free]])
+        free = np.setdiff1d(free, fixed_vertex_free)
+
+    def stage(w_c: float, target_points: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray:
+        mat, rhs = base, r_base
+        if w_c > 0:
+            d = np.zeros(n_unk)
+            d[:n_s] = w_c * mask
+            mat = mat + sp.diags(d)
+            rhs = rhs.copy()
+            rhs[:n_s] += w_c * mask[:, None] * target_points
+        mat = mat.tocsr()
+        m_ff = mat[free][:, free]
+        rhs_f = rhs[free] - mat[free][:, known] @ known_val
+        x = np.empty((n_unk, 3))
+        x[known] = known_val
+        x[free] = _splu(m_ff).solve(np.ascontiguousarray(rhs_f))
+        return x
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    x = stage(0.0, None, None)
+    timings["stage1_s"] = time.perf_counter() - t0
+    xx = x[cols]  # (Ts, 4, 3)
+    det = np.linalg.det(a @ xx)
+    flipped = np.flatnonzero(det <= 0)
+    if flipped.size > max_flipped:
+        cent = src[s_tris[flipped]].mean(1)
+        _, near = cKDTree(src[m[:, 0]]).query(cent)
+        ids, cnt = np.unique(near, return_counts=True)
+        worst = ids[np.argsort(-cnt, kind="stable")][:3]
+        named = ", ".join(f"{labels[i]} ({m[i, 0]} → {m[i, 1]})" for i in worst)
+        raise InputError(f"markers: they fold the deformation: {flipped.size} source triangle(s) flip after stage 1 "
+                         f"(first: triangle {int(flipped[0])}), nearest to {named}; check that these markers pair "
+                         "the same features (left/right, upper/lower) on both meshes")
+
+    t_fn = _face_normals(tgt_n, t_tris)
+    t_tree = cKDTree(tgt_n[t_tris].mean(1))
+    history = []
+    t0 = time.perf_counter()
+    for w_c in w_closest:
+        for _ in range(int(iterations)):
+            verts = x[:n_s]
+            q, _, _, valid = closest_valid_points(verts, _vertex_normals(verts, s_tris), tgt_n, t_tris, t_fn, t_tree,
+                                                  k_candidates)
+            valid &= used
+            frac = float(valid.sum() / max(used.sum(), 1))
+            if not history and frac < 0.5:
+                raise InputError(f"correspondence: only {100 * frac:.1f} % of the source vertices find a target point "
+                                 "whose normal is within 90° of theirs after stage 1; the two meshes' windings may "
+                                 "disagree (both must be counter-clockwise seen from outside), or the markers are wrong")
+            x = stage(w_c, q, valid.astype(np.float64))
+            dist = np.linalg.norm(x[:n_s] - q, axis=1)[valid]
+            history.append({"w_closest": w_c, "valid_fraction": frac,
+                            "mean_distance": float(dist.mean() * unit) if dist.size else 0.0})
+    timings["stage2_s"] = time.perf_counter() - t0
+
+    deformed = x[:n_s] * unit
+    flipped_final = int((np.linalg.det(a @ x[cols]) <= 0).sum())
+    # Triangle pairs: centroids within the radius and normals within 90°.
+    t0 = time.perf_counter()
+    s_cent, t_cent = deformed[s_tris].mean(1), tgt[t_tris].mean(1)
+    s_fn, t_fn = _face_normals(deformed, s_tris), _face_normals(tgt, t_tris)
+    s_tree = cKDTree(s_cent)
+    p = tgt[t_tris]
+    longest = np.linalg.norm(p - p[:, [1, 2, 0]], axis=2).max(1)
+    r_t = radius * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1) / longest
+    near = cKDTree(t_cent).sparse_distance_matrix(s_tree, float(r_t.max()), output_type="ndarray")
+    pt, ps = near["i"].astype(np.int64), near["j"].astype(np.int64)
+    ok = (np.einsum("pc,pc->p", t_fn[pt], s_fn[ps]) > 0) & (near["v"] < r_t[pt])
+    pt, ps = pt[ok], ps[ok]
+    direct = np.bincount(pt, minlength=len(t_tris)) > 0
+    missing = np.flatnonzero(~direct)
+    n_incompatible = 0
+    if missing.size:
+        k = int(min(max(k_candidates, 16), t_s))
+        _, cand = s_tree.query(t_cent[missing], k=k)
+        cand = np.asarray(cand).reshape(len(missing), k)
+        good = np.einsum("nkc,nc->nk", s_fn[cand], t_fn[missing]) > 0
+        n_incompatible = int((~good.any(1)).sum())
+        pick = np.where(good.any(1), np.argmax(good, axis=1), 0)
+        ps = np.concatenate([ps, cand[np.arange(len(missing)), pick]])
+        pt = np.concatenate([pt, missing])
+    order = np.lexsort((ps, pt))
+    pairs = np.stack([ps[order], pt[order]], axis=1)
+    # Each target vertex's point on the deformed source.
+    t_vn = _vertex_normals(tgt, t_tris)
+    _, v_tri, v_w, v_valid = closest_valid_points(tgt, t_vn, deformed, s_tris, s_fn, s_tree, k_candidates)
+    v_w = np.where(v_w < _BARY_TOL, 0.0, v_w)
+    v_w /= v_w.sum(1, keepdims=True)
+    timings["pairs_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_start
+
+    counts = np.bincount(pairs[:, 1], minlength=len(t_tris))
+    stats = {**timings, "markers": int(len(m)), "flipped_stage1": int(flipped.size), "flipped_final": flipped_final, "closest_steps": history,
+             "coverage": float(direct.mean()), "fallback": int(missing.size), "fallback_incompatible": n_incompatible,
+             "pairs": int(len(pairs)), "pairs_per_target_mean": float(counts.mean()),
+             "pairs_per_target_max": int(counts.max()), "vertex_points_invalid": int((~v_valid).sum()),
+             "marker_residual": float(np.abs(deformed[m[:, 0]] - tgt[m[:, 1]]).max())}
+    params = {"w_smooth": w_smooth, "w_identity": w_identity, "w_closest": list(w_closest),
+              "iterations": int(iterations), "normalise": bool(normalise), "unit": float(unit),
+              "radius": float(radius), "k_candidates": int(k_candidates), "max_flipped": int(max_flipped)}
+    return Correspondence(pairs=pairs, direct=direct, deformed_source=deformed, source_triangles=s_tris,
+                          target_rest=tgt, target_triangles=t_tris, vertex_triangle=v_tri, vertex_weights=v_w,
+                          markers=m, params=params, stats=stats)
+
+
+# ---------------------------------------------------------------- Deformation Transfer through a correspondence
+
+
+def _mean_gradients(t_src, pair_s, pair_t, pair_w, n_target: int, average: str):
+    """Per-target gradients from per-source ones ``(T_s, 3, 3)`` (one pose)."""
+    g = t_src[pair_s]
+    if average == "mean":
+        return jax.ops.segment_sum(pair_w[:, None, None] * g, pair_t, num_segments=n_target)
+    r, s = jax.vmap(polar)(g)
+    r_mean = jax.ops.segment_sum(pair_w[:, None, None] * r, pair_t, num_segments=n_target)
+    s_mean = jax.ops.segment_sum(pair_w[:, None, None] * s, pair_t, num_segments=n_target)
+    return jax.vmap(polar)(r_mean)[0] @ s_mean
+
+
+@functools.partial(jax.jit, static_argnames=("n_components", "solver", "average"))
+def corresponded_dt_apply(system: PoissonSystem, source_triangles, pair_s, pair_t, pair_w, support, support_w,
+                          components, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight, *,
+                          n_components: int, solver: str, average: str):
+    """DT core through a correspondence (no input checks; jit/vmap/grad friendly).
+
+    ``support`` ``(Vt, 3)`` source vertices of each target vertex's point, ``support_w`` ``(Vt, 3)``
+    their barycentric weights; ``components`` ``(Vt,)`` the target's connected-component labels."""
+    t_out, a, p, x0 = corresponded_dt_system(system, source_triangles, pair_s, pair_t, pair_w, support, support_w,
+                                             components, source_rest, source_poses, target_rest, fixed_anchors,
+                                             anchor_weight, n_components=n_components, average=average)
+    return solve(system, a, system.rhs(t_out) + a[..., None] * p, x0, solver)
+
+
+@functools.partial(jax.jit, static_argnames=("n_components", "average"))
+def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair_t, pair_w, support, support_w,
+                           components, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight, *,
+                           n_components: int, average: str):
+    """What :func:`corresponded_dt_apply` solves: per pose the target gradients ``t_out`` ``(K, Tt, 3, 3)``,
+    anchor weights ``(K, Vt)``, anchor positions ``(K, Vt, 3)`` and a start ``x0`` ``(K, Vt, 3)``."""
+    n_t = system.topology.triangles.shape[0]
+    n_v = target_rest.shape[0]
+    t_src = deformation_gradients(rest_inverse(source_rest, source_triangles), source_poses, source_triangles)
+    t_out = jax.vmap(lambda t: _mean_gradients(t, pair_s, pair_t, pair_w, n_t, average))(t_src)
+    disp = source_poses - source_rest  # (K, Vs, 3)
+    x0 = target_rest + jnp.einsum("vk,nvkc->nvc", support_w, disp[:, support])
+    if fixed_anchors is None:
+        norm = jnp.sqrt(jnp.sum(jax.lax.stop_gradient(disp) ** 2, axis=-1))  # (K, Vs)
+        moving = jnp.max(jnp.where(support_w > 0, norm[:, support], 0.0), axis=-1)  # (K, Vt)
+        static = moving < 1e-6 * jnp.max(norm, axis=1, keepdims=True)
+        ids = jnp.arange(n_v)
+
+        def fallback(static_k, moving_k):
+            seg = functools.partial(jax.ops.segment_max, segment_ids=components, num_segments=n_components)
+            has = seg(static_k.astype(jnp.int32))[components] > 0
+            low = jax.ops.segment_min(moving_k, components, num_segments=n_components)[components]
+            first = jax.ops.segment_min(jnp.where(moving_k == low, ids, n_v), components,
+                                        num_segments=n_components)[components]
+            return static_k | (~has & (ids == first))
+
+        mask = jax.vmap(fallback)(static, moving)
+    else:
+        mask = jnp.broadcast_to(fixed_anchors, source_poses.shape[:1] + (n_v,))
+    mask = mask | system.topology.orphans
+    a = anchor_weight * mask.astype(target_rest.dtype)
+    p = jnp.broadcast_to(target_rest, x0.shape)
+    return t_out, a, p, x0
+
+
+def deformation_transfer_corresponded(source_rest, source_poses, target_rest, target_triangles,
+                                      correspondence: Correspondence, *, anchors=None, anchor_weight=1.0,
+                                      solver="auto", average="mean", return_info=False, repair_flips=False):
+    """Deformation Transfer through a triangle :class:`Correspondence` (meshes of any topology).
+
+    ``source_rest`` ``(Vs, 3)`` (its triangles are the correspondence's), ``source_poses`` ``(K, Vs, 3)`` or
+    ``(Vs, 3)``, ``target_rest`` ``(Vt, 3)``, ``target_triangles`` ``(Tt, 3)`` (those the correspondence was
+    built for). Returns the target poses ``(K, Vt, 3)`` (or ``(Vt, 3)``) as NumPy.
+
+    Each target triangle takes the mean of its matched source triangles' gradients (``average="mean"``,
+    Sumner's) or a rotation/stretch mean (``"polar"``). Anchors default, per pose, to the target vertices
+    whose source point is static (module docstring), held at the target's rest; ``anchors`` (indices or a
+    ``(Vt,)`` mask) fixes one set for every pose.
+
+    ``repair_flips=True``: the triangles the transfer turns over (normal > 90° from the target's rest)
+    while none of their matched source triangles turns over in the pose are repaired (:mod:`ctjax._pipelines.flips`);
+    ``return_info`` then returns ``(poses, info, flip_report)``.
+    """
+    from .._solve.solve import check_solve, resolve_solver
+
+    if not isinstance(correspondence, Correspondence):
+        raise InputError(f"correspondence: expected a ctjax Correspondence, got {type(correspondence).__name__}")
+    c = correspondence
+    dtype = default_dtype()
+    src_rest = check.vertices(source_rest, "source_rest", n_vertices=c.n_source_vertices, dtype=dtype)
+    poses = check.vertices(source_poses, "source_poses", n_vertices=c.n_source_vertices, batched=None, dtype=dtype)
+    single = poses.ndim == 2
+    poses = poses[None] if single else poses
+    n_v = len(c.target_rest)
+    tgt_rest = check.vertices(target_rest, "target_rest", n_vertices=n_v, dtype=dtype)
+    tris = check.triangles(target_triangles, n_v, "target_triangles")
+    if tris.shape != c.target_triangles.shape or not np.array_equal(tris, c.target_triangles):
+        raise InputError(f"target_triangles: not the triangles the correspondence was built for ({len(tris)} here, "
+                         f"{len(c.target_triangles)} there)")
+    check.rest_mesh(tgt_rest, tris, "target_rest")
+    check.rest_mesh(src_rest, c.source_triangles, "source_rest")
+    if average not in AVERAGES:
+        raise InputError(f"average must be one of {AVERAGES}, got {average!r}")
+    fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
+    weight = check.positive(anchor_weight, "anchor_weight")
+    solver = resolve_solver(solver)
+    counts = np.bincount(c.pairs[:, 1], minlength=len(tris))
+    pair_w = 1.0 / counts[c.pairs[:, 1]]
+    n_comp, comp = _components(tris.astype(np.int64), n_v)
+    system = PoissonSystem.assemble(jnp.asarray(tgt_rest), Topology.build(tris, n_v))
+    support = c.source_triangles[c.vertex_triangle]
+    args = (system, jnp.asarray(c.source_triangles), jnp.asarray(c.pairs[:, 0]), jnp.asarray(c.pairs[:, 1]),
+            jnp.asarray(pair_w, dtype), jnp.asarray(support), jnp.asarray(c.vertex_weights, dtype),
+            jnp.asarray(comp, jnp.int32), jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed,
+            jnp.asarray(weight, dtype))
+    x, info = corresponded_dt_apply(*args, n_components=int(n_comp), solver=solver, average=average)
+    check_solve(info, "deformation_transfer_corresponded")
+    out = np.asarray(x)
+    report = None
+    if repair_flips:
+        from .flips import finish_repair, turned_over
+
+        t_out, a, p, _ = corresponded_dt_system(*args, n_components=int(n_comp), average=average)
+        src_flipped = turned_over(poses, src_rest, c.source_triangles)  # (K, Ts)
+        by_source = np.stack([np.bincount(c.pairs[:, 1], weights=fl[c.pairs[:, 0]], minlength=len(tris)) > 0
+                              for fl in src_flipped])
+        out, report = finish_repair(tgt_rest, system, t_out, a, p, out, by_source,
+                                    "deformation_transfer_corresponded")
+    out = out[0] if single else out
+    if not return_info:
+        return out
+    return (out, info, report) if repair_flips else (out, info)

@@ -1,0 +1,400 @@
+"""Learning region coefficients: losses, the per-test upper bound, and a learned estimator.
+
+The paper's estimator (METHOD.md §4) fits each region's input displacement with the rough training
+displacements. That is exact for inputs the training pairs span, but for an expression they do not
+cover it returns whatever projection least squares finds, which can be worse than doing nothing.
+This module gives the tools to measure and close that gap, all differentiable through the whole
+pipeline (:meth:`CharacterTransfer.transfer_jax`):
+
+- **losses**: :func:`vertex_rmse` (per shape), :func:`mean_rmse`, :func:`region_rmse` (per region);
+- **upper bound**: :func:`optimise_coefficients` finds per-input coefficients in the box against
+  known targets by projected Adam (written here: no new dependency), i.e. the best that per-region
+  blending can do;
+- **learned estimator**: :func:`fit_estimator` learns the few hyper-parameters of a regularised,
+  region-smoothed least squares (:class:`Estimator`) from the training pairs only, by gradient on
+  held-out training examples (:func:`held_out_data`, :func:`held_out_tasks`), with a hinge on doing
+  worse than DT (:func:`task_loss`; see :func:`fit_estimator` for the design and the training signal).
+  On a model with a gain (``ctjax._stages.amplitude``) it works on the amplified shapes, and its held-out folds
+  refit the gain without the held-out pair.
+"""
+
+from __future__ import annotations
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+__all__ = [
+    "Estimator",
+    "fit_estimator",
+    "held_out_data",
+    "held_out_tasks",
+    "mean_rmse",
+    "optimise_coefficients",
+    "region_rmse",
+    "task_loss",
+    "vertex_rmse",
+]
+
+
+# ---------------------------------------------------------------- losses
+
+
+def vertex_rmse(pred: Float[Array, "*K V 3"], truth: Float[Array, "*K V 3"]) -> Float[Array, "*K"]:
+    """Per-shape RMSE: ``sqrt(mean_v ‖pred_v − truth_v‖²)`` (the benchmark's measure), shape ``(*K,)``.
+
+    The square root is guarded so the gradient is finite (zero) at a perfect prediction."""
+    msq = jnp.mean(jnp.sum((pred - truth) ** 2, axis=-1), axis=-1)
+    safe = jnp.where(msq > 0, msq, 1.0)
+    return jnp.where(msq > 0, jnp.sqrt(safe), 0.0)
+
+
+def mean_rmse(pred: Float[Array, "K V 3"], truth: Float[Array, "K V 3"]) -> Float[Array, ""]:
+    """Mean over shapes of the per-shape RMSE (the benchmark's table entry)."""
+    return jnp.mean(vertex_rmse(pred, truth))
+
+
+def region_rmse(membership: Float[Array, "R V"], pred: Float[Array, "*K V 3"],
+                truth: Float[Array, "*K V 3"]) -> Float[Array, "*K R"]:
+    """Per-region RMSE ``(*K, R)``: the RMS vertex error over each region's vertex set
+    (``membership`` is ``model.membership``; regions overlap at their borders)."""
+    sq = jnp.sum((pred - truth) ** 2, axis=-1)  # (*K, V)
+    msq = jnp.einsum("...v,rv->...r", sq, membership) / jnp.sum(membership, axis=-1)
+    safe = jnp.where(msq > 0, msq, 1.0)
+    return jnp.where(msq > 0, jnp.sqrt(safe), 0.0)
+
+
+# ---------------------------------------------------------------- the optimiser
+
+
+def adam_step(grads, mu, nu, t: int, lr: float, b1: float = 0.9, b2: float = 0.999, eps: float = 1e-12):
+    """One Adam update on a pytree (written here: no new dependency): ``(step, mu, nu)`` for step
+    number ``t`` (0-based), the caller subtracting ``step`` from its parameters (and projecting them if
+    it must). The optimiser of :func:`optimise_coefficients`, :func:`fit_estimator` and
+    :func:`ctjax._stages.amplitude.learn_shrink`."""
+    mu = jax.tree.map(lambda m_, g_: b1 * m_ + (1 - b1) * g_, mu, grads)
+    nu = jax.tree.map(lambda n_, g_: b2 * n_ + (1 - b2) * g_**2, nu, grads)
+    step = jax.tree.map(lambda m_, n_: lr * (m_ / (1 - b1 ** (t + 1))) / (jnp.sqrt(n_ / (1 - b2 ** (t + 1))) + eps),
+                        mu, nu)
+    return step, mu, nu
+
+
+# ---------------------------------------------------------------- the upper bound: per-input coefficients
+
+
+@eqx.filter_jit
+def _rmse_and_grad(model, inputs, targets, coefficients, anchors, solver):
+    def total(c):
+        out, _ = model.transfer_jax(inputs, c, anchors=anchors, solver=solver)
+        e = vertex_rmse(out, targets)
+        return jnp.sum(e), e
+
+    (_, e), g = jax.value_and_grad(total, has_aux=True)(coefficients)
+    return e, g
+
+
+@eqx.filter_jit
+def least_squares_coefficients(model, inputs: Float[Array, "K V 3"]) -> Float[Array, "K R M"]:
+    """The paper's estimator (per-region box least squares), ``(K, R, M)``, as the pipeline computes it."""
+    from .._stages.coefficients import normal_equations, region_coefficients
+
+    h, g = normal_equations(model.membership, model.rest, model.amplify(model.rough_train), model.amplify(inputs))
+    return region_coefficients(h, g, model.bounds)
+
+
+def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: float = 0.05, init=None,
+                          solver: str = "direct", anchors=None, return_history: bool = False):
+    """Per-input coefficients ``(K, R, M)`` in the model's box that minimise each input's RMSE against
+    its target, by projected Adam through the whole pipeline: the upper bound of per-region blending.
+
+    Each input's RMSE depends only on its own coefficients, so the sum over inputs is minimised
+    shape by shape. Adam (β = 0.9, 0.999), then a projection onto the box after every step; the
+    best iterate of each input is returned (projected Adam does not decrease monotonically).
+
+    Args:
+        model: a fitted :class:`ctjax.CharacterTransfer`.
+        rough_inputs, targets: ``(K, V, 3)``.
+        steps: Adam steps (each one forward and one backward pass of the pipeline).
+        lr: step size in coefficient units (the box is ``[0, 1]`` by default).
+        init: ``(K, R, M)`` start; default the paper's least-squares coefficients.
+        solver: ``"direct"`` (CPU) or ``"cg"``, as in :meth:`CharacterTransfer.transfer_jax`.
+        anchors: ``None`` (each input's static vertices) or a ``(V,)`` bool mask.
+        return_history: also return the ``(steps + 1, K)`` RMSE of every iterate.
+    Returns:
+        ``coefficients`` ``(K, R, M)`` (JAX), and with ``return_history`` the history (NumPy).
+    """
+    lo, hi = model.bounds
+    x = jnp.asarray(rough_inputs, model.rest.dtype)
+    y = jnp.asarray(targets, model.rest.dtype)
+    fixed = None if anchors is None else jnp.asarray(anchors, bool)
+    c = least_squares_coefficients(model, x) if init is None else jnp.asarray(init, model.rest.dtype)
+    c = jnp.clip(c, lo, hi)
+    mu, nu = jnp.zeros_like(c), jnp.zeros_like(c)
+    best_c, best_e, history = c, None, []
+    for t in range(steps + 1):
+        e, g = _rmse_and_grad(model, x, y, c, fixed, solver)
+        history.append(np.asarray(e))
+        if best_e is None:
+            best_e = e
+        else:
+            better = e < best_e
+            best_e = jnp.where(better, e, best_e)
+            best_c = jnp.where(better[:, None, None], c, best_c)
+        if t == steps:
+            break
+        step, mu, nu = adam_step(g, mu, nu, t, lr)
+        c = jnp.clip(c - step, lo, hi)
+    return (best_c, np.stack(history)) if return_history else best_c
+
+
+# ---------------------------------------------------------------- the learned estimator
+
+
+def region_adjacency(membership: Float[Array, "R V"]) -> Float[Array, "R R"]:
+    """Row-normalised region adjacency ``(R, R)``: regions are neighbours when they share border
+    vertices, weighted by how many; zero diagonal (an isolated region is its own only neighbour)."""
+    shared = membership @ membership.T
+    shared = shared * (1.0 - jnp.eye(shared.shape[0], dtype=shared.dtype))
+    total = jnp.sum(shared, axis=-1, keepdims=True)
+    isolated = jnp.eye(shared.shape[0], dtype=shared.dtype) * (total <= 0)
+    return shared / jnp.where(total > 0, total, 1.0) + isolated
+
+
+class Estimator(eqx.Module):
+    """A regularised, region-smoothed least squares for the region coefficients (learned by
+    :func:`fit_estimator`; the defaults below reproduce the paper's estimator up to 1e-15).
+
+    For input ``k`` and region ``r`` with ``n_r`` vertices::
+
+        u_kr = argmin_{lo ≤ u ≤ hi} ‖d_kr − B_r u‖² + λ_r ‖u − p·1‖²,     λ_r = exp(log_ridge) · n_r · s²
+        c_kr = (1 − ‖d_kr − B_r u_kr‖² / ‖d_kr‖²) ** γ                     γ = exp(log_confidence)
+        w_k  = (1 − β) c_k u_k + β · A (c_k u_k)                            β = sigmoid(smooth_logit)
+
+    ``s²`` is the mean squared vertex displacement of the rough training examples (so ``log_ridge``
+    has no unit): a training example that barely moves in a region (``‖B_r[:, m]‖² ≪ λ_r``) no
+    longer gets a large coefficient just because it is small, and an input that moves little gets
+    coefficients near ``p`` (near DT when ``p = 0``). ``A`` is :func:`region_adjacency`: the
+    coefficients are pulled toward their neighbours' (a convex combination, so the box holds), so
+    they change less abruptly across region borders. ``c_kr`` is a confidence: the fraction of the
+    region's input motion that the training examples explain; an input they explain badly (an
+    expression the training set does not cover) keeps less of its least-squares coefficients, which
+    were a projection and not a match. ``p = lo + (hi − lo) · sigmoid(prior_logit)``; ``c u`` stays
+    in the box when ``lo ≤ 0``.
+    Every parameter is a scalar, so one estimator applies to models with any number of pairs
+    (needed to learn it on held-out pairs).
+    """
+
+    log_ridge: Float[Array, ""]
+    prior_logit: Float[Array, ""]
+    smooth_logit: Float[Array, ""]
+    log_confidence: Float[Array, ""]
+
+    @classmethod
+    def least_squares(cls) -> "Estimator":
+        """The paper's estimator (no ridge, no smoothing)."""
+        return cls(log_ridge=jnp.asarray(-80.0), prior_logit=jnp.asarray(-40.0), smooth_logit=jnp.asarray(-80.0),
+                   log_confidence=jnp.asarray(-80.0))
+
+    @property
+    def confidence_power(self) -> Float[Array, ""]:
+        return jnp.exp(self.log_confidence)
+
+    @property
+    def ridge(self) -> Float[Array, ""]:
+        return jnp.exp(self.log_ridge)
+
+    @property
+    def smoothing(self) -> Float[Array, ""]:
+        return jax.nn.sigmoid(self.smooth_logit)
+
+    def prior(self, bounds) -> Float[Array, ""]:
+        lo, hi = bounds
+        return lo + (hi - lo) * jax.nn.sigmoid(self.prior_logit)
+
+    def coefficients(self, model, rough_inputs: Float[Array, "K V 3"]) -> Float[Array, "K R M"]:
+        """Coefficients ``(K, R, M)`` for ``model`` (a :class:`ctjax.CharacterTransfer`) and rough inputs
+        ``(K, V, 3)``; pass them to ``model.transfer_jax(rough_inputs, coefficients=...)``. jit-able,
+        differentiable in the estimator's parameters, the model's arrays and the inputs."""
+        from .._stages.coefficients import box_lsq_one, normal_equations
+
+        lo, hi = model.bounds
+        rough_train = model.amplify(model.rough_train)  # a model with a gain works on amplified shapes
+        rough_inputs = model.amplify(rough_inputs)
+        h, g = normal_equations(model.membership, model.rest, rough_train, rough_inputs)
+        n_r = jnp.sum(model.membership, axis=-1)
+        s2 = jnp.mean(jnp.sum((rough_train - model.rest) ** 2, axis=-1))
+        lam = self.ridge * n_r * s2  # (R,)
+        m = h.shape[-1]
+        h_reg = h + lam[:, None, None] * jnp.eye(m, dtype=h.dtype)
+        g_reg = g + (lam * self.prior(model.bounds))[None, :, None]
+        solve = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi)[0]), in_axes=(None, 0))
+        u = solve(h_reg, g_reg)  # (K, R, M)
+        # explained fraction of the region's input motion, 1 − ‖d − B u‖² / ‖d‖², in [0, 1]
+        d = rough_inputs - model.rest
+        dd = jnp.einsum("rv,kvc,kvc->kr", model.membership, d, d)
+        resid = dd - 2.0 * jnp.einsum("krm,krm->kr", g, u) + jnp.einsum("krm,rmn,krn->kr", u, h, u)
+        tiny = jnp.finfo(dd.dtype).tiny
+        explained = jnp.clip(1.0 - resid / jnp.maximum(dd, tiny), 1e-12, 1.0)
+        u = u * (explained**self.confidence_power)[..., None]
+        adj = region_adjacency(model.membership)
+        beta = self.smoothing
+        return (1.0 - beta) * u + beta * jnp.einsum("rs,ksm->krm", adj, u)
+
+
+def held_out_data(rest, rough_train, fine_train, *, mixes_per_fold: int = 1, local_per_fold: int = 2, seed: int = 0,
+                  low: float = 0.05, covered: bool = True):
+    """The training signal of :func:`fit_estimator` and :func:`ctjax._stages.amplitude.learn_shrink`, built from
+    the training pairs only: NumPy ``rest`` ``(V, 3)``, ``rough_train``/``fine_train`` ``(M, V, 3)``.
+
+    Fold ``h`` holds training pair ``h`` out: its model uses the other pairs ``keep``, which do not
+    cover expression ``h``, exactly the situation of a test shape the training set does not cover.
+    Its inputs (rough) and targets (fine), ``(K, V, 3)`` each:
+
+    - pair ``h`` itself at a random strength ``a``: ``X0 + a (R_h − X0)`` → ``X0 + a (F_h − X0)``;
+    - ``mixes_per_fold`` mixes of pair ``h`` with the covered pairs;
+    - ``local_per_fold`` *local pieces*: a pair's displacement times a smooth bump around one of
+      its moving vertices (radius 15–40 % of the face), alternately of pair ``h`` (not covered) and
+      of a covered pair (explained, but only locally, like one side of a two-sided training smile);
+    - one mix of the covered pairs only (in the span: least squares is right there, and the
+      estimator must not lose that).
+
+    Strengths and mix weights are log-uniform in ``[low, 1]``: test shapes range from subtle to large.
+    The fine counterpart of a mix of training shapes is the same mix of their fine shapes: a
+    blendshape rig is linear in its weights (an artist's mix is a weighted sum by definition), and
+    the rough side is (nearly) linear too, DT being a linear solve. A local piece is how artists
+    split shapes (left/right halves with a smooth falloff), and its fine counterpart is the same
+    piece of the fine shape. So the targets are targets of the rig, not outputs of the method (which
+    would only teach the estimator its own errors).
+
+    ``covered=False`` leaves out the inputs made of covered pairs only (the in-span mix and the
+    covered local pieces; the random draws are the same, so the other inputs are too): those are
+    in-sample for an estimate fitted per vertex to the kept pairs, like the gain of ``ctjax._stages.amplitude``,
+    and would only reward fitting them more tightly.
+
+    Returns a list of ``(keep, inputs, targets)``, one per training pair (``keep``: the indices of
+    the pairs the fold's model uses).
+    """
+    rng = np.random.default_rng(seed)
+    rest = np.asarray(rest)
+    rough = np.asarray(rough_train) - rest
+    fine = np.asarray(fine_train) - rest
+    n = rough.shape[0]
+    size = float(np.linalg.norm(rest.max(0) - rest.min(0)))
+
+    def strength(shape=None):
+        return np.exp(rng.uniform(np.log(low), 0.0, size=shape))
+
+    def piece(j):
+        move = np.linalg.norm(rough[j], axis=-1)
+        centre = rest[rng.choice(len(rest), p=move / move.sum())]
+        t = np.linalg.norm(rest - centre, axis=-1) / (rng.uniform(0.15, 0.4) * size)
+        bump = (1.0 - np.minimum(t * t, 1.0)) ** 3
+        a = strength()
+        return a * bump[:, None] * rough[j], a * bump[:, None] * fine[j]
+
+    folds = []
+    for h in range(n):
+        keep = np.array([j for j in range(n) if j != h])
+        w = np.zeros((mixes_per_fold + 2, n))
+        w[0, h] = strength()
+        w[1:-1] = strength((mixes_per_fold, n))
+        w[-1, keep] = strength(len(keep))
+        xs = list(np.einsum("km,mvc->kvc", w, rough))
+        ys = list(np.einsum("km,mvc->kvc", w, fine))
+        for i in range(local_per_fold):
+            dx, dy = piece(h if i % 2 == 0 else int(rng.choice(keep)))
+            xs.append(dx)
+            ys.append(dy)
+        x, y = rest + np.stack(xs), rest + np.stack(ys)
+        if not covered:  # pair h alone, its mixes with the others, and its own local pieces
+            take = list(range(mixes_per_fold + 1)) + [mixes_per_fold + 2 + i for i in range(0, local_per_fold, 2)]
+            x, y = x[take], y[take]
+        folds.append((keep, x, y))
+    return folds
+
+
+def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, seed: int = 0, low: float = 0.05):
+    """:func:`held_out_data` of ``model``'s training pairs, each fold with its model
+    (:meth:`ctjax.CharacterTransfer.restricted` to the kept pairs: same regions; with a gain, the
+    gain of the kept pairs only). Returns a list of ``(sub_model, inputs, targets)``."""
+    folds = held_out_data(np.asarray(model.rest), np.asarray(model.rough_train), np.asarray(model.fine_train),
+                          mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=seed, low=low)
+    return [(model.restricted(keep), jnp.asarray(x), jnp.asarray(y)) for keep, x, y in folds]
+
+
+def task_loss(ratio: Float[Array, " K"], worse_weight: float) -> Float[Array, ""]:
+    """The training loss of :func:`fit_estimator` for one task: ``mean(r + worse_weight · max(r − 1, 0))``
+    over its inputs' RMSE ratios to DT ``r``: the mean ratio, plus a hinge on doing worse than DT."""
+    return jnp.mean(ratio + worse_weight * jax.nn.relu(ratio - 1.0))
+
+
+@eqx.filter_jit
+def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight):
+    def loss(est):
+        c = est.coefficients(model, inputs)
+        out, _ = model.transfer_jax(inputs, c, solver=solver)
+        ratio = vertex_rmse(out, targets) / vertex_rmse(inputs, targets)
+        return task_loss(ratio, worse_weight), ratio
+
+    return eqx.filter_value_and_grad(loss, has_aux=True)(estimator)
+
+
+def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | None = None,
+                  mixes_per_fold: int = 1, local_per_fold: int = 6, worse_weight: float = 30.0, seed: int = 0,
+                  seeds=None, solver: str = "direct", verbose: bool = False, return_history: bool = False):
+    """Learn an :class:`Estimator` for ``model`` from its training pairs only (never from test shapes).
+
+    The loss (:func:`task_loss`) is the mean, over the held-out tasks of :func:`held_out_tasks` (each
+    training pair in turn left out, mixed with the others and cut into local pieces), of the
+    pipeline's RMSE divided by the rough input's (DT's) RMSE: ratios, so that small expressions count
+    as much as large ones; plus ``worse_weight`` times the hinge ``max(ratio − 1, 0)``, because doing
+    worse than the DT the user already has is what makes an estimator unusable. (On ``ict_style_v1``,
+    ``worse_weight=0`` gave 0.797 × DT with 27 of 72 tests more than 5 % worse than DT, 30 gave
+    0.803 × DT with none; see ``notebooks/03_learned_coefficients.ipynb``.) Hand-written Adam on the
+    estimator's four scalar parameters, gradients through the whole pipeline (vertex solve, blend, and
+    the box least squares' implicit adjoint).
+
+    ``seed``: the random draws of the held-out tasks; ``seeds``: several, their tasks pooled (each step
+    costs as many times more). One seed's tasks are few, and on ``ict_style_v1`` the learned confidence
+    power lands near 5-8 (no test more than 5 % worse than DT) or near 1-1.7 (6-9 such tests, in the eye
+    area) depending on the seed; pooling five seeds landed at 6.5 (none) and 2.4 (one), see
+    ``benchmarks/learned.py``.
+
+    Returns the estimator (and with ``return_history`` a list of ``(loss, ridge, prior, smoothing,
+    confidence power)`` per step). ``init``: the starting estimator (default: ridge 1e-3, prior 0.02,
+    smoothing 0.1, confidence power 1).
+    """
+    tasks = [t for s in ((seed,) if seeds is None else tuple(seeds))
+             for t in held_out_tasks(model, mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=s)]
+    weight = jnp.asarray(worse_weight, model.rest.dtype)  # an array: one compiled step for any weight
+    est = init if init is not None else Estimator(log_ridge=jnp.asarray(np.log(1e-3)), prior_logit=jnp.asarray(-6.0),
+                                                  smooth_logit=jnp.asarray(-2.2), log_confidence=jnp.asarray(0.0))
+    params, static = eqx.partition(est, eqx.is_inexact_array)
+    mu = jax.tree.map(jnp.zeros_like, params)
+    nu = jax.tree.map(jnp.zeros_like, params)
+    best, best_loss, history = est, np.inf, []
+    for t in range(steps + 1):
+        t0 = time.perf_counter()
+        total, grads = 0.0, jax.tree.map(jnp.zeros_like, params)
+        for sub, x, y in tasks:
+            (v, _), g = _task_loss_and_grad(est, sub, x, y, solver, weight)
+            total = total + float(v) / len(tasks)
+            grads = jax.tree.map(lambda a, b: a + b / len(tasks), grads, eqx.filter(g, eqx.is_inexact_array))
+        history.append((total, float(est.ridge), float(est.prior((0.0, 1.0))), float(est.smoothing),
+                        float(est.confidence_power)))
+        if verbose:
+            print(f"step {t:3d}  loss {total:.4f}  ridge {history[-1][1]:.3g}  prior {history[-1][2]:.3f}  "
+                  f"smoothing {history[-1][3]:.3f}  confidence power {history[-1][4]:.3f}  "
+                  f"({time.perf_counter() - t0:.1f} s)", flush=True)
+        if total < best_loss:
+            best, best_loss = est, total
+        if t == steps:
+            break
+        step, mu, nu = adam_step(grads, mu, nu, t, lr)
+        params = jax.tree.map(lambda p, s_: p - s_, params, step)
+        est = eqx.combine(params, static)
+    return (best, history) if return_history else best

@@ -1,0 +1,180 @@
+"""Blending the mappings of one triangle with one weight per training example (METHOD.md §5).
+
+``blend="slerp"`` (the paper, after Kaji et al. 2012)::
+
+    R = Π_m slerp(q_I, q_m, w_m)   (m = 1 leftmost)      S = exp(Σ_m w_m log S_m)      G = R S
+
+``blend="log"``: the order-independent rotation blend ``R = exp(Σ_m w_m log R_m)``, same ``S``.
+``blend="linear"``: naive element-wise ``G = I + Σ_m w_m (G_m − I)``, a comparison baseline only
+(it can collapse or flip triangles). Zero weights give the identity in every mode.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .._linalg import soa
+from .._linalg.rotation import quat_exp, quat_mul, quat_to_matrix, sym_exp
+
+BLENDS = ("slerp", "log", "linear")
+
+
+def blend_one(rot_log: Float[Array, "M 3"], stretch_log: Float[Array, "M 3 3"], g: Float[Array, "M 3 3"],
+              w: Float[Array, "M"], blend: str = "slerp") -> Float[Array, "3 3"]:
+    """The blended mapping of one triangle. ``w``: shape ``(M,)``; vmap over triangles and shapes."""
+    if blend not in BLENDS:
+        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
+    if blend == "linear":
+        eye = jnp.eye(3, dtype=g.dtype)
+        return eye + jnp.einsum("m,mij->ij", w, g - eye)
+    return _rotation_one(rot_log, w, blend) @ sym_exp(jnp.einsum("m,mij->ij", w, stretch_log))
+
+
+def _rotation_one(rot_log: Float[Array, "M 3"], w: Float[Array, "M"], blend: str) -> Float[Array, "3 3"]:
+    if blend == "slerp":
+        qs = jax.vmap(quat_exp)(w[:, None] * rot_log)  # (M, 4): q_m^{w_m}
+        q = qs[0]
+        for m in range(1, qs.shape[0]):
+            q = quat_mul(q, qs[m])
+    else:
+        q = quat_exp(jnp.einsum("m,mi->i", w, rot_log))
+    return quat_to_matrix(q)
+
+
+# ---------------------------------------------------------------- batched path, structure of arrays
+# The per-triangle kernels above are the reference. For a whole batch, the same formulas are written
+# on component arrays (each a contiguous (..., T) array; see ctjax._linalg.soa) instead of vmapping over tiny
+# trailing axes of size 3 or 4, which XLA's CPU backend vectorises poorly. Tests check both agree.
+
+
+def _small_soa(x2):
+    return x2 < jnp.sqrt(jnp.finfo(x2.dtype).eps)
+
+
+def _quat_exp_soa(rx, ry, rz):
+    t2 = rx * rx + ry * ry + rz * rz
+    small = _small_soa(t2)
+    t = jnp.sqrt(jnp.where(small, 1.0, t2))
+    c = jnp.where(small, 1.0 - t2 / 2.0, jnp.cos(t))
+    k = jnp.where(small, 1.0 - t2 / 6.0, jnp.sin(t) / t)
+    return c, k * rx, k * ry, k * rz
+
+
+def _wsum(wm, comp):
+    """``Σ_m wm[m] · comp[m]``: explicit sums (an einsum over the small M axis became a slow batched
+    dot on this CPU: 50 ms against 18 ms for the stretch logs of 72 inputs)."""
+    out = wm[0] * comp[0]
+    for m in range(1, len(wm)):
+        out = out + wm[m] * comp[m]
+    return out
+
+
+def _rotation_soa(rot_c, wm, blend) -> soa.Mat3:
+    """Rotation of the blended quaternion per triangle; ``rot_c[m][i]`` ``(T,)`` components of the
+    rotation logs, ``wm`` M arrays ``(..., T)``."""
+    if blend == "log":
+        q = _quat_exp_soa(*(_wsum(wm, [r[i] for r in rot_c]) for i in range(3)))
+    else:
+        q = None
+        for m in range(len(wm)):
+            qm = _quat_exp_soa(*(wm[m] * rot_c[m][i] for i in range(3)))
+            if q is None:
+                q = qm
+                continue
+            aw, ax, ay, az = q
+            bw, bx, by, bz = qm
+            q = (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                 aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+    qw, qx, qy, qz = q
+    inv = 1.0 / (qw * qw + qx * qx + qy * qy + qz * qz)
+    return ((1 - 2 * (qy * qy + qz * qz) * inv, 2 * (qx * qy - qw * qz) * inv, 2 * (qx * qz + qw * qy) * inv),
+            (2 * (qx * qy + qw * qz) * inv, 1 - 2 * (qx * qx + qz * qz) * inv, 2 * (qy * qz - qw * qx) * inv),
+            (2 * (qx * qz - qw * qy) * inv, 2 * (qy * qz + qw * qx) * inv, 1 - 2 * (qx * qx + qy * qy) * inv))
+
+
+def _sym_mul(a, b):
+    """Product of two *commuting* symmetric matrices as 6-tuples (xx, yy, zz, xy, xz, yz); the
+    product is then symmetric. Every product inside :func:`_sym_exp_soa` is of polynomials in one
+    matrix, so they commute."""
+    axx, ayy, azz, axy, axz, ayz = a
+    bxx, byy, bzz, bxy, bxz, byz = b
+    return (axx * bxx + axy * bxy + axz * bxz, axy * bxy + ayy * byy + ayz * byz, axz * bxz + ayz * byz + azz * bzz,
+            axx * bxy + axy * byy + axz * byz, axx * bxz + axy * byz + axz * bzz, axy * bxz + ayy * byz + ayz * bzz)
+
+
+def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
+    """``exp`` of symmetric matrices given as 6-tuples of ``(..., T)`` arrays: the algorithm of
+    :func:`~ctjax._linalg.rotation.sym_exp_batch` (degree-10 Taylor on ``‖b‖ ≤ 1/4``, batch-shared number of
+    squarings), in structure-of-arrays form."""
+    axx, ayy, azz, axy, axz, ayz = a
+    nrm = jax.lax.stop_gradient(jnp.sqrt(axx**2 + ayy**2 + azz**2 + 2 * (axy**2 + axz**2 + ayz**2)))
+    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(nrm, 1e-300) / 0.25)), 0, max_squarings)
+    scale = 2.0 ** (-s)
+    b = tuple(c * scale for c in a)
+    one, zero = jnp.ones_like(axx), jnp.zeros_like(axx)
+    e = (one, one, one, zero, zero, zero)
+    for k in range(10, 0, -1):
+        be = _sym_mul(b, e)
+        e = tuple((1.0 if i < 3 else 0.0) + be[i] / k for i in range(6))
+    n = jnp.max(s)
+
+    def step(e, i):
+        def sq(e):
+            e2 = _sym_mul(e, e)
+            return tuple(jnp.where(i < s, x2, x) for x2, x in zip(e2, e))
+        return jax.lax.cond(i < n, sq, lambda e: e, e), None
+
+    e, _ = jax.lax.scan(step, e, jnp.arange(max_squarings))
+    xx, yy, zz, xy, xz, yz = e
+    return ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
+
+
+_SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+class BasisComponents(NamedTuple):
+    """A :class:`~ctjax._stages.mapping.MappingBasis` split into ``(T,)`` component arrays, once, outside
+    any loop over inputs: ``rot[m][i]``, ``stretch[m][k]`` (k over xx, yy, zz, xy, xz, yz), ``g[m]``
+    (a :data:`~ctjax._linalg.soa.Mat3`). Slicing inside a ``lax.map`` body instead made the reverse pass
+    pad every slice's cotangent back to the full ``(M, T, 3, 3)`` array on every step (the gradient
+    through the fine shapes ran 5x slower)."""
+
+    rot: tuple
+    stretch: tuple
+    g: tuple
+
+
+def basis_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"],
+                     g: Float[Array, "M T 3 3"]) -> BasisComponents:
+    n_m = rot_log.shape[0]
+    return BasisComponents(rot=tuple(tuple(rot_log[m, :, i] for i in range(3)) for m in range(n_m)),
+                           stretch=tuple(tuple(stretch_log[m, :, i, j] for i, j in _SYM) for m in range(n_m)),
+                           g=tuple(soa.split(g[m]) for m in range(n_m)))
+
+
+def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Mat3:
+    """The blended mapping of every triangle as component arrays: ``wm`` is a sequence of M weight
+    arrays ``(..., T)`` (``wm[m][..., i]``: example m's weight at triangle i); returns ``G[i][j]``,
+    each ``(..., T)``. Same values as :func:`blend_one` per triangle."""
+    if blend not in BLENDS:
+        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
+    n_m = len(wm)
+    if blend == "linear":
+        return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [basis.g[m][i][j] - (1.0 if i == j else 0.0)
+                                                                  for m in range(n_m)])
+                           for j in range(3)) for i in range(3))
+    r = _rotation_soa(basis.rot, wm, blend)
+    a = tuple(_wsum(wm, [basis.stretch[m][k] for m in range(n_m)]) for k in range(6))
+    return soa.matmul(r, _sym_exp_soa(a))
+
+
+def blend_all(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"], g: Float[Array, "M T 3 3"],
+              w: Float[Array, "*K T M"], blend: str = "slerp") -> Float[Array, "*K T 3 3"]:
+    """Blend every triangle (of every input): ``w[..., i, :]`` are the weights of triangle ``i``'s
+    region. Same result as :func:`blend_one` per triangle, computed on component arrays."""
+    return soa.join(blend_components(basis_components(rot_log, stretch_log, g),
+                                     [w[..., m] for m in range(w.shape[-1])], blend))

@@ -1,0 +1,138 @@
+"""Per-region blending coefficients (METHOD.md §4, eq. 6–7), box-constrained, differentiable.
+
+For region ``r`` with vertex set ``V_r`` and input ``k``::
+
+    w_kr = argmin_{lo ≤ w ≤ hi} ‖ d_kr − B_r w ‖²,     d = (Y − X0)|V_r,   B[:, m] = (R_m − X0)|V_r
+
+i.e. the box QP ``min ½ wᵀHw − gᵀw`` with ``H = BᵀB`` (M×M) and ``g = Bᵀd``.
+
+Optimistix has no bound-constrained least-squares solver, and its implicit adjoint assumes the
+gradient vanishes at the solution, which is false where a bound is active. The design here:
+
+1. **Active set, exactly.** For M ≤ 6 every pattern of {free, at lo, at hi} is solved at once
+   (3^M small masked systems, vectorised) and the feasible one of least objective is the exact
+   minimiser (the minimiser of a convex QP over a box is the unconstrained minimiser on one of its
+   faces). For larger M, projected coordinate descent finds the active set. The choice is
+   discrete: no gradient flows through it.
+2. **Masked KKT system in optimistix.** With that active set frozen, ``w`` is the root of
+   ``F·(Hw − g) + (1 − F)·(w − c)`` (``F`` the free mask, ``c`` the active bound values), found by
+   ``optx.root_find`` with Newton from the exact solution (one step) and differentiated by
+   ``optx.ImplicitAdjoint``. Its derivative is the right one at active bounds: zero for the
+   clamped coefficients, ``H_ff⁻¹ (dg_f − dH_f· w)`` for the free ones (one-sided at a weakly
+   active bound, where the exact derivative does not exist).
+
+A region where a training example does not move (a zero column of ``B``) is made well posed by a
+relative Tikhonov term of 1e-15 on ``H``: that coefficient is 0 (a region where every rough
+example is zero gets ``w = 0``).
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from .._linalg import dense
+
+MAX_ENUMERATED = 6
+_REL_TIKHONOV = 1e-15
+
+
+def region_membership(regions: np.ndarray, tris: np.ndarray, n_vertices: int, n_regions: int) -> np.ndarray:
+    """``(R, V)`` 0/1: vertex ``v`` belongs to region ``r`` when a triangle of ``r`` uses it (regions
+    overlap at their borders; each vertex counts once per region)."""
+    memb = np.zeros((n_regions, n_vertices), np.float64)
+    memb[np.repeat(regions, 3), tris.reshape(-1)] = 1.0
+    return memb
+
+
+def normal_equations(membership: Float[Array, "R V"], rest: Float[Array, "V 3"], rough_train: Float[Array, "M V 3"],
+                     inputs: Float[Array, "K V 3"]) -> tuple[Float[Array, "R M M"], Float[Array, "K R M"]]:
+    """``H_r = B_rᵀ B_r`` and ``g_kr = B_rᵀ d_kr`` for every region and input (displacements from rest)."""
+    b = rough_train - rest
+    d = inputs - rest
+    h = jnp.einsum("rv,mvc,nvc->rmn", membership, b, b)
+    g = jnp.einsum("rv,mvc,kvc->krm", membership, b, d)
+    return h, g
+
+
+def _regularise(h: Float[Array, "M M"]) -> Float[Array, "M M"]:
+    m = h.shape[-1]
+    scale = jnp.max(jnp.diagonal(h))
+    eps = _REL_TIKHONOV * scale + jnp.finfo(h.dtype).tiny
+    return h + eps * jnp.eye(m, dtype=h.dtype)
+
+
+def _patterns(m: int, lo: float, hi: float) -> np.ndarray:
+    """All {0 free, 1 at lo, 2 at hi} patterns that the bounds allow (an infinite bound is never active)."""
+    choices = [0] + ([1] if np.isfinite(lo) else []) + ([2] if np.isfinite(hi) else [])
+    return np.array(list(itertools.product(choices, repeat=m)), np.int32).reshape(-1, m)
+
+
+def _masked_solve(h, g, free, c):
+    """Solve ``F(Hw − g) + (1 − F)(w − c) = 0`` directly (for the candidate search)."""
+    a = free[:, None] * h * free[None, :] + jnp.diag(1.0 - free)
+    rhs = free * (g - h @ c) + (1.0 - free) * c
+    return dense.solve(a, rhs)
+
+
+def _active_set_enumerated(h, g, lo: float, hi: float):
+    pats = jnp.asarray(_patterns(h.shape[-1], lo, hi))
+    free = (pats == 0).astype(h.dtype)
+    c = jnp.where(pats == 1, lo if np.isfinite(lo) else 0.0, jnp.where(pats == 2, hi if np.isfinite(hi) else 0.0, 0.0))
+    c = c.astype(h.dtype)
+    w = jax.vmap(_masked_solve, in_axes=(None, None, 0, 0))(h, g, free, c)
+    tol = 1e-9 * (1.0 + jnp.max(jnp.abs(w), axis=-1, keepdims=True))
+    feasible = jnp.all((w >= lo - tol) & (w <= hi + tol), axis=-1)
+    f = 0.5 * jnp.einsum("pi,ij,pj->p", w, h, w) - w @ g
+    best = jnp.argmin(jnp.where(feasible, f, jnp.inf))
+    return free[best], c[best], jnp.clip(w[best], lo, hi)
+
+
+def _active_set_descent(h, g, lo: float, hi: float, sweeps: int = 500):
+    m = h.shape[-1]
+    diag = jnp.diagonal(h)
+
+    def sweep(_, w):
+        for i in range(m):
+            wi = w[i] - (h[i] @ w - g[i]) / diag[i]
+            w = w.at[i].set(jnp.clip(wi, lo, hi))
+        return w
+
+    w = jax.lax.fori_loop(0, sweeps, sweep, jnp.clip(jnp.zeros(m, h.dtype), lo, hi))
+    grad = h @ w - g
+    at_lo = (w <= lo + 1e-10 * (1 + abs(lo) if np.isfinite(lo) else 1)) & (grad > 0)
+    at_hi = (w >= hi - 1e-10 * (1 + abs(hi) if np.isfinite(hi) else 1)) & (grad < 0)
+    free = (~(at_lo | at_hi)).astype(h.dtype)
+    c = jnp.where(at_lo, lo if np.isfinite(lo) else 0.0, jnp.where(at_hi, hi if np.isfinite(hi) else 0.0, 0.0))
+    return free, c.astype(h.dtype), w
+
+
+def _kkt(w, args):
+    h, g, free, c = args
+    return free * (h @ w - g) + (1.0 - free) * (w - c)
+
+
+def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, "M"], lo: float, hi: float) -> tuple[Float[Array, "M"], Float[Array, "M"]]:
+    """Exact minimiser of ``½ wᵀHw − gᵀw`` over ``lo ≤ w ≤ hi`` for one region, and its free mask.
+
+    Differentiable in ``h`` and ``g`` (see the module docstring). vmap over regions and inputs."""
+    h = _regularise(h)
+    finder = _active_set_enumerated if h.shape[-1] <= MAX_ENUMERATED else _active_set_descent
+    free, c, w0 = jax.lax.stop_gradient(finder(h, g, lo, hi))
+    sol = optx.root_find(_kkt, optx.Newton(rtol=1e-12, atol=1e-14, linear_solver=dense.PlainLU()), w0, args=(h, g, free, c),
+                         adjoint=optx.ImplicitAdjoint(), throw=False, max_steps=16)
+    # The root is exact after one Newton step from w0; clip only rounding at the bounds.
+    w = jnp.where(free > 0, sol.value, c)
+    return w, free
+
+
+def region_coefficients(h: Float[Array, "R M M"], g: Float[Array, "K R M"], bounds: tuple[float, float]) -> Float[Array, "K R M"]:
+    """Box-constrained coefficients of every region for every input: ``(K, R, M)``."""
+    lo, hi = bounds
+    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi)[0], in_axes=(0, 0)), in_axes=(None, 0))
+    return f(h, g)
