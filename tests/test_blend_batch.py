@@ -67,7 +67,7 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     """The pipeline's right-hand side (component arrays, one input at a time) equals blend → 3×3
     products → ``rhs`` on ``(K, T, 3, 3)`` arrays, including a collapsed input triangle (zero third
     frame column, no NaN) and zero coefficients (identity mappings)."""
-    from ctjax._demo.demo.facegen import make_source_rig
+    from ctjax._demo.facegen import make_source_rig
 
     from ctjax._geometry.gradients import (
         deformation_gradient_components,

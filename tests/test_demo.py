@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 import pytest
-from ctjax._demo.demo.demo import METHODS, _check_out, file_name, run_demo
+from ctjax._demo.demo import METHODS, _check_out, file_name, run_demo
 from matplotlib.image import imread
 
 import ctjax
@@ -178,7 +178,7 @@ def test_file_names(test_name, stem):
 def test_an_obj_folder_without_neutral_is_cleared_file_by_file(tmp_path):
     """With force, an existing ``sculpted/`` holding only demo file names (but no neutral.obj, which
     save_rig needs before it replaces a folder) is emptied and rewritten."""
-    from ctjax._demo.demo.demo import _save_folder
+    from ctjax._demo.demo import _save_folder
 
     rest = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
     rig = ctjax.Rig(rest, np.array([[0, 1, 2]]), ("jawOpen",), rest[None] + 0.1)
