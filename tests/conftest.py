@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,9 @@ import ctjax  # noqa: F401  (turns on float64 before any test touches JAX)
 
 # CI must give the same verdict on the same commit: property tests draw a fixed sequence of examples by
 # default. `HYPOTHESIS_PROFILE=explore pytest ...` searches fresh random examples (and more of them).
-settings.register_profile("ci", derandomize=True, database=None)
+# Bounded: at most 60 examples per test unless a test asks for its own number, and 10 s per example (a
+# hang fails; the boundary tests in test_boundary.py reuse compiled code, so an example takes well under that).
+settings.register_profile("ci", derandomize=True, database=None, max_examples=60, deadline=timedelta(seconds=10))
 settings.register_profile("explore", max_examples=500)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 

@@ -51,7 +51,13 @@ def test_accuracy_on_demo(accuracy, demo, tmp_path):
         for key in ("mean_single", "mean_mix", "mean_all", "worst_rmse", "ratio_to_eye"):
             assert math.isfinite(r[key]) and r[key] >= 0.0, (name, key, r[key])
         assert len(res["per_test"][name]) == 23 and all(math.isfinite(x) for x in res["per_test"][name])
-    assert res["methods"]["DT"]["n_worse_than_dt"] == 0
+    # DT's row against an independent transcription of the RMSE (the rough test inputs against the fine
+    # ones), and each method's "worse than DT" count recounted from the per-test errors
+    rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rough_test", "fine_test"))
+    dt = np.sqrt(((rough - fine) ** 2).sum(-1).mean(-1))
+    np.testing.assert_allclose(res["per_test"]["DT"], dt, rtol=1e-12)
+    for name, r in res["methods"].items():
+        assert r["n_worse_than_dt"] == int(np.sum(np.array(res["per_test"][name]) > dt)), name
     assert res["methods"]["CT auto 16 regions"]["mean_all"] < res["methods"]["DT"]["mean_all"]
 
     rows = (out / "accuracy.csv").read_text().splitlines()

@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -168,6 +170,15 @@ def test_save_load_render(tmp_path):
         assert np.array_equal(getattr(c, name), getattr(d, name)), name
     assert dict(d.params) == dict(c.params) and d.params["w_closest"] == [1.0, 100.0]
     assert not list(tmp_path.glob(".*tmp"))
+    # an existing file is never overwritten unless asked: refused untouched, then replaced with force=True
+    before = path.read_bytes()
+    other = dataclasses.replace(c, params={**c.params, "w_closest": [2.0]})
+    with pytest.raises(ctjax.InputError, match="already exists"):
+        other.save(path)
+    assert path.read_bytes() == before
+    other.save(path, force=True)
+    assert Correspondence.load(path).params["w_closest"] == [2.0]
+    assert not list(tmp_path.glob(".*tmp"))
     with pytest.raises(ValueError):
         c.pairs[0, 0] = 1  # read-only
     cov = c.coverage()
@@ -279,7 +290,7 @@ def test_ict_character_remeshed():
     out = deformation_transfer_corresponded(src, poses, q, f, c)
     rmse = np.sqrt(np.mean(np.sum((out - truth) ** 2, -1), -1))
     eye = np.linalg.norm(rest[lm[39]] - rest[lm[42]])
-    assert rmse.mean() < 0.05 * eye, rmse
+    assert rmse.mean() < 0.035 * eye, rmse / eye  # measured 0.35 % of the eye distance (issue #20)
     # Triangles turned over (> 90° from rest) where none of their source triangles is: the same-topology
     # DT also makes a few on this character, in the inner lips, where triangles already turn by about
     # 90° (seen: corresponded 10, 0, 0, 0 of 10K; same-topology 4, 1, 3, 0 of 13K; 75 and 82 over the 52

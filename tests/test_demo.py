@@ -1,11 +1,13 @@
 """``ctjax demo`` (``run_demo``): the default demo, end to end, and the rules for its output folder.
 
-The default configuration runs once per module (about 20 s on 2 cores, JIT included); the forced
-re-run reuses the compiled code (about 8 s). The folder checks fail before any work is done.
+The default configuration runs once per module (with force, into a folder that already holds files);
+the folder checks fail before any work is done.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 
 import numpy as np
@@ -22,9 +24,16 @@ FILES = ("report.md", "report.json", *PNGS)
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo") / "ctjax-demo"  # does not exist yet: run_demo creates it
-    summary = run_demo(out, quiet=True)
-    return out, summary
+    """The demo, run in full once: with force, into a folder that holds a user's file and a stale demo
+    file (``test_force_replaces_only_the_demo_files`` checks what became of them); its progress printed."""
+    out = tmp_path_factory.mktemp("demo") / "ctjax-demo"
+    (out / "sculpted").mkdir(parents=True)
+    (out / "mine.txt").write_text("keep me")
+    (out / "sculpted" / "jawOpen.obj").write_text("stale")  # a demo file: replaced
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        summary = run_demo(out, force=True)
+    return out, summary, printed.getvalue()
 
 
 def expected_names():
@@ -32,10 +41,10 @@ def expected_names():
 
 
 def test_every_file_is_written(demo):
-    out, summary = demo
+    out, summary, _ = demo
     for name in FILES:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
-    assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, "rough", "sculpted"])
+    assert sorted(p.name for p in out.iterdir()) == sorted([*FILES, "rough", "sculpted", "mine.txt"])
     leftovers = [p for p in out.rglob(".*")]
     assert leftovers == [], f"temporary files left: {leftovers}"
     assert set(summary["files"]) == {*FILES, "sculpted/", "rough/"}
@@ -43,7 +52,7 @@ def test_every_file_is_written(demo):
 
 @pytest.mark.parametrize("name", PNGS)
 def test_pictures_are_valid_and_not_blank(demo, name):
-    out, _ = demo
+    out, _, _ = demo
     assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     img = imread(out / name)[..., :3]
     h, w = img.shape[:2]
@@ -53,7 +62,7 @@ def test_pictures_are_valid_and_not_blank(demo, name):
 
 
 def test_report_json_table_and_ct_beats_dt(demo):
-    out, summary = demo
+    out, summary, _ = demo
     rep = json.loads((out / "report.json").read_text())
     assert rep == json.loads(json.dumps(summary))  # the returned summary is what was written
     names = expected_names()
@@ -69,8 +78,8 @@ def test_report_json_table_and_ct_beats_dt(demo):
         singles = np.array([n.startswith("single:") for n in names])
         np.testing.assert_allclose([row["singles"], row["mixes"], row["all"]],
                                    [per[singles].mean(), per[~singles].mean(), per.mean()], rtol=1e-12)  # fmt: skip
-    # Character Transfer does better than Deformation Transfer (~0.072 -> ~0.035 cm on the demo data)
-    assert table["ct_auto"]["all"] < 0.7 * table["dt"]["all"]
+    # Character Transfer does better than Deformation Transfer (measured: CT / DT = 0.48 on the demo data)
+    assert table["ct_auto"]["all"] < 0.53 * table["dt"]["all"]
     assert table["ct_auto"]["mixes"] < table["dt"]["mixes"]
     assert rep["ct_better_than_dt"] is True
     assert rep["per_expression"]["single:jawOpen"]["training_example"] is True
@@ -90,7 +99,7 @@ def test_report_json_table_and_ct_beats_dt(demo):
 
 
 def test_report_md_has_the_table_and_every_expression(demo):
-    out, summary = demo
+    out, summary, _ = demo
     text = (out / "report.md").read_text()
     for label in METHODS.values():
         assert label in text
@@ -102,7 +111,7 @@ def test_report_md_has_the_table_and_every_expression(demo):
 
 @pytest.mark.parametrize("folder", ["sculpted", "rough"])
 def test_obj_folders_load_back(demo, folder):
-    out, summary = demo
+    out, summary, _ = demo
     rig = ctjax.load_rig(out / folder)
     names = expected_names()
     assert rig.names == tuple(file_name(n) for n in names)
@@ -139,18 +148,11 @@ def test_force_never_replaces_folders_it_did_not_write(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report.md", "sculpted"]
 
 
-def test_force_replaces_only_the_demo_files(demo, tmp_path, capsys):
-    """Force re-run into a finished demo folder that also holds a user's file (compiled code reused)."""
-    out, first = demo
-    (out / "mine.txt").write_text("keep me")
-    (out / "sculpted" / "jawOpen.obj").write_text("stale")  # a demo file: replaced
-    before = (out / "regions.png").stat().st_mtime_ns
-    summary = run_demo(out, force=True)
-    printed = capsys.readouterr().out
+def test_force_replaces_only_the_demo_files(demo, capsys):
+    """The fixture's run went, with force, into a folder holding a user's file and a stale demo file."""
+    out, summary, printed = demo
     assert (out / "mine.txt").read_text() == "keep me"
     assert (out / "sculpted" / "jawOpen.obj").read_text() != "stale"
-    assert (out / "regions.png").stat().st_mtime_ns >= before
-    assert summary["rmse_cm"] == first["rmse_cm"]  # deterministic
     # progress: one timed line per step, the table, and where everything went
     steps = [line for line in printed.splitlines() if line.startswith("[")]
     assert len(steps) == 8 and all(line.rstrip().endswith(" s") for line in steps), printed
@@ -160,6 +162,22 @@ def test_force_replaces_only_the_demo_files(demo, tmp_path, capsys):
     with pytest.raises(FileExistsError):  # now non-empty with the demo's own files: still needs force
         run_demo(out, quiet=True)
     assert capsys.readouterr().out == ""  # quiet prints nothing
+
+
+def test_a_missing_folder_is_created(tmp_path, monkeypatch):
+    """The folder (and its parents) is made before any work: stopped at the first step, it exists."""
+    from ctjax._demo import demo as demo_module
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+
+    monkeypatch.setattr(demo_module.facegen, "make_demo_scenario", stop)
+    with pytest.raises(Stop):
+        run_demo(tmp_path / "a" / "b", quiet=True)
+    assert (tmp_path / "a" / "b").is_dir()
 
 
 def test_an_empty_existing_folder_needs_no_force(tmp_path):

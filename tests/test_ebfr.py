@@ -217,7 +217,8 @@ def test_scenario_known_weights(scenario):
     fine = scenario["fine_test"].astype(np.float64)
     rmse = np.sqrt(np.mean(np.sum((pred - fine) ** 2, -1), -1))
     assert pred.shape == fine.shape
-    assert rmse.mean() < 0.98 * scenario["reference_rmse_dt"].mean(), rmse.mean()
+    # measured: 0.82 of DT's mean RMSE (ict_style_v1)
+    assert rmse.mean() < 0.86 * scenario["reference_rmse_dt"].mean(), rmse.mean() / scenario["reference_rmse_dt"].mean()
 
 
 def test_scenario_refuses_another_template(scenario):

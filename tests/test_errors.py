@@ -205,3 +205,131 @@ def test_unanchored_component_is_a_clear_solver_error(anchors, message, capfd):
     assert e.value.__cause__ is None and "Traceback" not in capfd.readouterr().err
     out = ctjax.deformation_transfer(rest, pose, rest, tris, anchors=[0, 16], solver="direct")  # one per component
     assert np.all(np.isfinite(out)) and np.abs(out - rest).max() < 10
+
+
+# ---------------------------------------------------------------- issue #20: the error paths nothing held
+
+
+def test_non_finite_rest_fine_and_source_poses(t):
+    for name, kw in (("rest", "rest"), ("fine_train", "fine_train")):
+        bad = getattr(t, kw).copy()
+        bad[(1, 5, 0) if bad.ndim == 3 else (5, 0)] = np.nan
+        with pytest.raises(InputError, match=rf"^{name}: non-finite value"):
+            fit(t, **{kw: bad})
+    poses = t.rough_train.copy()
+    poses[1, 9, 1] = np.inf
+    with pytest.raises(InputError, match=r"source_poses: non-finite value at shape 1, vertex 9"):
+        ctjax.deformation_transfer(t.rest, poses, t.rest, t.tris)
+    with pytest.raises(InputError, match=r"source_rest: non-finite value"):
+        ctjax.deformation_transfer(np.where(np.arange(len(t.rest))[:, None] == 4, np.nan, t.rest), t.rough_train,
+                                   t.rest, t.tris)
+
+
+def test_complex_or_text_positions_and_coefficients(t):
+    """Found by test_boundary.py: complex positions lost their imaginary part (a ComplexWarning), and
+    numeric strings were parsed as numbers."""
+    with pytest.raises(InputError, match=r"rest: expected real numbers, got dtype complex128"):
+        fit(t, rest=t.rest + 1j)
+    with pytest.raises(InputError, match=r"fine_train: expected real numbers, got dtype <U"):
+        fit(t, fine_train=t.fine_train.astype(str))
+    m = fit(t, regions="single")
+    with pytest.raises(InputError, match=r"coefficients: expected real numbers, got dtype complex128"):
+        m.transfer(t.inputs, coefficients=np.full((1, 2), 0.5 + 0j))
+
+
+def test_non_finite_hand_set_coefficients(t):
+    m = fit(t, regions="single")
+    c = np.full((m.n_regions, m.n_examples), 0.5)
+    c[0, 1] = np.nan
+    with pytest.raises(InputError, match=r"coefficients: non-finite"):
+        m.transfer(t.inputs, coefficients=c)
+
+
+def test_negative_anchor_index_and_wrong_length_mask(t):
+    m = fit(t, regions="single")
+    with pytest.raises(InputError, match=r"anchors: vertex index -1 is outside"):
+        m.transfer(t.inputs, anchors=[0, -1])
+    with pytest.raises(InputError, match=r"anchors: .*63"):
+        m.transfer(t.inputs, anchors=np.ones(len(t.rest) - 1, bool))
+    with pytest.raises(InputError, match=r"anchors: vertex index -1 is outside"):
+        ctjax.deformation_transfer(t.rest, t.rough_train, t.rest, t.tris, anchors=[-1])
+
+
+def test_a_huge_triangle_index_is_out_of_range_not_wrapped(t):
+    """2**32 + 3 is not vertex 3 (found by test_boundary.py: the int32 cast wrapped it before the check)."""
+    bad = t.tris.astype(np.int64)
+    bad[5, 0] = 2**32 + 3
+    with pytest.raises(InputError, match=r"triangles: triangle 5 has vertex index 4294967299, outside \[0, 64\)"):
+        fit(t, triangles=bad)
+
+
+def test_float_or_empty_triangle_arrays(t):
+    """Whole-valued floats are indices (converted); fractional or non-finite ones and an empty list are refused."""
+    with pytest.raises(InputError, match=r"triangles: expected integer vertex indices, got dtype float64"):
+        fit(t, triangles=t.tris + 0.5)
+    bad = t.tris.astype(np.float64)
+    bad[2, 1] = np.nan
+    with pytest.raises(InputError, match=r"triangles: expected integer vertex indices, got dtype float64"):
+        ctjax.deformation_transfer(t.rest, t.rough_train, t.rest, bad)
+    with pytest.raises(InputError, match=r"triangles: expected a non-empty integer array of shape \(T, 3\), got \(0, 3\)"):
+        fit(t, triangles=np.zeros((0, 3), np.int32))
+    whole = ctjax.deformation_transfer(t.rest, t.rough_train, 1.5 * t.rest, t.tris.astype(np.float64))
+    np.testing.assert_array_equal(whole, ctjax.deformation_transfer(t.rest, t.rough_train, 1.5 * t.rest, t.tris))
+
+
+def test_names_levels_lambdas_and_regions_errors(t):
+    with pytest.raises(InputError, match=r"names: 3 names for 2 training pairs"):
+        fit(t, names=("a", "b", "c"))
+    for levels in (-1, 1.5):
+        with pytest.raises(InputError, match=r"levels: expected a non-negative integer"):
+            fit(t, levels=levels)
+    with pytest.raises(InputError, match=r"lambdas: 2 values for 3 levels"):
+        fit(t, levels=3, lambdas=(1, 2))
+    with pytest.raises(InputError, match=r"regions"):
+        fit(t, regions="x")
+
+
+def test_names_name_the_training_pair_at_fault(t):
+    fine = t.fine_train.copy()
+    a, b, c = t.tris[10]
+    fine[1, c] = fine[1, a] + 0.5 * (fine[1, b] - fine[1, a])  # collapsed onto its edge
+    with pytest.raises(InputError, match=r"fine_train: training example 1 \(smile\), triangle 10 has zero area"):
+        fit(t, fine_train=fine, names=("jaw", "smile"))
+    assert fit(t, regions="single", names=("jaw", "smile")).names == ("jaw", "smile")
+
+
+def test_a_collapsed_input_through_the_api(t):
+    """An input with a collapsed triangle is a valid shape (its gradient is singular, never inverted):
+    DT and CT return finite outputs that hold the collapse where the input has it."""
+    m = fit(t, regions="single")
+    y = t.inputs.copy()
+    a, b, c = t.tris[10]
+    y[0, c] = y[0, a] + 0.5 * (y[0, b] - y[0, a])
+    out = m.transfer(y)
+    assert np.all(np.isfinite(out))
+    out = ctjax.deformation_transfer(t.rest, y, t.rest, t.tris)
+    np.testing.assert_allclose(out, y, rtol=0, atol=1e-7)  # DT onto the source itself: the input back
+
+
+def test_cg_not_converging_is_a_solver_error(monkeypatch, capsys, tmp_path):
+    """CG held to one step cannot converge: ``check_solve`` turns that into a SolverError (the API) and
+    exit code 1 with one line (the CLI). A mesh size of its own, so that nothing compiled is reused."""
+    import functools
+
+    from ctjax._cli.main import main as cli
+    from ctjax._rigs.io import save_rig
+    from ctjax._rigs.rig import Rig
+    from ctjax._solve import cg, solve
+
+    monkeypatch.setattr(solve, "solve_cg", functools.partial(cg.solve_cg, max_steps=1))
+    u = Toy(n=7, m=2, k=1, seed=3)
+    with pytest.raises(ctjax.SolverError, match=r"deformation_transfer: the vertex solve did not converge"):
+        ctjax.deformation_transfer(u.rest, u.rough_train, 1.2 * u.rest, u.tris, solver="cg")
+    tmp = tmp_path
+    save_rig(Rig(u.rest, u.tris, ["a", "b"], u.rough_train), tmp / "src.npz")
+    save_rig(Rig(1.2 * u.rest, u.tris), tmp / "tgt.npz")
+    capsys.readouterr()
+    assert cli(["dt", str(tmp / "src.npz"), str(tmp / "tgt.npz"), "-o", str(tmp / "out.npz"), "--solver", "cg", "-q"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ctjax: error: deformation_transfer: the vertex solve did not converge")
+    assert not (tmp / "out.npz").exists()

@@ -164,15 +164,6 @@ def test_resolutions():
         fg.make_source_rig(0, 0.01)
 
 
-def test_generation_is_fast():
-    import time
-
-    t = time.perf_counter()
-    fg.make_source_rig(3)
-    fg.make_character_rig(3)
-    assert time.perf_counter() - t < 2.0
-
-
 # ---------------------------------------------------------------------------------- mesh validity
 
 

@@ -122,7 +122,10 @@ def test_gain_gradients_match_finite_differences(amp):
 
 def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
     k, hist = learn_shrink(amp.rest, amp.rough_train, amp.fine_train, seeds=(0, 1), steps=30, return_history=True)
-    assert min(h[0] for h in hist) < hist[0][0]  # the held-out loss went down from k = 1
+    losses = [h[0] for h in hist]
+    best = int(np.argmin(losses))
+    assert k == hist[best][1]  # the best iterate is the one returned
+    assert losses[best] < 0.75 * losses[0], losses  # measured 0.730 of the start (k = 1)
     g = G.gain_field(jnp.asarray(amp.rest), jnp.asarray(amp.rough_train), jnp.asarray(amp.fine_train), k)
     out = G.amplify(jnp.asarray(amp.rest), jnp.asarray(amp.inputs), g)
     e = np.asarray(L.vertex_rmse(out, jnp.asarray(amp.truth)))

@@ -73,7 +73,7 @@ def test_grad_inputs_with_lsq_coefficients(setup, solver):
     assert ((c == 0) | (c == 1)).any() and ((c > 0) & (c < 1)).any(), "want both active and free coefficients"
     # perturb only the moving vertices, so the default (static-vertex) anchor set stays the same
     mask = (~np.asarray(info.anchors))[:, :, None].astype(float)
-    rtol = 2e-5 if solver == "direct" else 1e-3
+    rtol = 2e-5 if solver == "direct" else 1e-13
     directional_check(lambda y: run(inputs=y), inputs, np.random.default_rng(2), mask=mask, rtol=rtol)
 
 
@@ -125,9 +125,12 @@ def test_grad_model_fields(setup):
         out, _ = m.transfer_jax(jnp.asarray(t.inputs), solver="direct")
         return jnp.sum(out * weights)
 
-    g = eqx.filter_grad(loss)(model)
-    assert np.all(np.isfinite(np.asarray(g.rough_train)))
-    assert np.abs(np.asarray(g.rough_train)).max() > 0
+    g = np.asarray(eqx.filter_grad(loss)(model).rough_train)
+    assert np.abs(g).max() > 0
+    # against central differences of the model with its rough training shapes moved along v
+    with_rough = lambda r: loss(eqx.tree_at(lambda m: m.rough_train, model, r))
+    g_fd = directional_check(with_rough, np.asarray(model.rough_train), np.random.default_rng(7))
+    np.testing.assert_allclose(g, g_fd, rtol=1e-12, atol=1e-15)  # filter_grad reaches the same leaf gradient
 
 
 def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
@@ -143,5 +146,8 @@ def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
     vals = np.asarray(losses(sets))
     singles = [float(jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), sets[i], solver="cg")[0] * weights)) for i in range(3)]
     np.testing.assert_allclose(vals, singles, rtol=1e-8)
-    g = jax.grad(lambda cs: jnp.sum(losses(cs)))(sets)
-    assert np.all(np.isfinite(np.asarray(g)))
+    g = np.asarray(jax.grad(lambda cs: jnp.sum(losses(cs)))(sets))
+    # each set's gradient, taken alone without jit or vmap
+    for i in range(3):
+        one = jax.grad(lambda c: jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), c, solver="cg")[0] * weights))(sets[i])
+        np.testing.assert_allclose(g[i], np.asarray(one), rtol=0, atol=1e-15 * np.abs(g[i]).max())

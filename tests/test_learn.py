@@ -107,7 +107,10 @@ def test_learned_estimator_beats_least_squares_on_held_out_inputs(case):
     model = case.model
     x = jnp.asarray(case.inputs)
     est, hist = L.fit_estimator(model, steps=6, lr=0.3, return_history=True)
-    assert hist[-1][0] < hist[0][0] or min(h[0] for h in hist) < hist[0][0]  # the held-out loss went down
+    losses = [h[0] for h in hist]
+    best = int(np.argmin(losses))
+    assert float(est.ridge) == hist[best][1]  # the best iterate is the one returned
+    assert losses[best] < 0.94 * losses[0], losses  # measured 0.931 of the start (best at step 3 of 6)
     c = eqx.filter_jit(L.Estimator.coefficients)(est, model, x)
     assert np.all((np.asarray(c) >= 0.0) & (np.asarray(c) <= 1.0))
     out_learned, _ = model.transfer_jax(x, c, solver="direct")

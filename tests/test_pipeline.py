@@ -28,9 +28,9 @@ def test_dt_single_pose_shape_and_anchor_hold(toy):
     pose[:40] += smooth_field(toy.rest, np.random.default_rng(3))[:40]  # vertices >= 40 stay still
     out = ctjax.deformation_transfer(toy.rest, pose, toy.rest * 1.5, toy.tris)
     assert out.shape == pose.shape
-    # the static vertices are anchors held at the target's rest positions: they barely move
+    # the static vertices are anchors held at the target's rest positions (measured drift 3e-15)
     drift = np.linalg.norm(out[60:] - 1.5 * toy.rest[60:], axis=1)
-    assert drift.max() < 1e-2
+    assert drift.max() < 3e-14
 
 
 def test_identity_training_gives_input_back(toy):
@@ -87,13 +87,25 @@ def test_regions_default_sixteen_deterministic(toy):
             assert len(np.unique(lv[l - 1][lv[l] == r])) == 1
 
 
-def test_regions_options(toy):
+def test_regions_options(model, toy):
+    from ctjax._stages.segment import segment
+
     single = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single")
     assert single.n_regions == 1
+    np.testing.assert_array_equal(np.asarray(single.regions), 0)
+    # one level is the first split of the default 4-level tree
     two = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=1)
-    assert two.n_regions == 2
+    np.testing.assert_array_equal(np.asarray(two.regions), np.asarray(model.region_levels)[0])
+    assert two.n_regions == 2 and np.asarray(two.region_levels).shape == (1, len(toy.tris))
+    # segment_on="rough": the tree of the rough displacements, not of the fine ones (a different tree here)
     rough_seg = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, segment_on="rough")
-    assert rough_seg.n_regions == 16
+    want, _ = segment(toy.rest, toy.tris, toy.rough_train - toy.rest, levels=4, lambdas=(1, 2, 3, 4))
+    np.testing.assert_array_equal(np.asarray(rough_seg.regions), np.asarray(want))
+    assert not np.array_equal(np.asarray(rough_seg.regions), np.asarray(model.regions))
+    # lambdas reach the segmentation: geometry weights of zero give the feature-only tree
+    flat = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, lambdas=(0, 0))
+    want, _ = segment(toy.rest, toy.tris, toy.fine_train - toy.rest, levels=2, lambdas=(0, 0))
+    np.testing.assert_array_equal(np.asarray(flat.regions), np.asarray(want))
     hand = (toy.rest[toy.tris].mean(1)[:, 0] > 0).astype(int)
     m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions=hand)
     np.testing.assert_array_equal(np.asarray(m.regions), hand)
@@ -180,8 +192,21 @@ def test_drop_degenerate(toy):
     with pytest.raises(ctjax.InputError, match=f"triangle {len(toy.tris)}"):
         ctjax.CharacterTransfer.fit(rest, tris, toy.rough_train, toy.fine_train)
     m = ctjax.CharacterTransfer.fit(rest, tris, toy.rough_train, toy.fine_train, drop_degenerate=True)
-    assert len(m.triangles) == len(toy.tris)
-    assert len(np.asarray(m.kept_triangles)) == len(toy.tris)
+    np.testing.assert_array_equal(np.asarray(m.triangles), toy.tris)
+    np.testing.assert_array_equal(np.asarray(m.kept_triangles), np.arange(len(toy.tris)))
+    # the same model as on the mesh without the degenerate triangle (vertex 2 moved along the row only:
+    # shapes given relative to the moved rest)
+    shift = rest - toy.rest
+    clean = ctjax.CharacterTransfer.fit(rest, toy.tris, toy.rough_train, toy.fine_train)
+    np.testing.assert_array_equal(np.asarray(m.regions), np.asarray(clean.regions))
+    np.testing.assert_allclose(m.transfer(toy.inputs + shift), clean.transfer(toy.inputs + shift), rtol=0, atol=1e-12)
+    # deformation_transfer(drop_degenerate=True): the output of the clean mesh
+    poses = toy.rough_train + shift
+    with pytest.raises(ctjax.InputError, match=f"triangle {len(toy.tris)}"):
+        ctjax.deformation_transfer(rest, poses, 1.5 * rest, tris)
+    got = ctjax.deformation_transfer(rest, poses, 1.5 * rest, tris, drop_degenerate=True)
+    want = ctjax.deformation_transfer(rest, poses, 1.5 * rest, toy.tris)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
 def test_float32_on_request():

@@ -35,18 +35,19 @@ def test_regions_equal_reference(scenario, auto):
 
 def test_coefficients_match_reference(scenario, auto):
     _, _, info = auto
-    np.testing.assert_allclose(np.asarray(info.coefficients), scenario["reference_coefficients"], atol=1e-6)
+    # measured 3.5e-8 (max abs, ict_style_v1, this machine's LAPACK)
+    np.testing.assert_allclose(np.asarray(info.coefficients), scenario["reference_coefficients"], atol=4e-7)
 
 
 def test_outputs_and_rmse_match_reference(scenario, auto):
     _, out, _ = auto
-    np.testing.assert_allclose(out, scenario["reference_auto_test"], atol=1e-4)
-    np.testing.assert_allclose(rmse(out, scenario["fine_test"]), scenario["reference_rmse_auto"], atol=1e-4)
+    # measured: outputs 4.8e-7 (max abs), per-test RMSE 2.6e-10
+    np.testing.assert_allclose(out, scenario["reference_auto_test"], rtol=0, atol=5e-6)
+    np.testing.assert_allclose(rmse(out, scenario["fine_test"]), scenario["reference_rmse_auto"], rtol=0, atol=3e-9)
 
 
-def test_rmse_dt_single_subjective_match_reference(scenario):
+def test_rmse_single_subjective_match_reference(scenario):
     d = scenario
-    np.testing.assert_allclose(rmse(d["rough_test"].astype(np.float64), d["fine_test"]), d["reference_rmse_dt"], atol=1e-4)
     for regions, key in (("single", "reference_rmse_single"), (d["subjective_regions"], "reference_rmse_subjective")):
         model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], regions=regions)
         out = model.transfer(d["rough_test"])
@@ -55,10 +56,11 @@ def test_rmse_dt_single_subjective_match_reference(scenario):
 
 def test_dt_reproduces_rough(scenario):
     d = scenario
+    # measured 4.8e-7 (max abs) for both: the scenario's rough shapes are stored in float32
     out = ctjax.deformation_transfer(d["source_rest"], d["source_test"], d["rest"], d["triangles"])
-    np.testing.assert_allclose(out, d["rough_test"], atol=1e-4)
+    np.testing.assert_allclose(out, d["rough_test"], rtol=0, atol=5e-6)
     out_train = ctjax.deformation_transfer(d["source_rest"], d["source_train"], d["rest"], d["triangles"])
-    np.testing.assert_allclose(out_train, d["rough_train"], atol=1e-4)
+    np.testing.assert_allclose(out_train, d["rough_train"], rtol=0, atol=5e-6)
 
 
 def test_invariants_on_ict_face():
@@ -88,39 +90,19 @@ def test_invariants_on_ict_face():
 
 
 FULL_SIZE = textwrap.dedent("""
-    import numpy as np, ctjax
-    d = np.load({path!r})
-    m = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
-    for solver in ("direct", "cg"):
-        out = m.transfer(d["rough_test"][:6], solver=solver)
-        assert np.isfinite(out).all()
-    print("ok")
-""")
-
-
-def test_full_size_pipeline_does_not_hang(scenario):
-    """Fit + transfer (both solvers) at full ICT size in a fresh process with the package's own
-    set-up only (no XLA_FLAGS from the environment), bounded in time."""
-    _run_fresh(FULL_SIZE, timeout=400)
-
-
-def _run_fresh(template: str, timeout: float) -> None:
-    """Run a script template (``{path}`` = the scenario) in a fresh process with the package's own XLA
-    set-up only (no XLA_FLAGS from the environment); it must exit 0 and print "ok" last."""
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    proc = subprocess.run([sys.executable, "-c", template.format(path=str(SCENARIO))], env=env,
-                          capture_output=True, text=True, timeout=timeout)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.strip().endswith("ok")
-
-
-GRAD_FULL_SIZE = textwrap.dedent("""
     import os
     import ctjax  # first: its XLA flags must be set before JAX starts
     import numpy as np, jax, jax.numpy as jnp
     assert "--xla_cpu_multi_thread_eigen=false" in os.environ["XLA_FLAGS"]
     d = np.load({path!r})
     m = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
+    # both solvers against the reference outputs (measured 4.8e-7 max abs for each: the reference is
+    # stored in float32)
+    for solver in ("direct", "cg"):
+        out = m.transfer(d["rough_test"][:6], solver=solver)
+        err = float(np.abs(out - d["reference_auto_test"][:6]).max())
+        assert err < 5e-6, (solver, err)
+
     sel = np.arange(0, 72, 9)
     args = tuple(jnp.asarray(a, jnp.float64) for a in (d["rest"], d["rough_train"], d["rough_test"][sel], d["fine_test"][sel]))
     regions, tris = np.asarray(m.regions), d["triangles"]
@@ -143,11 +125,24 @@ GRAD_FULL_SIZE = textwrap.dedent("""
 """)
 
 
-def test_full_size_cg_gradient_does_not_deadlock(scenario):
-    """jax.grad of the pure pipeline with CG at full ICT size: without ``--xla_cpu_multi_thread_eigen=false``
-    (which ctjax sets on import) this deadlocked in 4 of 5 runs on a 2-core CPU, two batched LAPACK
-    kernels blocking both intra-op pool threads (see ``ctjax/_config.py``). Fresh process, bounded."""
-    _run_fresh(GRAD_FULL_SIZE, timeout=420)
+@pytest.mark.slow
+def test_full_size_fresh_process(scenario):
+    """At full ICT size, in one fresh process with the package's own XLA set-up only (no XLA_FLAGS from
+    the environment), bounded in time: fit, transfer with both solvers (against the reference), and
+    jax.grad of the pure pipeline with CG and direct. A hang in XLA's CPU scheduler was once seen on
+    2-core machines, and without ``--xla_cpu_multi_thread_eigen=false`` (set on import) the CG gradient
+    deadlocked in 4 of 5 runs: two batched LAPACK kernels blocking both intra-op pool threads."""
+    _run_fresh(FULL_SIZE, timeout=600)
+
+
+def _run_fresh(template: str, timeout: float) -> None:
+    """Run a script template (``{path}`` = the scenario) in a fresh process with the package's own XLA
+    set-up only (no XLA_FLAGS from the environment); it must exit 0 and print "ok" last."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run([sys.executable, "-c", template.format(path=str(SCENARIO))], env=env,
+                          capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().endswith("ok")
 
 
 XLA_SETUP = textwrap.dedent("""

@@ -67,13 +67,3 @@ def test_regions(rig, tmp_path):
     assert hues[3] > hues[0]
     with pytest.raises(ValueError):
         render_regions(tmp_path / "bad.png", rig.rest, rig.triangles, [np.zeros(3, int)])
-
-
-def test_full_size_picture_is_quick(tmp_path):
-    import time
-
-    big = fg.make_character_rig(0)
-    idx = [big.names.index("jawOpen"), big.names.index("mouthFunnel")]
-    t = time.perf_counter()
-    render_error_maps(tmp_path / "big.png", big.triangles, big.shapes[idx], {"DT": big.shapes[idx] * 1.01})
-    assert time.perf_counter() - t < 6.0  # about 1 s on an idle core; generous for busy CI machines

@@ -14,13 +14,24 @@ def _first_bad(mask: np.ndarray) -> tuple[int, ...]:
     return tuple(int(i) for i in np.argwhere(mask)[0])
 
 
+def real(x, name: str, dtype=np.float64) -> np.ndarray:
+    """``x`` as a ``dtype`` array; refused unless its values are real numbers (floats or integers: not
+    complex, whose imaginary part would be dropped, nor strings, booleans or objects)."""
+    try:
+        raw = np.asarray(x)
+        if raw.dtype.kind not in "fiu":
+            raise InputError(f"{name}: expected real numbers, got dtype {raw.dtype}")
+        return raw.astype(dtype, copy=False)
+    except (TypeError, ValueError) as e:
+        if isinstance(e, InputError):
+            raise
+        raise InputError(f"{name}: cannot read as a float array ({e})") from None
+
+
 def vertices(x, name: str, *, n_vertices: int | None = None, batched: bool | None = False, dtype=np.float64) -> np.ndarray:
     """Check an array of positions: shape ``(V, 3)`` (``batched=False``), ``(K, V, 3)`` (``True``) or
     either (``None``); finite; ``V == n_vertices`` when given."""
-    try:
-        a = np.asarray(x, dtype=dtype)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{name}: cannot read as a float array ({e})") from None
+    a = real(x, name, dtype)
     ok_ndim = {False: (2,), True: (3,), None: (2, 3)}[batched]
     if a.ndim not in ok_ndim or a.shape[-1] != 3:
         want = {False: "(V, 3)", True: "(K, V, 3)", None: "(V, 3) or (K, V, 3)"}[batched]
@@ -51,11 +62,12 @@ def triangles(tris, n_vertices: int, name: str = "triangles") -> np.ndarray:
     t = np.asarray(tris)
     if t.ndim != 2 or t.shape[1] != 3 or t.shape[0] == 0:
         raise InputError(f"{name}: expected a non-empty integer array of shape (T, 3), got {t.shape}")
-    t = _integers(t, name, "vertex indices").astype(np.int32)
-    out = (t < 0) | (t >= n_vertices)
+    t = _integers(t, name, "vertex indices")
+    out = (t < 0) | (t >= n_vertices)  # before the cast to int32, which would wrap 2**32 + i to i
     if out.any():
         i, j = _first_bad(out)
         raise InputError(f"{name}: triangle {i} has vertex index {int(t[i, j])}, outside [0, {n_vertices})")
+    t = t.astype(np.int32)
     rep = (t[:, 0] == t[:, 1]) | (t[:, 1] == t[:, 2]) | (t[:, 0] == t[:, 2])
     if rep.any():
         i = int(np.argmax(rep))

@@ -371,7 +371,7 @@ def _cmd_dt(args: argparse.Namespace) -> int:
                        "matched directly")
             if corr_out is not None:
                 try:
-                    corr.save(corr_out)
+                    corr.save(corr_out, force=args.force)  # _check_output refused an existing file without --force
                 except OSError as e:
                     raise CLIError(corr_out, f"cannot write ({e.strerror or e})") from None
                 _say(args, f"wrote {corr_out} (load it with ctjax.Correspondence.load, or reuse it with "

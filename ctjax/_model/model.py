@@ -237,7 +237,7 @@ class CharacterTransfer(eqx.Module):
         x = x[None] if single else x
         coef = self._resolve_coefficients(coefficients, jnp.asarray(x))
         if coef is not None:
-            coef = np.asarray(coef, dtype)
+            coef = check.real(coef, "coefficients", dtype)
             r, m = self.n_regions, self.n_examples
             if coef.shape == (r, m):
                 coef = np.broadcast_to(coef, (x.shape[0], r, m))

@@ -272,9 +272,12 @@ class Correspondence:
         counts = np.bincount(self.pairs[:, 1], minlength=len(self.target_triangles))
         return Coverage(float(self.direct.mean()), counts, self.direct.copy())
 
-    def save(self, path) -> Path:
-        """Write an ``.npz`` (no pickles), atomically: a temporary file in the same folder, then ``os.replace``."""
+    def save(self, path, *, force: bool = False) -> Path:
+        """Write an ``.npz`` (no pickles), atomically: a temporary file in the same folder, then ``os.replace``.
+        An existing file is replaced only with ``force=True`` (:class:`InputError` otherwise)."""
         path = Path(path)
+        if not force and (path.exists() or path.is_symlink()):
+            raise InputError(f"{path}: already exists; pass force=True to overwrite it")
         buf = io.BytesIO()
         arrays = {name: getattr(self, name) for name in self._ARRAYS}
         arrays["meta"] = np.array(json.dumps({"params": dict(self.params), "stats": dict(self.stats),
