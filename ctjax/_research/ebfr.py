@@ -350,7 +350,7 @@ class ExampleBasedRigging(eqx.Module):
 
 # ---------------------------------------------------------------- the benchmark scenario
 
-ICT_NARROW = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ict_facekit" / "ict_narrow_face.npz"
+ICT_NARROW = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ict_facekit" / "ict_narrow_face.npz"
 
 
 def ebfr_method(scenario: dict, *, known_weights: bool = False, ict_path=None, return_model: bool = False, **fit_kw):
