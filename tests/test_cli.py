@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import ctjax
-from ctjax._cli.main import main as _cli
+from ctjax._cli import main as _cli
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import Rig
 
@@ -96,8 +96,11 @@ def test_transfer_keeps_training_shapes_and_writes_sidecar(flow):
     np.testing.assert_array_equal(out.polygons, rough.polygons)
     for n in TRAIN:
         np.testing.assert_array_equal(out[n], fine[n])  # kept exactly
-    for n in SCULPT:
-        assert not np.allclose(out[n], rough[n])  # sculpted
+    # sculpted: the library's Character Transfer of the same arrays (measured: identical)
+    model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
+                                        np.stack([fine[n] for n in TRAIN]), levels=4)
+    made = model.transfer(np.stack([rough[n] for n in SCULPT]))
+    np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), made, rtol=0, atol=1e-12)
     meta = json.loads((d / "out.npz.ctjax.json").read_text())
     assert meta["training_names"] == TRAIN and meta["sculpted_names"] == SCULPT
     assert meta["ctjax_version"] == ctjax.__version__
@@ -165,7 +168,10 @@ def test_eval_matches_library_rmse(flow, capsys):
         assert got["shapes"][n]["rmse"] == 0.0 and got["shapes"][n]["training"]
     assert abs(got["mean_rmse_sculpted"] - np.mean(list(expect.values()))) < 1e-9
     assert abs(got["mean_rmse"] - np.mean(list(expect.values())) / 2) < 1e-9
-    assert got["mean_baseline_rmse"] > 0
+    base = [np.sqrt(np.mean(np.sum((rough[n] - flow.truth[n]) ** 2, -1))) for n in NAMES]
+    assert abs(got["mean_baseline_rmse"] - np.mean(base)) < 1e-12
+    for n, e in zip(NAMES, base):
+        assert abs(got["shapes"][n]["baseline_rmse"] - e) < 1e-12
 
     assert run("eval", d / "out.npz", d / "truth.npz", "--names", "jawLeft,browDown_L") == 0
     table = capsys.readouterr().out
@@ -369,7 +375,10 @@ def test_ict_face_quads_glb_and_obj_folders(tmp_path):
     np.testing.assert_array_equal(out.polygons, ict.polygons)
     for n in train:
         np.testing.assert_array_equal(out[n], load_rig(tmp_path / "fine")[n])
-    assert np.isfinite(out["mouthSmile_L"]).all() and not np.allclose(out["mouthSmile_L"], rough["mouthSmile_L"])
+    model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in train]),
+                                        np.stack([fine[n] for n in train]), levels=2)
+    # the library's transfer of the same arrays (measured: identical)
+    np.testing.assert_allclose(out["mouthSmile_L"], model.transfer(rough["mouthSmile_L"]), rtol=0, atol=1e-12)
     meta = json.loads((tmp_path / "out" / "ctjax.json").read_text())
     assert meta["n_regions"] == 4 and meta["sculpted_names"] == ["mouthSmile_L"]
     assert run("-q", "eval", tmp_path / "out", tmp_path / "rough.glb") == 0
