@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import ctjax
-from ctjax._cli.main import main as _cli
+from ctjax._cli import main as _cli
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import Rig
 
