@@ -85,7 +85,7 @@ lap("jit")
 
 # many rigs: ctjax transfer --manifest (one device; the first rig is exactly `ref`'s computation)
 import os
-from ctjax._cli.main import main as _cli
+from ctjax._cli import main as _cli
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import Rig
 mdir = os.path.dirname(sys.argv[1])
@@ -371,7 +371,7 @@ def test_manifest_runs_rigs_in_turn_split_over_processes(four):
 
 
 def test_manifest_errors(tmp_path, capsys):
-    from ctjax._cli.main import main as _cli
+    from ctjax._cli import main as _cli
 
     (tmp_path / "m.json").write_text(json.dumps([{"rough": "r.npz", "fine": "f.npz", "out": "o.npz"}]))
     (tmp_path / "bad.json").write_text(json.dumps([{"rough": "r.npz", "out": "o.npz", "colour": 1}]))
