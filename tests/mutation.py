@@ -36,7 +36,7 @@ MUTANTS = {
         "ctjax/_stages/blend.py", "            aw, ax, ay, az = q\n            bw, bx, by, bz = qm",
         "            aw, ax, ay, az = qm\n            bw, bx, by, bz = q",
         "slerp product order reversed (batched path)",
-        ["tests/test_blend_batch.py", "-k", "equals_per_triangle_kernel"]),
+        ["tests/test_blend_batch.py", "-k", "equals_per_triangle_kernel and slerp"]),
     "anchor_threshold_x10": (
         "ctjax/_solve/system.py", "    mask = n < rel_tol * jnp.max(n)", "    mask = n < 10 * rel_tol * jnp.max(n)",
         "default anchor threshold 1e-6 -> 1e-5 of the largest displacement",
@@ -50,7 +50,7 @@ MUTANTS = {
         "ctjax/_geometry/gradients.py", "    frame = tuple((e1[c], e2[c], n[c] * scale) for c in range(3))",
         "    frame = tuple((e1[c], e2[c], -n[c] * scale) if c == 2 else (e1[c], e2[c], n[c] * scale) for c in range(3))",
         "one fourth-vertex coordinate's sign flipped (batched deformation gradients)",
-        ["tests/test_blend_batch.py", "-k", "rhs_equals_the_matrix_path"]),
+        ["tests/test_rules.py", "-k", "batched_deformation_gradients"]),
     "fourth_vertex_sign_kernel": (
         "ctjax/_geometry/gradients.py", "    return jnp.stack([e1, e2, n * _normal_scale(n @ n)], axis=1)",
         "    return jnp.stack([e1, e2, n * _normal_scale(n @ n) * jnp.array([1.0, 1.0, -1.0])], axis=1)",

@@ -143,3 +143,25 @@ def test_a_region_whose_training_shapes_do_not_move_gets_zero_weights(toy, outsi
     c = np.asarray(info.coefficients)
     np.testing.assert_array_equal(c[:, 1], 0.0)
     assert (c[:, 0] > 0).any() and np.all(np.isfinite(out))
+
+
+# ---------------------------------------------------------------- the batched deformation gradients
+
+
+def test_batched_deformation_gradients_are_the_per_triangle_ones(toy):
+    """The component-array path (used by the pipeline) against ``E_def E_rest⁻¹`` per triangle, with
+    the fourth vertex written out here: ``v4 = v1 + n / sqrt(|n|)``."""
+    from ctjax._geometry.gradients import deformation_gradient_components, rest_inverse
+    from ctjax._linalg.soa import join, split
+
+    tris = jnp.asarray(toy.tris)
+    rest_inv = rest_inverse(jnp.asarray(toy.rest), tris)
+    got = np.asarray(join(deformation_gradient_components(split(rest_inv), jnp.asarray(toy.inputs[:2]), tris)))
+
+    def frame(v):
+        e1, e2 = v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :]
+        n = np.cross(e1, e2)
+        return np.stack([e1, e2, n / np.sqrt(np.linalg.norm(n, axis=-1, keepdims=True))], -1)
+
+    want = frame(toy.inputs[:2][:, toy.tris]) @ np.linalg.inv(frame(toy.rest[toy.tris]))
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-14)  # measured 6.7e-16
