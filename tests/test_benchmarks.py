@@ -34,6 +34,7 @@ def demo():
     return ctjax.make_demo_scenario(resolution="coarse", n_mixes=2)
 
 
+@pytest.mark.slow
 def test_accuracy_on_demo(accuracy, demo, tmp_path):
     arrays = dict(demo.arrays())
     arrays["landmarks"] = accuracy.demo_landmarks(demo)  # the demo has none: inner eye corners 39 and 42

@@ -327,6 +327,7 @@ def _jacobian_points():
     return np.stack(xs), np.stack(gs), list(cases)
 
 
+@pytest.mark.slow
 def test_blend_jacobians():
     """w.r.t. w, rot_log and stretch_log at once, for all three modes."""
     xs, gs, names = _jacobian_points()
@@ -371,6 +372,7 @@ def naive_blend(w, q, s):
     return (quat_to_matrix(out) @ naive_eigh_fn(jnp.einsum("m,mij->ij", w, logs), jnp.exp)).ravel()
 
 
+@pytest.mark.slow
 def test_nan_regression_naive_blend():
     """The naive blend is NaN in *value* wherever a rotation is the identity to rounding (slerp's 0/0:
     identity mappings, tiny angles, pure stretches), and has NaN w-gradients (eigh's derivative) wherever

@@ -40,6 +40,7 @@ def test_batched_blend_equals_per_triangle_kernel(blend):
     np.testing.assert_allclose(np.asarray(got[1, 2]), np.asarray(basis.g[1]), atol=1e-10)
 
 
+@pytest.mark.slow
 def test_batched_blend_gradient_matches_kernel():
     rng = np.random.default_rng(1)
     basis = decompose(random_mappings(rng, 3, 5))
@@ -63,6 +64,7 @@ def test_sym_exp_batch_equals_sym_exp():
 
 
 @pytest.mark.parametrize("blend", ["slerp", "log", "linear"])
+@pytest.mark.slow
 def test_blended_rhs_equals_the_matrix_path(blend):
     """The pipeline's right-hand side (component arrays, one input at a time) equals blend → 3×3
     products → ``rhs`` on ``(K, T, 3, 3)`` arrays, including a collapsed input triangle (zero third

@@ -114,6 +114,7 @@ def test_transfer_keeps_training_shapes_and_writes_sidecar(flow):
     assert meta["inputs"] == {"rough": str(d / "rough.npz"), "fine": str(d / "fine.npz")}
 
 
+@pytest.mark.slow
 def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsys):
     """``--gain K --coefficients none`` is the library's amplitude alone; ``--gain learned`` learns
     the shrink as the library does; the sidecar records both; bad values are usage errors."""
@@ -179,6 +180,7 @@ def test_eval_matches_library_rmse(flow, capsys):
     assert f"{expect['jawLeft']:.6g}" in table
 
 
+@pytest.mark.slow
 def test_subprocess_end_to_end(flow):
     """``python -m ctjax``: exit codes and streams of a real process (eval, then a bad input)."""
     d = flow.dir

@@ -142,6 +142,7 @@ def test_closest_point_on_triangle_matches_dense_search():
     assert np.all(np.linalg.norm(q - p, axis=1) <= best + 1e-12)
 
 
+@pytest.mark.slow
 def test_identity_on_a_grid_and_dt_equals_same_topology():
     rest, tris = grid_mesh(10)
     c = correspond(rest, tris, rest, tris, grid_markers(10))

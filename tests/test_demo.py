@@ -40,6 +40,7 @@ def expected_names():
     return fg._demo_weights(fg.EXPRESSION_NAMES, 0, 8)[2]
 
 
+@pytest.mark.slow
 def test_every_file_is_written(demo):
     out, summary, _ = demo
     for name in FILES:
@@ -51,6 +52,7 @@ def test_every_file_is_written(demo):
 
 
 @pytest.mark.parametrize("name", PNGS)
+@pytest.mark.slow
 def test_pictures_are_valid_and_not_blank(demo, name):
     out, _, _ = demo
     assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -61,6 +63,7 @@ def test_pictures_are_valid_and_not_blank(demo, name):
     assert len(np.unique((img * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 200  # shaded, coloured
 
 
+@pytest.mark.slow
 def test_report_json_table_and_ct_beats_dt(demo):
     out, summary, _ = demo
     rep = json.loads((out / "report.json").read_text())
@@ -98,6 +101,7 @@ def test_report_json_table_and_ct_beats_dt(demo):
     assert rep["versions"]["ctjax"] == ctjax.__version__
 
 
+@pytest.mark.slow
 def test_report_md_has_the_table_and_every_expression(demo):
     out, summary, _ = demo
     text = (out / "report.md").read_text()
@@ -110,6 +114,7 @@ def test_report_md_has_the_table_and_every_expression(demo):
 
 
 @pytest.mark.parametrize("folder", ["sculpted", "rough"])
+@pytest.mark.slow
 def test_obj_folders_load_back(demo, folder):
     out, summary, _ = demo
     rig = ctjax.load_rig(out / folder)
@@ -148,6 +153,7 @@ def test_force_never_replaces_folders_it_did_not_write(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report.md", "sculpted"]
 
 
+@pytest.mark.slow
 def test_force_replaces_only_the_demo_files(demo, capsys):
     """The fixture's run went, with force, into a folder holding a user's file and a stale demo file."""
     out, summary, printed = demo

@@ -34,6 +34,7 @@ def test_lu_solve_matches_numpy_and_needs_pivoting(n):
     assert np.allclose(xt, np.linalg.solve(a.T, b), rtol=0, atol=1e-13 * cond)
 
 
+@pytest.mark.slow
 def test_solve_vmaps_and_differentiates():
     rng = np.random.default_rng(0)
     a = rng.normal(size=(7, 4, 4)) + 4 * np.eye(4)
@@ -76,6 +77,7 @@ def test_inv_each_inverts_and_calls_lapack_one_matrix_at_a_time():
         assert operand_types and all(t == "9x9" for t in operand_types), ln
 
 
+@pytest.mark.slow
 def test_box_least_squares_has_no_lapack_call_and_matches_lineax_lu(monkeypatch):
     rng = np.random.default_rng(3)
     b = rng.normal(size=(5, 4, 40))

@@ -183,6 +183,7 @@ def test_input_errors(rig):
 # ---------------------------------------------------------------- gradients
 
 
+@pytest.mark.slow
 def test_gradient_wrt_examples_matches_finite_differences(rig):
     """d(scalar of the fitted blendshapes)/d(examples), weights held fixed at the fitted values."""
     model = E.ExampleBasedRigging.fit(rig.a0, rig.shapes, rig.b0, rig.tris, rig.examples, rig.alpha, iterations=2,

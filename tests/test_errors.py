@@ -81,6 +81,7 @@ def test_zero_area_rest_triangle_named(t):
         ctjax.deformation_transfer(t.rest, t.rough_train, rest, t.tris)
 
 
+@pytest.mark.slow
 def test_turned_over_training_triangle_is_a_rotation_not_an_error(t):
     """A triangle turned over between rough and fine (rotated by π about an edge) is not a reflection:
     with Sumner's frames det G > 0 still, the mapping is a half-turn, and everything stays finite."""

@@ -120,6 +120,7 @@ def test_gain_gradients_match_finite_differences(amp):
         np.testing.assert_allclose(float(jnp.sum(grad * v)), float(fd), rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
     k, hist = learn_shrink(amp.rest, amp.rough_train, amp.fine_train, seeds=(0, 1), steps=30, return_history=True)
     losses = [h[0] for h in hist]
@@ -160,6 +161,7 @@ def test_held_out_data_without_covered_inputs_keeps_the_held_out_pairs_own(amp):
         assert along[take].min() > along[dropped].max(), along
 
 
+@pytest.mark.slow
 def test_model_with_gain_amplifies_before_its_mappings(amp):
     k = 0.2
     model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=k)
@@ -186,6 +188,7 @@ def test_model_with_gain_amplifies_before_its_mappings(amp):
     np.testing.assert_allclose(model.transfer(amp.inputs, coefficients=est), out, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_restricted_model_refits_the_gain_to_the_kept_pairs(amp):
     model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2)
     sub = model.restricted([0, 2])
@@ -216,6 +219,7 @@ def test_fit_gain_learned_and_bad_options(amp):
         ctjax.CharacterTransfer.fit(*args, regions="single", gain_options=opts)
 
 
+@pytest.mark.slow
 def test_pure_function_with_gain_is_the_model(amp):
     """``character_transfer(gain_shrink=k)`` is ``fit(gain=k)`` + ``transfer`` (its gradient in ``k``
     is the gain field's, checked above, composed with the pipeline's, checked in test_grad.py)."""

@@ -50,6 +50,7 @@ def make_loss(t, regions, weights, solver="direct", **kw):
 
 
 @pytest.mark.parametrize("point", ["generic", "zero", "one_hot"])
+@pytest.mark.slow
 def test_grad_coefficients(setup, point):
     t, regions, _, weights = setup
     r, m = regions.max() + 1, t.rough_train.shape[0]
@@ -61,6 +62,7 @@ def test_grad_coefficients(setup, point):
 
 
 @pytest.mark.parametrize("solver", ["direct", "cg"])
+@pytest.mark.slow
 def test_grad_inputs_with_lsq_coefficients(setup, solver):
     """Through the box least squares (some coefficients at active bounds) and the solve."""
     t, regions, _, weights = setup
@@ -97,6 +99,7 @@ def test_grad_active_bound_coefficient_is_clamped(setup):
 
 
 @pytest.mark.parametrize("identity", [False, True])
+@pytest.mark.slow
 def test_grad_fine_training(setup, identity):
     """W.r.t. fine shapes, including F = R (identity mappings: repeated eigenvalues, zero angles)."""
     t, regions, _, weights = setup
@@ -105,6 +108,7 @@ def test_grad_fine_training(setup, identity):
     directional_check(lambda f: run(fine_train=f), fine, np.random.default_rng(3))
 
 
+@pytest.mark.slow
 def test_grad_rough_training_and_rest(setup):
     t, regions, _, weights = setup
     run = make_loss(t, regions, weights)
@@ -115,6 +119,7 @@ def test_grad_rough_training_and_rest(setup):
     directional_check(lambda x: run_fixed(rest=x), t.rest, np.random.default_rng(6), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_grad_model_fields(setup):
     """The model is a pytree: gradients reach its array leaves (here the rough training shapes
     used by the least squares) and are finite."""
@@ -133,6 +138,7 @@ def test_grad_model_fields(setup):
     np.testing.assert_allclose(g, g_fd, rtol=1e-12, atol=1e-15)  # filter_grad reaches the same leaf gradient
 
 
+@pytest.mark.slow
 def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
     t, regions, _, weights = setup
     model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=regions)

@@ -59,6 +59,7 @@ def test_vertex_and_region_rmse_match_numpy(case):
     assert np.all(np.asarray(g) == 0.0)
 
 
+@pytest.mark.slow
 def test_pipeline_loss_gradient_matches_finite_differences(case):
     # the optimiser's own compiled loss and gradient (sum over shapes of the per-shape RMSE)
     model, x = case.model, jnp.asarray(case.inputs[:2])
@@ -103,6 +104,7 @@ def test_least_squares_estimator_is_the_papers(case):
     np.testing.assert_allclose(got, info.coefficients, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_learned_estimator_beats_least_squares_on_held_out_inputs(case):
     model = case.model
     x = jnp.asarray(case.inputs)
@@ -132,6 +134,7 @@ def test_task_loss_is_the_mean_ratio_plus_the_hinge_on_worse_than_dt():
     np.testing.assert_allclose(np.asarray(g), [0.25, 0.25, 31 / 4, 31 / 4])  # at r = 1: the mean's slope only
 
 
+@pytest.mark.slow
 def test_model_learned_option_matches_estimator(case):
     """``CharacterTransfer.learn_estimator`` + ``transfer(coefficients="learned")`` equals applying
     the estimator by hand; ``"lsq"`` equals the default; a model without an estimator refuses. (The

@@ -209,6 +209,7 @@ def test_drop_degenerate(toy):
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_float32_on_request():
     """With CTJAX_ENABLE_X64=0 ctjax leaves JAX in float32 and computes in it; results stay close to
     float64 on a small mesh."""

@@ -28,17 +28,20 @@ def auto(scenario):
     return model, out, info
 
 
+@pytest.mark.slow
 def test_regions_equal_reference(scenario, auto):
     model, _, _ = auto
     np.testing.assert_array_equal(np.asarray(model.regions), scenario["reference_regions"])
 
 
+@pytest.mark.slow
 def test_coefficients_match_reference(scenario, auto):
     _, _, info = auto
     # measured 3.5e-8 (max abs, ict_style_v1, this machine's LAPACK)
     np.testing.assert_allclose(np.asarray(info.coefficients), scenario["reference_coefficients"], atol=4e-7)
 
 
+@pytest.mark.slow
 def test_outputs_and_rmse_match_reference(scenario, auto):
     _, out, _ = auto
     # measured: outputs 4.8e-7 (max abs), per-test RMSE 2.6e-10
@@ -46,6 +49,7 @@ def test_outputs_and_rmse_match_reference(scenario, auto):
     np.testing.assert_allclose(rmse(out, scenario["fine_test"]), scenario["reference_rmse_auto"], rtol=0, atol=3e-9)
 
 
+@pytest.mark.slow
 def test_rmse_single_subjective_match_reference(scenario):
     d = scenario
     for regions, key in (("single", "reference_rmse_single"), (d["subjective_regions"], "reference_rmse_subjective")):
@@ -54,6 +58,7 @@ def test_rmse_single_subjective_match_reference(scenario):
         np.testing.assert_allclose(rmse(out, d["fine_test"]), d[key], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_dt_reproduces_rough(scenario):
     d = scenario
     # measured 4.8e-7 (max abs) for both: the scenario's rough shapes are stored in float32
@@ -63,6 +68,7 @@ def test_dt_reproduces_rough(scenario):
     np.testing.assert_allclose(out_train, d["rough_train"], rtol=0, atol=5e-6)
 
 
+@pytest.mark.slow
 def test_invariants_on_ict_face():
     """METHOD.md §7 invariants 1-4 on the real ICT face (narrow area), with ICT expressions."""
     if not ICT_NARROW.exists():

@@ -283,6 +283,7 @@ def four(runs):
     return res
 
 
+@pytest.mark.slow
 def test_two_devices_demo_face_finishes_and_equals_one_device(runs):
     """2 simulated devices on the demo face (1,581 vertices, 16 regions, 32 inputs), both solvers:
     it finishes (it used to hang every time: see ``_TWO_DEVICES``) and equals one device's result."""
@@ -293,6 +294,7 @@ def test_two_devices_demo_face_finishes_and_equals_one_device(runs):
         assert res[solver]["err"] < TOL, res
 
 
+@pytest.mark.slow
 def test_even_batch_sharded_like_input(four):
     r = four["even"]
     assert r["err"] < TOL and r["coef"] < TOL
@@ -300,40 +302,48 @@ def test_even_batch_sharded_like_input(four):
     assert r["auto"] == "cg" and r["cg_steps"] > 0  # solver="auto" on 4 CPU devices: CG, not the host solve
 
 
+@pytest.mark.slow
 def test_uneven_batch_padded_and_trimmed(four):
     assert four["uneven"]["err"] < TOL and four["uneven"]["shape"][0] == 5 and four["uneven"]["devices"] == 4
 
 
+@pytest.mark.slow
 def test_single_input(four):
     r = four["single"]
     assert r["err"] < TOL and len(r["shape"]) == 2 and r["devices"] == 4
 
 
+@pytest.mark.slow
 def test_given_sharding_and_global_array(four):
     r = four["given"]
     assert r["err"] < TOL and r["devices"] == 4 and r["same"]
 
 
+@pytest.mark.slow
 def test_estimator_coefficients(four):
     assert four["estimator"]["err"] < TOL and four["estimator"]["devices"] == 4
 
 
+@pytest.mark.slow
 def test_pure_form_under_jit_with_sharded_inputs(four):
     assert four["jit"]["err"] < TOL and four["jit"]["devices"] == 4
 
 
+@pytest.mark.slow
 def test_coefficient_sweep_sharded(four):
     for key in ("sweep_vmap", "sweep"):
         assert four[key]["err"] < TOL and four[key]["devices"] == 4, key
     assert four["sweep"]["sharded"]
 
 
+@pytest.mark.slow
 def test_direct_solver_per_shard(four):
     r = four["direct"]
     assert r["err"] < TOL and r["devices"] == 4 and r["steps"] == 0  # steps = 0: it was the direct solve
     assert r["vs_cg"] < TOL
 
 
+@pytest.mark.slow
 def test_vertex_sharded_mesh_equals_one_device(four):
     v = four["vertex"]
     assert v["err"] < TOL, v
@@ -342,10 +352,12 @@ def test_vertex_sharded_mesh_equals_one_device(four):
     assert "vertex_sharded" in four["vertex_unsharded_model"]
 
 
+@pytest.mark.slow
 def test_bad_sharding_refused(four):
     assert "sharding" in four["bad_sharding"]
 
 
+@pytest.mark.slow
 def test_two_processes_equal_one(runs, four):
     assert runs["finished"], "killed on its timeout"
     for pid in ("p0", "p1"):
@@ -361,6 +373,7 @@ def test_two_processes_equal_one(runs, four):
 # ---------------------------------------------------------------- many rigs: ctjax transfer --manifest
 
 
+@pytest.mark.slow
 def test_manifest_runs_rigs_in_turn_split_over_processes(four):
     r = four["manifest"]
     assert r["rc"] == 0
