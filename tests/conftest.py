@@ -17,7 +17,7 @@ import ctjax  # noqa: F401  (turns on float64 before any test touches JAX)
 # Bounded: at most 60 examples per test unless a test asks for its own number, and 10 s per example (a
 # hang fails; the boundary tests in test_boundary.py reuse compiled code, so an example takes well under that).
 settings.register_profile("ci", derandomize=True, database=None, max_examples=60, deadline=timedelta(seconds=10))
-settings.register_profile("explore", max_examples=500)
+settings.register_profile("explore", max_examples=500, deadline=timedelta(seconds=10))
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"

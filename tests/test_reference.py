@@ -55,7 +55,7 @@ def test_rmse_single_subjective_match_reference(scenario):
     for regions, key in (("single", "reference_rmse_single"), (d["subjective_regions"], "reference_rmse_subjective")):
         model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], regions=regions)
         out = model.transfer(d["rough_test"])
-        np.testing.assert_allclose(rmse(out, d["fine_test"]), d[key], atol=1e-4)
+        np.testing.assert_allclose(rmse(out, d["fine_test"]), d[key], rtol=0, atol=3e-9)  # measured 2.9e-10, 2.0e-10
 
 
 @pytest.mark.slow
