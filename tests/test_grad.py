@@ -75,7 +75,8 @@ def test_grad_inputs_with_lsq_coefficients(setup, solver):
     assert ((c == 0) | (c == 1)).any() and ((c > 0) & (c < 1)).any(), "want both active and free coefficients"
     # perturb only the moving vertices, so the default (static-vertex) anchor set stays the same
     mask = (~np.asarray(info.anchors))[:, :, None].astype(float)
-    rtol = 2e-5 if solver == "direct" else 1e-13
+    # measured relative differences to the central differences: direct 6e-10, CG 5e-9
+    rtol = 6e-9 if solver == "direct" else 5e-8
     directional_check(lambda y: run(inputs=y), inputs, np.random.default_rng(2), mask=mask, rtol=rtol)
 
 
