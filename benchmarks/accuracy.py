@@ -282,7 +282,8 @@ def write_csv(res: dict, path: Path, scn: Scenario) -> None:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", nargs="?", type=Path, help=f"scenario .npz (default {DEFAULT_SCENARIO})")
     p.add_argument("--demo", action="store_true", help="run on ctjax.make_demo_scenario() instead")
     p.add_argument("--resolution", default="default", help="demo resolution: coarse | default (with --demo)")

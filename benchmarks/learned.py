@@ -78,7 +78,8 @@ def main() -> None:
     from ctjax._research.shrink import learn_shrink
     from ctjax._stages import amplitude as G
 
-    lines += ["", "| amplitude (learned gain) | seeds | shrink | mean / DT | worst / DT | tests > 5 % worse | fit (s) |",
+    lines += ["", "| amplitude (learned gain) | seeds | shrink | mean / DT | worst / DT | tests > 5 % worse "
+              "| fit (s) |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     rest = jnp.asarray(d["rest"], jnp.float64)
     shrinks = []
@@ -93,7 +94,8 @@ def main() -> None:
         print(lines[-1], flush=True)
     gained = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"],
                                          regions=np.asarray(model.regions), gain=shrinks[0])
-    lines += ["", f"| amplitude (shrink {gained.gain_shrink:.3f}) + learned estimator | seed | mean / DT | worst / DT | "
+    lines += ["", f"| amplitude (shrink {gained.gain_shrink:.3f}) + learned estimator | seed | mean / DT "
+              "| worst / DT | "
               "tests > 5 % worse | confidence power | fit (s) |", "|---|---:|---:|---:|---:|---:|---:|"]
     m, w, n = score(gained, L.least_squares_coefficients(gained, x))
     lines.append(f"| + paper's least squares | - | {m:.3f} | {w:.2f} | {n} | - | - |")

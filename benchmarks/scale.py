@@ -94,7 +94,8 @@ def vertex_worker(n_devices: int, mesh_name: str, n_shapes: int, repeats: int) -
     ref, _, t_plain = _timed(lambda: plain(model, jax.numpy.asarray(x), jax.numpy.asarray(c)), repeats)
     sm = _shard.vertex_sharded(model)
     out, _, t_sh = _timed(lambda: _shard.transfer_vertex_sharded(sm, x, c), repeats)
-    mem = _shard._vertex_program(out.sharding.mesh, "vertex", sm.rest.shape[0], sm.system.topology.triangles.shape[0], None).lower(sm, jax.device_put(x, out.sharding),
+    mem = _shard._vertex_program(out.sharding.mesh, "vertex", sm.rest.shape[0], sm.system.topology.triangles.shape[0],
+                                 None).lower(sm, jax.device_put(x, out.sharding),
                                                    jax.device_put(c, _shard._replicated(out.sharding.mesh)))
     mem = mem.compile().memory_analysis()
     mem_plain = plain.lower(model, x, c).compile().memory_analysis()

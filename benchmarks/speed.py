@@ -146,7 +146,8 @@ def run_baseline(rest, tris, inputs, anchors, repeats):
     t_asm, t_fac, t_sol = med(assemble), med(factor), med(solve_all)
     err = float(np.max(np.abs(state["out"] - inputs)))
     return {"assembly_s": t_asm, "factor_s": t_fac, "solve72_s": t_sol,
-            "per_shape_s": (t_fac + t_sol) / len(inputs), "repeats": max(1, repeats), "unknowns": n_v + n_t, "nnz_factor": int(state["lu"].L.nnz + state["lu"].U.nnz),
+            "per_shape_s": (t_fac + t_sol) / len(inputs), "repeats": max(1, repeats), "unknowns": n_v + n_t,
+            "nnz_factor": int(state["lu"].L.nnz + state["lu"].U.nnz),
             "max_abs_error_vs_input": err}
 
 
@@ -206,7 +207,8 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     from ctjax._solve import direct as _direct
 
     repeats = st["repeats"]
-    res: dict = {"mesh": mesh, "settings": st, "repeats": repeats, "jax": jax.__version__, "backend": jax.default_backend(),
+    res: dict = {"mesh": mesh, "settings": st, "repeats": repeats, "jax": jax.__version__,
+                 "backend": jax.default_backend(),
                  "cpu_count": os.cpu_count(), "loadavg_start": os.getloadavg(), "rss_mb": {}}
 
     def mark(phase):
@@ -281,11 +283,13 @@ def worker(mesh: str, st: dict, save=None) -> dict:
         first, med, _ = timed(run_c, st["cg_repeats"])
         out_c, info_c = holder["c"]
         steps = np.asarray(info_c.solve.steps)
-        d_same = cold if len(sub) == n_k else timed(lambda: model.transfer(x_cg, solver="direct"), repeats, setup=clear)[1]
+        d_same = cold if len(sub) == n_k else timed(lambda: model.transfer(x_cg, solver="direct"), repeats,
+                                                    setup=clear)[1]
         res["cg"] = {"inputs": int(len(sub)), "repeats": st["cg_repeats"], "first_s": first, "median_s": med,
                      "compile_s": max(first - med, 0.0), "ms_per_shape": 1e3 * med / len(sub),
                      "direct_cold_same_inputs_s": d_same, "over_direct": med / d_same,
-                     "steps_max": int(steps.max()), "steps_median": float(np.median(steps)), "steps_mean": float(steps.mean()),
+                     "steps_max": int(steps.max()), "steps_median": float(np.median(steps)),
+                     "steps_mean": float(steps.mean()),
                      "max_abs_diff_vs_direct_cm": float(np.max(np.abs(out_c - out_d[sub])))}
         mark("transfer_cg")
 
@@ -330,10 +334,12 @@ def stages(model, inputs, repeats, clear, n_cg):
         return holder["v"]
 
     a = bench("anchors", lambda x: anchor_weights(x - rest, None, sys_.topology.orphans, 1.0), inputs)
-    coef = bench("coefficients", lambda x: region_coefficients(*normal_equations(model.membership, rest, model.rough_train, x),
+    coef = bench("coefficients", lambda x: region_coefficients(*normal_equations(model.membership, rest,
+                                                                                 model.rough_train, x),
                                                               model.bounds), inputs)
     # blend -> input gradients -> product -> right-hand side, as the pipeline runs it (ctjax._pipelines.ct.blended_rhs)
-    rhs = bench("blended_rhs", lambda c, x: blended_rhs(sys_, basis, model.regions, c, x, model.blend) + a[..., None] * x,
+    rhs = bench("blended_rhs", lambda c, x: blended_rhs(sys_, basis, model.regions, c, x,
+                                                        model.blend) + a[..., None] * x,
                 coef, inputs)
     bench("solve_direct_cold", lambda aa, b, x0: solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs, setup=clear)
     bench("solve_direct_warm", lambda aa, b, x0: solve(sys_, aa, b, x0, "direct")[0], a, rhs, inputs)
@@ -375,7 +381,8 @@ def gradient(d, regions, coef, sel, solver, repeats, clear):
     g_first, g_med, _ = timed(lambda: holder.__setitem__("g", jax.block_until_ready(grd(c0, f0, *args))), repeats,
                               setup=setup)
     _, (gc, gf) = holder["g"]
-    return {"inputs": int(len(sel)), "repeats": repeats, "forward_first_s": f_first, "forward_s": f_med, "grad_first_s": g_first, "grad_s": g_med,
+    return {"inputs": int(len(sel)), "repeats": repeats, "forward_first_s": f_first, "forward_s": f_med,
+            "grad_first_s": g_first, "grad_s": g_med,
             "grad_compile_s": max(g_first - g_med, 0.0), "forward_compile_s": max(f_first - f_med, 0.0),
             "grad_over_forward": g_med / f_med, "finite": bool(np.all(np.isfinite(gc)) and np.all(np.isfinite(gf))),
             "loss": float(holder["f"])}
@@ -508,7 +515,8 @@ def markdown(results, meta) -> str:
          f"Times are medians of the runs after one warm-up (the first call); ratios are to the SciPy baseline "
          f"measured in the same process. Command: `{meta['command']}`.", ""]
 
-    L += ["| mesh | V | T | inputs K | baseline: assemble / factor / K solves (s) | baseline per shape (ms) | fit (s) | "
+    L += ["| mesh | V | T | inputs K | baseline: assemble / factor / K solves (s) | baseline per shape (ms) "
+          "| fit (s) | "
           "fit compile (s) | direct, cold: K inputs (s) | per shape (ms) | × baseline | vs paper's 13 s | "
           "direct, warm per shape (ms) | transfer compile (s) | peak RSS (GB) | repeats |",
           "|---|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -516,16 +524,19 @@ def markdown(results, meta) -> str:
     def main_row(r):
         b, f, dd = r["baseline"], r["fit"], r["direct"]
         per = dd["cold_s"] / r["n_inputs"]
-        return [f"| {r['mesh']} | {r['n_vertices']:,} | {r['n_triangles']:,} | {r['n_inputs']} | {b['assembly_s']:.2f} / {b['factor_s']:.2f} / "
+        return [f"| {r['mesh']} | {r['n_vertices']:,} | {r['n_triangles']:,} | {r['n_inputs']} | "
+                f"{b['assembly_s']:.2f} / {b['factor_s']:.2f} / "
                 f"{b['solve72_s']:.2f} | {1e3 * b['per_shape_s']:.1f} | {f['median_s']:.2f} | {f['compile_s']:.1f} | "
                 f"{dd['cold_s']:.2f} | {1e3 * per:.1f} | {_x(per, b['per_shape_s'])} | "
-                f"{PAPER_SECONDS_PER_SHAPE / per:,.0f}× faster | {dd['warm_ms_per_shape']:.1f} | {dd['compile_s']:.1f} | "
+                f"{PAPER_SECONDS_PER_SHAPE / per:,.0f}× faster | {dd['warm_ms_per_shape']:.1f} | "
+                f"{dd['compile_s']:.1f} | "
                 f"{r['peak_rss_mb'] / 1024:.2f} | {r['repeats']} |"]
 
     L += _rows(results, main_row)
     L += ["", "Conjugate gradients (`solver=\"cg\"`) against the direct solve on the same inputs:", "",
           "| mesh | inputs | CG (s) | per shape (ms) | × baseline | direct, cold (s) | CG / direct | CG compile (s) | "
-          "CG steps (median / max) | max abs diff vs direct (cm) |", "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+          "CG steps (median / max) | max abs diff vs direct (cm) |",
+          "|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
 
     def cg_row(r):
         if "cg" not in r:
@@ -538,13 +549,15 @@ def markdown(results, meta) -> str:
 
     L += _rows(results, cg_row)
     L += ["", "Gradient of `Σ (out − target)²` w.r.t. the coefficients and the fine training shapes "
-          "(`jax.value_and_grad` of `ctjax.character_transfer`, jitted; mappings recomputed from the fine shapes):", "",
-          "| mesh | solver | inputs | forward (s) | value and gradient (s) | gradient / forward | gradient compile (s) | "
-          "forward compile (s) | finite |", "|---|---|---:|---:|---:|---:|---:|---:|---|"]
+          "(`jax.value_and_grad` of `ctjax.character_transfer`, jitted; mappings recomputed from the fine shapes):",
+          "",
+          "| mesh | solver | inputs | forward (s) | value and gradient (s) | gradient / forward "
+          "| gradient compile (s) | forward compile (s) | finite |", "|---|---|---:|---:|---:|---:|---:|---:|---|"]
 
     def grad_rows(r):
         return [f"| {r['mesh']} | {s} | {g['inputs']} | {g['forward_s']:.2f} | {g['grad_s']:.2f} | "
-                f"{g['grad_over_forward']:.2f} | {g['grad_compile_s']:.1f} | {g['forward_compile_s']:.1f} | {g['finite']} |"
+                f"{g['grad_over_forward']:.2f} | {g['grad_compile_s']:.1f} | {g['forward_compile_s']:.1f} | "
+                f"{g['finite']} |"
                 for s, g in r["grad"].items()]
 
     L += _rows(results, grad_rows)
@@ -566,20 +579,23 @@ def markdown(results, meta) -> str:
     L += ["", "Inside one `model.transfer(solver=\"direct\")` call (instrumented `_host_solve`/`_factorise`): cold = "
           "factorisation cache cleared first, warm = the same call again (the gauge factorisation kept; each "
           "multi-anchor pattern is refactorised in place either way):", "",
-          "| mesh | inputs | cold total (s) | host solve (s) | of which factorisations (s, count) | JAX and the rest (s) | "
-          "warm total (s) | warm host solve (s) | warm factorisations (s, count) |",
+          "| mesh | inputs | cold total (s) | host solve (s) | of which factorisations (s, count) "
+          "| JAX and the rest (s) | warm total (s) | warm host solve (s) | warm factorisations (s, count) |",
           "|---|---:|---:|---:|---|---:|---:|---:|---|"]
 
     def split_row(r):
         c, w = r["direct"]["split_cold"], r["direct"]["split_warm"]
         return [f"| {r['mesh']} | {r['n_inputs']} | {c['total_s']:.2f} | {c['host_solve_s']:.2f} | "
-                f"{c['factorisations_s']:.2f} ({c['factorisations']}) | {c['jax_and_rest_s']:.2f} | {w['total_s']:.2f} | "
+                f"{c['factorisations_s']:.2f} ({c['factorisations']}) | {c['jax_and_rest_s']:.2f} | "
+                f"{w['total_s']:.2f} | "
                 f"{w['host_solve_s']:.2f} | {w['factorisations_s']:.2f} ({w['factorisations']}) |"]
 
     L += _rows(results, split_row)
     v, series = scaling_series(results)
     if len(v) >= 2:
-        L += ["", f"Scaling exponents (log–log fit over {len(v)} meshes, {min(v):,}–{max(v):,} vertices; 1 = linear):", "",
+        L += ["", f"Scaling exponents (log–log fit over {len(v)} meshes, {min(v):,}–{max(v):,} vertices; "
+                  "1 = linear):",
+              "",
               "| quantity | exponent |", "|---|---:|"]
         for name, t in series.items():
             k = fit_exponent(v, t)
@@ -609,20 +625,24 @@ def markdown(results, meta) -> str:
         warm = get("direct", "warm_ms_per_shape")
         target("the same, gauge factorisation cached (direct, warm)", warm, TARGETS["transfer_ms_per_shape"], " ms")
         fc, dc = get("fit", "compile_s"), get("direct", "compile_s")
-        target(f"compile ≤ {TARGETS['compile_s']:.0f} s (fit + transfer)", None if fc is None or dc is None else fc + dc,
+        target(f"compile ≤ {TARGETS['compile_s']:.0f} s (fit + transfer)",
+               None if fc is None or dc is None else fc + dc,
                TARGETS["compile_s"], " s")
         for s in ("direct", "cg"):
             target(f"gradient ≤ {TARGETS['grad_over_forward']:.0f}× forward ({s})", get("grad", s, "grad_over_forward"),
                    TARGETS["grad_over_forward"], "×")
-        target(f"CG ≤ {TARGETS['cg_over_direct']:.0f}× direct", get("cg", "over_direct"), TARGETS["cg_over_direct"], "×")
+        target(f"CG ≤ {TARGETS['cg_over_direct']:.0f}× direct", get("cg", "over_direct"), TARGETS["cg_over_direct"],
+               "×")
     return "\n".join(L) + "\n"
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="the narrow face only, 2 repeats")
     p.add_argument("--sizes", nargs="+", choices=SIZES, help=f"meshes (default all: {' '.join(SIZES)})")
-    p.add_argument("--repeats", type=int, default=5, help="timed runs after the warm-up (default 5; fewer on the big meshes)")
+    p.add_argument("--repeats", type=int, default=5,
+                   help="timed runs after the warm-up (default 5; fewer on the big meshes)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT)
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per mesh")
     # worker mode (internal)
@@ -652,10 +672,12 @@ def main(argv=None):
             print(f"== {mesh}: {settings}", flush=True)
             results.append(run_mesh(mesh, settings, a.timeout))
             ok = [r for r in results if "n_vertices" in r]
-            meta = {"command": command.strip(), "machine": f"{os.cpu_count()} CPU cores (shared), load average at the end "
+            meta = {"command": command.strip(),
+                    "machine": f"{os.cpu_count()} CPU cores (shared), load average at the end "
                     f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}",
                     "jax": ok[0]["jax"] if ok else None, "backend": ok[0]["backend"] if ok else None}
-            (a.out / "speed.json").write_text(json.dumps({"meta": meta, "targets": TARGETS, "results": results}, indent=1) + "\n")
+            (a.out / "speed.json").write_text(json.dumps({"meta": meta, "targets": TARGETS, "results": results},
+                                                         indent=1) + "\n")
     ok = [r for r in results if "n_vertices" in r]
     md = markdown(results, meta)
     (a.out / "speed.md").write_text(md)

@@ -64,9 +64,9 @@ def test_demo_eye_corners_are_the_lid_junctions(accuracy, demo):
     scn = demo
     lm = accuracy.demo_landmarks(scn)
     rest = scn.character.rest
-    r, l = rest[lm[39]], rest[lm[42]]
-    assert r[0] < 0.0 < l[0]  # subject's right eye at -x
-    assert abs(r[0] + l[0]) < 0.05 * abs(l[0] - r[0])  # mirror-symmetric face
+    right, left = rest[lm[39]], rest[lm[42]]
+    assert right[0] < 0.0 < left[0]  # subject's right eye at -x
+    assert abs(right[0] + left[0]) < 0.05 * abs(left[0] - right[0])  # mirror-symmetric face
     for eye, corner in (("eye_R", lm[39]), ("eye_L", lm[42])):
         xs = rest[np.asarray(scn.character.seams[eye]).ravel(), 0]
         assert xs.min() - 1.0 < rest[corner, 0] < xs.max() + 1.0  # at the end of that eye's opening

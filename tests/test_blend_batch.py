@@ -68,7 +68,6 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     products → ``rhs`` on ``(K, T, 3, 3)`` arrays, including a collapsed input triangle (zero third
     frame column, no NaN) and zero coefficients (identity mappings)."""
     from ctjax._demo.facegen import make_source_rig
-
     from ctjax._geometry.gradients import (
         deformation_gradient_components,
         deformation_gradients,

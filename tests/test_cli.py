@@ -279,7 +279,8 @@ def test_debug_shows_traceback(flow, capsys):
     d = flow.dir
     assert run("--debug", "eval", d / "missing.npz", d / "truth.npz") == 2
     err = capsys.readouterr().err
-    assert "Traceback" in err and err.strip().splitlines()[-1] == f"ctjax: error: {d / 'missing.npz'}: no such file or folder"
+    assert "Traceback" in err
+    assert err.strip().splitlines()[-1] == f"ctjax: error: {d / 'missing.npz'}: no such file or folder"
     assert run("eval", d / "missing.npz", d / "truth.npz", "--debug") == 2  # after the sub-command too
     assert "Traceback" in capsys.readouterr().err
 

@@ -302,6 +302,7 @@ def test_ict_character_remeshed():
     assert introduced_flips(fixed, q, f, poses, src, tris, c.pairs).sum() == 0
     assert rep.after.sum() == 0 and np.array_equal(rep.before, flips)
     fixed_same = ctjax.deformation_transfer(src, poses, rest, tris, repair_flips=True)
-    assert introduced_flips(fixed_same, rest, tris, poses, src, tris, np.stack([np.arange(len(tris))] * 2, 1)).sum() == 0
+    same = np.stack([np.arange(len(tris))] * 2, 1)
+    assert introduced_flips(fixed_same, rest, tris, poses, src, tris, same).sum() == 0
     rmse_fixed = np.sqrt(np.mean(np.sum((fixed - truth) ** 2, -1), -1))
     assert rmse_fixed.mean() < 0.05 * eye and rmse_fixed.mean() < 1.1 * rmse.mean(), (rmse_fixed, rmse)

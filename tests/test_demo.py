@@ -10,11 +10,11 @@ import json
 
 import numpy as np
 import pytest
-from ctjax._demo.demo import METHODS, _check_out, file_name, run_demo
 from matplotlib.image import imread
 
 import ctjax
 from ctjax._demo import facegen as fg
+from ctjax._demo.demo import METHODS, _check_out, file_name, run_demo
 
 PNGS = ("error_maps.png", "regions.png")
 FILES = ("report.md", "report.json", *PNGS)
@@ -170,7 +170,8 @@ def test_an_empty_existing_folder_needs_no_force(tmp_path):
 
 
 @pytest.mark.parametrize(("test_name", "stem"), [("single:jawOpen", "jawOpen"), ("mix:0", "mix_0"),
-                                                 ("single:a/b", "a_b"), ("odd:.x", "odd_.x"), ("single:", "single_")])  # fmt: skip
+                                                 ("single:a/b", "a_b"), ("odd:.x", "odd_.x"),
+                                                 ("single:", "single_")])  # fmt: skip
 def test_file_names(test_name, stem):
     assert file_name(test_name) == stem
 

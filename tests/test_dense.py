@@ -95,7 +95,8 @@ def test_box_least_squares_has_no_lapack_call_and_matches_lineax_lu(monkeypatch)
         assert np.allclose(a, b_, atol=1e-10)
 
 
-@pytest.mark.parametrize("spectrum", ["random", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0), (1e-4, 1.0, 1e4), (1.0, 1.0 + 1e-12, 3.0)])
+@pytest.mark.parametrize("spectrum", ["random", (1.0, 1.0, 1.0), (1.0, 1.0, 2.0), (1e-4, 1.0, 1e4),
+                                      (1.0, 1.0 + 1e-12, 3.0)])
 def test_eigh3_decomposes_at_ties_and_spreads(spectrum):
     rng = np.random.default_rng(4)
     q, _ = np.linalg.qr(rng.normal(size=(500, 3, 3)))

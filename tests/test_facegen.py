@@ -294,7 +294,10 @@ def test_jaw_opens_the_mouth(source, character):
         gap = x[seam[:, 0], 1] - x[seam[:, 1], 1]
         assert (gap > 0.02).all()  # the lower lip stays below the upper one everywhere
         assert gap[len(gap) // 2] > 1.5  # and clearly below in the middle
-    jaw = lambda rig: np.ptp(rig.shapes[rig.names.index("jawOpen")][rig.seams["mouth"][len(rig.seams["mouth"]) // 2], 1])  # noqa: E731
+
+    def jaw(rig):
+        return np.ptp(rig.shapes[rig.names.index("jawOpen")][rig.seams["mouth"][len(rig.seams["mouth"]) // 2], 1])
+
     assert jaw(character) > 1.3 * jaw(source)  # the character opens wider
 
 
@@ -310,7 +313,10 @@ def test_blink_closes_without_passing(source, character, eye):
         other = rig.seams[f"eye_{'R' if eye == 'L' else 'L'}"]
         np.testing.assert_array_equal(x[other], rig.rest[other])
     # the character's lower lid rises to meet the upper one, the source's barely moves
-    rise = lambda rig: (rig.shapes[rig.names.index(f"eyeBlink_{eye}")] - rig.rest)[rig.seams[f"eye_{eye}"][:, 1], 1].max()  # noqa: E731
+
+    def rise(rig):
+        return (rig.shapes[rig.names.index(f"eyeBlink_{eye}")] - rig.rest)[rig.seams[f"eye_{eye}"][:, 1], 1].max()
+
     assert rise(character) > 2.0 * rise(source) > 0.0
 
 
@@ -374,7 +380,8 @@ def test_rough_shapes_are_valid_and_differ_from_fine(scenario):
     assert d_test.mean() > 0.03
     # Deformation Transfer itself moves the character like the source: rough ≈ fine in direction
     disp_r, disp_f = s.rough_test - s.rest, s.fine_test - s.rest
-    cos = (disp_r * disp_f).sum(axis=(1, 2)) / (np.linalg.norm(disp_r, axis=(1, 2)) * np.linalg.norm(disp_f, axis=(1, 2)))
+    norms = np.linalg.norm(disp_r, axis=(1, 2)) * np.linalg.norm(disp_f, axis=(1, 2))
+    cos = (disp_r * disp_f).sum(axis=(1, 2)) / norms
     assert (cos > 0.5).all(), cos
     for x in np.concatenate([s.rough_train, s.rough_test]):
         q, _ = triangle_quality(x, s.triangles)

@@ -91,7 +91,10 @@ def test_gain_fixed_points_and_finite_gradients_there(amp):
     g_big = np.asarray(G.gain_field(rest, rough, jnp.asarray(amp.fine_train), 1e9))
     np.testing.assert_allclose(g_big, 1.0, atol=1e-8)
     # nothing moves at all: 1, and every gradient finite
-    f = lambda r, fi, k: jnp.sum(G.gain_field(rest, r, fi, k) ** 2)
+
+    def f(r, fi, k):
+        return jnp.sum(G.gain_field(rest, r, fi, k) ** 2)
+
     for r_, f_ in ((jnp.broadcast_to(rest, rough.shape), jnp.broadcast_to(rest, rough.shape)), (rough, rough)):
         np.testing.assert_array_equal(np.asarray(G.gain_field(rest, r_, f_, 0.3)), 1.0)
         grads = jax.grad(f, argnums=(0, 1, 2))(r_, f_, 0.3)

@@ -92,7 +92,8 @@ def test_grad_active_bound_coefficient_is_clamped(setup):
     for j in range(2):
         e = np.zeros(2)
         e[j] = EPS
-        fd = (np.asarray(box_lsq_one(h, g + e, 0.0, 1.0)[0]) - np.asarray(box_lsq_one(h, g - e, 0.0, 1.0)[0])) / (2 * EPS)
+        fd = (np.asarray(box_lsq_one(h, g + e, 0.0, 1.0)[0])
+              - np.asarray(box_lsq_one(h, g - e, 0.0, 1.0)[0])) / (2 * EPS)
         np.testing.assert_allclose(fd, np.asarray(jac)[:, j], atol=1e-8)
 
 
@@ -141,7 +142,8 @@ def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
         return jax.vmap(lambda c: jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), c, solver="cg")[0] * weights))(cs)
 
     vals = np.asarray(losses(sets))
-    singles = [float(jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), sets[i], solver="cg")[0] * weights)) for i in range(3)]
+    singles = [float(jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), sets[i],
+                                                solver="cg")[0] * weights)) for i in range(3)]
     np.testing.assert_allclose(vals, singles, rtol=1e-8)
     g = jax.grad(lambda cs: jnp.sum(losses(cs)))(sets)
     assert np.all(np.isfinite(np.asarray(g)))

@@ -649,7 +649,8 @@ def test_fuzz_glb_mutated_bytes(fuzz_dir, data):
 
 _JSON_VALUES = st.one_of(
     st.none(), st.booleans(), st.integers(-3, 3), st.integers(-(2**40), 2**40), st.floats(allow_nan=False),
-    st.text(max_size=5), st.lists(st.integers(-2, 5), max_size=4), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
+    st.text(max_size=5), st.lists(st.integers(-2, 5), max_size=4),
+    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2),
 )
 
 

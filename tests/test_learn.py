@@ -130,7 +130,9 @@ def test_task_loss_is_the_mean_ratio_plus_the_hinge_on_worse_than_dt():
 
 
 def test_model_learned_option_matches_estimator(case):
-    """``CharacterTransfer.learn_estimator`` + ``transfer(coefficients="learned")`` equals applying
+    """Applying a learned estimator through the model equals applying it by hand.
+
+    ``CharacterTransfer.learn_estimator`` + ``transfer(coefficients="learned")`` equals applying
     the estimator by hand; ``"lsq"`` equals the default; a model without an estimator refuses. (The
     held-out tasks have the shapes of the test above: the compiled training step is reused.)"""
     import ctjax

@@ -82,9 +82,9 @@ def test_regions_default_sixteen_deterministic(toy):
     assert np.asarray(a.region_levels).shape == (4, len(toy.tris))
     # each level refines the previous one
     lv = np.asarray(a.region_levels)
-    for l in range(1, 4):
-        for r in np.unique(lv[l]):
-            assert len(np.unique(lv[l - 1][lv[l] == r])) == 1
+    for lev in range(1, 4):
+        for r in np.unique(lv[lev]):
+            assert len(np.unique(lv[lev - 1][lv[lev] == r])) == 1
 
 
 def test_regions_options(toy):
@@ -169,7 +169,10 @@ def test_ct_beats_dt_on_toy_style():
     truth = rough + np.einsum("km,mvc->kvc", w, t.style)
     m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
     out = m.transfer(rough)
-    rmse = lambda a: np.sqrt(((a - truth) ** 2).sum(-1).mean())
+
+    def rmse(a):
+        return np.sqrt(((a - truth) ** 2).sum(-1).mean())
+
     assert rmse(out) < 0.5 * rmse(rough)
 
 

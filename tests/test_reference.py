@@ -46,9 +46,11 @@ def test_outputs_and_rmse_match_reference(scenario, auto):
 
 def test_rmse_dt_single_subjective_match_reference(scenario):
     d = scenario
-    np.testing.assert_allclose(rmse(d["rough_test"].astype(np.float64), d["fine_test"]), d["reference_rmse_dt"], atol=1e-4)
+    np.testing.assert_allclose(rmse(d["rough_test"].astype(np.float64), d["fine_test"]), d["reference_rmse_dt"],
+                               atol=1e-4)
     for regions, key in (("single", "reference_rmse_single"), (d["subjective_regions"], "reference_rmse_subjective")):
-        model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], regions=regions)
+        model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"],
+                                            regions=regions)
         out = model.transfer(d["rough_test"])
         np.testing.assert_allclose(rmse(out, d["fine_test"]), d[key], atol=1e-4)
 
@@ -122,7 +124,8 @@ GRAD_FULL_SIZE = textwrap.dedent("""
     d = np.load({path!r})
     m = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
     sel = np.arange(0, 72, 9)
-    args = tuple(jnp.asarray(a, jnp.float64) for a in (d["rest"], d["rough_train"], d["rough_test"][sel], d["fine_test"][sel]))
+    args = tuple(jnp.asarray(a, jnp.float64) for a in (d["rest"], d["rough_train"], d["rough_test"][sel],
+                                                       d["fine_test"][sel]))
     regions, tris = np.asarray(m.regions), d["triangles"]
     c0 = jnp.full((len(sel), m.n_regions, m.n_examples), 0.5)
 

@@ -55,7 +55,8 @@ def test_error_maps_single_shape_and_bad_input(rig, tmp_path):
 
 def test_regions(rig, tmp_path):
     c = rig.rest[rig.triangles].mean(axis=1)
-    levels = [((c[:, 0] > 0).astype(int) * 2 ** (l - 1) + (c[:, 1] * l).astype(int) % 2 ** (l - 1)) for l in (1, 2, 3, 4)]
+    levels = [((c[:, 0] > 0).astype(int) * 2 ** (n - 1) + (c[:, 1] * n).astype(int) % 2 ** (n - 1))
+              for n in (1, 2, 3, 4)]
     out = render_regions(tmp_path / "regions.png", rig.rest, rig.triangles, levels)
     img = picture(out)
     h, w = img.shape[:2]

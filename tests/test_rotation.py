@@ -48,7 +48,7 @@ from _jac import _TRANSFORMS, _ad, check_jacobians, vm  # noqa: E402,F401  (shar
 
 
 def nonfinite_jacobians(f, xs, *args):
-    """Per point: does jacfwd, resp. jacrev, of f have a non-finite entry? (for the naive formulas)"""
+    """Per point: does jacfwd, resp. jacrev, of f have a non-finite entry (for the naive formulas)?"""
     jf, jr = (np.asarray(j).reshape(len(xs), -1) for j in _ad(f)(jnp.asarray(xs), *map(jnp.asarray, args)))
     return ~np.isfinite(jf).all(axis=1), ~np.isfinite(jr).all(axis=1)
 

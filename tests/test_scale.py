@@ -94,7 +94,8 @@ toys = [t, Toy(k=8, seed=1)]                                         # two chara
 for i, tt in enumerate(toys):
     save_rig(Rig(tt.rest, tt.tris, train + sculpt, list(tt.rough_train) + list(tt.inputs)), f"{{mdir}}/rough{{i}}.npz")
     save_rig(Rig(tt.rest, tt.tris, train, tt.fine_train), f"{{mdir}}/fine{{i}}.npz")
-entries = [dict(rough=f"rough{{i}}.npz", fine=f"fine{{i}}.npz", out=f"out{{j}}.npz") for j, i in enumerate([0, 1, 1, 0])]
+entries = [dict(rough=f"rough{{i}}.npz", fine=f"fine{{i}}.npz", out=f"out{{j}}.npz")
+           for j, i in enumerate([0, 1, 1, 0])]
 with open(f"{{mdir}}/m.json", "w") as f:
     json.dump(entries, f)
 compiled = []
@@ -209,7 +210,8 @@ def _env(n_devices: int) -> dict:
     # The backend's cheapest optimisation level halves the compile time that dominates these runs;
     # every comparison is made inside one process (same flags on both sides).
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={n_devices}",
-                                         "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"])
+                                         "--xla_backend_optimization_level=0",
+                                         "--xla_llvm_disable_expensive_passes=true"])
     return env
 
 

@@ -17,7 +17,8 @@ Two XLA:CPU flags, against hangs seen with jaxlib 0.10 on a 2-core CPU:
   thread until they finish (``ParallelBatchMap``). When two such kernels run at once on a 2-thread
   pool, both threads wait for tasks that no thread is left to run. Seen: ``jax.grad`` of the pure
   pipeline with the CG solver hung in 4 of 5 runs (all threads idle in ``futex`` waits, the two pool
-  threads inside ``LuDecomposition`` / ``EigenvalueDecompositionSymmetric``); with this flag, 0 of 5 (same script, same machine).
+  threads inside ``LuDecomposition`` / ``EigenvalueDecompositionSymmetric``); with this flag, 0 of 5
+  (same script, same machine).
   The flag does not stop that mechanism everywhere: with 2 simulated CPU devices it hung every run
   (each device's program in a batched ``getrf``), so the transfer's programs no longer contain a
   batched LAPACK call at all (``ctjax/_dense.py``; ``docs/scale.md``), nor does the mapping fit

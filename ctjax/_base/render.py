@@ -146,7 +146,8 @@ def render_error_maps(
     fig = Figure(figsize=(panel_inches * ncol + 0.9, panel_inches * aspect * k + 0.5), dpi=dpi)
     fig.patch.set_facecolor(_BACKGROUND)
     grid = fig.add_gridspec(k, ncol + 1, width_ratios=[1.0] * ncol + [0.06], wspace=0.04, hspace=0.12,
-                            left=0.06 if row_titles is not None else 0.01, right=0.93, top=0.95, bottom=0.02)  # fmt: skip
+                            left=0.06 if row_titles is not None else 0.01, right=0.93, top=0.95,
+                            bottom=0.02)  # fmt: skip
     for i in range(k):
         for j, name in enumerate(preds):
             ax = fig.add_subplot(grid[i, j])

@@ -14,7 +14,8 @@ def _first_bad(mask: np.ndarray) -> tuple[int, ...]:
     return tuple(int(i) for i in np.argwhere(mask)[0])
 
 
-def vertices(x, name: str, *, n_vertices: int | None = None, batched: bool | None = False, dtype=np.float64) -> np.ndarray:
+def vertices(x, name: str, *, n_vertices: int | None = None, batched: bool | None = False,
+             dtype=np.float64) -> np.ndarray:
     """Check an array of positions: shape ``(V, 3)`` (``batched=False``), ``(K, V, 3)`` (``True``) or
     either (``None``); finite; ``V == n_vertices`` when given."""
     try:

@@ -325,7 +325,8 @@ def _cmd_dt(args: argparse.Namespace) -> int:
     from .._rigs.io import save_rig
     from .._solve.solve import resolve_solver
 
-    inputs = [args.source, args.target] + [a for a in (args.markers, args.correspondence) if a not in (None, "landmarks")]
+    inputs = [args.source, args.target]
+    inputs += [a for a in (args.markers, args.correspondence) if a not in (None, "landmarks")]
     out = _check_output(args.output, args.force, inputs, rig=True)
     corr_out = None
     if args.save_correspondence is not None:
@@ -378,7 +379,8 @@ def _cmd_dt(args: argparse.Namespace) -> int:
                            "--correspondence)")
 
         def transfer(poses, **kw):
-            return deformation_transfer_corresponded(src.rest, poses, tgt.rest, tgt.triangles, corr, solver=solver, **kw)
+            return deformation_transfer_corresponded(src.rest, poses, tgt.rest, tgt.triangles, corr, solver=solver,
+                                                     **kw)
 
     repaired = []
 
@@ -831,8 +833,8 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog=_example("""
                            ctjax transfer rough.glb --fine fine.glb -o character.glb
                            ctjax transfer rough.npz --fine sculpts/ -o character/ --regions regions.npy --force
-                           ctjax transfer rough.glb --fine fine.glb -o character.glb --gain learned --coefficients learned
-                           ctjax transfer --manifest characters.json      # [{"rough": ..., "fine": ..., "out": ...}, ...]
+                           ctjax transfer rough.glb --fine fine.glb -o styled.glb --gain learned --coefficients learned
+                           ctjax transfer --manifest characters.json  # [{"rough": ..., "fine": ..., "out": ...}, ...]
                            ctjax transfer --manifest characters.json --process-index 1 --process-count 4"""))
     p.add_argument("-o", "--output", metavar="OUT_RIG", help="the rig to write (required without --manifest)")
     p.add_argument("--regions", default="auto", metavar="auto|single|FILE.npy",

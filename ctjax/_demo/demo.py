@@ -228,7 +228,8 @@ def _report_md(rep: dict[str, Any]) -> str:
         "## Table 1: mean RMSE (cm)", "", _table_md(rep["rmse_cm"], rep["counts"]), "",
         f"Automatic regions: {rep['regions']['levels']} levels, {rep['regions']['automatic']} regions; hand-made: "
         f"{rep['regions']['subjective']} regions.", "",
-        "CT + learned amplitude (beyond the paper, `ctjax._stages.amplitude`): every rough shape is first amplified by a "
+        "CT + learned amplitude (beyond the paper, `ctjax._stages.amplitude`): every rough shape is first "
+        "amplified by a "
         "per-vertex gain fitted to the training pairs (ridge toward 1 = DT, shrink "
         f"{rep['amplitude_shrink']:.3g} learned on held-out pairs), then sculpted by CT with the automatic regions "
         "(`CharacterTransfer.fit(..., gain=\"learned\")`).", "",
@@ -372,7 +373,8 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
     ct_one, ct_subj = prog.run("sculpting them with CT one region and hand-made regions (compiled code reused)", others)
 
     def amplitude():  # ctjax._stages.amplitude: the gain's shrink learned on held-out training pairs, the same regions
-        m = fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train, regions=np.asarray(m_auto.regions), gain="learned")
+        m = fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train, regions=np.asarray(m_auto.regions),
+                gain="learned")
         return m.gain_shrink, _pad_regions(m, n_reg).transfer(sc.rough_test)
 
     shrink, ct_amp = prog.run("learning the character's amplitude on held-out training pairs, and sculpting with it",
@@ -428,7 +430,8 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
         _REPORT_MD: "this report, readable", _REPORT_JSON: "the same numbers, for machines",
         _ERROR_PNG: f"error maps (Figure 5): DT, CT automatic regions and the truth for {', '.join(row_titles)}",
         _REGIONS_PNG: "regions after each level of the segmentation tree (Figure 3), and the hand-made ones",
-        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT (automatic regions)",
+        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT "
+                         "(automatic regions)",
         f"{_ROUGH}/": "OBJ rig folder: the same shapes as Deformation Transfer made them (CT's input)",
     }  # fmt: skip
     total = time.perf_counter() - t_start

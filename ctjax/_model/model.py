@@ -138,7 +138,8 @@ class CharacterTransfer(eqx.Module):
         basis = jax.jit(fit_basis)(rest_j, jnp.asarray(rough_used), jnp.asarray(fine), topo.triangles)
         levels_arr = np.stack(per_level) if per_level else np.zeros((0, len(tris)), np.int32)
         return cls(rest=rest_j, rough_train=jnp.asarray(rough), fine_train=jnp.asarray(fine), regions=jnp.asarray(reg),
-                   region_levels=jnp.asarray(levels_arr), membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
+                   region_levels=jnp.asarray(levels_arr),
+                   membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
                    basis=basis, system=system, kept_triangles=jnp.asarray(kept, jnp.int32), bounds=bounds, blend=blend,
                    names=None if names is None else tuple(str(n) for n in names), gain=g, gain_shrink=shrink)
 
@@ -201,8 +202,9 @@ class CharacterTransfer(eqx.Module):
         coefficients = self._resolve_coefficients(coefficients, rough_inputs)
         blend = self.blend if blend is None else blend
         fixed = None if anchors is None else jnp.asarray(anchors, bool)
-        return ct_apply(self.system, self.basis, self.rest, self.amplify(self.rough_train), self.membership, self.regions,
-                        self.amplify(rough_inputs), coefficients, fixed, jnp.asarray(anchor_weight, self.rest.dtype), bounds=self.bounds,
+        return ct_apply(self.system, self.basis, self.rest, self.amplify(self.rough_train), self.membership,
+                        self.regions, self.amplify(rough_inputs), coefficients, fixed,
+                        jnp.asarray(anchor_weight, self.rest.dtype), bounds=self.bounds,
                         solver=resolve_solver(solver), blend=blend)
 
     @surfaces_host_errors
@@ -242,7 +244,8 @@ class CharacterTransfer(eqx.Module):
             if coef.shape == (r, m):
                 coef = np.broadcast_to(coef, (x.shape[0], r, m))
             if coef.shape != (x.shape[0], r, m):
-                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), got {coef.shape}")
+                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), "
+                                 f"got {coef.shape}")
             if not np.all(np.isfinite(coef)):
                 raise InputError("coefficients: non-finite value")
             coef = jnp.asarray(coef)

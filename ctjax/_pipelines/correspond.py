@@ -541,7 +541,8 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
             if not history and frac < 0.5:
                 raise InputError(f"correspondence: only {100 * frac:.1f} % of the source vertices find a target point "
                                  "whose normal is within 90° of theirs after stage 1; the two meshes' windings may "
-                                 "disagree (both must be counter-clockwise seen from outside), or the markers are wrong")
+                                 "disagree (both must be counter-clockwise seen from outside), or the markers are "
+                                 "wrong")
             x = stage(w_c, q, valid.astype(np.float64))
             dist = np.linalg.norm(x[:n_s] - q, axis=1)[valid]
             history.append({"w_closest": w_c, "valid_fraction": frac,
@@ -585,8 +586,9 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
     timings["total_s"] = time.perf_counter() - t_start
 
     counts = np.bincount(pairs[:, 1], minlength=len(t_tris))
-    stats = {**timings, "markers": int(len(m)), "flipped_stage1": int(flipped.size), "flipped_final": flipped_final, "closest_steps": history,
-             "coverage": float(direct.mean()), "fallback": int(missing.size), "fallback_incompatible": n_incompatible,
+    stats = {**timings, "markers": int(len(m)), "flipped_stage1": int(flipped.size), "flipped_final": flipped_final,
+             "closest_steps": history, "coverage": float(direct.mean()), "fallback": int(missing.size),
+             "fallback_incompatible": n_incompatible,
              "pairs": int(len(pairs)), "pairs_per_target_mean": float(counts.mean()),
              "pairs_per_target_max": int(counts.max()), "vertex_points_invalid": int((~v_valid).sum()),
              "marker_residual": float(np.abs(deformed[m[:, 0]] - tgt[m[:, 1]]).max())}

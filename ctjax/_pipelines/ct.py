@@ -44,8 +44,9 @@ class CTInfo(eqx.Module):
     solve: SolveInfo
 
 
-def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, " T"], coefficients: Float[Array, "K R M"],
-                inputs: Float[Array, "K V 3"], blend: str) -> Float[Array, "K V 3"]:
+def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, " T"],
+                coefficients: Float[Array, "K R M"], inputs: Float[Array, "K V 3"],
+                blend: str) -> Float[Array, "K V 3"]:
     """The solve's right-hand side ``Σ W (G_blend T_in)ᵀ`` of every input (METHOD.md §5-6).
 
     On component arrays (``ctjax._linalg.soa``), one input at a time (``lax.map``): one input's
@@ -87,7 +88,8 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
 
 
 def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions, *, coefficients=None,
-                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="cg", blend="slerp", gain_shrink=None):
+                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="cg", blend="slerp",
+                       gain_shrink=None):
     """Character Transfer as one pure, differentiable function of arrays.
 
     ``rest`` ``(V, 3)``; ``triangles`` ``(T, 3)`` ints (structure: must be concrete); ``rough_train``,
@@ -139,12 +141,13 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
             check.positive(gain_shrink, "gain_shrink")
         gain_shrink = jnp.asarray(gain_shrink, rest.dtype)
     return _ct_core(topo, rest, rough_train, fine_train, memb, jnp.asarray(regions_np), rough_inputs, coefficients,
-                    fixed, jnp.asarray(anchor_weight, rest.dtype), gain_shrink, bounds=bounds, solver=solver, blend=blend)
+                    fixed, jnp.asarray(anchor_weight, rest.dtype), gain_shrink, bounds=bounds, solver=solver,
+                    blend=blend)
 
 
 @functools.partial(jax.jit, static_argnames=("bounds", "solver", "blend"))
-def _ct_core(topo, rest, rough_train, fine_train, memb, regions, inputs, coefficients, fixed, anchor_weight, gain_shrink,
-             *, bounds, solver, blend):
+def _ct_core(topo, rest, rough_train, fine_train, memb, regions, inputs, coefficients, fixed, anchor_weight,
+             gain_shrink, *, bounds, solver, blend):
     """Everything after the checks, as one compiled function (so ``jax.grad`` of the pure form
     compiles once instead of dispatching the system assembly and the polar decompositions op by op)."""
     if gain_shrink is not None:
@@ -163,7 +166,6 @@ _TOPOLOGY_CACHE: dict = {}
 
 def cached_topology(tris: np.ndarray, n_vertices: int) -> Topology:
     """:meth:`Topology.build` (pure NumPy, with a Python aggregation loop), cached by triangle list."""
-
     key = (hashlib.blake2b(np.ascontiguousarray(tris, np.int32).tobytes(), digest_size=16).digest(), n_vertices)
     topo = _TOPOLOGY_CACHE.get(key)
     if topo is None:

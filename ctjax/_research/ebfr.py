@@ -302,7 +302,8 @@ class ExampleBasedRigging(eqx.Module):
         if example_weights is not None:
             aw = np.asarray(example_weights, dtype)
             if aw.shape != (m, n):
-                raise InputError(f"example_weights: expected shape ({m}, {n}) (examples × template shapes), got {aw.shape}")
+                raise InputError(f"example_weights: expected shape ({m}, {n}) (examples × template shapes), "
+                                 f"got {aw.shape}")
             if not np.all(np.isfinite(aw)):
                 raise InputError("example_weights: non-finite value")
         elif known_weights:

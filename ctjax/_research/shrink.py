@@ -19,7 +19,6 @@ def _held_out_loss(log_shrink, rest, folds, worse_weight):
     input, from per-input sufficient statistics (the amplified input's squared error is a quadratic
     in the gain: ``Σ_v g² ‖dx‖² − 2 g ⟨dx, dy⟩ + ‖dy‖²``), so a step costs two matrix-vector products
     per fold instead of a pass over every input's vertices."""
-
     ratios = []
     for rough_keep, fine_keep, a, b, c, dt in folds:
         g = gain_field(rest, rough_keep, fine_keep, jnp.exp(log_shrink))
@@ -52,13 +51,13 @@ def learn_shrink(rest, rough_train, fine_train, *, steps: int = 60, lr: float = 
 
     Returns ``k`` (a float), and with ``return_history`` the ``(loss, k)`` of every step.
     """
-
     rest = np.asarray(rest, np.float64)
     rough_train = np.asarray(rough_train, np.float64)
     fine_train = np.asarray(fine_train, np.float64)
     if rough_train.shape[0] < 2:
         raise InputError("learn_shrink: needs at least two training pairs (each is held out in turn)")
-    per_seed = [held_out_data(rest, rough_train, fine_train, mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold,
+    per_seed = [held_out_data(rest, rough_train, fine_train, mixes_per_fold=mixes_per_fold,
+                              local_per_fold=local_per_fold,
                               seed=seed, covered=False) for seed in seeds]
     folds = []
     for h, (keep, _, _) in enumerate(per_seed[0]):  # fold h: pair h held out, every seed's inputs together

@@ -444,7 +444,8 @@ def _vertex_spec(shape, n_v: int, n_t: int, axis: str) -> P:
 
 
 def _constrain(tree, mesh: Mesh, n_v: int, n_t: int, axis: str):
-    return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(a, NamedSharding(mesh, _vertex_spec(a.shape, n_v, n_t, axis)))
+    return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(
+                            a, NamedSharding(mesh, _vertex_spec(a.shape, n_v, n_t, axis)))
                         if isinstance(a, jax.Array) and a.ndim else a, tree)
 
 

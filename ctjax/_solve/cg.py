@@ -129,7 +129,8 @@ def block_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], b: Float[Arra
     return from_cols(x), steps.reshape(k, 3), (best_res <= tol).reshape(k, 3)
 
 
-def solve_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], rhs: Float[Array, "K V 3"], x0: Float[Array, "K V 3"],
+def solve_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], rhs: Float[Array, "K V 3"],
+             x0: Float[Array, "K V 3"],
              *, rtol: float = 1e-10, max_steps: int = 20_000) -> tuple[Float[Array, "K V 3"], SolveInfo]:
     """Solve ``(L + diag(a_k)) x_k = rhs_k`` for every input ``k`` and coordinate by block Jacobi-PCG
     (pure JAX: the path for accelerators), warm-started at ``x0``, single-anchor inputs deflated.

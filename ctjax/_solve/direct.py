@@ -240,7 +240,8 @@ def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs):
     return out.astype(dtype)
 
 
-def solve_direct(system: PoissonSystem, anchor_w: Float[Array, "K V"], rhs: Float[Array, "K V 3"]) -> tuple[Float[Array, "K V 3"], SolveInfo]:
+def solve_direct(system: PoissonSystem, anchor_w: Float[Array, "K V"],
+                 rhs: Float[Array, "K V 3"]) -> tuple[Float[Array, "K V 3"], SolveInfo]:
     """Factorised sparse solve on the host; gradients by ``lax.custom_linear_solve`` (one more solve)."""
     nbr = system.topology.neighbours
 

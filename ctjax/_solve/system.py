@@ -112,7 +112,7 @@ class PoissonSystem(eqx.Module):
             out.append(acc)
         return jnp.stack(out, -1)
 
-    def matvec(self, anchor_w: Float[Array, " V"], x: Float[Array, "V *C"]) -> Float[Array, "V *C"]:
+    def matvec(self, anchor_w: Float[Array, " V"], x: Float[Array, " V *C"]) -> Float[Array, " V *C"]:
         """``(L + diag(anchor_w)) x`` for one input (``x``: ``(V,)`` or ``(V, 3)``)."""
         d = self.diag + anchor_w
         return d.reshape(d.shape + (1,) * (x.ndim - 1)) * x + gather_sum(x, self.topology.neighbours, self.offdiag)

@@ -80,7 +80,7 @@ class Topology(eqx.Module):
                         aggregates=jnp.asarray(agg, jnp.int32), members=jnp.asarray(members, jnp.int32),
                         orphans=jnp.asarray(count == 0))
 
-    def vertex_sum(self, corner_values: Float[Array, "T 3 *C"]) -> Float[Array, "V *C"]:
+    def vertex_sum(self, corner_values: Float[Array, "T 3 *C"]) -> Float[Array, " V *C"]:
         """Sum per-corner values onto vertices: ``out[v] = Σ_{corners at v} corner_values``."""
         flat = corner_values.reshape((-1,) + corner_values.shape[2:])
         flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
@@ -90,8 +90,8 @@ class Topology(eqx.Module):
 _UNROLL_MAX = 48
 
 
-def gather_sum(values: Float[Array, "N *C"], index: Int[Array, "V S"],
-               weights: Float[Array, "V S"] | None = None) -> Float[Array, "V *C"]:
+def gather_sum(values: Float[Array, " N *C"], index: Int[Array, "V S"],
+               weights: Float[Array, "V S"] | None = None) -> Float[Array, " V *C"]:
     """``out[v] = Σ_s weights[v, s] · values[index[v, s]]`` (weights 1 if ``None``).
 
     Written as a sum over the ``S`` slots of one-column gathers, so that XLA fuses the gathers into

@@ -49,6 +49,7 @@ def gain_field(rest: Float[Array, "V 3"], rough_train: Float[Array, "M V 3"], fi
     return (num + prior) / (den + prior)
 
 
-def amplify(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], gain: Float[Array, " V"]) -> Float[Array, "*K V 3"]:
+def amplify(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
+            gain: Float[Array, " V"]) -> Float[Array, "*K V 3"]:
     """``rest + gain ⊙ (shapes − rest)``: each vertex's displacement scaled by its gain."""
     return rest + gain[:, None] * (shapes - rest)

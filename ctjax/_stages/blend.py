@@ -24,7 +24,7 @@ BLENDS = ("slerp", "log", "linear")
 
 
 def blend_one(rot_log: Float[Array, "M 3"], stretch_log: Float[Array, "M 3 3"], g: Float[Array, "M 3 3"],
-              w: Float[Array, "M"], blend: str = "slerp") -> Float[Array, "3 3"]:
+              w: Float[Array, " M"], blend: str = "slerp") -> Float[Array, "3 3"]:
     """The blended mapping of one triangle. ``w``: shape ``(M,)``; vmap over triangles and shapes."""
     if blend not in BLENDS:
         raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
@@ -34,7 +34,7 @@ def blend_one(rot_log: Float[Array, "M 3"], stretch_log: Float[Array, "M 3 3"], 
     return _rotation_one(rot_log, w, blend) @ sym_exp(jnp.einsum("m,mij->ij", w, stretch_log))
 
 
-def _rotation_one(rot_log: Float[Array, "M 3"], w: Float[Array, "M"], blend: str) -> Float[Array, "3 3"]:
+def _rotation_one(rot_log: Float[Array, "M 3"], w: Float[Array, " M"], blend: str) -> Float[Array, "3 3"]:
     if blend == "slerp":
         qs = jax.vmap(quat_exp)(w[:, None] * rot_log)  # (M, 4): q_m^{w_m}
         q = qs[0]

@@ -117,21 +117,24 @@ def _kkt(w, args):
     return free * (h @ w - g) + (1.0 - free) * (w - c)
 
 
-def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, "M"], lo: float, hi: float) -> tuple[Float[Array, "M"], Float[Array, "M"]]:
+def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, " M"], lo: float,
+                hi: float) -> tuple[Float[Array, " M"], Float[Array, " M"]]:
     """Exact minimiser of ``½ wᵀHw − gᵀw`` over ``lo ≤ w ≤ hi`` for one region, and its free mask.
 
     Differentiable in ``h`` and ``g`` (see the module docstring). vmap over regions and inputs."""
     h = _regularise(h)
     finder = _active_set_enumerated if h.shape[-1] <= MAX_ENUMERATED else _active_set_descent
     free, c, w0 = jax.lax.stop_gradient(finder(h, g, lo, hi))
-    sol = optx.root_find(_kkt, optx.Newton(rtol=1e-12, atol=1e-14, linear_solver=dense.PlainLU()), w0, args=(h, g, free, c),
+    sol = optx.root_find(_kkt, optx.Newton(rtol=1e-12, atol=1e-14, linear_solver=dense.PlainLU()), w0,
+                         args=(h, g, free, c),
                          adjoint=optx.ImplicitAdjoint(), throw=False, max_steps=16)
     # The root is exact after one Newton step from w0; clip only rounding at the bounds.
     w = jnp.where(free > 0, sol.value, c)
     return w, free
 
 
-def region_coefficients(h: Float[Array, "R M M"], g: Float[Array, "K R M"], bounds: tuple[float, float]) -> Float[Array, "K R M"]:
+def region_coefficients(h: Float[Array, "R M M"], g: Float[Array, "K R M"],
+                        bounds: tuple[float, float]) -> Float[Array, "K R M"]:
     """Box-constrained coefficients of every region for every input: ``(K, R, M)``."""
     lo, hi = bounds
     f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi)[0], in_axes=(0, 0)), in_axes=(None, 0))

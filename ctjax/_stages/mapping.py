@@ -37,7 +37,8 @@ def decompose_one(g: Float[Array, "3 3"]) -> tuple[Float[Array, "3"], Float[Arra
     return quat_log(quat_from_matrix(r)), spd_log(s)
 
 
-def mappings(rough: Float[Array, "M V 3"], fine: Float[Array, "M V 3"], tris: Int[Array, "T 3"]) -> Float[Array, "M T 3 3"]:
+def mappings(rough: Float[Array, "M V 3"], fine: Float[Array, "M V 3"],
+             tris: Int[Array, "T 3"]) -> Float[Array, "M T 3 3"]:
     return jax.vmap(jax.vmap(mapping_one))(frames(rough, tris), frames(fine, tris))
 
 
@@ -66,7 +67,10 @@ def check_mappings(rest: np.ndarray, rough: np.ndarray, fine: np.ndarray, tris: 
     e0 = frames(jnp.asarray(rest), jnp.asarray(tris))
     d0 = np.abs(np.asarray(jax.vmap(det3)(e0)))
     tol = 1e-12 * d0[None]  # relative to each rest triangle's own scale
-    label = (lambda m: f"training example {m}" + (f" ({names[m]})" if names is not None else ""))
+
+    def label(m):
+        return f"training example {m}" + (f" ({names[m]})" if names is not None else "")
+
     for what, d in (("rough", d_r), ("fine", d_f)):
         bad = ~(d > tol)
         if bad.any():
