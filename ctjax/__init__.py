@@ -1,51 +1,178 @@
 """ctjax: Character Transfer (Kato et al.) in JAX: sculpt a character's blendshapes with its own
 individual expressions, learned from a few (rough, fine) training pairs. Differentiable end to end.
 
-Public API (everything else lives in private modules and may change)::
+Public API, in tiers (everything else lives in private modules and may change)::
 
-    ctjax.deformation_transfer(source_rest, source_poses, target_rest, triangles, *, anchors=None,
-                               anchor_weight=1.0)                     # -> (K, V, 3)
+    # the method
     model = ctjax.CharacterTransfer.fit(rest, triangles, rough_train, fine_train, *, regions=None, ...)
     out = model.transfer(rough_inputs)                                 # -> (K, V, 3)
+    ctjax.deformation_transfer(source_rest, source_poses, target_rest, triangles, *, anchors=None,
+                               anchor_weight=1.0)                     # -> (K, V, 3)
+    # the pure functions
     out, info = ctjax.character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions)
-    out = model.transfer(rough_inputs, sharding="auto")                # batch over devices (docs/scale.md)
+    # scale-out (docs/scale.md)
+    out = model.transfer(rough_inputs, sharding="auto")                # batch over devices
     outs = ctjax.sweep(model, rough_inputs, coefficient_sets)          # (S, K, V, 3), S over devices
     out = ctjax.transfer_vertex_sharded(ctjax.vertex_sharded(model), rough_inputs)   # one mesh over devices
+
+``import ctjax`` imports nothing heavy: each name is imported from its floor module on first use
+(PEP 562), so ``import ctjax`` alone does not import JAX (the command line's ``--help`` stays fast).
 """
 
-from ._base import precision as _config  # noqa: F401  (float64 and XLA flags, before anything touches JAX)
-from ._base.errors import InputError as InputError
-from ._base.errors import SolverError as SolverError
-from ._base.precision import default_dtype as default_dtype
-from ._base.render import render_error_maps as render_error_maps
-from ._base.render import render_regions as render_regions
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
 from ._base.version import __version__ as __version__
-from ._demo.facegen import DemoScenario as DemoScenario
-from ._demo.facegen import FaceRig as FaceRig
-from ._demo.facegen import make_character_rig as make_character_rig
-from ._demo.facegen import make_demo_scenario as make_demo_scenario
-from ._demo.facegen import make_source_rig as make_source_rig
-from ._linalg.rotation import polar as polar
-from ._model.model import CharacterTransfer as CharacterTransfer
-from ._pipelines.correspond import Correspondence as Correspondence
-from ._pipelines.correspond import correspond as correspond
-from ._pipelines.ct import CTInfo as CTInfo
-from ._pipelines.ct import character_transfer as character_transfer
-from ._pipelines.dt import deformation_transfer as deformation_transfer
-from ._pipelines.flips import FlipReport as FlipReport
-from ._pipelines.flips import turned_over as turned_over
-from ._research.ebfr import ExampleBasedRigging as ExampleBasedRigging
-from ._research.ebfr import ebfr_blendshapes as ebfr_blendshapes
-from ._rigs.io import load_rig as load_rig
-from ._rigs.io import save_rig as save_rig
-from ._rigs.rig import Rig as Rig
-from ._rigs.rig import RigError as RigError
-from ._rigs.rig import triangulate as triangulate
-from ._scale.shard import gather as gather
-from ._scale.shard import global_batch as global_batch
-from ._scale.shard import sweep as sweep
-from ._scale.shard import transfer_vertex_sharded as transfer_vertex_sharded
-from ._scale.shard import vertex_sharded as vertex_sharded
-from ._solve.system import SolveInfo as SolveInfo
-from ._stages.blend import blend_one as blend_one
-from ._stages.segment import segment as segment
+
+# name -> the module (relative to this package) that defines it, tier by tier
+_TIERS: dict[str, dict[str, str]] = {
+    "the method": {
+        "CharacterTransfer": "_model.model",
+        "deformation_transfer": "_pipelines.dt",
+        "correspond": "_pipelines.correspond",
+        "Correspondence": "_pipelines.correspond",
+        "ExampleBasedRigging": "_research.ebfr",
+        "turned_over": "_pipelines.flips",
+        "repair_flips": "_pipelines.flips",
+        "FlipReport": "_pipelines.flips",
+        "InputError": "_base.errors",
+        "SolverError": "_base.errors",
+        "default_dtype": "_base.precision",
+    },
+    "the pure functions": {
+        "character_transfer": "_pipelines.ct",
+        "CTInfo": "_pipelines.ct",
+        "ebfr_blendshapes": "_research.ebfr",
+        "segment": "_stages.segment",
+        "blend_one": "_stages.blend",
+        "polar": "_linalg.rotation",
+        "SolveInfo": "_solve.system",
+    },
+    "rigs and I/O": {
+        "Rig": "_rigs.rig",
+        "load_rig": "_rigs.io",
+        "save_rig": "_rigs.io",
+        "triangulate": "_rigs.rig",
+        "RigError": "_rigs.rig",
+    },
+    "research": {
+        "Estimator": "_research.learn",
+        "fit_estimator": "_research.learn",
+        "least_squares_coefficients": "_research.learn",
+        "optimise_coefficients": "_research.learn",
+        "held_out_data": "_research.learn",
+        "held_out_tasks": "_research.learn",
+        "mean_rmse": "_research.learn",
+        "vertex_rmse": "_research.learn",
+        "region_rmse": "_research.learn",
+        "task_loss": "_research.learn",
+        "learn_shrink": "_research.shrink",
+        "gain_field": "_stages.amplitude",
+        "amplify": "_stages.amplitude",
+    },
+    "scale-out": {
+        "sweep": "_scale.shard",
+        "gather": "_scale.shard",
+        "global_batch": "_scale.shard",
+        "vertex_sharded": "_scale.shard",
+        "transfer_vertex_sharded": "_scale.shard",
+    },
+    "the demo data": {
+        "make_demo_scenario": "_demo.facegen",
+        "DemoScenario": "_demo.facegen",
+        "FaceRig": "_demo.facegen",
+        "make_source_rig": "_demo.facegen",
+        "make_character_rig": "_demo.facegen",
+        "render_error_maps": "_base.render",
+        "render_regions": "_base.render",
+    },
+}
+_WHERE = {name: module for tier in _TIERS.values() for name, module in tier.items()}
+
+__all__ = [
+    "__version__",
+    # the method
+    "CharacterTransfer", "deformation_transfer", "correspond", "Correspondence", "ExampleBasedRigging",
+    "turned_over", "repair_flips", "FlipReport", "InputError", "SolverError", "default_dtype",
+    # the pure functions
+    "character_transfer", "CTInfo", "ebfr_blendshapes", "segment", "blend_one", "polar", "SolveInfo",
+    # rigs and I/O
+    "Rig", "load_rig", "save_rig", "triangulate", "RigError",
+    # research: estimators, the per-test upper bound, held-out tasks, losses, the amplitude
+    "Estimator", "fit_estimator", "least_squares_coefficients", "optimise_coefficients", "held_out_data",
+    "held_out_tasks", "mean_rmse", "vertex_rmse", "region_rmse", "task_loss", "learn_shrink", "gain_field",
+    "amplify",
+    # scale-out
+    "sweep", "gather", "global_batch", "vertex_sharded", "transfer_vertex_sharded",
+    # the demo data
+    "make_demo_scenario", "DemoScenario", "FaceRig", "make_source_rig", "make_character_rig",
+    "render_error_maps", "render_regions",
+]
+
+
+def __getattr__(name: str):
+    """Import a public name from its floor module on first use, and keep it."""
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'ctjax' has no attribute {name!r}")
+    importlib.import_module("._base.precision", __name__)  # ctjax's dtype policy before any other floor
+    value = getattr(importlib.import_module("." + module, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
+
+if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
+    from ._base.errors import InputError as InputError
+    from ._base.errors import SolverError as SolverError
+    from ._base.precision import default_dtype as default_dtype
+    from ._base.render import render_error_maps as render_error_maps
+    from ._base.render import render_regions as render_regions
+    from ._demo.facegen import DemoScenario as DemoScenario
+    from ._demo.facegen import FaceRig as FaceRig
+    from ._demo.facegen import make_character_rig as make_character_rig
+    from ._demo.facegen import make_demo_scenario as make_demo_scenario
+    from ._demo.facegen import make_source_rig as make_source_rig
+    from ._linalg.rotation import polar as polar
+    from ._model.model import CharacterTransfer as CharacterTransfer
+    from ._pipelines.correspond import Correspondence as Correspondence
+    from ._pipelines.correspond import correspond as correspond
+    from ._pipelines.ct import CTInfo as CTInfo
+    from ._pipelines.ct import character_transfer as character_transfer
+    from ._pipelines.dt import deformation_transfer as deformation_transfer
+    from ._pipelines.flips import FlipReport as FlipReport
+    from ._pipelines.flips import repair_flips as repair_flips
+    from ._pipelines.flips import turned_over as turned_over
+    from ._research.ebfr import ExampleBasedRigging as ExampleBasedRigging
+    from ._research.ebfr import ebfr_blendshapes as ebfr_blendshapes
+    from ._research.learn import Estimator as Estimator
+    from ._research.learn import fit_estimator as fit_estimator
+    from ._research.learn import held_out_data as held_out_data
+    from ._research.learn import held_out_tasks as held_out_tasks
+    from ._research.learn import least_squares_coefficients as least_squares_coefficients
+    from ._research.learn import mean_rmse as mean_rmse
+    from ._research.learn import optimise_coefficients as optimise_coefficients
+    from ._research.learn import region_rmse as region_rmse
+    from ._research.learn import task_loss as task_loss
+    from ._research.learn import vertex_rmse as vertex_rmse
+    from ._research.shrink import learn_shrink as learn_shrink
+    from ._rigs.io import load_rig as load_rig
+    from ._rigs.io import save_rig as save_rig
+    from ._rigs.rig import Rig as Rig
+    from ._rigs.rig import RigError as RigError
+    from ._rigs.rig import triangulate as triangulate
+    from ._scale.shard import gather as gather
+    from ._scale.shard import global_batch as global_batch
+    from ._scale.shard import sweep as sweep
+    from ._scale.shard import transfer_vertex_sharded as transfer_vertex_sharded
+    from ._scale.shard import vertex_sharded as vertex_sharded
+    from ._solve.system import SolveInfo as SolveInfo
+    from ._stages.amplitude import amplify as amplify
+    from ._stages.amplitude import gain_field as gain_field
+    from ._stages.blend import blend_one as blend_one
+    from ._stages.segment import segment as segment

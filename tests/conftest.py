@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from hypothesis import settings
 
-import ctjax  # noqa: F401  (turns on float64 before any test touches JAX)
+import ctjax._base.precision  # noqa: F401  (turns on float64 before any test touches JAX; `import ctjax` is lazy)
 
 # CI must give the same verdict on the same commit: property tests draw a fixed sequence of examples by
 # default. `HYPOTHESIS_PROFILE=explore pytest ...` searches fresh random examples (and more of them).
