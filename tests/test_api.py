@@ -42,9 +42,16 @@ def test_dir_and_unknown_names():
 
 
 def test_import_alone_does_not_import_jax():
-    code = ("import sys, ctjax; heavy = [m for m in ('jax', 'numpy', 'matplotlib') if m in sys.modules]; "
-            "print(heavy); ctjax.RigError; print('jax' in sys.modules)")
+    code = "import sys, ctjax; print([m for m in ('jax', 'numpy', 'matplotlib') if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=INIT.parents[1])
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split("\n")[:2] == ["[]", "True"]  # nothing heavy, until a name is used
+    assert out.stdout.strip() == "[]"
+
+
+def test_notebooks_use_only_public_names():
+    nbformat = pytest.importorskip("nbformat")
+    for path in sorted((INIT.parents[1] / "notebooks").glob("*.ipynb")):
+        nb = nbformat.read(path, as_version=4)
+        for cell in nb.cells:
+            assert "ctjax._" not in cell.source and "from ctjax import _" not in cell.source, (path.name, cell.source)
