@@ -206,3 +206,56 @@ def test_unanchored_component_is_a_clear_solver_error(anchors, message, capfd):
     assert e.value.__cause__ is None and "Traceback" not in capfd.readouterr().err
     out = ctjax.deformation_transfer(rest, pose, rest, tris, anchors=[0, 16], solver="direct")  # one per component
     assert np.all(np.isfinite(out)) and np.abs(out - rest).max() < 10
+
+
+def test_rig_error_is_an_input_error():
+    from ctjax._rigs.rig import RigError
+
+    assert ctjax.RigError is RigError and issubclass(RigError, InputError)
+    with pytest.raises(InputError, match="polygons must have shape"):
+        ctjax.triangulate(np.zeros((3, 2), np.int64))
+
+
+def test_stage_arguments_raise_input_errors(t):
+    """``segment``, ``blend_one`` and the vertex solve name a bad option with an InputError."""
+    from ctjax._solve.solve import solve
+
+    disp = t.rough_train - t.rest
+    with pytest.raises(InputError, match="levels must be >= 0"):
+        ctjax.segment(t.rest, t.tris, disp, levels=-1)
+    with pytest.raises(InputError, match="lambdas has 1 values"):
+        ctjax.segment(t.rest, t.tris, disp, levels=2, lambdas=(1.0,))
+    eye = np.broadcast_to(np.eye(3), (2, 3, 3))
+    with pytest.raises(InputError, match="blend must be one of"):
+        ctjax.blend_one(np.zeros((2, 3)), np.zeros((2, 3, 3)), eye, np.ones(2), blend="cubic")
+    with pytest.raises(InputError, match="solver must be 'cg' or 'direct'"):
+        solve(None, None, None, None, "lu")
+
+
+def test_coefficient_root_find_failure_is_reported():
+    """The KKT root find's result code reaches the caller: 0 where it converged, non-zero where it
+    could not (non-finite normal equations), and ``check_coefficients`` names the input and region."""
+    from ctjax._stages.coefficients import check_coefficients, region_coefficients
+
+    rng = np.random.default_rng(0)
+    b = rng.normal(size=(2, 30, 3))                              # R = 2 regions, M = 3 examples
+    h = np.einsum("rvm,rvn->rmn", b, b)
+    g = np.einsum("rvm,kv->krm", b, rng.normal(size=(2, 30)))   # K = 2 inputs
+    w, result = region_coefficients(h, g, (0.0, 1.0), return_result=True)
+    assert w.shape == (2, 2, 3) and result.shape == (2, 2)
+    np.testing.assert_array_equal(np.asarray(result), 0)
+    check_coefficients(result, "test")  # converged: no error
+    g_bad = g.copy()
+    g_bad[1, 0, 2] = np.nan
+    _, result = region_coefficients(h, g_bad, (0.0, 1.0), return_result=True)
+    result = np.asarray(result)
+    assert result[1, 0] != 0 and result[0].sum() == 0 and result[1, 1] == 0
+    with pytest.raises(ctjax.SolverError, match="test: the blending coefficients of input 1, region 0"):
+        check_coefficients(result, "test")
+
+
+def test_transfer_info_carries_coefficient_results(t):
+    m = fit(t)
+    _, info = m.transfer(t.inputs, return_info=True)
+    assert info.coefficients_result.shape == info.coefficients.shape[:2]
+    np.testing.assert_array_equal(np.asarray(info.coefficients_result), 0)

@@ -84,7 +84,8 @@ def test_grad_active_bound_coefficient_is_clamped(setup):
 
     h = jnp.array([[2.0, 0.3], [0.3, 1.0]])
     g = jnp.array([-1.0, 0.5])  # unconstrained solution has w0 < 0 → clamped at 0
-    w, free = box_lsq_one(h, g, 0.0, 1.0)
+    w, free, result = box_lsq_one(h, g, 0.0, 1.0)
+    assert int(result) == 0  # the KKT root find converged
     assert float(w[0]) == 0.0 and 0 < float(w[1]) < 1
     jac = jax.jacobian(lambda g: box_lsq_one(h, g, 0.0, 1.0)[0])(g)
     np.testing.assert_allclose(np.asarray(jac), [[0.0, 0.0], [0.0, 1.0]], atol=1e-12)

@@ -28,6 +28,8 @@ from matplotlib.collections import PolyCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
+from .errors import InputError
+
 __all__ = ["render_error_maps", "render_regions"]
 
 _LIGHT = np.array([0.35, 0.45, 1.0]) / np.linalg.norm([0.35, 0.45, 1.0])
@@ -130,11 +132,11 @@ def render_error_maps(
         p = np.asarray(p, dtype=np.float64)
         p = p[None] if p.ndim == 2 else p
         if p.shape != truth.shape:
-            raise ValueError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
+            raise InputError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
         preds[name] = p
     k = truth.shape[0]
     if row_titles is not None and len(row_titles) != k:
-        raise ValueError(f"{len(row_titles)} row titles for {k} shapes")
+        raise InputError(f"{len(row_titles)} row titles for {k} shapes")
     errors = {name: np.linalg.norm(p - truth, axis=-1) for name, p in preds.items()}  # (K, V) each
     top = max([float(e.max()) for e in errors.values()] + [1e-6]) if vmax is None else float(vmax)
     norm = Normalize(0.0, top)
@@ -199,9 +201,9 @@ def render_regions(
     levels = [np.asarray(r) for r in regions_per_level]
     for r in levels:
         if r.shape != (len(tris),):
-            raise ValueError(f"regions of shape {r.shape}, expected ({len(tris)},)")
+            raise InputError(f"regions of shape {r.shape}, expected ({len(tris)},)")
     if titles is not None and len(titles) != len(levels):
-        raise ValueError(f"{len(titles)} titles for {len(levels)} levels")
+        raise InputError(f"{len(titles)} titles for {len(levels)} levels")
     cm = colormaps[cmap]
     # A listed (qualitative) colormap: index its colours; a continuous one: sample 20 colours.
     palette = np.asarray(getattr(cm, "colors", cm(np.linspace(0.0, 1.0, 20))))[:, :3]

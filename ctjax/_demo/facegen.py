@@ -40,6 +40,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from .._base.errors import InputError
+
 __all__ = [
     "EXPRESSION_NAMES",
     "TRAIN_COMBINATIONS",
@@ -175,11 +177,11 @@ def _nodes(keys, h):
 def _spacing(resolution) -> float:
     if isinstance(resolution, str):
         if resolution not in _RESOLUTIONS:
-            raise ValueError(f"resolution must be one of {sorted(_RESOLUTIONS)} or a spacing in cm, got {resolution!r}")
+            raise InputError(f"resolution must be one of {sorted(_RESOLUTIONS)} or a spacing in cm, got {resolution!r}")
         return _RESOLUTIONS[resolution]
     h = float(resolution)
     if not 0.15 <= h <= 0.6:
-        raise ValueError(f"grid spacing must be in [0.15, 0.6] cm, got {h}")
+        raise InputError(f"grid spacing must be in [0.15, 0.6] cm, got {h}")
     return h
 
 
@@ -500,7 +502,7 @@ def _expression(name, topo, build, motion, p_rest, x_rest, normals):
     if name.startswith("noseSneer"):
         dp = _pull(p_rest, (side * 1.1, -0.1), 90.0 - side * 10.0, motion.sneer, 1.6, 1.1)
         return surf(p_rest + dp)
-    raise ValueError(f"unknown expression {name!r}")
+    raise InputError(f"unknown expression {name!r}")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -535,7 +537,7 @@ class FaceRig:
         object.__setattr__(self, "seams", types.MappingProxyType(seams))
         v = self.rest.shape[0]
         if self.rest.shape != (v, 3) or self.shapes.shape != (len(self.names), v, 3):
-            raise ValueError(f"rest {self.rest.shape} / shapes {self.shapes.shape} / {len(self.names)} names disagree")
+            raise InputError(f"rest {self.rest.shape} / shapes {self.shapes.shape} / {len(self.names)} names disagree")
 
     def mix(self, weights) -> np.ndarray:
         """Blend expressions linearly: ``rest + Σ_k w_k (shapes_k - rest)``.

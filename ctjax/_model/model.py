@@ -19,7 +19,7 @@ from .._solve.solve import check_solve, resolve_solver
 from .._solve.system import PoissonSystem
 from .._stages.amplitude import amplify, gain_field
 from .._stages.blend import BLENDS
-from .._stages.coefficients import region_membership
+from .._stages.coefficients import check_coefficients, region_membership
 from .._stages.mapping import MappingBasis, check_mappings
 from .._stages.segment import segment
 
@@ -256,6 +256,7 @@ class CharacterTransfer(eqx.Module):
             raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
         out, info = self.transfer_jax(jnp.asarray(x), coef, anchors=fixed, anchor_weight=weight, solver=solver,
                                       blend=blend)
+        check_coefficients(info.coefficients_result, "transfer")
         check_solve(info.solve, "transfer")
         out = np.asarray(out)
         out = out[0] if single else out

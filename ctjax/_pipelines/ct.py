@@ -36,12 +36,14 @@ def fit_basis(rest: Float[Array, "V 3"], rough_train, fine_train, tris) -> Mappi
 
 
 class CTInfo(eqx.Module):
-    """Per-call information: ``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)`` bool, and the solve's
-    :class:`SolveInfo`."""
+    """Per-call information: ``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)`` bool, the solve's
+    :class:`SolveInfo`, and ``coefficients_result`` ``(K, R)``: the coefficient root finds' result
+    codes (0 = converged, and always 0 for coefficients given by hand; see ``check_coefficients``)."""
 
     coefficients: Float[Array, "K R M"]
     anchors: Bool[Array, "K V"]
     solve: SolveInfo
+    coefficients_result: Int[Array, "K R"]
 
 
 def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, " T"],
@@ -80,11 +82,13 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
     squares. No input checks: this is the jit/vmap/grad core; the public functions check first."""
     if coefficients is None:
         h, g = normal_equations(membership, rest, rough_train, inputs)
-        coefficients = region_coefficients(h, g, bounds)
+        coefficients, result = region_coefficients(h, g, bounds, return_result=True)
+    else:
+        result = jnp.zeros(coefficients.shape[:-1], jnp.int32)
     rhs = blended_rhs(system, basis, regions, coefficients, inputs, blend)
     a = anchor_weights(inputs - rest, fixed_anchors, system.topology.orphans, anchor_weight)
     x, sinfo = solve(system, a, rhs + a[..., None] * inputs, inputs, solver)
-    return x, CTInfo(coefficients=coefficients, anchors=a > 0, solve=sinfo)
+    return x, CTInfo(coefficients=coefficients, anchors=a > 0, solve=sinfo, coefficients_result=result)
 
 
 def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions, *, coefficients=None,

@@ -30,10 +30,12 @@ from typing import Any
 
 import numpy as np
 
+from .._base.errors import InputError
+
 __all__ = ["Rig", "RigError", "triangulate"]
 
 
-class RigError(ValueError):
+class RigError(InputError):
     """A rig (or a rig file) is malformed. The message names the file (when known) and the problem."""
 
 
@@ -60,7 +62,7 @@ def triangulate(polygons: np.ndarray) -> np.ndarray:
     """
     polygons = np.asarray(polygons)
     if polygons.ndim != 2 or polygons.shape[1] < 3:
-        raise ValueError(f"polygons must have shape (P, K>=3), got {polygons.shape}")
+        raise InputError(f"polygons must have shape (P, K>=3), got {polygons.shape}")
     first = np.broadcast_to(polygons[:, :1], polygons[:, 1:-1].shape)
     fans = np.stack([first, polygons[:, 1:-1], polygons[:, 2:]], axis=-1)  # (P, K-2, 3)
     keep = polygons[:, 2:] >= 0  # (P, K-2): fan triangle k exists when vertex k+2 does

@@ -41,6 +41,7 @@ from .._base.errors import InputError
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._stages.blend import BLENDS
+from .._stages.coefficients import check_coefficients
 
 __all__ = ["batch_sharding", "gather", "global_batch", "resolve_shard_solver", "sweep", "transfer_sharded",
            "transfer_vertex_sharded", "vertex_sharded"]
@@ -314,6 +315,7 @@ def _trimmed(tree, n: int, mesh: Mesh):
 
 def _finish(out, info, n: int, n_padded: int, mesh: Mesh, what: str):
     # Every process reads the whole (K, 3) solve report and raises the same SolverError.
+    check_coefficients(_report(info.coefficients_result, mesh), what)
     check_solve(_report(info.solve, mesh), what)
     if n_padded != n:
         out, info = _trimmed((out, info), n, mesh)
@@ -503,5 +505,6 @@ def transfer_vertex_sharded(sharded_model, rough_inputs, coefficients=None, *, a
     if coefficients is not None:
         c = jax.device_put(_check_coefficients(m, coefficients, (k,), dtype), _replicated(mesh))
     out, info = _vertex_program(mesh, axis, n_v, n_t, blend)(m, xs, c)
+    check_coefficients(info.coefficients_result, "transfer")
     check_solve(jax.tree.map(np.asarray, info.solve), "transfer")
     return (out, info) if return_info else out

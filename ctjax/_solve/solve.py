@@ -52,4 +52,4 @@ def solve(system: PoissonSystem, anchor_w, rhs, x0, solver: str):
         return solve_cg(system, anchor_w, rhs, x0)
     if solver == "direct":
         return solve_direct(system, anchor_w, rhs)
-    raise ValueError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
+    raise InputError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._base.errors import InputError
 from .._linalg import soa
 from .._linalg.rotation import quat_exp, quat_mul, quat_to_matrix, sym_exp
 
@@ -27,7 +28,7 @@ def blend_one(rot_log: Float[Array, "M 3"], stretch_log: Float[Array, "M 3 3"], 
               w: Float[Array, " M"], blend: str = "slerp") -> Float[Array, "3 3"]:
     """The blended mapping of one triangle. ``w``: shape ``(M,)``; vmap over triangles and shapes."""
     if blend not in BLENDS:
-        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
+        raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
     if blend == "linear":
         eye = jnp.eye(3, dtype=g.dtype)
         return eye + jnp.einsum("m,mij->ij", w, g - eye)
@@ -161,7 +162,7 @@ def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Ma
     arrays ``(..., T)`` (``wm[m][..., i]``: example m's weight at triangle i); returns ``G[i][j]``,
     each ``(..., T)``. Same values as :func:`blend_one` per triangle."""
     if blend not in BLENDS:
-        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
+        raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
     n_m = len(wm)
     if blend == "linear":
         return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [basis.g[m][i][j] - (1.0 if i == j else 0.0)

@@ -21,6 +21,10 @@ gradient vanishes at the solution, which is false where a bound is active. The d
    clamped coefficients, ``H_ff⁻¹ (dg_f − dH_f· w)`` for the free ones (one-sided at a weakly
    active bound, where the exact derivative does not exist).
 
+The root find's result code (0 = converged) is returned beside the coefficients, never dropped:
+under ``jit`` nothing can raise, so the pipelines carry it in their info object and
+:func:`check_coefficients` turns a failure into a :class:`SolverError` at the NumPy boundary.
+
 A region where a training example does not move (a zero column of ``B``) is made well posed by a
 relative Tikhonov term of 1e-15 on ``H``: that coefficient is 0 (a region where every rough
 example is zero gets ``w = 0``).
@@ -34,8 +38,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
+from .._base.errors import SolverError
 from .._linalg import dense
 
 MAX_ENUMERATED = 6
@@ -118,8 +123,9 @@ def _kkt(w, args):
 
 
 def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, " M"], lo: float,
-                hi: float) -> tuple[Float[Array, " M"], Float[Array, " M"]]:
-    """Exact minimiser of ``½ wᵀHw − gᵀw`` over ``lo ≤ w ≤ hi`` for one region, and its free mask.
+                hi: float) -> tuple[Float[Array, " M"], Float[Array, " M"], Int[Array, ""]]:
+    """Exact minimiser of ``½ wᵀHw − gᵀw`` over ``lo ≤ w ≤ hi`` for one region, its free mask, and
+    the KKT root find's result code (0 = converged; optimistix's ``RESULTS`` otherwise).
 
     Differentiable in ``h`` and ``g`` (see the module docstring). vmap over regions and inputs."""
     h = _regularise(h)
@@ -130,12 +136,25 @@ def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, " M"], lo: float,
                          adjoint=optx.ImplicitAdjoint(), throw=False, max_steps=16)
     # The root is exact after one Newton step from w0; clip only rounding at the bounds.
     w = jnp.where(free > 0, sol.value, c)
-    return w, free
+    return w, free, jnp.asarray(sol.result._value, jnp.int32)
 
 
-def region_coefficients(h: Float[Array, "R M M"], g: Float[Array, "K R M"],
-                        bounds: tuple[float, float]) -> Float[Array, "K R M"]:
-    """Box-constrained coefficients of every region for every input: ``(K, R, M)``."""
+def region_coefficients(h: Float[Array, "R M M"], g: Float[Array, "K R M"], bounds: tuple[float, float], *,
+                        return_result: bool = False):
+    """Box-constrained coefficients of every region for every input: ``(K, R, M)``; with
+    ``return_result``, also the root finds' result codes ``(K, R)`` (0 = converged)."""
     lo, hi = bounds
-    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi)[0], in_axes=(0, 0)), in_axes=(None, 0))
-    return f(h, g)
+    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi), in_axes=(0, 0)), in_axes=(None, 0))
+    w, _, result = f(h, g)
+    return (w, result) if return_result else w
+
+
+def check_coefficients(result: Int[Array, "K R"], what: str) -> None:
+    """Raise :class:`SolverError` when a coefficient root find failed (outside jit): ``result`` is
+    the ``(K, R)`` result codes that :func:`region_coefficients` returns."""
+    result = np.asarray(result)
+    if result.any():
+        k, r = (int(v) for v in np.argwhere(result != 0)[0])
+        raise SolverError(f"{what}: the blending coefficients of input {k}, region {r} were not found (optimistix "
+                          f"result code {int(result[k, r])}); check the input and training shapes for non-finite "
+                          "or collapsed values")

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._base.errors import InputError
+
 
 def features(rest: np.ndarray, tris: np.ndarray, displacements: np.ndarray, lam: float) -> np.ndarray:
     """Per-triangle features ``[λ x_i1, λ x_i2, λ x_i3, d¹_i1, d¹_i2, d¹_i3, …, d^M_i3]``: ``(T, 9 + 9M)``.
@@ -50,9 +52,9 @@ def segment(rest: np.ndarray, tris: np.ndarray, displacements: np.ndarray, level
     split succeeds), and the ids after each level (for pictures of the tree). Region ids are the
     binary codes ``code ← 2·code + label`` relabelled in increasing order."""
     if levels < 0:
-        raise ValueError(f"levels must be >= 0, got {levels}")
+        raise InputError(f"levels must be >= 0, got {levels}")
     if len(lambdas) < levels:
-        raise ValueError(f"lambdas has {len(lambdas)} values, but levels = {levels} needs one per level")
+        raise InputError(f"lambdas has {len(lambdas)} values, but levels = {levels} needs one per level")
     rest = np.asarray(rest, np.float64)
     displacements = np.asarray(displacements, np.float64)
     code = np.zeros(len(tris), np.int64)
