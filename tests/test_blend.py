@@ -24,13 +24,14 @@ from scipy.spatial.transform import Rotation
 
 import ctjax  # noqa: F401  (float64 before anything touches JAX)
 from ctjax._linalg.rotation import quat_to_matrix
-from ctjax._stages.blend import BLENDS, blend_all, blend_one
+from ctjax._stages.blend import BLENDS, blend_one
 from ctjax._stages.mapping import decompose_one
 
 MMAX = 5  # every blend below is evaluated with 5 mappings; fewer are padded with zero weights (exact)
 
 # ---------------------------------------------------------------- helpers (tests/_jac.py)
 
+from _blend import blend_every  # noqa: E402
 from _jac import _TRANSFORMS, _ad, check_jacobians, vm  # noqa: E402,F401  (shared with the other kernel tests)
 
 
@@ -261,10 +262,10 @@ def test_slerp_equals_log_when_rotations_share_an_axis(m, seed, w):
 
 @jax.jit
 def blend_all3(rl, sl, g, w):
-    return jnp.stack([blend_all(rl, sl, g, w, b) for b in BLENDS])
+    return jnp.stack([blend_every(rl, sl, g, w, b) for b in BLENDS])
 
 
-def test_blend_all_is_blend_one_per_triangle():
+def test_component_blend_is_blend_one_per_triangle():
     rng = np.random.default_rng(9)
     t = 6
     g = random_mappings(MMAX * t, 11).reshape(t, MMAX, 3, 3)

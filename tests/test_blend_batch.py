@@ -7,10 +7,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _blend import blend_every
 from scipy.spatial.transform import Rotation
 
-from ctjax._linalg.rotation import sym_exp, sym_exp_batch
-from ctjax._stages.blend import blend_all, blend_one
+from ctjax._linalg import soa
+from ctjax._linalg.rotation import sym_exp
+from ctjax._stages.blend import _SYM, _sym_exp_soa, blend_one
 from ctjax._stages.mapping import decompose
 
 
@@ -32,7 +34,7 @@ def test_batched_blend_equals_per_triangle_kernel(blend):
     w[0, 0] = 0.0  # zero weights
     w[1, 2, :, :] = np.eye(m)[1]  # one-hot
     w = jnp.asarray(w)
-    got = blend_all(basis.rot_log, basis.stretch_log, basis.g, w, blend)
+    got = blend_every(basis.rot_log, basis.stretch_log, basis.g, w, blend)
     one = jax.vmap(lambda r, s, g, ww: blend_one(r, s, g, ww, blend), in_axes=(1, 1, 1, 0))
     want = jax.vmap(jax.vmap(lambda ww: one(basis.rot_log, basis.stretch_log, basis.g, ww)))(w)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-12)
@@ -46,7 +48,7 @@ def test_batched_blend_gradient_matches_kernel():
     w = jnp.asarray(rng.uniform(0, 1, size=(5, 3)))
     w = w.at[0].set(0.0)
     c = jnp.asarray(rng.normal(size=(5, 3, 3)))
-    f_all = lambda w: jnp.sum(blend_all(basis.rot_log, basis.stretch_log, basis.g, w) * c)  # noqa: E731
+    f_all = lambda w: jnp.sum(blend_every(basis.rot_log, basis.stretch_log, basis.g, w) * c)  # noqa: E731
     one = jax.vmap(lambda r, s, g, ww: blend_one(r, s, g, ww), in_axes=(1, 1, 1, 0))
     f_one = lambda w: jnp.sum(one(basis.rot_log, basis.stretch_log, basis.g, w) * c)  # noqa: E731
     g_all, g_one = jax.grad(f_all)(w), jax.grad(f_one)(w)
@@ -54,12 +56,15 @@ def test_batched_blend_gradient_matches_kernel():
     np.testing.assert_allclose(np.asarray(g_all), np.asarray(g_one), atol=1e-11)
 
 
-def test_sym_exp_batch_equals_sym_exp():
+def test_component_sym_exp_equals_sym_exp():
+    """The blend's batched exp (component arrays, squarings shared by the batch) equals the one-matrix
+    kernel, from 0 to norms that need several squarings."""
     rng = np.random.default_rng(2)
     a = rng.normal(size=(50, 3, 3)) * np.logspace(-12, 1.2, 50)[:, None, None]
     a = jnp.asarray(a + np.swapaxes(a, 1, 2))
     a = a.at[0].set(0.0)
-    np.testing.assert_allclose(np.asarray(sym_exp_batch(a)), np.asarray(jax.vmap(sym_exp)(a)), rtol=1e-12, atol=1e-14)
+    got = soa.join(_sym_exp_soa(tuple(a[:, i, j] for i, j in _SYM)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(jax.vmap(sym_exp)(a)), rtol=1e-12, atol=1e-14)
 
 
 @pytest.mark.parametrize("blend", ["slerp", "log", "linear"])
@@ -92,7 +97,7 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     inputs[2, tris[0]] = inputs[2, tris[0, 0]]  # triangle 0 collapsed to a point in input 2
     inputs, coef = jnp.asarray(inputs), jnp.asarray(coef)
     got = blended_rhs(system, basis, regions, coef, inputs, blend)
-    g = blend_all(basis.rot_log, basis.stretch_log, basis.g, coef[:, regions, :], blend)
+    g = blend_every(basis.rot_log, basis.stretch_log, basis.g, coef[:, regions, :], blend)
     t_in = deformation_gradients(system.rest_inv, inputs, jnp.asarray(tris))
     np.testing.assert_allclose(np.asarray(join(deformation_gradient_components(split(system.rest_inv), inputs,
                                                                                 jnp.asarray(tris)))),

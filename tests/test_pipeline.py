@@ -101,12 +101,12 @@ def test_regions_options(toy):
 
 def test_blended_mappings_have_positive_det(model, toy):
     """Invariant 6: det G > 0 for every blended mapping, for any weights in the box."""
-    from ctjax._stages.blend import blend_all
+    from _blend import blend_every
 
     rng = np.random.default_rng(1)
     for _ in range(5):
         w = jnp.asarray(rng.uniform(0, 1, size=(len(toy.tris), model.n_examples)))
-        g = blend_all(model.basis.rot_log, model.basis.stretch_log, model.basis.g, w, "slerp")
+        g = blend_every(model.basis.rot_log, model.basis.stretch_log, model.basis.g, w, "slerp")
         assert np.all(np.linalg.det(np.asarray(g)) > 0)
 
 

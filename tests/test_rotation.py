@@ -30,13 +30,19 @@ from ctjax._linalg.rotation import (
     quat_from_matrix,
     quat_log,
     quat_mul,
-    quat_pow,
     quat_to_matrix,
     spd_log,
     sym_exp,
 )
 
 EPS = np.finfo(np.float64).eps
+
+
+def quat_pow(q, t):
+    """``slerp(q_I, q, t) = q^t = exp(t · log q)``: the blend's power of a rotation, as the slerp
+    blend computes it (``quat_exp`` of a weighted ``quat_log``)."""
+    return quat_exp(t * quat_log(q))
+
 SEAM = EPS ** 0.25  # |v| (quat_log) and |r| (quat_exp) where the kernels switch to their Taylor branch
 assert jnp.zeros(()).dtype == jnp.float64
 

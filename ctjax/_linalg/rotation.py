@@ -114,11 +114,6 @@ def quat_exp(r: Float[Array, "3"]) -> Float[Array, "4"]:
     return jnp.concatenate([c[None], k * r])
 
 
-def quat_pow(q: Float[Array, "4"], t: Float[Array, ""]) -> Float[Array, "4"]:
-    """``slerp(q_I, q, t) = q^t = exp(t · log q)``, finite gradients in ``q`` and ``t`` everywhere."""
-    return quat_exp(t * quat_log(q))
-
-
 # ---------------------------------------------------------------- SPD matrix functions
 
 
@@ -173,27 +168,3 @@ def sym_exp(a: Float[Array, "3 3"], max_squarings: int = 10) -> Float[Array, "3 
         return jnp.where(i < s, e @ e, e)
 
     return jax.lax.fori_loop(0, max_squarings, square, e)
-
-
-def sym_exp_batch(a: Float[Array, "*B 3 3"], max_squarings: int = 10) -> Float[Array, "*B 3 3"]:
-    """:func:`sym_exp` for a whole batch at once, with the number of squarings shared: each matrix
-    gets its own scaling ``2^-s``, and the loop runs only to the batch's largest ``s`` (a ``cond``
-    on an unbatched count skips the rest), instead of ``max_squarings`` masked squarings each.
-    Degree-10 Taylor on ``‖b‖_F ≤ 1/4`` (truncation < 1e-14). Same values and exact derivatives.
-
-    Under a caller's ``vmap`` the count becomes batched and the ``cond`` a select: still correct."""
-    nrm = jax.lax.stop_gradient(jnp.sqrt(jnp.sum(a * a, axis=(-2, -1))))
-    s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(nrm, 1e-300) / 0.25)), 0, max_squarings)
-    b = a * (2.0 ** (-s))[..., None, None]
-    eye = jnp.eye(3, dtype=a.dtype)
-    e = jnp.broadcast_to(eye, a.shape)
-    for k in range(10, 0, -1):
-        e = eye + (b @ e) / k
-    n = jnp.max(s)
-
-    def step(e, i):
-        sq = lambda e: jnp.where((i < s)[..., None, None], e @ e, e)  # noqa: E731
-        return jax.lax.cond(i < n, sq, lambda e: e, e), None
-
-    e, _ = jax.lax.scan(step, e, jnp.arange(max_squarings))
-    return e

@@ -108,9 +108,12 @@ def _sym_mul(a, b):
 
 
 def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
-    """``exp`` of symmetric matrices given as 6-tuples of ``(..., T)`` arrays: the algorithm of
-    :func:`~ctjax._linalg.rotation.sym_exp_batch` (degree-10 Taylor on ``‖b‖ ≤ 1/4``, batch-shared number of
-    squarings), in structure-of-arrays form."""
+    """``exp`` of symmetric matrices given as 6-tuples of ``(..., T)`` arrays, in structure-of-arrays
+    form: :func:`~ctjax._linalg.rotation.sym_exp`'s scaling and squaring, with each matrix scaled by
+    its own ``2^-s`` to ``‖b‖_F ≤ 1/4``, a degree-10 Taylor polynomial (truncation < 1e-14), and the
+    number of squarings shared by the batch: the loop runs only to the batch's largest ``s`` (a
+    ``cond`` on an unbatched count skips the rest; under a caller's ``vmap`` it becomes a select,
+    still correct)."""
     axx, ayy, azz, axy, axz, ayz = a
     nrm = jax.lax.stop_gradient(jnp.sqrt(axx**2 + ayy**2 + azz**2 + 2 * (axy**2 + axz**2 + ayz**2)))
     s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(nrm, 1e-300) / 0.25)), 0, max_squarings)
@@ -171,11 +174,3 @@ def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Ma
     r = _rotation_soa(basis.rot, wm, blend)
     a = tuple(_wsum(wm, [basis.stretch[m][k] for m in range(n_m)]) for k in range(6))
     return soa.matmul(r, _sym_exp_soa(a))
-
-
-def blend_all(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"], g: Float[Array, "M T 3 3"],
-              w: Float[Array, "*K T M"], blend: str = "slerp") -> Float[Array, "*K T 3 3"]:
-    """Blend every triangle (of every input): ``w[..., i, :]`` are the weights of triangle ``i``'s
-    region. Same result as :func:`blend_one` per triangle, computed on component arrays."""
-    return soa.join(blend_components(basis_components(rot_log, stretch_log, g),
-                                     [w[..., m] for m in range(w.shape[-1])], blend))
