@@ -443,6 +443,51 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
             markers nearest to the folded triangles); meshes whose normals never agree.
     """
     t_start = time.perf_counter()
+    src, s_tris, tgt, t_tris, m, labels = _checked_meshes(source_rest, source_triangles, target_rest,
+                                                          target_triangles, markers)
+    params = {"w_smooth": check.positive(w_smooth, "w_smooth"), "w_identity": check.positive(w_identity, "w_identity"),
+              "w_closest": [check.positive(w, "w_closest") for w in w_closest], "iterations": int(iterations),
+              "normalise": bool(normalise), "unit": float(_mean_edge(tgt, t_tris) if normalise else 1.0),
+              "radius": float(check.positive(radius, "radius")), "k_candidates": int(k_candidates),
+              "max_flipped": int(max_flipped)}
+    if params["iterations"] < 1 or params["k_candidates"] < 1 or params["max_flipped"] < 0:
+        raise InputError("iterations and k_candidates must be ≥ 1, max_flipped ≥ 0")
+    used = _check_components(s_tris, len(src), m)
+    unit = params["unit"]
+    ls = _StagedSystem.build(src / unit, s_tris, m[:, 0], tgt[m[:, 1]] / unit, used, params["w_smooth"],
+                             params["w_identity"])
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    x = ls.solve(0.0, None, None)
+    timings["stage1_s"] = time.perf_counter() - t0
+    flipped = _check_folds(ls.folded(x), src, s_tris, m, labels, params["max_flipped"])
+    t0 = time.perf_counter()
+    x, history = _closest_point_stages(ls, x, s_tris, tgt / unit, t_tris, used, params)
+    timings["stage2_s"] = time.perf_counter() - t0
+
+    deformed = x[:len(src)] * unit
+    t0 = time.perf_counter()
+    s_fn, s_tree = _face_normals(deformed, s_tris), cKDTree(deformed[s_tris].mean(1))
+    pairs, direct, n_fallback, n_incompatible = _triangle_pairs(s_fn, s_tree, tgt, t_tris, params["radius"],
+                                                               params["k_candidates"])
+    v_tri, v_w, v_valid = _vertex_points(tgt, t_tris, deformed, s_tris, s_fn, s_tree, params["k_candidates"])
+    timings["pairs_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_start
+
+    counts = np.bincount(pairs[:, 1], minlength=len(t_tris))
+    stats = {**timings, "markers": int(len(m)), "flipped_stage1": int(flipped.size),
+             "flipped_final": int(ls.folded(x).size), "closest_steps": history, "coverage": float(direct.mean()),
+             "fallback": n_fallback, "fallback_incompatible": n_incompatible,
+             "pairs": int(len(pairs)), "pairs_per_target_mean": float(counts.mean()),
+             "pairs_per_target_max": int(counts.max()), "vertex_points_invalid": int((~v_valid).sum()),
+             "marker_residual": float(np.abs(deformed[m[:, 0]] - tgt[m[:, 1]]).max())}
+    return Correspondence(pairs=pairs, direct=direct, deformed_source=deformed, source_triangles=s_tris,
+                          target_rest=tgt, target_triangles=t_tris, vertex_triangle=v_tri, vertex_weights=v_w,
+                          markers=m, params=params, stats=stats)
+
+
+def _checked_meshes(source_rest, source_triangles, target_rest, target_triangles, markers):
+    """The two rest meshes (int64 triangles) and the markers, checked; with a label per marker."""
     src = check.vertices(source_rest, "source_rest")
     tgt = check.vertices(target_rest, "target_rest")
     s_tris = check.triangles(source_triangles, len(src), "source_triangles").astype(np.int64)
@@ -452,12 +497,12 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
     m, labels = _check_markers(markers, len(src), len(tgt))
     _check_spread(src[m[:, 0]], "source")
     _check_spread(tgt[m[:, 1]], "target")
-    w_smooth = check.positive(w_smooth, "w_smooth")
-    w_identity = check.positive(w_identity, "w_identity")
-    w_closest = tuple(check.positive(w, "w_closest") for w in w_closest)
-    if int(iterations) < 1 or int(k_candidates) < 1 or int(max_flipped) < 0:
-        raise InputError("iterations and k_candidates must be ≥ 1, max_flipped ≥ 0")
-    n_s, t_s = len(src), len(s_tris)
+    return src, s_tris, tgt, t_tris, m, labels
+
+
+def _check_components(s_tris: np.ndarray, n_s: int, m: np.ndarray) -> np.ndarray:
+    """The source vertices a triangle uses ``(Vs,)`` bool, after checking that every connected
+    component of the source has a marker (else its position is undetermined)."""
     used = np.zeros(n_s, bool)
     used[s_tris.reshape(-1)] = True
     n_comp, comp = _components(s_tris, n_s)
@@ -469,54 +514,74 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
         raise InputError(f"markers: the source mesh has {n_comp} connected components and component {c} "
                          f"({int((comp == c).sum())} vertices, vertex {lonely[0]} among them) has no marker; its "
                          "position is undetermined (give it a marker or remove it)")
+    return used
 
-    h_target = _mean_edge(tgt, t_tris)
-    unit = h_target if normalise else 1.0
-    src_n, tgt_n = src / unit, tgt / unit
-    radius = check.positive(radius, "radius")
 
-    # Unknowns: Vs vertices then Ts fourth vertices, one column each (coordinates share the matrix).
-    n_unk = n_s + t_s
-    a = _frame_coefficients(src_n, s_tris)  # (Ts, 3, 4)
-    cols = np.concatenate([s_tris, n_s + np.arange(t_s)[:, None]], axis=1)
-    nb = _edge_neighbours(s_tris)
-    a_s = _rows_matrix(a[nb[:, 0]], cols[nb[:, 0]], n_unk) - _rows_matrix(a[nb[:, 1]], cols[nb[:, 1]], n_unk)
-    a_i = _rows_matrix(a, cols, n_unk)
-    b_i = np.tile(np.eye(3), (t_s, 1))  # (3 Ts, 3): row 3t+k, coordinate c: δ_kc
-    base = (w_smooth * (a_s.T @ a_s) + w_identity * (a_i.T @ a_i)).tocsr()
-    r_base = w_identity * (a_i.T @ b_i)
-    known = m[:, 0]
-    known_val = tgt_n[m[:, 1]]
-    free = np.setdiff1d(np.arange(n_unk), known)
-    fixed_vertex_free = np.setdiff1d(np.flatnonzero(~used), known)  # unused source vertices: keep at rest
-    if fixed_vertex_free.size:
-        known = np.concatenate([known, fixed_vertex_free])
-        known_val = np.concatenate([known_val, src_n[fixed_vertex_free]])
-        free = np.setdiff1d(free, fixed_vertex_free)
+@dataclasses.dataclass(frozen=True, eq=False)
+class _StagedSystem:
+    """The stages' least squares in the source vertices and fourth vertices (lengths normalised).
 
-    def stage(w_c: float, target_points: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray:
-        mat, rhs = base, r_base
+    Unknowns: ``Vs`` vertices then ``Ts`` fourth vertices, one column each (the coordinates share the
+    matrix). ``base``/``r_base``: ``w_smooth E_S + w_identity E_I``; ``known``: the marker vertices
+    (at their target points) and the unused source vertices (at rest), eliminated from the solve."""
+
+    a: np.ndarray          # (Ts, 3, 4): row c of T_i is a_i · (x1, x2, x3, x4)_c
+    cols: np.ndarray       # (Ts, 4): the unknowns of each triangle
+    base: sp.csr_matrix
+    r_base: np.ndarray
+    known: np.ndarray
+    known_val: np.ndarray
+    free: np.ndarray
+    n_s: int
+
+    @classmethod
+    def build(cls, src_n, s_tris, marker_vertices, marker_points, used, w_smooth, w_identity) -> "_StagedSystem":
+        n_s, t_s = len(src_n), len(s_tris)
+        n_unk = n_s + t_s
+        a = _frame_coefficients(src_n, s_tris)  # (Ts, 3, 4)
+        cols = np.concatenate([s_tris, n_s + np.arange(t_s)[:, None]], axis=1)
+        nb = _edge_neighbours(s_tris)
+        a_s = _rows_matrix(a[nb[:, 0]], cols[nb[:, 0]], n_unk) - _rows_matrix(a[nb[:, 1]], cols[nb[:, 1]], n_unk)
+        a_i = _rows_matrix(a, cols, n_unk)
+        b_i = np.tile(np.eye(3), (t_s, 1))  # (3 Ts, 3): row 3t+k, coordinate c: δ_kc
+        base = (w_smooth * (a_s.T @ a_s) + w_identity * (a_i.T @ a_i)).tocsr()
+        r_base = w_identity * (a_i.T @ b_i)
+        known, known_val = marker_vertices, marker_points
+        free = np.setdiff1d(np.arange(n_unk), known)
+        fixed_vertex_free = np.setdiff1d(np.flatnonzero(~used), known)  # unused source vertices: keep at rest
+        if fixed_vertex_free.size:
+            known = np.concatenate([known, fixed_vertex_free])
+            known_val = np.concatenate([known_val, src_n[fixed_vertex_free]])
+            free = np.setdiff1d(free, fixed_vertex_free)
+        return cls(a, cols, base, r_base, known, known_val, free, n_s)
+
+    def solve(self, w_c: float, target_points: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray:
+        """One stage: ``(Vs + Ts, 3)``, with the closest-point term ``w_c Σ mask_v ‖x_v − target_v‖²``."""
+        mat, rhs = self.base, self.r_base
+        n_unk = mat.shape[0]
         if w_c > 0:
             d = np.zeros(n_unk)
-            d[:n_s] = w_c * mask
+            d[:self.n_s] = w_c * mask
             mat = mat + sp.diags(d)
             rhs = rhs.copy()
-            rhs[:n_s] += w_c * mask[:, None] * target_points
+            rhs[:self.n_s] += w_c * mask[:, None] * target_points
         mat = mat.tocsr()
+        free, known = self.free, self.known
         m_ff = mat[free][:, free]
-        rhs_f = rhs[free] - mat[free][:, known] @ known_val
+        rhs_f = rhs[free] - mat[free][:, known] @ self.known_val
         x = np.empty((n_unk, 3))
-        x[known] = known_val
+        x[known] = self.known_val
         x[free] = _splu(m_ff).solve(np.ascontiguousarray(rhs_f))
         return x
 
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    x = stage(0.0, None, None)
-    timings["stage1_s"] = time.perf_counter() - t0
-    xx = x[cols]  # (Ts, 4, 3)
-    det = np.linalg.det(a @ xx)
-    flipped = np.flatnonzero(det <= 0)
+    def folded(self, x: np.ndarray) -> np.ndarray:
+        """The source triangles that ``x`` folds (``det T_i ≤ 0``)."""
+        return np.flatnonzero(np.linalg.det(self.a @ x[self.cols]) <= 0)
+
+
+def _check_folds(flipped: np.ndarray, src, s_tris, m, labels, max_flipped: int) -> np.ndarray:
+    """Refuse markers that fold more than ``max_flipped`` triangles in stage 1, naming the markers
+    nearest to the folds."""
     if flipped.size > max_flipped:
         cent = src[s_tris[flipped]].mean(1)
         _, near = cKDTree(src[m[:, 0]]).query(cent)
@@ -526,16 +591,21 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
         raise InputError(f"markers: they fold the deformation: {flipped.size} source triangle(s) flip after stage 1 "
                          f"(first: triangle {int(flipped[0])}), nearest to {named}; check that these markers pair "
                          "the same features (left/right, upper/lower) on both meshes")
+    return flipped
 
+
+def _closest_point_stages(ls: _StagedSystem, x, s_tris, tgt_n, t_tris, used, params):
+    """Stage 2: for each rising ``w_closest``, pull the source vertices to their closest valid points
+    on the target (``iterations`` updates each). Returns the last solution and one record per step."""
+    n_s = ls.n_s
     t_fn = _face_normals(tgt_n, t_tris)
     t_tree = cKDTree(tgt_n[t_tris].mean(1))
     history = []
-    t0 = time.perf_counter()
-    for w_c in w_closest:
-        for _ in range(int(iterations)):
+    for w_c in params["w_closest"]:
+        for _ in range(params["iterations"]):
             verts = x[:n_s]
             q, _, _, valid = closest_valid_points(verts, _vertex_normals(verts, s_tris), tgt_n, t_tris, t_fn, t_tree,
-                                                  k_candidates)
+                                                  params["k_candidates"])
             valid &= used
             frac = float(valid.sum() / max(used.sum(), 1))
             if not history and frac < 0.5:
@@ -543,19 +613,19 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
                                  "whose normal is within 90° of theirs after stage 1; the two meshes' windings may "
                                  "disagree (both must be counter-clockwise seen from outside), or the markers are "
                                  "wrong")
-            x = stage(w_c, q, valid.astype(np.float64))
+            x = ls.solve(w_c, q, valid.astype(np.float64))
             dist = np.linalg.norm(x[:n_s] - q, axis=1)[valid]
             history.append({"w_closest": w_c, "valid_fraction": frac,
-                            "mean_distance": float(dist.mean() * unit) if dist.size else 0.0})
-    timings["stage2_s"] = time.perf_counter() - t0
+                            "mean_distance": float(dist.mean() * params["unit"]) if dist.size else 0.0})
+    return x, history
 
-    deformed = x[:n_s] * unit
-    flipped_final = int((np.linalg.det(a @ x[cols]) <= 0).sum())
-    # Triangle pairs: centroids within the radius and normals within 90°.
-    t0 = time.perf_counter()
-    s_cent, t_cent = deformed[s_tris].mean(1), tgt[t_tris].mean(1)
-    s_fn, t_fn = _face_normals(deformed, s_tris), _face_normals(tgt, t_tris)
-    s_tree = cKDTree(s_cent)
+
+def _triangle_pairs(s_fn, s_tree, tgt, t_tris, radius: float, k_candidates: int):
+    """Pairs ``(P, 2)`` (source, target) with centroids within ``radius`` × the target triangle's
+    smallest height and normals within 90°, sorted by target then source; each unmatched target
+    triangle gets the nearest compatible source centroid (the fallback). Also returns ``direct``
+    ``(Tt,)``, the number of fallbacks and of fallbacks with no compatible candidate."""
+    t_cent, t_fn = tgt[t_tris].mean(1), _face_normals(tgt, t_tris)
     p = tgt[t_tris]
     longest = np.linalg.norm(p - p[:, [1, 2, 0]], axis=2).max(1)
     r_t = radius * np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1) / longest
@@ -567,7 +637,7 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
     missing = np.flatnonzero(~direct)
     n_incompatible = 0
     if missing.size:
-        k = int(min(max(k_candidates, 16), t_s))
+        k = int(min(max(k_candidates, 16), len(s_fn)))
         _, cand = s_tree.query(t_cent[missing], k=k)
         cand = np.asarray(cand).reshape(len(missing), k)
         good = np.einsum("nkc,nc->nk", s_fn[cand], t_fn[missing]) > 0
@@ -576,28 +646,17 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
         ps = np.concatenate([ps, cand[np.arange(len(missing)), pick]])
         pt = np.concatenate([pt, missing])
     order = np.lexsort((ps, pt))
-    pairs = np.stack([ps[order], pt[order]], axis=1)
-    # Each target vertex's point on the deformed source.
+    return np.stack([ps[order], pt[order]], axis=1), direct, int(missing.size), n_incompatible
+
+
+def _vertex_points(tgt, t_tris, deformed, s_tris, s_fn, s_tree, k_candidates: int):
+    """Each target vertex's closest valid point on the deformed source: its triangle ``(Vt,)``,
+    barycentric weights ``(Vt, 3)`` (tiny ones zeroed, renormalised) and whether it was valid."""
     t_vn = _vertex_normals(tgt, t_tris)
     _, v_tri, v_w, v_valid = closest_valid_points(tgt, t_vn, deformed, s_tris, s_fn, s_tree, k_candidates)
     v_w = np.where(v_w < _BARY_TOL, 0.0, v_w)
     v_w /= v_w.sum(1, keepdims=True)
-    timings["pairs_s"] = time.perf_counter() - t0
-    timings["total_s"] = time.perf_counter() - t_start
-
-    counts = np.bincount(pairs[:, 1], minlength=len(t_tris))
-    stats = {**timings, "markers": int(len(m)), "flipped_stage1": int(flipped.size), "flipped_final": flipped_final,
-             "closest_steps": history, "coverage": float(direct.mean()), "fallback": int(missing.size),
-             "fallback_incompatible": n_incompatible,
-             "pairs": int(len(pairs)), "pairs_per_target_mean": float(counts.mean()),
-             "pairs_per_target_max": int(counts.max()), "vertex_points_invalid": int((~v_valid).sum()),
-             "marker_residual": float(np.abs(deformed[m[:, 0]] - tgt[m[:, 1]]).max())}
-    params = {"w_smooth": w_smooth, "w_identity": w_identity, "w_closest": list(w_closest),
-              "iterations": int(iterations), "normalise": bool(normalise), "unit": float(unit),
-              "radius": float(radius), "k_candidates": int(k_candidates), "max_flipped": int(max_flipped)}
-    return Correspondence(pairs=pairs, direct=direct, deformed_source=deformed, source_triangles=s_tris,
-                          target_rest=tgt, target_triangles=t_tris, vertex_triangle=v_tri, vertex_weights=v_w,
-                          markers=m, params=params, stats=stats)
+    return v_tri, v_w, v_valid
 
 
 # ---------------------------------------------------------------- Deformation Transfer through a correspondence
@@ -663,6 +722,24 @@ def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair
     return t_out, a, p, x0
 
 
+def _checked_transfer_meshes(source_rest, source_poses, target_rest, target_triangles, c, dtype):
+    """The source rest and poses and the target rest and triangles, checked against the correspondence
+    ``c`` (the poses keep their shape: ``(Vs, 3)`` or ``(K, Vs, 3)``)."""
+    if not isinstance(c, Correspondence):
+        raise InputError(f"correspondence: expected a ctjax Correspondence, got {type(c).__name__}")
+    src_rest = check.vertices(source_rest, "source_rest", n_vertices=c.n_source_vertices, dtype=dtype)
+    poses = check.vertices(source_poses, "source_poses", n_vertices=c.n_source_vertices, batched=None, dtype=dtype)
+    n_v = len(c.target_rest)
+    tgt_rest = check.vertices(target_rest, "target_rest", n_vertices=n_v, dtype=dtype)
+    tris = check.triangles(target_triangles, n_v, "target_triangles")
+    if tris.shape != c.target_triangles.shape or not np.array_equal(tris, c.target_triangles):
+        raise InputError(f"target_triangles: not the triangles the correspondence was built for ({len(tris)} here, "
+                         f"{len(c.target_triangles)} there)")
+    check.rest_mesh(tgt_rest, tris, "target_rest")
+    check.rest_mesh(src_rest, c.source_triangles, "source_rest")
+    return src_rest, poses, tgt_rest, tris
+
+
 def deformation_transfer_corresponded(source_rest, source_poses, target_rest, target_triangles,
                                       correspondence: Correspondence, *, anchors=None, anchor_weight=1.0,
                                       solver="auto", average="mean", return_info=False, repair_flips=False):
@@ -683,22 +760,13 @@ def deformation_transfer_corresponded(source_rest, source_poses, target_rest, ta
     """
     from .._solve.solve import check_solve, resolve_solver
 
-    if not isinstance(correspondence, Correspondence):
-        raise InputError(f"correspondence: expected a ctjax Correspondence, got {type(correspondence).__name__}")
     c = correspondence
     dtype = default_dtype()
-    src_rest = check.vertices(source_rest, "source_rest", n_vertices=c.n_source_vertices, dtype=dtype)
-    poses = check.vertices(source_poses, "source_poses", n_vertices=c.n_source_vertices, batched=None, dtype=dtype)
+    src_rest, poses, tgt_rest, tris = _checked_transfer_meshes(source_rest, source_poses, target_rest,
+                                                               target_triangles, c, dtype)
     single = poses.ndim == 2
     poses = poses[None] if single else poses
     n_v = len(c.target_rest)
-    tgt_rest = check.vertices(target_rest, "target_rest", n_vertices=n_v, dtype=dtype)
-    tris = check.triangles(target_triangles, n_v, "target_triangles")
-    if tris.shape != c.target_triangles.shape or not np.array_equal(tris, c.target_triangles):
-        raise InputError(f"target_triangles: not the triangles the correspondence was built for ({len(tris)} here, "
-                         f"{len(c.target_triangles)} there)")
-    check.rest_mesh(tgt_rest, tris, "target_rest")
-    check.rest_mesh(src_rest, c.source_triangles, "source_rest")
     if average not in AVERAGES:
         raise InputError(f"average must be one of {AVERAGES}, got {average!r}")
     fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
