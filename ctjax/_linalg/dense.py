@@ -1,13 +1,12 @@
 """Dense linear solves that never let jaxlib split a batch over XLA's CPU thread pool.
 
-Why this module exists (measured, session 4, jaxlib 0.10.2): jaxlib's batched LAPACK kernels on CPU
+Why this module exists (seen with jaxlib 0.10.2; the trace is in docs/notes.md): jaxlib's batched LAPACK kernels on CPU
 (``getrf`` behind ``jnp.linalg.solve``/``inv`` and lineax's ``LU``, ``syevd`` behind ``eigh``) cut a
 large batch into chunks, schedule them on XLA's intra-op thread pool and *block the calling pool
 thread* until they finish (``jax::ParallelBatchMap``). When as many such kernels run at once as the
 pool has threads, every thread waits for chunks that no thread is left to run: a silent deadlock.
 With 2 simulated CPU devices on a 2-core machine the two devices' programs each reached the coarse
-``inv`` of the CG preconditioner (or the ``getrf`` of the box least squares) together and hung every
-time (``gdb``: both ``tf_XLAEigen`` threads in ``ParallelBatchMap`` → ``BlockingCounter::Wait``). On a
+``inv`` of the CG preconditioner (or the ``getrf`` of the box least squares) together and hung. On a
 machine with N cores, N devices (or N independent kernels of one program) can do the same.
 
 Two remedies, one per size:
@@ -180,8 +179,7 @@ def eigh3(s: Float[Array, "3 3"], sweeps: int = 5) -> tuple[Float[Array, " 3"], 
     ``(M, T, 3, 3)`` stretches of the mapping fit, a batched LAPACK ``syevd`` otherwise (see the module
     docstring). Eigenvalues unsorted. Jacobi converges quadratically: 4 sweeps of the 3 rotations
     reached rounding level in the tests (random, repeated and 1e8-spread eigenvalues), 5 are run, in a
-    ``fori_loop`` (unrolled: about twice as fast to run, 12.5 against 23 ms on 52K matrices, but the
-    cold fit of a small model compiled in 6.1 s instead of 4.6 s; LAPACK's ``eigh``: 4.1 s). A zero off-diagonal
+    ``fori_loop`` (unrolled runs faster but compiles much slower: docs/notes.md). A zero off-diagonal
     entry gives no rotation, so a diagonal matrix (the identity) comes back exactly. Written on scalar
     components (a rotation touches 5 of the 6 entries and 6 of the 9 vector entries), which ``vmap``
     turns into whole-array arithmetic. Not differentiated: callers write the derivative from

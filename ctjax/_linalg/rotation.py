@@ -130,8 +130,8 @@ def _divided_log(lam: Float[Array, "3"]) -> Float[Array, "3 3"]:
 @jax.custom_jvp
 def spd_log(s: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     """Matrix logarithm of a symmetric positive definite matrix, by an eigendecomposition (Jacobi,
-    :func:`ctjax._linalg.dense.eigh3`: XLA operations, 23 ms against 43 ms for LAPACK's batched ``eigh``
-    on 52K matrices here, and no LAPACK call that could block XLA's CPU thread pool).
+    :func:`ctjax._linalg.dense.eigh3`: XLA operations, faster than LAPACK's batched ``eigh`` at these
+    sizes, and no LAPACK call that could block XLA's CPU thread pool).
 
     The derivative is the Daleckii–Krein formula ``dlog S = U (L ∘ (Uᵀ dS U)) Uᵀ`` with the divided
     differences ``L`` written stably at repeated eigenvalues. Differentiating ``eigh`` itself gives

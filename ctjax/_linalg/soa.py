@@ -5,9 +5,7 @@ The per-triangle kernels (one ``(3, 3)`` matrix, vmapped) are the reference. For
 batched path keeps each entry as its own contiguous array instead: XLA's CPU backend vectorises
 element-wise work on such arrays, while ``(..., T, 3, 3)`` arrays with trailing axes of size 3 cost
 it scalar loops, slow batched ``dot``s of 3×3 blocks, and (for ``stack``) a recomputation of the
-whole fused producer per entry. Measured on the ICT face (72 inputs × 13,120 triangles): blend →
-product → right-hand side went from 0.65-0.77 s to 0.30 s (with :func:`ctjax._pipelines.ct.blended_rhs`
-taking one input at a time). Tests check the two paths agree.
+whole fused producer per entry (timings in docs/notes.md). Tests check the two paths agree.
 """
 
 from __future__ import annotations

@@ -50,9 +50,7 @@ target vertices whose matched source *triangles* are all static would erode the 
 
 Turned-over triangles: ``repair_flips=True`` re-solves the poses where the transfer turns a target
 triangle over (normal > 90° from rest) while none of its matched source triangles turns over in the
-pose (:mod:`ctjax._pipelines.flips`). On the ICT face remeshed to 10K triangles the plain transfer turns 75 such
-triangles over across the 52 expressions, in the inner lips (the same-topology DT: 72), and the
-repaired one none.
+pose (:mod:`ctjax._pipelines.flips`); counts on a remeshed ICT face are in docs/notes.md.
 
 Meshes: disconnected sources are accepted when every connected component has a marker (otherwise its
 position is undetermined: an error names the component); disconnected targets are fine (closest points

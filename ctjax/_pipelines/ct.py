@@ -52,11 +52,9 @@ def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, 
     """The solve's right-hand side ``Σ W (G_blend T_in)ᵀ`` of every input (METHOD.md §5-6).
 
     On component arrays (``ctjax._linalg.soa``), one input at a time (``lax.map``): one input's
-    per-triangle temporaries (13K triangles: ~100 KB each) stay in cache, where all 72 at once are
-    68 MB each and page-fault on every call; measured on the ICT face, 72 inputs: 0.30 s against
-    1.1 s all at once and 0.65-0.77 s for the ``(K, T, 3, 3)`` path. The body is checkpointed: the
-    reverse pass recomputes one input's temporaries instead of storing every input's (hundreds of
-    MB); value-and-gradient of 24 inputs w.r.t. coefficients and fine shapes 1.3 s -> 0.88 s."""
+    per-triangle temporaries stay in cache, where a whole batch's would not. The body is
+    checkpointed: the reverse pass recomputes one input's temporaries instead of storing every
+    input's (timings of both choices: docs/notes.md)."""
     tris = system.topology.triangles
     n_m = basis.rot_log.shape[0]
     # split every per-triangle constant once, outside the loop (see BasisComponents)

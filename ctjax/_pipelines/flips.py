@@ -20,8 +20,7 @@ no source triangle folds. :func:`repair_flips` removes those:
 Only poses with such triangles are re-solved, one at a time, with the direct (factorised) solver:
 the weights make the system too unevenly scaled for CG to be a good choice there. The result is the
 minimiser of a reweighted Deformation Transfer energy, so it stays close to the plain transfer
-(measured on the ICT face remeshed to 10K triangles, 52 expressions: 75 triangles turned over by the
-transfer → 0, mean RMSE against the same-topology DT 0.01089 → 0.01123 cm).
+(measured on a remeshed ICT face: docs/notes.md).
 """
 
 from __future__ import annotations

@@ -54,13 +54,8 @@ weights, so that the returned blendshapes are exactly ``ebfr_blendshapes`` at th
 With ``known_weights`` the weights never change and step 1 does not depend on the previous
 blendshapes, so only the final β matters: one step at β_K.
 
-**Measured** on ``ict_style_v1`` (:func:`ebfr_method`, mean RMSE over the 72 tests, cm; DT 0.0718,
-faithful CT with one region 0.0578): known weights 0.0591, own weights from α* = ``train_weights``
-0.0595, α* estimated (``example_weights=None``) 0.0690. Final β matters most: known weights give
-0.0576 / 0.0565 / 0.0560 / 0.0557 at β_K = 0.05 / 0.02 / 0.01 / 0.001 (less prior, closer to the
-examples; the default stays at the schedule above, not tuned on the benchmark). About 12-15 s cold
-on 2 busy CPU cores, mostly JIT compilation and one factorisation per anchor pattern (53); 2.5 s
-warm for the known-weight fit.
+The final β matters most (less prior, closer to the examples); the default stays at the schedule
+above, not tuned on the benchmark (accuracy and timings on ``ict_style_v1``: docs/notes.md).
 
 **Differentiation.** :func:`ebfr_blendshapes` (pure JAX: jit, grad) is steps 1 and 3 for given
 weights; it is differentiable in the template, the target's neutral, the examples and the weights

@@ -44,8 +44,8 @@ def learn_shrink(rest, rough_train, fine_train, *, steps: int = 60, lr: float = 
     RMSE, plus ``worse_weight`` times the hinge on doing worse than DT. The held-out pair's gains
     come from the *other* pairs only, which is the situation of a test expression the training set
     does not cover. The tasks of one seed are few (a handful per pair) and their best ``k`` varies
-    from seed to seed by a factor of ten or more (measured on ``ict_style_v1``: 0.03 to 3), hence 40
-    seeds by default (three disjoint sets of 40 gave 2.2, 2.1 and 1.1, where the loss is flat).
+    from seed to seed by a factor of ten or more on ``ict_style_v1`` (docs/notes.md), hence 40
+    seeds by default.
     Adam on ``log k`` (one scalar; each step is a closed form per fold on per-input statistics, no
     vertex solve), best iterate kept. Needs two pairs or more.
 

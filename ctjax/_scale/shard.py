@@ -244,11 +244,10 @@ def _per_device(fn, trees, x: jax.Array, sharding: NamedSharding, out_tail: tupl
     replicated), assembled into one global array sharded like ``x`` along the batch axis.
 
     The box least squares is an optimistix Newton loop whose stopping test reduces over the batch:
-    left to XLA's SPMD partitioner, that is an all-reduce inside a while loop, and on 2 simulated CPU
-    devices (2 cores) one device's program waited in it for the other's, which never got a thread
-    (``rendezvous.cc``: "Termination timeout for all reduce ... 40 seconds exceeded", then an abort;
-    ``benchmarks/scale.py``, session 3). Run per device, the loops are independent and need no
-    collective; dispatch is asynchronous, so the devices still run concurrently."""
+    left to XLA's SPMD partitioner, that is an all-reduce inside a while loop, where one device's
+    program can wait for another's that never gets a thread (seen on simulated CPU devices:
+    docs/notes.md). Run per device, the loops are independent and need no collective; dispatch is
+    asynchronous, so the devices still run concurrently."""
     outs = [fn(*(_on_device(t, sh.device) for t in trees), sh.data) for sh in x.addressable_shards]
     return jax.make_array_from_single_device_arrays((x.shape[0],) + out_tail, sharding, outs)
 

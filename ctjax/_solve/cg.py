@@ -42,7 +42,7 @@ def _two_level(system: PoissonSystem, anchor_w: Float[Array, "K V"], d: Float[Ar
     solve on the coarse space of piecewise-constant aggregates (``A_c = Pᵀ (L + diag a) P``, one small
     dense inverse per input; a coarse system left singular by a deflated input gets ``+ τ 11ᵀ``).
     Restriction and prolongation are gathers. It removes the smooth error modes that Jacobi leaves,
-    which set CG's iteration count on a mesh (measured on the ICT face: see benchmarks)."""
+    which set CG's iteration count on a mesh (``benchmarks/speed.py`` counts the steps)."""
     topo = system.topology
     agg, members = topo.aggregates, topo.members
     n_a = members.shape[0]
@@ -58,7 +58,7 @@ def _two_level(system: PoissonSystem, anchor_w: Float[Array, "K V"], d: Float[Ar
     dinv = 1.0 / d
 
     def apply(r):  # r (V, C)
-        rc = jax.ops.segment_sum(r, agg, n_a).reshape(n_a, k, 3)  # Pᵀ r (measured 5x faster than a gather-sum)
+        rc = jax.ops.segment_sum(r, agg, n_a).reshape(n_a, k, 3)  # Pᵀ r (faster than a gather-sum)
         zc = jnp.einsum("kij,jkc->ikc", inv, rc).reshape(n_a, 3 * k)
         return dinv * r + zc[agg]
 
@@ -73,7 +73,7 @@ def block_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], b: Float[Arra
     Returns ``(x, steps (K, 3), converged (K, 3))``.
 
     Inside, the columns are laid out as ``(V, K·3)``, so that the neighbour gather of a matvec reads
-    contiguous rows (measured 5x faster than gathering from ``(K, V, 3)`` on a 2-core CPU)."""
+    contiguous rows (much faster than gathering from ``(K, V, 3)`` on CPU)."""
     k, n_v, _ = b.shape
     to_cols = lambda y: jnp.transpose(y, (1, 0, 2)).reshape(n_v, k * 3)  # noqa: E731
     from_cols = lambda y: jnp.transpose(y.reshape(n_v, k, 3), (1, 0, 2))  # noqa: E731
@@ -96,8 +96,7 @@ def block_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], b: Float[Arra
     # The iterate with the smallest residual is kept, and a column whose residual has not improved for
     # `patience` steps stops: where rounding puts the tolerance out of reach (a large translation
     # component on an input with few anchors, seen in a cotangent solve), CG stagnates and then drifts,
-    # and the last iterate can be far worse than the best one (measured: gradients of 1e40 after 20,000
-    # steps instead of a 1e-9-accurate answer after a few hundred).
+    # and the last iterate can be far worse than the best one.
     since = jnp.zeros(active.shape, jnp.int32)
 
     def cond(state):

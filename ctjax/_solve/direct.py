@@ -30,12 +30,8 @@ class _LDL:
     triangle (qdldl: AMD ordering once, then a numeric factorisation that :meth:`refactor` redoes in
     place for new values on the same structure). No pivoting is needed; a pivot below ``1000 ε`` of
     the largest marks the matrix singular (a connected component without an anchor), which would
-    otherwise come back as a solution of size 1e16 and no error.
-
-    Measured on the ICT face (V = 6,706): 11 ms for the first factorisation and 4.4-5.6 ms to redo
-    it for another anchor pattern, against 24-28 ms per SuperLU ``splu`` (COLAMD; 20 ms with
-    MMD_AT_PLUS_A, which did not finish at 148K vertices); at 148K, 1.0 s / 0.8 s against 1.5-1.9 s.
-    Residuals equal SuperLU's (5e-10 / 3e-7 relative on a random right-hand side).
+    otherwise come back as a solution of size 1e16 and no error. Faster than SuperLU's ``splu`` with
+    the same residuals (docs/notes.md).
     """
 
     def __init__(self, u: sp.csc_matrix):
@@ -198,9 +194,8 @@ def _host_solve_into(ctx, out, diag, offdiag, nbr, anchor_w, rhs):
 
     Why not ``pure_callback`` there: it first ``device_put``s its arguments onto CPU device 0 and
     waits for that copy from inside the callback, which runs on an XLA intra-op pool thread; with
-    several CPU devices solving at once (``shard_map``, 2 simulated devices on 2 cores) every pool
-    thread sat in such a wait for a copy that needed a pool thread (``gdb``, session 4: both
-    ``tf_XLAEigen`` threads in ``PyArray_bf_getbuffer`` → ``Future::Await``), and the program hung."""
+    several CPU devices solving at once (``shard_map``) every pool thread can sit in such a wait for
+    a copy that needs a pool thread, and the program hangs (the trace: docs/notes.md)."""
     del ctx
     np.asarray(out)[...] = _host_solve(*(np.asarray(a) for a in (diag, offdiag, nbr, anchor_w, rhs)))
 

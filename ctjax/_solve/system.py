@@ -15,8 +15,8 @@ Two solvers, both differentiable with gradients from one more solve with the sam
 - ``"cg"``: Jacobi-preconditioned block conjugate gradients in pure JAX, every (input, coordinate)
   column with its own step sizes in one loop (one gather per step for all of them), warm-started
   from the rough input, with single-anchor inputs deflated (below). The path for accelerators.
-  (A vmapped ``lineax.CG`` per column was measured first: 88 s for 72 ICT inputs against a few
-  seconds for the block loop, as vmap turns its periodic-restart ``cond`` into both branches.)
+  (Not a vmapped ``lineax.CG`` per column: vmap turns its periodic-restart ``cond`` into both
+  branches, far slower.)
 - ``"direct"``: a sparse ``LDLᵀ`` factorisation (qdldl) called back from JAX inside
   ``lax.custom_linear_solve(symmetric=True)``. All anchor patterns share ``L``'s structure, so one
   symbolic analysis serves them and each pattern costs one numeric refactorisation. An input with

@@ -95,8 +95,8 @@ def gather_sum(values: Float[Array, " N *C"], index: Int[Array, "V S"],
     """``out[v] = Σ_s weights[v, s] · values[index[v, s]]`` (weights 1 if ``None``).
 
     Written as a sum over the ``S`` slots of one-column gathers, so that XLA fuses the gathers into
-    the sum instead of materialising the ``(V, S, *C)`` gathered array: on the ICT face (V = 6,706,
-    S = 10, 216 columns) 1.3 ms against 47 ms for ``sum(w * values[index], axis=1)`` on this CPU.
+    the sum instead of materialising the ``(V, S, *C)`` gathered array (far faster on CPU than
+    ``sum(w * values[index], axis=1)``).
     Tables wider than ``_UNROLL_MAX`` (very high valence) keep the single gather."""
     n_slots = index.shape[1]
     tail = (1,) * (values.ndim - 1)

@@ -66,8 +66,8 @@ def _quat_exp_soa(rx, ry, rz):
 
 
 def _wsum(wm, comp):
-    """``Σ_m wm[m] · comp[m]``: explicit sums (an einsum over the small M axis became a slow batched
-    dot on this CPU: 50 ms against 18 ms for the stretch logs of 72 inputs)."""
+    """``Σ_m wm[m] · comp[m]``: explicit sums (an einsum over the small M axis becomes a slow batched
+    dot on CPU)."""
     out = wm[0] * comp[0]
     for m in range(1, len(wm)):
         out = out + wm[m] * comp[m]
@@ -143,9 +143,8 @@ _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 class BasisComponents(NamedTuple):
     """A :class:`~ctjax._stages.mapping.MappingBasis` split into ``(T,)`` component arrays, once, outside
     any loop over inputs: ``rot[m][i]``, ``stretch[m][k]`` (k over xx, yy, zz, xy, xz, yz), ``g[m]``
-    (a :data:`~ctjax._linalg.soa.Mat3`). Slicing inside a ``lax.map`` body instead made the reverse pass
-    pad every slice's cotangent back to the full ``(M, T, 3, 3)`` array on every step (the gradient
-    through the fine shapes ran 5x slower)."""
+    (a :data:`~ctjax._linalg.soa.Mat3`). Slicing inside a ``lax.map`` body instead makes the reverse pass
+    pad every slice's cotangent back to the full ``(M, T, 3, 3)`` array on every step."""
 
     rot: tuple
     stretch: tuple
