@@ -244,6 +244,45 @@ def _schedule(start: float, end: float, k: int) -> np.ndarray:
 # ---------------------------------------------------------------- the fitted rig
 
 
+def _checked_fit_arrays(template_rest, template_shapes, target_rest, triangles, examples, example_weights,
+                        known_weights: bool, dtype):
+    """The fit's meshes and shapes checked (``A0, A, B0, S, triangles``), and α* ``(m, n)`` or ``None``."""
+    a0 = check.vertices(template_rest, "template_rest", dtype=dtype)
+    n_v = a0.shape[0]
+    a = check.vertices(template_shapes, "template_shapes", n_vertices=n_v, batched=True, dtype=dtype)
+    b0 = check.vertices(target_rest, "target_rest", n_vertices=n_v, dtype=dtype)
+    s = check.vertices(examples, "examples", n_vertices=n_v, batched=True, dtype=dtype)
+    tris = check.triangles(triangles, n_v)
+    check.rest_mesh(a0, tris, "template_rest")
+    check.rest_mesh(b0, tris, "target_rest")
+    n, m = a.shape[0], s.shape[0]
+    aw = None
+    if example_weights is not None:
+        aw = np.asarray(example_weights, dtype)
+        if aw.shape != (m, n):
+            raise InputError(f"example_weights: expected shape ({m}, {n}) (examples × template shapes), "
+                             f"got {aw.shape}")
+        if not np.all(np.isfinite(aw)):
+            raise InputError("example_weights: non-finite value")
+    elif known_weights:
+        raise InputError("known_weights=True needs example_weights")
+    return a0, a, b0, s, tris, aw
+
+
+def _checked_schedules(iterations, beta, gamma) -> tuple[np.ndarray, np.ndarray]:
+    """The β and γ schedules ``(iterations,)``: geometric from ``(start, end)``, or constant."""
+    if int(iterations) != iterations or iterations < 1:
+        raise InputError(f"iterations: expected a positive integer, got {iterations!r}")
+    iterations = int(iterations)
+    betas = _schedule(*((beta, beta) if np.ndim(beta) == 0 else beta), iterations)
+    gammas = _schedule(*((gamma, gamma) if np.ndim(gamma) == 0 else gamma), iterations)
+    if not (np.all(np.isfinite(betas)) and np.all(betas > 0)):
+        raise InputError(f"beta: must be positive and finite, got {beta!r}")
+    if not (np.all(np.isfinite(gammas)) and np.all(gammas >= 0)):
+        raise InputError(f"gamma: must be non-negative and finite, got {gamma!r}")
+    return betas, gammas
+
+
 class ExampleBasedRigging(eqx.Module):
     """A target rig fitted by EBFR. Build with :meth:`fit`.
 
@@ -284,34 +323,11 @@ class ExampleBasedRigging(eqx.Module):
         constant. ``solver``: the vertex solve's, ``"auto"`` | ``"direct"`` | ``"cg"``.
         """
         dtype = default_dtype()
-        a0 = check.vertices(template_rest, "template_rest", dtype=dtype)
-        n_v = a0.shape[0]
-        a = check.vertices(template_shapes, "template_shapes", n_vertices=n_v, batched=True, dtype=dtype)
-        b0 = check.vertices(target_rest, "target_rest", n_vertices=n_v, dtype=dtype)
-        s = check.vertices(examples, "examples", n_vertices=n_v, batched=True, dtype=dtype)
-        tris = check.triangles(triangles, n_v)
-        check.rest_mesh(a0, tris, "template_rest")
-        check.rest_mesh(b0, tris, "target_rest")
-        n, m = a.shape[0], s.shape[0]
+        a0, a, b0, s, tris, aw = _checked_fit_arrays(template_rest, template_shapes, target_rest, triangles,
+                                                     examples, example_weights, known_weights, dtype)
+        n_v, n, m = a0.shape[0], a.shape[0], s.shape[0]
         lo, hi = check.bounds(bounds)
-        if example_weights is not None:
-            aw = np.asarray(example_weights, dtype)
-            if aw.shape != (m, n):
-                raise InputError(f"example_weights: expected shape ({m}, {n}) (examples × template shapes), "
-                                 f"got {aw.shape}")
-            if not np.all(np.isfinite(aw)):
-                raise InputError("example_weights: non-finite value")
-        elif known_weights:
-            raise InputError("known_weights=True needs example_weights")
-        if int(iterations) != iterations or iterations < 1:
-            raise InputError(f"iterations: expected a positive integer, got {iterations!r}")
-        iterations = int(iterations)
-        betas = _schedule(*((beta, beta) if np.ndim(beta) == 0 else beta), iterations)
-        gammas = _schedule(*((gamma, gamma) if np.ndim(gamma) == 0 else gamma), iterations)
-        if not (np.all(np.isfinite(betas)) and np.all(betas > 0)):
-            raise InputError(f"beta: must be positive and finite, got {beta!r}")
-        if not (np.all(np.isfinite(gammas)) and np.all(gammas >= 0)):
-            raise InputError(f"gamma: must be non-negative and finite, got {gamma!r}")
+        betas, gammas = _checked_schedules(iterations, beta, gamma)
         kappa, theta = check.positive(kappa, "kappa"), float(theta)
         anchor_weight = check.positive(anchor_weight, "anchor_weight")
         solver = resolve_solver(solver)
