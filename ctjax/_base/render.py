@@ -90,6 +90,22 @@ def _save(fig, path) -> Path:
     return path
 
 
+def _checked_predictions(truth, predictions: Mapping[str, np.ndarray], row_titles):
+    """Truth and predictions as float64 ``(K, V, 3)`` (one shape ``(V, 3)`` becomes ``K = 1``)."""
+    truth = np.asarray(truth, dtype=np.float64)
+    truth = truth[None] if truth.ndim == 2 else truth
+    preds = {}
+    for name, p in predictions.items():
+        p = np.asarray(p, dtype=np.float64)
+        p = p[None] if p.ndim == 2 else p
+        if p.shape != truth.shape:
+            raise InputError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
+        preds[name] = p
+    if row_titles is not None and len(row_titles) != truth.shape[0]:
+        raise InputError(f"{len(row_titles)} row titles for {truth.shape[0]} shapes")
+    return truth, preds
+
+
 def render_error_maps(
     path,
     triangles,
@@ -123,20 +139,8 @@ def render_error_maps(
         The path written.
     """
     tris = np.asarray(triangles)
-    truth = np.asarray(truth, dtype=np.float64)
-    single = truth.ndim == 2
-    if single:
-        truth = truth[None]
-    preds = {}
-    for name, p in predictions.items():
-        p = np.asarray(p, dtype=np.float64)
-        p = p[None] if p.ndim == 2 else p
-        if p.shape != truth.shape:
-            raise InputError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
-        preds[name] = p
+    truth, preds = _checked_predictions(truth, predictions, row_titles)
     k = truth.shape[0]
-    if row_titles is not None and len(row_titles) != k:
-        raise InputError(f"{len(row_titles)} row titles for {k} shapes")
     errors = {name: np.linalg.norm(p - truth, axis=-1) for name, p in preds.items()}  # (K, V) each
     top = max([float(e.max()) for e in errors.values()] + [1e-6]) if vmax is None else float(vmax)
     norm = Normalize(0.0, top)
