@@ -118,7 +118,7 @@ def _run_fresh(template: str, timeout: float) -> None:
 
 GRAD_FULL_SIZE = textwrap.dedent("""
     import os
-    import ctjax  # first: its XLA flags must be set before JAX starts
+    import ctjax, ctjax._base.precision  # first: its XLA flags must be set before JAX starts (import ctjax is lazy)
     import numpy as np, jax, jax.numpy as jnp
     assert "--xla_cpu_multi_thread_eigen=false" in os.environ["XLA_FLAGS"]
     d = np.load({path!r})
@@ -154,7 +154,7 @@ def test_full_size_cg_gradient_does_not_deadlock(scenario):
 
 
 XLA_SETUP = textwrap.dedent("""
-    import os, ctjax
+    import os, ctjax._base.precision  # what sets the flags (import ctjax is lazy)
     print(os.environ.get("XLA_FLAGS", ""))
 """)
 

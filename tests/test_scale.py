@@ -28,7 +28,7 @@ _PRELUDE = """
 import json, sys, time
 sys.path.insert(0, {tests!r})
 import numpy as np
-import ctjax  # float64 and the XLA flag, before JAX starts
+import ctjax, ctjax._base.precision  # float64 and the XLA flag, before JAX starts (import ctjax is lazy)
 import jax
 _T0 = time.perf_counter()
 lap = lambda what: print(f"LAP {{what}} {{time.perf_counter() - _T0:.1f}} s", flush=True)
