@@ -292,7 +292,7 @@ def main(argv=None) -> dict:
     p.add_argument("--methods", nargs="+", help="run only these methods (names of METHODS)")
     a = p.parse_args(argv)
 
-    import ctjax  # noqa: F401  (float64 before anything touches JAX)
+    import ctjax._base.precision  # noqa: F401  (float64 before anything touches JAX: import ctjax is lazy)
 
     if a.demo:
         if a.scenario is not None:

@@ -27,7 +27,8 @@ SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-import ctjax  # noqa: E402  (before JAX: float64 and XLA flags)
+import ctjax  # noqa: E402
+import ctjax._base.precision  # noqa: E402  (float64 first: import ctjax is lazy)
 from ctjax._research import learn as L  # noqa: E402
 
 

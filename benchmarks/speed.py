@@ -203,7 +203,8 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     import jax.numpy as jnp
     from _speeddata import make_data
 
-    import ctjax  # noqa: F401  (float64 first)
+    import ctjax
+    import ctjax._base.precision
     from ctjax._solve import direct as _direct
 
     repeats = st["repeats"]
