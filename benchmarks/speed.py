@@ -204,7 +204,7 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     from _speeddata import make_data
 
     import ctjax
-    import ctjax._base.precision
+    import ctjax._base.precision  # float64 first: import ctjax is lazy
     from ctjax._solve import direct as _direct
 
     repeats = st["repeats"]
