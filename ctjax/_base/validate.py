@@ -28,7 +28,8 @@ def real(x, name: str, dtype=np.float64) -> np.ndarray:
         raise InputError(f"{name}: cannot read as a float array ({e})") from None
 
 
-def vertices(x, name: str, *, n_vertices: int | None = None, batched: bool | None = False, dtype=np.float64) -> np.ndarray:
+def vertices(x, name: str, *, n_vertices: int | None = None, batched: bool | None = False,
+             dtype=np.float64) -> np.ndarray:
     """Check an array of positions: shape ``(V, 3)`` (``batched=False``), ``(K, V, 3)`` (``True``) or
     either (``None``); finite; ``V == n_vertices`` when given."""
     a = real(x, name, dtype)

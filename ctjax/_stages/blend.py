@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .._base.errors import InputError
 from .._linalg import soa
 from .._linalg.rotation import quat_exp, quat_mul, quat_to_matrix, sym_exp
 
@@ -24,17 +25,17 @@ BLENDS = ("slerp", "log", "linear")
 
 
 def blend_one(rot_log: Float[Array, "M 3"], stretch_log: Float[Array, "M 3 3"], g: Float[Array, "M 3 3"],
-              w: Float[Array, "M"], blend: str = "slerp") -> Float[Array, "3 3"]:
+              w: Float[Array, " M"], blend: str = "slerp") -> Float[Array, "3 3"]:
     """The blended mapping of one triangle. ``w``: shape ``(M,)``; vmap over triangles and shapes."""
     if blend not in BLENDS:
-        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
+        raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
     if blend == "linear":
         eye = jnp.eye(3, dtype=g.dtype)
         return eye + jnp.einsum("m,mij->ij", w, g - eye)
     return _rotation_one(rot_log, w, blend) @ sym_exp(jnp.einsum("m,mij->ij", w, stretch_log))
 
 
-def _rotation_one(rot_log: Float[Array, "M 3"], w: Float[Array, "M"], blend: str) -> Float[Array, "3 3"]:
+def _rotation_one(rot_log: Float[Array, "M 3"], w: Float[Array, " M"], blend: str) -> Float[Array, "3 3"]:
     if blend == "slerp":
         qs = jax.vmap(quat_exp)(w[:, None] * rot_log)  # (M, 4): q_m^{w_m}
         q = qs[0]
@@ -65,8 +66,8 @@ def _quat_exp_soa(rx, ry, rz):
 
 
 def _wsum(wm, comp):
-    """``Σ_m wm[m] · comp[m]``: explicit sums (an einsum over the small M axis became a slow batched
-    dot on this CPU: 50 ms against 18 ms for the stretch logs of 72 inputs)."""
+    """``Σ_m wm[m] · comp[m]``: explicit sums (an einsum over the small M axis becomes a slow batched
+    dot on CPU)."""
     out = wm[0] * comp[0]
     for m in range(1, len(wm)):
         out = out + wm[m] * comp[m]
@@ -107,9 +108,12 @@ def _sym_mul(a, b):
 
 
 def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
-    """``exp`` of symmetric matrices given as 6-tuples of ``(..., T)`` arrays: the algorithm of
-    :func:`~ctjax._linalg.rotation.sym_exp_batch` (degree-10 Taylor on ``‖b‖ ≤ 1/4``, batch-shared number of
-    squarings), in structure-of-arrays form."""
+    """``exp`` of symmetric matrices given as 6-tuples of ``(..., T)`` arrays, in structure-of-arrays
+    form: :func:`~ctjax._linalg.rotation.sym_exp`'s scaling and squaring, with each matrix scaled by
+    its own ``2^-s`` to ``‖b‖_F ≤ 1/4``, a degree-10 Taylor polynomial (truncation < 1e-14), and the
+    number of squarings shared by the batch: the loop runs only to the batch's largest ``s`` (a
+    ``cond`` on an unbatched count skips the rest; under a caller's ``vmap`` it becomes a select,
+    still correct)."""
     axx, ayy, azz, axy, axz, ayz = a
     nrm = jax.lax.stop_gradient(jnp.sqrt(axx**2 + ayy**2 + azz**2 + 2 * (axy**2 + axz**2 + ayz**2)))
     s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(nrm, 1e-300) / 0.25)), 0, max_squarings)
@@ -139,9 +143,8 @@ _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 class BasisComponents(NamedTuple):
     """A :class:`~ctjax._stages.mapping.MappingBasis` split into ``(T,)`` component arrays, once, outside
     any loop over inputs: ``rot[m][i]``, ``stretch[m][k]`` (k over xx, yy, zz, xy, xz, yz), ``g[m]``
-    (a :data:`~ctjax._linalg.soa.Mat3`). Slicing inside a ``lax.map`` body instead made the reverse pass
-    pad every slice's cotangent back to the full ``(M, T, 3, 3)`` array on every step (the gradient
-    through the fine shapes ran 5x slower)."""
+    (a :data:`~ctjax._linalg.soa.Mat3`). Slicing inside a ``lax.map`` body instead makes the reverse pass
+    pad every slice's cotangent back to the full ``(M, T, 3, 3)`` array on every step."""
 
     rot: tuple
     stretch: tuple
@@ -161,7 +164,7 @@ def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Ma
     arrays ``(..., T)`` (``wm[m][..., i]``: example m's weight at triangle i); returns ``G[i][j]``,
     each ``(..., T)``. Same values as :func:`blend_one` per triangle."""
     if blend not in BLENDS:
-        raise ValueError(f"blend must be one of {BLENDS}, got {blend!r}")
+        raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
     n_m = len(wm)
     if blend == "linear":
         return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [basis.g[m][i][j] - (1.0 if i == j else 0.0)
@@ -170,11 +173,3 @@ def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Ma
     r = _rotation_soa(basis.rot, wm, blend)
     a = tuple(_wsum(wm, [basis.stretch[m][k] for m in range(n_m)]) for k in range(6))
     return soa.matmul(r, _sym_exp_soa(a))
-
-
-def blend_all(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"], g: Float[Array, "M T 3 3"],
-              w: Float[Array, "*K T M"], blend: str = "slerp") -> Float[Array, "*K T 3 3"]:
-    """Blend every triangle (of every input): ``w[..., i, :]`` are the weights of triangle ``i``'s
-    region. Same result as :func:`blend_one` per triangle, computed on component arrays."""
-    return soa.join(blend_components(basis_components(rot_log, stretch_log, g),
-                                     [w[..., m] for m in range(w.shape[-1])], blend))
