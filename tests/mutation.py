@@ -48,7 +48,7 @@ MUTANTS = {
         ["tests/test_rules.py", "-k", "static_anchors"]),
     "fourth_vertex_sign": (
         "ctjax/_geometry/gradients.py", "    frame = tuple((e1[c], e2[c], n[c] * scale) for c in range(3))",
-        "    frame = tuple((e1[c], e2[c], -n[c] * scale) if c == 2 else (e1[c], e2[c], n[c] * scale) for c in range(3))",
+        "    frame = tuple((e1[c], e2[c], (-1.0 if c == 2 else 1.0) * n[c] * scale) for c in range(3))",
         "one fourth-vertex coordinate's sign flipped (batched deformation gradients)",
         ["tests/test_rules.py", "-k", "batched_deformation_gradients"]),
     "fourth_vertex_sign_kernel": (
@@ -58,8 +58,8 @@ MUTANTS = {
         ["tests/test_frames.py", "-k", "matches_method"]),
     "box_ignored": (
         "ctjax/_stages/coefficients.py",
-        "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi)[0], in_axes=(0, 0)), in_axes=(None, 0))",
-        "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, -1e30, 1e30)[0], in_axes=(0, 0)), in_axes=(None, 0))",
+        "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi), in_axes=(0, 0)), in_axes=(None, 0))",
+        "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, -9e9, 9e9), in_axes=(0, 0)), in_axes=(None, 0))",
         "coefficient box ignored (unbounded least squares)",
         ["tests/test_rules.py", "-k", "box_least_squares"]),
     "two_means_tie": (
@@ -121,8 +121,8 @@ def run_one(name: str, timeout: float) -> tuple[str, float]:
         env = dict(os.environ, PYTHONPATH=str(repo), PYTHONDONTWRITEBYTECODE="1")
         t0 = time.perf_counter()
         try:
-            proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:xdist", "-p", "no:cacheprovider",
-                                   *args], cwd=repo, env=env, capture_output=True, text=True, timeout=timeout)
+            cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:xdist", "-p", "no:cacheprovider", *args]
+            proc = subprocess.run(cmd, cwd=repo, env=env, capture_output=True, text=True, timeout=timeout)
         except subprocess.TimeoutExpired:
             return "caught (timeout)", time.perf_counter() - t0
         seconds = time.perf_counter() - t0

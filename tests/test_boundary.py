@@ -40,7 +40,8 @@ def corrupt(data, a: np.ndarray, kind: str, tris: np.ndarray | None = None, n_ve
     is_index = np.issubdtype(a.dtype, np.integer)
     if kind in ("nan", "inf"):
         a = a.astype(np.float64)
-        a.flat[data.draw(st.integers(0, a.size - 1))] = np.nan if kind == "nan" else data.draw(st.sampled_from([np.inf, -np.inf]))
+        value = np.nan if kind == "nan" else data.draw(st.sampled_from([np.inf, -np.inf]))
+        a.flat[data.draw(st.integers(0, a.size - 1))] = value
         return a
     if kind == "shape" and a.ndim == 1:  # an index list: a mask of the wrong length
         return data.draw(st.sampled_from([np.ones(n_vertices - 1, bool), np.ones(n_vertices + 1, bool)]))
@@ -111,7 +112,8 @@ def test_transfer_refuses_a_corrupted_array_or_returns_finite_values(t, data, na
     if bad is None or bad.shape == valid[name].shape and kind == "shape":
         return  # (the coefficients' last axis cut to 2: unchanged)
     kw = {name: bad} if name != "rough_inputs" else {}
-    call = lambda: m.transfer(bad if name == "rough_inputs" else t.inputs, **kw)
+    def call():
+        return m.transfer(bad if name == "rough_inputs" else t.inputs, **kw)
     if kind == "degenerate":  # a collapsed triangle in an input is a valid shape
         out = call()
         assert np.all(np.isfinite(out))
@@ -127,7 +129,8 @@ def test_deformation_transfer_refuses_a_corrupted_array_or_returns_finite_values
     if bad is None:
         return
     arrays[name] = bad
-    call = lambda: ctjax.deformation_transfer(**arrays)
+    def call():
+        return ctjax.deformation_transfer(**arrays)
     if kind == "degenerate" and name == "source_poses":  # a collapsed pose triangle is a valid pose
         assert np.all(np.isfinite(call()))
         return

@@ -326,7 +326,8 @@ def test_float_or_empty_triangle_arrays(t):
     bad[2, 1] = np.nan
     with pytest.raises(InputError, match=r"triangles: expected integer vertex indices, got dtype float64"):
         ctjax.deformation_transfer(t.rest, t.rough_train, t.rest, bad)
-    with pytest.raises(InputError, match=r"triangles: expected a non-empty integer array of shape \(T, 3\), got \(0, 3\)"):
+    with pytest.raises(InputError, match=r"triangles: expected a non-empty integer array of shape \(T, 3\), got "
+                                         r"\(0, 3\)"):
         fit(t, triangles=np.zeros((0, 3), np.int32))
     whole = ctjax.deformation_transfer(t.rest, t.rough_train, 1.5 * t.rest, t.tris.astype(np.float64))
     np.testing.assert_array_equal(whole, ctjax.deformation_transfer(t.rest, t.rough_train, 1.5 * t.rest, t.tris))
@@ -384,7 +385,8 @@ def test_cg_not_converging_is_a_solver_error(monkeypatch, capsys, tmp_path):
     save_rig(Rig(u.rest, u.tris, ["a", "b"], u.rough_train), tmp / "src.npz")
     save_rig(Rig(1.2 * u.rest, u.tris), tmp / "tgt.npz")
     capsys.readouterr()
-    assert cli(["dt", str(tmp / "src.npz"), str(tmp / "tgt.npz"), "-o", str(tmp / "out.npz"), "--solver", "cg", "-q"]) == 1
+    argv = ["dt", str(tmp / "src.npz"), str(tmp / "tgt.npz"), "-o", str(tmp / "out.npz"), "--solver", "cg", "-q"]
+    assert cli(argv) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("ctjax: error: deformation_transfer: the vertex solve did not converge")
     assert not (tmp / "out.npz").exists()

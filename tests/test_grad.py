@@ -136,7 +136,8 @@ def test_grad_model_fields(setup):
     g = np.asarray(eqx.filter_grad(loss)(model).rough_train)
     assert np.abs(g).max() > 0
     # against central differences of the model with its rough training shapes moved along v
-    with_rough = lambda r: loss(eqx.tree_at(lambda m: m.rough_train, model, r))
+    def with_rough(r):
+        return loss(eqx.tree_at(lambda m: m.rough_train, model, r))
     g_fd = directional_check(with_rough, np.asarray(model.rough_train), np.random.default_rng(7))
     np.testing.assert_allclose(g, g_fd, rtol=1e-12, atol=1e-15)  # filter_grad reaches the same leaf gradient
 
@@ -159,5 +160,6 @@ def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
     g = np.asarray(jax.grad(lambda cs: jnp.sum(losses(cs)))(sets))
     # each set's gradient, taken alone without jit or vmap
     for i in range(3):
-        one = jax.grad(lambda c: jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), c, solver="cg")[0] * weights))(sets[i])
+        one = jax.grad(lambda c: jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), c, solver="cg")[0] * weights))(
+            sets[i])
         np.testing.assert_allclose(g[i], np.asarray(one), rtol=0, atol=1e-15 * np.abs(g[i]).max())
