@@ -40,7 +40,7 @@ MUTANTS = {
     "anchor_threshold_x10": (
         "ctjax/_solve/system.py", "    mask = n < rel_tol * jnp.max(n)", "    mask = n < 10 * rel_tol * jnp.max(n)",
         "default anchor threshold 1e-6 -> 1e-5 of the largest displacement",
-        ["tests/test_rules.py", "-k", "static_anchors or static_vertices"]),
+        ["tests/test_rules.py", "-k", "static_anchors"]),
     "anchor_fallback": (
         "ctjax/_solve/system.py", "    fallback = jnp.arange(n.shape[0]) == jnp.argmin(n)",
         "    fallback = jnp.arange(n.shape[0]) == jnp.argmax(n)",
@@ -61,7 +61,7 @@ MUTANTS = {
         "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi), in_axes=(0, 0)), in_axes=(None, 0))",
         "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, -9e9, 9e9), in_axes=(0, 0)), in_axes=(None, 0))",
         "coefficient box ignored (unbounded least squares)",
-        ["tests/test_rules.py", "-k", "box_least_squares"]),
+        ["tests/test_rules.py", "-k", "region_coefficients_are_the_box"]),
     "two_means_tie": (
         "ctjax/_stages/segment.py", "        new = (((p - c1) ** 2).sum(1) < ((p - c0) ** 2).sum(1)).astype(np.int64)",
         "        new = (((p - c1) ** 2).sum(1) <= ((p - c0) ** 2).sum(1)).astype(np.int64)",
@@ -81,7 +81,7 @@ MUTANTS = {
         "ctjax/_stages/coefficients.py", "    eps = _REL_TIKHONOV * scale + jnp.finfo(h.dtype).tiny",
         "    eps = _REL_TIKHONOV * scale",
         "no regularisation floor: a region whose training shapes do not move gets NaN weights",
-        ["tests/test_rules.py", "-k", "do_not_move"]),
+        ["tests/test_rules.py", "-k", "region_coefficients_are_the_box"]),
     "triangle_index_wrap": (
         "ctjax/_base/validate.py", "    t = _integers(t, name, \"vertex indices\")\n",
         "    t = _integers(t, name, \"vertex indices\").astype(np.int32)\n",

@@ -82,6 +82,7 @@ def test_static_anchors_fallback_is_the_least_moving_vertex():
     np.testing.assert_array_equal(np.asarray(static_anchors(_along_x([2.0, 1.0, 1.0]))), [0, 1, 0])  # lowest index
 
 
+@pytest.mark.slow
 def test_transfer_uses_each_inputs_static_vertices_as_anchors(toy):
     m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single")
     _, info = m.transfer(toy.inputs, return_info=True)
@@ -115,6 +116,26 @@ def outside(toy):
 
 
 @pytest.mark.parametrize("bounds", [(0.0, 1.0), (-0.5, 2.0)])
+def test_region_coefficients_are_the_box_least_squares(toy, outside, bounds):
+    """The stage itself (cheap: no fit, no vertex solve), on the two halves of the mesh."""
+    from ctjax._stages.coefficients import normal_equations, region_coefficients, region_membership
+
+    regions = (toy.rest[toy.tris].mean(1)[:, 0] > 0).astype(np.int32)
+    memb = region_membership(regions, toy.tris, len(toy.rest), 2)
+    h, g = normal_equations(jnp.asarray(memb), jnp.asarray(toy.rest), jnp.asarray(toy.rough_train),
+                            jnp.asarray(outside))
+    got = np.asarray(region_coefficients(h, g, bounds))
+    want = _scipy_coefficients(memb, toy.rest, toy.rough_train, outside, bounds)
+    np.testing.assert_allclose(got, want, rtol=0, atol=3e-13)  # measured 2.8e-14 (through the model, below)
+    lo, hi = bounds
+    assert np.isin(got, bounds).any() and ((got > lo) & (got < hi)).any()
+    # a region whose training shapes do not move (H = 0, g = 0): exactly zero weights
+    zero = np.asarray(region_coefficients(jnp.zeros((1, 3, 3)), jnp.zeros((4, 1, 3)), bounds))
+    np.testing.assert_array_equal(zero, np.clip(0.0, lo, hi))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bounds", [(0.0, 1.0), (-0.5, 2.0)])
 def test_coefficients_are_the_box_least_squares(toy, outside, bounds):
     m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, bounds=bounds)
     _, info = m.transfer(outside, return_info=True)
@@ -132,6 +153,7 @@ def test_coefficients_are_the_box_least_squares(toy, outside, bounds):
     np.testing.assert_allclose(np.asarray(pure.coefficients), got, rtol=0, atol=1e-14)  # measured 0
 
 
+@pytest.mark.slow
 def test_a_region_whose_training_shapes_do_not_move_gets_zero_weights(toy, outside):
     """The bottom strip (y < -0.8) is still in every training shape (``smooth_field``): its region's
     ``B`` is zero, and its coefficients are exactly 0 for any input (finite outputs)."""
