@@ -80,9 +80,8 @@ def test_grad_inputs_with_lsq_coefficients(setup, solver):
     directional_check(lambda y: run(inputs=y), inputs, np.random.default_rng(2), mask=mask, rtol=rtol)
 
 
-def test_grad_active_bound_coefficient_is_clamped(setup):
+def test_grad_active_bound_coefficient_is_clamped():
     """At an active bound the coefficient's derivative w.r.t. the input is zero; free ones are not."""
-    t, regions, _, _ = setup
     from ctjax._stages.coefficients import box_lsq_one
 
     h = jnp.array([[2.0, 0.3], [0.3, 1.0]])

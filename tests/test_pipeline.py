@@ -33,6 +33,7 @@ def test_dt_single_pose_shape_and_anchor_hold(toy):
     assert drift.max() < 3e-14
 
 
+@pytest.mark.slow
 def test_identity_training_gives_input_back(toy):
     """Invariant 2: F_m = R_m for all m → every mapping is the identity, output = rough input."""
     m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.rough_train)
@@ -58,6 +59,7 @@ def test_training_input_gives_one_hot_and_fine(model, toy):
     np.testing.assert_allclose(out, toy.fine_train, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_zero_weights_give_input(model, toy):
     """Invariant 4: zero weights → identity mappings → output = input, in every blend mode."""
     zero = np.zeros((model.n_regions, model.n_examples))
