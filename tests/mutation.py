@@ -77,10 +77,9 @@ MUTANTS = {
         "    regions = code.astype(np.int32)",
         "region ids not relabelled 0..R-1 after a split that did not happen",
         ["tests/test_rules.py", "-k", "segment"]),
-    "zero_region_tikhonov": (
-        "ctjax/_stages/coefficients.py", "    eps = _REL_TIKHONOV * scale + jnp.finfo(h.dtype).tiny",
-        "    eps = _REL_TIKHONOV * scale",
-        "no regularisation floor: a region whose training shapes do not move gets NaN weights",
+    "tikhonov_large": (
+        "ctjax/_stages/coefficients.py", "_REL_TIKHONOV = 1e-15", "_REL_TIKHONOV = 1e-3",
+        "the coefficients' relative regularisation 1e-15 -> 1e-3 (weights biased toward 0)",
         ["tests/test_rules.py", "-k", "region_coefficients_are_the_box"]),
     "triangle_index_wrap": (
         "ctjax/_base/validate.py", "    t = _integers(t, name, \"vertex indices\")\n",
