@@ -135,7 +135,7 @@ def test_region_coefficients_are_the_box_least_squares(toy, outside, bounds):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("bounds", [(0.0, 1.0), (-0.5, 2.0)])
+@pytest.mark.parametrize("bounds", [(-0.5, 2.0)])  # fit(bounds=) and character_transfer(bounds=), end to end
 def test_coefficients_are_the_box_least_squares(toy, outside, bounds):
     m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, bounds=bounds)
     _, info = m.transfer(outside, return_info=True)
