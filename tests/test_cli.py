@@ -9,6 +9,8 @@ compiled once (the CLI pads its chunks to one shape; the library comparisons bel
 from __future__ import annotations
 
 import json
+import os
+import stat
 import subprocess
 import sys
 import types
@@ -18,7 +20,8 @@ import numpy as np
 import pytest
 
 import ctjax
-from ctjax._cli.main import main as _cli
+from ctjax._cli import evaluate as _eval_command
+from ctjax._cli import main as _cli
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import Rig
 
@@ -163,13 +166,14 @@ def test_eval_matches_library_rmse(flow, capsys):
         assert not got["shapes"][n]["training"]
     for n in TRAIN:
         assert got["shapes"][n]["rmse"] == 0.0 and got["shapes"][n]["training"]
-    assert abs(got["mean_rmse_sculpted"] - np.mean(list(expect.values()))) < 1e-9
+    assert got["training_names"] == TRAIN and got["n_held_out"] == len(SCULPT) and got["n_shapes"] == len(NAMES)
+    assert abs(got["mean_rmse_held_out"] - np.mean(list(expect.values()))) < 1e-9
     assert abs(got["mean_rmse"] - np.mean(list(expect.values())) / 2) < 1e-9
     assert got["mean_baseline_rmse"] > 0
 
     assert run("eval", d / "out.npz", d / "truth.npz", "--names", "jawLeft,browDown_L") == 0
     table = capsys.readouterr().out
-    assert "jawLeft" in table and "browDown_L" in table and "mouthSmile_R" not in table and "mean (2)" in table
+    assert "jawLeft" in table and "browDown_L" in table and "mouthSmile_R" not in table and "mean, all shapes (2)" in table
     assert f"{expect['jawLeft']:.6g}" in table
 
 
@@ -191,13 +195,13 @@ def test_subprocess_end_to_end(flow):
 
 def test_segment_png_and_regions_match_transfer(flow, capsys):
     d = flow.dir
-    assert run("segment", d / "rough.npz", "--fine", d / "fine.npz", "--png", d / "regions.png",
+    assert run("segment", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "regions.png",
                "--save", d / "regions.npy", "-q") == 0
     assert (d / "regions.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     regions = np.load(d / "regions.npy")
     meta = json.loads((d / "out.npz.ctjax.json").read_text())
     np.testing.assert_array_equal(regions, meta["regions"])  # the same fit as transfer's
-    code = run("segment", d / "rough.npz", "--fine", d / "fine.npz", "--png", d / "regions.png")
+    code = run("segment", d / "rough.npz", "--fine", d / "fine.npz", "--out", d / "regions.png")
     assert_one_line_error(capsys, code, d / "regions.png", "--force")
 
 
@@ -264,7 +268,7 @@ def test_bad_input_exits_2_with_one_line(flow, bad, capsys, case):
         "unknown_names": (["transfer", d / "rough.npz", "--fine", d / "fine_unknown.npz", "-o", d / "o.npz"],
                           [d / "fine_unknown.npz", "notAShape"]),
         "exists": (["dt", d / "source.npz", d / "neutral.obj", "-o", d / "rough.npz"], [d / "rough.npz", "--force"]),
-        "rest": (["segment", d / "rough.npz", "--fine", d / "fine_moved.npz", "--png", d / "p.png"],
+        "rest": (["segment", d / "rough.npz", "--fine", d / "fine_moved.npz", "-o", d / "p.png"],
                  [d / "fine_moved.npz", "rest"]),
         "same_as_input": (["transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "rough.npz", "--force"],
                           [d / "rough.npz", "input"]),
@@ -288,7 +292,7 @@ def test_internal_error_exits_1_with_hint(monkeypatch, capsys):
     def boom(args):
         raise RuntimeError("something broke")
 
-    monkeypatch.setattr(_cli, "_cmd_eval", boom)
+    monkeypatch.setattr(_eval_command, "run", boom)
     line = assert_one_line_error(capsys, run("eval", "a.npz", "b.npz"), "internal error", "something broke",
                                  "--debug", rc=1)
     assert "RuntimeError" in line
@@ -322,8 +326,28 @@ def test_demo_dispatches_to_run_demo(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "ctjax._demo.demo", fake)
     assert run("demo", "--out", tmp_path / "demo", "--force", "--quiet") == 0
     assert calls == [{"out": tmp_path / "demo", "force": True, "quiet": True}]
-    assert run("--quiet", "demo") == 0
-    assert calls[-1] == {"out": Path("ctjax-demo"), "force": False, "quiet": True}
+    assert run("demo", "-o", tmp_path / "d2", "-q") == 0  # -o and --out: one option
+    assert calls[-1] == {"out": tmp_path / "d2", "force": False, "quiet": True}
+
+
+def test_demo_without_out_writes_a_fresh_folder(monkeypatch, tmp_path):
+    """``ctjax demo`` twice in one folder: ctjax-demo, then ctjax-demo-2 (an empty folder is reused);
+    with --force and no -o, ctjax-demo again (the demo's own files replaced)."""
+    calls = []
+
+    def fake_demo(out, force, quiet):
+        calls.append((out, force))
+        out.mkdir(exist_ok=True)
+        (out / "report.md").write_text("x")
+
+    monkeypatch.setitem(sys.modules, "ctjax._demo.demo", types.SimpleNamespace(run_demo=fake_demo))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ctjax-demo-3").mkdir()  # empty: free
+    for _ in range(3):
+        assert run("-q", "demo") == 0
+    assert calls == [(Path("ctjax-demo"), False), (Path("ctjax-demo-2"), False), (Path("ctjax-demo-3"), False)]
+    assert run("-q", "demo", "--force") == 0
+    assert calls[-1] == (Path("ctjax-demo"), True)
 
 
 def test_demo_refusal_is_one_line(monkeypatch, capsys):
@@ -338,9 +362,87 @@ def test_os_error_names_the_file(monkeypatch, capsys):
     def missing(args):
         raise FileNotFoundError(2, "No such file or directory", "sculpts/jawOpen.obj")
 
-    monkeypatch.setattr(_cli, "_cmd_eval", missing)
+    monkeypatch.setattr(_eval_command, "run", missing)
     line = assert_one_line_error(capsys, run("eval", "a.npz", "b.npz"))
     assert line == "ctjax: error: sculpts/jawOpen.obj: No such file or directory"
+
+
+def test_eval_held_out_mean_and_train_option(flow, capsys):
+    """Without a sidecar the held-out mean needs --train; with it, the training shapes are marked and
+    left out of the held-out mean (here the rough rig: DT, not exact on its training shapes)."""
+    d = flow.dir
+    assert run("eval", d / "rough.npz", d / "truth.npz", "--json") == 0
+    out = capsys.readouterr()
+    got = json.loads(out.out)
+    assert got["mean_rmse_held_out"] is None and got["n_held_out"] is None and "--train" in out.err
+    rmse = {n: r["rmse"] for n, r in got["shapes"].items()}
+    assert run("eval", d / "rough.npz", d / "truth.npz", "--json", "--train", "jawOpen,mouthSmile_L",
+               "eyeBlink_L") == 0
+    got = json.loads(capsys.readouterr().out)
+    held = [n for n in NAMES if n not in ("jawOpen", "mouthSmile_L", "eyeBlink_L")]
+    assert got["n_held_out"] == len(held) and got["shapes"]["jawOpen"]["training"]
+    assert got["mean_rmse_held_out"] == pytest.approx(np.mean([rmse[n] for n in held]), rel=1e-12)
+    assert got["mean_rmse"] == pytest.approx(np.mean(list(rmse.values())), rel=1e-12)
+    assert run("eval", d / "out.npz", d / "truth.npz") == 0  # the table: both means, training rows marked
+    table = capsys.readouterr().out
+    assert f"mean, held-out ({len(SCULPT)})" in table and f"mean, all shapes ({len(NAMES)})" in table
+    assert sum("(training)" in line for line in table.splitlines()) == len(TRAIN) + 1  # + the legend
+    assert_one_line_error(capsys, run("eval", d / "out.npz", d / "truth.npz", "--train", "nose"), "--train", "nose")
+
+
+def test_eval_refuses_rigs_whose_rests_differ(flow, capsys):
+    d = flow.dir
+    truth = flow.truth
+    size = np.linalg.norm(np.ptp(truth.rest, axis=0))
+    moved = truth.rest.copy()
+    moved[7] += [0.0, 0.0, 1e-3 * size]  # 10x the default tolerance (1e-4 of the size)
+    save_rig(Rig(moved, truth.triangles, truth.names, truth.shapes - truth.rest + moved), d / "truth_moved.npz")
+    line = assert_one_line_error(capsys, run("eval", d / "out.npz", d / "truth_moved.npz"),
+                                 d / "truth_moved.npz", "rest differs", "vertex 7", "--any-rest")
+    assert "tolerance 0.0001" in line
+    assert run("eval", d / "out.npz", d / "truth_moved.npz", "--any-rest", "-q") == 0
+    capsys.readouterr()
+    assert run("eval", d / "out.npz", d / "truth_moved.npz", "--rest-tolerance", "1e-2", "-q") == 0
+    capsys.readouterr()
+    assert_one_line_error(capsys, run("eval", d / "out.npz", d / "truth.npz", "--baseline", d / "truth_moved.npz"),
+                          d / "truth_moved.npz", "rest differs")
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_output_files_follow_the_umask(flow, tmp_path, umask):
+    """The picture, the regions, the rig and its sidecar all get ``0666 & ~umask`` (mkstemp's 0600 replaced)."""
+    d = flow.dir
+    old = os.umask(umask)
+    try:
+        assert run("-q", "segment", d / "rough.npz", "--fine", d / "fine.npz", "-o", tmp_path / "r.png",
+                   "--save", tmp_path / "r.npy", "--levels", "1") == 0
+        assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", tmp_path / "o.npz",
+                   "--regions", tmp_path / "r.npy") == 0
+    finally:
+        os.umask(old)
+    for name in ("r.png", "r.npy", "o.npz", "o.npz.ctjax.json"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o666 & ~umask, name
+
+
+def test_every_command_spells_its_output_o_out(capsys):
+    for command in ("dt", "transfer", "segment", "demo"):
+        assert run(command, "--help") == 0
+        assert "-o FILE" in capsys.readouterr().out.replace("-o ROUGH_RIG", "-o FILE").replace(
+            "-o OUT_RIG", "-o FILE").replace("-o FILE.png", "-o FILE").replace("-o DIR", "-o FILE"), command
+
+
+def test_help_and_usage_errors_import_neither_numpy_nor_jax():
+    """The parser and the dispatch up to a usage error import no NumPy or JAX (``ctjax/__init__.py``
+    skipped here: it is the package's own import cost, not the command line's)."""
+    pkg = Path(ctjax.__file__).parent
+    script = (f"import sys, types; pkg = types.ModuleType('ctjax'); pkg.__path__ = [{str(pkg)!r}]; "
+              "sys.modules['ctjax'] = pkg\n"
+              "from ctjax._cli.main import main\n"
+              "codes = [main(a) for a in (['--help'], ['eval', '--help'], ['dt', 'a', 'b'], ['transfer', '--chunk', 'x'])]\n"
+              "print(codes, 'jax' in sys.modules, 'numpy' in sys.modules)")
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip().splitlines()[-1] == "[0, 0, 2, 2] False False"
 
 
 # ------------------------------------------------------------------------------------------ the ICT face

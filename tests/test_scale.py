@@ -85,7 +85,7 @@ lap("jit")
 
 # many rigs: ctjax transfer --manifest (one device; the first rig is exactly `ref`'s computation)
 import os
-from ctjax._cli.main import main as _cli
+from ctjax._cli import main as _cli
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import Rig
 mdir = os.path.dirname(sys.argv[1])
@@ -371,17 +371,17 @@ def test_manifest_runs_rigs_in_turn_split_over_processes(four):
 
 
 def test_manifest_errors(tmp_path, capsys):
-    from ctjax._cli.main import main as _cli
+    from ctjax._cli import main as _cli
 
     (tmp_path / "m.json").write_text(json.dumps([{"rough": "r.npz", "fine": "f.npz", "out": "o.npz"}]))
     (tmp_path / "bad.json").write_text(json.dumps([{"rough": "r.npz", "out": "o.npz", "colour": 1}]))
     cases = [(["--manifest", tmp_path / "bad.json"], "entry 0: missing or empty fine; unknown key(s) colour"),
              (["--manifest", tmp_path / "nope.json"], "no such file"),
-             (["--manifest", tmp_path / "m.json", "-o", "x.npz"], "drop -o/--output"),
+             (["--manifest", tmp_path / "m.json", "-o", "x.npz"], "drop -o/--out"),
              (["--manifest", tmp_path / "m.json", "--process-index", "2", "--process-count", "2"],
               "not below the process count"),
              (["r.npz", "--fine", "f.npz", "-o", "o.npz", "--process-count", "2"], "go with --manifest"),
-             (["r.npz", "--fine", "f.npz"], "required: -o/--output")]
+             (["r.npz", "--fine", "f.npz"], "required: -o/--out")]
     for argv, needle in cases:
         assert _cli.main(["transfer"] + [str(a) for a in argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()

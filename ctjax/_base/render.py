@@ -10,13 +10,12 @@ skipped. About a second for a few panels of a 10K-triangle face.
 - :func:`render_regions`: the paper's Figure 3, one panel per segmentation level, triangles coloured
   by region id.
 
-PNGs are written atomically (a temporary file in the same folder, then ``os.replace``).
+PNGs are written atomically (a temporary file in the same folder, then ``os.replace``), with the
+usual mode (``0666 & ~umask``).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -27,6 +26,8 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.collections import PolyCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
+
+from .files import write_atomic
 
 __all__ = ["render_error_maps", "render_regions"]
 
@@ -76,16 +77,7 @@ def _limits(meshes, margin=0.03):
 def _save(fig, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            FigureCanvasAgg(fig).print_png(f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_atomic(path, FigureCanvasAgg(fig).print_png)
 
 
 def render_error_maps(

@@ -66,8 +66,6 @@ import dataclasses
 import functools
 import io
 import json
-import os
-import tempfile
 import time
 import types
 from collections.abc import Mapping, Sequence
@@ -84,6 +82,7 @@ from scipy.spatial import cKDTree
 
 from .._base import validate as check
 from .._base.errors import InputError
+from .._base.files import write_atomic
 from .._base.precision import default_dtype
 from .._geometry.gradients import deformation_gradients, rest_inverse
 from .._linalg.rotation import polar
@@ -280,17 +279,7 @@ class Correspondence:
         arrays["meta"] = np.array(json.dumps({"params": dict(self.params), "stats": dict(self.stats),
                                               "format": "ctjax.Correspondence/1"}))
         np.savez(buf, **arrays)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(buf.getvalue())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        return write_atomic(path, buf.getvalue())
 
     @classmethod
     def load(cls, path) -> "Correspondence":

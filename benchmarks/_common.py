@@ -1,0 +1,30 @@
+"""What the benchmark scripts share: where their tables go.
+
+By default a script writes to ``benchmarks/out/`` (git-ignored), so that a run never rewrites the
+committed tables; with ``--save`` it writes to ``benchmarks/results/`` (tracked), to update them.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+OUT = HERE / "out"
+RESULTS = HERE / "results"
+
+
+def add_save_option(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add ``--save``: write to ``benchmarks/results/`` (tracked) instead of ``benchmarks/out/``."""
+    parser.add_argument("--save", action="store_true",
+                        help=f"write the results to {RESULTS.relative_to(HERE.parent)}/ (tracked) instead of "
+                             f"{OUT.relative_to(HERE.parent)}/ (git-ignored)")
+    return parser
+
+
+def output_dir(args: argparse.Namespace | bool) -> Path:
+    """``benchmarks/results/`` with ``--save`` (``args.save`` or a bool), else ``benchmarks/out/``; created."""
+    save = args if isinstance(args, bool) else bool(getattr(args, "save", False))
+    path = RESULTS if save else OUT
+    path.mkdir(parents=True, exist_ok=True)
+    return path
