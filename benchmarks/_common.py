@@ -28,3 +28,31 @@ def output_dir(args: argparse.Namespace | bool) -> Path:
     path = RESULTS if save else OUT
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+class tee_to:  # noqa: N801 - used as a context manager, like open()
+    """``with tee_to(path): ...``: what is printed still goes to stdout, and is also written to
+    ``path`` at the end (for scripts whose table is their printed output)."""
+
+    def __init__(self, path: Path):
+        self.path, self.parts = Path(path), []
+
+    def write(self, text: str) -> int:
+        self.parts.append(text)
+        return self.stdout.write(text)
+
+    def flush(self) -> None:
+        self.stdout.flush()
+
+    def __enter__(self):
+        import sys
+
+        self.stdout, sys.stdout = sys.stdout, self
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import sys
+
+        sys.stdout = self.stdout
+        self.path.write_text("".join(self.parts))
+        print(f"wrote {self.path}")

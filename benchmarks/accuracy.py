@@ -15,7 +15,7 @@ Methods are pluggable: :data:`METHODS` maps a name to ``callable(scenario) -> (K
 for a cached fitted model). Add one with ``METHODS["EBFR"] = my_function``.
 
 Writes ``accuracy.md``, ``accuracy.json`` and ``accuracy.csv`` (per-test RMSE) to ``--out``
-(default ``benchmarks/results``) and prints the table.
+(default ``benchmarks/out/``, git-ignored; ``benchmarks/results/`` with ``--save``) and prints the table.
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
-DEFAULT_OUT = ROOT / "benchmarks" / "results"
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import add_save_option, output_dir  # noqa: E402
 
 #: The paper's monkey (Kato et al., section 4): RMSE in cm, inner eye corners 50 cm apart.
 PAPER_EYE_DISTANCE = 50.0
@@ -287,7 +288,8 @@ def main(argv=None) -> dict:
     p.add_argument("--demo", action="store_true", help="run on ctjax.make_demo_scenario() instead")
     p.add_argument("--resolution", default="default", help="demo resolution: coarse | default (with --demo)")
     p.add_argument("--mixes", type=int, default=8, help="demo mixes (with --demo)")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default benchmarks/results)")
+    p.add_argument("--out", type=Path, help="output folder (default benchmarks/out/, benchmarks/results/ with --save)")
+    add_save_option(p)
     p.add_argument("--methods", nargs="+", help="run only these methods (names of METHODS)")
     a = p.parse_args(argv)
 
@@ -313,6 +315,7 @@ def main(argv=None) -> dict:
     print(f"{name}: {np.asarray(arrays['rest']).shape[0]} vertices, {len(arrays['test_names'])} tests")
     res = evaluate(scn, methods)
     md = markdown(res)
+    a.out = output_dir(a) if a.out is None else a.out
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "accuracy.md").write_text(md)
     (a.out / "accuracy.json").write_text(json.dumps(res, indent=1) + "\n")

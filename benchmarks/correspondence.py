@@ -11,7 +11,8 @@ on the original character, resampled onto the remeshed surface by barycentric pr
 Prints per-expression RMSE (cm), the mean, the mean as % of the inner eye-corner distance, the triangles
 turned over where no matched source triangle is (both transfers), the triangles facing away from the
 reference (the resampled same-topology DT) and from the reference surface under their corners, and
-timings. Needs the scenario in
+timings, and writes the same to ``benchmarks/out/correspondence.md`` (``benchmarks/results/`` with
+``--save``). Needs the scenario in
 ``../shared`` and ``fast-simplification``.
 """
 
@@ -27,6 +28,9 @@ from scipy.spatial import cKDTree
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from _common import add_save_option, output_dir, tee_to  # noqa: E402
 
 from conftest import SCENARIO  # noqa: E402
 from test_correspond import (  # noqa: E402
@@ -45,7 +49,13 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=0.25)
     ap.add_argument("--average", choices=("mean", "polar"), default="mean")
     ap.add_argument("--png", help="also write the correspondence picture here")
+    add_save_option(ap)
     args = ap.parse_args()
+    with tee_to(output_dir(args) / "correspondence.md"):
+        run(args)
+
+
+def run(args) -> None:
     d = np.load(SCENARIO)
     src, tris = d["source_rest"].astype(np.float64), d["triangles"].astype(np.int64)
     rest, lm = d["rest"].astype(np.float64), d["landmarks"]

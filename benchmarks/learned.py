@@ -9,7 +9,7 @@ tests beside the paper's least squares: mean RMSE over DT's, the worst test's ra
 are more than 5 % worse than DT, and the learned confidence power. Then the character's amplitude
 (``ctjax._stages.amplitude``): its shrink learned on three disjoint sets of 40 seeds, the amplitude alone
 scored, and the estimator learned on top of it for each seed and on two pools of five seeds.
-Writes ``learned.md`` to ``benchmarks/results`` and prints it. About 12 minutes on 2 cores.
+Writes ``learned.md`` to ``benchmarks/out/`` (``benchmarks/results/`` with ``--save``) and prints it. About 12 minutes on 2 cores.
 """
 
 from __future__ import annotations
@@ -22,6 +22,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _common import add_save_option, output_dir  # noqa: E402
+
 SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 
 import equinox as eqx  # noqa: E402
@@ -35,8 +38,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "learned.md"))
+    ap.add_argument("--out", help="the file to write (default learned.md in benchmarks/out/, or benchmarks/results/ "
+                                  "with --save)")
+    add_save_option(ap)
     args = ap.parse_args()
+    args.out = args.out or str(output_dir(args) / "learned.md")
     if not SCENARIO.exists():
         sys.exit(f"{SCENARIO} not present")
     d = np.load(SCENARIO)

@@ -26,6 +26,10 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import add_save_option, output_dir  # noqa: E402
 
 WORKER_TIMEOUT_S = 300  # a worker seen hung (jaxlib 0.10.2, simulated devices) is killed and reported
 
@@ -113,13 +117,17 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--resolution", default="coarse", help="demo face resolution (default coarse: 1,581 vertices)")
     ap.add_argument("--real", action="store_true", help="real devices: do not simulate CPU devices")
-    ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    ap.add_argument("--json", metavar="FILE", help="the JSON file to write (default scale.json, or scale_vertex.json "
+                                                   "with --vertex, in benchmarks/out/; benchmarks/results/ with --save)")
+    add_save_option(ap)
     ap.add_argument("--vertex", metavar="MESH", help="instead: split one mesh's vertices over the devices "
                     "(CG), e.g. full_sub2 (148,402 vertices) or narrow; --shapes inputs (4 used in docs/scale.md)")
     ap.add_argument("--timeout", type=float, default=WORKER_TIMEOUT_S, help="seconds per device count before "
                     f"its worker is killed and reported hung (default {WORKER_TIMEOUT_S})")
     ap.add_argument("--worker", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.worker is None and args.json is None:
+        args.json = str(output_dir(args) / ("scale_vertex.json" if args.vertex else "scale.json"))
 
     if args.worker is not None and args.vertex:
         res = vertex_worker(args.worker, args.vertex, args.shapes, args.repeats)

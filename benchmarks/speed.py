@@ -1,8 +1,9 @@
 """Speed of ctjax on the ICT face at four sizes, against a plain SciPy baseline measured in the same run.
 
     python benchmarks/speed.py                 # narrow, full, full_sub1, full_sub2 (~15-20 min on 2 cores)
-    python benchmarks/speed.py --quick         # the narrow face only, 2 repeats
+    python benchmarks/speed.py --quick         # the targets' configuration only (scenario), 2 repeats
     python benchmarks/speed.py --sizes narrow full --repeats 5 --out DIR
+    python benchmarks/speed.py --save          # all sizes, written to benchmarks/results/ (the committed table)
 
 Each mesh runs in its own subprocess (so peak RSS, ``ru_maxrss``, is per mesh). Data: see
 ``benchmarks/_speeddata.py`` (rest = ICT neutral, 4 training pairs, 72 inputs from ICT expressions,
@@ -26,7 +27,10 @@ a deterministic "style" for the fine shapes). Per mesh:
   triangular solves.
 
 Times are medians of ``--repeats`` runs after one warm-up (the first call, which is the compile).
-Results: ``speed.md``, ``speed.json`` and ``scaling.png`` in ``--out`` (default ``benchmarks/results``).
+Results: ``speed.md``, ``speed.json`` and ``scaling.png`` in ``--out`` (default ``benchmarks/out/``,
+git-ignored; ``benchmarks/results/``, the committed table, with ``--save``). ``--quick`` runs a subset
+of the committed table's configurations (the ``scenario`` mesh, with the same batches; fewer repeats)
+and prints its numbers beside the committed ones for the same rows.
 """
 
 from __future__ import annotations
@@ -43,7 +47,10 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_OUT = HERE / "results"
+sys.path.insert(0, str(HERE))
+from _common import RESULTS, add_save_option, output_dir  # noqa: E402
+
+QUICK_SIZES = ("scenario",)  # the committed table's target rows
 PAPER_SECONDS_PER_SHAPE = 13.0  # Kato et al.: ~13 s per blendshape, one core of an i7-2600, ~5K vertices
 TARGETS = {  # 2-core CPU, float64, ICT narrow face, 4 training pairs, batch of 72
     "transfer_ms_per_shape": 10.0,
@@ -618,12 +625,50 @@ def markdown(results, meta) -> str:
     return "\n".join(L) + "\n"
 
 
+_COMPARED = (("direct, cold per shape (ms)", ("direct", "cold_ms_per_shape")),
+             ("direct, warm per shape (ms)", ("direct", "warm_ms_per_shape")),
+             ("fit (s)", ("fit", "median_s")), ("fit compile (s)", ("fit", "compile_s")),
+             ("transfer compile (s)", ("direct", "compile_s")))
+
+
+def _value(r: dict, keys: tuple):
+    x = r
+    for k in keys:
+        if not isinstance(x, dict) or k not in x:
+            return None
+        x = x[k]
+    return x
+
+
+def compare(results: list, committed: list) -> str:
+    """This run beside the committed table, row by row, for the meshes both measured with the same
+    batch (like with like); a mesh measured with other settings is said so, not compared."""
+    by_mesh = {r["mesh"]: r for r in committed if "n_vertices" in r}
+    L = ["Compared with the committed benchmarks/results/speed.json (same mesh, same batch):", "",
+         "| mesh | quantity | committed | this run | ratio |", "|---|---|---:|---:|---:|"]
+    for r in (r for r in results if "n_vertices" in r):
+        old = by_mesh.get(r["mesh"])
+        if old is None or old.get("n_inputs") != r.get("n_inputs") or old.get("n_vertices") != r.get("n_vertices"):
+            L.append(f"| {r['mesh']} | not in the committed table with these settings | | | |")
+            continue
+        for label, keys in _COMPARED:
+            a, b = _value(old, keys), _value(r, keys)
+            if a is None or b is None:
+                continue
+            L.append(f"| {r['mesh']} | {label} | {a:.2f} | {b:.2f} | {b / a:.2f}× |" if a else
+                     f"| {r['mesh']} | {label} | {a:.2f} | {b:.2f} | — |")
+    return "\n".join(L) + "\n"
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--quick", action="store_true", help="the narrow face only, 2 repeats")
+    p.add_argument("--quick", action="store_true",
+                   help=f"only {', '.join(QUICK_SIZES)} (the targets' configuration), 2 repeats, compared with the "
+                        "committed table")
     p.add_argument("--sizes", nargs="+", choices=SIZES, help=f"meshes (default all: {' '.join(SIZES)})")
     p.add_argument("--repeats", type=int, default=5, help="timed runs after the warm-up (default 5; fewer on the big meshes)")
-    p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    p.add_argument("--out", type=Path, help="output folder (default benchmarks/out/, or benchmarks/results/ with --save)")
+    add_save_option(p)
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per mesh")
     # worker mode (internal)
     p.add_argument("--worker", help=argparse.SUPPRESS)
@@ -638,12 +683,13 @@ def main(argv=None):
         save(worker(a.worker, json.loads(a.settings), save))
         return 0
 
+    a.out = output_dir(a) if a.out is None else a.out
     a.out.mkdir(parents=True, exist_ok=True)
     if a.render:
         saved = json.loads(a.render.read_text())
         results, meta = saved["results"], saved["meta"]
     else:
-        sizes = ["narrow"] if a.quick else (a.sizes or list(SIZES))
+        sizes = list(QUICK_SIZES) if a.quick else (a.sizes or list(SIZES))
         repeats = 2 if a.quick else a.repeats
         command = "python benchmarks/speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
         results = []
@@ -663,6 +709,10 @@ def main(argv=None):
     print()
     print(md)
     print(f"wrote {a.out / 'speed.md'}, speed.json, scaling.png")
+    committed = RESULTS / "speed.json"
+    if committed.is_file() and a.out.resolve() != RESULTS.resolve():
+        print()
+        print(compare(results, json.loads(committed.read_text())["results"]))
     return 0 if len(ok) == len(results) else 1
 
 
