@@ -64,16 +64,23 @@ def test_report_json_table_and_ct_beats_dt(demo):
             assert np.isfinite(row[key]["rmse_cm"]) and 0.0 <= row[key]["rmse_cm"] <= row[key]["max_cm"]
     table = rep["rmse_cm"]
     assert set(table) == set(METHODS)
+    # the means are over the held-out tests: jawOpen's weights are a training pair's, so it is left out
+    assert rep["per_expression"]["single:jawOpen"]["training_example"] is True
+    held = np.array([not rep["per_expression"][n]["training_example"] for n in names])
+    singles = np.array([n.startswith("single:") for n in names])
+    assert rep["counts"] == {"singles": 20, "mixes": 8, "all": 28, "training_left_out": ["single:jawOpen"],
+                             "tests_with_training": 29}
     for key, row in table.items():
         per = np.array([rep["per_expression"][n][key]["rmse_cm"] for n in names])
-        singles = np.array([n.startswith("single:") for n in names])
         np.testing.assert_allclose([row["singles"], row["mixes"], row["all"]],
-                                   [per[singles].mean(), per[~singles].mean(), per.mean()], rtol=1e-12)  # fmt: skip
-    # Character Transfer does better than Deformation Transfer (~0.072 -> ~0.035 cm on the demo data)
-    assert table["ct_auto"]["all"] < 0.7 * table["dt"]["all"]
+                                   [per[held & singles].mean(), per[held & ~singles].mean(), per[held].mean()],
+                                   rtol=1e-12)  # fmt: skip
+        np.testing.assert_allclose(rep["rmse_cm_with_training"][key]["all"], per.mean(), rtol=1e-12)
+    # Character Transfer does better than Deformation Transfer on the held-out tests (measured: 0.0451 ->
+    # 0.0358 cm, a ratio of 0.79; with jawOpen, where CT is exact, the ratio was 0.48)
+    assert table["ct_auto"]["all"] < 0.85 * table["dt"]["all"]
     assert table["ct_auto"]["mixes"] < table["dt"]["mixes"]
     assert rep["ct_better_than_dt"] is True
-    assert rep["per_expression"]["single:jawOpen"]["training_example"] is True
     assert rep["regions"] == {"levels": 4, "automatic": 16, "one": 1, "subjective": 10}
     assert rep["timings"]["total_s"] > 0 and len(rep["timings"]["steps"]) == 8
     # the learned amplitude (beyond the paper): a positive shrink, training examples reproduced as well
@@ -84,6 +91,7 @@ def test_report_json_table_and_ct_beats_dt(demo):
         if row["training_example"]:
             assert row["ct_amplitude"]["rmse_cm"] < max(1e-4, 1.01 * row["ct_auto"]["rmse_cm"]), name
     assert table["ct_amplitude"]["all"] < table["ct_auto"]["all"]
+    assert "process_s" not in rep["timings"]  # the time since the process started counted pip (with &&)
     for key in ("ctjax", "jax", "numpy", "python", "platform"):
         assert rep["versions"][key], key
     assert rep["versions"]["ctjax"] == ctjax.__version__
@@ -97,7 +105,25 @@ def test_report_md_has_the_table_and_every_expression(demo):
     for name in expected_names():
         assert f"| {name}" in text
     assert f"{summary['rmse_cm']['ct_auto']['all']:.4f}" in text
+    assert "| method | singles (20) | mixes (8) | all (28) | vs DT |" in text and "held-out" in text
+    assert "single:jawOpen (training example, not in the means)" in text
     assert "](error_maps.png)" in text and "](regions.png)" in text
+
+
+def test_error_maps_show_held_out_shapes_and_one_where_ct_is_worse(demo):
+    """The figure's rows: no training example, and the test where CT is most worse than DT when there
+    is one; one colour scale per row (the row's 99th percentile of vertex error)."""
+    _, rep = demo
+    maps, per = rep["error_maps"], rep["per_expression"]
+    assert maps["method"] == "ct_auto" and len(maps["vmax_cm"]) == len(maps["shapes"]) >= 4
+    assert not any(per[n]["training_example"] for n in maps["shapes"])
+    worse = [n for n, r in per.items() if not r["training_example"] and r["ct_auto"]["rmse_cm"] > r["dt"]["rmse_cm"]]
+    if worse:
+        most = max(worse, key=lambda n: per[n]["ct_auto"]["rmse_cm"] / per[n]["dt"]["rmse_cm"])
+        assert most in maps["shapes"]
+        assert any(t.endswith("(CT worse)") for t in maps["titles"])
+    for name, top in zip(maps["shapes"], maps["vmax_cm"]):
+        assert 0 < top <= max(per[name]["dt"]["max_cm"], per[name]["ct_auto"]["max_cm"])
 
 
 @pytest.mark.parametrize("folder", ["sculpted", "rough"])

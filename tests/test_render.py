@@ -53,6 +53,33 @@ def test_error_maps_single_shape_and_bad_input(rig, tmp_path):
     assert not (tmp_path / "bad.png").exists()
 
 
+def test_error_maps_one_scale_per_row(rig, tmp_path):
+    """With one ``vmax`` per row, a shape whose errors are 10x smaller is as red as the other; with one
+    shared scale it is pale. The PNG gets the usual mode (0666 & ~umask), not mkstemp's 0600."""
+    k = rig.names.index("jawOpen")
+    truth = np.stack([rig.shapes[k]] * 2)
+    miss = rig.rest - rig.shapes[k]
+    pred = truth + np.stack([0.5 * miss, 0.05 * miss])  # row 1: the same error pattern, 10x smaller
+    top = [float(np.linalg.norm(p - t, axis=-1).max()) for p, t in zip(pred, truth)]
+    rows = {}
+    for name, vmax in (("per_row", top), ("shared", None)):
+        img = picture(render_error_maps(tmp_path / f"{name}.png", rig.triangles, truth, {"DT": pred}, vmax=vmax,
+                                        title="test", bar_label="error"))
+        h, w = img.shape[:2]
+        red = ((img[..., 0] - img[..., 2]) > 0.4)[:, : w // 2]
+        rows[name] = red[: h // 2].mean(), red[h // 2 :].mean()
+    assert rows["per_row"][1] > 0.5 * rows["per_row"][0] > 0  # the small-error row is as visible
+    assert rows["shared"][1] < 0.2 * rows["shared"][0]  # washed out on a shared scale
+    import os
+    import stat
+
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE((tmp_path / "per_row.png").stat().st_mode) == 0o666 & ~mask
+    with pytest.raises(ValueError, match="vmax"):
+        render_error_maps(tmp_path / "bad.png", rig.triangles, truth, {"DT": pred}, vmax=[1.0])
+
+
 def test_regions(rig, tmp_path):
     c = rig.rest[rig.triangles].mean(axis=1)
     levels = [((c[:, 0] > 0).astype(int) * 2 ** (l - 1) + (c[:, 1] * l).astype(int) % 2 ** (l - 1)) for l in (1, 2, 3, 4)]

@@ -80,6 +80,25 @@ def _save(fig, path) -> Path:
     return write_atomic(path, FigureCanvasAgg(fig).print_png)
 
 
+def _scale_tops(vmax, errors: Mapping[str, np.ndarray], k: int) -> list[float]:
+    """The top of the colour scale of each of the ``k`` rows: ``vmax`` (one, or one per row), else
+    the largest error shown (at least 1e-6)."""
+    if vmax is None:
+        return [max([float(e.max()) for e in errors.values()] + [1e-6])] * k
+    if np.ndim(vmax) == 0:
+        return [float(vmax)] * k
+    if len(vmax) != k:
+        raise ValueError(f"{len(vmax)} colour scale tops (vmax) for {k} shapes")
+    return [max(float(v), 1e-12) for v in vmax]
+
+
+def _colour_bar(fig, cell, norm, cm, label: str, fontsize: int) -> None:
+    cax = fig.add_subplot(cell)
+    bar = fig.colorbar(ScalarMappable(norm=norm, cmap=cm), cax=cax)
+    bar.set_label(label, fontsize=fontsize)
+    bar.ax.tick_params(labelsize=fontsize - 1)
+
+
 def render_error_maps(
     path,
     triangles,
@@ -87,7 +106,9 @@ def render_error_maps(
     predictions: Mapping[str, np.ndarray],
     *,
     row_titles: Sequence[str] | None = None,
-    vmax: float | None = None,
+    vmax: float | Sequence[float] | None = None,
+    title: str | None = None,
+    bar_label: str = "vertex error (cm)",
     cmap: str = "YlOrRd",
     panel_inches: float = 2.4,
     dpi: int = 110,
@@ -96,8 +117,9 @@ def render_error_maps(
 
     Each method's panel shows its mesh coloured by per-vertex error ``‖prediction − truth‖`` (cm),
     averaged over each triangle's vertices and Lambert-shaded, with the shape's RMSE in the title; all
-    panels share one colour scale (0 to ``vmax``) and one colour bar labelled "vertex error (cm)". The
-    last column shows the truth, shaded grey.
+    panels share one colour scale (0 to ``vmax``) and one colour bar labelled ``bar_label``, or, with
+    one ``vmax`` per row, each row has its own scale and colour bar (errors above the top of a scale
+    get its top colour). The last column shows the truth, shaded grey.
 
     Args:
         path: the PNG to write (atomically; parent folders are created).
@@ -105,7 +127,10 @@ def render_error_maps(
         truth: shape ``(K, V, 3)`` (or ``(V, 3)`` for one shape), the ground truth.
         predictions: method name -> shape ``(K, V, 3)`` (or ``(V, 3)``), e.g. ``{"DT": rough, "CT": out}``.
         row_titles: K labels, e.g. expression names.
-        vmax: top of the colour scale in cm; default the largest vertex error shown (at least 1e-6).
+        vmax: top of the colour scale in cm, or K tops (one scale per row); default the largest
+            vertex error shown (at least 1e-6).
+        title: a line above the figure (e.g. which method variant it shows).
+        bar_label: the colour bar's label.
         cmap: a matplotlib colormap name.
         panel_inches: width of one panel.
         dpi: resolution.
@@ -128,35 +153,40 @@ def render_error_maps(
     if row_titles is not None and len(row_titles) != k:
         raise ValueError(f"{len(row_titles)} row titles for {k} shapes")
     errors = {name: np.linalg.norm(p - truth, axis=-1) for name, p in preds.items()}  # (K, V) each
-    top = max([float(e.max()) for e in errors.values()] + [1e-6]) if vmax is None else float(vmax)
-    norm = Normalize(0.0, top)
+    tops = _scale_tops(vmax, errors, k)
+    per_row = np.ndim(vmax) == 1
     cm = colormaps[cmap]
 
     ncol = len(preds) + 1
     limits = _limits([truth, *preds.values()])
     aspect = (limits[3] - limits[2]) / (limits[1] - limits[0])
-    fig = Figure(figsize=(panel_inches * ncol + 0.9, panel_inches * aspect * k + 0.5), dpi=dpi)
+    head = 0.3 if title else 0.0
+    fig = Figure(figsize=(panel_inches * ncol + 0.9 + 0.3 * per_row, panel_inches * aspect * k + 0.5 + head), dpi=dpi)
     fig.patch.set_facecolor(_BACKGROUND)
+    top = 0.95 - head / fig.get_figheight()
     grid = fig.add_gridspec(k, ncol + 1, width_ratios=[1.0] * ncol + [0.06], wspace=0.04, hspace=0.12,
-                            left=0.06 if row_titles is not None else 0.01, right=0.93, top=0.95, bottom=0.02)  # fmt: skip
+                            left=0.06 if row_titles is not None else 0.01, right=0.90 if per_row else 0.93,
+                            top=top, bottom=0.02)  # fmt: skip
+    if title:
+        fig.suptitle(title, fontsize=9, y=0.995)
     for i in range(k):
+        norm = Normalize(0.0, tops[i])
         for j, name in enumerate(preds):
             ax = fig.add_subplot(grid[i, j])
             tri_err = errors[name][i][tris].mean(axis=1)
-            rgb = cm(norm(tri_err))[:, :3]
-            _draw_mesh(ax, preds[name][i], tris, rgb, limits)
+            _draw_mesh(ax, preds[name][i], tris, cm(norm(tri_err))[:, :3], limits)
             rmse = float(np.sqrt(np.mean(errors[name][i] ** 2)))
             ax.set_title(f"{name}  RMSE {rmse:.3f} cm", fontsize=8)
         ax = fig.add_subplot(grid[i, ncol - 1])
         _draw_mesh(ax, truth[i], tris, np.broadcast_to(_GREY, (len(tris), 3)), limits)
         ax.set_title("truth", fontsize=8)
         if row_titles is not None:
-            fig.text(0.005, 1.0 - (i + 0.5) / k * 0.93 - 0.05 * 0.5, row_titles[i], rotation=90,
+            fig.text(0.005, top - (i + 0.5) / k * (top - 0.02), row_titles[i], rotation=90,
                      va="center", ha="left", fontsize=8)  # fmt: skip
-    cax = fig.add_subplot(grid[:, ncol])
-    bar = fig.colorbar(ScalarMappable(norm=norm, cmap=cm), cax=cax)
-    bar.set_label("vertex error (cm)", fontsize=8)
-    bar.ax.tick_params(labelsize=7)
+        if per_row:
+            _colour_bar(fig, grid[i, ncol], norm, cm, bar_label, fontsize=6)
+    if not per_row:
+        _colour_bar(fig, grid[:, ncol], Normalize(0.0, tops[0]), cm, bar_label, fontsize=8)
     return _save(fig, path)
 
 

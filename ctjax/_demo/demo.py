@@ -30,7 +30,6 @@ import os
 import platform
 import re
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from importlib import metadata
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from .._base.files import write_atomic
 from .._base.version import __version__
 from .._model.model import CharacterTransfer
 from . import facegen
@@ -110,32 +110,6 @@ def _check_out(out: Path, force: bool, stems: set[str]) -> None:
                                   f"{', ...' if len(foreign) > 3 else ''}); not replacing it, even with force")
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _readable(path: Path) -> None:
-    """Give a file the usual permissions (``mkstemp`` makes it 0600): ``0666 & ~umask``."""
-    os.chmod(path, 0o666 & ~_umask())
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        _readable(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _save_folder(rig, path: Path) -> None:
     from .._rigs.io import save_rig
 
@@ -179,15 +153,10 @@ def _versions() -> dict[str, Any]:
     }  # fmt: skip
 
 
-def _process_age() -> float | None:
-    """Seconds since this process started (Linux /proc), else None."""
-    try:
-        stat = Path("/proc/self/stat").read_text()
-        start_ticks = int(stat.rsplit(")", 1)[1].split()[19])
-        uptime = float(Path("/proc/uptime").read_text().split()[0])
-        return uptime - start_ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError, AttributeError):
-        return None
+def _left_out(counts: dict[str, Any]) -> str:
+    """The training examples left out of the means, in words."""
+    names = counts["training_left_out"]
+    return (", ".join(names) + " (a training pair, exact by construction)") if names else "none"
 
 
 def _table_md(table: dict[str, dict[str, float]], counts: dict[str, int]) -> str:
@@ -211,7 +180,8 @@ def _table_text(table: dict[str, dict[str, float]], counts: dict[str, int]) -> s
         row = table[key]
         rel = "" if key == "dt" else f"{100.0 * (row['all'] / dt_all - 1.0):+.0f} %"
         lines.append(f"  {label:<24}{row['singles']:>9.4f}{row['mixes']:>9.4f}{row['all']:>9.4f}   {rel}")
-    lines.append(f"  (mean per-shape RMSE over {counts['singles']} single expressions, {counts['mixes']} mixes, all)")
+    lines.append(f"  (mean per-shape RMSE over the held-out tests: {counts['singles']} single expressions, "
+                 f"{counts['mixes']} mixes, all {counts['all']}; left out: {_left_out(counts)})")
     return "\n".join(lines)
 
 
@@ -225,7 +195,10 @@ def _report_md(rep: dict[str, Any]) -> str:
         f"{sc['vertices']} vertices, {sc['triangles']} triangles). Trained on {len(sc['training'])} pairs "
         f"({', '.join(sc['training'])}); tested on {sc['tests']} shapes. Errors are per-shape RMSE in cm "
         "against the character's own (fine) shapes; DT is the rough input CT starts from.", "",
-        "## Table 1: mean RMSE (cm)", "", _table_md(rep["rmse_cm"], rep["counts"]), "",
+        "## Table 1: mean RMSE (cm) over the held-out tests", "", _table_md(rep["rmse_cm"], rep["counts"]), "",
+        f"Held-out: the {rep['counts']['all']} of the {rep['counts']['tests_with_training']} tests whose input is not "
+        f"a training pair. Left out: {_left_out(rep['counts'])}; `report.json` has the means with it too "
+        "(`rmse_cm_with_training`).", "",
         f"Automatic regions: {rep['regions']['levels']} levels, {rep['regions']['automatic']} regions; hand-made: "
         f"{rep['regions']['subjective']} regions.", "",
         "CT + learned amplitude (beyond the paper, `ctjax._stages.amplitude`): every rough shape is first amplified by a "
@@ -233,7 +206,9 @@ def _report_md(rep: dict[str, Any]) -> str:
         f"{rep['amplitude_shrink']:.3g} learned on held-out pairs), then sculpted by CT with the automatic regions "
         "(`CharacterTransfer.fit(..., gain=\"learned\")`).", "",
         "## Pictures", "",
-        f"Error maps (Figure 5): `{_ERROR_PNG}`", "", f"![error maps]({_ERROR_PNG})", "",
+        f"Error maps (Figure 5): `{_ERROR_PNG}`: DT and {METHODS[rep['error_maps']['method']]} on held-out shapes "
+        f"({', '.join(rep['error_maps']['titles'])}); one colour scale per row, clipped at the row's "
+        f"{rep['error_maps']['percentile']:g}th percentile of vertex error.", "", f"![error maps]({_ERROR_PNG})", "",
         f"Regions at each level of the segmentation tree (Figure 3): `{_REGIONS_PNG}`", "",
         f"![regions]({_REGIONS_PNG})", "",
         "## Per-expression RMSE (cm)", "",
@@ -244,15 +219,13 @@ def _report_md(rep: dict[str, Any]) -> str:
         shown = [f"{row[k]['rmse_cm']:.4f}" for k in keys]
         best = min(shown, key=float)
         cells = [f"**{c}**" if c == best else c for c in shown]
-        label = f"{name} (training example)" if row["training_example"] else name
+        label = f"{name} (training example, not in the means)" if row["training_example"] else name
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += ["", "Bold: the smallest error of the row (at the precision shown). A training example is "
               "reproduced exactly by CT with any regions, by construction."]
     lines += ["", "## Timings (s)", "", "| step | seconds |", "|---|---:|"]
     lines += [f"| {s['step']} | {s['seconds']:.2f} |" for s in rep["timings"]["steps"]]
     lines.append(f"| **total (run_demo)** | **{rep['timings']['total_s']:.2f}** |")
-    if rep["timings"].get("process_s") is not None:
-        lines.append(f"| since process start (imports included) | {rep['timings']['process_s']:.2f} |")
     lines += ["", "## Files", ""]
     lines += [f"- `{f}`: {what}" for f, what in rep["files"].items()]
     lines += ["", "## Versions", ""]
@@ -300,26 +273,178 @@ def _pad_regions(model, n_regions: int):
     return eqx.tree_at(lambda m: m.membership, model, padded)
 
 
-def _pick_rows(names: tuple[str, ...], dt_err: np.ndarray, trained: np.ndarray, n_singles: int = 2,
-               n_mixes: int = 2) -> list[int]:
-    """Rows for the error maps: the single expressions with the largest DT errors (one of each
-    mirrored pair (``_L``/``_R``, ``Left``/``Right``), none that is itself a training example, where CT is exact by
-    construction), then the mixes with the largest DT errors."""
-    singles = [i for i, n in enumerate(names) if n.startswith("single:") and not trained[i]]
-    mixes = [i for i, n in enumerate(names) if not n.startswith("single:") and not trained[i]]
+def _pick_rows(names: tuple[str, ...], dt_err: np.ndarray, ct_err: np.ndarray, trained: np.ndarray,
+               n_singles: int = 2, n_mixes: int = 2) -> list[int]:
+    """Rows for the error maps, all held out (no training example, where CT is exact by construction):
+    the single expressions with the largest DT errors (one of each mirrored pair, ``_L``/``_R``,
+    ``Left``/``Right``), the test where CT is most worse than DT if there is one, then the mixes
+    with the largest DT errors."""
+    held = ~trained
+    singles = [i for i, n in enumerate(names) if n.startswith("single:") and held[i]]
+    mixes = [i for i, n in enumerate(names) if not n.startswith("single:") and held[i]]
     rows, seen = [], set()
     for i in sorted(singles, key=lambda i: -dt_err[i]):
         family = re.sub(r"(_[LR]|Left|Right)$", "", names[i])
         if family not in seen and len(rows) < n_singles:
             rows.append(i)
             seen.add(family)
-    top_mixes = sorted(mixes, key=lambda i: -dt_err[i])[:n_mixes]
-    return rows + sorted(top_mixes)
+    worse = [i for i in np.flatnonzero(held & (ct_err > dt_err)) if i not in rows]
+    if worse:
+        rows.append(int(max(worse, key=lambda i: ct_err[i] / max(dt_err[i], 1e-12))))
+    return rows + sorted(i for i in sorted(mixes, key=lambda i: -dt_err[i])[:n_mixes] if i not in rows)
+
+
+def _held_out_table(errs: dict[str, np.ndarray], is_single: np.ndarray, keep: np.ndarray) -> dict:
+    """Method -> mean RMSE over the tests ``keep`` marks: singles, mixes, all (NaN where none)."""
+    def mean(e, m):
+        return float(e[m].mean()) if m.any() else float("nan")
+
+    return {k: {"singles": mean(e, keep & is_single), "mixes": mean(e, keep & ~is_single), "all": mean(e, keep)}
+            for k, e in errs.items()}
+
+
+def _scores(sc, preds: dict[str, Any]) -> dict[str, Any]:
+    """Per-test errors of every method and their means over the held-out tests (a test whose weights
+    equal a training pair's is a training example, left out) and, for reference, over all tests."""
+    errs = {k: _rmse(np.asarray(v), sc.fine_test) for k, v in preds.items()}
+    maxes = {k: np.linalg.norm(np.asarray(v) - sc.fine_test, axis=-1).max(axis=-1) for k, v in preds.items()}
+    names = sc.test_names
+    is_single = np.array([n.startswith("single:") for n in names])
+    trained = np.array([any(np.array_equal(w, t) for t in sc.train_weights) for w in sc.test_weights])
+    held = ~trained
+    counts = {"singles": int((held & is_single).sum()), "mixes": int((held & ~is_single).sum()),
+              "all": int(held.sum()), "training_left_out": [n for n, t in zip(names, trained) if t],
+              "tests_with_training": len(names)}  # fmt: skip
+    return {"errs": errs, "maxes": maxes, "trained": trained, "counts": counts,
+            "table": _held_out_table(errs, is_single, held),
+            "table_with_training": _held_out_table(errs, is_single, np.ones_like(held))}
+
+
+def _fit_models(prog: _Progress, sc) -> tuple[dict[str, Any], int]:
+    """The three CT models (automatic regions, one region, hand-made) and their common region count."""
+    def fit_all():
+        args = (sc.rest, sc.triangles, sc.rough_train, sc.fine_train)
+        fit = CharacterTransfer.fit
+        return {"ct_auto": fit(*args), "ct_one": fit(*args, regions="single"),
+                "ct_subjective": fit(*args, regions=sc.subjective_regions)}
+
+    models = prog.run("fitting CT: automatic regions (4-level tree), one region, hand-made", fit_all)
+    return models, max(m.n_regions for m in models.values())
+
+
+def _sculpt_all(prog: _Progress, sc, models: dict[str, Any], n_reg: int) -> tuple[dict[str, Any], float]:
+    """Every test shape by every method (one compiled transfer: the models are padded to ``n_reg``
+    regions), and the learned amplitude's shrink."""
+    preds = {"dt": sc.rough_test}
+    preds["ct_auto"] = prog.run(f"sculpting {len(sc.test_names)} shapes, CT automatic regions (JIT included)",
+                                lambda: _pad_regions(models["ct_auto"], n_reg).transfer(sc.rough_test))
+    preds.update(prog.run("sculpting them with CT one region and hand-made regions (compiled code reused)",
+                          lambda: {k: _pad_regions(models[k], n_reg).transfer(sc.rough_test)
+                                   for k in ("ct_one", "ct_subjective")}))
+
+    def amplitude():  # ctjax._stages.amplitude: the gain's shrink learned on held-out training pairs, same regions
+        m = CharacterTransfer.fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train,
+                                  regions=np.asarray(models["ct_auto"].regions), gain="learned")
+        return m.gain_shrink, _pad_regions(m, n_reg).transfer(sc.rough_test)
+
+    shrink, preds["ct_amplitude"] = prog.run(
+        "learning the character's amplitude on held-out training pairs, and sculpting with it", amplitude)
+    return {k: preds[k] for k in METHODS}, float(shrink)
+
+
+_MAP_METHOD = "ct_auto"
+_MAP_PERCENTILE = 99.0
+
+
+def _draw_error_maps(path: Path, sc, preds: dict[str, Any], scores: dict[str, Any]) -> dict[str, Any]:
+    """The error maps of DT and CT (automatic regions) on held-out tests, one colour scale per row
+    (clipped at the row's 99th percentile of vertex error, so one shape cannot wash out another)."""
+    from .._base.render import render_error_maps
+
+    errs = scores["errs"]
+    rows = _pick_rows(sc.test_names, errs["dt"], errs[_MAP_METHOD], scores["trained"])
+    truth = sc.fine_test[rows]
+    shown = {"DT": np.asarray(preds["dt"])[rows], "CT, auto regions": np.asarray(preds[_MAP_METHOD])[rows]}
+    err = np.stack([np.linalg.norm(p - truth, axis=-1) for p in shown.values()], axis=1)  # (rows, 2, V)
+    tops = [float(np.percentile(e, _MAP_PERCENTILE)) for e in err]
+    titles = [file_name(sc.test_names[i]) + (" (CT worse)" if errs[_MAP_METHOD][i] > errs["dt"][i] else "")
+              for i in rows]
+    render_error_maps(path, sc.triangles, truth, shown, row_titles=titles, vmax=tops,
+                      title=f"held-out test shapes: DT and {METHODS[_MAP_METHOD]} (the paper's method) against "
+                            "the truth; one colour scale per row",
+                      bar_label=f"vertex error (cm), clipped at the row's {_MAP_PERCENTILE:g}th pct.")
+    return {"shapes": [sc.test_names[i] for i in rows], "method": _MAP_METHOD, "titles": titles,
+            "vmax_cm": tops, "percentile": _MAP_PERCENTILE}
+
+
+def _draw_regions(path: Path, sc, model) -> int:
+    from .._base.render import render_regions
+
+    levels = np.asarray(model.region_levels)
+    subj = np.asarray(sc.subjective_regions)
+    titles = [f"level {i + 1}: {len(np.unique(r))} regions" for i, r in enumerate(levels)]
+    titles.append(f"hand-made: {len(np.unique(subj))} regions")
+    render_regions(path, sc.rest, sc.triangles, [*levels, subj], titles=titles)
+    return int(levels.shape[0])
+
+
+def _write_objs(out: Path, sc, sculpted) -> None:
+    from .._rigs.rig import Rig
+
+    stems = [file_name(n) for n in sc.test_names]
+    for folder, shapes in ((_SCULPTED, sculpted), (_ROUGH, sc.rough_test)):
+        _save_folder(Rig(sc.rest, sc.triangles, stems, np.asarray(shapes)), out / folder)
+
+
+def _files(maps: dict[str, Any]) -> dict[str, str]:
+    shapes = ", ".join(maps["titles"])
+    return {
+        _REPORT_MD: "this report, readable", _REPORT_JSON: "the same numbers, for machines",
+        _ERROR_PNG: f"error maps (Figure 5) of held-out shapes: DT, {METHODS[maps['method']]} and the truth for {shapes}",
+        _REGIONS_PNG: "regions after each level of the segmentation tree (Figure 3), and the hand-made ones",
+        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT (automatic regions)",
+        f"{_ROUGH}/": "OBJ rig folder: the same shapes as Deformation Transfer made them (CT's input)",
+    }  # fmt: skip
+
+
+def _report(out: Path, seed: int, resolution, n_mixes: int, sc, models, n_levels: int, shrink: float,
+            scores: dict[str, Any], maps: dict[str, Any], prog: _Progress, total: float) -> dict[str, Any]:
+    """The content of ``report.json`` (and the dict :func:`run_demo` returns)."""
+    errs, maxes, trained, names = scores["errs"], scores["maxes"], scores["trained"], sc.test_names
+    table = scores["table"]
+    return {
+        "ctjax_demo_report": 2,
+        "out": str(out.resolve()),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "seed": seed,
+        "scenario": {"resolution": resolution, "vertices": int(sc.rest.shape[0]), "triangles": len(sc.triangles),
+                     "training": ["+".join(c) for c in facegen.TRAIN_COMBINATIONS], "tests": len(names),
+                     "mixes": n_mixes},
+        "methods": dict(METHODS),
+        "rmse_cm": table,
+        "counts": scores["counts"],
+        "rmse_cm_with_training": scores["table_with_training"],
+        "ct_better_than_dt": bool(table["ct_auto"]["all"] < table["dt"]["all"]),
+        "regions": {"levels": n_levels, "automatic": models["ct_auto"].n_regions, "one": models["ct_one"].n_regions,
+                    "subjective": models["ct_subjective"].n_regions},
+        "amplitude_shrink": shrink,
+        "per_expression": {n: {**{k: {"rmse_cm": float(errs[k][i]), "max_cm": float(maxes[k][i])} for k in METHODS},
+                               "training_example": bool(trained[i])} for i, n in enumerate(names)},
+        "error_maps": maps,
+        "files": _files(maps),
+        "timings": {"steps": prog.steps, "total_s": round(total, 3)},
+        "versions": _versions(),
+        "command": " ".join(sys.argv) if sys.argv and sys.argv[0] else None,
+    }  # fmt: skip
 
 
 def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quiet: bool = False, seed: int = 0,
              _resolution: str | float = "default", _n_mixes: int = 8) -> dict[str, Any]:
     """Run the whole method on the procedural demo faces and write a report, pictures and OBJ files.
+
+    Every mean reported is over the held-out tests: a test whose expression weights equal a training
+    pair's (``single:jawOpen`` here) is a training example, reproduced exactly by CT by construction,
+    and left out of the means (``report.json`` also has the means with it, ``rmse_cm_with_training``).
 
     Args:
         out: the output folder (created if missing). A non-empty existing folder is refused unless
@@ -333,8 +458,8 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
         _resolution, _n_mixes: smaller scenarios for tests (private).
 
     Returns:
-        The summary, the same dict as ``report.json``: ``rmse_cm`` (method -> singles/mixes/all),
-        ``per_expression``, ``timings``, ``versions``, ``files``, ``out``, ...
+        The summary, the same dict as ``report.json``: ``rmse_cm`` (method -> singles/mixes/all, over
+        the held-out tests), ``counts``, ``per_expression``, ``timings``, ``versions``, ``files``, ...
 
     Raises:
         FileExistsError: ``out`` is a non-empty folder and ``force`` is false, or (with ``force``)
@@ -342,129 +467,35 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
         NotADirectoryError, IsADirectoryError: ``out`` is a file, or a report/picture path is a folder.
     """
     t_start = time.perf_counter()
-    from .._base.render import render_error_maps, render_regions
-    from .._rigs.rig import Rig
-
     out = Path(out)
     _check_out(out, force, _expected_stems(seed, _n_mixes))
     out.mkdir(parents=True, exist_ok=True)
     prog = _Progress(quiet, _STEPS)
-    n_tests = len(facegen.EXPRESSION_NAMES) + _n_mixes
-    n_train = len(facegen.TRAIN_COMBINATIONS)
+    n_poses = len(facegen.TRAIN_COMBINATIONS) + len(facegen.EXPRESSION_NAMES) + _n_mixes
     prog.say(f"ctjax demo: Character Transfer on procedural faces -> {out}/")
-
-    sc = prog.run(f"generating demo data (2 face rigs; DT of {n_train + n_tests} poses, JIT included)",
+    sc = prog.run(f"generating demo data (2 face rigs; DT of {n_poses} poses, JIT included)",
                   lambda: facegen.make_demo_scenario(seed, n_mixes=_n_mixes, resolution=_resolution))
-    fit = CharacterTransfer.fit
-
-    def fit_all():
-        args = (sc.rest, sc.triangles, sc.rough_train, sc.fine_train)
-        return fit(*args), fit(*args, regions="single"), fit(*args, regions=sc.subjective_regions)
-
-    m_auto, m_one, m_subj = prog.run("fitting CT: automatic regions (4-level tree), one region, hand-made", fit_all)
-    n_reg = max(m.n_regions for m in (m_auto, m_one, m_subj))
-    ct_auto = prog.run(f"sculpting {len(sc.test_names)} shapes, CT automatic regions (JIT included)",
-                       lambda: _pad_regions(m_auto, n_reg).transfer(sc.rough_test))
-
-    def others():
-        return tuple(_pad_regions(m, n_reg).transfer(sc.rough_test) for m in (m_one, m_subj))
-
-    ct_one, ct_subj = prog.run("sculpting them with CT one region and hand-made regions (compiled code reused)", others)
-
-    def amplitude():  # ctjax._stages.amplitude: the gain's shrink learned on held-out training pairs, the same regions
-        m = fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train, regions=np.asarray(m_auto.regions), gain="learned")
-        return m.gain_shrink, _pad_regions(m, n_reg).transfer(sc.rough_test)
-
-    shrink, ct_amp = prog.run("learning the character's amplitude on held-out training pairs, and sculpting with it",
-                              amplitude)
-
-    preds = {"dt": sc.rough_test, "ct_one": ct_one, "ct_subjective": ct_subj, "ct_auto": ct_auto,
-             "ct_amplitude": ct_amp}
-    errs = {k: _rmse(np.asarray(v), sc.fine_test) for k, v in preds.items()}
-    maxes = {k: np.linalg.norm(np.asarray(v) - sc.fine_test, axis=-1).max(axis=-1) for k, v in preds.items()}
-    names = sc.test_names
-    is_single = np.array([n.startswith("single:") for n in names])
-    table = {k: {"singles": float(e[is_single].mean()) if is_single.any() else float("nan"),
-                 "mixes": float(e[~is_single].mean()) if (~is_single).any() else float("nan"),
-                 "all": float(e.mean())} for k, e in errs.items()}  # fmt: skip
-    counts = {"singles": int(is_single.sum()), "mixes": int((~is_single).sum()), "all": len(names)}
-
-    trained = np.array([any(np.array_equal(w, t) for t in sc.train_weights) for w in sc.test_weights])
-    rows = _pick_rows(names, errs["dt"], trained)
-    row_titles = [file_name(names[i]) for i in rows]
-
-    def error_maps():
-        shown = np.concatenate([np.asarray(preds[k])[rows] for k in ("dt", "ct_auto")])
-        err = np.linalg.norm(shown - np.concatenate([sc.fine_test[rows]] * 2), axis=-1)
-        vmax = float(np.percentile(err, 99.5))  # a single outlier vertex should not wash out the scale
-        render_error_maps(out / _ERROR_PNG, sc.triangles, sc.fine_test[rows],
-                          {"DT": preds["dt"][rows], "CT": preds["ct_auto"][rows]}, row_titles=row_titles,
-                          vmax=vmax)  # fmt: skip
-        _readable(out / _ERROR_PNG)
-        return vmax
-
-    vmax = prog.run(f"drawing error maps (DT, CT, truth for {len(rows)} shapes)", error_maps)
-    levels = np.asarray(m_auto.region_levels)
-    subj = np.asarray(sc.subjective_regions)
-
-    def regions():
-        panels = [*levels, subj]
-        titles = [f"level {i + 1}: {len(np.unique(r))} regions" for i, r in enumerate(levels)]
-        titles.append(f"hand-made: {len(np.unique(subj))} regions")
-        render_regions(out / _REGIONS_PNG, sc.rest, sc.triangles, panels, titles=titles)
-        _readable(out / _REGIONS_PNG)
-
-    prog.run(f"drawing regions ({len(levels)} tree levels + hand-made)", regions)
-
-    stems = [file_name(n) for n in names]
-
-    def write_objs():
-        for folder, shapes in ((_SCULPTED, ct_auto), (_ROUGH, sc.rough_test)):
-            _save_folder(Rig(sc.rest, sc.triangles, stems, np.asarray(shapes)), out / folder)
-
-    prog.run(f"writing {2 * (len(names) + 1)} OBJ files (sculpted/, rough/)", write_objs)
-
-    files = {
-        _REPORT_MD: "this report, readable", _REPORT_JSON: "the same numbers, for machines",
-        _ERROR_PNG: f"error maps (Figure 5): DT, CT automatic regions and the truth for {', '.join(row_titles)}",
-        _REGIONS_PNG: "regions after each level of the segmentation tree (Figure 3), and the hand-made ones",
-        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT (automatic regions)",
-        f"{_ROUGH}/": "OBJ rig folder: the same shapes as Deformation Transfer made them (CT's input)",
-    }  # fmt: skip
-    total = time.perf_counter() - t_start
-    process = _process_age()
-    report = {
-        "ctjax_demo_report": 1,
-        "out": str(out.resolve()),
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "seed": seed,
-        "scenario": {"resolution": _resolution, "vertices": int(sc.rest.shape[0]), "triangles": int(len(sc.triangles)),
-                     "training": ["+".join(c) for c in facegen.TRAIN_COMBINATIONS], "tests": len(names),
-                     "mixes": _n_mixes},
-        "methods": dict(METHODS),
-        "rmse_cm": table,
-        "counts": counts,
-        "ct_better_than_dt": bool(table["ct_auto"]["all"] < table["dt"]["all"]),
-        "regions": {"levels": int(levels.shape[0]), "automatic": m_auto.n_regions, "one": m_one.n_regions,
-                    "subjective": m_subj.n_regions},
-        "amplitude_shrink": float(shrink),
-        "per_expression": {n: {**{k: {"rmse_cm": float(errs[k][i]), "max_cm": float(maxes[k][i])} for k in METHODS},
-                               "training_example": bool(trained[i])} for i, n in enumerate(names)},
-        "error_maps": {"shapes": [names[i] for i in rows], "vmax_cm": vmax},
-        "files": files,
-        "timings": {"steps": prog.steps, "total_s": round(total, 3),
-                    "process_s": None if process is None else round(process, 3)},
-        "versions": _versions(),
-        "command": " ".join(sys.argv) if sys.argv and sys.argv[0] else None,
-    }  # fmt: skip
-    _write_atomic(out / _REPORT_JSON, (json.dumps(report, indent=1) + "\n").encode("utf-8"))
-    _write_atomic(out / _REPORT_MD, _report_md(report).encode("utf-8"))
-
-    prog.say("")
-    prog.say(_table_text(table, counts))
-    prog.say("")
-    prog.say(f"done in {total:.1f} s" + ("" if process is None else f" ({process:.1f} s since the process started)")
-             + f"; everything is in {out}/:")  # fmt: skip
-    for f, what in files.items():
-        prog.say(f"  {f:<16}{what}")
+    models, n_reg = _fit_models(prog, sc)
+    preds, shrink = _sculpt_all(prog, sc, models, n_reg)
+    scores = _scores(sc, preds)
+    maps = prog.run("drawing error maps (DT, CT and the truth for held-out shapes)",
+                    lambda: _draw_error_maps(out / _ERROR_PNG, sc, preds, scores))
+    n_levels = prog.run("drawing regions (the tree levels + hand-made)",
+                        lambda: _draw_regions(out / _REGIONS_PNG, sc, models["ct_auto"]))
+    prog.run(f"writing {2 * (len(sc.test_names) + 1)} OBJ files (sculpted/, rough/)",
+             lambda: _write_objs(out, sc, preds["ct_auto"]))
+    report = _report(out, seed, _resolution, _n_mixes, sc, models, n_levels, shrink, scores, maps, prog,
+                     time.perf_counter() - t_start)
+    write_atomic(out / _REPORT_JSON, (json.dumps(report, indent=1) + "\n").encode("utf-8"))
+    write_atomic(out / _REPORT_MD, _report_md(report).encode("utf-8"))
+    _print_summary(prog, report, out)
     return report
+
+
+def _print_summary(prog: _Progress, report: dict[str, Any], out: Path) -> None:
+    prog.say("")
+    prog.say(_table_text(report["rmse_cm"], report["counts"]))
+    prog.say("")
+    prog.say(f"done in {report['timings']['total_s']:.1f} s (run_demo, imports not included); everything is in {out}/:")
+    for f, what in report["files"].items():
+        prog.say(f"  {f:<16}{what}")
