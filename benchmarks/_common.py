@@ -17,8 +17,8 @@ RESULTS = HERE / "results"
 def add_save_option(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add ``--save``: write to ``benchmarks/results/`` (tracked) instead of ``benchmarks/out/``."""
     parser.add_argument("--save", action="store_true",
-                        help=f"write the results to {RESULTS.relative_to(HERE.parent)}/ (tracked) instead of "
-                             f"{OUT.relative_to(HERE.parent)}/ (git-ignored)")
+                        help="write the results to benchmarks/results/ (tracked) instead of benchmarks/out/ "
+                             "(git-ignored)")
     return parser
 
 

@@ -70,3 +70,21 @@ def test_demo_eye_corners_are_the_lid_junctions(accuracy, demo):
     for eye, corner in (("eye_R", lm[39]), ("eye_L", lm[42])):
         xs = rest[np.asarray(scn.character.seams[eye]).ravel(), 0]
         assert xs.min() - 1.0 < rest[corner, 0] < xs.max() + 1.0  # at the end of that eye's opening
+
+
+def test_benchmarks_write_to_out_unless_save(monkeypatch, tmp_path, capsys):
+    """speed.py (re-rendering the committed run) writes its tables to benchmarks/out/ by default, never
+    to the tracked benchmarks/results/, and prints them beside the committed numbers (equal here)."""
+    speed = _load("speed")  # puts benchmarks/ on sys.path
+    import _common
+
+    committed = (BENCH / "results" / "speed.md").read_bytes()
+    monkeypatch.setattr(_common, "OUT", tmp_path / "out")
+    monkeypatch.setattr(_common, "RESULTS", tmp_path / "results")
+    assert speed.main(["--render", str(BENCH / "results" / "speed.json")]) == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["scaling.png", "speed.md"]
+    assert not (tmp_path / "results").exists()
+    assert (BENCH / "results" / "speed.md").read_bytes() == committed
+    printed = capsys.readouterr().out
+    assert "| scenario | direct, cold per shape (ms) | 8.34 | 8.34 | 1.00× |" in printed
+    assert _common.output_dir(True) == tmp_path / "results" and (tmp_path / "results").is_dir()
