@@ -71,9 +71,11 @@ def main() -> None:
             s, rc, jax, np = time_case(argv, alone, args.repeat)
             rows.append({"case": label, "start": mode, "seconds": round(s, 3), "exit": rc, "jax": jax, "numpy": np})
     lines = [f"# ctjax command-line latency (median of {args.repeat} processes; python {sys.version.split()[0]})", "",
-             "| case | start | seconds | exit | JAX imported | NumPy imported | ≤ 1 s |", "|---|---|---:|---:|---|---|---|"]
+             "| case | start | seconds | exit | JAX imported | NumPy imported | ≤ 1 s |",
+             "|---|---|---:|---:|---|---|---|"]
     yn = {True: "yes", False: "no"}
-    lines += [f"| `{r['case']}` | {r['start']} | {r['seconds']:.2f} | {r['exit']} | {yn[r['jax']]} | {yn[r['numpy']]} | "
+    lines += [f"| `{r['case']}` | {r['start']} | {r['seconds']:.2f} | {r['exit']} | {yn[r['jax']]} | "
+              f"{yn[r['numpy']]} | "
               f"{yn[r['seconds'] <= 1.0]} |" for r in rows]
     text = "\n".join(lines) + "\n"
     print(text)

@@ -31,7 +31,6 @@ sys.path.insert(0, str(ROOT / "tests"))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from _common import add_save_option, output_dir, tee_to  # noqa: E402
-
 from conftest import SCENARIO  # noqa: E402
 from test_correspond import (  # noqa: E402
     away_from_reference_surface,

@@ -98,7 +98,8 @@ def vertex_worker(n_devices: int, mesh_name: str, n_shapes: int, repeats: int) -
     ref, _, t_plain = _timed(lambda: plain(model, jax.numpy.asarray(x), jax.numpy.asarray(c)), repeats)
     sm = _shard.vertex_sharded(model)
     out, _, t_sh = _timed(lambda: _shard.transfer_vertex_sharded(sm, x, c), repeats)
-    mem = _shard._vertex_program(out.sharding.mesh, "vertex", sm.rest.shape[0], sm.system.topology.triangles.shape[0], None).lower(sm, jax.device_put(x, out.sharding),
+    mem = _shard._vertex_program(out.sharding.mesh, "vertex", sm.rest.shape[0], sm.system.topology.triangles.shape[0],
+                                 None).lower(sm, jax.device_put(x, out.sharding),
                                                    jax.device_put(c, _shard._replicated(out.sharding.mesh)))
     mem = mem.compile().memory_analysis()
     mem_plain = plain.lower(model, x, c).compile().memory_analysis()
@@ -117,8 +118,9 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--resolution", default="coarse", help="demo face resolution (default coarse: 1,581 vertices)")
     ap.add_argument("--real", action="store_true", help="real devices: do not simulate CPU devices")
-    ap.add_argument("--json", metavar="FILE", help="the JSON file to write (default scale.json, or scale_vertex.json "
-                                                   "with --vertex, in benchmarks/out/; benchmarks/results/ with --save)")
+    ap.add_argument("--json", metavar="FILE",
+                    help="the JSON file to write (default scale.json, or scale_vertex.json with --vertex, in "
+                         "benchmarks/out/; benchmarks/results/ with --save)")
     add_save_option(ap)
     ap.add_argument("--vertex", metavar="MESH", help="instead: split one mesh's vertices over the devices "
                     "(CG), e.g. full_sub2 (148,402 vertices) or narrow; --shapes inputs (4 used in docs/scale.md)")

@@ -173,7 +173,8 @@ def test_eval_matches_library_rmse(flow, capsys):
 
     assert run("eval", d / "out.npz", d / "truth.npz", "--names", "jawLeft,browDown_L") == 0
     table = capsys.readouterr().out
-    assert "jawLeft" in table and "browDown_L" in table and "mouthSmile_R" not in table and "mean, all shapes (2)" in table
+    assert "jawLeft" in table and "browDown_L" in table and "mouthSmile_R" not in table
+    assert "mean, all shapes (2)" in table
     assert f"{expect['jawLeft']:.6g}" in table
 
 
@@ -283,7 +284,8 @@ def test_debug_shows_traceback(flow, capsys):
     d = flow.dir
     assert run("--debug", "eval", d / "missing.npz", d / "truth.npz") == 2
     err = capsys.readouterr().err
-    assert "Traceback" in err and err.strip().splitlines()[-1] == f"ctjax: error: {d / 'missing.npz'}: no such file or folder"
+    assert "Traceback" in err
+    assert err.strip().splitlines()[-1] == f"ctjax: error: {d / 'missing.npz'}: no such file or folder"
     assert run("eval", d / "missing.npz", d / "truth.npz", "--debug") == 2  # after the sub-command too
     assert "Traceback" in capsys.readouterr().err
 
@@ -438,7 +440,8 @@ def test_help_and_usage_errors_import_neither_numpy_nor_jax():
     script = (f"import sys, types; pkg = types.ModuleType('ctjax'); pkg.__path__ = [{str(pkg)!r}]; "
               "sys.modules['ctjax'] = pkg\n"
               "from ctjax._cli.main import main\n"
-              "codes = [main(a) for a in (['--help'], ['eval', '--help'], ['dt', 'a', 'b'], ['transfer', '--chunk', 'x'])]\n"
+              "argvs = (['--help'], ['eval', '--help'], ['dt', 'a', 'b'], ['transfer', '--chunk', 'x'])\n"
+              "codes = [main(a) for a in argvs]\n"
               "print(codes, 'jax' in sys.modules, 'numpy' in sys.modules)")
     res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
     assert res.returncode == 0, res.stderr

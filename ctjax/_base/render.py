@@ -27,6 +27,7 @@ from matplotlib.collections import PolyCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
+from .errors import InputError
 from .files import write_atomic
 
 __all__ = ["render_error_maps", "render_regions"]
@@ -99,6 +100,22 @@ def _colour_bar(fig, cell, norm, cm, label: str, fontsize: int) -> None:
     bar.ax.tick_params(labelsize=fontsize - 1)
 
 
+def _checked_predictions(truth, predictions: Mapping[str, np.ndarray], row_titles):
+    """Truth and predictions as float64 ``(K, V, 3)`` (one shape ``(V, 3)`` becomes ``K = 1``)."""
+    truth = np.asarray(truth, dtype=np.float64)
+    truth = truth[None] if truth.ndim == 2 else truth
+    preds = {}
+    for name, p in predictions.items():
+        p = np.asarray(p, dtype=np.float64)
+        p = p[None] if p.ndim == 2 else p
+        if p.shape != truth.shape:
+            raise InputError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
+        preds[name] = p
+    if row_titles is not None and len(row_titles) != truth.shape[0]:
+        raise InputError(f"{len(row_titles)} row titles for {truth.shape[0]} shapes")
+    return truth, preds
+
+
 def render_error_maps(
     path,
     triangles,
@@ -138,20 +155,8 @@ def render_error_maps(
         The path written.
     """
     tris = np.asarray(triangles)
-    truth = np.asarray(truth, dtype=np.float64)
-    single = truth.ndim == 2
-    if single:
-        truth = truth[None]
-    preds = {}
-    for name, p in predictions.items():
-        p = np.asarray(p, dtype=np.float64)
-        p = p[None] if p.ndim == 2 else p
-        if p.shape != truth.shape:
-            raise ValueError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
-        preds[name] = p
+    truth, preds = _checked_predictions(truth, predictions, row_titles)
     k = truth.shape[0]
-    if row_titles is not None and len(row_titles) != k:
-        raise ValueError(f"{len(row_titles)} row titles for {k} shapes")
     errors = {name: np.linalg.norm(p - truth, axis=-1) for name, p in preds.items()}  # (K, V) each
     tops = _scale_tops(vmax, errors, k)
     per_row = np.ndim(vmax) == 1
@@ -220,9 +225,9 @@ def render_regions(
     levels = [np.asarray(r) for r in regions_per_level]
     for r in levels:
         if r.shape != (len(tris),):
-            raise ValueError(f"regions of shape {r.shape}, expected ({len(tris)},)")
+            raise InputError(f"regions of shape {r.shape}, expected ({len(tris)},)")
     if titles is not None and len(titles) != len(levels):
-        raise ValueError(f"{len(titles)} titles for {len(levels)} levels")
+        raise InputError(f"{len(titles)} titles for {len(levels)} levels")
     cm = colormaps[cmap]
     # A listed (qualitative) colormap: index its colours; a continuous one: sample 20 colours.
     palette = np.asarray(getattr(cm, "colors", cm(np.linspace(0.0, 1.0, 20))))[:, :3]

@@ -17,7 +17,8 @@ def run(args: argparse.Namespace) -> int:
     from .._rigs.io import save_rig
     from .._solve.solve import resolve_solver
 
-    inputs = [args.source, args.target] + [a for a in (args.markers, args.correspondence) if a not in (None, "landmarks")]
+    inputs = [args.source, args.target]
+    inputs += [a for a in (args.markers, args.correspondence) if a not in (None, "landmarks")]
     out = check_output(args.out, args.force, inputs, rig=True)
     corr_out = _check_correspondence_args(args, inputs)
     src, tgt = load(args.source), load(args.target)

@@ -105,7 +105,8 @@ def _summary(args: argparse.Namespace, rows: dict[str, dict], train: list[str]) 
     held = [r for r in rows.values() if not r["training"]]
     known = bool(train)
     summary = {
-        "out": str(args.out), "truth": str(args.truth), "baseline": None if args.baseline is None else str(args.baseline),
+        "out": str(args.out), "truth": str(args.truth),
+        "baseline": None if args.baseline is None else str(args.baseline),
         "training_names": train, "shapes": rows, "n_shapes": len(rows), "n_held_out": len(held) if known else None,
         "mean_rmse": _mean(list(rows.values()), "rmse"),
         "mean_rmse_held_out": _mean(held, "rmse") if known else None,
@@ -123,7 +124,8 @@ def _table(rows: dict[str, dict], summary: dict[str, Any], baseline: bool) -> st
     header = f"{'shape':<{width}}  {'RMSE':>12}  {'max error':>12}" + (f"  {'baseline RMSE':>13}" if baseline else "")
     lines = [header, "-" * len(header)]
     for n, r in rows.items():
-        line = f"{n:<{width}}  {r['rmse']:12.6g}  {r['max']:12.6g}" + (f"  {r['baseline_rmse']:13.6g}" if baseline else "")
+        line = f"{n:<{width}}  {r['rmse']:12.6g}  {r['max']:12.6g}"
+        line += f"  {r['baseline_rmse']:13.6g}" if baseline else ""
         lines.append(line + ("  (training)" if r["training"] else ""))
     lines.append("-" * len(header))
 

@@ -159,8 +159,8 @@ def _add_transfer(sub, shared) -> None:
                        epilog=example("""
                            ctjax transfer rough.glb --fine fine.glb -o character.glb
                            ctjax transfer rough.npz --fine sculpts/ -o character/ --regions regions.npy --force
-                           ctjax transfer rough.glb --fine fine.glb -o character.glb --gain learned --coefficients learned
-                           ctjax transfer --manifest characters.json      # [{"rough": ..., "fine": ..., "out": ...}, ...]
+                           ctjax transfer rough.glb --fine fine.glb -o styled.glb --gain learned --coefficients learned
+                           ctjax transfer --manifest characters.json  # [{"rough": ..., "fine": ..., "out": ...}, ...]
                            ctjax transfer --manifest characters.json --process-index 1 --process-count 4"""))
     _add_pair(p, required=False)
     add_out(p, "OUT_RIG", "the rig to write (required without --manifest)")

@@ -201,7 +201,8 @@ def _report_md(rep: dict[str, Any]) -> str:
         "(`rmse_cm_with_training`).", "",
         f"Automatic regions: {rep['regions']['levels']} levels, {rep['regions']['automatic']} regions; hand-made: "
         f"{rep['regions']['subjective']} regions.", "",
-        "CT + learned amplitude (beyond the paper, `ctjax._stages.amplitude`): every rough shape is first amplified by a "
+        "CT + learned amplitude (beyond the paper, `ctjax._stages.amplitude`): every rough shape is first "
+        "amplified by a "
         "per-vertex gain fitted to the training pairs (ridge toward 1 = DT, shrink "
         f"{rep['amplitude_shrink']:.3g} learned on held-out pairs), then sculpted by CT with the automatic regions "
         "(`CharacterTransfer.fit(..., gain=\"learned\")`).", "",
@@ -400,9 +401,11 @@ def _files(maps: dict[str, Any]) -> dict[str, str]:
     shapes = ", ".join(maps["titles"])
     return {
         _REPORT_MD: "this report, readable", _REPORT_JSON: "the same numbers, for machines",
-        _ERROR_PNG: f"error maps (Figure 5) of held-out shapes: DT, {METHODS[maps['method']]} and the truth for {shapes}",
+        _ERROR_PNG: f"error maps (Figure 5) of held-out shapes: DT, {METHODS[maps['method']]} and the truth for "
+                    f"{shapes}",
         _REGIONS_PNG: "regions after each level of the segmentation tree (Figure 3), and the hand-made ones",
-        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT (automatic regions)",
+        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT "
+                         "(automatic regions)",
         f"{_ROUGH}/": "OBJ rig folder: the same shapes as Deformation Transfer made them (CT's input)",
     }  # fmt: skip
 

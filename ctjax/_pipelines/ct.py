@@ -36,24 +36,25 @@ def fit_basis(rest: Float[Array, "V 3"], rough_train, fine_train, tris) -> Mappi
 
 
 class CTInfo(eqx.Module):
-    """Per-call information: ``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)`` bool, and the solve's
-    :class:`SolveInfo`."""
+    """Per-call information: ``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)`` bool, the solve's
+    :class:`SolveInfo`, and ``coefficients_result`` ``(K, R)``: the coefficient root finds' result
+    codes (0 = converged, and always 0 for coefficients given by hand; see ``check_coefficients``)."""
 
     coefficients: Float[Array, "K R M"]
     anchors: Bool[Array, "K V"]
     solve: SolveInfo
+    coefficients_result: Int[Array, "K R"]
 
 
-def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, " T"], coefficients: Float[Array, "K R M"],
-                inputs: Float[Array, "K V 3"], blend: str) -> Float[Array, "K V 3"]:
+def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, " T"],
+                coefficients: Float[Array, "K R M"], inputs: Float[Array, "K V 3"],
+                blend: str) -> Float[Array, "K V 3"]:
     """The solve's right-hand side ``Σ W (G_blend T_in)ᵀ`` of every input (METHOD.md §5-6).
 
     On component arrays (``ctjax._linalg.soa``), one input at a time (``lax.map``): one input's
-    per-triangle temporaries (13K triangles: ~100 KB each) stay in cache, where all 72 at once are
-    68 MB each and page-fault on every call; measured on the ICT face, 72 inputs: 0.30 s against
-    1.1 s all at once and 0.65-0.77 s for the ``(K, T, 3, 3)`` path. The body is checkpointed: the
-    reverse pass recomputes one input's temporaries instead of storing every input's (hundreds of
-    MB); value-and-gradient of 24 inputs w.r.t. coefficients and fine shapes 1.3 s -> 0.88 s."""
+    per-triangle temporaries stay in cache, where a whole batch's would not. The body is
+    checkpointed: the reverse pass recomputes one input's temporaries instead of storing every
+    input's (timings of both choices: docs/notes.md)."""
     tris = system.topology.triangles
     n_m = basis.rot_log.shape[0]
     # split every per-triangle constant once, outside the loop (see BasisComponents)
@@ -79,15 +80,18 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
     squares. No input checks: this is the jit/vmap/grad core; the public functions check first."""
     if coefficients is None:
         h, g = normal_equations(membership, rest, rough_train, inputs)
-        coefficients = region_coefficients(h, g, bounds)
+        coefficients, result = region_coefficients(h, g, bounds, return_result=True)
+    else:
+        result = jnp.zeros(coefficients.shape[:-1], jnp.int32)
     rhs = blended_rhs(system, basis, regions, coefficients, inputs, blend)
     a = anchor_weights(inputs - rest, fixed_anchors, system.topology.orphans, anchor_weight)
     x, sinfo = solve(system, a, rhs + a[..., None] * inputs, inputs, solver)
-    return x, CTInfo(coefficients=coefficients, anchors=a > 0, solve=sinfo)
+    return x, CTInfo(coefficients=coefficients, anchors=a > 0, solve=sinfo, coefficients_result=result)
 
 
 def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions, *, coefficients=None,
-                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="cg", blend="slerp", gain_shrink=None):
+                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="cg", blend="slerp",
+                       gain_shrink=None):
     """Character Transfer as one pure, differentiable function of arrays.
 
     ``rest`` ``(V, 3)``; ``triangles`` ``(T, 3)`` ints (structure: must be concrete); ``rough_train``,
@@ -139,12 +143,13 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
             check.positive(gain_shrink, "gain_shrink")
         gain_shrink = jnp.asarray(gain_shrink, rest.dtype)
     return _ct_core(topo, rest, rough_train, fine_train, memb, jnp.asarray(regions_np), rough_inputs, coefficients,
-                    fixed, jnp.asarray(anchor_weight, rest.dtype), gain_shrink, bounds=bounds, solver=solver, blend=blend)
+                    fixed, jnp.asarray(anchor_weight, rest.dtype), gain_shrink, bounds=bounds, solver=solver,
+                    blend=blend)
 
 
 @functools.partial(jax.jit, static_argnames=("bounds", "solver", "blend"))
-def _ct_core(topo, rest, rough_train, fine_train, memb, regions, inputs, coefficients, fixed, anchor_weight, gain_shrink,
-             *, bounds, solver, blend):
+def _ct_core(topo, rest, rough_train, fine_train, memb, regions, inputs, coefficients, fixed, anchor_weight,
+             gain_shrink, *, bounds, solver, blend):
     """Everything after the checks, as one compiled function (so ``jax.grad`` of the pure form
     compiles once instead of dispatching the system assembly and the polar decompositions op by op)."""
     if gain_shrink is not None:
@@ -163,7 +168,6 @@ _TOPOLOGY_CACHE: dict = {}
 
 def cached_topology(tris: np.ndarray, n_vertices: int) -> Topology:
     """:meth:`Topology.build` (pure NumPy, with a Python aggregation loop), cached by triangle list."""
-
     key = (hashlib.blake2b(np.ascontiguousarray(tris, np.int32).tobytes(), digest_size=16).digest(), n_vertices)
     topo = _TOPOLOGY_CACHE.get(key)
     if topo is None:
