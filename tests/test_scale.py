@@ -392,11 +392,11 @@ def test_manifest_errors(tmp_path, capsys):
     (tmp_path / "bad.json").write_text(json.dumps([{"rough": "r.npz", "out": "o.npz", "colour": 1}]))
     cases = [(["--manifest", tmp_path / "bad.json"], "entry 0: missing or empty fine; unknown key(s) colour"),
              (["--manifest", tmp_path / "nope.json"], "no such file"),
-             (["--manifest", tmp_path / "m.json", "-o", "x.npz"], "drop -o/--output"),
+             (["--manifest", tmp_path / "m.json", "-o", "x.npz"], "drop -o/--out"),
              (["--manifest", tmp_path / "m.json", "--process-index", "2", "--process-count", "2"],
               "not below the process count"),
              (["r.npz", "--fine", "f.npz", "-o", "o.npz", "--process-count", "2"], "go with --manifest"),
-             (["r.npz", "--fine", "f.npz"], "required: -o/--output")]
+             (["r.npz", "--fine", "f.npz"], "required: -o/--out")]
     for argv, needle in cases:
         assert _cli.main(["transfer"] + [str(a) for a in argv]) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
