@@ -10,6 +10,7 @@ from jaxtyping import Array, Bool, Float
 from .._base.errors import InputError, SolverError
 from .cg import solve_cg
 from .direct import solve_direct
+from .parts import add_gauges, place_floating
 from .system import PoissonSystem, SolveInfo, static_anchors
 
 SOLVERS = ("auto", "cg", "direct")
@@ -48,8 +49,17 @@ def check_solve(info: SolveInfo, what: str, tol: float = 1e-6) -> None:
 
 
 def solve(system: PoissonSystem, anchor_w, rhs, x0, solver: str):
-    if solver == "cg":
-        return solve_cg(system, anchor_w, rhs, x0)
-    if solver == "direct":
-        return solve_direct(system, anchor_w, rhs)
-    raise ValueError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
+    """Solve ``(L + diag(anchor_w_k)) x_k = rhs_k`` for every input, ``x0`` ``(K, V, 3)`` the start.
+
+    A connected component without an anchor in an input gets a gauge anchor for the solve and is
+    then translated into place from ``x0`` (:mod:`ctjax._solve.parts`)."""
+    if solver not in ("cg", "direct"):
+        raise ValueError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
+    topo = system.topology
+    several = topo.n_components > 1
+    if several:
+        anchor_w, rhs, free = add_gauges(anchor_w, rhs, x0, topo)
+    x, info = solve_cg(system, anchor_w, rhs, x0) if solver == "cg" else solve_direct(system, anchor_w, rhs)
+    if several:
+        x = place_floating(x, x0, free, topo, system.attachment)
+    return x, info

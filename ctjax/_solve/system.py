@@ -36,6 +36,7 @@ from jaxtyping import Array, Bool, Float, Int
 from .._geometry.gradients import frames
 from .._linalg import soa
 from .._linalg.mat3 import inv3
+from .parts import Attachment
 from .topology import Topology, gather_sum
 
 _D = np.array([[-1.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 1.0]])
@@ -54,19 +55,21 @@ def local_system(q: Float[Array, "3 3"]) -> tuple[Float[Array, "3 3"], Float[Arr
 
 class PoissonSystem(eqx.Module):
     """``L`` (padded-neighbour weights ``offdiag`` ``(V, D)`` and ``diag`` ``(V,)``), plus what the
-    right-hand side needs: ``rest_inv`` ``(T, 3, 3)`` and ``w`` ``(T, 3, 3)``."""
+    right-hand side needs: ``rest_inv`` ``(T, 3, 3)`` and ``w`` ``(T, 3, 3)``; ``attachment``: how
+    floating components are placed (:mod:`ctjax._solve.parts`; ``None``: by their centroids)."""
 
     topology: Topology
     rest_inv: Float[Array, "T 3 3"]
     w: Float[Array, "T 3 3"]
     diag: Float[Array, " V"]
     offdiag: Float[Array, "V D"]
+    attachment: Attachment | None = None
 
     @staticmethod
     def assemble(rest: Float[Array, "V 3"], topology: Topology,
-                 weights: Float[Array, " T"] | None = None) -> "PoissonSystem":
+                 weights: Float[Array, " T"] | None = None, attachment: Attachment | None = None) -> "PoissonSystem":
         """The system of ``Σ_t weights_t ‖T_t(x) − T_out,t‖²`` (``weights`` default 1: METHOD.md §6's
-        unweighted sum)."""
+        unweighted sum); ``attachment`` from :func:`ctjax._solve.parts.attachment`."""
         tris = topology.triangles
         rest_inv = jax.vmap(inv3)(frames(rest, tris))
         k_red, w = jax.vmap(local_system)(rest_inv)
@@ -77,7 +80,8 @@ class PoissonSystem(eqx.Module):
         diag = topology.vertex_sum(jnp.diagonal(k_red, axis1=1, axis2=2))
         off = ~np.eye(3, dtype=bool)
         offdiag = jnp.zeros(n_v * d, rest.dtype).at[topology.slots[:, off].reshape(-1)].add(k_red[:, off].reshape(-1))
-        return PoissonSystem(topology=topology, rest_inv=rest_inv, w=w, diag=diag, offdiag=offdiag.reshape(n_v, d))
+        return PoissonSystem(topology=topology, rest_inv=rest_inv, w=w, diag=diag, offdiag=offdiag.reshape(n_v, d),
+                             attachment=attachment)
 
     def rhs(self, t_out: Float[Array, "*K T 3 3"]) -> Float[Array, "*K V 3"]:
         """``b = Σ_i W_i T_out,iᵀ`` scattered to the triangles' vertices."""

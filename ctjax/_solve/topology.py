@@ -6,6 +6,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+import trimesh
 from jaxtyping import Array, Bool, Float, Int
 
 
@@ -22,7 +23,10 @@ class Topology(eqx.Module):
     - ``aggregates``: ``(V,)`` id of each vertex's aggregate (connected patches of ~50 vertices, by
       two passes of greedy 1-ring aggregation), and ``members`` ``(A, S)`` the vertices of each,
       padded with ``V``: the coarse space of CG's two-level preconditioner;
-    - ``orphans``: ``(V,)`` vertices no triangle uses (anchored to the input, always).
+    - ``orphans``: ``(V,)`` vertices no triangle uses (anchored to the input, always);
+    - ``components``: ``(V,)`` connected-component label of each vertex (by shared edges; an orphan is
+      a component of its own), ``gauges`` ``(C,)`` one vertex of each (its lowest index), and
+      ``n_components`` ``C`` (static): the vertex system is block-diagonal over the components.
     """
 
     triangles: Int[Array, "T 3"]
@@ -32,6 +36,9 @@ class Topology(eqx.Module):
     aggregates: Int[Array, " V"]
     members: Int[Array, "A S"]
     orphans: Bool[Array, " V"]
+    components: Int[Array, " V"]
+    gauges: Int[Array, " C"]
+    n_components: int = eqx.field(static=True)
 
     @staticmethod
     def build(tris: np.ndarray, n_vertices: int) -> "Topology":
@@ -75,10 +82,15 @@ class Topology(eqx.Module):
         order_a = np.argsort(agg, kind="stable")
         first_a = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         members[agg[order_a], np.arange(n_vertices) - first_a[agg[order_a]]] = order_a
+        comp = trimesh.graph.connected_component_labels(np.stack([u_src, u_dst], 1), node_count=n_vertices)
+        n_comp = int(comp.max()) + 1 if n_vertices else 1
+        gauges = np.full(n_comp, n_vertices, np.int64)
+        np.minimum.at(gauges, comp, np.arange(n_vertices))
         return Topology(triangles=jnp.asarray(tris, jnp.int32), neighbours=jnp.asarray(nbr, jnp.int32),
                         slots=jnp.asarray(slots, jnp.int32), incidence=jnp.asarray(inc, jnp.int32),
                         aggregates=jnp.asarray(agg, jnp.int32), members=jnp.asarray(members, jnp.int32),
-                        orphans=jnp.asarray(count == 0))
+                        orphans=jnp.asarray(count == 0), components=jnp.asarray(comp, jnp.int32),
+                        gauges=jnp.asarray(gauges, jnp.int32), n_components=n_comp)
 
     def vertex_sum(self, corner_values: Float[Array, "T 3 *C"]) -> Float[Array, "V *C"]:
         """Sum per-corner values onto vertices: ``out[v] = Σ_{corners at v} corner_values``."""
