@@ -43,8 +43,8 @@ which does not shrink where matched triangles rotate differently. The solve is t
 same-topology DT (the target's :class:`~ctjax._solve.PoissonSystem`). Default anchors, per pose: the
 target vertices whose corresponding source point is static, i.e. every source vertex with a non-zero
 barycentric weight moves less than 1e-6 × the pose's largest source displacement, held at the target's
-rest; in every connected component of the target without one, its least-moving vertex (the smallest
-such largest-weighted-vertex displacement). With identical meshes this is exactly the same-topology
+rest (none at all: the least-moving vertex); a connected component of the target without one is placed by
+its attachment, as in the same-topology DT (:mod:`ctjax._solve.parts`). With identical meshes this is exactly the same-topology
 rule (each target vertex's point is its own source vertex), so the two transfers agree. (Anchoring the
 target vertices whose matched source *triangles* are all static would erode the static set by one ring.)
 
@@ -56,7 +56,7 @@ repaired one none.
 
 Meshes: disconnected sources are accepted when every connected component has a marker (otherwise its
 position is undetermined: an error names the component); disconnected targets are fine (closest points
-do not care) and the transfer anchors each component as above. Non-manifold edges are accepted: the
+do not care) and the transfer places each component as above. Non-manifold edges are accepted: the
 triangles around such an edge are chained in index order as neighbours for the smoothness term.
 """
 
@@ -87,6 +87,7 @@ from .._base.errors import InputError
 from .._base.precision import default_dtype
 from .._geometry.gradients import deformation_gradients, rest_inverse
 from .._linalg.rotation import polar
+from .._solve.parts import attachment
 from .._solve.solve import solve
 from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
@@ -644,13 +645,9 @@ def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair
         static = moving < 1e-6 * jnp.max(norm, axis=1, keepdims=True)
         ids = jnp.arange(n_v)
 
-        def fallback(static_k, moving_k):
-            seg = functools.partial(jax.ops.segment_max, segment_ids=components, num_segments=n_components)
-            has = seg(static_k.astype(jnp.int32))[components] > 0
-            low = jax.ops.segment_min(moving_k, components, num_segments=n_components)[components]
-            first = jax.ops.segment_min(jnp.where(moving_k == low, ids, n_v), components,
-                                        num_segments=n_components)[components]
-            return static_k | (~has & (ids == first))
+        def fallback(static_k, moving_k):  # no static vertex at all: the least-moving one (a component
+            # without a static vertex is placed by the solve: ctjax._solve.parts)
+            return static_k | (~jnp.any(static_k) & (ids == jnp.argmin(moving_k)))
 
         mask = jax.vmap(fallback)(static, moving)
     else:
@@ -705,7 +702,8 @@ def deformation_transfer_corresponded(source_rest, source_poses, target_rest, ta
     counts = np.bincount(c.pairs[:, 1], minlength=len(tris))
     pair_w = 1.0 / counts[c.pairs[:, 1]]
     n_comp, comp = _components(tris.astype(np.int64), n_v)
-    system = PoissonSystem.assemble(jnp.asarray(tgt_rest), Topology.build(tris, n_v))
+    topo = Topology.build(tris, n_v)
+    system = PoissonSystem.assemble(jnp.asarray(tgt_rest), topo, attachment=attachment(tgt_rest, topo))
     support = c.source_triangles[c.vertex_triangle]
     args = (system, jnp.asarray(c.source_triangles), jnp.asarray(c.pairs[:, 0]), jnp.asarray(c.pairs[:, 1]),
             jnp.asarray(pair_w, dtype), jnp.asarray(support), jnp.asarray(c.vertex_weights, dtype),

@@ -14,6 +14,7 @@ from .._base.errors import InputError
 from .._base.precision import default_dtype
 from .._geometry.gradients import deformation_gradients, rest_inverse
 from .._solve.direct import surfaces_host_errors
+from .._solve.parts import attachment
 from .._solve.solve import anchor_weights, check_solve, resolve_solver, solve
 from .._solve.system import PoissonSystem
 from .ct import cached_topology
@@ -84,7 +85,8 @@ def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, a
     fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
     weight = check.positive(anchor_weight, "anchor_weight")
     solver = resolve_solver(solver)
-    system = PoissonSystem.assemble(jnp.asarray(tgt_rest), cached_topology(tris, n_v))
+    topo = cached_topology(tris, n_v)
+    system = PoissonSystem.assemble(jnp.asarray(tgt_rest), topo, attachment=attachment(tgt_rest, topo))
     args = (system, jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed, jnp.asarray(weight, dtype))
     x, info = dt_apply(*args, solver)
     check_solve(info, "deformation_transfer")

@@ -104,15 +104,15 @@ class FlipReport(NamedTuple):
 
 
 @jax.jit
-def _weighted_solve(rest, topology: Topology, weights, t_out, anchor_w, anchor_pos):
-    system = PoissonSystem.assemble(rest, topology, weights)
+def _weighted_solve(rest, topology: Topology, weights, t_out, anchor_w, anchor_pos, x_prev, attachment):
+    system = PoissonSystem.assemble(rest, topology, weights, attachment)
     rhs = system.rhs(t_out[None]) + anchor_w[None, :, None] * anchor_pos[None]
-    x, info = solve(system, anchor_w[None], rhs, anchor_pos[None], "direct")
+    x, info = solve(system, anchor_w[None], rhs, x_prev[None], "direct")
     return x[0], info
 
 
 def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_source, *, rounds: int = 10,
-                 factor: float = 4.0, max_angle_deg: float = 80.0, what: str = "repair_flips"):
+                 factor: float = 4.0, max_angle_deg: float = 80.0, what: str = "repair_flips", attachment=None):
     """Remove the triangles a Deformation Transfer turned over that its source does not (module docstring).
 
     Args:
@@ -123,6 +123,8 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
         by_source: ``(K, T)`` bool, the triangles whose source triangles turn over in the pose (left alone).
         rounds, factor, max_angle_deg: the repair's loop (module docstring).
         what: the caller's name, for the error raised if a re-solve does not converge.
+        attachment: how floating components are placed (:func:`ctjax._solve.parts.attachment`; ``None``:
+            they keep their centroids from ``x``).
     Returns:
         ``(x, report)``: the repaired poses ``(K, V, 3)`` (NumPy; poses without such triangles unchanged)
         and a :class:`FlipReport`.
@@ -150,7 +152,8 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
             fixed_g[np.flatnonzero(bad)[moved]] = True
             w[bad] *= factor
             xk_j, info = _weighted_solve(rest_j, topology, jnp.asarray(w, rest_j.dtype), jnp.asarray(g, rest_j.dtype),
-                                         jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]))
+                                         jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]),
+                                         jnp.asarray(xk, rest_j.dtype), attachment)
             check_solve(info, f"{what} (flip repair of pose {k}, round {r + 1})")
             xk = np.asarray(xk_j)
             used[k] = r + 1
@@ -166,7 +169,8 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
 
 def finish_repair(rest, system, t_out, a, p, x, by_source, what: str):
     """Run :func:`ctjax._pipelines.flips.repair_flips` on a DT result and warn about what it could not repair."""
-    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source, what=what)
+    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source, what=what,
+                               attachment=system.attachment)
     left = np.flatnonzero(report.after)
     if len(left):
         warnings.warn(f"{what}: triangles still turned over after the flip repair in pose(s) "

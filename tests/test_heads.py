@@ -1,0 +1,162 @@
+"""Whole heads: meshes made of several connected components, some moving as a whole (issue #17).
+
+A generated "face" (a bumpy grid) with separate parts (icospheres): a tooth carried rigidly by a
+moving lip, an eyeball that does not move, two identical teeth on two lips. The target is the source
+scaled by ``S`` about the origin: its exact transfer is ``S ×`` the source pose (scaling does not
+change deformation gradients, and the static vertices are held at the scaled rest), which gives
+reference values for every part.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+import ctjax
+from ctjax._solve.parts import attachment
+from ctjax._solve.topology import Topology
+
+S = 1.2
+
+
+def _rotation(axis, deg):
+    return trimesh.transformations.rotation_matrix(np.deg2rad(deg), axis)[:3, :3]
+
+
+def _grid(n=14, size=4.0):
+    u, v = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n), indexing="xy")
+    verts = np.stack([u.ravel(), v.ravel(), 0.3 * np.sin(u.ravel()) * np.cos(v.ravel())], 1)
+    i = np.arange(n - 1)
+    a = (i[None, :] + n * i[:, None]).ravel()
+    tris = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
+    return verts, tris
+
+
+def _head(centres):
+    """The grid plus one icosphere (radius 0.3) per centre: ``(verts, tris, part index per vertex)``."""
+    verts, tris = _grid()
+    part = [np.zeros(len(verts), int)]
+    for i, c in enumerate(centres):
+        s = trimesh.creation.icosphere(subdivisions=1, radius=0.3)
+        tris = np.concatenate([tris, s.faces + len(verts)])
+        verts = np.concatenate([verts, s.vertices + c])
+        part.append(np.full(len(s.vertices), i + 1))
+    return verts, tris, np.concatenate(part)
+
+
+def _lip(verts, centre, d, sigma=0.5):
+    """A smooth bump of displacement ``d`` around ``centre`` (xy): zero (below 1e-6) far away."""
+    r2 = ((verts[:, :2] - np.asarray(centre)[:2]) ** 2).sum(1)
+    return np.exp(-r2 / sigma**2)[:, None] * np.asarray(d)
+
+
+def _carry(verts, part, i, rot, move, pivot):
+    """Move part ``i`` rigidly: rotation ``rot`` about ``pivot``, then ``move``."""
+    out = verts.copy()
+    m = part == i
+    out[m] = (verts[m] - pivot) @ rot.T + pivot + move
+    return out
+
+
+def _procrustes(a, b):
+    """Best rotation ``R`` with ``b ≈ a Rᵀ + t`` and the RMS residual."""
+    ac, bc = a - a.mean(0), b - b.mean(0)
+    u, _, vt = np.linalg.svd(ac.T @ bc)
+    r = (u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt).T
+    return r, np.sqrt(((ac @ r.T - bc) ** 2).sum(1).mean())
+
+
+@pytest.fixture(scope="module")
+def lip_scene():
+    """A tooth under the lip at (2, 1), carried by it (rotated 20° and moved by ``D``), and an
+    eyeball at (1, 3) that does not move."""
+    tooth, eye = np.array([2.0, 1.0, -0.45]), np.array([1.0, 3.0, -0.45])
+    verts, tris, part = _head([tooth, eye])
+    d = np.array([0.0, -0.5, 0.15])
+    rot = _rotation([1, 0, 0], 20.0)
+    pose = verts + _lip(verts, tooth, d) * (part == 0)[:, None]
+    pose = _carry(pose, part, 1, rot, d, tooth)
+    return verts, tris, part, pose, rot, d
+
+
+@pytest.mark.parametrize("solver", ["direct", "cg"])
+def test_rigid_tooth_follows_the_lip_and_eyeball_stays(lip_scene, solver):
+    verts, tris, part, pose, rot, d = lip_scene
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver=solver)
+    exact = S * pose
+    face, tooth, eye = part == 0, part == 1, part == 2
+    # the face is exact (measured 2e-12 direct, 3e-9 CG)
+    assert np.abs(out[face] - exact[face]).max() < 1e-7
+    # the eyeball is still (measured 0 / 1e-12)
+    assert np.abs(out[eye] - S * verts[eye]).max() < 1e-8
+    # the tooth: rotated by exactly the source's rotation, and rigid (measured 1e-13 / 1e-9)
+    r, res = _procrustes(S * verts[tooth], out[tooth])
+    assert np.abs(r - rot).max() < 1e-7 and res < 1e-7
+    # placed by its attachment: the rule's error is (S - 1) × the difference between the lip's motion
+    # at the pairs and the tooth's own (its rotation about its centre), far below the error of copying
+    # the source's displacements (the start x0)
+    err = np.abs(out[tooth] - exact[tooth]).max()
+    naive = np.abs(S * verts[tooth] + (pose - verts)[tooth] - exact[tooth]).max()
+    # measured: 0.062 |D| (both solvers), the displacement copy 0.23 |D|
+    assert err < 0.1 * np.linalg.norm(d) and err < 0.5 * naive
+
+
+def test_part_with_no_motion_with_fixed_anchors_elsewhere(lip_scene):
+    """Anchors given by hand on the face only: the still eyeball then has no anchor, and is placed by
+    its attachment to the face (which does not move near it): still within rounding."""
+    verts, tris, part, pose, _, _ = lip_scene
+    fixed = np.flatnonzero((part == 0) & (np.abs(pose - verts).max(1) < 1e-9))
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, anchors=fixed, solver="direct")
+    eye = part == 2
+    assert np.abs(out[eye] - S * verts[eye]).max() < 1e-8  # measured 3e-15
+
+
+@pytest.mark.parametrize("solver", ["direct", "cg"])
+def test_two_identical_teeth_follow_their_own_lips(solver):
+    c1, c2 = np.array([1.2, 1.0, -0.45]), np.array([2.8, 1.0, -0.45])
+    verts, tris, part = _head([c1, c2])
+    d1, d2 = np.array([0.0, -0.4, 0.0]), np.array([0.1, 0.3, 0.2])
+    pose = verts + (_lip(verts, c1, d1, 0.4) + _lip(verts, c2, d2, 0.4)) * (part == 0)[:, None]
+    pose = _carry(_carry(pose, part, 1, np.eye(3), d1, c1), part, 2, np.eye(3), d2, c2)
+    att = attachment(verts, Topology.build(tris, len(verts)))
+    assert att is not None and sorted(np.concatenate([np.asarray(c) for c in att.comp]).tolist()[::16]) == [1, 2]
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver=solver)
+    exact = S * pose
+    for i, d in ((1, d1), (2, d2)):
+        m = part == i
+        shift = (out[m] - S * verts[m]).mean(0)
+        # each moves by its own lip's displacement (S·d here); measured 0.019 / 0.015 of |d|
+        e = np.linalg.norm(shift - (exact[m] - S * verts[m]).mean(0))
+        naive = np.linalg.norm((pose - verts)[m].mean(0) - (exact[m] - S * verts[m]).mean(0))
+        # measured 0.069 / 0.073 |d| (both solvers), the displacement copy 0.20 |d|
+        assert e < 0.1 * np.linalg.norm(d) and e < 0.5 * naive
+        assert _procrustes(S * verts[m], out[m])[1] < 1e-7  # translated only: rigid
+
+
+def test_through_a_correspondence(lip_scene):
+    verts, tris, part, pose, rot, d = lip_scene
+    ids = [0, 13, 182, 195] + [int(np.flatnonzero(part == i)[k]) for i in (1, 2) for k in (0, 5, 9)]
+    markers = [[v, v] for v in ids]
+    corr = ctjax.correspond(verts, tris, S * verts, tris, markers)
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, correspondence=corr)
+    exact = S * pose
+    tooth, eye = part == 1, part == 2
+    assert np.abs(out[eye] - S * verts[eye]).max() < 1e-8
+    r, res = _procrustes(S * verts[tooth], out[tooth])
+    # measured: rotation and rigidity 1e-15, placement 0.064 |D| (as without the correspondence)
+    assert np.abs(r - rot).max() < 1e-8 and res < 1e-8
+    assert np.abs(out[tooth] - exact[tooth]).max() < 0.1 * np.linalg.norm(d)
+
+
+def test_character_transfer_keeps_a_floating_part_at_its_rough_place(lip_scene):
+    """Training pairs with no style (fine = rough): CT reproduces its rough input, the carried tooth
+    included (placed by the rough input's centroid)."""
+    verts, tris, part, pose, rot, d = lip_scene
+    rough_train = np.stack([pose, verts + 0.5 * (pose - verts)])
+    inputs = np.stack([verts + 0.7 * (pose - verts)])
+    regions = np.zeros(len(tris), np.int32)
+    for solver in ("direct", "cg"):
+        out, _ = ctjax.character_transfer(verts, tris, rough_train, rough_train, inputs, regions, solver=solver)
+        # measured 1e-12 (direct) / 5e-9 (CG)
+        assert np.abs(np.asarray(out[0]) - inputs[0]).max() < 1e-6
