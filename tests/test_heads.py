@@ -9,6 +9,9 @@ reference values for every part.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -80,7 +83,7 @@ def lip_scene():
     return verts, tris, part, pose, rot, d
 
 
-@pytest.mark.parametrize("solver", ["direct", "cg"])
+@pytest.mark.parametrize("solver", ["direct", pytest.param("cg", marks=pytest.mark.slow)])
 def test_rigid_tooth_follows_the_lip_and_eyeball_stays(lip_scene, solver):
     verts, tris, part, pose, rot, d = lip_scene
     out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver=solver)
@@ -112,7 +115,7 @@ def test_part_with_no_motion_with_fixed_anchors_elsewhere(lip_scene):
     assert np.abs(out[eye] - S * verts[eye]).max() < 1e-8  # measured 3e-15
 
 
-@pytest.mark.parametrize("solver", ["direct", "cg"])
+@pytest.mark.parametrize("solver", ["direct", pytest.param("cg", marks=pytest.mark.slow)])
 def test_two_identical_teeth_follow_their_own_lips(solver):
     c1, c2 = np.array([1.2, 1.0, -0.45]), np.array([2.8, 1.0, -0.45])
     verts, tris, part = _head([c1, c2])
@@ -134,6 +137,7 @@ def test_two_identical_teeth_follow_their_own_lips(solver):
         assert _procrustes(S * verts[m], out[m])[1] < 1e-7  # translated only: rigid
 
 
+@pytest.mark.slow  # compiles a solve of its own: ~30 s on the shared 2-core box
 def test_through_a_correspondence(lip_scene):
     verts, tris, part, pose, rot, d = lip_scene
     ids = [0, 13, 182, 195] + [int(np.flatnonzero(part == i)[k]) for i in (1, 2) for k in (0, 5, 9)]
@@ -149,6 +153,7 @@ def test_through_a_correspondence(lip_scene):
     assert np.abs(out[tooth] - exact[tooth]).max() < 0.1 * np.linalg.norm(d)
 
 
+@pytest.mark.slow  # compiles a solve of its own: ~30 s on the shared 2-core box
 def test_character_transfer_keeps_a_floating_part_at_its_rough_place(lip_scene):
     """Training pairs with no style (fine = rough): CT reproduces its rough input, the carried tooth
     included (placed by the rough input's centroid)."""
@@ -160,3 +165,92 @@ def test_character_transfer_keeps_a_floating_part_at_its_rough_place(lip_scene):
         out, _ = ctjax.character_transfer(verts, tris, rough_train, rough_train, inputs, regions, solver=solver)
         # measured 1e-12 (direct) / 5e-9 (CG)
         assert np.abs(np.asarray(out[0]) - inputs[0]).max() < 1e-6
+
+
+def test_regions_never_span_parts_that_do_not_touch():
+    from ctjax._stages.segment import segment
+
+    verts, tris, part = _head([np.array([2.0, 1.0, -0.45]), np.array([1.0, 3.0, -0.45])])
+    rng = np.random.default_rng(0)
+    disp = 0.1 * rng.standard_normal((2, len(verts), 3))
+    regions, _ = segment(verts, tris, disp, levels=2)
+    tri_part = part[tris[:, 0]]
+    for r in np.unique(regions):
+        assert len(np.unique(tri_part[regions == r])) == 1
+    assert np.array_equal(np.unique(regions), np.arange(regions.max() + 1))
+    # the face alone is still split in 2**2 regions, each sphere into at most 4
+    assert len(np.unique(regions[tri_part == 0])) == 4 and len(np.unique(regions)) <= 12
+
+
+def test_part_rmse_against_a_hand_computation():
+    from ctjax._base.metrics import part_rmse
+
+    rng = np.random.default_rng(1)
+    a, b = rng.standard_normal((2, 3, 10, 3))
+    labels = np.array([0, 0, 0, 2, 2, 2, 2, 0, 2, 2])
+    got = part_rmse(a, b, labels)
+    assert got.shape == (3, 3) and np.isnan(got[:, 1]).all()
+    for k in range(3):
+        for p in (0, 2):
+            m = labels == p
+            assert np.isclose(got[k, p], np.sqrt(np.mean(np.sum((a[k, m] - b[k, m]) ** 2, -1))), rtol=1e-13)
+
+
+ICT_HEAD = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ict_facekit" / "ict_head.npz"
+
+_ICT_SCRIPT = r"""
+import numpy as np, sys
+import ctjax
+from ctjax._base.metrics import part_rmse
+d = np.load(sys.argv[1])
+x, tris, names = d["neutral"].astype(np.float64), d["triangles"], list(d["expression_names"])
+char = x + 1.5 * d["identity_deltas"][0] - 1.0 * d["identity_deltas"][1]
+js = [names.index(n) for n in ("jawOpen", "eyeBlink_L", "mouthSmile_L")]
+deltas = d["expression_deltas"][js].astype(np.float64)
+out = ctjax.deformation_transfer(x, x + deltas, char, tris)
+parts, vp = list(d["part_names"]), d["vertex_part"]
+err = part_rmse(out, char + deltas, vp, len(parts))
+mot = part_rmse(deltas, 0 * deltas, vp, len(parts))
+eyes = np.isin(vp, [parts.index("eyeball_left"), parts.index("eyeball_right")])
+print(repr({"eyes": float(np.abs(out[:, eyes] - char[eyes]).max()),
+            "face": float(err[0, parts.index("face")] / mot[0, parts.index("face")]),
+            "teeth": float(err[0, parts.index("teeth")] / mot[0, parts.index("teeth")]),
+            "gums": float(err[0, parts.index("gums_and_tongue")] / mot[0, parts.index("gums_and_tongue")]),
+            "lashes": float(err[1, parts.index("eyelashes_left")] / mot[1, parts.index("eyelashes_left")])}))
+"""
+
+
+@pytest.mark.slow
+def test_ict_head_dt_in_a_fresh_process():
+    """The full ICT head (56 components; every lower tooth floats in jawOpen), in its own process."""
+    if not ICT_HEAD.exists():
+        pytest.skip(f"ICT head not found at {ICT_HEAD}")
+    import ast
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    run = subprocess.run([sys.executable, "-c", _ICT_SCRIPT, str(ICT_HEAD)], capture_output=True, text=True,
+                         timeout=300, env=env, cwd=root)
+    assert run.returncode == 0, run.stderr[-2000:]
+    got = ast.literal_eval(run.stdout.strip().splitlines()[-1])
+    # measured: eyes 1e-12 cm; jawOpen ratios face 0.07, teeth 0.007, gums 0.05; eyeBlink_L lashes 0.03
+    assert got["eyes"] < 1e-6
+    assert got["face"] < 0.15
+    assert got["teeth"] < 2 * got["face"] and got["gums"] < 2 * got["face"] and got["lashes"] < 2 * got["face"]
+
+
+@pytest.mark.slow  # compiles a solve of its own: ~30 s on the shared 2-core box
+def test_example_based_rigging_on_a_head(lip_scene):
+    """EBFR's solve on a head: with the exact example, the carried tooth stays rigid, rotated by the
+    source's rotation, and the eyeball still."""
+    from ctjax._research.ebfr import ebfr_blendshapes
+
+    verts, tris, part, pose, rot, d = lip_scene
+    out = np.asarray(ebfr_blendshapes(verts, pose[None], S * verts, tris, (S * pose)[None], np.ones((1, 1))))[0]
+    tooth, eye = part == 1, part == 2
+    assert np.abs(out[eye] - S * verts[eye]).max() < 1e-8  # measured
+    r, res = _procrustes(S * verts[tooth], out[tooth])
+    assert np.abs(r - rot).max() < 1e-6 and res < 1e-6  # measured
+    assert np.abs(out[tooth] - S * pose[tooth]).max() < 0.1 * np.linalg.norm(d)

@@ -12,7 +12,8 @@ import numpy as np
 from .._base import validate as check
 from .._base.errors import InputError
 from .._base.precision import default_dtype
-from .._geometry.gradients import deformation_gradients, rest_inverse
+from .._geometry.gradients import deformation_gradient_components, deformation_gradients, rest_inverse
+from .._linalg import soa
 from .._solve.direct import surfaces_host_errors
 from .._solve.parts import attachment
 from .._solve.solve import anchor_weights, check_solve, resolve_solver, solve
@@ -24,9 +25,18 @@ from .flips import finish_repair
 @functools.partial(jax.jit, static_argnames=("solver",))
 def dt_apply(system: PoissonSystem, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight,
              solver: str):
-    """DT core (same topology): target gradients = the source's, solved on the target."""
-    t_src, a, p, x0 = dt_system(system, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight)
-    return solve(system, a, system.rhs(t_src) + a[..., None] * p, x0, solver)
+    """DT core (same topology): target gradients = the source's, solved on the target.
+
+    The gradients and the right-hand side are formed on component arrays (``ctjax._linalg.soa``):
+    batched 3×3 products cost XLA's CPU backend scalar loops (on the ICT head, 53 poses: 12 s)."""
+    tris = system.topology.triangles
+    rest_inv, w, inc = soa.split(rest_inverse(source_rest, tris)), soa.split(system.w), system.corner_incidence()
+
+    def one(pose):  # one pose at a time: its per-triangle temporaries stay in cache
+        return system.rhs_components(deformation_gradient_components(rest_inv, pose[None], tris), w, inc)[0]
+
+    a, p, x0 = _anchors_and_start(system, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight)
+    return solve(system, a, jax.lax.map(one, source_poses) + a[..., None] * p, x0, solver)
 
 
 @jax.jit
@@ -35,10 +45,14 @@ def dt_system(system: PoissonSystem, source_rest, source_poses, target_rest, fix
     anchor positions ``(K, V, 3)`` and a start ``(K, V, 3)``."""
     tris = system.topology.triangles
     t_src = deformation_gradients(rest_inverse(source_rest, tris), source_poses, tris)
+    return (t_src,) + _anchors_and_start(system, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight)
+
+
+def _anchors_and_start(system, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight):
     a = anchor_weights(source_poses - source_rest, fixed_anchors, system.topology.orphans, anchor_weight)
     p = jnp.broadcast_to(target_rest, source_poses.shape)
     x0 = target_rest + (source_poses - source_rest)
-    return t_src, a, p, x0
+    return a, p, x0
 
 
 @surfaces_host_errors

@@ -17,6 +17,9 @@ Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linea
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -39,7 +42,25 @@ class Attachment(eqx.Module):
     root: int = eqx.field(static=True)
 
 
+_CACHE: OrderedDict[bytes, Attachment | None] = OrderedDict()
+
+
 def attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16) -> Attachment | None:
+    """:func:`build_attachment`, cached by rest positions and components (a few meshes)."""
+    if topology.n_components == 1:
+        return None
+    h = hashlib.blake2b(digest_size=16)
+    for arr in (np.asarray(rest, np.float64), np.asarray(topology.components), np.asarray(n_pairs)):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    key = h.digest()
+    if key not in _CACHE:
+        _CACHE[key] = build_attachment(rest, topology, n_pairs)
+        if len(_CACHE) > 8:
+            _CACHE.popitem(last=False)
+    return _CACHE[key]
+
+
+def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16) -> Attachment | None:
     """The attachment tree of a rest mesh ``(V, 3)`` (NumPy, host side; ``None`` for one component).
 
     Root: the component with the most vertices. Then, repeatedly, the unplaced component nearest to a

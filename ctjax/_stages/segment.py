@@ -7,6 +7,7 @@ part of the contract: same input, same regions, every run.
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 
 def features(rest: np.ndarray, tris: np.ndarray, displacements: np.ndarray, lam: float) -> np.ndarray:
@@ -47,8 +48,10 @@ def segment(rest: np.ndarray, tris: np.ndarray, displacements: np.ndarray, level
     """Split the triangles recursively, ``levels`` times, with geometry weight ``lambdas[l]`` at level l.
 
     Returns ``(regions, per_level)``: ``regions`` ``(T,)`` ids ``0..R-1`` (R = 2**levels when every
-    split succeeds), and the ids after each level (for pictures of the tree). Region ids are the
-    binary codes ``code ← 2·code + label`` relabelled in increasing order."""
+    split succeeds on a connected mesh), and the ids after each level (for pictures of the tree).
+    Region ids are the binary codes ``code ← 2·code + label`` relabelled in increasing order. On a
+    mesh of several connected components, each final region is split by component, so that no
+    region spans parts that do not touch (a tooth and the lip)."""
     if levels < 0:
         raise ValueError(f"levels must be >= 0, got {levels}")
     if len(lambdas) < levels:
@@ -65,5 +68,7 @@ def segment(rest: np.ndarray, tris: np.ndarray, displacements: np.ndarray, level
             new[idx] += two_means(p_all[idx])
         code = new
         per_level.append(np.unique(code, return_inverse=True)[1].astype(np.int32))
-    regions = np.unique(code, return_inverse=True)[1].astype(np.int32)
+    comp = trimesh.graph.connected_component_labels(trimesh.geometry.faces_to_edges(np.asarray(tris)),
+                                                   node_count=len(rest))[np.asarray(tris)[:, 0]]
+    regions = np.unique(code * (int(comp.max()) + 1) + comp, return_inverse=True)[1].astype(np.int32)
     return regions, per_level
