@@ -153,7 +153,7 @@ def test_through_a_correspondence(lip_scene):
     assert np.abs(out[tooth] - exact[tooth]).max() < 0.1 * np.linalg.norm(d)
 
 
-@pytest.mark.slow  # compiles a solve of its own: ~30 s on the shared 2-core box
+@pytest.mark.slow  # compiles CT with both solvers: minutes on the shared 2-core box
 def test_character_transfer_keeps_a_floating_part_at_its_rough_place(lip_scene):
     """Training pairs with no style (fine = rough): CT reproduces its rough input, the carried tooth
     included (placed by the rough input's centroid)."""
