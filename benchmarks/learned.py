@@ -27,7 +27,8 @@ SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-import ctjax  # noqa: E402  (before JAX: float64 and XLA flags)
+import ctjax  # noqa: E402
+import ctjax._base.precision  # noqa: E402  (float64 first: import ctjax is lazy)
 from ctjax._research import learn as L  # noqa: E402
 
 
@@ -78,7 +79,8 @@ def main() -> None:
     from ctjax._research.shrink import learn_shrink
     from ctjax._stages import amplitude as G
 
-    lines += ["", "| amplitude (learned gain) | seeds | shrink | mean / DT | worst / DT | tests > 5 % worse | fit (s) |",
+    lines += ["", "| amplitude (learned gain) | seeds | shrink | mean / DT | worst / DT | tests > 5 % worse "
+              "| fit (s) |",
               "|---|---:|---:|---:|---:|---:|---:|"]
     rest = jnp.asarray(d["rest"], jnp.float64)
     shrinks = []
@@ -93,7 +95,8 @@ def main() -> None:
         print(lines[-1], flush=True)
     gained = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"],
                                          regions=np.asarray(model.regions), gain=shrinks[0])
-    lines += ["", f"| amplitude (shrink {gained.gain_shrink:.3f}) + learned estimator | seed | mean / DT | worst / DT | "
+    lines += ["", f"| amplitude (shrink {gained.gain_shrink:.3f}) + learned estimator | seed | mean / DT "
+              "| worst / DT | "
               "tests > 5 % worse | confidence power | fit (s) |", "|---|---:|---:|---:|---:|---:|---:|"]
     m, w, n = score(gained, L.least_squares_coefficients(gained, x))
     lines.append(f"| + paper's least squares | - | {m:.3f} | {w:.2f} | {n} | - | - |")

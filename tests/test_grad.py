@@ -84,7 +84,8 @@ def test_grad_active_bound_coefficient_is_clamped(setup):
 
     h = jnp.array([[2.0, 0.3], [0.3, 1.0]])
     g = jnp.array([-1.0, 0.5])  # unconstrained solution has w0 < 0 → clamped at 0
-    w, free = box_lsq_one(h, g, 0.0, 1.0)
+    w, free, result = box_lsq_one(h, g, 0.0, 1.0)
+    assert int(result) == 0  # the KKT root find converged
     assert float(w[0]) == 0.0 and 0 < float(w[1]) < 1
     jac = jax.jacobian(lambda g: box_lsq_one(h, g, 0.0, 1.0)[0])(g)
     np.testing.assert_allclose(np.asarray(jac), [[0.0, 0.0], [0.0, 1.0]], atol=1e-12)
@@ -92,7 +93,8 @@ def test_grad_active_bound_coefficient_is_clamped(setup):
     for j in range(2):
         e = np.zeros(2)
         e[j] = EPS
-        fd = (np.asarray(box_lsq_one(h, g + e, 0.0, 1.0)[0]) - np.asarray(box_lsq_one(h, g - e, 0.0, 1.0)[0])) / (2 * EPS)
+        fd = (np.asarray(box_lsq_one(h, g + e, 0.0, 1.0)[0])
+              - np.asarray(box_lsq_one(h, g - e, 0.0, 1.0)[0])) / (2 * EPS)
         np.testing.assert_allclose(fd, np.asarray(jac)[:, j], atol=1e-8)
 
 
@@ -141,7 +143,8 @@ def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
         return jax.vmap(lambda c: jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), c, solver="cg")[0] * weights))(cs)
 
     vals = np.asarray(losses(sets))
-    singles = [float(jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), sets[i], solver="cg")[0] * weights)) for i in range(3)]
+    singles = [float(jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), sets[i],
+                                                solver="cg")[0] * weights)) for i in range(3)]
     np.testing.assert_allclose(vals, singles, rtol=1e-8)
     g = jax.grad(lambda cs: jnp.sum(losses(cs)))(sets)
     assert np.all(np.isfinite(np.asarray(g)))

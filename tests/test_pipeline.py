@@ -82,9 +82,9 @@ def test_regions_default_sixteen_deterministic(toy):
     assert np.asarray(a.region_levels).shape == (4, len(toy.tris))
     # each level refines the previous one
     lv = np.asarray(a.region_levels)
-    for l in range(1, 4):
-        for r in np.unique(lv[l]):
-            assert len(np.unique(lv[l - 1][lv[l] == r])) == 1
+    for lev in range(1, 4):
+        for r in np.unique(lv[lev]):
+            assert len(np.unique(lv[lev - 1][lv[lev] == r])) == 1
 
 
 def test_regions_options(toy):
@@ -101,12 +101,12 @@ def test_regions_options(toy):
 
 def test_blended_mappings_have_positive_det(model, toy):
     """Invariant 6: det G > 0 for every blended mapping, for any weights in the box."""
-    from ctjax._stages.blend import blend_all
+    from _blend import blend_every
 
     rng = np.random.default_rng(1)
     for _ in range(5):
         w = jnp.asarray(rng.uniform(0, 1, size=(len(toy.tris), model.n_examples)))
-        g = blend_all(model.basis.rot_log, model.basis.stretch_log, model.basis.g, w, "slerp")
+        g = blend_every(model.basis.rot_log, model.basis.stretch_log, model.basis.g, w, "slerp")
         assert np.all(np.linalg.det(np.asarray(g)) > 0)
 
 
@@ -169,7 +169,10 @@ def test_ct_beats_dt_on_toy_style():
     truth = rough + np.einsum("km,mvc->kvc", w, t.style)
     m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
     out = m.transfer(rough)
-    rmse = lambda a: np.sqrt(((a - truth) ** 2).sum(-1).mean())
+
+    def rmse(a):
+        return np.sqrt(((a - truth) ** 2).sum(-1).mean())
+
     assert rmse(out) < 0.5 * rmse(rough)
 
 

@@ -28,7 +28,7 @@ _PRELUDE = """
 import json, sys, time
 sys.path.insert(0, {tests!r})
 import numpy as np
-import ctjax  # float64 and the XLA flag, before JAX starts
+import ctjax, ctjax._base.precision  # float64 and the XLA flag, before JAX starts (import ctjax is lazy)
 import jax
 _T0 = time.perf_counter()
 lap = lambda what: print(f"LAP {{what}} {{time.perf_counter() - _T0:.1f}} s", flush=True)
@@ -85,7 +85,7 @@ lap("jit")
 
 # many rigs: ctjax transfer --manifest (one device; the first rig is exactly `ref`'s computation)
 import os
-from ctjax._cli.main import main as _cli
+from ctjax._cli import main as _cli
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import Rig
 mdir = os.path.dirname(sys.argv[1])
@@ -94,7 +94,8 @@ toys = [t, Toy(k=8, seed=1)]                                         # two chara
 for i, tt in enumerate(toys):
     save_rig(Rig(tt.rest, tt.tris, train + sculpt, list(tt.rough_train) + list(tt.inputs)), f"{{mdir}}/rough{{i}}.npz")
     save_rig(Rig(tt.rest, tt.tris, train, tt.fine_train), f"{{mdir}}/fine{{i}}.npz")
-entries = [dict(rough=f"rough{{i}}.npz", fine=f"fine{{i}}.npz", out=f"out{{j}}.npz") for j, i in enumerate([0, 1, 1, 0])]
+entries = [dict(rough=f"rough{{i}}.npz", fine=f"fine{{i}}.npz", out=f"out{{j}}.npz")
+           for j, i in enumerate([0, 1, 1, 0])]
 with open(f"{{mdir}}/m.json", "w") as f:
     json.dump(entries, f)
 compiled = []
@@ -209,7 +210,8 @@ def _env(n_devices: int) -> dict:
     # The backend's cheapest optimisation level halves the compile time that dominates these runs;
     # every comparison is made inside one process (same flags on both sides).
     env["XLA_FLAGS"] = " ".join(flags + [f"--xla_force_host_platform_device_count={n_devices}",
-                                         "--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"])
+                                         "--xla_backend_optimization_level=0",
+                                         "--xla_llvm_disable_expensive_passes=true"])
     return env
 
 
@@ -371,7 +373,7 @@ def test_manifest_runs_rigs_in_turn_split_over_processes(four):
 
 
 def test_manifest_errors(tmp_path, capsys):
-    from ctjax._cli.main import main as _cli
+    from ctjax._cli import main as _cli
 
     (tmp_path / "m.json").write_text(json.dumps([{"rough": "r.npz", "fine": "f.npz", "out": "o.npz"}]))
     (tmp_path / "bad.json").write_text(json.dumps([{"rough": "r.npz", "out": "o.npz", "colour": 1}]))

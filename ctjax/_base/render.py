@@ -28,6 +28,8 @@ from matplotlib.collections import PolyCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 
+from .errors import InputError
+
 __all__ = ["render_error_maps", "render_regions"]
 
 _LIGHT = np.array([0.35, 0.45, 1.0]) / np.linalg.norm([0.35, 0.45, 1.0])
@@ -88,6 +90,22 @@ def _save(fig, path) -> Path:
     return path
 
 
+def _checked_predictions(truth, predictions: Mapping[str, np.ndarray], row_titles):
+    """Truth and predictions as float64 ``(K, V, 3)`` (one shape ``(V, 3)`` becomes ``K = 1``)."""
+    truth = np.asarray(truth, dtype=np.float64)
+    truth = truth[None] if truth.ndim == 2 else truth
+    preds = {}
+    for name, p in predictions.items():
+        p = np.asarray(p, dtype=np.float64)
+        p = p[None] if p.ndim == 2 else p
+        if p.shape != truth.shape:
+            raise InputError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
+        preds[name] = p
+    if row_titles is not None and len(row_titles) != truth.shape[0]:
+        raise InputError(f"{len(row_titles)} row titles for {truth.shape[0]} shapes")
+    return truth, preds
+
+
 def render_error_maps(
     path,
     triangles,
@@ -121,20 +139,8 @@ def render_error_maps(
         The path written.
     """
     tris = np.asarray(triangles)
-    truth = np.asarray(truth, dtype=np.float64)
-    single = truth.ndim == 2
-    if single:
-        truth = truth[None]
-    preds = {}
-    for name, p in predictions.items():
-        p = np.asarray(p, dtype=np.float64)
-        p = p[None] if p.ndim == 2 else p
-        if p.shape != truth.shape:
-            raise ValueError(f"prediction {name!r} has shape {p.shape}, truth {truth.shape}")
-        preds[name] = p
+    truth, preds = _checked_predictions(truth, predictions, row_titles)
     k = truth.shape[0]
-    if row_titles is not None and len(row_titles) != k:
-        raise ValueError(f"{len(row_titles)} row titles for {k} shapes")
     errors = {name: np.linalg.norm(p - truth, axis=-1) for name, p in preds.items()}  # (K, V) each
     top = max([float(e.max()) for e in errors.values()] + [1e-6]) if vmax is None else float(vmax)
     norm = Normalize(0.0, top)
@@ -146,7 +152,8 @@ def render_error_maps(
     fig = Figure(figsize=(panel_inches * ncol + 0.9, panel_inches * aspect * k + 0.5), dpi=dpi)
     fig.patch.set_facecolor(_BACKGROUND)
     grid = fig.add_gridspec(k, ncol + 1, width_ratios=[1.0] * ncol + [0.06], wspace=0.04, hspace=0.12,
-                            left=0.06 if row_titles is not None else 0.01, right=0.93, top=0.95, bottom=0.02)  # fmt: skip
+                            left=0.06 if row_titles is not None else 0.01, right=0.93, top=0.95,
+                            bottom=0.02)  # fmt: skip
     for i in range(k):
         for j, name in enumerate(preds):
             ax = fig.add_subplot(grid[i, j])
@@ -198,9 +205,9 @@ def render_regions(
     levels = [np.asarray(r) for r in regions_per_level]
     for r in levels:
         if r.shape != (len(tris),):
-            raise ValueError(f"regions of shape {r.shape}, expected ({len(tris)},)")
+            raise InputError(f"regions of shape {r.shape}, expected ({len(tris)},)")
     if titles is not None and len(titles) != len(levels):
-        raise ValueError(f"{len(titles)} titles for {len(levels)} levels")
+        raise InputError(f"{len(titles)} titles for {len(levels)} levels")
     cm = colormaps[cmap]
     # A listed (qualitative) colormap: index its colours; a continuous one: sample 20 colours.
     palette = np.asarray(getattr(cm, "colors", cm(np.linspace(0.0, 1.0, 20))))[:, :3]

@@ -54,7 +54,7 @@ def solve(system: PoissonSystem, anchor_w, rhs, x0, solver: str):
     A connected component without an anchor in an input gets a gauge anchor for the solve and is
     then translated into place from ``x0`` (:mod:`ctjax._solve.parts`)."""
     if solver not in ("cg", "direct"):
-        raise ValueError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
+        raise InputError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
     topo = system.topology
     several = topo.n_components > 1
     if several:

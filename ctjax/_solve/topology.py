@@ -92,7 +92,7 @@ class Topology(eqx.Module):
                         orphans=jnp.asarray(count == 0), components=jnp.asarray(comp, jnp.int32),
                         gauges=jnp.asarray(gauges, jnp.int32), n_components=n_comp)
 
-    def vertex_sum(self, corner_values: Float[Array, "T 3 *C"]) -> Float[Array, "V *C"]:
+    def vertex_sum(self, corner_values: Float[Array, "T 3 *C"]) -> Float[Array, " V *C"]:
         """Sum per-corner values onto vertices: ``out[v] = Σ_{corners at v} corner_values``."""
         flat = corner_values.reshape((-1,) + corner_values.shape[2:])
         flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
@@ -102,13 +102,13 @@ class Topology(eqx.Module):
 _UNROLL_MAX = 48
 
 
-def gather_sum(values: Float[Array, "N *C"], index: Int[Array, "V S"],
-               weights: Float[Array, "V S"] | None = None) -> Float[Array, "V *C"]:
+def gather_sum(values: Float[Array, " N *C"], index: Int[Array, "V S"],
+               weights: Float[Array, "V S"] | None = None) -> Float[Array, " V *C"]:
     """``out[v] = Σ_s weights[v, s] · values[index[v, s]]`` (weights 1 if ``None``).
 
     Written as a sum over the ``S`` slots of one-column gathers, so that XLA fuses the gathers into
-    the sum instead of materialising the ``(V, S, *C)`` gathered array: on the ICT face (V = 6,706,
-    S = 10, 216 columns) 1.3 ms against 47 ms for ``sum(w * values[index], axis=1)`` on this CPU.
+    the sum instead of materialising the ``(V, S, *C)`` gathered array (far faster on CPU than
+    ``sum(w * values[index], axis=1)``).
     Tables wider than ``_UNROLL_MAX`` (very high valence) keep the single gather."""
     n_slots = index.shape[1]
     tail = (1,) * (values.ndim - 1)
