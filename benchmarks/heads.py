@@ -32,7 +32,7 @@ DATA = HERE.parent.parent / "shared" / "data" / "ict_facekit" / "ict_head.npz"
 W_ID = {0: 1.5, 1: -1.0, 2: 0.8, 3: 0.5}
 MOVING = 0.01  # cm of RMS source motion
 TRAIN = ("jawOpen", "mouthSmile_L", "eyeBlink_R", "mouthFunnel", "browInnerUp_L")
-PICTURE = ("jawOpen", "mouthFunnel", "mouthStretch_L")
+PICTURE = ("jawOpen", "jawLeft", "mouthLowerDown_L")
 
 
 def load():
@@ -142,10 +142,15 @@ def run(args):
 def picture(h, out, ref, folder):
     from ctjax._base.render import render_error_maps
 
-    keep = ~np.isin(h["vertex_part"], [h["parts"].index("head_and_neck")])
-    tri_keep = keep[h["tris"]].all(1)
-    idx = [h["names"].index(n) for n in PICTURE]
-    render_error_maps(Path(folder) / "heads_mouth_open.png", h["tris"][tri_keep], ref[idx], {"DT": out[idx]},
+    """The mouth (within 4 cm of the upper-lip centre, vertex 0, in the front view), head and neck left
+    out: lips, teeth, gums and tongue."""
+    near = np.linalg.norm(h["char"][:, :2] - h["char"][0, :2], axis=1) < 4.0
+    keep = near & (h["vertex_part"] != h["parts"].index("head_and_neck"))
+    tris = h["tris"][keep[h["tris"]].all(1)]
+    used = np.unique(tris)
+    tris = np.searchsorted(used, tris)  # the kept vertices only, so that the panels frame the mouth
+    idx = [h["names"].index(n) for n in PICTURE] if len(out) == len(h["names"]) else list(range(len(out)))
+    render_error_maps(Path(folder) / "heads_mouth_open.png", tris, ref[idx][:, used], {"DT": out[idx][:, used]},
                       row_titles=list(PICTURE))
 
 
@@ -155,15 +160,17 @@ def table(res) -> str:
     face = ratio[:, parts.index("face")]
     lines = [f"ICT head: {res['vertices']} vertices, {res['triangles']} triangles, {len(parts)} parts; DT of "
              f"{len(names)} expressions onto the character (identity modes {sorted(W_ID)}).", "",
-             "| part | expressions moving | median ratio | max ratio | face's median (same) | median / face's |",
-             "|---|---:|---:|---:|---:|---:|"]
+             "| part | expressions moving | median ratio | max ratio | face's median (same) | median / face's "
+             "| expressions > 2x face's |", "|---|---:|---:|---:|---:|---:|---:|"]
     for p, name in enumerate(parts):
         m = np.isfinite(ratio[:, p])
         if not m.any():
-            lines.append(f"| {name} | 0 | — | — | — | — |")
+            lines.append(f"| {name} | 0 | — | — | — | — | — |")
             continue
         med, fmed = np.median(ratio[m, p]), np.median(face[m])
-        lines.append(f"| {name} | {m.sum()} | {med:.4f} | {ratio[m, p].max():.4f} | {fmed:.4f} | {med / fmed:.2f} |")
+        over = int(np.sum(ratio[m, p] > 2 * face[m]))
+        lines.append(f"| {name} | {m.sum()} | {med:.4f} | {ratio[m, p].max():.4f} | {fmed:.4f} | {med / fmed:.2f} "
+                     f"| {over} |")
     d, c = res["direct"], res.get("cg")
     r = res["teeth_rigidity"]
     lines += ["", f"Eyeballs: largest motion {res['eyeball_max_motion_cm']:.2e} cm. Teeth (Procrustes residual / tooth "
