@@ -182,8 +182,8 @@ def table(res) -> str:
         lines.append(f"| DT {len(c['poses'])}, cg | {c['cold_s']:.1f} | — | — |")
     if "ct" in res:
         t = res["ct"]
-        lines.append(f"| CT transfer 53 ({t['regions']} regions) | {t['transfer_cold_s']:.1f} | {t['transfer_warm_s']:.1f} | "
-                     f"{t['transfer_warm_cpu_s']:.1f} |")
+        lines.append(f"| CT transfer 53 ({t['regions']} regions) | {t['transfer_cold_s']:.1f} | "
+                     f"{t['transfer_warm_s']:.1f} | {t['transfer_warm_cpu_s']:.1f} |")
         cg = f"CG − direct: {c['max_diff_to_direct_cm']:.1e} cm. " if c else ""
         lines += ["", f"CT fit {t['fit_s']:.1f} s; transfer {t['ms_per_shape']:.0f} ms per blendshape (warm). "
                   f"{cg}Peak RSS {res['peak_rss_gb']:.2f} GB (after DT: {res['peak_rss_gb_after_dt']:.2f}).", "",

@@ -43,10 +43,11 @@ which does not shrink where matched triangles rotate differently. The solve is t
 same-topology DT (the target's :class:`~ctjax._solve.PoissonSystem`). Default anchors, per pose: the
 target vertices whose corresponding source point is static, i.e. every source vertex with a non-zero
 barycentric weight moves less than 1e-6 × the pose's largest source displacement, held at the target's
-rest (none at all: the least-moving vertex); a connected component of the target without one is placed by
-its attachment, as in the same-topology DT (:mod:`ctjax._solve.parts`). With identical meshes this is exactly the same-topology
-rule (each target vertex's point is its own source vertex), so the two transfers agree. (Anchoring the
-target vertices whose matched source *triangles* are all static would erode the static set by one ring.)
+rest (none at all: the least-moving vertex); a connected component of the target without one is
+placed by its attachment, as in the same-topology DT (:mod:`ctjax._solve.parts`). With identical
+meshes this is exactly the same-topology rule (each target vertex's point is its own source vertex),
+so the two transfers agree. (Anchoring the target vertices whose matched source *triangles* are all
+static would erode the static set by one ring.)
 
 Turned-over triangles: ``repair_flips=True`` re-solves the poses where the transfer turns a target
 triangle over (normal > 90° from rest) while none of its matched source triangles turns over in the
