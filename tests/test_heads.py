@@ -254,3 +254,32 @@ def test_example_based_rigging_on_a_head(lip_scene):
     r, res = _procrustes(S * verts[tooth], out[tooth])
     assert np.abs(r - rot).max() < 1e-6 and res < 1e-6  # measured
     assert np.abs(out[tooth] - S * pose[tooth]).max() < 0.1 * np.linalg.norm(d)
+
+
+@pytest.mark.slow  # compiles the DT core and its derivative: minutes on the shared 2-core box
+def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
+    """The placement is linear in the solution and the start: the derivative of a loss on the carried
+    tooth with respect to the source pose matches central differences."""
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._pipelines.dt import dt_apply
+    from ctjax._solve.system import PoissonSystem
+
+    verts, tris, part, pose, _, _ = lip_scene
+    topo = cached_topology(tris, len(verts))
+    system = PoissonSystem.assemble(jnp.asarray(S * verts), topo, attachment=attachment(S * verts, topo))
+    weight = jnp.sin(jnp.arange(len(verts) * 3.0)).reshape(-1, 3) * (part == 1)[:, None]
+
+    def loss(p):
+        x, _ = dt_apply(system, jnp.asarray(verts), p[None], jnp.asarray(S * verts), None, jnp.asarray(1.0), "direct")
+        return jnp.sum(weight * x[0])
+
+    p0 = jnp.asarray(pose)
+    moving = np.abs(pose - verts).max(1) > 1e-3  # perturb only what moves: the static set stays the same
+    direction = jnp.asarray(np.random.default_rng(2).standard_normal(pose.shape) * moving[:, None])
+    g = float(jnp.sum(jax.grad(loss)(p0) * direction))
+    h = 1e-5
+    fd = (float(loss(p0 + h * direction)) - float(loss(p0 - h * direction))) / (2 * h)
+    assert abs(g - fd) <= 1e-10 * max(abs(fd), 1.0)  # measured 6e-12 relative
