@@ -390,3 +390,24 @@ def test_cg_not_converging_is_a_solver_error(monkeypatch, capsys, tmp_path):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("ctjax: error: deformation_transfer: the vertex solve did not converge")
     assert not (tmp / "out.npz").exists()
+
+
+def test_coefficients_of_a_nearly_singular_region_converge():
+    """Two training pairs that move a region (almost) alike make ``H`` singular up to the 1e-15
+    Tikhonov term; Newton's step test then stalls at rounding ("max steps", code 7, seen on the demo
+    character), but the KKT residual is at rounding level: that is success, and the coefficients
+    are the enumerated active set's minimiser (checked against SciPy's bounded least squares)."""
+    from scipy.optimize import lsq_linear
+
+    from ctjax._stages.coefficients import region_coefficients
+
+    rng = np.random.default_rng(3)
+    col = rng.normal(size=(60, 1))
+    a = np.hstack([col, col * (1 + 1e-13), rng.normal(size=(60, 1))])    # M = 3, two nearly equal columns
+    d = a @ np.array([0.3, 0.2, 0.7]) + 0.01 * rng.normal(size=60)
+    h, g = (a.T @ a)[None], (a.T @ d)[None, None]
+    w, result = region_coefficients(h, g, (0.0, 1.0), return_result=True)
+    np.testing.assert_array_equal(np.asarray(result), 0)
+    ref = lsq_linear(a, d, bounds=(0.0, 1.0), tol=1e-14, method="bvls")
+    cost = lambda x: np.sum((a @ x - d) ** 2)  # noqa: E731  (the split between equal columns is not unique)
+    assert cost(np.asarray(w)[0, 0]) <= cost(ref.x) * (1 + 1e-9)

@@ -136,7 +136,21 @@ def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, " M"], lo: float,
                          adjoint=optx.ImplicitAdjoint(), throw=False, max_steps=16)
     # The root is exact after one Newton step from w0; clip only rounding at the bounds.
     w = jnp.where(free > 0, sol.value, c)
-    return w, free, jnp.asarray(sol.result._value, jnp.int32)
+    return w, free, _result_code(w, (h, g, free, c), sol.result._value)
+
+
+def _result_code(w: Float[Array, " M"], args, code: Int[Array, ""]) -> Int[Array, ""]:
+    """0 when ``w`` is finite and solves the KKT system to rounding (a backward-error test:
+    ``|r| ≤ 1e-8 (|H||w| + |g| + |c|)`` per entry), else the root find's code (at least 1).
+
+    Newton's step test can stall at rounding on a nearly singular ``H`` (two training pairs that
+    move a region alike) and report "max steps" although the residual is at rounding level; a
+    non-finite input fails both tests."""
+    h, g, free, c = args
+    r = _kkt(w, args)
+    scale = free * (jnp.abs(h) @ jnp.abs(w) + jnp.abs(g)) + (1.0 - free) * (jnp.abs(w) + jnp.abs(c))
+    ok = jnp.all(jnp.isfinite(w)) & jnp.all(jnp.abs(r) <= 1e-8 * scale + jnp.finfo(w.dtype).tiny)
+    return jnp.where(ok, 0, jnp.maximum(jnp.asarray(code, jnp.int32), 1)).astype(jnp.int32)
 
 
 def region_coefficients(h: Float[Array, "R M M"], g: Float[Array, "K R M"], bounds: tuple[float, float], *,
