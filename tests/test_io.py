@@ -187,8 +187,21 @@ def test_npz_layout_is_documented_arrays(tmp_path):
     rig = grid_rig()
     save_rig(rig, tmp_path / "rig.npz")
     with np.load(tmp_path / "rig.npz") as z:
-        assert set(z.files) == {"rest", "polygons", "triangles", "names", "shapes", "landmarks", "landmark_names"}
+        assert set(z.files) == {"rest", "polygons", "triangles", "names", "shapes", "landmarks", "landmark_names",
+                                "parts", "vertex_part"}
         assert z["names"].tolist() == list(NAMES) and z["shapes"].shape == (4, rig.n_vertices, 3)
+        assert z["parts"].tolist() == ["mesh"] and z["vertex_part"].tolist() == [0] * rig.n_vertices
+
+
+def test_npz_round_trips_parts(tmp_path):
+    base = grid_rig()
+    labels = (base.rest[:, 0] > 0).astype(np.int32)
+    rig = Rig(base.rest, base.polygons, base.names, base.shapes, base.landmarks,
+              parts=("face", "mouth"), vertex_part=labels)
+    save_rig(rig, tmp_path / "rig.npz")
+    back = load_rig(tmp_path / "rig.npz")
+    assert_same_rig(rig, back)
+    assert back.parts == ("face", "mouth") and back.vertex_part.tolist() == labels.tolist()
 
 
 @pytest.mark.parametrize("area", ["narrow", "full"])

@@ -97,3 +97,53 @@ def test_validation_names_source_and_problem(kw, message):
     assert str(e.value).startswith("rig.npz: ")
     assert message in str(e.value)
     assert isinstance(e.value, ValueError)
+
+
+# Parts: vertices 0-3 and 6-8 are the part "left" (quad 0 and the pentagon), 4-5 the part "right".
+LABELS = np.array([0, 0, 0, 0, 1, 1, 0, 0, 0])
+
+
+def test_parts_default_and_validated():
+    rig = _rig()
+    assert rig.parts == ("mesh",) and rig.vertex_part.dtype == np.int32
+    assert rig.vertex_part.tolist() == [0] * len(REST) and not rig.vertex_part.flags.writeable
+    parted = _rig(parts=["left", "right"], vertex_part=LABELS)
+    assert parted.parts == ("left", "right") and parted.vertex_part.tolist() == LABELS.tolist()
+    for kw, match in [(dict(parts=("a", "a"), vertex_part=LABELS), "'a' occurs twice"),
+                      (dict(parts=("a", ""), vertex_part=LABELS), "part name ''"),
+                      (dict(parts=(), vertex_part=None), "at least one part"),
+                      (dict(parts=("a", "b"), vertex_part=LABELS * 2), "vertex 4 has part label 2"),
+                      (dict(parts=("a", "b"), vertex_part=LABELS[:-1]), r"vertex_part must be a \(9,\)"),
+                      (dict(parts=("a", "b"), vertex_part=LABELS - 1), "vertex 0 has part label -1")]:
+        with pytest.raises(RigError, match=match):
+            _rig(**kw)
+
+
+def test_with_shapes_and_subset_keep_parts_and_layout():
+    layout = ("opaque", 1)
+    rig = _rig(parts=["left", "right"], vertex_part=LABELS, layout=layout)
+    for other in (rig.subset(["a"]), rig.with_shapes(["x"], REST[None] + 1.0)):
+        assert other.parts == rig.parts and other.layout is layout
+        assert np.array_equal(other.vertex_part, LABELS)
+
+
+def test_select_parts_renumbers_polygons_landmarks_and_inverts():
+    rig = _rig(parts=["left", "right"], vertex_part=LABELS, landmarks={"p": 8, "q": 4}, layout="x")
+    sub, index = rig.select_parts(["left"])
+    assert index.tolist() == [0, 1, 2, 3, 6, 7, 8]
+    np.testing.assert_array_equal(sub.rest, REST[index])
+    np.testing.assert_array_equal(sub.shapes, rig.shapes[:, index])
+    # The quad 1-4-5-2 crosses into "right" and is dropped; the pentagon 0 3 8 7 6 is renumbered.
+    assert sub.polygons.tolist() == [[0, 1, 2, 3, -1], [0, 3, 6, 5, 4]]
+    assert dict(sub.landmarks) == {"p": 6} and sub.parts == ("left",) and sub.layout is None
+    assert sub.vertex_part.tolist() == [0] * 7
+    right, r_index = rig.select_parts(["right", "left"])  # any order: the rig's own order is kept
+    assert right.parts == ("left", "right") and r_index.tolist() == list(range(9))
+    back = rig.with_shapes_at(sub.names, sub.shapes + 0.5, index)
+    np.testing.assert_array_equal(back.shapes[:, index], sub.shapes + 0.5)
+    np.testing.assert_array_equal(back.shapes[:, [4, 5]], np.broadcast_to(REST[[4, 5]], (2, 2, 3)))
+    assert back.layout == "x" and back.parts == rig.parts
+    with pytest.raises(RigError, match="no part named 'eyes'"):
+        rig.select_parts(["eyes"])
+    with pytest.raises(RigError, match="hold no whole polygon"):
+        rig.select_parts(["right"])

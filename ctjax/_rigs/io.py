@@ -335,16 +335,29 @@ def _load_npz(path: Path) -> Rig:
         if marks.ndim != 1 or mark_names.shape != marks.shape or marks.dtype.kind not in "iu":
             raise _fail(path, "landmarks must be a (K,) int array with (K,) landmark names")
         landmarks = dict(zip((str(k) for k in mark_names.tolist()), marks.tolist()))
+    parts, vertex_part = _npz_parts(arrays, path)
     rig = Rig(rest, triangles if polygons is None else polygons, tuple(str(n) for n in names), shapes,
-              landmarks, source=str(path))
+              landmarks, source=str(path), parts=parts, vertex_part=vertex_part)
     if triangles is not None and not np.array_equal(np.asarray(triangles), rig.triangles):
         raise _fail(path, "triangles are not the polygons split by a fan from each polygon's first vertex")
     return rig
 
 
+def _npz_parts(arrays: Mapping[str, np.ndarray], path: Path) -> tuple[tuple[str, ...], np.ndarray | None]:
+    """Part names and per-vertex labels: ``parts``/``vertex_part`` (ctjax) or ``part_names`` (ICT)."""
+    names = arrays.get("parts", arrays.get("part_names"))
+    labels = arrays.get("vertex_part")
+    if names is None and labels is None:
+        return ("mesh",), None
+    if names is None or labels is None or names.ndim != 1 or names.dtype.kind != "U":
+        raise _fail(path, "parts need both a (P,) string array of part names and a (V,) int vertex_part")
+    return tuple(str(n) for n in names.tolist()), labels
+
+
 def _npz_bytes(rig: Rig, path: Path) -> bytes:
     arrays = dict(rest=rig.rest, polygons=rig.polygons, triangles=rig.triangles,
-                  names=np.array(rig.names, dtype=str), shapes=rig.shapes)
+                  names=np.array(rig.names, dtype=str), shapes=rig.shapes,
+                  parts=np.array(rig.parts, dtype=str), vertex_part=rig.vertex_part)
     if rig.landmarks:
         arrays["landmarks"] = np.array(list(rig.landmarks.values()), dtype=np.int32)
         arrays["landmark_names"] = np.array(list(rig.landmarks), dtype=str)

@@ -14,6 +14,14 @@ Conventions
   is ``(a, b, c, -1)``.
 * ``triangles``: ``(T, 3)`` int32, derived from ``polygons`` by :func:`triangulate` and never given
   separately, so every part of ctjax splits quads the same way.
+* ``parts``: the names of the rig's parts (the objects or meshes of a scene) in order, and
+  ``vertex_part``: ``(V,)`` int32, each vertex's index into ``parts``. Readers concatenate the
+  vertices part by part, in world space (node/object transforms applied); a shape missing on a part
+  has zero offsets there. The pipeline sees one mesh; the parts travel with the rig so that the
+  files keep them, and :meth:`Rig.select_parts` restricts the work to some of them.
+* ``layout``: an opaque, immutable object made by a reader so that the writer of the same format
+  can write a result back in the file's own layout (welded vertices expanded again, objects, UVs,
+  materials and transforms kept). ``None`` for a rig built in code.
 
 Triangle split convention (same as the ICT-FaceKit data README): a polygon ``(v0, v1, ..., vn-1)``
 becomes the fan ``(v0, v1, v2), (v0, v2, v3), ..., (v0, vn-2, vn-1)`` from its *first* vertex, so a
@@ -31,6 +39,9 @@ from typing import Any
 import numpy as np
 
 __all__ = ["Rig", "RigError", "triangulate"]
+
+#: The part name of a rig built without parts.
+DEFAULT_PART = "mesh"
 
 
 class RigError(ValueError):
@@ -177,6 +188,34 @@ def _check_names(names: Any, source: str | None) -> tuple[str, ...]:
     return names
 
 
+def _check_parts(parts: Any, vertex_part: Any, n_vertices: int,
+                 source: str | None) -> tuple[tuple[str, ...], np.ndarray]:
+    """Validate part names (unique, non-empty strings) and ``(V,)`` labels in ``[0, len(parts))``."""
+    if isinstance(parts, str):
+        raise _fail(source, "parts must be a sequence of part names, not one string")
+    parts = tuple(parts)
+    if not parts:
+        raise _fail(source, "a rig needs at least one part")
+    for name in parts:
+        if not isinstance(name, str) or not name.strip() or not name.isprintable():
+            raise _fail(source, f"part name {name!r} is not a non-empty printable string")
+    if len(set(parts)) != len(parts):
+        twice = next(n for n in parts if parts.count(n) > 1)
+        raise _fail(source, f"part name {twice!r} occurs twice")
+    if vertex_part is None:
+        return parts, np.zeros(n_vertices, dtype=np.int32)
+    labels = np.asarray(vertex_part)
+    if labels.shape != (n_vertices,) or (labels.size and labels.dtype.kind not in "iu"):
+        raise _fail(source, f"vertex_part must be a ({n_vertices},) int array, got {labels.shape} {labels.dtype}")
+    labels = labels.astype(np.int64)
+    bad = (labels < 0) | (labels >= len(parts))
+    if bad.any():
+        v = int(np.argmax(bad))
+        raise _fail(source, f"vertex {v} has part label {labels[v]}, outside [0, {len(parts)}) for "
+                            f"{len(parts)} parts")
+    return parts, labels.astype(np.int32)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Rig:
     """A rest mesh and named absolute shapes on one topology. Immutable and validated.
@@ -190,6 +229,11 @@ class Rig:
         landmarks: optional landmark name → vertex id (a mapping; int keys become strings), or a
             ``(K,)`` int array (names ``"0"``… ``"K-1"``). Stored as a read-only mapping.
         source: where the rig came from (a path), used in error messages only.
+        parts: the part (object) names, unique and non-empty, in order; default one part ``"mesh"``.
+        vertex_part: ``(V,)`` int index into ``parts`` per vertex; ``None``: every vertex in part 0.
+            Stored as a read-only int32 array.
+        layout: an opaque, immutable object from a reader, which the writer of the same format
+            uses to write the rig back in the file's own layout; ``None`` for a rig built in code.
 
     Attributes:
         triangles: ``(T, 3)`` int32, :func:`triangulate` of ``polygons`` (fan from each polygon's
@@ -198,8 +242,8 @@ class Rig:
     Raises:
         RigError: wrong shapes or dtypes, non-finite positions, face indices out of range, a face
             with fewer than 3 or repeated vertices, an edge shared by more than two faces,
-            duplicate or invalid names, landmarks out of range. The message names ``source``, the
-            shape and the problem.
+            duplicate or invalid names, landmarks out of range, duplicate or empty part names,
+            part labels out of range. The message names ``source``, the shape and the problem.
     """
 
     rest: np.ndarray
@@ -208,6 +252,9 @@ class Rig:
     shapes: np.ndarray | None = None
     landmarks: Mapping[str, int] | np.ndarray | None = None
     source: str | None = dataclasses.field(default=None, repr=False)
+    parts: tuple[str, ...] = (DEFAULT_PART,)
+    vertex_part: np.ndarray | None = dataclasses.field(default=None, repr=False)
+    layout: Any = dataclasses.field(default=None, repr=False)
     triangles: np.ndarray = dataclasses.field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -233,6 +280,9 @@ class Rig:
         set_(self, "polygons", _readonly(polygons))
         set_(self, "triangles", _readonly(triangulate(polygons)))
         set_(self, "landmarks", _check_landmarks(self.landmarks, n_vertices, src))
+        parts, labels = _check_parts(self.parts, self.vertex_part, n_vertices, src)
+        set_(self, "parts", parts)
+        set_(self, "vertex_part", _readonly(labels))
 
     def __len__(self) -> int:
         """The number of shapes ``N``."""
@@ -247,7 +297,8 @@ class Rig:
 
     def __repr__(self) -> str:
         shown = ", ".join(self.names[:4]) + (", ..." if len(self.names) > 4 else "")
-        return (f"Rig(V={self.n_vertices}, P={len(self.polygons)}, T={len(self.triangles)}, "
+        in_parts = f", parts={len(self.parts)}" if len(self.parts) > 1 else ""
+        return (f"Rig(V={self.n_vertices}, P={len(self.polygons)}, T={len(self.triangles)}{in_parts}, "
                 f"N={len(self)}: [{shown}])")
 
     @property
@@ -272,8 +323,80 @@ class Rig:
         idx = [self.index(n) for n in names]
         return dataclasses.replace(self, names=tuple(names), shapes=self.shapes[idx])
 
+    def part_vertices(self, name: str) -> np.ndarray:
+        """``(V_p,)`` int64 ids of the vertices of part ``name``, ascending (RigError if unknown)."""
+        if name not in self.parts:
+            raise _fail(self.source, f"no part named {name!r}; the rig's parts are {list(self.parts)}")
+        return np.flatnonzero(self.vertex_part == self.parts.index(name))
+
+    def select_parts(self, names: Sequence[str]) -> tuple[Rig, np.ndarray]:
+        """The sub-rig made of the parts ``names``, and which vertices of this rig it holds.
+
+        Vertices keep their order (so the parts keep this rig's order, whatever the order of
+        ``names``); polygons with every vertex in the selected parts are kept, renumbered;
+        landmarks on selected vertices are kept; the layout is dropped (the sub-rig is not the
+        file's layout: write results back through :meth:`with_shapes_at` on this rig).
+
+        Args:
+            names: part names, each one of :attr:`parts`.
+
+        Returns:
+            ``(rig, vertex_index)``: the sub-rig, and ``(V',)`` int64 ascending ids of its vertices
+            in this rig, so ``rig.rest == self.rest[vertex_index]``.
+
+        Raises:
+            RigError: an unknown or repeated part name, or no polygon left in the selection.
+        """
+        if isinstance(names, str):
+            names = [names]
+        names = list(names)
+        for name in names:
+            if name not in self.parts:
+                raise _fail(self.source, f"no part named {name!r}; the rig's parts are {list(self.parts)}")
+        if len(set(names)) != len(names) or not names:
+            raise _fail(self.source, f"select_parts needs distinct part names, got {names}")
+        keep_parts = [p for p in self.parts if p in names]
+        old_label = np.array([self.parts.index(p) for p in keep_parts])
+        mask = np.isin(self.vertex_part, old_label)
+        index = np.flatnonzero(mask)
+        new_id = np.full(self.n_vertices + 1, -1, dtype=np.int64)  # slot -1 maps the padding to -1
+        new_id[index] = np.arange(len(index))
+        p = self.polygons.astype(np.int64)
+        whole = (mask[p] | (p < 0)).all(axis=1)
+        if not whole.any():
+            raise _fail(self.source, f"parts {names} hold no whole polygon")
+        relabel = np.full(len(self.parts), -1, dtype=np.int32)
+        relabel[old_label] = np.arange(len(keep_parts))
+        marks = {k: int(new_id[v]) for k, v in self.landmarks.items() if mask[v]}
+        sub = dataclasses.replace(
+            self, rest=self.rest[index], polygons=new_id[p[whole]], shapes=self.shapes[:, index],
+            landmarks=marks, parts=tuple(keep_parts), vertex_part=relabel[self.vertex_part[index]],
+            layout=None)
+        return sub, index
+
+    def with_shapes_at(self, names: Sequence[str], shapes: np.ndarray, vertex_index: np.ndarray) -> Rig:
+        """A new Rig whose shapes are ``shapes`` on the vertices ``vertex_index`` and rest elsewhere.
+
+        The inverse of :meth:`select_parts` for results: ``full.with_shapes_at(names, out.shapes,
+        index)`` puts shapes sculpted on a sub-rig back on the whole rig (with zero offsets on the
+        parts that were left out), keeping this rig's parts and layout.
+
+        Args:
+            names: ``N'`` unique names.
+            shapes: ``(N', V', 3)`` absolute positions of the vertices ``vertex_index``.
+            vertex_index: ``(V',)`` distinct vertex ids of this rig.
+        """
+        shapes = np.asarray(shapes, dtype=np.float64)
+        vertex_index = np.asarray(vertex_index, dtype=np.int64)
+        if shapes.ndim != 3 or shapes.shape[1:] != (len(vertex_index), 3):
+            raise _fail(self.source, f"shapes must have shape (N, {len(vertex_index)}, 3) for "
+                                     f"{len(vertex_index)} vertices, got {shapes.shape}")
+        full = np.broadcast_to(self.rest, (len(shapes), *self.rest.shape)).copy()
+        full[:, vertex_index] = shapes
+        return self.with_shapes(names, full)
+
     def with_shapes(self, names: Sequence[str], shapes: np.ndarray) -> Rig:
-        """A new Rig with the same rest, polygons and landmarks and these shapes instead of the old.
+        """A new Rig with the same rest, polygons, landmarks, parts and layout and these shapes.
 
         Args:
             names: ``N'`` unique names.
