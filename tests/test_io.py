@@ -183,6 +183,17 @@ def test_glb_edited_triangles_fall_back_from_stored_polygons(tmp_path):
     np.testing.assert_array_equal(loaded.polygons, rig.triangles)
 
 
+def test_glb_without_morph_targets_is_a_rest_rig(tmp_path):
+    """A character's neutral from another tool (trimesh): every mesh read, no shapes; ctjax writes one back."""
+    rig = grid_rig()
+    trimesh.Trimesh(rig.rest, rig.triangles, process=False).export(tmp_path / "plain.glb")
+    plain = load_rig(tmp_path / "plain.glb")
+    assert len(plain) == 0 and plain.n_vertices == rig.n_vertices - 1  # the unused vertex is left out
+    np.testing.assert_allclose(plain.rest, rig.rest[:-1], atol=1e-6)
+    save_rig(grid_rig(names=()), tmp_path / "rest.glb")
+    assert_same_rig(grid_rig(names=()), load_rig(tmp_path / "rest.glb"), rtol=1e-6)
+
+
 def test_npz_layout_is_documented_arrays(tmp_path):
     rig = grid_rig()
     save_rig(rig, tmp_path / "rig.npz")
@@ -373,8 +384,6 @@ def test_obj_folder_refuses_unsafe_names(tmp_path, names, message):
 def test_save_errors(tmp_path):
     with pytest.raises(RigError, match=r"rig.ply: unknown rig file extension"):
         save_rig(grid_rig(), tmp_path / "rig.ply")
-    with pytest.raises(RigError, match=r"rig.glb: the rig has no shapes"):
-        save_rig(grid_rig(names=()), tmp_path / "rig.glb")
     with pytest.raises(RigError, match=r"parent folder .* does not exist"):
         save_rig(grid_rig(), tmp_path / "nope" / "rig.npz")
 
@@ -480,12 +489,6 @@ def case_bad_landmarks(tmp_path):
     folder = _obj_folder(tmp_path)
     (folder / "landmarks.json").write_text('{"tip": 500}')
     return folder, "rig", "landmark 'tip': vertex 500 out of range"
-
-
-def case_glb_without_morph_targets(tmp_path):
-    mesh = trimesh.Trimesh(grid_rig().rest, grid_rig().triangles, process=False)
-    mesh.export(tmp_path / "plain.glb")
-    return tmp_path / "plain.glb", "plain.glb", "has no morph targets"
 
 
 def case_glb_garbage(tmp_path):

@@ -52,24 +52,21 @@ existing output is replaced only with ``force=True``, and a folder only if it is
 
 from __future__ import annotations
 
-import base64
-import binascii
 import io
 import json
 import os
 import secrets
 import shutil
-import warnings
 import zipfile
 import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
-from urllib.parse import unquote
 
 import numpy as np
 
-from .rig import Rig, RigError, triangulate
+from .common import fail, read_bytes, read_json
+from .gltf import gltf_bytes, load_gltf
+from .rig import Rig, RigError
 
 __all__ = ["FACE_AREAS", "load_rig", "save_rig"]
 
@@ -83,24 +80,7 @@ _ICT_NEUTRAL = "generic_neutral_mesh.obj"
 _ICT_CONFIG = "vertex_indices.json"
 
 
-def _fail(path: Path | str, problem: str) -> RigError:
-    return RigError(f"{path}: {problem}")
-
-
-def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise _fail(path, "no such file") from None
-    except OSError as e:
-        raise _fail(path, f"cannot read ({e.strerror or e})") from None
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(_read_bytes(path).decode("utf-8"))
-    except (UnicodeDecodeError, ValueError) as e:
-        raise _fail(path, f"not valid JSON ({e})") from None
+_fail, _read_bytes, _read_json = fail, read_bytes, read_json
 
 
 # --------------------------------------------------------------------------------------------
@@ -355,265 +335,15 @@ def _npz_parts(arrays: Mapping[str, np.ndarray], path: Path) -> tuple[tuple[str,
 
 
 def _npz_bytes(rig: Rig, path: Path) -> bytes:
-    arrays = dict(rest=rig.rest, polygons=rig.polygons, triangles=rig.triangles,
-                  names=np.array(rig.names, dtype=str), shapes=rig.shapes,
-                  parts=np.array(rig.parts, dtype=str), vertex_part=rig.vertex_part)
+    arrays = {"rest": rig.rest, "polygons": rig.polygons, "triangles": rig.triangles,
+              "names": np.array(rig.names, dtype=str), "shapes": rig.shapes,
+              "parts": np.array(rig.parts, dtype=str), "vertex_part": rig.vertex_part}
     if rig.landmarks:
         arrays["landmarks"] = np.array(list(rig.landmarks.values()), dtype=np.int32)
         arrays["landmark_names"] = np.array(list(rig.landmarks), dtype=str)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     return buf.getvalue()
-
-
-# --------------------------------------------------------------------------------------------
-# glTF 2.0
-
-_FLOAT, _UINT32 = 5126, 5125
-_COMPONENT = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
-_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
-
-
-def _get(obj: Any, key: str) -> Any:
-    """Field ``key`` of a pygltflib object or of a plain JSON dict (pygltflib leaves some as dicts)."""
-    return obj.get(key) if isinstance(obj, dict) else getattr(obj, key, None)
-
-
-class _Gltf:
-    """Validated access to a parsed glTF: every index, type and byte range is checked."""
-
-    def __init__(self, doc: Any, buffers: list[memoryview], path: Path):
-        self.doc, self.buffers, self.path = doc, buffers, path
-
-    def fail(self, problem: str) -> RigError:
-        return _fail(self.path, problem)
-
-    def items(self, obj: Any, key: str) -> list:
-        value = _get(obj, key)
-        if value is None:
-            return []
-        if not isinstance(value, list):
-            raise self.fail(f"{key} must be a list")
-        return value
-
-    def integer(self, value: Any, what: str, lo: int = 0, hi: int | None = None) -> int:
-        if isinstance(value, bool) or not isinstance(value, int) or value < lo or (hi is not None and value >= hi):
-            raise self.fail(f"{what} is {value!r}, not an integer in [{lo}, {hi if hi is not None else '∞'})")
-        return value
-
-    def item(self, key: str, index: Any, what: str) -> Any:
-        items = self.items(self.doc, key)
-        return items[self.integer(index, what, 0, len(items))]
-
-    def view(self, index: Any, what: str) -> memoryview:
-        bv = self.item("bufferViews", index, f"{what}: bufferView")
-        buf_index = self.integer(_get(bv, "buffer"), f"{what}: buffer", 0, len(self.buffers))
-        buf = self.buffers[buf_index]
-        start = self.integer(_get(bv, "byteOffset") or 0, f"{what}: bufferView byteOffset")
-        length = self.integer(_get(bv, "byteLength"), f"{what}: bufferView byteLength")
-        if start + length > len(buf):
-            raise self.fail(f"{what}: bufferView bytes [{start}, {start + length}) exceed buffer "
-                            f"{buf_index} of {len(buf)} bytes")
-        return buf[start:start + length]
-
-    def packed(self, data: memoryview, offset: int, dtype: np.dtype, count: int, width: int,
-               stride: int | None, what: str) -> np.ndarray:
-        elem = dtype.itemsize * width
-        stride = elem if stride is None else stride
-        if stride < elem:
-            raise self.fail(f"{what}: byteStride {stride} is smaller than an element ({elem} bytes)")
-        end = offset + stride * (count - 1) + elem if count else offset
-        if end > len(data):
-            raise self.fail(f"{what}: needs {end} bytes but its bufferView has {len(data)}")
-        if count == 0:
-            return np.zeros((0, width), dtype)
-        return np.ndarray((count, width), dtype, buffer=data, offset=offset,
-                          strides=(stride, dtype.itemsize)).copy()
-
-    def accessor(self, index: Any, what: str, types: tuple[str, ...], ctypes: tuple[int, ...]) -> np.ndarray:
-        """The accessor's elements as a ``(count, width)`` array (sparse substitutions applied)."""
-        acc = self.item("accessors", index, f"{what}: accessor")
-        ctype, type_ = _get(acc, "componentType"), _get(acc, "type")
-        if type_ not in types or ctype not in ctypes:
-            raise self.fail(f"{what}: accessor {index} is {type_} of component type {ctype}; "
-                            f"ctjax reads {'/'.join(types)} of {ctypes}")
-        dtype, width = np.dtype(_COMPONENT[ctype]), _WIDTH[type_]
-        count = self.integer(_get(acc, "count"), f"{what}: accessor count")
-        if _get(acc, "bufferView") is None:
-            out = np.zeros((count, width), dtype)
-        else:
-            bv = self.item("bufferViews", _get(acc, "bufferView"), f"{what}: bufferView")
-            stride = _get(bv, "byteStride")
-            stride = None if stride is None else self.integer(stride, f"{what}: byteStride")
-            out = self.packed(self.view(_get(acc, "bufferView"), what),
-                              self.integer(_get(acc, "byteOffset") or 0, f"{what}: byteOffset"),
-                              dtype, count, width, stride, what)
-        sparse = _get(acc, "sparse")
-        if sparse is not None:
-            n = self.integer(_get(sparse, "count"), f"{what}: sparse count", 1, count + 1)
-            idx, val = _get(sparse, "indices"), _get(sparse, "values")
-            if idx is None or val is None or _get(idx, "componentType") not in (5121, 5123, 5125):
-                raise self.fail(f"{what}: sparse accessor needs indices (unsigned ints) and values")
-            at = self.packed(self.view(_get(idx, "bufferView"), f"{what} sparse indices"),
-                             self.integer(_get(idx, "byteOffset") or 0, f"{what}: sparse byteOffset"),
-                             np.dtype(_COMPONENT[_get(idx, "componentType")]), n, 1, None, what)[:, 0]
-            values = self.packed(self.view(_get(val, "bufferView"), f"{what} sparse values"),
-                                 self.integer(_get(val, "byteOffset") or 0, f"{what}: sparse byteOffset"),
-                                 dtype, n, width, None, what)
-            if at.size and int(at.max()) >= count:
-                raise self.fail(f"{what}: sparse index {int(at.max())} out of range [0, {count})")
-            out[at.astype(np.int64)] = values
-        if dtype.kind == "f" and not np.isfinite(out).all():
-            raise self.fail(f"{what}: non-finite value in accessor {index}")
-        return out
-
-
-def _gltf_buffers(doc: Any, path: Path, blob: bytes | None) -> list[memoryview]:
-    raw = _get(doc, "buffers")
-    if raw is None:
-        raw = []
-    if not isinstance(raw, list):
-        raise _fail(path, "buffers must be a list")
-    out = []
-    for i, buf in enumerate(raw):
-        uri = _get(buf, "uri")
-        if uri is None:
-            if i != 0 or blob is None:
-                raise _fail(path, f"buffer {i} has no uri and there is no GLB binary chunk for it")
-            data = blob
-        elif not isinstance(uri, str):
-            raise _fail(path, f"buffer {i}: uri must be a string")
-        elif uri.startswith("data:"):
-            try:
-                data = base64.b64decode(uri.split(",", 1)[1], validate=False)
-            except (IndexError, ValueError, binascii.Error):
-                raise _fail(path, f"buffer {i}: malformed data URI") from None
-        else:
-            data = _read_bytes(path.parent / unquote(uri))
-        out.append(memoryview(data))
-    return out
-
-
-def _parse_gltf_document(path: Path) -> tuple[Any, bytes | None]:
-    import pygltflib
-
-    data = _read_bytes(path)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # pygltflib warns about unknown chunks; we validate instead
-            if data[:4] == b"glTF":
-                doc = pygltflib.GLTF2.load_from_bytes(data)
-                blob = None if doc is None else doc.binary_blob()
-            else:
-                doc, blob = pygltflib.GLTF2.gltf_from_json(data.decode("utf-8")), None
-    except Exception as e:  # a third-party parser of untrusted bytes: anything it raises means "malformed"
-        raise _fail(path, f"not a valid glTF 2.0 file ({type(e).__name__}: {e})") from None
-    if doc is None:
-        raise _fail(path, "not a valid glTF 2.0 file (the GLB has no JSON chunk)")
-    return doc, blob
-
-
-def _load_gltf(path: Path) -> Rig:
-    doc, blob = _parse_gltf_document(path)
-    g = _Gltf(doc, _gltf_buffers(doc, path, blob), path)
-    meshes = g.items(doc, "meshes")
-    morphed = [i for i, m in enumerate(meshes) if any(g.items(p, "targets") for p in g.items(m, "primitives"))]
-    if not morphed:
-        raise g.fail(f"has no morph targets (in {len(meshes)} meshes)")
-    if len(morphed) > 1:
-        raise g.fail(f"meshes {morphed} all have morph targets; ctjax reads a file with one such mesh")
-    mesh = meshes[morphed[0]]
-    prims = g.items(mesh, "primitives")
-    n_targets = len(g.items(prims[0], "targets"))
-    rest, deltas, triangles, offset = [], [], [], 0
-    for k, prim in enumerate(prims):
-        what = f"mesh {morphed[0]} primitive {k}"
-        if _get(prim, "mode") not in (None, 4):
-            raise g.fail(f"{what}: mode {_get(prim, 'mode')} is not triangles (4)")
-        pos = g.accessor(_get(_get(prim, "attributes"), "POSITION"), f"{what} POSITION", ("VEC3",), (_FLOAT,))
-        if _get(prim, "indices") is None:
-            tri = np.arange(len(pos))
-        else:
-            tri = g.accessor(_get(prim, "indices"), f"{what} indices", ("SCALAR",), (5121, 5123, _UINT32))
-        if tri.size % 3 or (tri.size and int(tri.max()) >= len(pos)):
-            raise g.fail(f"{what}: indices are not triangles of its {len(pos)} vertices")
-        targets = g.items(prim, "targets")
-        if len(targets) != n_targets:
-            raise g.fail(f"{what}: has {len(targets)} morph targets, primitive 0 has {n_targets}")
-        for j, t in enumerate(targets):
-            d = np.zeros_like(pos) if _get(t, "POSITION") is None else g.accessor(
-                _get(t, "POSITION"), f"{what} target {j} POSITION", ("VEC3",), (_FLOAT,))
-            if d.shape != pos.shape:
-                raise g.fail(f"{what}: target {j} has {len(d)} positions, the primitive has {len(pos)}")
-            deltas.append((k, j, d))
-        rest.append(pos)
-        triangles.append(tri.reshape(-1, 3).astype(np.int64) + offset)
-        offset += len(pos)
-    rest64 = np.concatenate(rest).astype(np.float64)
-    delta = np.zeros((n_targets, len(rest64), 3))
-    starts = np.cumsum([0] + [len(p) for p in rest])
-    for k, j, d in deltas:
-        delta[j, starts[k]:starts[k + 1]] = d
-    tris = np.concatenate(triangles)
-    extras = _get(mesh, "extras")
-    extras = extras if isinstance(extras, dict) else {}
-    names = extras.get("targetNames", [f"target_{j}" for j in range(n_targets)])
-    if not isinstance(names, list) or len(names) != n_targets:
-        raise g.fail(f"mesh.extras.targetNames must list {n_targets} names, got {names!r:.80}")
-    polygons = _stored_polygons(extras.get("ctjaxPolygons"), tris)
-    return Rig(rest64, polygons, names, rest64[None] + delta, extras.get("ctjaxLandmarks"), source=str(path))
-
-
-def _stored_polygons(stored: Any, triangles: np.ndarray) -> np.ndarray:
-    """``mesh.extras.ctjaxPolygons`` if its fan split is exactly ``triangles``, else ``triangles``."""
-    try:
-        polygons = np.array(stored, dtype=np.int64)
-    except (ValueError, TypeError, OverflowError):
-        return triangles
-    if polygons.ndim != 2 or polygons.shape[1] < 3 or polygons.shape[0] == 0:
-        return triangles
-    split = triangulate(polygons)
-    return polygons if np.array_equal(split, triangles) else triangles
-
-
-def _glb_bytes(rig: Rig, path: Path) -> bytes:
-    import pygltflib as gl
-
-    if not len(rig):
-        raise _fail(path, "the rig has no shapes, and a glTF without morph targets is not a rig; "
-                          "save the rest mesh alone as .obj")
-    blob = bytearray()
-    views: list[gl.BufferView] = []
-    accessors: list[gl.Accessor] = []
-
-    def add(array: np.ndarray, target: int, ctype: int, type_: str, bounds: bool) -> int:
-        data = np.ascontiguousarray(array).tobytes()
-        views.append(gl.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
-        blob.extend(data + b"\0" * (-len(data) % 4))
-        acc = gl.Accessor(bufferView=len(views) - 1, componentType=ctype, count=len(array), type=type_)
-        if bounds:
-            acc.min, acc.max = array.min(axis=0).tolist(), array.max(axis=0).tolist()
-        else:
-            acc.min = acc.max = None
-        accessors.append(acc)
-        return len(accessors) - 1
-
-    indices = add(rig.triangles.astype("<u4").reshape(-1), gl.ELEMENT_ARRAY_BUFFER, _UINT32, "SCALAR", False)
-    position = add(rig.rest.astype("<f4"), gl.ARRAY_BUFFER, _FLOAT, "VEC3", True)
-    targets = [{"POSITION": add(d.astype("<f4"), gl.ARRAY_BUFFER, _FLOAT, "VEC3", True)} for d in rig.deltas]
-    extras: dict[str, Any] = {"targetNames": list(rig.names), "ctjaxPolygons": rig.polygons.tolist()}
-    if rig.landmarks:
-        extras["ctjaxLandmarks"] = dict(rig.landmarks)
-    prim = gl.Primitive(attributes=gl.Attributes(POSITION=position), indices=indices, mode=gl.TRIANGLES,
-                        targets=targets)
-    doc = gl.GLTF2(
-        asset=gl.Asset(version="2.0", generator="ctjax"),
-        scene=0, scenes=[gl.Scene(nodes=[0])], nodes=[gl.Node(mesh=0)],
-        meshes=[gl.Mesh(primitives=[prim], weights=[0.0] * len(rig), extras=extras)],
-        accessors=accessors, bufferViews=views, buffers=[gl.Buffer(byteLength=len(blob))],
-    )
-    doc.set_binary_blob(bytes(blob))
-    return b"".join(doc.save_to_bytes())
 
 
 # --------------------------------------------------------------------------------------------
@@ -654,7 +384,7 @@ def load_rig(path: str | os.PathLike, *, face_area: str = "narrow") -> Rig:
     if not path.exists():
         raise _fail(path, "no such file or folder")
     readers: dict[str, Callable[[Path], Rig]] = {
-        ".glb": _load_gltf, ".gltf": _load_gltf, ".npz": _load_npz, ".obj": _load_obj_file}
+        ".glb": load_gltf, ".gltf": load_gltf, ".npz": _load_npz, ".obj": _load_obj_file}
     suffix = path.suffix.lower()
     if suffix not in readers:
         raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax reads {sorted(readers)} "
@@ -738,7 +468,7 @@ def save_rig(rig: Rig, path: str | os.PathLike, *, force: bool = False) -> Path:
     """
     path = Path(path)
     suffix = path.suffix.lower()
-    writers: dict[str, Callable[[Rig, Path], bytes]] = {".glb": _glb_bytes, ".npz": _npz_bytes,
+    writers: dict[str, Callable[[Rig, Path], bytes]] = {".glb": gltf_bytes, ".gltf": gltf_bytes, ".npz": _npz_bytes,
                                                         ".obj": _single_obj_bytes}
     if suffix == "":
         content: bytes | dict[str, bytes] = _obj_folder_files(rig, path)

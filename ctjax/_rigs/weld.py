@@ -1,0 +1,60 @@
+"""Welding: coincident vertices that an exporter split (UV seams, hard edges, flat shading) made one.
+
+A glTF exporter writes one vertex per distinct (position, normal, UV) combination, so a flat-shaded
+cube comes out as 24 vertices instead of 8, and as a triangle soup its deformation solve is
+singular. :func:`weld_map` finds the copies of one vertex and numbers the welded vertices; the
+writer expands the map again, so the file keeps its own layout.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from jaxtyping import Bool, Float, Int
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+__all__ = ["WELD_TOLERANCE", "weld_map"]
+
+#: Weld distance relative to the diagonal of the mesh's bounding box. float32 storage rounds
+#: coordinates to ~6e-8 relative, so true copies agree far closer than this, while the closest
+#: distinct vertices of a sculpted head (ICT: 0.0058 cm of a 40 cm head, 1.5e-4) stay apart.
+WELD_TOLERANCE = 1e-6
+
+
+def weld_map(rest: Float[np.ndarray, "F 3"], shapes: Float[np.ndarray, "N F 3"], used: Bool[np.ndarray, " F"],
+             tolerance: float = WELD_TOLERANCE) -> tuple[Int[np.ndarray, " F"], int]:
+    """Number the welded vertices of one part.
+
+    Two vertices are copies when their rest positions *and* their positions in every shape agree
+    within ``tolerance * diag`` (``diag``: the rest bounding box's diagonal); copies of copies are
+    one vertex. Coincident vertices that move apart in some shape (lips that touch at rest) stay
+    two vertices.
+
+    Args:
+        rest: ``(F, 3)`` the file's vertices.
+        shapes: ``(N, F, 3)`` their positions in the N shapes.
+        used: ``(F,)`` which vertices a face uses; a group of copies none of which is used is dropped.
+        tolerance: the weld distance relative to the bounding-box diagonal.
+
+    Returns:
+        ``(index, W)``: ``(F,)`` int64, each file vertex's welded vertex in ``[0, W)``, or -1 for a
+        dropped one. Welded vertices are numbered in the order of their first file vertex, so a
+        file without copies maps to ``0..W-1`` in order.
+    """
+    n = len(rest)
+    diag = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if n else 0.0
+    radius = tolerance * diag
+    pairs = cKDTree(rest).query_pairs(radius, output_type="ndarray") if n and radius > 0 else np.zeros((0, 2), int)
+    if len(pairs) and len(shapes):
+        apart = np.abs(shapes[:, pairs[:, 0]] - shapes[:, pairs[:, 1]]).max(axis=(0, 2))
+        pairs = pairs[apart <= radius]
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    keep = np.zeros(label.max() + 1 if n else 0, dtype=bool)
+    keep[label[used]] = True
+    _, first = np.unique(label, return_index=True)  # the first file vertex of each group
+    order = first[keep[label[first]]]  # kept groups, numbered by their first vertex
+    number = np.full(len(keep), -1, dtype=np.int64)
+    number[label[np.sort(order)]] = np.arange(len(order))
+    return number[label], len(order)
