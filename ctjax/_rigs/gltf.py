@@ -695,45 +695,59 @@ def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> 
         obj["weights"] = [float(before.get(n, 0.0)) for n in new]
 
 
+def _part_names(rig: Rig, part: _Part, local: np.ndarray) -> tuple[str, ...]:
+    """The targets a part is written with: the input's (those the rig still has), then the rig's
+    other shapes that move this part (all of them if the input had no targets)."""
+    kept = [n for n in part.target_names if n in rig.names]
+    moving = np.abs(local).max(axis=(1, 2)) > 0 if local.size else np.zeros(len(rig), bool)
+    added = [n for j, n in enumerate(rig.names)
+             if n not in part.target_names and (moving[j] or not part.target_names)]
+    return tuple(kept + added)
+
+
 def _write_part(g: _Doc, w: _Writer, rig: Rig, part: _Part) -> None:
     mesh = w.doc["meshes"][part.mesh]
     rest, local = _local_offsets(g, rig, part)
-    same = part.target_names == rig.names
+    names = _part_names(rig, part, local)
+    local = local[[rig.names.index(n) for n in names]]
+    same = names == part.target_names
     prims = mesh["primitives"]
     had_normals = any("NORMAL" in t for p in prims for t in (p.get("targets") or []))
     for p in part.prims:
         prim, sl = prims[p.index], slice(p.start, p.start + p.count)
-        targets = prim.get("targets") or []
         normals = had_normals or (not part.target_names and "NORMAL" in (prim.get("attributes") or {}))
-        nd = _normal_offsets(rest[sl], local[:, sl], p.triangles) if normals and len(rig) else None
+        nd = _normal_offsets(rest[sl], local[:, sl], p.triangles) if normals and names else None
         if same:
-            for j, t in enumerate(targets):
+            for j, t in enumerate(prim.get("targets") or []):
                 t["POSITION"] = w.put(t.get("POSITION"), local[j, sl], bounds=True)
                 if "NORMAL" in t and nd is not None:
                     t["NORMAL"] = w.put(t["NORMAL"], nd[j], bounds=False)
         else:
             prim["targets"] = [{"POSITION": w.new(local[j, sl], True),
-                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})} for j in range(len(rig))]
-    read = {p.index for p in part.prims}
+                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})} for j in range(len(names))]
     if not same:
-        for k, prim in enumerate(prims):  # points and lines: every primitive needs as many targets
-            if k not in read:
-                count = w.doc["accessors"][prim["attributes"]["POSITION"]]["count"]
-                zero = w.new(np.zeros((count, 3)), True) if len(rig) else None
-                prim["targets"] = [{"POSITION": zero} for _ in rig.names]
-        for prim in prims:
-            if not prim.get("targets"):
-                prim.pop("targets", None)
-        _retarget_weights(mesh, part.target_names, rig.names)
-        for node in w.doc.get("nodes") or []:
-            if node.get("mesh") == part.mesh and "weights" in node:
-                _retarget_weights(node, part.target_names, rig.names)
-        mesh.setdefault("extras", {})
-        if not isinstance(mesh["extras"], dict):
-            mesh["extras"] = {}
-        mesh["extras"]["targetNames"] = list(rig.names)
-        if not len(rig):
-            mesh.pop("weights", None)
+        _retarget_mesh(w, part, mesh, names)
+
+
+def _retarget_mesh(w: _Writer, part: _Part, mesh: dict, names: tuple[str, ...]) -> None:
+    """After a part's targets were rebuilt: the other primitives, the weights and targetNames follow."""
+    read = {p.index for p in part.prims}
+    for k, prim in enumerate(mesh["primitives"]):  # points and lines: every primitive needs as many targets
+        if k not in read:
+            count = w.doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+            zero = w.new(np.zeros((count, 3)), True) if names else None
+            prim["targets"] = [{"POSITION": zero} for _ in names]
+        if not prim.get("targets"):
+            prim.pop("targets", None)
+    _retarget_weights(mesh, part.target_names, names)
+    for node in w.doc.get("nodes") or []:
+        if node.get("mesh") == part.mesh and "weights" in node:
+            _retarget_weights(node, part.target_names, names)
+    if not isinstance(mesh.get("extras"), dict):
+        mesh["extras"] = {}
+    mesh["extras"]["targetNames"] = list(names)
+    if not names:
+        mesh.pop("weights", None)
 
 
 def _write_back(rig: Rig, layout: GltfLayout, path: Path) -> tuple[dict, bytearray]:

@@ -1,0 +1,373 @@
+"""glTF scenes as exporters write them: several meshes under a node hierarchy, split vertices,
+several primitives, sparse and quantised accessors; and the result written back into the file."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pygltflib as gl
+import pytest
+from scipy.spatial.transform import Rotation
+
+from ctjax._rigs.io import load_rig, save_rig
+from ctjax._rigs.rig import RigError
+
+
+# ------------------------------------------------------------------------------------------
+# Building files
+
+
+class Scene:
+    """A glTF file under construction: arrays packed into one binary buffer, pygltflib objects."""
+
+    def __init__(self):
+        self.blob = bytearray()
+        self.views: list[gl.BufferView] = []
+        self.accessors: list[gl.Accessor] = []
+        self.meshes: list[gl.Mesh] = []
+        self.nodes: list[gl.Node] = []
+        self.extensions: list[str] = []
+
+    def view(self, array: np.ndarray) -> int:
+        data = np.ascontiguousarray(array).tobytes()
+        self.blob.extend(b"\0" * (-len(self.blob) % 4))
+        self.views.append(gl.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=len(data)))
+        self.blob.extend(data)
+        return len(self.views) - 1
+
+    def data(self, array: np.ndarray, ctype: int = gl.FLOAT, type_: str = "VEC3", normalized: bool = False) -> int:
+        dtype = {gl.FLOAT: "<f4", gl.UNSIGNED_INT: "<u4", gl.UNSIGNED_SHORT: "<u2", gl.SHORT: "<i2"}[ctype]
+        array = np.asarray(array).astype(dtype)
+        acc = gl.Accessor(bufferView=self.view(array), componentType=ctype, count=len(array), type=type_,
+                          normalized=normalized or None)
+        if type_ == "VEC3":
+            acc.min, acc.max = array.min(axis=0).tolist(), array.max(axis=0).tolist()
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def sparse(self, count: int, at: np.ndarray, values: np.ndarray) -> int:
+        """A sparse float VEC3 accessor of ``count`` zeros with ``values`` at ``at``."""
+        acc = gl.Accessor(componentType=gl.FLOAT, count=count, type="VEC3", min=[-1e3] * 3, max=[1e3] * 3,
+                          sparse=gl.Sparse(count=len(at), indices=gl.AccessorSparseIndices(
+                              bufferView=self.view(np.asarray(at, "<u4")), componentType=gl.UNSIGNED_INT),
+                              values=gl.AccessorSparseValues(bufferView=self.view(np.asarray(values, "<f4")))))
+        self.accessors.append(acc)
+        return len(self.accessors) - 1
+
+    def prim(self, rest, tris, deltas=(), normals=False, sparse=False) -> gl.Primitive:
+        attrs = gl.Attributes(POSITION=self.data(rest))
+        targets = []
+        for d in deltas:
+            if sparse:
+                moved = np.flatnonzero(np.abs(d).max(axis=1) > 0)
+                targets.append({"POSITION": self.sparse(len(rest), moved, d[moved])})
+            else:
+                targets.append({"POSITION": self.data(d)})
+        if normals:
+            attrs.NORMAL = self.data(_normals(rest, tris))
+            for t, d in zip(targets, deltas):
+                t["NORMAL"] = self.data(_normals(rest + d, tris) - _normals(rest, tris))
+        return gl.Primitive(attributes=attrs, indices=self.data(np.ravel(tris), gl.UNSIGNED_INT, "SCALAR"),
+                            targets=targets or None, mode=gl.TRIANGLES)
+
+    def mesh(self, prims, names=None, name=None) -> int:
+        extras = {"targetNames": list(names)} if names else {}
+        weights = [0.0] * len(names) if names else None
+        self.meshes.append(gl.Mesh(name=name, primitives=prims, extras=extras, weights=weights))
+        return len(self.meshes) - 1
+
+    def node(self, **kw) -> int:
+        self.nodes.append(gl.Node(**kw))
+        return len(self.nodes) - 1
+
+    def save(self, path: Path, roots=None) -> Path:
+        children = {c for n in self.nodes for c in (n.children or [])}
+        roots = [i for i in range(len(self.nodes)) if i not in children] if roots is None else roots
+        doc = gl.GLTF2(scene=0, scenes=[gl.Scene(nodes=roots)], nodes=self.nodes, meshes=self.meshes,
+                       accessors=self.accessors, bufferViews=self.views, buffers=[gl.Buffer(byteLength=len(self.blob))],
+                       extensionsUsed=self.extensions or [], extensionsRequired=self.extensions or [])
+        doc.set_binary_blob(bytes(self.blob))
+        doc.save_binary(str(path))
+        return path
+
+
+def _normals(x: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals, by a plain loop (the reference for the writer's)."""
+    out = np.zeros_like(x)
+    for a, b, c in tris:
+        n = np.cross(x[b] - x[a], x[c] - x[a])
+        out[[a, b, c]] += n
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.where(length > 0, out / np.where(length > 0, length, 1), 0)
+
+
+def grid(n: int, seed: int):
+    """An n x n bumpy grid in the xy plane facing +z: vertices (n*n, 3) and triangles."""
+    rng = np.random.default_rng(seed)
+    ij = np.stack(np.meshgrid(np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 2).astype(float)
+    verts = np.c_[ij, 0.1 * rng.normal(size=len(ij))]
+    q = [(i * n + j, (i + 1) * n + j, (i + 1) * n + j + 1, i * n + j + 1) for i in range(n - 1) for j in range(n - 1)]
+    tris = np.array([t for a, b, c, d in q for t in ((a, b, c), (a, c, d))])
+    return verts, tris
+
+
+def soup(verts, tris):
+    """The flat-shaded export of a mesh: every triangle has its own three vertices."""
+    return verts[tris.ravel()], np.arange(tris.size).reshape(-1, 3)
+
+
+def trs(t=(0, 0, 0), r=(0, 0, 0, 1), s=(1, 1, 1)) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3] = Rotation.from_quat(r).as_matrix() @ np.diag(s)
+    m[:3, 3] = t
+    return m
+
+
+def world(m: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return x @ m[:3, :3].T + m[:3, 3]
+
+
+ROOT = dict(translation=[1.0, 2.0, -3.0], rotation=Rotation.from_euler("xyz", [30, -20, 50], degrees=True).as_quat().tolist(),
+            scale=[2.0, 2.0, 2.0])
+HEAD = trs(t=(0.5, 0, 0), r=Rotation.from_euler("z", 90, degrees=True).as_quat(), s=(1, 1.5, 1))
+MOUTH = dict(translation=[0.0, -1.0, 0.2], scale=[0.5, 0.5, 0.5])
+
+
+def two_object_scene(tmp_path: Path, normals: bool = False, sparse: bool = True):
+    """A flat-shaded 'head' (one mesh, two primitives) and a smooth sparse-target 'mouth' under a
+    three-level hierarchy; returns the file and what a correct reader must produce."""
+    rng = np.random.default_rng(1)
+    hv, ht = grid(4, 0)
+    mv, mt = grid(3, 1)
+    h_delta = rng.normal(scale=0.2, size=(2, len(hv), 3))  # head: jawOpen, smile
+    m_delta = np.zeros((2, len(mv), 3))  # mouth: smile, pucker (another order, and only some vertices move)
+    m_delta[:, [1, 4, 7]] = rng.normal(scale=0.2, size=(2, 3, 3))
+    s = Scene()
+    sv, st = soup(hv, ht)
+    half = len(st) // 2 * 3  # two primitives, each its own soup: seams inside and between them
+    prims = [s.prim(sv[:half], st[: len(st) // 2], [d[ht.ravel()][:half] for d in h_delta], normals=normals),
+             s.prim(sv[half:], st[len(st) // 2:] - half, [d[ht.ravel()][half:] for d in h_delta], normals=normals)]
+    head_mesh = s.mesh(prims, ["jawOpen", "smile"], name="HeadMesh")
+    mouth_mesh = s.mesh([s.prim(mv, mt, m_delta, sparse=sparse)], ["smile", "pucker"], name="MouthMesh")
+    mouth = s.node(name="mouth", mesh=mouth_mesh, **MOUTH)
+    head = s.node(name="head", mesh=head_mesh, matrix=HEAD.T.ravel().tolist(), children=[mouth])
+    s.node(name="root", children=[head], **ROOT)
+    s.node(name="camera-ish")  # a node without a mesh
+    path = s.save(tmp_path / "scene.glb")
+    m_root = trs(ROOT["translation"], ROOT["rotation"], ROOT["scale"])
+    m_head = m_root @ HEAD
+    m_mouth = m_head @ trs(MOUTH["translation"], s=MOUTH["scale"])
+    flat = ht.ravel()
+    order = flat[np.sort(np.unique(flat, return_index=True)[1])]  # welded vertices: by first copy in the file
+    hv, h_delta = hv[order], h_delta[:, order]
+    expect = {
+        "rest": np.vstack([world(m_head, hv), world(m_mouth, mv)]),
+        "jawOpen": np.vstack([world(m_head, hv + h_delta[0]), world(m_mouth, mv)]),
+        "smile": np.vstack([world(m_head, hv + h_delta[1]), world(m_mouth, mv + m_delta[0])]),
+        "pucker": np.vstack([world(m_head, hv), world(m_mouth, mv + m_delta[1])]),
+        "head_file": len(sv), "head": len(hv), "mouth": len(mv), "m_head": m_head, "m_mouth": m_mouth,
+    }
+    return path, expect
+
+
+# ------------------------------------------------------------------------------------------
+# Reading
+
+
+def test_multi_object_hierarchy_welded_against_numpy_world_positions(tmp_path):
+    path, ex = two_object_scene(tmp_path)
+    rig = load_rig(path)
+    assert rig.parts == ("head", "mouth")  # node names (the Blender objects), not mesh names
+    assert rig.names == ("jawOpen", "smile", "pucker")  # matched by name, first appearance order
+    assert rig.n_vertices == ex["head"] + ex["mouth"]  # 54 soup vertices welded back to 16
+    assert rig.layout.n_file_vertices == ex["head_file"] + ex["mouth"]
+    assert rig.vertex_part.tolist() == [0] * ex["head"] + [1] * ex["mouth"]
+    # float32 storage of local positions ~1, then the transforms: measured max error 4e-8
+    np.testing.assert_allclose(rig.rest, ex["rest"], atol=5e-7)
+    for name in rig.names:
+        np.testing.assert_allclose(rig[name], ex[name], atol=5e-7)
+    assert len(rig.triangles) == 2 * 9 + 2 * 4  # welded: a connected grid again, nothing dropped
+    edges = np.sort(rig.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, count = np.unique(edges, axis=0, return_counts=True)
+    interior = lambda n: 2 * n * (n - 1) + (n - 1) ** 2 - 4 * (n - 1)  # noqa: E731 (all edges - boundary)
+    assert (count == 2).sum() == interior(4) + interior(3)  # welded: the head's soup is a grid again
+
+
+def test_welding_keeps_coincident_vertices_that_move_apart(tmp_path):
+    """Lips that touch at rest: two vertices on one spot, different offsets, stay two."""
+    v, t = grid(3, 2)
+    v = np.vstack([v, v[4:5]])  # vertex 9 on top of vertex 4
+    t = np.where(t == 4, 9, t)
+    t[:3] = np.where(t[:3] == 9, 4, t[:3])  # the first three triangles use 4, the rest 9
+    d = np.zeros((2, len(v), 3))
+    d[0, 9, 2] = 0.3  # shape 0 separates them
+    s = Scene()
+    s.node(name="lips", mesh=s.mesh([s.prim(v, t, d)], ["open", "still"]))
+    rig = load_rig(s.save(tmp_path / "lips.glb"))
+    assert rig.n_vertices == 10
+    d[0, 9, 2] = 0.0  # the same file where no shape separates them: welded
+    s = Scene()
+    s.node(name="lips", mesh=s.mesh([s.prim(v, t, d)], ["open", "still"]))
+    assert load_rig(s.save(tmp_path / "closed.glb")).n_vertices == 9
+
+
+def test_mirrored_node_reverses_winding(tmp_path):
+    v, t = grid(3, 3)
+    s = Scene()
+    s.node(name="mirrored", mesh=s.mesh([s.prim(v, t, [np.ones_like(v)])], ["up"]), scale=[-1.0, 1.0, 1.0])
+    rig = load_rig(s.save(tmp_path / "mirror.glb"))
+    x = rig.rest
+    n = np.cross(x[rig.triangles[:, 1]] - x[rig.triangles[:, 0]], x[rig.triangles[:, 2]] - x[rig.triangles[:, 0]])
+    assert (n[:, 2] > 0).all()  # still faces +z in world space, as a renderer shows it
+    np.testing.assert_allclose(rig.deltas[0], np.tile([-1.0, 1.0, 1.0], (len(v), 1)), atol=1e-7)
+
+
+def test_quantized_positions_decoded_with_the_extension_only(tmp_path):
+    v, t = grid(3, 4)
+    q = np.round(v / 4.0 * 32767).astype(np.int16)  # normalised int16, the node scales back by 4
+    d = np.zeros_like(v)
+    d[4] = [0.0, 0.0, 0.5]
+
+    def scene(extension: bool) -> Path:
+        s = Scene()
+        prim = gl.Primitive(attributes=gl.Attributes(POSITION=s.data(q, gl.SHORT, normalized=True)),
+                            indices=s.data(t.ravel(), gl.UNSIGNED_INT, "SCALAR"), targets=[{"POSITION": s.data(d)}])
+        s.node(name="q", mesh=s.mesh([prim], ["lift"]), scale=[4.0, 4.0, 4.0])
+        s.extensions = ["KHR_mesh_quantization"] if extension else []
+        return s.save(tmp_path / f"q{int(extension)}.glb")
+
+    rig = load_rig(scene(True))
+    np.testing.assert_allclose(rig.rest, q / 32767 * 4.0, atol=1e-12)
+    np.testing.assert_allclose(rig.deltas[0][4], [0.0, 0.0, 2.0], atol=1e-6)
+    with pytest.raises(RigError, match=r"q0.glb: .*POSITION: integer positions .* KHR_mesh_quantization"):
+        load_rig(scene(False))
+
+
+def test_strip_mode_and_mesh_without_node(tmp_path):
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 2, 0], [1, 2, 0.0]])
+    s = Scene()
+    prim = gl.Primitive(attributes=gl.Attributes(POSITION=s.data(v)), indices=s.data(np.arange(6), gl.UNSIGNED_INT, "SCALAR"),
+                        targets=[{"POSITION": s.data(np.ones_like(v))}], mode=gl.TRIANGLE_STRIP)
+    s.mesh([prim], ["a"], name="strip")
+    rig = load_rig(s.save(tmp_path / "strip.glb", roots=[]))
+    assert rig.parts == ("strip",)
+    assert rig.triangles.tolist() == [[0, 1, 2], [1, 3, 2], [2, 3, 4], [3, 5, 4]]  # strip winding kept
+
+
+# ------------------------------------------------------------------------------------------
+# Writing back
+
+
+def _glb_parts(path: Path) -> tuple[dict, bytes]:
+    data = path.read_bytes()
+    n = struct.unpack_from("<I", data, 12)[0]
+    return json.loads(data[20:20 + n]), data[28 + n:]
+
+
+def _decode(doc: dict, blob: bytes, index: int) -> np.ndarray:
+    acc = doc["accessors"][index]
+    bv = doc["bufferViews"][acc["bufferView"]]
+    start = bv.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    return np.frombuffer(blob, "<f4", acc["count"] * 3, start).reshape(-1, 3)
+
+
+def _moved(rig, scale=0.05, seed=6):
+    """The rig's shapes with noise where a part has the shape in the file (two_object_scene)."""
+    has = {"head": {"jawOpen", "smile"}, "mouth": {"smile", "pucker"}}
+    mask = np.array([[n in has[rig.parts[p]] for p in rig.vertex_part] for n in rig.names])
+    noise = np.random.default_rng(seed).normal(scale=scale, size=rig.shapes.shape)
+    return rig.shapes + noise * mask[..., None]
+
+
+def test_write_back_is_byte_identical_outside_the_targets(tmp_path):
+    path, ex = two_object_scene(tmp_path, normals=True, sparse=False)
+    rig = load_rig(path)
+    moved = _moved(rig)
+    save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.glb")
+    doc_in, bin_in = _glb_parts(path)
+    doc_out, bin_out = _glb_parts(tmp_path / "out.glb")
+    assert len(bin_out) == len(bin_in)  # dense float targets: overwritten in place, nothing appended
+    changed = {t[k] for mesh in doc_in["meshes"] for prim in mesh["primitives"] for t in prim.get("targets", [])
+               for k in ("POSITION", "NORMAL") if k in t and doc_in["accessors"][t[k]].get("bufferView") is not None}
+    without_bounds = lambda a: {k: v for k, v in a.items() if k not in ("min", "max")}  # noqa: E731
+    for i, (a, b) in enumerate(zip(doc_in["accessors"], doc_out["accessors"], strict=True)):
+        assert (without_bounds(a) == without_bounds(b)) if i in changed else (a == b)
+    assert {k: v for k, v in doc_in.items() if k != "accessors"} == {k: v for k, v in doc_out.items() if k != "accessors"}
+    diff = np.flatnonzero(np.frombuffer(bin_in, np.uint8) != np.frombuffer(bin_out, np.uint8))
+    spans = [(bv["byteOffset"], bv["byteOffset"] + bv["byteLength"])
+             for bv in (doc_in["bufferViews"][doc_in["accessors"][i]["bufferView"]] for i in changed)]
+    assert diff.size and all(any(lo <= at < hi for lo, hi in spans) for at in diff)
+    # The head's new offsets in its own frame, expanded to its split vertices; normals recomputed per primitive.
+    part = rig.layout.parts[0]
+    lin = ex["m_head"][:3, :3]
+    for prim_in, prim_out, p in zip(doc_in["meshes"][0]["primitives"], doc_out["meshes"][0]["primitives"], part.prims):
+        ids = part.to_rig[p.start:p.start + p.count]
+        rest_local = _decode(doc_in, bin_in, prim_in["attributes"]["POSITION"])
+        for j, t in enumerate(prim_out["targets"]):
+            local = (moved[j, ids] - rig.rest[ids]) @ np.linalg.inv(lin).T
+            # float32 storage: measured 1.5e-8 (positions) and 8e-8 (unit normals)
+            np.testing.assert_allclose(_decode(doc_out, bin_out, t["POSITION"]), local, atol=2e-7)
+            want = _normals(rest_local + local, p.triangles) - _normals(rest_local, p.triangles)
+            np.testing.assert_allclose(_decode(doc_out, bin_out, t["NORMAL"]), want, atol=1e-6)
+    back = load_rig(tmp_path / "out.glb")
+    assert back.parts == rig.parts and back.names == rig.names
+    np.testing.assert_allclose(back.shapes, moved, atol=5e-7)  # float32 round trip: measured 3e-8
+
+
+def test_write_back_adds_a_shape_only_where_it_moves(tmp_path):
+    path, ex = two_object_scene(tmp_path)
+    rig = load_rig(path)
+    moved = _moved(rig)
+    mouth = rig.part_vertices("mouth")
+    moved[0, mouth] += [0.0, -0.3, 0.0]  # jawOpen now moves the mouth too
+    save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.glb")
+    doc_in, bin_in = _glb_parts(path)
+    doc_out, bin_out = _glb_parts(tmp_path / "out.glb")
+    assert doc_out["meshes"][0]["extras"] == doc_in["meshes"][0]["extras"]  # the head: in place
+    assert doc_out["meshes"][1]["extras"]["targetNames"] == ["smile", "pucker", "jawOpen"]
+    assert doc_out["meshes"][1]["weights"] == [0.0] * 3
+    assert bin_out[:len(bin_in)] != bin_in and len(bin_out) > len(bin_in)
+    back = load_rig(tmp_path / "out.glb")
+    np.testing.assert_allclose(back.shapes, moved, atol=5e-7)
+
+
+def test_write_back_new_names_onto_a_character_without_targets(tmp_path):
+    """What `ctjax dt head.glb character.glb` does: the same objects, shapes added to each."""
+    s = Scene()
+    hv, ht = grid(4, 0)
+    mv, mt = grid(3, 1)
+    sv, st = soup(hv, ht)
+    mouth = s.node(name="mouth", mesh=s.mesh([s.prim(mv, mt, normals=True)], name="M"), **MOUTH)
+    s.node(name="head", mesh=s.mesh([s.prim(sv, st, normals=True)], name="H"), children=[mouth], **ROOT)
+    char = load_rig(s.save(tmp_path / "character.glb"))
+    assert len(char) == 0 and char.parts == ("mouth", "head") and char.n_vertices == 9 + 16
+    shapes = char.rest[None] + np.random.default_rng(2).normal(scale=0.1, size=(3, char.n_vertices, 3))
+    save_rig(char.with_shapes(["a", "b", "c"], shapes), tmp_path / "out.glb")
+    doc_in, _ = _glb_parts(tmp_path / "character.glb")
+    doc_out, _ = _glb_parts(tmp_path / "out.glb")
+    assert doc_out["nodes"] == doc_in["nodes"]
+    for mesh in doc_out["meshes"]:
+        assert mesh["extras"]["targetNames"] == ["a", "b", "c"] and mesh["weights"] == [0.0] * 3
+        assert [set(t) for t in mesh["primitives"][0]["targets"]] == [{"POSITION", "NORMAL"}] * 3
+    back = load_rig(tmp_path / "out.glb")
+    assert back.parts == char.parts and back.names == ("a", "b", "c")
+    np.testing.assert_allclose(back.shapes, shapes, atol=5e-7)
+
+
+def test_fresh_glb_keeps_parts_as_objects(tmp_path):
+    path, _ = two_object_scene(tmp_path)
+    rig = load_rig(path)
+    save_rig(rig, tmp_path / "rig.npz")
+    from_npz = load_rig(tmp_path / "rig.npz")  # no layout: written fresh, one node per part
+    save_rig(from_npz, tmp_path / "fresh.glb")
+    doc, _ = _glb_parts(tmp_path / "fresh.glb")
+    assert [n["name"] for n in doc["nodes"]] == ["head", "mouth"]
+    back = load_rig(tmp_path / "fresh.glb")
+    assert back.parts == rig.parts and back.vertex_part.tolist() == rig.vertex_part.tolist()
+    np.testing.assert_allclose(back.shapes, rig.shapes, atol=5e-7)
+    np.testing.assert_array_equal(back.polygons, rig.polygons)
+    save_rig(from_npz, tmp_path / "fresh.gltf")  # embedded .gltf
+    np.testing.assert_allclose(load_rig(tmp_path / "fresh.gltf").shapes, rig.shapes, atol=5e-7)
