@@ -15,7 +15,6 @@ from scipy.spatial.transform import Rotation
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import RigError
 
-
 # ------------------------------------------------------------------------------------------
 # Building files
 
@@ -130,10 +129,10 @@ def world(m: np.ndarray, x: np.ndarray) -> np.ndarray:
     return x @ m[:3, :3].T + m[:3, 3]
 
 
-ROOT = dict(translation=[1.0, 2.0, -3.0], rotation=Rotation.from_euler("xyz", [30, -20, 50], degrees=True).as_quat().tolist(),
-            scale=[2.0, 2.0, 2.0])
+ROOT = {"translation": [1.0, 2.0, -3.0], "rotation": Rotation.from_euler("xyz", [30, -20, 50], degrees=True).as_quat().tolist(),
+            "scale": [2.0, 2.0, 2.0]}
 HEAD = trs(t=(0.5, 0, 0), r=Rotation.from_euler("z", 90, degrees=True).as_quat(), s=(1, 1.5, 1))
-MOUTH = dict(translation=[0.0, -1.0, 0.2], scale=[0.5, 0.5, 0.5])
+MOUTH = {"translation": [0.0, -1.0, 0.2], "scale": [0.5, 0.5, 0.5]}
 
 
 def two_object_scene(tmp_path: Path, normals: bool = False, sparse: bool = True):
@@ -192,7 +191,7 @@ def test_multi_object_hierarchy_welded_against_numpy_world_positions(tmp_path):
     assert len(rig.triangles) == 2 * 9 + 2 * 4  # welded: a connected grid again, nothing dropped
     edges = np.sort(rig.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     _, count = np.unique(edges, axis=0, return_counts=True)
-    interior = lambda n: 2 * n * (n - 1) + (n - 1) ** 2 - 4 * (n - 1)  # noqa: E731 (all edges - boundary)
+    interior = lambda n: 2 * n * (n - 1) + (n - 1) ** 2 - 4 * (n - 1)
     assert (count == 2).sum() == interior(4) + interior(3)  # welded: the head's soup is a grid again
 
 
@@ -292,7 +291,7 @@ def test_write_back_is_byte_identical_outside_the_targets(tmp_path):
     assert len(bin_out) == len(bin_in)  # dense float targets: overwritten in place, nothing appended
     changed = {t[k] for mesh in doc_in["meshes"] for prim in mesh["primitives"] for t in prim.get("targets", [])
                for k in ("POSITION", "NORMAL") if k in t and doc_in["accessors"][t[k]].get("bufferView") is not None}
-    without_bounds = lambda a: {k: v for k, v in a.items() if k not in ("min", "max")}  # noqa: E731
+    without_bounds = lambda a: {k: v for k, v in a.items() if k not in ("min", "max")}
     for i, (a, b) in enumerate(zip(doc_in["accessors"], doc_out["accessors"], strict=True)):
         assert (without_bounds(a) == without_bounds(b)) if i in changed else (a == b)
     assert {k: v for k, v in doc_in.items() if k != "accessors"} == {k: v for k, v in doc_out.items() if k != "accessors"}
@@ -318,7 +317,7 @@ def test_write_back_is_byte_identical_outside_the_targets(tmp_path):
 
 
 def test_write_back_adds_a_shape_only_where_it_moves(tmp_path):
-    path, ex = two_object_scene(tmp_path)
+    path, _ex = two_object_scene(tmp_path)
     rig = load_rig(path)
     moved = _moved(rig)
     mouth = rig.part_vertices("mouth")
