@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pygltflib as gl
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from ctjax._rigs.io import load_rig, save_rig
@@ -370,3 +372,159 @@ def test_fresh_glb_keeps_parts_as_objects(tmp_path):
     np.testing.assert_array_equal(back.polygons, rig.polygons)
     save_rig(from_npz, tmp_path / "fresh.gltf")  # embedded .gltf
     np.testing.assert_allclose(load_rig(tmp_path / "fresh.gltf").shapes, rig.shapes, atol=5e-7)
+
+
+# ------------------------------------------------------------------------------------------
+# Malformed files: one-line RigError naming the file
+
+
+def _edit_json(path: Path, fn) -> Path:
+    doc, blob = _glb_parts(path)
+    fn(doc)
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(blob), 0x004E4942) + blob
+    out = path.with_name("bad.glb")
+    out.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks)
+    return out
+
+
+def _set(doc, keys, value):
+    for k in keys[:-1]:
+        doc = doc[k]
+    doc[keys[-1]] = value
+
+
+def bad_truncated(path):
+    out = path.with_name("bad.glb")
+    out.write_bytes(path.read_bytes()[:-300])
+    return out, "truncated"
+
+
+def bad_truncated_bin_of_gltf(path):
+    doc, blob = _glb_parts(path)
+    doc["buffers"][0]["uri"] = "bad.bin"
+    path.with_name("bad.bin").write_bytes(blob[:-100])
+    out = path.with_name("bad.gltf")
+    out.write_text(json.dumps(doc))
+    return out, "exceed buffer 0 .*truncated"
+
+
+def bad_accessor_out_of_range(path):
+    return _edit_json(path, lambda d: _set(d, ["accessors", 0, "count"], 10_000)), "accessor out of range"
+
+
+def bad_accessor_index(path):
+    return _edit_json(path, lambda d: _set(d, ["meshes", 0, "primitives", 0, "attributes", "POSITION"], 99)), \
+        "POSITION: accessor is 99"
+
+
+def bad_mismatched_targets(path):
+    return _edit_json(path, lambda d: d["meshes"][0]["primitives"][1]["targets"].pop()), \
+        "primitive 1: has 1 morph targets but primitive 0 has 2"
+
+
+def bad_target_names(path):
+    return _edit_json(path, lambda d: _set(d, ["meshes", 1, "extras", "targetNames"], ["one"])), "targetNames must list 2"
+
+
+def bad_nan_position(path):
+    doc, _ = _glb_parts(path)
+    at = doc["bufferViews"][doc["accessors"][0]["bufferView"]]["byteOffset"]
+    out = _edit_json(path, lambda d: None)
+    data = bytearray(out.read_bytes())
+    n = struct.unpack_from("<I", data, 12)[0]
+    data[28 + n + at:28 + n + at + 4] = struct.pack("<f", float("nan"))
+    out.write_bytes(bytes(data))
+    return out, "POSITION: non-finite value"
+
+
+def bad_cycle(path):
+    return _edit_json(path, lambda d: _set(d, ["nodes", 0, "children"], [2])), "node graph has a cycle through node 0"
+
+
+def bad_two_parents(path):
+    return _edit_json(path, lambda d: _set(d, ["nodes", 3, "children"], [0])), "node 0 has two parents"
+
+
+def bad_instanced(path):
+    return _edit_json(path, lambda d: _set(d, ["nodes", 3, "mesh"], 0)), r"mesh 0 \('HeadMesh'\) is instanced by two nodes"
+
+
+def bad_singular_transform(path):
+    return _edit_json(path, lambda d: _set(d, ["nodes", 2, "scale"], [1.0, 0.0, 1.0])), "transform is singular"
+
+
+def bad_index(path):
+    def edit(d):
+        acc = d["accessors"][d["meshes"][1]["primitives"][0]["indices"]]
+        acc["byteOffset"], acc["count"] = 0, 3
+        d["bufferViews"][acc["bufferView"]] = {"buffer": 0, "byteOffset": 0, "byteLength": 12}  # floats as indices
+    return _edit_json(path, edit), "index .* out of range|not whole triangles"
+
+
+def bad_compressed(path):
+    return _edit_json(path, lambda d: _set(d, ["extensionsRequired"], ["KHR_draco_mesh_compression"])), \
+        "KHR_draco_mesh_compression"
+
+
+BAD = [v for k, v in sorted(globals().items()) if k.startswith("bad_")]
+
+
+@pytest.mark.parametrize("case", BAD, ids=[c.__name__[4:] for c in BAD])
+def test_malformed_gltf_one_line_error_naming_the_file(tmp_path, case):
+    path, _ = two_object_scene(tmp_path, sparse=False)
+    bad, problem = case(path)
+    with pytest.raises(RigError, match=problem) as e:
+        load_rig(bad)
+    message = str(e.value)
+    assert message.startswith(f"{bad}: ") and "\n" not in message, message
+
+
+_VALUES = st.one_of(st.none(), st.booleans(), st.integers(-3, 40), st.floats(allow_nan=True), st.text(max_size=4),
+                    st.lists(st.integers(-2, 5), max_size=4), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+
+
+def _paths(node, prefix=()):
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _paths(v, prefix + (k,))
+    elif isinstance(node, list) and len(node) < 20:
+        for i, v in enumerate(node):
+            yield from _paths(v, prefix + (i,))
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    path, _ = two_object_scene(tmp_path_factory.mktemp("scene"), normals=True)
+    return path
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                   HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_fuzz_multi_object_json_gives_rig_or_one_line_rig_error(scene_file, data):
+    """Structure-aware: replace or delete values of the scene's JSON; read, and write back what reads."""
+    def edit(doc):
+        paths = [p for p in _paths(doc) if p]
+        for _ in range(data.draw(st.integers(1, 3))):
+            node, path = doc, data.draw(st.sampled_from(paths))
+            try:
+                for key in path[:-1]:
+                    node = node[key]
+                if data.draw(st.booleans()) and isinstance(node, dict):
+                    node.pop(path[-1], None)
+                else:
+                    node[path[-1]] = data.draw(_VALUES)
+            except (KeyError, IndexError, TypeError):
+                pass
+    bad = _edit_json(scene_file, edit)
+    try:
+        rig = load_rig(bad)
+    except RigError as e:
+        assert str(e).startswith(f"{bad}: ") and "\n" not in str(e), str(e)
+        return
+    out = bad.with_name("fuzz_out.glb")
+    save_rig(rig.with_shapes(rig.names, rig.shapes + 0.01), out, force=True)
+    np.testing.assert_allclose(load_rig(out).shapes, rig.shapes + 0.01, atol=1e-4)

@@ -299,7 +299,7 @@ def _mesh_nodes(g: _Doc) -> dict[int, int]:
     meshes = g.items(g.doc, "meshes")
     owner: dict[int, int] = {}
     for i, node in enumerate(g.items(g.doc, "nodes")):
-        if node.get("mesh") is None:
+        if g.obj(node, f"node {i}").get("mesh") is None:
             continue
         m = g.integer(node["mesh"], f"node {i} mesh", 0, len(meshes))
         if m in owner:
@@ -409,9 +409,10 @@ def _read_mesh(g: _Doc, m: int) -> tuple[np.ndarray, np.ndarray, list[_Prim], tu
         d = np.zeros((n_targets, *pos.shape))
         for j, t in enumerate(targets):
             if g.obj(t, f"{pw} target {j}").get("POSITION") is not None:
-                d[j] = g.vectors(t["POSITION"], f"{pw} target {j} POSITION", True)
-                if len(d[j]) != len(pos):
-                    raise g.fail(f"{pw}: target {j} has {len(d[j])} positions, the primitive has {len(pos)}")
+                dj = g.vectors(t["POSITION"], f"{pw} target {j} POSITION", True)
+                if len(dj) != len(pos):
+                    raise g.fail(f"{pw}: target {j} has {len(dj)} positions, the primitive has {len(pos)}")
+                d[j] = dj
         rest.append(pos)
         deltas.append(d)
         out.append(_Prim(k, start, len(pos), _readonly(tri)))
@@ -483,7 +484,7 @@ def _read_part(g: _Doc, m: int, node: int | None, world: np.ndarray, name: str) 
     extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
     linear = world[:3, :3]
     det = float(np.linalg.det(linear))
-    if not abs(det) > 1e-300 or not np.isfinite(det):
+    if not abs(det) > 1e-12 * np.linalg.norm(linear) ** 3:  # relative: a zero scale on some axis
         raise g.fail(f"mesh {m} ({name!r}): its node's transform is singular (determinant {det:g})")
     w_rest = rest @ linear.T + world[:3, 3]
     w_deltas = deltas @ linear.T
@@ -691,8 +692,9 @@ def _local_offsets(g: _Doc, rig: Rig, part: _Part) -> tuple[np.ndarray, np.ndarr
 
 def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> None:
     if "weights" in obj or not old:
-        before = dict(zip(old, obj.get("weights") or []))
-        obj["weights"] = [float(before.get(n, 0.0)) for n in new]
+        weights = obj.get("weights") if isinstance(obj.get("weights"), list) else []
+        before = {n: float(v) for n, v in zip(old, weights) if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        obj["weights"] = [before.get(n, 0.0) for n in new]
 
 
 def _part_names(rig: Rig, part: _Part, local: np.ndarray) -> tuple[str, ...]:
