@@ -215,6 +215,22 @@ def test_welding_keeps_coincident_vertices_that_move_apart(tmp_path):
     assert load_rig(s.save(tmp_path / "closed.glb")).n_vertices == 9
 
 
+def test_welding_never_joins_surfaces_that_only_touch(tmp_path):
+    """Three fins meeting at one edge (a weld would give that edge three faces) stay apart there,
+    while a fourth quad split from the first along another edge is welded to it."""
+    edge = np.array([[0, 0, 0], [0, 1, 0.0]])
+    fins = [np.vstack([edge, edge[::-1] + off]) for off in ([1, 0, 0], [-1, 0, 0.3], [0, 0, 1])]
+    fourth = np.vstack([fins[0][2:][::-1], fins[0][2:][::-1] + [1, 0, 0]])[[0, 2, 3, 1]]
+    v = np.vstack(fins + [fourth])
+    quads = np.arange(16).reshape(4, 4)
+    tris = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    s = Scene()
+    s.node(name="fins", mesh=s.mesh([s.prim(v, tris, [np.zeros_like(v)])], ["rest"]))
+    rig = load_rig(s.save(tmp_path / "fins.glb"))
+    assert rig.n_vertices == 14  # 16 file vertices; only the fourth quad's two copies welded
+    assert rig.layout.n_file_vertices == 16
+
+
 def test_mirrored_node_reverses_winding(tmp_path):
     v, t = grid(3, 3)
     s = Scene()

@@ -49,7 +49,7 @@ from jaxtyping import Float, Int
 
 from .common import fail, read_bytes
 from .rig import Rig, triangulate
-from .weld import WELD_TOLERANCE, weld_map
+from .weld import WELD_TOLERANCE, overshared_vertices, unweld, weld_map
 
 __all__ = ["GltfLayout", "gltf_bytes", "load_gltf"]
 
@@ -478,6 +478,11 @@ class _ReadPart:
     labels: tuple[tuple[str, ...], np.ndarray] | None  # ctjaxParts of a ctjax single-mesh file
 
 
+def _apply(linear: Float[np.ndarray, "3 3"], x: Float[np.ndarray, "... 3"]) -> Float[np.ndarray, "... 3"]:
+    """``x @ linear.T`` (einsum: BLAS is slow on (millions, 3) @ (3, 3)); ``x`` itself for the identity."""
+    return x if np.array_equal(linear, np.eye(3)) else np.einsum("...j,ij->...i", x, linear)
+
+
 def _read_part(g: _Doc, m: int, node: int | None, world: np.ndarray, name: str) -> _ReadPart:
     rest, deltas, prims, names = _read_mesh(g, m)
     mesh = g.item("meshes", m, f"mesh {m}")
@@ -486,15 +491,22 @@ def _read_part(g: _Doc, m: int, node: int | None, world: np.ndarray, name: str) 
     det = float(np.linalg.det(linear))
     if not abs(det) > 1e-12 * np.linalg.norm(linear) ** 3:  # relative: a zero scale on some axis
         raise g.fail(f"mesh {m} ({name!r}): its node's transform is singular (determinant {det:g})")
-    w_rest = rest @ linear.T + world[:3, 3]
-    w_deltas = deltas @ linear.T
+    w_rest = _apply(linear, rest) + world[:3, 3]
+    w_deltas = _apply(linear, deltas)
     tris = np.concatenate([p.triangles + p.start for p in prims])
     exact = extras.get("ctjaxWeld") is False
     used = np.ones(len(rest), bool) if exact else np.bincount(tris.ravel(), minlength=len(rest)) > 0
-    to_rig, n_weld = weld_map(w_rest, w_rest[None] + w_deltas, used, 0.0 if exact else WELD_TOLERANCE)
+    to_rig, n_weld = weld_map(w_rest, w_deltas, used, 0.0 if exact else WELD_TOLERANCE)
+    stored = _stored_polygons(extras, tris)
+    polygons = _map_polygons(stored, to_rig, det < 0)
+    for _ in range(4):  # welding must not join surfaces that only touch
+        touching = overshared_vertices(polygons) if len(polygons) else np.zeros(0, np.int64)
+        if exact or not touching.size:
+            break
+        to_rig, n_weld = unweld(to_rig, touching)
+        polygons = _map_polygons(stored, to_rig, det < 0)
     first = np.flatnonzero(to_rig >= 0)
     first = first[np.unique(to_rig[first], return_index=True)[1]]  # one file vertex per rig vertex
-    polygons = _map_polygons(_stored_polygons(extras, tris), to_rig, det < 0)
     marks = extras.get("ctjaxLandmarks")
     landmarks = {}
     if isinstance(marks, dict):
@@ -683,7 +695,7 @@ def _local_offsets(g: _Doc, rig: Rig, part: _Part) -> tuple[np.ndarray, np.ndarr
     mapped = part.to_rig >= 0
     ids = part.to_rig[mapped]
     local = np.zeros((len(rig), len(rest), 3))
-    local[:, mapped] = (rig.shapes[:, ids] - rig.rest[ids]) @ np.linalg.inv(part.linear).T
+    local[:, mapped] = _apply(np.linalg.inv(part.linear), rig.shapes[:, ids] - rig.rest[ids])
     for j, name in enumerate(rig.names):
         if name in part.target_names:
             local[j, ~mapped] = old[part.target_names.index(name)][~mapped]

@@ -26,14 +26,14 @@ def weld_map(rest: Float[np.ndarray, "F 3"], shapes: Float[np.ndarray, "N F 3"],
              tolerance: float = WELD_TOLERANCE) -> tuple[Int[np.ndarray, " F"], int]:
     """Number the welded vertices of one part.
 
-    Two vertices are copies when their rest positions *and* their positions in every shape agree
+    Two vertices are copies when their rest positions *and* their offsets in every shape agree
     within ``tolerance * diag`` (``diag``: the rest bounding box's diagonal); copies of copies are
     one vertex. Coincident vertices that move apart in some shape (lips that touch at rest) stay
     two vertices.
 
     Args:
         rest: ``(F, 3)`` the file's vertices.
-        shapes: ``(N, F, 3)`` their positions in the N shapes.
+        shapes: ``(N, F, 3)`` their positions or offsets in the N shapes (compared between copies).
         used: ``(F,)`` which vertices a face uses; a group of copies none of which is used is dropped.
         tolerance: the weld distance relative to the bounding-box diagonal.
 
@@ -45,10 +45,11 @@ def weld_map(rest: Float[np.ndarray, "F 3"], shapes: Float[np.ndarray, "N F 3"],
     n = len(rest)
     diag = float(np.linalg.norm(rest.max(axis=0) - rest.min(axis=0))) if n else 0.0
     radius = tolerance * diag
-    pairs = cKDTree(rest).query_pairs(radius, output_type="ndarray") if n and radius > 0 else np.zeros((0, 2), int)
-    if len(pairs) and len(shapes):
-        apart = np.abs(shapes[:, pairs[:, 0]] - shapes[:, pairs[:, 1]]).max(axis=(0, 2))
-        pairs = pairs[apart <= radius]
+    pairs = _candidate_pairs(rest, radius) if n and radius > 0 else np.zeros((0, 2), np.int64)
+    for shape in shapes:  # one shape at a time, pruning: no (N, pairs, 3) temporaries
+        if not len(pairs):
+            break
+        pairs = pairs[np.abs(shape[pairs[:, 0]] - shape[pairs[:, 1]]).max(axis=1) <= radius]
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     keep = np.zeros(label.max() + 1 if n else 0, dtype=bool)
@@ -58,3 +59,43 @@ def weld_map(rest: Float[np.ndarray, "F 3"], shapes: Float[np.ndarray, "N F 3"],
     number = np.full(len(keep), -1, dtype=np.int64)
     number[label[np.sort(order)]] = np.arange(len(order))
     return number[label], len(order)
+
+
+def _candidate_pairs(rest: np.ndarray, radius: float) -> np.ndarray:
+    """Vertex pairs whose rest positions are within ``radius``: every exact copy paired with the first
+    vertex at its position, and the first vertices of near (not equal) positions paired by a KD-tree."""
+    _, first, group = np.unique(rest, axis=0, return_index=True, return_inverse=True)
+    group = group.ravel()
+    copies = np.flatnonzero(first[group] != np.arange(len(rest)))
+    exact = np.stack([first[group[copies]], copies], axis=1)
+    near = cKDTree(rest[first]).query_pairs(radius, output_type="ndarray")
+    return np.concatenate([exact, first[near].reshape(-1, 2)]).astype(np.int64)
+
+
+def overshared_vertices(polygons: Int[np.ndarray, "P K"]) -> Int[np.ndarray, " M"]:
+    """The vertices of edges that more than two polygons share (``(P, K)`` rows, -1 padded)."""
+    p = np.asarray(polygons, dtype=np.int64)
+    nxt = np.concatenate([p[:, 1:], p[:, :1]], axis=1)
+    nxt = np.where(nxt >= 0, nxt, p[:, :1])
+    valid = p >= 0
+    a, b = np.minimum(p, nxt)[valid], np.maximum(p, nxt)[valid]
+    edges, count = np.unique(np.stack([a, b], 1), axis=0, return_counts=True)
+    return np.unique(edges[count > 2])
+
+
+def unweld(index: Int[np.ndarray, " F"], welded: Int[np.ndarray, " M"]) -> tuple[Int[np.ndarray, " F"], int]:
+    """Undo the welds of the welded vertices ``welded``: each of their file copies is a vertex again.
+
+    Used where welding joined two surfaces that only touch (an edge of three or more faces); the
+    numbering stays in the order of first file vertex.
+    """
+    label = index.copy()
+    split = np.isin(index, welded) & (index >= 0)
+    label[split] = index.max() + 1 + np.arange(split.sum())
+    kept = label >= 0
+    _, first, inverse = np.unique(label[kept], return_index=True, return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    out = np.full(len(index), -1, dtype=np.int64)
+    out[kept] = rank[inverse]
+    return out, len(first)
