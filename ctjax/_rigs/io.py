@@ -1,42 +1,37 @@
 """Reading and writing rigs: OBJ folders, glTF 2.0 (.glb/.gltf), .npz and ICT-FaceKit FaceXModel.
 
 :func:`load_rig` picks the format from the path: a folder by its content, a file by its extension.
-:func:`save_rig` picks it from the extension (no extension: an OBJ folder). Vertex order is kept
-exactly in every format, and quads stay quads wherever the format can say so.
+:func:`save_rig` picks it from the extension (no extension: an OBJ folder). A rig keeps its parts
+(objects) in every format; readers order the vertices part by part (a file of one part keeps its
+vertex order exactly), and quads stay quads wherever the format can say so.
 
 Formats
 -------
-OBJ folder (read and write)
+OBJ folder (read and write; :mod:`ctjax._rigs.obj`)
     ``neutral.obj`` (the rest mesh) plus ``<name>.obj`` per shape, every file with the same vertex
     count and the same face list. Shape order: the names listed in ``shapes.txt`` (one per line,
     blank lines and ``#`` comments ignored; ``.obj`` files not listed are ignored), or, without a
     ``shapes.txt``, all other ``*.obj`` files sorted by name (Python ``sorted``, code-point order,
     so ``Z`` sorts before ``a``). ctjax always writes ``shapes.txt``, so its order survives.
-    Optional ``landmarks.json``: ``{"name": vertex_id, ...}``. Only ``v`` and ``f`` lines are read
-    (``f`` accepts ``v``, ``v/vt``, ``v//vn``, ``v/vt/vn`` and negative, relative indices); ``vt``,
-    ``vn``, groups and materials are ignored and not written. Positions are written with
-    :func:`repr`, so float64 values round-trip exactly.
+    Optional ``landmarks.json``: ``{"name": vertex_id, ...}`` (ids in the files' vertex order).
+    ``f`` accepts ``v``, ``v/vt``, ``v//vn``, ``v/vt/vn`` and negative, relative indices. ``o`` /
+    ``g`` groups are parts; a rig read from OBJ is written back with the neutral's own lines
+    (``vt``, ``vn``, groups, materials and its ``.mtl`` files kept), only the ``v`` lines changed.
+    Positions are written with :func:`repr`, so float64 values round-trip exactly.
 A single ``.obj`` file (read and write)
     A rest mesh with no shapes (e.g. a character's neutral); landmarks are not stored.
-glTF 2.0 ``.glb`` (read and write) / ``.gltf`` (read)
-    The one mesh that has morph targets; its primitives (triangles mode) are concatenated in order.
-    Shapes are ``POSITION + target POSITION`` (dense or sparse accessors); names come from
-    ``mesh.extras.targetNames`` (the Blender convention), else ``target_0``, ``target_1``...
-    Node transforms are not applied. Written as one triangle primitive with float32 ``POSITION``
-    (min/max set, as the spec requires), uint32 indices, one morph target per shape holding its
-    float32 delta, default weights 0. **Precision**: float32 storage, so a round trip is exact
-    to about 1e-6 relative to the coordinates' size, not to float64. glTF cannot hold polygons:
-    ctjax stores them in ``mesh.extras.ctjaxPolygons`` (rows padded with -1) and landmarks in
-    ``mesh.extras.ctjaxLandmarks``; other tools see the triangles. On reading, the stored
-    polygons are used only if their fan split equals the file's triangles, else the triangles
-    are the polygons. ``.gltf`` buffers may be ``data:`` URIs or files next to the ``.gltf``.
+glTF 2.0 ``.glb`` / ``.gltf`` (read and write; :mod:`ctjax._rigs.gltf`)
+    Multi-object scenes as exporters write them: one part per mesh with morph targets (or every
+    mesh, in a file without any), node transforms applied, split vertices welded; a rig read from
+    glTF is written back into the same file with only its morph targets replaced. **Precision**:
+    float32 storage, a round trip is exact to about 1e-6 relative to the coordinates' size.
 ``.npz`` (read and write)
     Arrays ``rest`` (V, 3), ``polygons`` (P, K) int padded with -1, ``triangles`` (T, 3) int
     (written for other tools; checked against the polygons when read), ``names`` (N,) str,
     ``shapes`` (N, V, 3) absolute positions, optional ``landmarks`` (K,) int with
-    ``landmark_names`` (K,) str. Also read: the ICT layout of ``shared/data/ict_facekit/*.npz``
+    ``landmark_names`` (K,) str, ``parts`` (P,) str and ``vertex_part`` (V,) int. Also read: the ICT layout of ``shared/data/ict_facekit/*.npz``
     (``neutral``, ``triangles``, ``polygons``, ``expression_names``, ``expression_deltas``,
-    ``landmarks``, ``landmark_ids``); its identity modes are not part of a rig and are ignored.
+    ``landmarks``, ``landmark_ids``, ``part_names``, ``vertex_part``); its identity modes are not part of a rig and are ignored.
 ICT-FaceKit ``FaceXModel`` folder (read only)
     ``generic_neutral_mesh.obj`` plus one OBJ per name in ``vertex_indices.json["expressions"]``,
     landmarks from ``"idx_to_landmark_verts"`` (named by their position, ``"0"``…``"67"``), cropped
@@ -53,7 +48,6 @@ existing output is replaced only with ``force=True``, and a folder only if it is
 from __future__ import annotations
 
 import io
-import json
 import os
 import secrets
 import shutil
@@ -66,6 +60,16 @@ import numpy as np
 
 from .common import fail, read_bytes, read_json
 from .gltf import gltf_bytes, load_gltf
+from .obj import (
+    NEUTRAL,
+    check_file_name,
+    load_obj_file,
+    load_obj_folder,
+    obj_folder_files,
+    parse_obj,
+    parse_shape_obj,
+    single_obj_bytes,
+)
 from .rig import Rig, RigError
 
 __all__ = ["FACE_AREAS", "load_rig", "save_rig"]
@@ -73,169 +77,12 @@ __all__ = ["FACE_AREAS", "load_rig", "save_rig"]
 #: ICT-FaceKit face areas as (vertex count, polygon count) prefixes of the full model.
 FACE_AREAS: Mapping[str, tuple[int, int] | None] = {"narrow": (6706, 6560), "full": (9409, 9230), "all": None}
 
-_MANIFEST = "shapes.txt"
-_LANDMARKS = "landmarks.json"
-_NEUTRAL = "neutral.obj"
+_NEUTRAL = NEUTRAL
 _ICT_NEUTRAL = "generic_neutral_mesh.obj"
 _ICT_CONFIG = "vertex_indices.json"
 
 
 _fail, _read_bytes, _read_json = fail, read_bytes, read_json
-
-
-# --------------------------------------------------------------------------------------------
-# OBJ
-
-
-def _parse_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices ``(V, 3)`` float64 and polygons ``(P, K)`` int64 (-1 padded) of an OBJ file.
-
-    One pass collects the tokens of ``v`` and ``f`` lines; NumPy converts them in bulk, and only
-    when that fails are the tokens re-read one by one to name the offending line.
-    """
-    text = _read_bytes(path).decode("utf-8", errors="replace")
-    v_tok: list[list[str]] = []
-    v_line: list[int] = []
-    f_tok: list[list[str]] = []
-    f_line: list[int] = []
-    f_base: list[int] = []  # vertices defined before each face, for negative (relative) indices
-    for lineno, line in enumerate(text.splitlines(), 1):
-        tok = (line.split("#", 1)[0] if "#" in line else line).split()
-        if not tok:
-            continue
-        if tok[0] == "v":
-            if len(tok) < 4:
-                raise _fail(path, f"line {lineno}: a vertex needs 3 numbers, got {line.strip()[:60]!r}")
-            v_tok.append(tok[1:4])
-            v_line.append(lineno)
-        elif tok[0] == "f":
-            if len(tok) < 4:
-                raise _fail(path, f"line {lineno}: a face needs at least 3 vertices, got {line.strip()[:60]!r}")
-            f_tok.append([t.partition("/")[0] for t in tok[1:]] if "/" in line else tok[1:])
-            f_line.append(lineno)
-            f_base.append(len(v_tok))
-    if not f_tok:
-        raise _fail(path, "no faces (f lines)")
-    try:
-        verts = np.array(v_tok, dtype=np.float64).reshape(-1, 3)
-    except ValueError:
-        raise _bad_token(v_tok, v_line, float, path, "a vertex needs 3 numbers, got") from None
-    bad = ~np.isfinite(verts).all(axis=1)
-    if bad.any():
-        raise _fail(path, f"line {v_line[int(np.argmax(bad))]}: non-finite vertex coordinate")
-    counts = np.fromiter(map(len, f_tok), dtype=np.int64, count=len(f_tok))
-    try:
-        flat = np.array([t for row in f_tok for t in row], dtype=np.int64)
-    except (ValueError, OverflowError):
-        raise _bad_token(f_tok, f_line, int, path, "bad face vertex") from None
-    face = np.repeat(np.arange(len(f_tok)), counts)
-    base = np.repeat(np.asarray(f_base, dtype=np.int64), counts)
-    idx = np.where(flat > 0, flat - 1, base + flat)
-    bad = (flat == 0) | (idx < 0)
-    if bad.any():
-        k = int(np.argmax(bad))
-        raise _fail(path, f"line {f_line[face[k]]}: face vertex index {flat[k]} is invalid here")
-    if (idx >= len(verts)).any():
-        k = int(np.argmax(idx >= len(verts)))
-        raise _fail(path, f"line {f_line[face[k]]}: face indexes vertex {idx[k] + 1} but the file has "
-                          f"{len(verts)} vertices (truncated?)")
-    polygons = np.full((len(f_tok), max(int(counts.max()), 3)), -1, dtype=np.int64)
-    polygons[face, np.arange(len(flat)) - np.repeat(np.cumsum(counts) - counts, counts)] = idx
-    return verts, polygons
-
-
-def _bad_token(rows: list[list[str]], lines: list[int], convert: type, path: Path, problem: str) -> RigError:
-    """The RigError for the first token in ``rows`` that ``convert`` (float or int64) rejects."""
-    for row, lineno in zip(rows, lines):
-        for t in row:
-            try:
-                value = convert(t)
-                ok = convert is float or -(2**63) <= value < 2**63
-            except ValueError:
-                ok = False
-            if not ok:
-                return _fail(path, f"line {lineno}: {problem} {t[:30]!r}")
-    return _fail(path, f"{problem}: numbers NumPy cannot read")
-
-
-def _parse_shape_obj(path: Path, rest: np.ndarray, polygons: np.ndarray, neutral: Path) -> np.ndarray:
-    """The ``(V, 3)`` vertices of a shape OBJ that must match ``neutral``'s vertex count and faces."""
-    verts, faces = _parse_obj(path)
-    if verts.shape != rest.shape:
-        raise _fail(path, f"has {len(verts)} vertices but {neutral.name} has {len(rest)}")
-    if faces.shape != polygons.shape or not np.array_equal(faces, polygons):
-        if len(faces) != len(polygons):
-            raise _fail(path, f"has {len(faces)} faces but {neutral.name} has {len(polygons)}")
-        width = min(faces.shape[1], polygons.shape[1])
-        diff = np.flatnonzero((faces[:, :width] != polygons[:, :width]).any(axis=1))
-        where = f"face {diff[0]}" if diff.size else "face sizes"
-        raise _fail(path, f"face list differs from {neutral.name} (first difference: {where})")
-    return verts
-
-
-def _obj_text(positions: np.ndarray, faces_text: str) -> bytes:
-    """OBJ bytes for ``(V, 3)`` positions (exact ``repr`` floats) followed by the ``f`` lines."""
-    vs = "".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in positions.tolist())
-    return ("# written by ctjax\n" + vs + faces_text).encode("utf-8")
-
-
-def _faces_text(polygons: np.ndarray) -> str:
-    return "".join("f " + " ".join(str(i + 1) for i in row if i >= 0) + "\n" for row in polygons.tolist())
-
-
-def _check_file_name(name: str, where: Path | str) -> None:
-    if any(c in name for c in '/\\:*?"<>|\0') or name.startswith(".") or name.lower() == "neutral":
-        raise _fail(where, f"shape name {name!r} cannot be an OBJ file name in a rig folder")
-
-
-def _load_obj_file(path: Path) -> Rig:
-    verts, polygons = _parse_obj(path)
-    return Rig(verts, polygons, source=str(path))
-
-
-def _load_obj_folder(folder: Path) -> Rig:
-    neutral = folder / _NEUTRAL
-    rest, polygons = _parse_obj(neutral)
-    manifest = folder / _MANIFEST
-    if manifest.exists():
-        lines = _read_bytes(manifest).decode("utf-8", errors="replace").splitlines()
-        names = [s.strip() for s in lines if s.strip() and not s.strip().startswith("#")]
-        for name in names:
-            _check_file_name(name, manifest)
-    else:
-        names = sorted(p.stem for p in folder.glob("*.obj") if p.name != _NEUTRAL and p.is_file())
-    shapes = [_parse_shape_obj(folder / f"{n}.obj", rest, polygons, neutral) for n in names]
-    landmarks = None
-    if (folder / _LANDMARKS).exists():
-        landmarks = _read_json(folder / _LANDMARKS)
-        if not isinstance(landmarks, dict):
-            raise _fail(folder / _LANDMARKS, "must be a JSON object {name: vertex id}")
-    return Rig(rest, polygons, names, np.asarray(shapes).reshape(len(names), *rest.shape),
-               landmarks, source=str(folder))
-
-
-def _obj_folder_files(rig: Rig, path: Path) -> dict[str, bytes]:
-    lowered: dict[str, str] = {}
-    for name in rig.names:
-        _check_file_name(name, path)
-        if name.lower() in lowered:
-            raise _fail(path, f"shape names {lowered[name.lower()]!r} and {name!r} differ only in case; "
-                              "their OBJ files would collide on case-insensitive file systems")
-        lowered[name.lower()] = name
-    faces = _faces_text(rig.polygons)
-    files = {_NEUTRAL: _obj_text(rig.rest, faces)}
-    files.update({f"{n}.obj": _obj_text(s, faces) for n, s in zip(rig.names, rig.shapes)})
-    files[_MANIFEST] = "".join(f"{n}\n" for n in rig.names).encode("utf-8")
-    if rig.landmarks:
-        files[_LANDMARKS] = json.dumps(dict(rig.landmarks), indent=1).encode("utf-8")
-    return files
-
-
-def _single_obj_bytes(rig: Rig, path: Path) -> bytes:
-    if len(rig):
-        raise _fail(path, f"a single .obj holds only the rest mesh, but the rig has {len(rig)} shapes; "
-                          "save to a folder (a path without extension) instead")
-    return _obj_text(rig.rest, _faces_text(rig.polygons))
 
 
 # --------------------------------------------------------------------------------------------
@@ -249,10 +96,11 @@ def _load_ict_folder(folder: Path, area: tuple[int, int] | None) -> Rig:
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise _fail(config_path, 'needs "expressions": a list of expression names')
     for name in names:
-        _check_file_name(name, config_path)
+        check_file_name(name, config_path)
     neutral = folder / _ICT_NEUTRAL
-    rest, polygons = _parse_obj(neutral)
-    shapes = np.asarray([_parse_shape_obj(folder / f"{n}.obj", rest, polygons, neutral) for n in names])
+    ict = parse_obj(neutral)
+    rest, polygons = ict.verts, ict.polygons
+    shapes = np.asarray([parse_shape_obj(folder / f"{n}.obj", rest, polygons, neutral) for n in names])
     shapes = shapes.reshape(len(names), *rest.shape)
     marks = config.get("idx_to_landmark_verts", [])
     if not isinstance(marks, list) or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
@@ -378,13 +226,13 @@ def load_rig(path: str | os.PathLike, *, face_area: str = "narrow") -> Rig:
         if (path / _ICT_NEUTRAL).is_file() and (path / _ICT_CONFIG).is_file():
             return _load_ict_folder(path, area)
         if (path / _NEUTRAL).is_file():
-            return _load_obj_folder(path)
+            return load_obj_folder(path)
         raise _fail(path, f"folder has neither {_NEUTRAL} (an OBJ rig folder) nor {_ICT_NEUTRAL} and "
                           f"{_ICT_CONFIG} (an ICT-FaceKit FaceXModel folder)")
     if not path.exists():
         raise _fail(path, "no such file or folder")
     readers: dict[str, Callable[[Path], Rig]] = {
-        ".glb": load_gltf, ".gltf": load_gltf, ".npz": _load_npz, ".obj": _load_obj_file}
+        ".glb": load_gltf, ".gltf": load_gltf, ".npz": _load_npz, ".obj": load_obj_file}
     suffix = path.suffix.lower()
     if suffix not in readers:
         raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax reads {sorted(readers)} "
@@ -469,9 +317,9 @@ def save_rig(rig: Rig, path: str | os.PathLike, *, force: bool = False) -> Path:
     path = Path(path)
     suffix = path.suffix.lower()
     writers: dict[str, Callable[[Rig, Path], bytes]] = {".glb": gltf_bytes, ".gltf": gltf_bytes, ".npz": _npz_bytes,
-                                                        ".obj": _single_obj_bytes}
+                                                        ".obj": single_obj_bytes}
     if suffix == "":
-        content: bytes | dict[str, bytes] = _obj_folder_files(rig, path)
+        content: bytes | dict[str, bytes] = obj_folder_files(rig, path)
     elif suffix in writers:
         content = writers[suffix](rig, path)
     else:
