@@ -137,8 +137,11 @@ def test_select_parts_renumbers_polygons_landmarks_and_inverts():
     assert sub.polygons.tolist() == [[0, 1, 2, 3, -1], [0, 3, 6, 5, 4]]
     assert dict(sub.landmarks) == {"p": 6} and sub.parts == ("left",) and sub.layout is None
     assert sub.vertex_part.tolist() == [0] * 7
-    right, r_index = rig.select_parts(["right", "left"])  # any order: the rig's own order is kept
-    assert right.parts == ("left", "right") and r_index.tolist() == list(range(9))
+    both, b_index = rig.select_parts(["right", "left"])  # the parts in the order asked for
+    assert both.parts == ("right", "left") and b_index.tolist() == [4, 5, 0, 1, 2, 3, 6, 7, 8]
+    np.testing.assert_array_equal(both.rest, REST[b_index])
+    assert both.vertex_part.tolist() == [0, 0] + [1] * 7 and len(both.polygons) == 3
+    np.testing.assert_array_equal(b_index[both.polygons[1, :4]], POLYGONS[1])  # the same faces, renumbered
     back = rig.with_shapes_at(sub.names, sub.shapes + 0.5, index)
     np.testing.assert_array_equal(back.shapes[:, index], sub.shapes + 0.5)
     np.testing.assert_array_equal(back.shapes[:, [4, 5]], np.broadcast_to(REST[[4, 5]], (2, 2, 3)))

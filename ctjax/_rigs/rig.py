@@ -332,8 +332,9 @@ class Rig:
     def select_parts(self, names: Sequence[str]) -> tuple[Rig, np.ndarray]:
         """The sub-rig made of the parts ``names``, and which vertices of this rig it holds.
 
-        Vertices keep their order (so the parts keep this rig's order, whatever the order of
-        ``names``); polygons with every vertex in the selected parts are kept, renumbered;
+        The sub-rig's parts are ``names`` in that order, each part's vertices in this rig's order
+        (so two rigs whose files list the same objects in different orders select to the same
+        vertex order); polygons with every vertex in the selected parts are kept, renumbered;
         landmarks on selected vertices are kept; the layout is dropped (the sub-rig is not the
         file's layout: write results back through :meth:`with_shapes_at` on this rig).
 
@@ -341,8 +342,8 @@ class Rig:
             names: part names, each one of :attr:`parts`.
 
         Returns:
-            ``(rig, vertex_index)``: the sub-rig, and ``(V',)`` int64 ascending ids of its vertices
-            in this rig, so ``rig.rest == self.rest[vertex_index]``.
+            ``(rig, vertex_index)``: the sub-rig, and ``(V',)`` int64 ids of its vertices in this
+            rig, so ``rig.rest == self.rest[vertex_index]``.
 
         Raises:
             RigError: an unknown or repeated part name, or no polygon left in the selection.
@@ -355,10 +356,10 @@ class Rig:
                 raise _fail(self.source, f"no part named {name!r}; the rig's parts are {list(self.parts)}")
         if len(set(names)) != len(names) or not names:
             raise _fail(self.source, f"select_parts needs distinct part names, got {names}")
-        keep_parts = [p for p in self.parts if p in names]
-        old_label = np.array([self.parts.index(p) for p in keep_parts])
-        mask = np.isin(self.vertex_part, old_label)
-        index = np.flatnonzero(mask)
+        labels = [self.parts.index(p) for p in names]
+        index = np.concatenate([np.flatnonzero(self.vertex_part == k) for k in labels])
+        mask = np.zeros(self.n_vertices, dtype=bool)
+        mask[index] = True
         new_id = np.full(self.n_vertices + 1, -1, dtype=np.int64)  # slot -1 maps the padding to -1
         new_id[index] = np.arange(len(index))
         p = self.polygons.astype(np.int64)
@@ -366,12 +367,11 @@ class Rig:
         if not whole.any():
             raise _fail(self.source, f"parts {names} hold no whole polygon")
         relabel = np.full(len(self.parts), -1, dtype=np.int32)
-        relabel[old_label] = np.arange(len(keep_parts))
+        relabel[labels] = np.arange(len(names))
         marks = {k: int(new_id[v]) for k, v in self.landmarks.items() if mask[v]}
         sub = dataclasses.replace(
             self, rest=self.rest[index], polygons=new_id[p[whole]], shapes=self.shapes[:, index],
-            landmarks=marks, parts=tuple(keep_parts), vertex_part=relabel[self.vertex_part[index]],
-            layout=None)
+            landmarks=marks, parts=tuple(names), vertex_part=relabel[self.vertex_part[index]], layout=None)
         return sub, index
 
     def with_shapes_at(self, names: Sequence[str], shapes: np.ndarray, vertex_index: np.ndarray) -> Rig:
