@@ -63,7 +63,7 @@ __all__ = ["main"]
 PROG = "ctjax"
 _SIDECAR_IN_FOLDER = "ctjax.json"
 _SIDECAR_SUFFIX = ".ctjax.json"
-_RIG_OUTPUTS = (".glb", ".npz")  # and "" (an OBJ folder); a single .obj holds no shapes
+_RIG_OUTPUTS = (".glb", ".gltf", ".npz")  # and "" (an OBJ folder); a single .obj holds no shapes
 _REST_TOLERANCE = 1e-6
 
 
@@ -226,7 +226,7 @@ def _markers(args: argparse.Namespace, src, tgt):
         raise CLIError(path, "no such file (--markers expects 'landmarks' or a JSON file)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CLIError(path, f"cannot read as JSON ({e})") from None
-    ok_pair = lambda v: isinstance(v, list) and len(v) == 2 and all(type(i) is int for i in v)  # noqa: E731
+    ok_pair = lambda v: isinstance(v, list) and len(v) == 2 and all(type(i) is int for i in v)
     if isinstance(data, dict) and all(ok_pair(v) for v in data.values()):
         return {str(k): tuple(v) for k, v in data.items()}
     if isinstance(data, list) and all(ok_pair(v) for v in data):
@@ -271,7 +271,11 @@ def _regions_from_file(path: str) -> np.ndarray:
 
 def _load_pair(args: argparse.Namespace):
     """ROUGH_RIG and FINE_RIG, checked against each other; training names in FINE's order."""
-    rough, fine = _load(args.rough), _load(args.fine)
+    from .parts import restrict_pair
+
+    whole_rough, whole_fine = _load(args.rough), _load(args.fine)
+    fine, rough, index = restrict_pair(args, whole_fine, args.fine, whole_rough, args.rough)
+    args.whole = (whole_rough, whole_fine, index)  # what the output is written on (--parts)
     _check_topology(rough, args.rough, fine, args.fine)
     diff = np.abs(fine.rest - rough.rest).max(axis=1)
     if diff.max() > _REST_TOLERANCE:
@@ -336,7 +340,14 @@ def _cmd_dt(args: argparse.Namespace) -> int:
     if args.markers is not None and args.correspondence is not None:
         raise CLIError(args.correspondence, "pass --markers (build a correspondence) or --correspondence (use a "
                                             "saved one), not both")
-    src, tgt = _load(args.source), _load(args.target)
+    from .parts import expand_dt, restrict_pair
+
+    src, whole = _load(args.source), _load(args.target)
+    src, tgt, index = restrict_pair(args, src, args.source, whole, args.target)
+    if index is not None and (args.correspondence is not None or args.markers not in (None, "landmarks")):
+        raise CLIError(args.correspondence or args.markers, "marker and correspondence files number the whole rigs' "
+                                                            "vertices; they cannot be used on some parts only "
+                                                            "(use --markers landmarks, or files without parts)")
     if len(src) == 0:
         raise CLIError(args.source, "has no shapes to transfer")
     solver = resolve_solver(args.solver)
@@ -399,7 +410,7 @@ def _cmd_dt(args: argparse.Namespace) -> int:
         after = np.concatenate([r.after for r in repaired])
         _say(args, f"flip repair: {int(before.sum())} triangles turned over by the transfer (not by the source) in "
                    f"{int(np.sum(before > 0))} shapes; {int(after.sum())} left")
-    save_rig(tgt.with_shapes(src.names, shapes), out, force=args.force)
+    save_rig(expand_dt(whole, index, list(src.names), shapes), out, force=args.force)
     _say(args, f"wrote {out}: rest of {args.target} + {len(src)} transferred shapes")
     return 0
 
@@ -574,7 +585,9 @@ def _transfer_one(args: argparse.Namespace) -> int:
             coefficients[n] = coef[i].tolist()
     t_transfer = time.perf_counter()
 
-    result = rough.with_shapes(rough.names, np.stack([shapes[n] for n in rough.names]))
+    from .parts import expand_transfer
+
+    result = expand_transfer(*args.whole, list(rough.names), np.stack([shapes[n] for n in rough.names]), train)
     save_rig(result, out, force=args.force)
     reg = np.asarray(model.regions, np.int32)
     if save_regions is not None:
@@ -593,7 +606,8 @@ def _transfer_one(args: argparse.Namespace) -> int:
         "inputs": {"rough": str(args.rough), "fine": str(args.fine)},
         "output": str(out),
         "n_vertices": int(rough.n_vertices),
-        "n_triangles": int(len(rough.triangles)),
+        "parts": list(rough.parts),
+        "n_triangles": len(rough.triangles),
         "training_names": train,
         "sculpted_names": sculpt,
         "regions_mode": "file" if isinstance(regions, np.ndarray) else args.regions,
@@ -750,6 +764,7 @@ exit codes: 0 success, 2 bad usage or input, 1 other errors (--debug shows the t
 def build_parser() -> argparse.ArgumentParser:
     """The ``ctjax`` argument parser (``--quiet`` and ``--debug`` work before or after the sub-command)."""
     from .._base.version import __version__
+    from .parts import add_info_parser, add_parts_option
 
     fmt = argparse.RawDescriptionHelpFormatter
     common = argparse.ArgumentParser(add_help=False)
@@ -811,6 +826,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repair-flips", action="store_true",
                    help="repair the triangles the transfer turns over (normal > 90° from rest) where the source "
                         "does not turn its triangle over, by reweighted re-solves (ctjax._pipelines.flips)")
+    add_parts_option(p)
     p.set_defaults(handler=_cmd_dt)
 
     pair_or_manifest = argparse.ArgumentParser(add_help=False)  # transfer: the pair, or --manifest
@@ -858,6 +874,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--distributed", action="store_true",
                    help="with --manifest: call jax.distributed.initialize() first (cluster auto-detection: SLURM, "
                         "Open MPI, ...), so that the defaults of --process-index/--process-count come from it")
+    add_parts_option(p)
     p.set_defaults(handler=_cmd_transfer)
 
     p = sub.add_parser("segment", parents=[common, pair, force], formatter_class=fmt,
@@ -869,6 +886,7 @@ def build_parser() -> argparse.ArgumentParser:
                            ctjax transfer rough.glb --fine fine.glb -o character.glb --regions regions.npy"""))
     p.add_argument("--png", required=True, metavar="FILE.png", help="the picture to write")
     p.add_argument("--save", metavar="FILE.npy", help="also write the final regions (one id per triangle)")
+    add_parts_option(p)
     p.set_defaults(handler=_cmd_segment)
 
     p = sub.add_parser("eval", parents=[common], formatter_class=fmt,
@@ -898,6 +916,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="ctjax-demo", metavar="DIR", help="the folder to write (default: ctjax-demo)")
     p.add_argument("-f", "--force", action="store_true", help="overwrite an existing demo folder")
     p.set_defaults(handler=_cmd_demo)
+    add_info_parser(sub, common, fmt, _example)
     return parser
 
 
@@ -937,7 +956,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = argv
     if args.command is None:
         parser.print_usage(sys.stderr)
-        print(f"{PROG}: error: a command is required (dt, transfer, segment, eval or demo); see {PROG} --help",
+        print(f"{PROG}: error: a command is required (dt, transfer, segment, eval, info or demo); see {PROG} --help",
               file=sys.stderr)
         return 2
 

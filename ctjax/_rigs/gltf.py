@@ -48,7 +48,7 @@ import numpy as np
 from jaxtyping import Float, Int
 
 from .common import fail, read_bytes
-from .rig import Rig, triangulate
+from .rig import STILL_TOLERANCE, Rig, triangulate
 from .weld import WELD_TOLERANCE, overshared_vertices, unweld, weld_map
 
 __all__ = ["GltfLayout", "gltf_bytes", "load_gltf"]
@@ -561,6 +561,9 @@ def load_gltf(path: Path) -> Rig:
 
 def _assemble(read: list[_ReadPart], doc: dict, buffers: list[bytes], path: Path) -> Rig:
     names = list(dict.fromkeys(n for r in read for n in r.deltas))
+    stored = doc.get("extras", {}).get("ctjaxShapeNames") if isinstance(doc.get("extras"), dict) else None
+    if isinstance(stored, list) and sorted(map(str, stored)) == sorted(names) and len(set(stored)) == len(stored):
+        names = [str(n) for n in stored]  # the order of the rig that ctjax wrote
     starts = np.cumsum([0] + [len(r.rest) for r in read])
     rest = np.concatenate([r.rest for r in read])
     shapes = np.broadcast_to(rest, (len(names), *rest.shape)).copy()
@@ -709,20 +712,23 @@ def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> 
         obj["weights"] = [before.get(n, 0.0) for n in new]
 
 
-def _part_names(rig: Rig, part: _Part, local: np.ndarray) -> tuple[str, ...]:
+def _part_names(rig: Rig, part: _Part, rest: np.ndarray, local: np.ndarray) -> tuple[str, ...]:
     """The targets a part is written with: the input's (those the rig still has), then the rig's
-    other shapes that move this part (all of them if the input had no targets)."""
+    other shapes that move this part (more than :data:`STILL_TOLERANCE` of its size); all of the
+    rig's if that leaves none."""
     kept = [n for n in part.target_names if n in rig.names]
-    moving = np.abs(local).max(axis=(1, 2)) > 0 if local.size else np.zeros(len(rig), bool)
-    added = [n for j, n in enumerate(rig.names)
-             if n not in part.target_names and (moving[j] or not part.target_names)]
+    size = float(np.linalg.norm(np.ptp(rest, axis=0))) if len(rest) else 0.0
+    moving = np.abs(local).max(axis=(1, 2)) > STILL_TOLERANCE * size if local.size else np.zeros(len(rig), bool)
+    added = [n for j, n in enumerate(rig.names) if n not in part.target_names and moving[j]]
+    if not kept and not added:  # a part must keep some target, or a reader would not see it as a part
+        return rig.names
     return tuple(kept + added)
 
 
 def _write_part(g: _Doc, w: _Writer, rig: Rig, part: _Part) -> None:
     mesh = w.doc["meshes"][part.mesh]
     rest, local = _local_offsets(g, rig, part)
-    names = _part_names(rig, part, local)
+    names = _part_names(rig, part, rest, local)
     local = local[[rig.names.index(n) for n in names]]
     same = names == part.target_names
     prims = mesh["primitives"]
@@ -771,7 +777,21 @@ def _write_back(rig: Rig, layout: GltfLayout, path: Path) -> tuple[dict, bytearr
     w = _Writer(doc, blob)
     for part in layout.parts:
         _write_part(g, w, rig, part)
+    _keep_name_order(doc, layout, rig.names)
     return doc, blob
+
+
+def _keep_name_order(doc: dict, layout: GltfLayout, names: tuple[str, ...]) -> None:
+    """Where reading would order the shapes otherwise (first appearance, part by part), the rig's
+    order goes into the root's ``extras.ctjaxShapeNames``."""
+    meshes = doc["meshes"]
+    seen = dict.fromkeys(n for p in layout.parts for n in (meshes[p.mesh].get("extras") or {}).get("targetNames", []))
+    extras = doc.get("extras")
+    if tuple(seen) == names:
+        if isinstance(extras, dict):
+            extras.pop("ctjaxShapeNames", None)
+    else:
+        doc["extras"] = {**(extras if isinstance(extras, dict) else {}), "ctjaxShapeNames": list(names)}
 
 
 def _serialize(doc: dict, blob: bytearray, gltf: bool) -> bytes:

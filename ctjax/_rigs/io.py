@@ -59,7 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import fail, read_bytes, read_json
-from .gltf import gltf_bytes, load_gltf
+from .gltf import GltfLayout, gltf_bytes, load_gltf
 from .obj import (
     NEUTRAL,
     check_file_name,
@@ -72,7 +72,7 @@ from .obj import (
 )
 from .rig import Rig, RigError
 
-__all__ = ["FACE_AREAS", "load_rig", "save_rig"]
+__all__ = ["FACE_AREAS", "file_vertex_counts", "load_rig", "save_rig"]
 
 #: ICT-FaceKit face areas as (vertex count, polygon count) prefixes of the full model.
 FACE_AREAS: Mapping[str, tuple[int, int] | None] = {"narrow": (6706, 6560), "full": (9409, 9230), "all": None}
@@ -238,6 +238,15 @@ def load_rig(path: str | os.PathLike, *, face_area: str = "narrow") -> Rig:
         raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax reads {sorted(readers)} "
                           "files and OBJ / FaceXModel folders")
     return readers[suffix](path)
+
+
+def file_vertex_counts(rig: Rig) -> tuple[int, ...] | None:
+    """Each part's vertex count in the file the rig was read from, before welding; ``None`` when the
+    rig holds no such layout (a format that does not split vertices, or a rig built in code)."""
+    layout = rig.layout
+    if isinstance(layout, GltfLayout) and layout.part_names == rig.parts and len(layout.parts) == len(rig.parts):
+        return tuple(len(p.to_rig) for p in layout.parts)
+    return None
 
 
 def _sibling(path: Path) -> Path:

@@ -43,6 +43,10 @@ __all__ = ["Rig", "RigError", "triangulate"]
 #: The part name of a rig built without parts.
 DEFAULT_PART = "mesh"
 
+#: A shape moves a part when an offset there exceeds this fraction of the rest's bounding-box
+#: diagonal: below float32 resolution (6e-8) once stored, so solver noise does not count.
+STILL_TOLERANCE = 1e-7
+
 
 class RigError(ValueError):
     """A rig (or a rig file) is malformed. The message names the file (when known) and the problem."""
@@ -323,6 +327,16 @@ class Rig:
         idx = [self.index(n) for n in names]
         return dataclasses.replace(self, names=tuple(names), shapes=self.shapes[idx])
 
+    def moving(self) -> np.ndarray:
+        """``(N, P)`` bool: which shapes move which parts (an offset above :data:`STILL_TOLERANCE`
+        times the rest's bounding-box diagonal)."""
+        size = float(np.linalg.norm(self.rest.max(axis=0) - self.rest.min(axis=0)))
+        moved = np.abs(self.shapes - self.rest[None]).max(axis=2) > STILL_TOLERANCE * size  # (N, V)
+        out = np.zeros((len(self), len(self.parts)), dtype=bool)
+        for k in range(len(self.parts)):
+            out[:, k] = moved[:, self.vertex_part == k].any(axis=1)
+        return out
+
     def part_vertices(self, name: str) -> np.ndarray:
         """``(V_p,)`` int64 ids of the vertices of part ``name``, ascending (RigError if unknown)."""
         if name not in self.parts:
@@ -334,7 +348,8 @@ class Rig:
 
         The sub-rig's parts are ``names`` in that order, each part's vertices in this rig's order
         (so two rigs whose files list the same objects in different orders select to the same
-        vertex order); polygons with every vertex in the selected parts are kept, renumbered;
+        vertex order); polygons with every vertex in the selected parts are kept, renumbered, in
+        the same part order (by their first vertex's part);
         landmarks on selected vertices are kept; the layout is dropped (the sub-rig is not the
         file's layout: write results back through :meth:`with_shapes_at` on this rig).
 
@@ -368,9 +383,11 @@ class Rig:
             raise _fail(self.source, f"parts {names} hold no whole polygon")
         relabel = np.full(len(self.parts), -1, dtype=np.int32)
         relabel[labels] = np.arange(len(names))
+        kept = p[whole]
+        kept = kept[np.argsort(relabel[self.vertex_part[kept[:, 0]]], kind="stable")]  # part by part, too
         marks = {k: int(new_id[v]) for k, v in self.landmarks.items() if mask[v]}
         sub = dataclasses.replace(
-            self, rest=self.rest[index], polygons=new_id[p[whole]], shapes=self.shapes[:, index],
+            self, rest=self.rest[index], polygons=new_id[kept], shapes=self.shapes[:, index],
             landmarks=marks, parts=tuple(names), vertex_part=relabel[self.vertex_part[index]], layout=None)
         return sub, index
 

@@ -1,0 +1,64 @@
+"""The command line keeps parts: ctjax info, and dt restricted to some parts of multi-object files."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ctjax._cli.main import main as cli
+from ctjax._rigs.io import load_rig
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_gltf import MOUTH, ROOT, Scene, grid, soup, two_object_scene
+
+
+def character(tmp_path: Path) -> Path:
+    """The scene's objects without shape keys, another shape, and listed in another order."""
+    s = Scene()
+    hv, ht = grid(4, 0)
+    mv, mt = grid(3, 1)
+    sv, st = soup(hv * [1.2, 1.0, 1.5], ht)
+    mouth = s.node(name="mouth", mesh=s.mesh([s.prim(mv * [1.3, 0.9, 1.0], mt, normals=True)], name="M"), **MOUTH)
+    s.node(name="head", mesh=s.mesh([s.prim(sv, st, normals=True)], name="H"), children=[mouth], **ROOT)
+    return s.save(tmp_path / "character.glb")
+
+
+def test_info_prints_parts_shapes_and_welded_counts(tmp_path, capsys):
+    path, _ = two_object_scene(tmp_path)
+    assert cli(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "2 part(s), 3 shape(s), 25 vertices (63 in the file, 38 welded)" in out
+    rows = {line.split()[0]: line.split()[1:] for line in out.splitlines() if line.startswith("  ")}
+    assert rows["head"] == ["16", "54", "18", "2"] and rows["mouth"] == ["9", "9", "8", "2"]
+    assert out.strip().endswith("shapes: jawOpen, smile, pucker")
+    assert cli(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["file_vertices"] == 63 and [p["part"] for p in info["parts"]] == ["head", "mouth"]
+
+
+@pytest.mark.slow  # two DT compilations: 20 s on the shared 2-core machine
+def test_dt_on_some_parts_writes_the_whole_character_back(tmp_path, capsys):
+    from ctjax._pipelines.dt import deformation_transfer
+
+    src_path, _ = two_object_scene(tmp_path)
+    char_path = character(tmp_path)
+    out = tmp_path / "out.glb"
+    assert cli(["-q", "dt", str(src_path), str(char_path), "-o", str(out), "--parts", "mouth"]) == 0
+    result, char, src = load_rig(out), load_rig(char_path), load_rig(src_path)
+    assert result.parts == char.parts == ("mouth", "head") and result.names == src.names
+    src_mouth, _ = src.select_parts(["mouth"])
+    char_mouth, index = char.select_parts(["mouth"])
+    want = np.asarray(deformation_transfer(src_mouth.rest, src_mouth.shapes, char_mouth.rest, char_mouth.triangles))
+    np.testing.assert_allclose(result.shapes[:, index], want, atol=1e-5)  # float32 file of a solve: measured 5e-7
+    head = result.part_vertices("head")
+    np.testing.assert_array_equal(result.shapes[:, head], np.broadcast_to(char.rest[head], (3, len(head), 3)))
+    doc = json.loads(out.read_bytes()[20:20 + int.from_bytes(out.read_bytes()[12:16], "little")])
+    assert doc["meshes"][0]["extras"]["targetNames"] == ["smile", "pucker"]  # jawOpen leaves the mouth still
+    assert doc["meshes"][1]["extras"]["targetNames"] == list(src.names)  # the head still: zero targets, a part
+    assert cli(["dt", str(src_path), str(char_path), "-o", str(tmp_path / "x.glb"), "--parts", "nose"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ctjax: error: ") and "no part named 'nose'" in err and "\n" not in err
