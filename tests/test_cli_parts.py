@@ -62,3 +62,32 @@ def test_dt_on_some_parts_writes_the_whole_character_back(tmp_path, capsys):
     assert cli(["dt", str(src_path), str(char_path), "-o", str(tmp_path / "x.glb"), "--parts", "nose"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("ctjax: error: ") and "no part named 'nose'" in err and "\n" not in err
+
+
+@pytest.mark.slow  # a fit and a transfer compiled: ~30 s on the shared 2-core machine
+def test_transfer_on_some_parts_of_a_multi_object_rig(tmp_path):
+    from ctjax._model.model import CharacterTransfer
+    from ctjax._rigs.io import save_rig
+
+    rough_path, _ = two_object_scene(tmp_path)
+    rough = load_rig(rough_path)
+    mouth_ids = rough.part_vertices("mouth")
+    smile = np.array(rough["smile"])
+    smile[mouth_ids] += np.random.default_rng(3).normal(scale=0.05, size=(len(mouth_ids), 3))
+    save_rig(rough.with_shapes(["smile"], smile[None]), tmp_path / "fine.glb")
+    out = tmp_path / "out.glb"
+    assert cli(["-q", "transfer", str(rough_path), "--fine", str(tmp_path / "fine.glb"), "-o", str(out),
+                "--parts", "mouth", "--regions", "single", "--levels", "0"]) == 0
+    result = load_rig(out)
+    assert result.parts == rough.parts and result.names == rough.names
+    head = rough.part_vertices("head")
+    np.testing.assert_allclose(result.shapes[:, head], rough.shapes[:, head], atol=5e-7)  # left as they were
+    np.testing.assert_allclose(result["smile"], smile, atol=5e-7)  # the training sculpt, kept whole
+    sub, index = rough.select_parts(["mouth"])
+    model = CharacterTransfer.fit(sub.rest, sub.triangles, sub["smile"][None], smile[index][None],
+                                  regions="single", levels=0, lambdas=(), names=["smile"])
+    for name in ("jawOpen", "pucker"):
+        want = np.asarray(model.transfer(sub[name][None]))[0]
+        np.testing.assert_allclose(result[name][index], want, atol=1e-5)  # float32 file of a solve
+    meta = json.loads((tmp_path / "out.glb.ctjax.json").read_text())
+    assert meta["parts"] == ["mouth"] and meta["n_vertices"] == len(index)

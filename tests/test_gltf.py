@@ -544,3 +544,14 @@ def test_fuzz_multi_object_json_gives_rig_or_one_line_rig_error(scene_file, data
     out = bad.with_name("fuzz_out.glb")
     save_rig(rig.with_shapes(rig.names, rig.shapes + 0.01), out, force=True)
     np.testing.assert_allclose(load_rig(out).shapes, rig.shapes + 0.01, atol=1e-4)
+
+
+def test_write_back_refuses_a_replaced_rest(tmp_path):
+    import dataclasses
+
+    path, _ = two_object_scene(tmp_path)
+    rig = load_rig(path)
+    moved = dataclasses.replace(rig, rest=rig.rest + [0.0, 0.0, 0.01])  # keeps the layout
+    with pytest.raises(RigError, match="rest differs from the file's by up to 0.01"):
+        save_rig(moved, tmp_path / "out.glb")
+    assert not (tmp_path / "out.glb").exists()

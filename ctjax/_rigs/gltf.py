@@ -331,6 +331,7 @@ class _Part:
 
     mesh: int
     linear: np.ndarray  # (3, 3) the world transform's linear part (deltas transform by it)
+    offset: np.ndarray  # (3,) its translation
     to_rig: np.ndarray  # (F,) each file vertex's rig vertex, -1 if not in the rig
     prims: tuple[_Prim, ...]
     target_names: tuple[str, ...]
@@ -512,7 +513,7 @@ def _read_part(g: _Doc, m: int, node: int | None, world: np.ndarray, name: str) 
     if isinstance(marks, dict):
         landmarks = {str(k): int(to_rig[v]) for k, v in marks.items()
                      if isinstance(v, int) and not isinstance(v, bool) and 0 <= v < len(rest) and to_rig[v] >= 0}
-    layout = _Part(m, _readonly(linear), _readonly(to_rig), tuple(prims), names)
+    layout = _Part(m, _readonly(linear), _readonly(world[:3, 3]), _readonly(to_rig), tuple(prims), names)
     return _ReadPart(name, w_rest[first], {n: w_deltas[j][first] for j, n in enumerate(names)}, polygons,
                      landmarks, layout, _stored_parts(extras, n_weld) if exact else None)
 
@@ -697,6 +698,11 @@ def _local_offsets(g: _Doc, rig: Rig, part: _Part) -> tuple[np.ndarray, np.ndarr
     rest, old, _, _ = _read_mesh(g, part.mesh)
     mapped = part.to_rig >= 0
     ids = part.to_rig[mapped]
+    moved = np.abs(_apply(part.linear, rest[mapped]) + part.offset - rig.rest[ids]).max(initial=0.0)
+    size = float(np.linalg.norm(np.ptp(rig.rest, axis=0)))
+    if moved > 1e-5 * size:  # float32 storage: 1e-7; a rig whose rest was replaced after reading
+        raise fail(g.path, f"the rig's rest differs from the file's by up to {moved:.3g}: writing back changes "
+                           "only the shape keys; save this rig to another format (.npz, an OBJ folder)")
     local = np.zeros((len(rig), len(rest), 3))
     local[:, mapped] = _apply(np.linalg.inv(part.linear), rig.shapes[:, ids] - rig.rest[ids])
     for j, name in enumerate(rig.names):
