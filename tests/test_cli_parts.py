@@ -53,7 +53,7 @@ def test_dt_on_some_parts_writes_the_whole_character_back(tmp_path, capsys):
     src_mouth, _ = src.select_parts(["mouth"])
     char_mouth, index = char.select_parts(["mouth"])
     want = np.asarray(deformation_transfer(src_mouth.rest, src_mouth.shapes, char_mouth.rest, char_mouth.triangles))
-    np.testing.assert_allclose(result.shapes[:, index], want, atol=1e-5)  # float32 file of a solve: measured 5e-7
+    np.testing.assert_allclose(result.shapes[:, index], want, atol=5e-8)  # float32 file: measured 4.6e-9
     head = result.part_vertices("head")
     np.testing.assert_array_equal(result.shapes[:, head], np.broadcast_to(char.rest[head], (3, len(head), 3)))
     doc = json.loads(out.read_bytes()[20:20 + int.from_bytes(out.read_bytes()[12:16], "little")])
@@ -81,13 +81,13 @@ def test_transfer_on_some_parts_of_a_multi_object_rig(tmp_path):
     result = load_rig(out)
     assert result.parts == rough.parts and result.names == rough.names
     head = rough.part_vertices("head")
-    np.testing.assert_allclose(result.shapes[:, head], rough.shapes[:, head], atol=5e-7)  # left as they were
-    np.testing.assert_allclose(result["smile"], smile, atol=5e-7)  # the training sculpt, kept whole
+    np.testing.assert_array_equal(result.shapes[:, head], rough.shapes[:, head])  # left as they were, exactly
+    np.testing.assert_allclose(result["smile"], smile, atol=6e-8)  # the training sculpt, kept whole: measured 6e-9
     sub, index = rough.select_parts(["mouth"])
     model = CharacterTransfer.fit(sub.rest, sub.triangles, sub["smile"][None], smile[index][None],
                                   regions="single", levels=0, lambdas=(), names=["smile"])
     for name in ("jawOpen", "pucker"):
         want = np.asarray(model.transfer(sub[name][None]))[0]
-        np.testing.assert_allclose(result[name][index], want, atol=1e-5)  # float32 file of a solve
+        np.testing.assert_allclose(result[name][index], want, atol=1e-7)  # float32 file: measured 9.4e-9
     meta = json.loads((tmp_path / "out.glb.ctjax.json").read_text())
     assert meta["parts"] == ["mouth"] and meta["n_vertices"] == len(index)
