@@ -555,3 +555,28 @@ def test_write_back_refuses_a_replaced_rest(tmp_path):
     with pytest.raises(RigError, match="rest differs from the file's by up to 0.01"):
         save_rig(moved, tmp_path / "out.glb")
     assert not (tmp_path / "out.glb").exists()
+
+
+def test_gltf_with_external_buffers_written_back_as_one_glb_buffer(tmp_path):
+    """A .gltf whose morph targets sit in a second .bin: the output GLB packs both buffers into one."""
+    path, _ = two_object_scene(tmp_path, sparse=False)
+    doc, blob = _glb_parts(path)
+    views = doc["bufferViews"]
+    cut = min((bv["byteOffset"] for bv in views), key=lambda o: abs(o - len(blob) // 2))  # a view's start
+    second = [bv for bv in views if bv["byteOffset"] >= cut]
+    for bv in second:
+        bv["buffer"], bv["byteOffset"] = 1, bv["byteOffset"] - cut
+    doc["buffers"] = [{"uri": "a.bin", "byteLength": cut}, {"uri": "b.bin", "byteLength": len(blob) - cut}]
+    (tmp_path / "a.bin").write_bytes(blob[:cut])
+    (tmp_path / "b.bin").write_bytes(blob[cut:])
+    (tmp_path / "split.gltf").write_text(json.dumps(doc))
+    rig = load_rig(tmp_path / "split.gltf")
+    np.testing.assert_array_equal(rig.shapes, load_rig(path).shapes)
+    moved = _moved(rig)
+    save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.glb")
+    out_doc, _ = _glb_parts(tmp_path / "out.glb")
+    assert len(out_doc["buffers"]) == 1 and "uri" not in out_doc["buffers"][0]
+    assert {bv["buffer"] for bv in out_doc["bufferViews"]} == {0}
+    np.testing.assert_allclose(load_rig(tmp_path / "out.glb").shapes, moved, atol=5e-7)
+    save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.gltf")  # embedded .gltf
+    np.testing.assert_allclose(load_rig(tmp_path / "out.gltf").shapes, moved, atol=5e-7)
