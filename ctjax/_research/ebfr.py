@@ -54,13 +54,8 @@ weights, so that the returned blendshapes are exactly ``ebfr_blendshapes`` at th
 With ``known_weights`` the weights never change and step 1 does not depend on the previous
 blendshapes, so only the final β matters: one step at β_K.
 
-**Measured** on ``ict_style_v1`` (:func:`ebfr_method`, mean RMSE over the 72 tests, cm; DT 0.0718,
-faithful CT with one region 0.0578): known weights 0.0591, own weights from α* = ``train_weights``
-0.0595, α* estimated (``example_weights=None``) 0.0690. Final β matters most: known weights give
-0.0576 / 0.0565 / 0.0560 / 0.0557 at β_K = 0.05 / 0.02 / 0.01 / 0.001 (less prior, closer to the
-examples; the default stays at the schedule above, not tuned on the benchmark). About 12-15 s cold
-on 2 busy CPU cores, mostly JIT compilation and one factorisation per anchor pattern (53); 2.5 s
-warm for the known-weight fit.
+The final β matters most (less prior, closer to the examples); the default stays at the schedule
+above, not tuned on the benchmark (accuracy and timings on ``ict_style_v1``: docs/notes.md).
 
 **Differentiation.** :func:`ebfr_blendshapes` (pure JAX: jit, grad) is steps 1 and 3 for given
 weights; it is differentiable in the template, the target's neutral, the examples and the weights
@@ -249,6 +244,45 @@ def _schedule(start: float, end: float, k: int) -> np.ndarray:
 # ---------------------------------------------------------------- the fitted rig
 
 
+def _checked_fit_arrays(template_rest, template_shapes, target_rest, triangles, examples, example_weights,
+                        known_weights: bool, dtype):
+    """The fit's meshes and shapes checked (``A0, A, B0, S, triangles``), and α* ``(m, n)`` or ``None``."""
+    a0 = check.vertices(template_rest, "template_rest", dtype=dtype)
+    n_v = a0.shape[0]
+    a = check.vertices(template_shapes, "template_shapes", n_vertices=n_v, batched=True, dtype=dtype)
+    b0 = check.vertices(target_rest, "target_rest", n_vertices=n_v, dtype=dtype)
+    s = check.vertices(examples, "examples", n_vertices=n_v, batched=True, dtype=dtype)
+    tris = check.triangles(triangles, n_v)
+    check.rest_mesh(a0, tris, "template_rest")
+    check.rest_mesh(b0, tris, "target_rest")
+    n, m = a.shape[0], s.shape[0]
+    aw = None
+    if example_weights is not None:
+        aw = np.asarray(example_weights, dtype)
+        if aw.shape != (m, n):
+            raise InputError(f"example_weights: expected shape ({m}, {n}) (examples × template shapes), "
+                             f"got {aw.shape}")
+        if not np.all(np.isfinite(aw)):
+            raise InputError("example_weights: non-finite value")
+    elif known_weights:
+        raise InputError("known_weights=True needs example_weights")
+    return a0, a, b0, s, tris, aw
+
+
+def _checked_schedules(iterations, beta, gamma) -> tuple[np.ndarray, np.ndarray]:
+    """The β and γ schedules ``(iterations,)``: geometric from ``(start, end)``, or constant."""
+    if int(iterations) != iterations or iterations < 1:
+        raise InputError(f"iterations: expected a positive integer, got {iterations!r}")
+    iterations = int(iterations)
+    betas = _schedule(*((beta, beta) if np.ndim(beta) == 0 else beta), iterations)
+    gammas = _schedule(*((gamma, gamma) if np.ndim(gamma) == 0 else gamma), iterations)
+    if not (np.all(np.isfinite(betas)) and np.all(betas > 0)):
+        raise InputError(f"beta: must be positive and finite, got {beta!r}")
+    if not (np.all(np.isfinite(gammas)) and np.all(gammas >= 0)):
+        raise InputError(f"gamma: must be non-negative and finite, got {gamma!r}")
+    return betas, gammas
+
+
 class ExampleBasedRigging(eqx.Module):
     """A target rig fitted by EBFR. Build with :meth:`fit`.
 
@@ -289,33 +323,11 @@ class ExampleBasedRigging(eqx.Module):
         constant. ``solver``: the vertex solve's, ``"auto"`` | ``"direct"`` | ``"cg"``.
         """
         dtype = default_dtype()
-        a0 = check.vertices(template_rest, "template_rest", dtype=dtype)
-        n_v = a0.shape[0]
-        a = check.vertices(template_shapes, "template_shapes", n_vertices=n_v, batched=True, dtype=dtype)
-        b0 = check.vertices(target_rest, "target_rest", n_vertices=n_v, dtype=dtype)
-        s = check.vertices(examples, "examples", n_vertices=n_v, batched=True, dtype=dtype)
-        tris = check.triangles(triangles, n_v)
-        check.rest_mesh(a0, tris, "template_rest")
-        check.rest_mesh(b0, tris, "target_rest")
-        n, m = a.shape[0], s.shape[0]
+        a0, a, b0, s, tris, aw = _checked_fit_arrays(template_rest, template_shapes, target_rest, triangles,
+                                                     examples, example_weights, known_weights, dtype)
+        n_v, n, m = a0.shape[0], a.shape[0], s.shape[0]
         lo, hi = check.bounds(bounds)
-        if example_weights is not None:
-            aw = np.asarray(example_weights, dtype)
-            if aw.shape != (m, n):
-                raise InputError(f"example_weights: expected shape ({m}, {n}) (examples × template shapes), got {aw.shape}")
-            if not np.all(np.isfinite(aw)):
-                raise InputError("example_weights: non-finite value")
-        elif known_weights:
-            raise InputError("known_weights=True needs example_weights")
-        if int(iterations) != iterations or iterations < 1:
-            raise InputError(f"iterations: expected a positive integer, got {iterations!r}")
-        iterations = int(iterations)
-        betas = _schedule(*((beta, beta) if np.ndim(beta) == 0 else beta), iterations)
-        gammas = _schedule(*((gamma, gamma) if np.ndim(gamma) == 0 else gamma), iterations)
-        if not (np.all(np.isfinite(betas)) and np.all(betas > 0)):
-            raise InputError(f"beta: must be positive and finite, got {beta!r}")
-        if not (np.all(np.isfinite(gammas)) and np.all(gammas >= 0)):
-            raise InputError(f"gamma: must be non-negative and finite, got {gamma!r}")
+        betas, gammas = _checked_schedules(iterations, beta, gamma)
         kappa, theta = check.positive(kappa, "kappa"), float(theta)
         anchor_weight = check.positive(anchor_weight, "anchor_weight")
         solver = resolve_solver(solver)
