@@ -131,7 +131,8 @@ def world(m: np.ndarray, x: np.ndarray) -> np.ndarray:
     return x @ m[:3, :3].T + m[:3, 3]
 
 
-ROOT = {"translation": [1.0, 2.0, -3.0], "rotation": Rotation.from_euler("xyz", [30, -20, 50], degrees=True).as_quat().tolist(),
+ROOT = {"translation": [1.0, 2.0, -3.0],
+        "rotation": Rotation.from_euler("xyz", [30, -20, 50], degrees=True).as_quat().tolist(),
             "scale": [2.0, 2.0, 2.0]}
 HEAD = trs(t=(0.5, 0, 0), r=Rotation.from_euler("z", 90, degrees=True).as_quat(), s=(1, 1.5, 1))
 MOUTH = {"translation": [0.0, -1.0, 0.2], "scale": [0.5, 0.5, 0.5]}
@@ -193,7 +194,9 @@ def test_multi_object_hierarchy_welded_against_numpy_world_positions(tmp_path):
     assert len(rig.triangles) == 2 * 9 + 2 * 4  # welded: a connected grid again, nothing dropped
     edges = np.sort(rig.triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     _, count = np.unique(edges, axis=0, return_counts=True)
-    interior = lambda n: 2 * n * (n - 1) + (n - 1) ** 2 - 4 * (n - 1)
+    def interior(n: int) -> int:  # all edges of an n x n triangulated grid minus its boundary
+        return 2 * n * (n - 1) + (n - 1) ** 2 - 4 * (n - 1)
+
     assert (count == 2).sum() == interior(4) + interior(3)  # welded: the head's soup is a grid again
 
 
@@ -266,7 +269,8 @@ def test_quantized_positions_decoded_with_the_extension_only(tmp_path):
 def test_strip_mode_and_mesh_without_node(tmp_path):
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0, 2, 0], [1, 2, 0.0]])
     s = Scene()
-    prim = gl.Primitive(attributes=gl.Attributes(POSITION=s.data(v)), indices=s.data(np.arange(6), gl.UNSIGNED_INT, "SCALAR"),
+    prim = gl.Primitive(attributes=gl.Attributes(POSITION=s.data(v)),
+                        indices=s.data(np.arange(6), gl.UNSIGNED_INT, "SCALAR"),
                         targets=[{"POSITION": s.data(np.ones_like(v))}], mode=gl.TRIANGLE_STRIP)
     s.mesh([prim], ["a"], name="strip")
     rig = load_rig(s.save(tmp_path / "strip.glb", roots=[]))
@@ -309,10 +313,13 @@ def test_write_back_is_byte_identical_outside_the_targets(tmp_path):
     assert len(bin_out) == len(bin_in)  # dense float targets: overwritten in place, nothing appended
     changed = {t[k] for mesh in doc_in["meshes"] for prim in mesh["primitives"] for t in prim.get("targets", [])
                for k in ("POSITION", "NORMAL") if k in t and doc_in["accessors"][t[k]].get("bufferView") is not None}
-    without_bounds = lambda a: {k: v for k, v in a.items() if k not in ("min", "max")}
+    def without_bounds(a: dict) -> dict:
+        return {k: v for k, v in a.items() if k not in ("min", "max")}
+
     for i, (a, b) in enumerate(zip(doc_in["accessors"], doc_out["accessors"], strict=True)):
         assert (without_bounds(a) == without_bounds(b)) if i in changed else (a == b)
-    assert {k: v for k, v in doc_in.items() if k != "accessors"} == {k: v for k, v in doc_out.items() if k != "accessors"}
+    rest_in, rest_out = ({k: v for k, v in d.items() if k != "accessors"} for d in (doc_in, doc_out))
+    assert rest_in == rest_out  # everything but the accessors, compared above
     diff = np.flatnonzero(np.frombuffer(bin_in, np.uint8) != np.frombuffer(bin_out, np.uint8))
     spans = [(bv["byteOffset"], bv["byteOffset"] + bv["byteLength"])
              for bv in (doc_in["bufferViews"][doc_in["accessors"][i]["bufferView"]] for i in changed)]
@@ -441,7 +448,8 @@ def bad_mismatched_targets(path):
 
 
 def bad_target_names(path):
-    return _edit_json(path, lambda d: _set(d, ["meshes", 1, "extras", "targetNames"], ["one"])), "targetNames must list 2"
+    return _edit_json(path, lambda d: _set(d, ["meshes", 1, "extras", "targetNames"], ["one"])), \
+        "targetNames must list 2"
 
 
 def bad_nan_position(path):
@@ -464,7 +472,8 @@ def bad_two_parents(path):
 
 
 def bad_instanced(path):
-    return _edit_json(path, lambda d: _set(d, ["nodes", 3, "mesh"], 0)), r"mesh 0 \('HeadMesh'\) is instanced by two nodes"
+    return _edit_json(path, lambda d: _set(d, ["nodes", 3, "mesh"], 0)), \
+        r"mesh 0 \('HeadMesh'\) is instanced by two nodes"
 
 
 def bad_singular_transform(path):
@@ -498,7 +507,8 @@ def test_malformed_gltf_one_line_error_naming_the_file(tmp_path, case):
 
 
 _VALUES = st.one_of(st.none(), st.booleans(), st.integers(-3, 40), st.floats(allow_nan=True), st.text(max_size=4),
-                    st.lists(st.integers(-2, 5), max_size=4), st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
+                    st.lists(st.integers(-2, 5), max_size=4),
+                    st.dictionaries(st.text(max_size=3), st.integers(), max_size=2))
 
 
 def _paths(node, prefix=()):

@@ -226,7 +226,7 @@ def _markers(args: argparse.Namespace, src, tgt):
         raise CLIError(path, "no such file (--markers expects 'landmarks' or a JSON file)") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CLIError(path, f"cannot read as JSON ({e})") from None
-    ok_pair = lambda v: isinstance(v, list) and len(v) == 2 and all(type(i) is int for i in v)
+    ok_pair = lambda v: isinstance(v, list) and len(v) == 2 and all(type(i) is int for i in v)  # noqa: E731
     if isinstance(data, dict) and all(ok_pair(v) for v in data.values()):
         return {str(k): tuple(v) for k, v in data.items()}
     if isinstance(data, list) and all(ok_pair(v) for v in data):

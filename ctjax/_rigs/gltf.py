@@ -646,7 +646,8 @@ class _Writer:
             return self.new(values, bounds)
         bv = self.doc["bufferViews"][acc["bufferView"]]
         start = bv.get("byteOffset", 0) + acc.get("byteOffset", 0)
-        view = np.ndarray((len(values), 3), "<f4", buffer=self.blob, offset=start, strides=(bv.get("byteStride", 12), 4))
+        stride = bv.get("byteStride", 12)
+        view = np.ndarray((len(values), 3), "<f4", buffer=self.blob, offset=start, strides=(stride, 4))
         view[...] = values
         data = np.array(view)
         del view  # release the buffer before it grows
@@ -750,7 +751,8 @@ def _write_part(g: _Doc, w: _Writer, rig: Rig, part: _Part) -> None:
                     t["NORMAL"] = w.put(t["NORMAL"], nd[j], bounds=False)
         else:
             prim["targets"] = [{"POSITION": w.new(local[j, sl], True),
-                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})} for j in range(len(names))]
+                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})}
+                               for j in range(len(names))]
     if not same:
         _retarget_mesh(w, part, mesh, names)
 

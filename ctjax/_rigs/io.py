@@ -29,9 +29,10 @@ glTF 2.0 ``.glb`` / ``.gltf`` (read and write; :mod:`ctjax._rigs.gltf`)
     Arrays ``rest`` (V, 3), ``polygons`` (P, K) int padded with -1, ``triangles`` (T, 3) int
     (written for other tools; checked against the polygons when read), ``names`` (N,) str,
     ``shapes`` (N, V, 3) absolute positions, optional ``landmarks`` (K,) int with
-    ``landmark_names`` (K,) str, ``parts`` (P,) str and ``vertex_part`` (V,) int. Also read: the ICT layout of ``shared/data/ict_facekit/*.npz``
-    (``neutral``, ``triangles``, ``polygons``, ``expression_names``, ``expression_deltas``,
-    ``landmarks``, ``landmark_ids``, ``part_names``, ``vertex_part``); its identity modes are not part of a rig and are ignored.
+    ``landmark_names`` (K,) str, ``parts`` (P,) str and ``vertex_part`` (V,) int. Also read: the
+    ICT layout of ``shared/data/ict_facekit/*.npz`` (``neutral``, ``triangles``, ``polygons``,
+    ``expression_names``, ``expression_deltas``, ``landmarks``, ``landmark_ids``, ``part_names``,
+    ``vertex_part``); its identity modes are not part of a rig and are ignored.
 ICT-FaceKit ``FaceXModel`` folder (read only)
     ``generic_neutral_mesh.obj`` plus one OBJ per name in ``vertex_indices.json["expressions"]``,
     landmarks from ``"idx_to_landmark_verts"`` (named by their position, ``"0"``…``"67"``), cropped

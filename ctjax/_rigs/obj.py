@@ -327,13 +327,12 @@ def obj_folder_files(rig: Rig, path: Path) -> dict[str, bytes]:
                              "their OBJ files would collide on case-insensitive file systems")
         lowered[name.lower()] = name
     layout = _layout(rig)
-    if layout is not None:
-        text = layout.text
-        order = layout.order
-    else:
-        faces = _faces_text(rig)
-        text = lambda x: _obj_text(x, faces)
-        order = np.arange(rig.n_vertices)
+    faces = None if layout is not None else _faces_text(rig)
+
+    def text(positions: np.ndarray) -> bytes:
+        return layout.text(positions) if layout is not None else _obj_text(positions, faces)
+
+    order = layout.order if layout is not None else np.arange(rig.n_vertices)
     files = {NEUTRAL: text(rig.rest)}
     files.update({f"{n}.obj": text(s) for n, s in zip(rig.names, rig.shapes)})
     files[MANIFEST] = "".join(f"{n}\n" for n in rig.names).encode("utf-8")
