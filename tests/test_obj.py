@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ctjax._rigs.io import load_rig, save_rig
 from ctjax._rigs.rig import Rig
@@ -127,3 +129,38 @@ def test_malformed_grouped_obj(tmp_path, text, problem):
     with pytest.raises(RigError, match=problem) as e:
         load_rig(tmp_path / "bad.obj")
     assert str(e.value).startswith(f"{tmp_path / 'bad.obj'}: ") and "\n" not in str(e.value)
+
+
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_fuzz_grouped_obj_gives_rig_or_one_line_error(tmp_path, data):
+    """Lines deleted, duplicated or cut short in a Blender-style OBJ with objects, UVs and materials."""
+    from ctjax._rigs.rig import RigError
+
+    lines = BLENDER.format(head=vlines(HEAD), mouth=vlines(MOUTH)).splitlines()
+    for _ in range(data.draw(st.integers(1, 4))):
+        at = data.draw(st.integers(0, len(lines) - 1))
+        kind = data.draw(st.sampled_from(["drop", "repeat", "cut", "swap"]))
+        if kind == "drop":
+            del lines[at]
+        elif kind == "repeat":
+            lines.insert(at, lines[at])
+        elif kind == "cut":
+            lines[at] = lines[at][: data.draw(st.integers(0, len(lines[at])))]
+        else:
+            other = data.draw(st.integers(0, len(lines) - 1))
+            lines[at], lines[other] = lines[other], lines[at]
+        if not lines:
+            break
+    path = tmp_path / "fuzz.obj"
+    path.write_text("\n".join(lines))
+    try:
+        rig = load_rig(path)
+    except RigError as e:
+        assert str(e).startswith(f"{path}: ") and "\n" not in str(e), str(e)
+        return
+    out = tmp_path / "out"
+    save_rig(rig.with_shapes(["a"], rig.rest[None] + 1.0), out, force=True)
+    back = load_rig(out)
+    np.testing.assert_array_equal(back.shapes, rig.rest[None] + 1.0)
+    assert back.parts == rig.parts
