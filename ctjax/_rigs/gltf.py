@@ -18,12 +18,16 @@ Writing back (:func:`gltf_bytes` of a rig read from glTF)
     The input file itself, with only its morph targets replaced: each target's ``POSITION`` (the
     rig's offsets taken back to the mesh's own frame and expanded to the file's own split vertices)
     and, where the input has them, its ``NORMAL`` offsets (recomputed from the new shape). Nodes,
-    names, transforms, materials, UVs, skins and animations are the input's. When the shape names
-    are the input's, dense float targets are overwritten in place (the file's bytes change only
-    there and in their ``min``/``max``); otherwise each part's targets are rebuilt in the rig's
-    order (appended to the binary buffer) and ``targetNames`` and the default weights follow.
-    Several input buffers are packed into one. ``.gltf`` is written with its buffer as a
-    ``data:`` URI; images referenced by a relative URI are not copied.
+    names, transforms, materials, UVs, skins and animations are the input's. A part is written
+    with the targets it had (those the rig still has) plus the rig's shapes that move it (all of
+    them, as zeros, if that leaves none, so that it reads back as a part). Where that is the
+    input's list, dense float targets are overwritten in place (the file's bytes change only there
+    and in their ``min``/``max``; sparse or shared ones get new accessors, the old left unused);
+    otherwise the part's targets are rebuilt (appended to the binary buffer) and ``targetNames``
+    and the weights follow by name. The rig's shape order goes into the root's
+    ``extras.ctjaxShapeNames`` where reading would order them otherwise. A rig whose rest was
+    replaced after reading is refused. Several input buffers are packed into one. ``.gltf`` is
+    written with its buffer as a ``data:`` URI; images referenced by a relative URI are not copied.
 Writing a rig from another format
     One node and mesh per part (one mesh for all parts if a polygon crosses parts, the parts then
     in ``mesh.extras.ctjaxParts``), float32 positions, uint32 indices, one morph target per shape,
