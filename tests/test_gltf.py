@@ -31,6 +31,7 @@ class Scene:
         self.meshes: list[gl.Mesh] = []
         self.nodes: list[gl.Node] = []
         self.extensions: list[str] = []
+        self.skins: list[gl.Skin] = []
 
     def view(self, array: np.ndarray) -> int:
         data = np.ascontiguousarray(array).tobytes()
@@ -89,7 +90,8 @@ class Scene:
         roots = [i for i in range(len(self.nodes)) if i not in children] if roots is None else roots
         doc = gl.GLTF2(scene=0, scenes=[gl.Scene(nodes=roots)], nodes=self.nodes, meshes=self.meshes,
                        accessors=self.accessors, bufferViews=self.views, buffers=[gl.Buffer(byteLength=len(self.blob))],
-                       extensionsUsed=self.extensions or [], extensionsRequired=self.extensions or [])
+                       extensionsUsed=self.extensions or [], extensionsRequired=self.extensions or [],
+                       skins=self.skins)
         doc.set_binary_blob(bytes(self.blob))
         doc.save_binary(str(path))
         return path
@@ -243,6 +245,23 @@ def test_mirrored_node_reverses_winding(tmp_path):
     n = np.cross(x[rig.triangles[:, 1]] - x[rig.triangles[:, 0]], x[rig.triangles[:, 2]] - x[rig.triangles[:, 0]])
     assert (n[:, 2] > 0).all()  # still faces +z in world space, as a renderer shows it
     np.testing.assert_allclose(rig.deltas[0], np.tile([-1.0, 1.0, 1.0], (len(v), 1)), atol=1e-7)
+
+
+def test_skinned_mesh_placed_by_its_joints_not_its_node(tmp_path):
+    """glTF 2.0 3.7.3.3: the joints place a skinned mesh (joint world x inverse bind matrix)."""
+    v, t = grid(3, 5)
+    s = Scene()
+    joint = s.node(name="bone", translation=[0.0, 5.0, 0.0])
+    ibm = np.linalg.inv(trs(t=(0.0, 5.0, 0.0)) @ trs(s=(2.0, 2.0, 2.0)))  # bound when the bone was scaled 2x
+    s.accessors.append(gl.Accessor(bufferView=s.view(ibm.T.astype("<f4")), componentType=gl.FLOAT, count=1,
+                                   type="MAT4"))
+    s.skins = [gl.Skin(joints=[joint]), gl.Skin(joints=[joint], inverseBindMatrices=len(s.accessors) - 1)]
+    for name, skin in [("no_ibm", 0), ("ibm", 1), ("plain", None)]:
+        s.node(name=name, mesh=s.mesh([s.prim(v, t, [np.ones_like(v)])], ["a"]), skin=skin, translation=[9.0, 0, 0])
+    rig = load_rig(s.save(tmp_path / "skin.glb"))
+    np.testing.assert_allclose(rig.rest[rig.part_vertices("no_ibm")], v + [0, 5.0, 0], atol=1e-6)
+    np.testing.assert_allclose(rig.rest[rig.part_vertices("ibm")], v / 2.0 + [0, 2.5, 0], atol=1e-6)  # T5 S½ T-5
+    np.testing.assert_allclose(rig.rest[rig.part_vertices("plain")], v + [9.0, 0, 0], atol=1e-6)
 
 
 def test_quantized_positions_decoded_with_the_extension_only(tmp_path):

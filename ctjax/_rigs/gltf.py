@@ -5,7 +5,8 @@ Reading (:func:`load_gltf`)
     character's neutral). A part is named after its node (the Blender object), else its mesh, and
     its vertices are its triangle primitives' vertices (modes 4, 5, 6; points and lines are kept
     in the file but not read) in world space: the node's transform through the whole hierarchy
-    (``matrix`` or TRS). A node graph with a cycle or a node with two parents is an error, and so
+    (``matrix`` or TRS; a skinned mesh where its joints place it in their bind pose).
+    A node graph with a cycle or a node with two parents is an error, and so
     is a mesh instanced by two nodes (its shapes would have to agree twice). Shapes are ``POSITION
     + target POSITION`` (dense or sparse accessors; float, or normalised / integer per
     ``KHR_mesh_quantization``), named by ``mesh.extras.targetNames`` (else ``target_0``...) and
@@ -298,6 +299,27 @@ def _world_matrices(g: _Doc) -> dict[int, np.ndarray]:
     return world
 
 
+def _mesh_world(g: _Doc, node: int | None, world: dict[int, np.ndarray]) -> Float[np.ndarray, "4 4"]:
+    """Where a mesh's vertices go: its node's world matrix, or, for a skinned mesh (which its joints
+    place, not its node: glTF 2.0, 3.7.3.3), its first joint's world matrix times that joint's
+    inverse bind matrix (the same for every joint when the skeleton is in its bind pose)."""
+    if node is None:
+        return np.eye(4)
+    skin = g.items(g.doc, "nodes")[node].get("skin")
+    if skin is None:
+        return world[node]
+    skin = g.item("skins", skin, f"node {node} skin")
+    joints = g.items(skin, "joints")
+    if not joints:
+        raise g.fail(f"node {node} skin has no joints")
+    joint = g.integer(joints[0], f"node {node} skin joint", 0, len(world))
+    inverse_bind = np.eye(4)
+    if skin.get("inverseBindMatrices") is not None:
+        ibm = g.accessor(skin["inverseBindMatrices"], f"node {node} skin inverseBindMatrices", ("MAT4",), (_FLOAT,))
+        inverse_bind = ibm[0].astype(np.float64).reshape(4, 4).T  # column-major
+    return world[joint] @ inverse_bind
+
+
 def _mesh_nodes(g: _Doc) -> dict[int, int]:
     """The node of each mesh that a node uses; a mesh used by two nodes is an error naming it."""
     meshes = g.items(g.doc, "meshes")
@@ -560,7 +582,7 @@ def load_gltf(path: Path) -> Rig:
     for m in _rig_meshes(g):
         node = owner.get(m)
         name = _part_name(g, m, node, {r.name for r in read})
-        read.append(_read_part(g, m, node, world[node] if node is not None else np.eye(4), name))
+        read.append(_read_part(g, m, node, _mesh_world(g, node, world), name))
     return _assemble(read, doc, buffers, path)
 
 
