@@ -34,6 +34,7 @@ def demo():
     return ctjax.make_demo_scenario(resolution="coarse", n_mixes=2)
 
 
+@pytest.mark.slow
 def test_accuracy_on_demo(accuracy, demo, tmp_path):
     arrays = dict(demo.arrays())
     arrays["landmarks"] = accuracy.demo_landmarks(demo)  # the demo has none: inner eye corners 39 and 42
@@ -51,7 +52,13 @@ def test_accuracy_on_demo(accuracy, demo, tmp_path):
         for key in ("mean_single", "mean_mix", "mean_all", "worst_rmse", "ratio_to_eye"):
             assert math.isfinite(r[key]) and r[key] >= 0.0, (name, key, r[key])
         assert len(res["per_test"][name]) == 23 and all(math.isfinite(x) for x in res["per_test"][name])
-    assert res["methods"]["DT"]["n_worse_than_dt"] == 0
+    # DT's row against an independent transcription of the RMSE (the rough test inputs against the fine
+    # ones), and each method's "worse than DT" count recounted from the per-test errors
+    rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rough_test", "fine_test"))
+    dt = np.sqrt(((rough - fine) ** 2).sum(-1).mean(-1))
+    np.testing.assert_allclose(res["per_test"]["DT"], dt, rtol=1e-12)
+    for name, r in res["methods"].items():
+        assert r["n_worse_than_dt"] == int(np.sum(np.array(res["per_test"][name]) > dt)), name
     assert res["methods"]["CT auto 16 regions"]["mean_all"] < res["methods"]["DT"]["mean_all"]
 
     rows = (out / "accuracy.csv").read_text().splitlines()
@@ -70,3 +77,21 @@ def test_demo_eye_corners_are_the_lid_junctions(accuracy, demo):
     for eye, corner in (("eye_R", lm[39]), ("eye_L", lm[42])):
         xs = rest[np.asarray(scn.character.seams[eye]).ravel(), 0]
         assert xs.min() - 1.0 < rest[corner, 0] < xs.max() + 1.0  # at the end of that eye's opening
+
+
+def test_benchmarks_write_to_out_unless_save(monkeypatch, tmp_path, capsys):
+    """speed.py (re-rendering the committed run) writes its tables to benchmarks/out/ by default, never
+    to the tracked benchmarks/results/, and prints them beside the committed numbers (equal here)."""
+    speed = _load("speed")  # puts benchmarks/ on sys.path
+    import _common
+
+    committed = (BENCH / "results" / "speed.md").read_bytes()
+    monkeypatch.setattr(_common, "OUT", tmp_path / "out")
+    monkeypatch.setattr(_common, "RESULTS", tmp_path / "results")
+    assert speed.main(["--render", str(BENCH / "results" / "speed.json")]) == 0
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["scaling.png", "speed.md"]
+    assert not (tmp_path / "results").exists()
+    assert (BENCH / "results" / "speed.md").read_bytes() == committed
+    printed = capsys.readouterr().out
+    assert "| scenario | direct, cold per shape (ms) | 8.34 | 8.34 | 1.00× |" in printed
+    assert _common.output_dir(True) == tmp_path / "results" and (tmp_path / "results").is_dir()

@@ -43,10 +43,11 @@ which does not shrink where matched triangles rotate differently. The solve is t
 same-topology DT (the target's :class:`~ctjax._solve.PoissonSystem`). Default anchors, per pose: the
 target vertices whose corresponding source point is static, i.e. every source vertex with a non-zero
 barycentric weight moves less than 1e-6 × the pose's largest source displacement, held at the target's
-rest; in every connected component of the target without one, its least-moving vertex (the smallest
-such largest-weighted-vertex displacement). With identical meshes this is exactly the same-topology
-rule (each target vertex's point is its own source vertex), so the two transfers agree. (Anchoring the
-target vertices whose matched source *triangles* are all static would erode the static set by one ring.)
+rest (none at all: the least-moving vertex); a connected component of the target without one is
+placed by its attachment, as in the same-topology DT (:mod:`ctjax._solve.parts`). With identical
+meshes this is exactly the same-topology rule (each target vertex's point is its own source vertex),
+so the two transfers agree. (Anchoring the target vertices whose matched source *triangles* are all
+static would erode the static set by one ring.)
 
 Turned-over triangles: ``repair_flips=True`` re-solves the poses where the transfer turns a target
 triangle over (normal > 90° from rest) while none of its matched source triangles turns over in the
@@ -54,7 +55,7 @@ pose (:mod:`ctjax._pipelines.flips`); counts on a remeshed ICT face are in docs/
 
 Meshes: disconnected sources are accepted when every connected component has a marker (otherwise its
 position is undetermined: an error names the component); disconnected targets are fine (closest points
-do not care) and the transfer anchors each component as above. Non-manifold edges are accepted: the
+do not care) and the transfer places each component as above. Non-manifold edges are accepted: the
 triangles around such an edge are chained in index order as neighbours for the smoothness term.
 """
 
@@ -64,8 +65,6 @@ import dataclasses
 import functools
 import io
 import json
-import os
-import tempfile
 import time
 import types
 from collections.abc import Mapping, Sequence
@@ -82,9 +81,11 @@ from scipy.spatial import cKDTree
 
 from .._base import validate as check
 from .._base.errors import InputError
+from .._base.files import write_atomic
 from .._base.precision import default_dtype
 from .._geometry.gradients import deformation_gradients, rest_inverse
 from .._linalg.rotation import polar
+from .._solve.parts import attachment
 from .._solve.solve import solve
 from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
@@ -270,25 +271,18 @@ class Correspondence:
         counts = np.bincount(self.pairs[:, 1], minlength=len(self.target_triangles))
         return Coverage(float(self.direct.mean()), counts, self.direct.copy())
 
-    def save(self, path) -> Path:
-        """Write an ``.npz`` (no pickles), atomically: a temporary file in the same folder, then ``os.replace``."""
+    def save(self, path, *, force: bool = False) -> Path:
+        """Write an ``.npz`` (no pickles), atomically: a temporary file in the same folder, then ``os.replace``.
+        An existing file is replaced only with ``force=True`` (:class:`InputError` otherwise)."""
         path = Path(path)
+        if not force and (path.exists() or path.is_symlink()):
+            raise InputError(f"{path}: already exists; pass force=True to overwrite it")
         buf = io.BytesIO()
         arrays = {name: getattr(self, name) for name in self._ARRAYS}
         arrays["meta"] = np.array(json.dumps({"params": dict(self.params), "stats": dict(self.stats),
                                               "format": "ctjax.Correspondence/1"}))
         np.savez(buf, **arrays)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(buf.getvalue())
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return path
+        return write_atomic(path, buf.getvalue())
 
     @classmethod
     def load(cls, path) -> "Correspondence":
@@ -703,13 +697,9 @@ def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair
         static = moving < 1e-6 * jnp.max(norm, axis=1, keepdims=True)
         ids = jnp.arange(n_v)
 
-        def fallback(static_k, moving_k):
-            seg = functools.partial(jax.ops.segment_max, segment_ids=components, num_segments=n_components)
-            has = seg(static_k.astype(jnp.int32))[components] > 0
-            low = jax.ops.segment_min(moving_k, components, num_segments=n_components)[components]
-            first = jax.ops.segment_min(jnp.where(moving_k == low, ids, n_v), components,
-                                        num_segments=n_components)[components]
-            return static_k | (~has & (ids == first))
+        def fallback(static_k, moving_k):  # no static vertex at all: the least-moving one (a component
+            # without a static vertex is placed by the solve: ctjax._solve.parts)
+            return static_k | (~jnp.any(static_k) & (ids == jnp.argmin(moving_k)))
 
         mask = jax.vmap(fallback)(static, moving)
     else:
@@ -773,7 +763,8 @@ def deformation_transfer_corresponded(source_rest, source_poses, target_rest, ta
     counts = np.bincount(c.pairs[:, 1], minlength=len(tris))
     pair_w = 1.0 / counts[c.pairs[:, 1]]
     n_comp, comp = _components(tris.astype(np.int64), n_v)
-    system = PoissonSystem.assemble(jnp.asarray(tgt_rest), Topology.build(tris, n_v))
+    topo = Topology.build(tris, n_v)
+    system = PoissonSystem.assemble(jnp.asarray(tgt_rest), topo, attachment=attachment(tgt_rest, topo))
     support = c.source_triangles[c.vertex_triangle]
     args = (system, jnp.asarray(c.source_triangles), jnp.asarray(c.pairs[:, 0]), jnp.asarray(c.pairs[:, 1]),
             jnp.asarray(pair_w, dtype), jnp.asarray(support), jnp.asarray(c.vertex_weights, dtype),
