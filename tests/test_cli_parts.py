@@ -91,3 +91,20 @@ def test_transfer_on_some_parts_of_a_multi_object_rig(tmp_path):
         np.testing.assert_allclose(result[name][index], want, atol=1e-7)  # float32 file: measured 9.4e-9
     meta = json.loads((tmp_path / "out.glb.ctjax.json").read_text())
     assert meta["parts"] == ["mouth"] and meta["n_vertices"] == len(index)
+
+
+@pytest.mark.slow  # one DT compilation: ~20 s on the shared 2-core machine
+def test_dt_multi_object_onto_objects_listed_in_another_order(tmp_path):
+    """`ctjax dt head.glb character.glb`: the character's objects (no shape keys) in another order."""
+    from ctjax._pipelines.dt import deformation_transfer
+
+    src_path, _ = two_object_scene(tmp_path)
+    char_path = character(tmp_path)
+    out = tmp_path / "out.glb"
+    assert cli(["-q", "dt", str(src_path), str(char_path), "-o", str(out)]) == 0
+    result, char, src = load_rig(out), load_rig(char_path), load_rig(src_path)
+    assert result.parts == ("mouth", "head") and result.names == src.names
+    sub, index = char.select_parts(list(src.parts))  # the source's order: head, then mouth
+    assert index.tolist() == list(range(9, 25)) + list(range(9))
+    want = np.asarray(deformation_transfer(src.rest, src.shapes, sub.rest, sub.triangles))
+    np.testing.assert_allclose(result.shapes[:, index], want, atol=4e-7)  # float32 file: measured 3.7e-8
