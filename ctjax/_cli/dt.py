@@ -21,7 +21,14 @@ def run(args: argparse.Namespace) -> int:
     inputs += [a for a in (args.markers, args.correspondence) if a not in (None, "landmarks")]
     out = check_output(args.out, args.force, inputs, rig=True)
     corr_out = _check_correspondence_args(args, inputs)
-    src, tgt = load(args.source), load(args.target)
+    from .parts import expand_dt, restrict_pair
+
+    src, whole = load(args.source), load(args.target)
+    src, tgt, index = restrict_pair(args, src, args.source, whole, args.target)
+    if index is not None and (args.correspondence is not None or args.markers not in (None, "landmarks")):
+        raise CLIError(args.correspondence or args.markers, "marker and correspondence files number the whole rigs' "
+                                                            "vertices; they cannot be used on some parts only "
+                                                            "(use --markers landmarks, or files without parts)")
     if len(src) == 0:
         raise CLIError(args.source, "has no shapes to transfer")
     solver = resolve_solver(args.solver)
@@ -45,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         after = np.concatenate([r.after for r in repaired])
         say(args, f"flip repair: {int(before.sum())} triangles turned over by the transfer (not by the source) in "
                   f"{int(np.sum(before > 0))} shapes; {int(after.sum())} left")
-    save_rig(tgt.with_shapes(src.names, shapes), out, force=args.force)
+    save_rig(expand_dt(whole, index, list(src.names), shapes), out, force=args.force)
     say(args, f"wrote {out}: rest of {args.target} + {len(src)} transferred shapes")
     return 0
 

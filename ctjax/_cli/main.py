@@ -63,7 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.argv = argv
     if args.command is None:
         parser.print_usage(sys.stderr)
-        print(f"{PROG}: error: a command is required (dt, transfer, segment, eval or demo); see {PROG} --help",
+        print(f"{PROG}: error: a command is required (dt, transfer, segment, eval, info or demo); see {PROG} --help",
               file=sys.stderr)
         return 2
 

@@ -112,6 +112,23 @@ def _add_pair(p: argparse.ArgumentParser, *, required: bool) -> None:
                    help="levels of the automatic segmentation: up to 2^levels regions (default: 4)")
 
 
+def _part_list(text: str) -> list[str]:
+    names = [s.strip() for s in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"expected part names separated by commas, got {text!r}")
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"a part is named twice in {text!r}")
+    return names
+
+
+def _add_parts(p: argparse.ArgumentParser) -> None:
+    """``--parts NAME,NAME``: restrict a command to some parts (objects) of its rigs."""
+    p.add_argument("--parts", type=_part_list, metavar="NAME,NAME",
+                   help="work on these parts (objects) only; the other parts of the output keep their input "
+                        "(zero offsets for dt). Without it, two rigs whose parts differ but share names are "
+                        "matched on the shared parts (ctjax info FILE lists a file's parts)")
+
+
 def _add_dt(sub, shared) -> None:
     p = sub.add_parser("dt", parents=[shared.common, shared.solver, shared.force], formatter_class=FMT,
                        help="Deformation Transfer of a source rig's shapes onto a target neutral",
@@ -144,6 +161,7 @@ def _add_dt(sub, shared) -> None:
     p.add_argument("--repair-flips", action="store_true",
                    help="repair the triangles the transfer turns over (normal > 90° from rest) where the source "
                         "does not turn its triangle over, by reweighted re-solves (ctjax._pipelines.flips)")
+    _add_parts(p)
     p.set_defaults(command_module="dt")
 
 
@@ -177,6 +195,7 @@ def _add_transfer(sub, shared) -> None:
                         "held-out training shapes (slower: tens of seconds on a 6K-vertex face), or none (no "
                         "mapping: with --gain, the amplitude alone)")
     _add_manifest_options(p)
+    _add_parts(p)
     p.set_defaults(command_module="transfer")
 
 
@@ -205,6 +224,7 @@ def _add_segment(sub, shared) -> None:
     _add_pair(p, required=True)
     add_out(p, "FILE.png", "the picture to write", old="--png", required=True)
     p.add_argument("--save", metavar="FILE.npy", help="also write the final regions (one id per triangle)")
+    _add_parts(p)
     p.set_defaults(command_module="segment")
 
 
@@ -252,8 +272,23 @@ def _add_demo(sub, shared) -> None:
     p.set_defaults(command_module="demo")
 
 
+def _add_info(sub, shared) -> None:
+    p = sub.add_parser("info", parents=[shared.common], formatter_class=FMT,
+                       help="a rig file's parts, shapes and vertex counts",
+                       description="Read a rig (any format ctjax reads) and print its parts (objects), with their "
+                                   "vertices (after welding the vertices an exporter split at seams and hard edges, "
+                                   "and before: 'in file'), polygons and how many shapes move each; then the shape "
+                                   "names.",
+                       epilog=example("""
+                           ctjax info head.glb
+                           ctjax info character/ --json"""))
+    p.add_argument("file", metavar="RIG", help="the rig file or folder")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(command_module="info")
+
+
 #: the sub-command adders, in --help order; a new command adds one here.
-COMMANDS = (_add_dt, _add_transfer, _add_segment, _add_eval, _add_demo)
+COMMANDS = (_add_dt, _add_transfer, _add_segment, _add_eval, _add_info, _add_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,54 @@
+"""``ctjax info``: a rig file's parts (objects), shapes, and vertex counts before and after welding."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+__all__ = ["info_table", "run"]
+
+
+def info_table(rig: Any, path: str) -> dict[str, Any]:
+    """What ``ctjax info`` prints: per part its vertices, file vertices (before welding), polygons
+    and the shapes that move it; the shape names; the totals."""
+    from .._rigs.io import file_vertex_counts
+
+    counts = file_vertex_counts(rig)
+    first = rig.vertex_part[rig.polygons[:, 0]]
+    moving = rig.moving()
+    parts = []
+    for k, name in enumerate(rig.parts):
+        parts.append({"part": name, "vertices": int((rig.vertex_part == k).sum()),
+                      "file_vertices": None if counts is None else int(counts[k]),
+                      "polygons": int((first == k).sum()), "shapes_moving": int(moving[:, k].sum())})
+    return {"file": path, "vertices": rig.n_vertices,
+            "file_vertices": None if counts is None else int(sum(counts)),
+            "polygons": len(rig.polygons), "triangles": len(rig.triangles), "parts": parts,
+            "shapes": list(rig.names), "landmarks": len(rig.landmarks)}
+
+
+def _print_info(info: dict[str, Any]) -> None:
+    welded = ""
+    if info["file_vertices"] is not None and info["file_vertices"] != info["vertices"]:
+        welded = f" ({info['file_vertices']} in the file, {info['file_vertices'] - info['vertices']} welded)"
+    print(f"{info['file']}: {len(info['parts'])} part(s), {len(info['shapes'])} shape(s), {info['vertices']} "
+          f"vertices{welded}, {info['polygons']} polygons ({info['triangles']} triangles), "
+          f"{info['landmarks']} landmarks")
+    width = max(len("part"), *(len(p["part"]) for p in info["parts"]))
+    print(f"  {'part':<{width}}  {'vertices':>8}  {'in file':>8}  {'polygons':>8}  {'shapes moving it':>16}")
+    for p in info["parts"]:
+        in_file = "" if p["file_vertices"] is None else p["file_vertices"]
+        print(f"  {p['part']:<{width}}  {p['vertices']:>8}  {in_file:>8}  {p['polygons']:>8}  {p['shapes_moving']:>16}")
+    print(f"shapes: {', '.join(info['shapes']) if info['shapes'] else '(none)'}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from .._rigs.io import load_rig
+
+    info = info_table(load_rig(args.file), args.file)
+    if args.json:
+        print(json.dumps(info, indent=1))
+    else:
+        _print_info(info)
+    return 0
