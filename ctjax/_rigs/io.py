@@ -617,6 +617,22 @@ def _glb_bytes(rig: Rig, path: Path) -> bytes:
 
 
 # --------------------------------------------------------------------------------------------
+# FBX and .blend: through Blender (ctjax._rigs.blender, the optional bpy module)
+
+
+def _load_blender(path: Path) -> Rig:
+    from .blender import load_blender_rig
+
+    return load_blender_rig(path)
+
+
+def _blender_bytes(rig: Rig, path: Path) -> bytes:
+    from .blender import blender_rig_bytes
+
+    return blender_rig_bytes(rig, path)
+
+
+# --------------------------------------------------------------------------------------------
 # Dispatch and atomic writes
 
 
@@ -654,7 +670,8 @@ def load_rig(path: str | os.PathLike, *, face_area: str = "narrow") -> Rig:
     if not path.exists():
         raise _fail(path, "no such file or folder")
     readers: dict[str, Callable[[Path], Rig]] = {
-        ".glb": _load_gltf, ".gltf": _load_gltf, ".npz": _load_npz, ".obj": _load_obj_file}
+        ".glb": _load_gltf, ".gltf": _load_gltf, ".npz": _load_npz, ".obj": _load_obj_file,
+        ".fbx": _load_blender, ".blend": _load_blender}
     suffix = path.suffix.lower()
     if suffix not in readers:
         raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax reads {sorted(readers)} "
@@ -739,7 +756,8 @@ def save_rig(rig: Rig, path: str | os.PathLike, *, force: bool = False) -> Path:
     path = Path(path)
     suffix = path.suffix.lower()
     writers: dict[str, Callable[[Rig, Path], bytes]] = {".glb": _glb_bytes, ".npz": _npz_bytes,
-                                                        ".obj": _single_obj_bytes}
+                                                        ".obj": _single_obj_bytes, ".fbx": _blender_bytes,
+                                                        ".blend": _blender_bytes}
     if suffix == "":
         content: bytes | dict[str, bytes] = _obj_folder_files(rig, path)
     elif suffix in writers:
