@@ -61,10 +61,10 @@ def key_offsets(name: str, part: str, co: np.ndarray) -> np.ndarray | None:
     if name == "jawOpen":
         if part == "lashes":
             return None
-        lo = np.clip(-(z + 0.1), 0, None)  # below the middle only
+        lo = np.clip(z.min() + 0.5 * np.ptp(z) - z, 0, None)  # the bottom half of each piece only
         return np.stack([0 * x, 0.1 * lo, -0.4 * lo], -1)
     if name == "smile":
-        side = np.clip(np.abs(x) - 0.2, 0, None) * np.clip(-y, 0, None)  # the front corners only
+        side = np.clip(np.abs(x) - 0.3, 0, None) * np.clip(-y - 0.5, 0, None)  # the front corners only
         return np.stack([0.3 * side * np.sign(x), -0.1 * side, 0.5 * side], -1)
     if name == "blink":
         up = np.clip(z - z.min() - 0.6 * np.ptp(z), 0, None)  # the top of each piece only

@@ -218,8 +218,7 @@ def _new_scene(bpy: Any, rig: Rig) -> None:
         mesh.from_pydata(rig.rest[idx].tolist(), [], faces)
         obj = bpy.data.objects.new(name, mesh)
         bpy.context.scene.collection.objects.link(obj)
-        _write_keys(obj, rig.rest[idx], {k: s[idx] for k, s in zip(rig.names, rig.shapes)}, tuple(rig.names),
-                    Path(name))
+        _write_keys(obj, rig.rest[idx], {k: s[idx] for k, s in zip(rig.names, rig.shapes)}, (), Path(name))
 
 
 def blender_rig_bytes(rig: Rig, path: Path) -> bytes:

@@ -1,0 +1,126 @@
+"""Blender as a real client: scenes built in Blender (bpy), read by ctjax, transferred, written and
+read back by Blender. FBX and .blend go through ctjax's Blender reader/writer; glTF through
+Blender's own glTF exporter and importer. Skipped when bpy (``pip install "ctjax[blender]"``) is
+not importable, except the test of the error that names the extra."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from ctjax import RigError, deformation_transfer, load_rig, save_rig
+
+from _blender import KEYS, build_head, scene_state
+
+try:
+    import bpy
+except ImportError:
+    bpy = None
+
+needs_bpy = pytest.mark.skipif(bpy is None, reason='bpy not installed (pip install "ctjax[blender]")')
+
+#: World positions pass through Blender's float32 (and, for FBX, its axis conversion): measured at most
+#: 1.2e-7 on this head (coordinates up to ~2.5); 10x that.
+F32 = 1.2e-6
+VARIANTS = {"smooth": {}, "flat_uvs": dict(flat=True, uvs=True), "parented": dict(parented=True, uvs=True)}
+
+
+def _write_scene(path, kind):
+    if kind == "blend":
+        bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    else:
+        bpy.ops.export_scene.fbx(filepath=str(path), use_mesh_modifiers=False, bake_anim=False,
+                                 add_leaf_bones=False)
+
+
+def _read_scene(path, kind):
+    if kind == "blend":
+        bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+    else:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.ops.import_scene.fbx(filepath=str(path))
+    return scene_state(bpy)
+
+
+def _transfer(rig):
+    """A DT onto ``rig``'s rest from a stretched copy of it (a 'human' rig of another shape)."""
+    stretch = np.array([1.15, 1.0, 0.9])
+    poses = deformation_transfer(rig.rest * stretch, rig.shapes * stretch, rig.rest, rig.triangles)
+    return rig.with_shapes(rig.names, np.asarray(poses))
+
+
+def _assert_rig_is_scene(rig, state):
+    """``rig`` (world space, parts = objects) holds exactly the scene's rest and keys."""
+    assert set(rig.parts) == set(state)
+    for name in rig.parts:
+        idx, obj = rig.part_vertices(name), state[name]
+        np.testing.assert_allclose(rig.rest[idx], obj["rest"], atol=F32)
+        for key in rig.names:
+            want = obj["keys"].get(key, obj["rest"])  # a key missing on an object: zero offsets there
+            np.testing.assert_allclose(rig[key][idx], want, atol=F32, err_msg=f"{name}/{key}")
+
+
+@needs_bpy
+@pytest.mark.parametrize("kind", ["fbx", "blend"])
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_blender_scene_round_trip(tmp_path, kind, variant):
+    build_head(bpy, **VARIANTS[variant])
+    built = scene_state(bpy)
+    src = tmp_path / f"head.{kind}"
+    _write_scene(src, kind)
+    before = _read_scene(src, kind)  # what Blender itself reads back from its own file
+    rig = load_rig(src)
+    assert rig.parts == tuple(sorted(built)) and rig.names == KEYS
+    _assert_rig_is_scene(rig, before)
+    np.testing.assert_array_equal(rig.deltas[rig.index("jawOpen"), rig.part_vertices("lashes")], 0.0)
+
+    out = _transfer(rig)
+    assert np.abs(out.shapes - rig.shapes).max() > 1e-3  # the transfer changed the shapes
+    dst = save_rig(out, tmp_path / f"out.{kind}")
+    after = _read_scene(dst, kind)
+    assert src.read_bytes() == (tmp_path / f"head.{kind}").read_bytes()  # the input is untouched
+    assert set(after) == set(before)
+    for name, obj in after.items():
+        was = before[name]
+        np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
+        assert (obj["parent"], obj["materials"], obj["uvs"], obj["smooth"]) == \
+            (was["parent"], was["materials"], was["uvs"], was["smooth"])
+        assert sorted(obj["keys"]) == sorted(was["keys"])  # lashes still without jawOpen
+        np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
+    _assert_rig_is_scene(out, after)
+
+
+@needs_bpy
+def test_rig_without_blender_layout_becomes_a_new_scene(tmp_path):
+    build_head(bpy)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "head.blend"))
+    rig = load_rig(tmp_path / "head.blend")
+    save_rig(rig, tmp_path / "head.npz")
+    plain = load_rig(tmp_path / "head.npz")  # parts kept, no Blender layout
+    assert plain.layout is None and plain.parts == rig.parts
+    dst = save_rig(plain, tmp_path / "new.fbx")
+    state = _read_scene(dst, "fbx")
+    assert sorted(state) == sorted(rig.parts)
+    for obj in state.values():
+        np.testing.assert_allclose(obj["matrix"], np.eye(4), atol=F32)
+    assert sorted(state["lashes"]["keys"]) == ["blink", "smile"]  # no key where the shape does not move it
+    _assert_rig_is_scene(plain, state)
+
+
+@needs_bpy
+def test_unreadable_fbx_is_a_one_line_error(tmp_path):
+    bad = tmp_path / "broken.fbx"
+    bad.write_bytes(b"Kaydara FBX Binary  \x00\x1a\x00" + b"\x00" * 40)
+    with pytest.raises(RigError, match="broken.fbx") as e:
+        load_rig(bad)
+    assert "\n" not in str(e.value)
+
+
+def test_without_bpy_the_error_names_the_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "bpy", None)  # import bpy now raises ImportError
+    path = tmp_path / "head.fbx"
+    path.write_bytes(b"not read")
+    with pytest.raises(RigError, match=r'head\.fbx.*pip install "ctjax\[blender\]"'):
+        load_rig(path)
