@@ -124,3 +124,70 @@ def test_without_bpy_the_error_names_the_extra(tmp_path, monkeypatch):
     path.write_bytes(b"not read")
     with pytest.raises(RigError, match=r'head\.fbx.*pip install "ctjax\[blender\]"'):
         load_rig(path)
+
+
+#: Blender's Z-up world to glTF's Y-up (what its glTF exporter and importer convert): (x, y, z) -> (x, z, -y).
+Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+
+
+def _assert_scene_is_rig_split(rig, state):
+    """Like :func:`_assert_rig_is_scene` for a glTF rig (Y-up) and a Blender scene whose vertices are
+    split (seams, flat faces): each scene vertex is matched to the rig vertex of its part at the same
+    rest position."""
+    from scipy.spatial import cKDTree
+
+    assert set(rig.parts) == set(state)
+    for name in rig.parts:
+        idx, obj = rig.part_vertices(name), state[name]
+        dist, near = cKDTree(rig.rest[idx]).query(obj["rest"] @ Z_UP_TO_Y_UP.T)
+        assert dist.max() < F32, name
+        for key in rig.names:
+            want = rig[key][idx][near]
+            got = obj["keys"].get(key, obj["rest"]) @ Z_UP_TO_Y_UP.T
+            np.testing.assert_allclose(got, want, atol=F32, err_msg=f"{name}/{key}")
+
+
+def _import_gltf(path):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(path))
+    return scene_state(bpy)
+
+
+@needs_bpy
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_blender_gltf_round_trip(tmp_path, variant):
+    build_head(bpy, **VARIANTS[variant])
+    src = tmp_path / "head.glb"
+    bpy.ops.export_scene.gltf(filepath=str(src), export_format="GLB", export_morph=True)
+    before = _import_gltf(src)  # Blender's own reading of its export: the split vertices
+    rig = load_rig(src)
+    assert set(rig.parts) == set(before) and rig.names == KEYS
+    built_counts = {"head": 52, "mouth": 32, "eyes": 40, "lashes": 12}  # the Blender meshes' vertices
+    assert {p: len(rig.part_vertices(p)) for p in rig.parts} == built_counts  # welded back
+    _assert_scene_is_rig_split(rig, before)
+
+    out = _transfer(rig)
+    dst = save_rig(out, tmp_path / "out.glb")
+    after = _import_gltf(dst)
+    assert set(after) == set(before)
+    for name, obj in after.items():
+        was = before[name]
+        np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
+        assert (obj["parent"], obj["materials"], obj["uvs"], obj["smooth"]) == \
+            (was["parent"], was["materials"], was["uvs"], was["smooth"])
+        assert set(was["keys"]) <= set(obj["keys"])
+        for extra in set(obj["keys"]) - set(was["keys"]):  # see test_blender_gltf_missing_key_stays_missing
+            np.testing.assert_allclose(obj["keys"][extra], obj["rest"], atol=F32)
+        np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
+    _assert_scene_is_rig_split(out, after)
+
+
+@needs_bpy
+@pytest.mark.xfail(strict=True, reason="the glTF writer gives every part every shape: lashes gains a "
+                                       "zero jawOpen target that Blender did not write")
+def test_blender_gltf_missing_key_stays_missing(tmp_path):
+    build_head(bpy)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "head.glb"), export_format="GLB", export_morph=True)
+    rig = load_rig(tmp_path / "head.glb")
+    save_rig(rig.with_shapes(rig.names, rig.rest + 2 * rig.deltas), tmp_path / "out.glb")
+    assert sorted(_import_gltf(tmp_path / "out.glb")["lashes"]["keys"]) == ["blink", "smile"]
