@@ -44,8 +44,11 @@ def _read_scene(path, kind):
     return scene_state(bpy)
 
 
-def _transfer(rig):
-    """A DT onto ``rig``'s rest from a stretched copy of it (a 'human' rig of another shape)."""
+def _transfer(rig, dt):
+    """New shapes for ``rig``: a DT onto its rest from a stretched copy of it (a 'human' rig of another
+    shape), or (``dt=False``, no JAX compile) a sculpt that makes every shape 1.5x stronger."""
+    if not dt:
+        return rig.with_shapes(rig.names, rig.rest + 1.5 * rig.deltas)
     stretch = np.array([1.15, 1.0, 0.9])
     poses = deformation_transfer(rig.rest * stretch, rig.shapes * stretch, rig.rest, rig.triangles)
     return rig.with_shapes(rig.names, np.asarray(poses))
@@ -65,7 +68,7 @@ def _assert_rig_is_scene(rig, state):
 @needs_bpy
 @pytest.mark.parametrize("kind", ["fbx", "blend"])
 @pytest.mark.parametrize("variant", list(VARIANTS))
-def test_blender_scene_round_trip(tmp_path, kind, variant):
+def test_blender_scene_round_trip(tmp_path, kind, variant, dt=False):
     build_head(bpy, **VARIANTS[variant])
     built = scene_state(bpy)
     src = tmp_path / f"head.{kind}"
@@ -76,7 +79,7 @@ def test_blender_scene_round_trip(tmp_path, kind, variant):
     _assert_rig_is_scene(rig, before)
     np.testing.assert_array_equal(rig.deltas[rig.index("jawOpen"), rig.part_vertices("lashes")], 0.0)
 
-    out = _transfer(rig)
+    out = _transfer(rig, dt)
     assert np.abs(out.shapes - rig.shapes).max() > 1e-3  # the transfer changed the shapes
     dst = save_rig(out, tmp_path / f"out.{kind}")
     after = _read_scene(dst, kind)
@@ -155,7 +158,7 @@ def _import_gltf(path):
 
 @needs_bpy
 @pytest.mark.parametrize("variant", list(VARIANTS))
-def test_blender_gltf_round_trip(tmp_path, variant):
+def test_blender_gltf_round_trip(tmp_path, variant, dt=False):
     build_head(bpy, **VARIANTS[variant])
     src = tmp_path / "head.glb"
     bpy.ops.export_scene.gltf(filepath=str(src), export_format="GLB", export_morph=True)
@@ -166,7 +169,7 @@ def test_blender_gltf_round_trip(tmp_path, variant):
     assert {p: len(rig.part_vertices(p)) for p in rig.parts} == built_counts  # welded back
     _assert_scene_is_rig_split(rig, before)
 
-    out = _transfer(rig)
+    out = _transfer(rig, dt)
     dst = save_rig(out, tmp_path / "out.glb")
     after = _import_gltf(dst)
     assert set(after) == set(before)
@@ -191,3 +194,14 @@ def test_blender_gltf_missing_key_stays_missing(tmp_path):
     rig = load_rig(tmp_path / "head.glb")
     save_rig(rig.with_shapes(rig.names, rig.rest + 2 * rig.deltas), tmp_path / "out.glb")
     assert sorted(_import_gltf(tmp_path / "out.glb")["lashes"]["keys"]) == ["blink", "smile"]
+
+
+@needs_bpy
+@pytest.mark.slow  # one JAX compile of the DT (~5 s of CPU)
+def test_blender_dt_round_trips(tmp_path):
+    """The same round trips with a real Deformation Transfer as the ctjax step, on the parented head."""
+    for kind in ("fbx", "blend", "gltf"):
+        (tmp_path / kind).mkdir()
+    test_blender_scene_round_trip(tmp_path / "fbx", "fbx", "parented", dt=True)
+    test_blender_scene_round_trip(tmp_path / "blend", "blend", "parented", dt=True)
+    test_blender_gltf_round_trip(tmp_path / "gltf", "parented", dt=True)

@@ -347,7 +347,7 @@ def _npz_bytes(rig: Rig, path: Path) -> bytes:
 
 
 # --------------------------------------------------------------------------------------------
-# FBX and .blend: through Blender (ctjax._rigs.blender, the optional bpy module)
+# FBX and .blend through Blender (ctjax._rigs.blender, bpy), USD (ctjax._rigs.usd, usd-core): optional extras
 
 
 def _load_blender(path: Path) -> Rig:
@@ -360,6 +360,18 @@ def _blender_bytes(rig: Rig, path: Path) -> bytes:
     from .blender import blender_rig_bytes
 
     return blender_rig_bytes(rig, path)
+
+
+def _load_usd(path: Path) -> Rig:
+    from .usd import load_usd
+
+    return load_usd(path)
+
+
+def _usd_bytes(rig: Rig, path: Path) -> bytes:
+    from .usd import usd_bytes
+
+    return usd_bytes(rig, path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -401,7 +413,7 @@ def load_rig(path: str | os.PathLike, *, face_area: str = "narrow") -> Rig:
         raise _fail(path, "no such file or folder")
     readers: dict[str, Callable[[Path], Rig]] = {
         ".glb": load_gltf, ".gltf": load_gltf, ".npz": _load_npz, ".obj": _load_obj_file,
-        ".fbx": _load_blender, ".blend": _load_blender}
+        ".fbx": _load_blender, ".blend": _load_blender, ".usd": _load_usd, ".usda": _load_usd, ".usdc": _load_usd}
     suffix = path.suffix.lower()
     if suffix not in readers:
         raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax reads {sorted(readers)} "
@@ -487,7 +499,8 @@ def save_rig(rig: Rig, path: str | os.PathLike, *, force: bool = False) -> Path:
     suffix = path.suffix.lower()
     writers: dict[str, Callable[[Rig, Path], bytes]] = {".glb": gltf_bytes, ".gltf": gltf_bytes, ".npz": _npz_bytes,
                                                         ".obj": _single_obj_bytes, ".fbx": _blender_bytes,
-                                                        ".blend": _blender_bytes}
+                                                        ".blend": _blender_bytes, ".usd": _usd_bytes,
+                                                        ".usda": _usd_bytes, ".usdc": _usd_bytes}
     if suffix == "":
         content: bytes | dict[str, bytes] = _obj_folder_files(rig, path)
     elif suffix in writers:
