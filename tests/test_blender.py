@@ -9,10 +9,9 @@ import sys
 
 import numpy as np
 import pytest
+from _blender import KEYS, build_head, scene_state
 
 from ctjax import RigError, deformation_transfer, load_rig, save_rig
-
-from _blender import KEYS, build_head, scene_state
 
 try:
     import bpy

@@ -10,11 +10,10 @@ import sys
 
 import numpy as np
 import pytest
+from _blender import key_offsets, sphere, torus
 
 from ctjax import RigError, load_rig, save_rig
 from ctjax._rigs.rig import Rig
-
-from _blender import key_offsets, sphere, torus
 
 try:
     from pxr import Gf, Sdf, Usd, UsdGeom, UsdSkel, UsdValidation, Vt
