@@ -525,8 +525,8 @@ def case_gltf_missing_bin(tmp_path):
 
 
 def case_unknown_extension(tmp_path):
-    (tmp_path / "rig.fbx").write_bytes(b"Kaydara FBX Binary")
-    return tmp_path / "rig.fbx", "rig.fbx", "unknown rig file extension"
+    (tmp_path / "rig.ma").write_bytes(b"//Maya ASCII 2024 scene")  # .fbx is read through Blender
+    return tmp_path / "rig.ma", "rig.ma", "unknown rig file extension"
 
 
 def case_missing_file(tmp_path):

@@ -5,7 +5,8 @@ Reading (:func:`load_blender_rig`) opens the file in Blender's own importer (FBX
 object's own (Blender meshes are not split at seams or hard edges), moved to world space by the
 object's ``matrix_world`` (parents included). The shapes are the union of the objects' shape-key
 names (the reference key, usually ``Basis``, is the rest), in order of first appearance; an object
-without a key of that name has zero offsets there. Modifiers are not applied.
+without a key of that name has zero offsets there. Modifiers are not applied. FBX is binary FBX
+(Blender's importer does not read ASCII FBX).
 
 Writing (:func:`blender_rig_bytes`) of a rig read from an FBX or ``.blend`` file reopens that file
 and replaces only the shape keys: every object keeps its name, transform, mesh, UVs and
@@ -81,7 +82,8 @@ def _open_scene(bpy: Any, path: Path, kind: str) -> None:
             bpy.ops.import_scene.fbx(filepath=str(path))
     except (RuntimeError, ValueError, TypeError, AttributeError) as e:  # Blender reports bad files as these
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise RigError(f"{path}: Blender cannot read it as a {kind.upper()} file ({first})") from None
+        raise RigError(f"{path}: Blender cannot read it as {'a .blend' if kind == 'blend' else 'an FBX'} file "
+                       f"({first})") from None
 
 
 def _mesh_objects(bpy: Any) -> list[Any]:
