@@ -204,3 +204,35 @@ def test_blender_dt_round_trips(tmp_path):
     test_blender_scene_round_trip(tmp_path / "fbx", "fbx", "parented", dt=True)
     test_blender_scene_round_trip(tmp_path / "blend", "blend", "parented", dt=True)
     test_blender_gltf_round_trip(tmp_path / "gltf", "parented", dt=True)
+
+
+@needs_bpy
+@pytest.mark.slow  # a DT through the CLI (its own JAX compile)
+def test_cli_dt_from_fbx_onto_a_blend_character(tmp_path, capfd):
+    """``ctjax dt human.fbx character.blend -o out.blend``: the character (the same objects, no keys,
+    another shape) gets the human's keys; its objects, transforms and materials stay; Blender's own
+    chatter stays out of the terminal."""
+    from ctjax._cli.main import main
+
+    build_head(bpy, uvs=True, parented=True)
+    _write_scene(tmp_path / "human.fbx", "fbx")
+    for obj in bpy.context.scene.objects:
+        obj.shape_key_clear()
+        for v in obj.data.vertices:
+            v.co.x *= 1.2
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "character.blend"))
+    before = scene_state(bpy)
+    capfd.readouterr()
+    assert main(["dt", str(tmp_path / "human.fbx"), str(tmp_path / "character.blend"),
+                 "-o", str(tmp_path / "out.blend")]) == 0
+    printed = capfd.readouterr()
+    assert "wrote" in printed.err + printed.out and "FBX" not in printed.out + printed.err
+    after = _read_scene(tmp_path / "out.blend", "blend")
+    assert set(after) == set(before)
+    for name, obj in after.items():
+        assert sorted(obj["keys"]) == sorted(set(KEYS) - ({"jawOpen"} if name == "lashes" else set()))
+        np.testing.assert_allclose(obj["matrix"], before[name]["matrix"], atol=F32)
+        np.testing.assert_allclose(obj["rest"], before[name]["rest"], atol=F32)
+        assert (obj["parent"], obj["materials"]) == (before[name]["parent"], before[name]["materials"])
+    out = load_rig(tmp_path / "out.blend")
+    assert np.abs(out.deltas).max() > 0.05  # the keys moved the character

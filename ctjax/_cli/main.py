@@ -63,7 +63,7 @@ __all__ = ["main"]
 PROG = "ctjax"
 _SIDECAR_IN_FOLDER = "ctjax.json"
 _SIDECAR_SUFFIX = ".ctjax.json"
-_RIG_OUTPUTS = (".glb", ".npz")  # and "" (an OBJ folder); a single .obj holds no shapes
+_RIG_OUTPUTS = (".glb", ".gltf", ".npz", ".fbx", ".blend", ".usd", ".usda", ".usdc")  # and "" (an OBJ folder)
 _REST_TOLERANCE = 1e-6
 
 
@@ -130,8 +130,8 @@ def _check_output(path: str | Path, force: bool, inputs: Sequence[str | Path], *
         if ext == ".obj":
             raise CLIError(path, "a single .obj holds only a rest mesh, not shapes; write a .glb, a .npz or "
                                  "an OBJ folder (a path without extension)")
-        raise CLIError(path, f"unknown rig file extension {path.suffix!r}; ctjax writes .glb and .npz files and "
-                             "OBJ folders (a path without extension)")
+        raise CLIError(path, f"unknown rig file extension {path.suffix!r}; ctjax writes {', '.join(_RIG_OUTPUTS)} "
+                             "files and OBJ folders (a path without extension)")
     if suffix is not None and ext != suffix:
         raise CLIError(path, f"expected a {suffix} file name")
     for inp in inputs:

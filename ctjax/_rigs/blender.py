@@ -22,9 +22,14 @@ current scene (do not call these from inside an interactive Blender session with
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import dataclasses
+import io
 import os
+import sys
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -59,10 +64,36 @@ class BlenderLayout:
     keys: tuple[tuple[str, ...], ...]
 
 
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """Blender's own chatter (its import banner, "FBX export starting...", "Read blend:") silenced:
+    it prints from C (file descriptors 1 and 2) and from Python (``sys.stdout``/``sys.stderr``).
+    Its errors still reach us as exceptions."""
+    libc = ctypes.CDLL(None)
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    saved = [os.dup(1), os.dup(2)]
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        os.dup2(null, 2)
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            yield
+    finally:
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        libc.fflush(None)
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, null):
+            os.close(fd)
+
+
 def _bpy(path: Path | str) -> Any:
     """The ``bpy`` module, or a RigError naming the file and the extra to install."""
     try:
-        import bpy
+        with _quiet():
+            import bpy
     except ImportError as e:
         raise RigError(f"{path}: FBX and .blend files are read and written through Blender's Python module "
                        f"bpy, which is not installed ({e}); install it with: pip install \"ctjax[blender]\" "
@@ -75,11 +106,12 @@ def _open_scene(bpy: Any, path: Path, kind: str) -> None:
     if not path.is_file():
         raise RigError(f"{path}: no such file")
     try:
-        if kind == "blend":
-            bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False, use_scripts=False)
-        else:
-            bpy.ops.wm.read_factory_settings(use_empty=True)
-            bpy.ops.import_scene.fbx(filepath=str(path))
+        with _quiet():
+            if kind == "blend":
+                bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False, use_scripts=False)
+            else:
+                bpy.ops.wm.read_factory_settings(use_empty=True)
+                bpy.ops.import_scene.fbx(filepath=str(path))
     except (RuntimeError, ValueError, TypeError, AttributeError) as e:  # Blender reports bad files as these
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise RigError(f"{path}: Blender cannot read it as {'a .blend' if kind == 'blend' else 'an FBX'} file "
@@ -210,7 +242,8 @@ def _write_back(bpy: Any, rig: Rig, layout: BlenderLayout, where: Path) -> None:
 
 def _new_scene(bpy: Any, rig: Rig) -> None:
     """A fresh scene with one mesh object per part of ``rig``, vertices at their world positions."""
-    bpy.ops.wm.read_factory_settings(use_empty=True)
+    with _quiet():
+        bpy.ops.wm.read_factory_settings(use_empty=True)
     slices = _part_slices(rig)
     for name, idx in zip(rig.parts, slices):
         local = np.full(rig.n_vertices, -1, np.int64)
@@ -240,10 +273,11 @@ def blender_rig_bytes(rig: Rig, path: Path) -> bytes:
     with tempfile.TemporaryDirectory(prefix="ctjax-blender-") as tmp:
         out = Path(tmp) / f"out.{kind}"
         try:
-            if kind == "blend":
-                bpy.ops.wm.save_as_mainfile(filepath=str(out), copy=True, compress=True)
-            else:
-                bpy.ops.export_scene.fbx(filepath=str(out), **_FBX_EXPORT)
+            with _quiet():
+                if kind == "blend":
+                    bpy.ops.wm.save_as_mainfile(filepath=str(out), copy=True, compress=True)
+                else:
+                    bpy.ops.export_scene.fbx(filepath=str(out), **_FBX_EXPORT)
         except RuntimeError as e:
             raise RigError(f"{path}: Blender could not write it ({str(e).strip().splitlines()[0]})") from None
         return out.read_bytes()
