@@ -49,7 +49,7 @@ from jaxtyping import Float, Int
 
 from .common import fail, read_bytes
 from .rig import Rig, triangulate
-from .weld import WELD_TOLERANCE, weld_map
+from .weld import WELD_TOLERANCE, overshared_vertices, unweld, weld_map
 
 __all__ = ["GltfLayout", "gltf_bytes", "load_gltf"]
 
@@ -299,7 +299,7 @@ def _mesh_nodes(g: _Doc) -> dict[int, int]:
     meshes = g.items(g.doc, "meshes")
     owner: dict[int, int] = {}
     for i, node in enumerate(g.items(g.doc, "nodes")):
-        if node.get("mesh") is None:
+        if g.obj(node, f"node {i}").get("mesh") is None:
             continue
         m = g.integer(node["mesh"], f"node {i} mesh", 0, len(meshes))
         if m in owner:
@@ -409,9 +409,10 @@ def _read_mesh(g: _Doc, m: int) -> tuple[np.ndarray, np.ndarray, list[_Prim], tu
         d = np.zeros((n_targets, *pos.shape))
         for j, t in enumerate(targets):
             if g.obj(t, f"{pw} target {j}").get("POSITION") is not None:
-                d[j] = g.vectors(t["POSITION"], f"{pw} target {j} POSITION", True)
-                if len(d[j]) != len(pos):
-                    raise g.fail(f"{pw}: target {j} has {len(d[j])} positions, the primitive has {len(pos)}")
+                dj = g.vectors(t["POSITION"], f"{pw} target {j} POSITION", True)
+                if len(dj) != len(pos):
+                    raise g.fail(f"{pw}: target {j} has {len(dj)} positions, the primitive has {len(pos)}")
+                d[j] = dj
         rest.append(pos)
         deltas.append(d)
         out.append(_Prim(k, start, len(pos), _readonly(tri)))
@@ -477,23 +478,35 @@ class _ReadPart:
     labels: tuple[tuple[str, ...], np.ndarray] | None  # ctjaxParts of a ctjax single-mesh file
 
 
+def _apply(linear: Float[np.ndarray, "3 3"], x: Float[np.ndarray, "... 3"]) -> Float[np.ndarray, "... 3"]:
+    """``x @ linear.T`` (einsum: BLAS is slow on (millions, 3) @ (3, 3)); ``x`` itself for the identity."""
+    return x if np.array_equal(linear, np.eye(3)) else np.einsum("...j,ij->...i", x, linear)
+
+
 def _read_part(g: _Doc, m: int, node: int | None, world: np.ndarray, name: str) -> _ReadPart:
     rest, deltas, prims, names = _read_mesh(g, m)
     mesh = g.item("meshes", m, f"mesh {m}")
     extras = mesh.get("extras") if isinstance(mesh.get("extras"), dict) else {}
     linear = world[:3, :3]
     det = float(np.linalg.det(linear))
-    if not abs(det) > 1e-300 or not np.isfinite(det):
+    if not abs(det) > 1e-12 * np.linalg.norm(linear) ** 3:  # relative: a zero scale on some axis
         raise g.fail(f"mesh {m} ({name!r}): its node's transform is singular (determinant {det:g})")
-    w_rest = rest @ linear.T + world[:3, 3]
-    w_deltas = deltas @ linear.T
+    w_rest = _apply(linear, rest) + world[:3, 3]
+    w_deltas = _apply(linear, deltas)
     tris = np.concatenate([p.triangles + p.start for p in prims])
     exact = extras.get("ctjaxWeld") is False
     used = np.ones(len(rest), bool) if exact else np.bincount(tris.ravel(), minlength=len(rest)) > 0
-    to_rig, n_weld = weld_map(w_rest, w_rest[None] + w_deltas, used, 0.0 if exact else WELD_TOLERANCE)
+    to_rig, n_weld = weld_map(w_rest, w_deltas, used, 0.0 if exact else WELD_TOLERANCE)
+    stored = _stored_polygons(extras, tris)
+    polygons = _map_polygons(stored, to_rig, det < 0)
+    for _ in range(4):  # welding must not join surfaces that only touch
+        touching = overshared_vertices(polygons) if len(polygons) else np.zeros(0, np.int64)
+        if exact or not touching.size:
+            break
+        to_rig, n_weld = unweld(to_rig, touching)
+        polygons = _map_polygons(stored, to_rig, det < 0)
     first = np.flatnonzero(to_rig >= 0)
     first = first[np.unique(to_rig[first], return_index=True)[1]]  # one file vertex per rig vertex
-    polygons = _map_polygons(_stored_polygons(extras, tris), to_rig, det < 0)
     marks = extras.get("ctjaxLandmarks")
     landmarks = {}
     if isinstance(marks, dict):
@@ -682,7 +695,7 @@ def _local_offsets(g: _Doc, rig: Rig, part: _Part) -> tuple[np.ndarray, np.ndarr
     mapped = part.to_rig >= 0
     ids = part.to_rig[mapped]
     local = np.zeros((len(rig), len(rest), 3))
-    local[:, mapped] = (rig.shapes[:, ids] - rig.rest[ids]) @ np.linalg.inv(part.linear).T
+    local[:, mapped] = _apply(np.linalg.inv(part.linear), rig.shapes[:, ids] - rig.rest[ids])
     for j, name in enumerate(rig.names):
         if name in part.target_names:
             local[j, ~mapped] = old[part.target_names.index(name)][~mapped]
@@ -691,49 +704,64 @@ def _local_offsets(g: _Doc, rig: Rig, part: _Part) -> tuple[np.ndarray, np.ndarr
 
 def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> None:
     if "weights" in obj or not old:
-        before = dict(zip(old, obj.get("weights") or []))
-        obj["weights"] = [float(before.get(n, 0.0)) for n in new]
+        weights = obj.get("weights") if isinstance(obj.get("weights"), list) else []
+        before = {n: float(v) for n, v in zip(old, weights) if isinstance(v, (int, float)) and not isinstance(v, bool)}
+        obj["weights"] = [before.get(n, 0.0) for n in new]
+
+
+def _part_names(rig: Rig, part: _Part, local: np.ndarray) -> tuple[str, ...]:
+    """The targets a part is written with: the input's (those the rig still has), then the rig's
+    other shapes that move this part (all of them if the input had no targets)."""
+    kept = [n for n in part.target_names if n in rig.names]
+    moving = np.abs(local).max(axis=(1, 2)) > 0 if local.size else np.zeros(len(rig), bool)
+    added = [n for j, n in enumerate(rig.names)
+             if n not in part.target_names and (moving[j] or not part.target_names)]
+    return tuple(kept + added)
 
 
 def _write_part(g: _Doc, w: _Writer, rig: Rig, part: _Part) -> None:
     mesh = w.doc["meshes"][part.mesh]
     rest, local = _local_offsets(g, rig, part)
-    same = part.target_names == rig.names
+    names = _part_names(rig, part, local)
+    local = local[[rig.names.index(n) for n in names]]
+    same = names == part.target_names
     prims = mesh["primitives"]
     had_normals = any("NORMAL" in t for p in prims for t in (p.get("targets") or []))
     for p in part.prims:
         prim, sl = prims[p.index], slice(p.start, p.start + p.count)
-        targets = prim.get("targets") or []
         normals = had_normals or (not part.target_names and "NORMAL" in (prim.get("attributes") or {}))
-        nd = _normal_offsets(rest[sl], local[:, sl], p.triangles) if normals and len(rig) else None
+        nd = _normal_offsets(rest[sl], local[:, sl], p.triangles) if normals and names else None
         if same:
-            for j, t in enumerate(targets):
+            for j, t in enumerate(prim.get("targets") or []):
                 t["POSITION"] = w.put(t.get("POSITION"), local[j, sl], bounds=True)
                 if "NORMAL" in t and nd is not None:
                     t["NORMAL"] = w.put(t["NORMAL"], nd[j], bounds=False)
         else:
             prim["targets"] = [{"POSITION": w.new(local[j, sl], True),
-                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})} for j in range(len(rig))]
-    read = {p.index for p in part.prims}
+                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})} for j in range(len(names))]
     if not same:
-        for k, prim in enumerate(prims):  # points and lines: every primitive needs as many targets
-            if k not in read:
-                count = w.doc["accessors"][prim["attributes"]["POSITION"]]["count"]
-                zero = w.new(np.zeros((count, 3)), True) if len(rig) else None
-                prim["targets"] = [{"POSITION": zero} for _ in rig.names]
-        for prim in prims:
-            if not prim.get("targets"):
-                prim.pop("targets", None)
-        _retarget_weights(mesh, part.target_names, rig.names)
-        for node in w.doc.get("nodes") or []:
-            if node.get("mesh") == part.mesh and "weights" in node:
-                _retarget_weights(node, part.target_names, rig.names)
-        mesh.setdefault("extras", {})
-        if not isinstance(mesh["extras"], dict):
-            mesh["extras"] = {}
-        mesh["extras"]["targetNames"] = list(rig.names)
-        if not len(rig):
-            mesh.pop("weights", None)
+        _retarget_mesh(w, part, mesh, names)
+
+
+def _retarget_mesh(w: _Writer, part: _Part, mesh: dict, names: tuple[str, ...]) -> None:
+    """After a part's targets were rebuilt: the other primitives, the weights and targetNames follow."""
+    read = {p.index for p in part.prims}
+    for k, prim in enumerate(mesh["primitives"]):  # points and lines: every primitive needs as many targets
+        if k not in read:
+            count = w.doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+            zero = w.new(np.zeros((count, 3)), True) if names else None
+            prim["targets"] = [{"POSITION": zero} for _ in names]
+        if not prim.get("targets"):
+            prim.pop("targets", None)
+    _retarget_weights(mesh, part.target_names, names)
+    for node in w.doc.get("nodes") or []:
+        if node.get("mesh") == part.mesh and "weights" in node:
+            _retarget_weights(node, part.target_names, names)
+    if not isinstance(mesh.get("extras"), dict):
+        mesh["extras"] = {}
+    mesh["extras"]["targetNames"] = list(names)
+    if not names:
+        mesh.pop("weights", None)
 
 
 def _write_back(rig: Rig, layout: GltfLayout, path: Path) -> tuple[dict, bytearray]:
