@@ -177,22 +177,14 @@ def test_blender_gltf_round_trip(tmp_path, variant, dt=False):
         np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
         assert (obj["parent"], obj["materials"], obj["uvs"], obj["smooth"]) == \
             (was["parent"], was["materials"], was["uvs"], was["smooth"])
-        assert set(was["keys"]) <= set(obj["keys"])
-        for extra in set(obj["keys"]) - set(was["keys"]):  # see test_blender_gltf_missing_key_stays_missing
-            np.testing.assert_allclose(obj["keys"][extra], obj["rest"], atol=F32)
+        extra = set(obj["keys"]) - set(was["keys"])
+        # lashes still without jawOpen; after a DT the glTF writer keeps a target whose offsets are
+        # solver noise (it drops only exact zeros), which must then be zero to float32 rounding.
+        assert set(was["keys"]) <= set(obj["keys"]) and (dt or not extra)
+        for key in extra:
+            np.testing.assert_allclose(obj["keys"][key], obj["rest"], atol=F32)
         np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
     _assert_scene_is_rig_split(out, after)
-
-
-@needs_bpy
-@pytest.mark.xfail(strict=True, reason="the glTF writer gives every part every shape: lashes gains a "
-                                       "zero jawOpen target that Blender did not write")
-def test_blender_gltf_missing_key_stays_missing(tmp_path):
-    build_head(bpy)
-    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "head.glb"), export_format="GLB", export_morph=True)
-    rig = load_rig(tmp_path / "head.glb")
-    save_rig(rig.with_shapes(rig.names, rig.rest + 2 * rig.deltas), tmp_path / "out.glb")
-    assert sorted(_import_gltf(tmp_path / "out.glb")["lashes"]["keys"]) == ["blink", "smile"]
 
 
 @needs_bpy
