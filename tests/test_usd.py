@@ -116,6 +116,7 @@ def _api_stage(path):
                 shape.CreatePointIndicesAttr().Set(Vt.IntArray.FromNumpy(moved.astype(np.int32)))
             else:
                 shape.CreateOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(d))
+                shape.CreateNormalOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(np.zeros_like(d)))
         binding.CreateBlendShapesAttr().Set(keys)
         binding.CreateBlendShapeTargetsRel().SetTargets([Sdf.Path(f"/Char/Head/{name}/{k}") for k in keys])
         meshes[name] = verts
@@ -144,6 +145,8 @@ def test_file_built_with_the_usd_api(tmp_path):
     np.testing.assert_allclose(np.array(head.ComputeLocalToWorldTransform(Usd.TimeCode.Default())), m)
     assert UsdGeom.GetStageMetersPerUnit(stage) == 0.01
     assert list(_usd_shapes(stage, "/Char/Head/teeth")) == ["jawOpen"]  # smile does not move the teeth
+    smile = UsdSkel.BlendShape(stage.GetPrimAtPath("/Char/Head/face/smile"))
+    assert not smile.GetNormalOffsetsAttr().HasAuthoredValue()  # the old normals no longer match
     back = load_rig(dst)
     np.testing.assert_allclose(back.shapes, out.shapes, atol=F32 * 4)
     assert (tmp_path / "char.usda").read_text().count("BlendShape") == 3  # the input is untouched
@@ -188,6 +191,20 @@ def test_malformed_usd_is_a_one_line_error(tmp_path, how, message):
     with pytest.raises(RigError, match=message) as e:
         load_rig(path)
     assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
+
+
+@needs_usd
+def test_instanced_mesh_is_an_error(tmp_path):
+    meshes, _ = _api_stage(tmp_path / "char.usda")
+    stage = Usd.Stage.Open(str(tmp_path / "char.usda"))
+    for name in ("A", "B"):
+        xf = UsdGeom.Xform.Define(stage, f"/Char/{name}")
+        xf.GetPrim().GetReferences().AddInternalReference("/Char/Head")
+        xf.GetPrim().SetInstanceable(True)
+    stage.GetRootLayer().Save()
+    with pytest.raises(RigError, match="inside an instance") as e:
+        load_rig(tmp_path / "char.usda")
+    assert "\n" not in str(e.value)
 
 
 @needs_usd

@@ -9,10 +9,12 @@ Reading (:func:`load_usd`)
     ``skel:blendShapes`` names, each the ``UsdSkelBlendShape`` prim of the same position in
     ``skel:blendShapeTargets``: ``offsets`` on the ``pointIndices`` (sparse) or on every point
     (dense), in the mesh's own frame. Shapes are matched by name across parts; a part without a
-    shape has zero offsets there. In-betweens are not read.
+    shape has zero offsets there. In-betweens are not read. A mesh inside an instance (a shared
+    prototype) is an error.
 Writing back (a rig read from USD)
     The source stage, with each mesh's blend shapes replaced: one ``BlendShape`` per shape that
-    moves the mesh (or that the mesh had), holding only the moved points (``pointIndices``), its
+    moves the mesh (or that the mesh had), holding only the moved points (``pointIndices``; its
+    old ``normalOffsets`` and in-betweens dropped, as they no longer match), its
     ``skel:blendShapes`` / ``skel:blendShapeTargets`` and its skeleton's animation ``blendShapes``
     set to the rig's names; everything else is the source's. The stage is flattened into one file.
 Writing a rig from another format
@@ -167,7 +169,12 @@ def load_usd(path: str | os.PathLike) -> Rig:
     path = Path(path)
     pxr = _pxr(path)
     stage = _open(pxr, path)
-    meshes = [p for p in stage.Traverse() if p.IsA(pxr["UsdGeom"].Mesh)]
+    Usd = pxr["Usd"]
+    meshes = [p for p in stage.Traverse(Usd.TraverseInstanceProxies()) if p.IsA(pxr["UsdGeom"].Mesh)]
+    shared = next((p for p in meshes if p.IsInstanceProxy()), None)
+    if shared is not None:
+        raise _fail(path, f"mesh {shared.GetPath()} is inside an instance (its prototype is shared); ctjax "
+                          "needs each mesh once: make the instance uninstanceable")
     if not meshes:
         raise _fail(path, "has no Mesh prim")
     parts, rests, shapes, polygons, offset = [], [], [], [], 0
@@ -217,6 +224,9 @@ def _set_shapes(pxr: dict, stage: Any, prim: Any, rest_world: np.ndarray, world_
             taken.add(child)
             target = prim.GetPath().AppendChild(child)
         shape = UsdSkel.BlendShape.Define(stage, target)
+        for stale in [a.GetName() for a in shape.GetPrim().GetAttributes()
+                      if a.GetName() == "normalOffsets" or a.GetName().startswith("inbetweens:")]:
+            shape.GetPrim().RemoveProperty(stale)  # normals and in-betweens of the old shape
         local = (delta[moved] @ inv).astype(np.float32)
         shape.CreateOffsetsAttr().Set(Vt.Vec3fArray.FromNumpy(local))
         shape.CreatePointIndicesAttr().Set(Vt.IntArray.FromNumpy(moved.astype(np.int32)))
