@@ -112,12 +112,23 @@ def test_rig_without_blender_layout_becomes_a_new_scene(tmp_path):
 
 
 @needs_bpy
-def test_unreadable_fbx_is_a_one_line_error(tmp_path):
-    bad = tmp_path / "broken.fbx"
-    bad.write_bytes(b"Kaydara FBX Binary  \x00\x1a\x00" + b"\x00" * 40)
-    with pytest.raises(RigError, match="broken.fbx") as e:
+@pytest.mark.parametrize("kind, how", [("fbx", "header"), ("fbx", "truncated"), ("blend", "garbage"),
+                                       ("blend", "truncated"), ("fbx", "no meshes")])
+def test_unreadable_scene_is_a_one_line_error(tmp_path, kind, how):
+    bad = tmp_path / f"broken.{kind}"
+    if how == "no meshes":
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        _write_scene(bad, kind)
+    elif how == "truncated":
+        build_head(bpy)
+        _write_scene(tmp_path / f"whole.{kind}", kind)
+        data = (tmp_path / f"whole.{kind}").read_bytes()
+        bad.write_bytes(data[: len(data) // 2])
+    else:
+        bad.write_bytes(b"Kaydara FBX Binary  \x00\x1a\x00" + b"\x00" * 40 if kind == "fbx" else b"BLENDER?" * 9)
+    with pytest.raises(RigError, match="broken") as e:
         load_rig(bad)
-    assert "\n" not in str(e.value)
+    assert str(e.value).startswith(str(bad)) and "\n" not in str(e.value)
 
 
 def test_without_bpy_the_error_names_the_extra(tmp_path, monkeypatch):
