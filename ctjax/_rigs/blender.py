@@ -4,9 +4,9 @@ Reading (:func:`load_blender_rig`) opens the file in Blender's own importer (FBX
 (``.blend``), in this process. Every mesh object is a part, in name order; its vertices are the
 object's own (Blender meshes are not split at seams or hard edges), moved to world space by the
 object's ``matrix_world`` (parents included). The shapes are the union of the objects' shape-key
-names (the reference key, usually ``Basis``, is the rest), in order of first appearance; an object
-without a key of that name has zero offsets there. Modifiers are not applied. FBX is binary FBX
-(Blender's importer does not read ASCII FBX).
+names (the reference key, usually ``Basis``, is the rest), in the key order of the object with the
+most keys, then of the others; an object without a key of that name has zero offsets there.
+Modifiers are not applied. FBX is binary FBX (Blender's importer does not read ASCII FBX).
 
 Writing (:func:`blender_rig_bytes`) of a rig read from an FBX or ``.blend`` file reopens that file
 and replaces only the shape keys: every object keeps its name, transform, mesh, UVs and
@@ -185,7 +185,7 @@ def load_blender_rig(path: str | os.PathLike) -> Rig:
         keys.append({name: _transform(m, s) for name, s in shapes.items()})
         polygons += [p + offset for p in _polygons(obj.data)]
         offset += len(rest)
-    names = list(dict.fromkeys(name for k in keys for name in k))
+    names = list(dict.fromkeys(name for k in sorted(keys, key=len, reverse=True) for name in k))
     rest = np.concatenate(rests)
     shapes = np.stack([np.concatenate([k.get(n, r) for k, r in zip(keys, rests)]) for n in names]) \
         if names else None
@@ -244,16 +244,13 @@ def _new_scene(bpy: Any, rig: Rig) -> None:
     """A fresh scene with one mesh object per part of ``rig``, vertices at their world positions."""
     with _quiet():
         bpy.ops.wm.read_factory_settings(use_empty=True)
-    slices = _part_slices(rig)
-    for name, idx in zip(rig.parts, slices):
-        local = np.full(rig.n_vertices, -1, np.int64)
-        local[idx] = np.arange(len(idx))
-        faces = [local[p[p >= 0]].tolist() for p in rig.polygons if (local[p[p >= 0]] >= 0).all()]
+    for name in rig.parts:
+        part, idx = rig.select_parts([name])
         mesh = bpy.data.meshes.new(name)
-        mesh.from_pydata(rig.rest[idx].tolist(), [], faces)
+        mesh.from_pydata(part.rest.tolist(), [], [row[row >= 0].tolist() for row in part.polygons])
         obj = bpy.data.objects.new(name, mesh)
         bpy.context.scene.collection.objects.link(obj)
-        _write_keys(obj, rig.rest[idx], {k: s[idx] for k, s in zip(rig.names, rig.shapes)}, (), Path(name))
+        _write_keys(obj, part.rest, dict(zip(part.names, part.shapes)), (), Path(name))
 
 
 def blender_rig_bytes(rig: Rig, path: Path) -> bytes:

@@ -8,7 +8,8 @@ Reading (:func:`load_usd`)
     reversed) in world space (``ComputeLocalToWorldTransform``). Its shapes are its
     ``skel:blendShapes`` names, each the ``UsdSkelBlendShape`` prim of the same position in
     ``skel:blendShapeTargets``: ``offsets`` on the ``pointIndices`` (sparse) or on every point
-    (dense), in the mesh's own frame. Shapes are matched by name across parts; a part without a
+    (dense), in the mesh's own frame. Shapes are matched by name across parts (in the order of the
+    mesh with the most shapes, then of the others); a part without a
     shape has zero offsets there. In-betweens are not read. A mesh inside an instance (a shared
     prototype) is an error.
 Writing back (a rig read from USD)
@@ -188,7 +189,7 @@ def load_usd(path: str | os.PathLike) -> Rig:
         polygons += [f + offset for f in _faces(mesh, len(points), what, path)]
         offset += len(points)
         parts.append(str(prim.GetPath()) if prim.GetName() in parts else prim.GetName())
-    names = list(dict.fromkeys(k for s in shapes for k in s))
+    names = list(dict.fromkeys(k for s in sorted(shapes, key=len, reverse=True) for k in s))
     rest = np.concatenate(rests)
     deltas = [np.concatenate([s.get(k, np.zeros_like(r)) for s, r in zip(shapes, rests)]) for k in names]
     layout = UsdLayout(str(path), tuple(str(p.GetPath()) for p in meshes), tuple(len(r) for r in rests))
@@ -285,26 +286,23 @@ def _fresh(pxr: dict, rig: Rig) -> Any:
     anim = UsdSkel.Animation.Define(stage, "/Root/Skeleton/Animation")
     UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
     taken = {"Skeleton"}
-    for name, ids in zip(rig.parts, _part_ids(rig)):
+    for name in rig.parts:
         base = Tf.MakeValidIdentifier(name)
         prim_name = next(c for c in (base, *(f"{base}_{i}" for i in range(1, len(taken) + 2))) if c not in taken)
         taken.add(prim_name)
-        local = np.full(rig.n_vertices, -1, np.int64)
-        local[ids] = np.arange(len(ids))
-        faces = [local[p[p >= 0]] for p in rig.polygons if (local[p[p >= 0]] >= 0).all()]
+        part, _ = rig.select_parts([name])
         mesh = UsdGeom.Mesh.Define(stage, f"/Root/{prim_name}")
-        points = rig.rest[ids].astype(np.float32)
+        points = part.rest.astype(np.float32)
         mesh.CreatePointsAttr().Set(Vt.Vec3fArray.FromNumpy(points))
-        mesh.CreateFaceVertexCountsAttr().Set(Vt.IntArray([len(f) for f in faces]))
-        mesh.CreateFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(
-            np.concatenate(faces).astype(np.int32) if faces else np.zeros(0, np.int32)))
+        valid = part.polygons >= 0
+        mesh.CreateFaceVertexCountsAttr().Set(Vt.IntArray.FromNumpy(valid.sum(axis=1).astype(np.int32)))
+        mesh.CreateFaceVertexIndicesAttr().Set(Vt.IntArray.FromNumpy(part.polygons[valid].astype(np.int32)))
         mesh.CreateExtentAttr().Set(Vt.Vec3fArray.FromNumpy(np.stack([points.min(0), points.max(0)])))
         mesh.CreateOrientationAttr().Set(UsdGeom.Tokens.rightHanded)
         mesh.CreateSubdivisionSchemeAttr().Set(UsdGeom.Tokens.none)
         binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
         binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
-        deltas = {k: s[ids] - rig.rest[ids] for k, s in zip(rig.names, rig.shapes)}
-        _set_shapes(pxr, stage, mesh.GetPrim(), rig.rest[ids], deltas, set(), np.eye(4))
+        _set_shapes(pxr, stage, mesh.GetPrim(), part.rest, dict(zip(part.names, part.deltas)), set(), np.eye(4))
     _animations(pxr, stage, list(rig.names))
     return stage
 
