@@ -41,6 +41,7 @@ from .._base.errors import InputError
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._stages.blend import BLENDS
+from .._stages.coefficients import check_coefficients
 
 __all__ = ["batch_sharding", "gather", "global_batch", "resolve_shard_solver", "sweep", "transfer_sharded",
            "transfer_vertex_sharded", "vertex_sharded"]
@@ -243,11 +244,10 @@ def _per_device(fn, trees, x: jax.Array, sharding: NamedSharding, out_tail: tupl
     replicated), assembled into one global array sharded like ``x`` along the batch axis.
 
     The box least squares is an optimistix Newton loop whose stopping test reduces over the batch:
-    left to XLA's SPMD partitioner, that is an all-reduce inside a while loop, and on 2 simulated CPU
-    devices (2 cores) one device's program waited in it for the other's, which never got a thread
-    (``rendezvous.cc``: "Termination timeout for all reduce ... 40 seconds exceeded", then an abort;
-    ``benchmarks/scale.py``, session 3). Run per device, the loops are independent and need no
-    collective; dispatch is asynchronous, so the devices still run concurrently."""
+    left to XLA's SPMD partitioner, that is an all-reduce inside a while loop, where one device's
+    program can wait for another's that never gets a thread (seen on simulated CPU devices:
+    docs/notes.md). Run per device, the loops are independent and need no collective; dispatch is
+    asynchronous, so the devices still run concurrently."""
     outs = [fn(*(_on_device(t, sh.device) for t in trees), sh.data) for sh in x.addressable_shards]
     return jax.make_array_from_single_device_arrays((x.shape[0],) + out_tail, sharding, outs)
 
@@ -314,6 +314,7 @@ def _trimmed(tree, n: int, mesh: Mesh):
 
 def _finish(out, info, n: int, n_padded: int, mesh: Mesh, what: str):
     # Every process reads the whole (K, 3) solve report and raises the same SolverError.
+    check_coefficients(_report(info.coefficients_result, mesh), what)
     check_solve(_report(info.solve, mesh), what)
     if n_padded != n:
         out, info = _trimmed((out, info), n, mesh)
@@ -444,7 +445,8 @@ def _vertex_spec(shape, n_v: int, n_t: int, axis: str) -> P:
 
 
 def _constrain(tree, mesh: Mesh, n_v: int, n_t: int, axis: str):
-    return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(a, NamedSharding(mesh, _vertex_spec(a.shape, n_v, n_t, axis)))
+    return jax.tree.map(lambda a: jax.lax.with_sharding_constraint(
+                            a, NamedSharding(mesh, _vertex_spec(a.shape, n_v, n_t, axis)))
                         if isinstance(a, jax.Array) and a.ndim else a, tree)
 
 
@@ -502,5 +504,6 @@ def transfer_vertex_sharded(sharded_model, rough_inputs, coefficients=None, *, a
     if coefficients is not None:
         c = jax.device_put(_check_coefficients(m, coefficients, (k,), dtype), _replicated(mesh))
     out, info = _vertex_program(mesh, axis, n_v, n_t, blend)(m, xs, c)
+    check_coefficients(info.coefficients_result, "transfer")
     check_solve(jax.tree.map(np.asarray, info.solve), "transfer")
     return (out, info) if return_info else out
