@@ -5,6 +5,7 @@ not importable, except the test of the error that names the extra."""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import numpy as np
@@ -92,6 +93,18 @@ def test_blender_scene_round_trip(tmp_path, kind, variant, dt=False):
         assert sorted(obj["keys"]) == sorted(was["keys"])  # lashes still without jawOpen
         np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
     _assert_rig_is_scene(out, after)
+
+
+@needs_bpy
+@pytest.mark.parametrize("kind", ["fbx", "blend"])
+def test_write_back_refuses_a_replaced_rest(tmp_path, kind):
+    build_head(bpy, parented=True)
+    _write_scene(tmp_path / f"head.{kind}", kind)
+    rig = load_rig(tmp_path / f"head.{kind}")
+    moved = dataclasses.replace(rig, rest=rig.rest * 1.01, shapes=rig.shapes * 1.01)
+    with pytest.raises(RigError, match="rest differs from object 'eyes'"):
+        save_rig(moved, tmp_path / f"out.{kind}")
+    assert not (tmp_path / f"out.{kind}").exists()
 
 
 @needs_bpy

@@ -6,6 +6,7 @@ the test of the error that names the extra."""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 
 import numpy as np
@@ -191,6 +192,16 @@ def test_malformed_usd_is_a_one_line_error(tmp_path, how, message):
     with pytest.raises(RigError, match=message) as e:
         load_rig(path)
     assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
+
+
+@needs_usd
+def test_write_back_refuses_a_replaced_rest(tmp_path):
+    _api_stage(tmp_path / "char.usda")
+    rig = load_rig(tmp_path / "char.usda")
+    moved = dataclasses.replace(rig, rest=rig.rest * 1.01, shapes=rig.shapes * 1.01)
+    with pytest.raises(RigError, match="rest differs from mesh /Char/Head/face"):
+        save_rig(moved, tmp_path / "out.usda")
+    assert not (tmp_path / "out.usda").exists()
 
 
 @needs_usd

@@ -237,7 +237,16 @@ def _write_back(bpy: Any, rig: Rig, layout: BlenderLayout, where: Path) -> None:
         if obj is None or len(obj.data.vertices) != n or len(idx) != n:
             raise RigError(f"{where}: object {name!r} of {layout.source} changed since it was read "
                            "(missing, or another vertex count)")
+        _check_rest(_transform(_world(obj.matrix_world), _object_keys(obj)[0]), rig, idx, name, where)
         _write_keys(obj, rig.rest[idx], {k: s[idx] for k, s in zip(rig.names, rig.shapes)}, had, where)
+
+
+def _check_rest(file_rest: np.ndarray, rig: Rig, idx: np.ndarray, name: str, where: Path) -> None:
+    """Writing back changes only shape keys: refuse a rig whose rest is not the file's (float32: 1e-7)."""
+    moved = float(np.abs(file_rest - rig.rest[idx]).max(initial=0.0))
+    if moved > 1e-5 * float(np.linalg.norm(np.ptp(rig.rest, axis=0))):
+        raise RigError(f"{where}: the rig's rest differs from object {name!r}'s by up to {moved:.3g}; writing "
+                       "back changes only the shape keys: save this rig to another format (.npz, an OBJ folder)")
 
 
 def _new_scene(bpy: Any, rig: Rig) -> None:

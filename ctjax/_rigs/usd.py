@@ -265,9 +265,14 @@ def _write_back(pxr: dict, rig: Rig, layout: UsdLayout, path: Path) -> Any:
         points = None if not prim else _value(pxr["UsdGeom"].Mesh(prim).GetPointsAttr())
         if points is None or len(points) != n or len(ids) != n:
             raise _fail(path, f"mesh {mesh_path} of {layout.source} changed since it was read")
+        m = _world(pxr, prim)
+        moved = float(np.abs(np.asarray(points, np.float64) @ m[:3, :3] + m[3, :3] - rig.rest[ids]).max(initial=0.0))
+        if moved > 1e-5 * float(np.linalg.norm(np.ptp(rig.rest, axis=0))):  # float32 storage: 1e-7
+            raise _fail(path, f"the rig's rest differs from mesh {mesh_path}'s by up to {moved:.3g}; writing back "
+                              "changes only the blend shapes: save this rig to another format (.npz, an OBJ folder)")
         had = {str(s) for s in (_value(pxr["UsdSkel"].BindingAPI(prim).GetBlendShapesAttr()) or [])}
         deltas = {k: s[ids] - rig.rest[ids] for k, s in zip(rig.names, rig.shapes)}
-        _set_shapes(pxr, stage, prim, rig.rest[ids], deltas, had, _world(pxr, prim))
+        _set_shapes(pxr, stage, prim, rig.rest[ids], deltas, had, m)
     _animations(pxr, stage, list(rig.names))
     return stage
 
