@@ -29,9 +29,10 @@ glTF 2.0 ``.glb`` / ``.gltf`` (read and write; :mod:`ctjax._rigs.gltf`)
     Arrays ``rest`` (V, 3), ``polygons`` (P, K) int padded with -1, ``triangles`` (T, 3) int
     (written for other tools; checked against the polygons when read), ``names`` (N,) str,
     ``shapes`` (N, V, 3) absolute positions, optional ``landmarks`` (K,) int with
-    ``landmark_names`` (K,) str, ``parts`` (P,) str and ``vertex_part`` (V,) int. Also read: the ICT layout of ``shared/data/ict_facekit/*.npz``
-    (``neutral``, ``triangles``, ``polygons``, ``expression_names``, ``expression_deltas``,
-    ``landmarks``, ``landmark_ids``, ``part_names``, ``vertex_part``); its identity modes are not part of a rig and are ignored.
+    ``landmark_names`` (K,) str, ``parts`` (P,) str and ``vertex_part`` (V,) int. Also read: the
+    ICT layout of ``shared/data/ict_facekit/*.npz`` (``neutral``, ``triangles``, ``polygons``,
+    ``expression_names``, ``expression_deltas``, ``landmarks``, ``landmark_ids``, ``part_names``,
+    ``vertex_part``); its identity modes are not part of a rig and are ignored.
 FBX ``.fbx`` (binary) and Blender ``.blend`` (read and write; :mod:`ctjax._rigs.blender`)
     Through Blender's own importers and exporters (``pip install "ctjax[blender]"``): one part per
     mesh object, world space, shape keys as shapes; a rig read from one is written back into the
