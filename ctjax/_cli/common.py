@@ -24,7 +24,7 @@ from .errors import PROG, CLIError
 
 SIDECAR_IN_FOLDER = "ctjax.json"
 SIDECAR_SUFFIX = ".ctjax.json"
-RIG_OUTPUTS = (".glb", ".gltf", ".npz")  # and "" (an OBJ folder); a single .obj holds no shapes
+RIG_OUTPUTS = (".glb", ".gltf", ".npz", ".fbx", ".blend", ".usd", ".usda", ".usdc")  # and "" (an OBJ folder)
 REST_TOLERANCE = 1e-6
 
 
@@ -78,8 +78,8 @@ def _check_rig_extension(path: Path) -> None:
     if ext == ".obj":
         raise CLIError(path, "a single .obj holds only a rest mesh, not shapes; write a .glb, a .npz or "
                              "an OBJ folder (a path without extension)")
-    raise CLIError(path, f"unknown rig file extension {path.suffix!r}; ctjax writes .glb and .npz files and "
-                         "OBJ folders (a path without extension)")
+    raise CLIError(path, f"unknown rig file extension {path.suffix!r}; ctjax writes {', '.join(RIG_OUTPUTS)} "
+                         "files and OBJ folders (a path without extension)")
 
 
 def check_output(path: str | Path, force: bool, inputs: Sequence[str | Path], *, rig: bool = False,

@@ -1,4 +1,4 @@
-"""Reading and writing rigs: OBJ folders, glTF 2.0 (.glb/.gltf), .npz and ICT-FaceKit FaceXModel.
+"""Reading and writing rigs: OBJ, glTF 2.0 (.glb/.gltf), .npz, FBX/.blend, USD and ICT-FaceKit FaceXModel.
 
 :func:`load_rig` picks the format from the path: a folder by its content, a file by its extension.
 :func:`save_rig` picks it from the extension (no extension: an OBJ folder). A rig keeps its parts
@@ -33,6 +33,14 @@ glTF 2.0 ``.glb`` / ``.gltf`` (read and write; :mod:`ctjax._rigs.gltf`)
     ICT layout of ``shared/data/ict_facekit/*.npz`` (``neutral``, ``triangles``, ``polygons``,
     ``expression_names``, ``expression_deltas``, ``landmarks``, ``landmark_ids``, ``part_names``,
     ``vertex_part``); its identity modes are not part of a rig and are ignored.
+FBX ``.fbx`` (binary) and Blender ``.blend`` (read and write; :mod:`ctjax._rigs.blender`)
+    Through Blender's own importers and exporters (``pip install "ctjax[blender]"``): one part per
+    mesh object, world space, shape keys as shapes; a rig read from one is written back into the
+    same scene with only its shape keys replaced. float32 in the file.
+USD ``.usd`` / ``.usda`` / ``.usdc`` (read and write; :mod:`ctjax._rigs.usd`)
+    UsdSkel blend shapes through usd-core (``pip install "ctjax[usd]"``): one part per ``Mesh``
+    prim, sparse ``pointIndices``; a rig read from USD is written back into its (flattened) stage
+    with only the blend shapes replaced. float32 in the file.
 ICT-FaceKit ``FaceXModel`` folder (read only)
     ``generic_neutral_mesh.obj`` plus one OBJ per name in ``vertex_indices.json["expressions"]``,
     landmarks from ``"idx_to_landmark_verts"`` (named by their position, ``"0"``…``"67"``), cropped
@@ -196,6 +204,34 @@ def _npz_bytes(rig: Rig, path: Path) -> bytes:
 
 
 # --------------------------------------------------------------------------------------------
+# FBX and .blend through Blender (ctjax._rigs.blender, bpy), USD (ctjax._rigs.usd, usd-core): optional extras
+
+
+def _load_blender(path: Path) -> Rig:
+    from .blender import load_blender_rig
+
+    return load_blender_rig(path)
+
+
+def _blender_bytes(rig: Rig, path: Path) -> bytes:
+    from .blender import blender_rig_bytes
+
+    return blender_rig_bytes(rig, path)
+
+
+def _load_usd(path: Path) -> Rig:
+    from .usd import load_usd
+
+    return load_usd(path)
+
+
+def _usd_bytes(rig: Rig, path: Path) -> bytes:
+    from .usd import usd_bytes
+
+    return usd_bytes(rig, path)
+
+
+# --------------------------------------------------------------------------------------------
 # Dispatch and atomic writes
 
 
@@ -233,7 +269,8 @@ def load_rig(path: str | os.PathLike, *, face_area: str = "narrow") -> Rig:
     if not path.exists():
         raise _fail(path, "no such file or folder")
     readers: dict[str, Callable[[Path], Rig]] = {
-        ".glb": load_gltf, ".gltf": load_gltf, ".npz": _load_npz, ".obj": load_obj_file}
+        ".glb": load_gltf, ".gltf": load_gltf, ".npz": _load_npz, ".obj": load_obj_file,
+        ".fbx": _load_blender, ".blend": _load_blender, ".usd": _load_usd, ".usda": _load_usd, ".usdc": _load_usd}
     suffix = path.suffix.lower()
     if suffix not in readers:
         raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax reads {sorted(readers)} "
@@ -327,7 +364,9 @@ def save_rig(rig: Rig, path: str | os.PathLike, *, force: bool = False) -> Path:
     path = Path(path)
     suffix = path.suffix.lower()
     writers: dict[str, Callable[[Rig, Path], bytes]] = {".glb": gltf_bytes, ".gltf": gltf_bytes, ".npz": _npz_bytes,
-                                                        ".obj": single_obj_bytes}
+                                                        ".obj": single_obj_bytes, ".fbx": _blender_bytes,
+                                                        ".blend": _blender_bytes, ".usd": _usd_bytes,
+                                                        ".usda": _usd_bytes, ".usdc": _usd_bytes}
     if suffix == "":
         content: bytes | dict[str, bytes] = obj_folder_files(rig, path)
     elif suffix in writers:
