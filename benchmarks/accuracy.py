@@ -3,6 +3,7 @@
     python benchmarks/accuracy.py                       # ../shared/data/scenarios/ict_style_v1.npz
     python benchmarks/accuracy.py SCENARIO.npz --out DIR
     python benchmarks/accuracy.py --demo [--resolution coarse] [--mixes 8]   # ctjax's procedural faces
+    python benchmarks/accuracy.py --held-out [--bound] [--save]   # every scenario, held-out tests (issue #19)
 
 A scenario is an ``.npz`` with the arrays of ``ict_style_v1.npz`` (see its README): ``rest``,
 ``triangles``, ``rough_train``/``fine_train`` (M, V, 3), ``rough_test``/``fine_test`` (K, V, 3),
@@ -75,7 +76,7 @@ class Scenario(Mapping):
         if key not in self._models:
             reg = {"auto": None, "single": "single", "subjective": self["subjective_regions"]}[regions]
             self._models[key] = ctjax.CharacterTransfer.fit(self["rest"], self["triangles"], self["rough_train"],
-                                                            self["fine_train"], regions=reg, **fit_kw)
+                                                            self["fine_train"], regions=reg, **fit_kw, method="paper")
         return self._models[key]
 
 
@@ -289,7 +290,13 @@ def main(argv=None) -> dict:
     p.add_argument("--mixes", type=int, default=8, help="demo mixes (with --demo)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder (default benchmarks/results)")
     p.add_argument("--methods", nargs="+", help="run only these methods (names of METHODS)")
+    p.add_argument("--held-out", action="store_true", help="every scenario in ../shared/data/scenarios and the demo "
+                   "face: method='ctjax', its ablations and the paper on the held-out tests (benchmarks/_heldout.py)")
+    p.add_argument("--bound", action="store_true", help="with --held-out: also the per-test upper bounds (slow)")
+    p.add_argument("--save", action="store_true", help="with --held-out: write to benchmarks/results, not benchmarks/out")
     a = p.parse_args(argv)
+    if a.held_out:
+        return held_out_main(a)
 
     import ctjax  # noqa: F401  (float64 before anything touches JAX)
 
@@ -321,6 +328,31 @@ def main(argv=None) -> dict:
     print(md)
     print(f"wrote {a.out / 'accuracy.md'}, .json, .csv")
     return res
+
+
+def held_out_main(a) -> dict:
+    """``--held-out``: every scenario found by glob, then the demo face; ``held_out.md`` / ``.json``."""
+    import ctjax  # noqa: F401  (float64 before anything touches JAX)
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import _heldout
+
+    results = []
+    for path in sorted(DEFAULT_SCENARIO.parent.glob("*.npz")):
+        print(path.name, flush=True)
+        with np.load(path) as z:
+            results.append(_heldout.evaluate({k: z[k] for k in z.files}, path.name, bound=a.bound))
+    print("third character: ctjax demo face", flush=True)
+    results.append(_heldout.evaluate(demo_arrays("default", 8), "ctjax demo face (make_demo_scenario, 8 mixes)",
+                                     bound=a.bound))
+    out = ROOT / "benchmarks" / ("results" if a.save else "out")
+    out.mkdir(parents=True, exist_ok=True)
+    md = _heldout.markdown(results)
+    (out / "held_out.md").write_text(md)
+    (out / "held_out.json").write_text(json.dumps(results, indent=1) + "\n")
+    print(md)
+    print(f"wrote {out / 'held_out.md'}, .json")
+    return {"results": results}
 
 
 if __name__ == "__main__":

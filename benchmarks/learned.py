@@ -40,7 +40,7 @@ def main() -> None:
     if not SCENARIO.exists():
         sys.exit(f"{SCENARIO} not present")
     d = np.load(SCENARIO)
-    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
+    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
     x = jnp.asarray(d["rough_test"], jnp.float64)
     y = jnp.asarray(d["fine_test"], jnp.float64)
     run = eqx.filter_jit(lambda m, inputs, c: m.transfer_jax(inputs, c, solver="direct")[0])
@@ -92,7 +92,7 @@ def main() -> None:
         lines.append(f"| amplitude alone | {start}-{start + 39} | {k:.3f} | {m:.3f} | {w:.2f} | {n} | {fit_s:.1f} |")
         print(lines[-1], flush=True)
     gained = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"],
-                                         regions=np.asarray(model.regions), gain=shrinks[0])
+                                         regions=np.asarray(model.regions), gain=shrinks[0], method="paper")
     lines += ["", f"| amplitude (shrink {gained.gain_shrink:.3f}) + learned estimator | seed | mean / DT | worst / DT | "
               "tests > 5 % worse | confidence power | fit (s) |", "|---|---:|---:|---:|---:|---:|---:|"]
     m, w, n = score(gained, L.least_squares_coefficients(gained, x))

@@ -54,7 +54,7 @@ def worker(n_devices: int, n_shapes: int, solvers: list[str], repeats: int, reso
 
     assert jax.device_count() == n_devices, (jax.device_count(), n_devices)
     scen = ctjax.make_demo_scenario(resolution=resolution, n_mixes=2)
-    model = ctjax.CharacterTransfer.fit(scen.rest, scen.triangles, scen.rough_train, scen.fine_train)
+    model = ctjax.CharacterTransfer.fit(scen.rest, scen.triangles, scen.rough_train, scen.fine_train, method="paper")
     x = np.concatenate([scen.rough_test] * (-(-n_shapes // len(scen.rough_test))))[:n_shapes]
     out = {"devices": n_devices, "vertices": int(scen.rest.shape[0]), "regions": model.n_regions, "shapes": n_shapes,
            "rows": []}
@@ -86,7 +86,7 @@ def vertex_worker(n_devices: int, mesh_name: str, n_shapes: int, repeats: int) -
     from _speeddata import make_data
 
     d = make_data(mesh_name, n_inputs=n_shapes)
-    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
+    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
     x = d["rough_test"][:n_shapes]
     c = np.asarray(model.transfer(x, solver="cg", return_info=True)[1].coefficients)
 

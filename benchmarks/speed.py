@@ -245,7 +245,7 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     timer = HostTimer(_direct)  # before the first trace: pure_callback captures the function then
 
     # ---- fit
-    fit = lambda: ctjax.CharacterTransfer.fit(rest, tris, d["rough_train"], d["fine_train"])  # noqa: E731
+    fit = lambda: ctjax.CharacterTransfer.fit(rest, tris, d["rough_train"], d["fine_train"], method="paper")  # noqa: E731
     holder = {}
     first, med, _ = timed(lambda: holder.__setitem__("m", fit()), repeats)
     model = holder["m"]

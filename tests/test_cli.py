@@ -119,7 +119,7 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp.npz", "--gain", "0.5",
                "--coefficients", "none", "--regions", "single") == 0
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
-                                        np.stack([fine[n] for n in TRAIN]), regions="single", gain=0.5)
+                                        np.stack([fine[n] for n in TRAIN]), regions="single", gain=0.5, method="paper")
     out = load_rig(d / "amp.npz")
     expect = model.transfer(np.stack([rough[n] for n in SCULPT]), coefficients="none")
     np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), expect, atol=1e-9)
@@ -151,7 +151,7 @@ def test_eval_matches_library_rmse(flow, capsys):
     d = flow.dir
     rough, fine = load_rig(d / "rough.npz"), load_rig(d / "fine.npz")
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
-                                        np.stack([fine[n] for n in TRAIN]), levels=4)
+                                        np.stack([fine[n] for n in TRAIN]), levels=4, method="paper")
     made = model.transfer(np.stack([rough[n] for n in SCULPT]))
     expect = {n: float(np.sqrt(np.mean(np.sum((made[i] - flow.truth[n]) ** 2, -1)))) for i, n in enumerate(SCULPT)}
 

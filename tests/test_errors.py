@@ -19,7 +19,7 @@ def fit(t, **kw):
     args = dict(rest=t.rest, triangles=t.tris, rough_train=t.rough_train, fine_train=t.fine_train)
     extra = {k: v for k, v in kw.items() if k not in args}
     args.update({k: v for k, v in kw.items() if k in args})
-    return ctjax.CharacterTransfer.fit(args["rest"], args["triangles"], args["rough_train"], args["fine_train"], **extra)
+    return ctjax.CharacterTransfer.fit(args["rest"], args["triangles"], args["rough_train"], args["fine_train"], **extra, method="paper")
 
 
 def test_mismatched_vertex_count(t):

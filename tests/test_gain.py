@@ -129,7 +129,7 @@ def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
     e_dt = np.asarray(L.vertex_rmse(jnp.asarray(amp.inputs), jnp.asarray(amp.truth)))
     assert np.all(e < 0.5 * e_dt), e / e_dt  # every test input: less than half of DT's error
     # the paper's method on the same data transfers the pairs' styles, not the amplitude, and does worse
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single")
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", method="paper")
     e_ct = np.asarray(L.vertex_rmse(jnp.asarray(model.transfer(amp.inputs)), jnp.asarray(amp.truth)))
     assert e.mean() < 0.5 * e_ct.mean(), (e.mean(), e_ct.mean())
     with pytest.raises(ctjax.InputError, match="two training pairs"):
@@ -159,14 +159,14 @@ def test_held_out_data_without_covered_inputs_keeps_the_held_out_pairs_own(amp):
 
 def test_model_with_gain_amplifies_before_its_mappings(amp):
     k = 0.2
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=k)
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=k, method="paper")
     g = G.gain_field(jnp.asarray(amp.rest), jnp.asarray(amp.rough_train), jnp.asarray(amp.fine_train), k)
     np.testing.assert_allclose(np.asarray(model.gain), np.asarray(g), atol=1e-15)
     assert model.gain_shrink == k
     np.testing.assert_allclose(np.asarray(model.rough_train), amp.rough_train)  # stored as given
     # it is CT on the amplified shapes: same as a plain model fitted to amplified rough training shapes
     amplified = np.asarray(model.amplify(jnp.asarray(amp.rough_train)))
-    plain = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amplified, amp.fine_train, regions="single")
+    plain = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amplified, amp.fine_train, regions="single", method="paper")
     x_amp = np.asarray(model.amplify(jnp.asarray(amp.inputs)))
     out, info = model.transfer(amp.inputs, return_info=True)
     ref, rinfo = plain.transfer(x_amp, return_info=True)
@@ -184,33 +184,33 @@ def test_model_with_gain_amplifies_before_its_mappings(amp):
 
 
 def test_restricted_model_refits_the_gain_to_the_kept_pairs(amp):
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2)
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2, method="paper")
     sub = model.restricted([0, 2])
     ref = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train[[0, 2]], amp.fine_train[[0, 2]],
-                                      regions="single", gain=0.2)
+                                      regions="single", gain=0.2, method="paper")
     np.testing.assert_allclose(np.asarray(sub.gain), np.asarray(ref.gain), atol=1e-15)
     assert not np.allclose(np.asarray(sub.gain), np.asarray(model.gain))  # pair 1's part of the face: back to 1
     np.testing.assert_allclose(sub.transfer(amp.inputs), ref.transfer(amp.inputs), atol=1e-9)
     # without a gain, restricting is slicing
-    plain = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single")
+    plain = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", method="paper")
     ref = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train[[0, 2]], amp.fine_train[[0, 2]],
-                                      regions="single")
+                                      regions="single", method="paper")
     np.testing.assert_allclose(plain.restricted([0, 2]).transfer(amp.inputs), ref.transfer(amp.inputs), atol=1e-9)
 
 
 def test_fit_gain_learned_and_bad_options(amp):
     args = (amp.rest, amp.tris, amp.rough_train, amp.fine_train)
     opts = dict(seeds=(0,), steps=5)
-    model = ctjax.CharacterTransfer.fit(*args, regions="single", gain="learned", gain_options=opts)
+    model = ctjax.CharacterTransfer.fit(*args, regions="single", gain="learned", gain_options=opts, method="paper")
     assert model.gain_shrink == pytest.approx(learn_shrink(amp.rest, amp.rough_train, amp.fine_train, **opts))
     for bad, msg in (("auto", "expected None, 'learned'"), (-1.0, "positive"), (float("nan"), "positive"),
                      (0.0, "positive"), ([1, 2], "expected None, 'learned'")):
         with pytest.raises(ctjax.InputError, match=msg):
-            ctjax.CharacterTransfer.fit(*args, regions="single", gain=bad)
+            ctjax.CharacterTransfer.fit(*args, regions="single", gain=bad, method="paper")
     with pytest.raises(ctjax.InputError, match="gain_options"):
-        ctjax.CharacterTransfer.fit(*args, regions="single", gain=0.5, gain_options=opts)
+        ctjax.CharacterTransfer.fit(*args, regions="single", gain=0.5, gain_options=opts, method="paper")
     with pytest.raises(ctjax.InputError, match="gain_options"):
-        ctjax.CharacterTransfer.fit(*args, regions="single", gain_options=opts)
+        ctjax.CharacterTransfer.fit(*args, regions="single", gain_options=opts, method="paper")
 
 
 def test_pure_function_with_gain_is_the_model(amp):
@@ -219,7 +219,7 @@ def test_pure_function_with_gain_is_the_model(amp):
     regions = np.zeros(len(amp.tris), np.int32)
     args = (amp.rest, amp.tris, amp.rough_train, amp.fine_train, amp.inputs[:2], regions)
     out, _ = ctjax.character_transfer(*args, gain_shrink=0.2, solver="direct")
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2)
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2, method="paper")
     np.testing.assert_allclose(np.asarray(out), model.transfer(amp.inputs[:2], solver="direct"), atol=1e-8)
     for bad in (-1.0, 0.0, float("inf"), [0.1, 0.2]):
         with pytest.raises(ctjax.InputError, match="gain_shrink"):

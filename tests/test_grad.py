@@ -35,7 +35,7 @@ def directional_check(f, x, rng, n_dirs=2, rtol=2e-5, mask=None):
 @pytest.fixture(scope="module")
 def setup():
     t = Toy(n=9, m=3, k=2, seed=2)
-    regions = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=2).regions
+    regions = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=2, method="paper").regions
     target = t.inputs + 0.01
     weights = np.random.default_rng(0).normal(size=t.inputs.shape)
     return t, np.asarray(regions), target, weights
@@ -119,7 +119,7 @@ def test_grad_model_fields(setup):
     """The model is a pytree: gradients reach its array leaves (here the rough training shapes
     used by the least squares) and are finite."""
     t, regions, _, weights = setup
-    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=regions)
+    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=regions, method="paper")
 
     def loss(m):
         out, _ = m.transfer_jax(jnp.asarray(t.inputs), solver="direct")
@@ -132,7 +132,7 @@ def test_grad_model_fields(setup):
 
 def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
     t, regions, _, weights = setup
-    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=regions)
+    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=regions, method="paper")
     r, m = model.n_regions, model.n_examples
     sets = jnp.asarray(np.random.default_rng(8).uniform(0, 1, (3, 2, r, m)))
 

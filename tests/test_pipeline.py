@@ -13,7 +13,7 @@ import ctjax
 
 @pytest.fixture(scope="module")
 def model(toy):
-    return ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train)
+    return ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, method="paper")
 
 
 def test_dt_onto_source_reproduces_poses(toy):
@@ -35,7 +35,7 @@ def test_dt_single_pose_shape_and_anchor_hold(toy):
 
 def test_identity_training_gives_input_back(toy):
     """Invariant 2: F_m = R_m for all m → every mapping is the identity, output = rough input."""
-    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.rough_train)
+    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.rough_train, method="paper")
     np.testing.assert_allclose(np.asarray(m.basis.g), np.broadcast_to(np.eye(3), m.basis.g.shape), atol=1e-12)
     for solver in ("direct", "cg"):
         out = m.transfer(toy.inputs, solver=solver)
@@ -73,8 +73,8 @@ def test_zero_input_gives_zero_weights(model, toy):
 
 def test_regions_default_sixteen_deterministic(toy):
     """Invariant 5: every triangle has one region; deterministic; 16 by default."""
-    a = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train)
-    b = ctjax.CharacterTransfer.fit(toy.rest.copy(), toy.tris.copy(), toy.rough_train.copy(), toy.fine_train.copy())
+    a = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, method="paper")
+    b = ctjax.CharacterTransfer.fit(toy.rest.copy(), toy.tris.copy(), toy.rough_train.copy(), toy.fine_train.copy(), method="paper")
     ra, rb = np.asarray(a.regions), np.asarray(b.regions)
     assert ra.shape == (len(toy.tris),)
     np.testing.assert_array_equal(ra, rb)
@@ -88,14 +88,14 @@ def test_regions_default_sixteen_deterministic(toy):
 
 
 def test_regions_options(toy):
-    single = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single")
+    single = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single", method="paper")
     assert single.n_regions == 1
-    two = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=1)
+    two = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=1, method="paper")
     assert two.n_regions == 2
-    rough_seg = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, segment_on="rough")
+    rough_seg = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, segment_on="rough", method="paper")
     assert rough_seg.n_regions == 16
     hand = (toy.rest[toy.tris].mean(1)[:, 0] > 0).astype(int)
-    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions=hand)
+    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions=hand, method="paper")
     np.testing.assert_array_equal(np.asarray(m.regions), hand)
 
 
@@ -167,7 +167,7 @@ def test_ct_beats_dt_on_toy_style():
     w = rng.uniform(0, 1, size=(6, t.rough_disp.shape[0]))
     rough = t.rest + np.einsum("km,mvc->kvc", w, t.rough_disp)
     truth = rough + np.einsum("km,mvc->kvc", w, t.style)
-    m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
+    m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single", method="paper")
     out = m.transfer(rough)
     rmse = lambda a: np.sqrt(((a - truth) ** 2).sum(-1).mean())
     assert rmse(out) < 0.5 * rmse(rough)
@@ -178,8 +178,8 @@ def test_drop_degenerate(toy):
     tris = np.concatenate([toy.tris, [[0, 1, 2]]])  # collinear vertices 0, 1, 2 of the first grid row
     rest[2] = rest[0] + 2 * (rest[1] - rest[0])
     with pytest.raises(ctjax.InputError, match=f"triangle {len(toy.tris)}"):
-        ctjax.CharacterTransfer.fit(rest, tris, toy.rough_train, toy.fine_train)
-    m = ctjax.CharacterTransfer.fit(rest, tris, toy.rough_train, toy.fine_train, drop_degenerate=True)
+        ctjax.CharacterTransfer.fit(rest, tris, toy.rough_train, toy.fine_train, method="paper")
+    m = ctjax.CharacterTransfer.fit(rest, tris, toy.rough_train, toy.fine_train, drop_degenerate=True, method="paper")
     assert len(m.triangles) == len(toy.tris)
     assert len(np.asarray(m.kept_triangles)) == len(toy.tris)
 
@@ -213,7 +213,7 @@ def test_float32_on_request():
         assert proc.returncode == 0, proc.stderr[-2000:]
         out32 = np.load(path)
     t = Toy(n=8, m=2, k=2, seed=5)
-    m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1)
+    m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1, method="paper")
     out64 = m.transfer(t.inputs)
     assert out32.dtype == np.float32
     np.testing.assert_allclose(out32, out64, atol=1e-3)

@@ -23,7 +23,7 @@ def rmse(a, b):
 @pytest.fixture(scope="module")
 def auto(scenario):
     d = scenario
-    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
+    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
     out, info = model.transfer(d["rough_test"], return_info=True)
     return model, out, info
 
@@ -48,7 +48,7 @@ def test_rmse_dt_single_subjective_match_reference(scenario):
     d = scenario
     np.testing.assert_allclose(rmse(d["rough_test"].astype(np.float64), d["fine_test"]), d["reference_rmse_dt"], atol=1e-4)
     for regions, key in (("single", "reference_rmse_single"), (d["subjective_regions"], "reference_rmse_subjective")):
-        model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], regions=regions)
+        model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], regions=regions, method="paper")
         out = model.transfer(d["rough_test"])
         np.testing.assert_allclose(rmse(out, d["fine_test"]), d[key], atol=1e-4)
 
@@ -74,13 +74,13 @@ def test_invariants_on_ict_face():
     # 1. DT onto the source itself reproduces the poses
     np.testing.assert_allclose(ctjax.deformation_transfer(rest, poses, rest, tris), poses, atol=1e-6)
     # 2. F = R: identity mappings, output = input
-    m = ctjax.CharacterTransfer.fit(rest, tris, poses, poses, levels=2)
+    m = ctjax.CharacterTransfer.fit(rest, tris, poses, poses, levels=2, method="paper")
     others = rest + d["expression_deltas"][[names.index("mouthPucker"), names.index("cheekPuff_L")]].astype(np.float64)
     np.testing.assert_allclose(m.transfer(others), others, atol=1e-6)
     # 3. Y = R_m with a style: output F_m
     fine = poses.copy()
     fine[0] = rest + 1.3 * (poses[0] - rest)  # this character opens its jaw more
-    m = ctjax.CharacterTransfer.fit(rest, tris, poses, fine, levels=2)
+    m = ctjax.CharacterTransfer.fit(rest, tris, poses, fine, levels=2, method="paper")
     np.testing.assert_allclose(m.transfer(poses), fine, atol=1e-5)
     # 4. zero weights → output = input
     zero = np.zeros((m.n_regions, m.n_examples))

@@ -41,7 +41,7 @@ from ctjax._scale import shard as _shard
 
 res = {{"n_devices": jax.device_count()}}
 t = Toy(k=8)
-model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
+model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single", method="paper")
 lap("fit")
 x = t.inputs                                                         # (8, V, 3)
 err = lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
@@ -105,7 +105,7 @@ rc = _cli.main(["-q", "transfer", "--manifest", f"{{mdir}}/m.json", "--regions",
 n_compiles = len(compiled)
 outs = [load_rig(f"{{mdir}}/out{{j}}.npz") for j in (0, 2)]
 model1 = ctjax.CharacterTransfer.fit(toys[1].rest, toys[1].tris, toys[1].rough_train, toys[1].fine_train,
-                                     regions="single")
+                                     regions="single", method="paper")
 res["manifest"] = dict(rc=rc, compiles=n_compiles, compiled=compiled[:5],
                        written=sorted(p for p in os.listdir(mdir) if p.startswith("out") and p.endswith(".npz")),
                        err0=err(np.stack([outs[0][n] for n in sculpt]), ref),
@@ -164,7 +164,7 @@ print("RESULT " + json.dumps(res), flush=True)
 # direct solve's pure_callback waited inside a pool thread for a copy that needed one. See ctjax/_dense.py.
 _TWO_DEVICES = """
 scen = ctjax.make_demo_scenario(resolution="coarse", n_mixes=2)
-model = ctjax.CharacterTransfer.fit(scen.rest, scen.triangles, scen.rough_train, scen.fine_train)
+model = ctjax.CharacterTransfer.fit(scen.rest, scen.triangles, scen.rough_train, scen.fine_train, method="paper")
 x = np.concatenate([scen.rough_test] * 8)[:32]
 res = {{"n_devices": jax.device_count()}}
 for solver in ("cg", "direct"):
@@ -183,7 +183,7 @@ from conftest import Toy
 from ctjax._scale import shard as _shard
 
 t = Toy(k=8)
-model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
+model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single", method="paper")
 n_local = len(t.inputs) // jax.process_count()
 mine = t.inputs[pid * n_local:(pid + 1) * n_local]                   # this process's share
 garr = _shard.global_batch(mine)                                     # (8, V, 3) over 4 devices, 2 processes
@@ -399,7 +399,7 @@ def test_vertex_sharded_bad_input_is_a_clear_error():
     import ctjax
 
     t = Toy(k=2)
-    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single")
+    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions="single", method="paper")
     with pytest.raises(ctjax.InputError, match="no axis 'vertex'"):
         ctjax.vertex_sharded(model, Mesh(np.array(jax.devices()), ("batch",)))
     with pytest.raises(ctjax.InputError, match="ctjax.vertex_sharded"):

@@ -313,7 +313,7 @@ def _fit(args: argparse.Namespace, rough, fine, train: list[str], regions: Any):
     with _blame(args.fine, **by_prefix):
         return CharacterTransfer.fit(rough.rest, rough.triangles, rough_train, fine_train, regions=regions,
                                      levels=args.levels, lambdas=tuple(range(1, args.levels + 1)), names=train,
-                                     gain=getattr(args, "gain", None))
+                                     gain=getattr(args, "gain", None), method="paper")
 
 
 # --------------------------------------------------------------------------------------------

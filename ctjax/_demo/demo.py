@@ -25,6 +25,7 @@ files the demo writes). Every file is written atomically (a temporary sibling, t
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import os
 import platform
@@ -355,7 +356,7 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
 
     sc = prog.run(f"generating demo data (2 face rigs; DT of {n_train + n_tests} poses, JIT included)",
                   lambda: facegen.make_demo_scenario(seed, n_mixes=_n_mixes, resolution=_resolution))
-    fit = CharacterTransfer.fit
+    fit = functools.partial(CharacterTransfer.fit, method="paper")  # the demo tables show the paper and its amplitude
 
     def fit_all():
         args = (sc.rest, sc.triangles, sc.rough_train, sc.fine_train)

@@ -34,7 +34,9 @@ class CharacterTransfer(eqx.Module):
     mappings), ``system`` (the vertex-solve matrix), ``kept_triangles`` ``(T,)`` (indices into the
     triangle list given to :meth:`fit`; all of them unless ``drop_degenerate`` dropped some),
     ``gain`` ``(V,)`` or ``None`` (see :meth:`fit`; ``rough_train`` stays as given, and every rough
-    shape, training or input, is amplified by :meth:`amplify` before the mappings see it).
+    shape, training or input, is amplified by :meth:`amplify` before the mappings see it),
+    ``displacement`` ``(V, 3, 3)`` or ``None`` (``method="ctjax"``: the displacement map of
+    ``ctjax._research.style``, applied by :meth:`amplify` in place of the gain).
     """
 
     rest: Float[Array, "V 3"]
@@ -52,6 +54,9 @@ class CharacterTransfer(eqx.Module):
     estimator: object = None  # a learned ctjax._research.learn.Estimator, or None (see learn_estimator)
     gain: Float[Array, " V"] | None = None  # the character's amplitude (ctjax._stages.amplitude), or None (the paper)
     gain_shrink: float | None = eqx.field(static=True, default=None)  # its shrink k (refit on held-out pairs)
+    displacement: Float[Array, "V 3 3"] | None = None  # method="ctjax": the displacement map (ctjax._research.style)
+    map_settings: object = eqx.field(static=True, default=None)  # its MapSettings (refit on held-out pairs)
+    method: str = eqx.field(static=True, default="paper")  # "paper" or "ctjax" (see fit)
 
     @property
     def triangles(self) -> np.ndarray:
@@ -69,7 +74,7 @@ class CharacterTransfer(eqx.Module):
     @classmethod
     def fit(cls, rest, triangles, rough_train, fine_train, *, regions=None, levels=4, lambdas=(1, 2, 3, 4),
             segment_on="fine", bounds=(0.0, 1.0), blend="slerp", drop_degenerate=False, names=None, gain=None,
-            gain_options=None):
+            gain_options=None, method="ctjax"):
         """Fit from the rest mesh ``(V, 3)``, ``triangles`` ``(T, 3)`` and M training pairs ``(M, V, 3)``.
 
         ``regions``: ``None`` (automatic hierarchical segmentation: ``levels`` splits with geometry
@@ -86,6 +91,13 @@ class CharacterTransfer(eqx.Module):
         the gain misses, and every input is amplified the same way before it is transferred. The
         amplitude is what the pairs say about expressions they do not cover, which the per-region
         blend alone cannot transfer (``notebooks/03_learned_coefficients.ipynb``).
+
+        ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
+        (``ctjax._research.style``: a per-vertex 3×3 map of the rough motion, its settings chosen on
+        held-out training pairs), and :meth:`transfer` then applies it with no mapping by default
+        (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of it). ``"paper"`` is
+        METHOD.md exactly (with ``gain`` its amplitude variant). With one training pair nothing can be
+        held out, and ``"ctjax"`` is the paper's method. ``gain`` goes with ``method="paper"`` only.
         """
         dtype = default_dtype()
         rest = check.vertices(rest, "rest", dtype=dtype)
@@ -108,10 +120,20 @@ class CharacterTransfer(eqx.Module):
             raise InputError(f"names: {len(names)} names for {rough.shape[0]} training pairs")
         tris, kept = check.rest_mesh(rest, tris_in, "rest", drop_degenerate=drop_degenerate)
         check_mappings(rest, rough, fine, tris, names)
+        if method not in ("ctjax", "paper"):
+            raise InputError(f"method: expected 'ctjax' or 'paper', got {method!r}")
+        if method == "ctjax" and (gain is not None or gain_options):
+            raise InputError("gain / gain_options go with method='paper' (method='ctjax' learns its own displacement map)")
+        method = "paper" if rough.shape[0] < 2 else method
         shrink = _gain_shrink(gain, gain_options, rest, rough, fine)
         g = None if shrink is None else gain_field(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine), shrink)
         rough_used = rough if g is None else np.asarray(amplify(jnp.asarray(rest), jnp.asarray(rough), g))
-        if g is not None:
+        dmap, settings = _displacement_map(rest, rough, fine, tris) if method == "ctjax" else (None, None)
+        if dmap is not None:
+            from .._research.style import apply_map
+
+            rough_used = np.asarray(apply_map(jnp.asarray(rest), jnp.asarray(rough), dmap))
+        if g is not None or dmap is not None:
             check_mappings(rest, rough_used, fine, tris, names)  # amplified rough shapes must stay invertible
 
         per_level: list[np.ndarray] = []
@@ -140,11 +162,17 @@ class CharacterTransfer(eqx.Module):
         return cls(rest=rest_j, rough_train=jnp.asarray(rough), fine_train=jnp.asarray(fine), regions=jnp.asarray(reg),
                    region_levels=jnp.asarray(levels_arr), membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
                    basis=basis, system=system, kept_triangles=jnp.asarray(kept, jnp.int32), bounds=bounds, blend=blend,
-                   names=None if names is None else tuple(str(n) for n in names), gain=g, gain_shrink=shrink)
+                   names=None if names is None else tuple(str(n) for n in names), gain=g, gain_shrink=shrink,
+                   displacement=dmap, map_settings=settings, method=method)
 
     def amplify(self, shapes: Float[Array, "*K V 3"]) -> Float[Array, "*K V 3"]:
         """Rough shapes as the mappings see them: ``rest + gain ⊙ (shapes − rest)``, or unchanged
-        without a gain. jit-able and differentiable."""
+        without a gain; with a displacement map (``method="ctjax"``), ``rest + A_v (shapes − rest)``.
+        jit-able and differentiable."""
+        if self.displacement is not None:
+            from .._research.style import apply_map
+
+            return apply_map(self.rest, shapes, self.displacement)
         return shapes if self.gain is None else amplify(self.rest, shapes, self.gain)
 
     def restricted(self, keep) -> "CharacterTransfer":
@@ -153,6 +181,14 @@ class CharacterTransfer(eqx.Module):
         pairs (same shrink) and their mappings to it. Used for held-out training tasks."""
         keep = np.asarray(keep)
         rough, fine = self.rough_train[keep], self.fine_train[keep]
+        if self.displacement is not None:
+            from .._research.style import displacement_map, vertex_adjacency
+
+            adjacency = vertex_adjacency(self.triangles, self.rest.shape[0])
+            disp = displacement_map(self.rest, rough, fine, adjacency, self.map_settings)
+            model = dataclasses.replace(self, rough_train=rough, fine_train=fine, displacement=disp, names=None)
+            basis = jax.jit(fit_basis)(self.rest, model.amplify(rough), fine, self.system.topology.triangles)
+            return dataclasses.replace(model, basis=basis)
         if self.gain is None:
             return dataclasses.replace(self, rough_train=rough, fine_train=fine,
                                        basis=jax.tree.map(lambda a: a[keep], self.basis), names=None)
@@ -174,6 +210,7 @@ class CharacterTransfer(eqx.Module):
         array given."""
         from .._research.learn import Estimator
 
+        coefficients = self.default_coefficients(coefficients)
         if isinstance(coefficients, str):
             if coefficients == "lsq":
                 return None
@@ -191,6 +228,11 @@ class CharacterTransfer(eqx.Module):
         if isinstance(coefficients, Estimator):
             return coefficients.coefficients(self, rough_inputs)
         return coefficients
+
+    def default_coefficients(self, coefficients):
+        """``coefficients`` as given, or when ``None`` the model's default: ``"none"`` for
+        ``method="ctjax"`` (its displacement map alone), else the paper's least squares (``None``)."""
+        return "none" if coefficients is None and self.method == "ctjax" else coefficients
 
     def transfer_jax(self, rough_inputs: Float[Array, "K V 3"], coefficients: Float[Array, "K R M"] | None = None,
                      *, anchors=None, anchor_weight: float = 1.0, solver: str = "cg", blend: str | None = None):
@@ -210,7 +252,8 @@ class CharacterTransfer(eqx.Module):
                  return_info=False, sharding=None):
         """Sculpt rough inputs ``(K, V, 3)`` (or one ``(V, 3)``) in the character's style.
 
-        ``coefficients``: ``None`` or ``"lsq"`` (the paper's per-region box least squares),
+        ``coefficients``: ``None`` (the model's default: ``"none"`` for ``method="ctjax"``, else
+        ``"lsq"``), ``"lsq"`` (the paper's per-region box least squares),
         ``"learned"`` (the estimator of :meth:`learn_estimator`), ``"none"`` (no mapping: the input
         as it is, amplified by the model's gain if it has one), an Estimator, or by hand,
         ``(R, M)`` for every input or ``(K, R, M)``. ``anchors``: ``None`` (each input's static vertices, held at the
@@ -225,6 +268,7 @@ class CharacterTransfer(eqx.Module):
         trimmed), ``solver="auto"`` picks CG on several devices and ``"direct"`` runs per shard;
         ``rough_inputs`` may be a global ``jax.Array`` spanning processes. See ``ctjax._scale.shard``.
         """
+        coefficients = self.default_coefficients(coefficients)
         if sharding is not None:
             from .._scale.shard import transfer_sharded
 
@@ -251,12 +295,23 @@ class CharacterTransfer(eqx.Module):
         blend = self.blend if blend is None else blend
         if blend not in BLENDS:
             raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+        coef = "lsq" if coef is None else coef  # resolved: None here is the least squares, not the default
         out, info = self.transfer_jax(jnp.asarray(x), coef, anchors=fixed, anchor_weight=weight, solver=solver,
                                       blend=blend)
         check_solve(info.solve, "transfer")
         out = np.asarray(out)
         out = out[0] if single else out
         return (out, info) if return_info else out
+
+
+def _displacement_map(rest, rough, fine, tris):
+    """``method="ctjax"``'s displacement map ``(V, 3, 3)`` and its settings, learned from the pairs."""
+    from .._research.style import displacement_map, learn_map, vertex_adjacency
+
+    settings = learn_map(rest, rough, fine, tris)
+    disp = displacement_map(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
+                            vertex_adjacency(tris, rest.shape[0]), settings)
+    return disp, settings
 
 
 def _gain_shrink(gain, options, rest, rough, fine) -> float | None:

@@ -1,0 +1,145 @@
+"""ctjax._research.style (the displacement map) and ``CharacterTransfer.fit(method=...)``: the map
+against a NumPy transcription, its limits (identity pairs, the gain alone), recovery of a turning
+style a gain cannot express, and the ``"ctjax"`` / ``"paper"`` switch of ``fit``."""
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import grid_mesh, smooth_field
+
+import ctjax
+from ctjax._research import style as S
+from ctjax._stages import amplitude as G
+
+
+def numpy_smooth(values, tris, passes):
+    """One-ring averages (the vertex itself included), by explicit neighbour sets."""
+    ring = [{v} for v in range(len(values))]
+    for t in tris:
+        for a in t:
+            ring[a].update(int(b) for b in t)
+    for _ in range(passes):
+        values = np.stack([values[sorted(r)].mean(0) for r in ring])
+    return values
+
+
+def numpy_map(rest, rough, fine, tris, passes, kappa, mu):
+    """Per vertex: A = (Σ f rᵀ + μ s² g I)(Σ r rᵀ + μ s² I)⁻¹ on smoothed sums, g the smoothed ridge gain."""
+    r, f = rough - rest, fine - rest
+    s2 = np.mean(np.sum(r * r, axis=(0, 2)))
+    rr = numpy_smooth(np.einsum("mvi,mvj->vij", r, r).reshape(len(rest), 9), tris, passes).reshape(-1, 3, 3)
+    fr = numpy_smooth(np.einsum("mvi,mvj->vij", f, r).reshape(len(rest), 9), tris, passes).reshape(-1, 3, 3)
+    den = numpy_smooth(np.einsum("mvc,mvc->v", r, r)[:, None], tris, passes)[:, 0]
+    num = numpy_smooth(np.einsum("mvc,mvc->v", r, f)[:, None], tris, passes)[:, 0]
+    g = (num + kappa * s2) / (den + kappa * s2)
+    if mu is None:
+        return g[:, None, None] * np.eye(3)
+    lam = mu * s2
+    return np.stack([(fr[v] + lam * g[v] * np.eye(3)) @ np.linalg.inv(rr[v] + lam * np.eye(3)) for v in range(len(rest))])
+
+
+class Turning:
+    """A character whose motion turns: each vertex's displacement is rotated about the z axis by a
+    smooth angle (up to 25°) and scaled 1.2x, for every expression. Training expressions are
+    smooth fields over the patch; the test inputs are new ones (other random fields)."""
+
+    def __init__(self, n=9, m=4, k=5, seed=0):
+        rng = np.random.default_rng(seed)
+        self.rest, self.tris = grid_mesh(n)
+        ang = np.deg2rad(25.0) * np.tanh(2 * self.rest[:, 0])
+        c, s = np.cos(ang), np.sin(ang)
+        z, o = np.zeros_like(c), np.ones_like(c)
+        self.a = 1.2 * np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+        rough = np.stack([smooth_field(self.rest, rng, 0.1) for _ in range(m)])
+        tests = np.stack([smooth_field(self.rest, rng, 0.1) for _ in range(k)])
+        style = lambda d: np.einsum("vij,kvj->kvi", self.a, d)  # noqa: E731
+        self.rough_train, self.fine_train = self.rest + rough, self.rest + style(rough)
+        self.inputs, self.truth = self.rest + tests, self.rest + style(tests)
+
+
+@pytest.fixture(scope="module")
+def turn():
+    return Turning()
+
+
+def _map(t, settings, fine=None):
+    adj = S.vertex_adjacency(t.tris, len(t.rest))
+    return np.asarray(S.displacement_map(jnp.asarray(t.rest), jnp.asarray(t.rough_train),
+                                         jnp.asarray(t.fine_train if fine is None else fine), adj, settings))
+
+
+def test_map_is_the_smoothed_per_vertex_ridge_regression(turn):
+    rng = np.random.default_rng(1)
+    fine = turn.fine_train + 0.01 * rng.normal(size=turn.fine_train.shape)
+    for passes, kappa, mu in ((0, 0.3, 0.1), (3, 1.0, 0.03), (2, 0.1, None)):
+        got = _map(turn, S.MapSettings(passes, kappa, mu), fine)
+        want = numpy_map(turn.rest, turn.rough_train, fine, turn.tris, passes, kappa, mu)
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-11)  # measured 2e-14
+
+
+def test_map_limits(turn):
+    # fine = rough: the identity, whatever the settings
+    for settings in (S.MapSettings(0, 0.1, 0.03), S.MapSettings(5, 3.0, None)):
+        np.testing.assert_allclose(_map(turn, settings, turn.rough_train), np.broadcast_to(np.eye(3), (len(turn.rest), 3, 3)),
+                                   atol=1e-12)
+    # no map, no smoothing: the amplitude's gain times I
+    g = np.asarray(G.gain_field(jnp.asarray(turn.rest), jnp.asarray(turn.rough_train), jnp.asarray(turn.fine_train), 0.3))
+    np.testing.assert_allclose(_map(turn, S.MapSettings(0, 0.3, None)), g[:, None, None] * np.eye(3), rtol=1e-12, atol=1e-14)
+    # apply_map is linear in the displacement (mixes of expressions map to mixes)
+    a = jnp.asarray(_map(turn, S.MapSettings(2, 0.3, 0.1)))
+    rest = jnp.asarray(turn.rest)
+    out = np.asarray(S.apply_map(rest, jnp.asarray(turn.inputs), a))
+    mix = turn.rest + 0.3 * (turn.inputs[0] - turn.rest) + 0.7 * (turn.inputs[1] - turn.rest)
+    np.testing.assert_allclose(np.asarray(S.apply_map(rest, jnp.asarray(mix), a)),
+                               turn.rest + 0.3 * (out[0] - turn.rest) + 0.7 * (out[1] - turn.rest), atol=1e-14)
+
+
+def _rmse(p, t):
+    return np.sqrt(np.mean(np.sum((p - t) ** 2, -1), -1))
+
+
+def test_map_recovers_a_turning_style_that_a_gain_cannot(turn):
+    rest = jnp.asarray(turn.rest)
+    dt = _rmse(turn.inputs, turn.truth)
+    mapped = np.asarray(S.apply_map(rest, jnp.asarray(turn.inputs), jnp.asarray(_map(turn, S.MapSettings(0, 0.3, 1e-4)))))
+    gained = np.asarray(S.apply_map(rest, jnp.asarray(turn.inputs), jnp.asarray(_map(turn, S.MapSettings(0, 1e-4, None)))))
+    r_map, r_gain = _rmse(mapped, turn.truth) / dt, _rmse(gained, turn.truth) / dt
+    # measured: map 0.002-0.03 x DT on every input (4 pairs span the 3 directions almost everywhere), gain 0.85-0.9
+    assert np.all(r_map < 0.1) and np.all(r_gain > 0.5)
+    settings, scores = S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, seeds=(0,),
+                                   return_scores=True)
+    assert settings.map_shrink is not None  # a map wins over the gain alone on held-out pairs
+    assert scores[0][2] == settings and [s[0] for s in scores] == sorted(s[0] for s in scores)
+    assert len(scores) == np.prod([len(v) for v in S.GRID.values()])
+
+
+def test_fit_method_switch(turn):
+    args = (turn.rest, turn.tris, turn.rough_train, turn.fine_train)
+    model = ctjax.CharacterTransfer.fit(*args, regions="single")
+    assert model.method == "ctjax" and model.displacement is not None and model.map_settings is not None
+    # the default transfer is the displacement map alone (the vertex solve reproduces it)
+    want = np.asarray(S.apply_map(jnp.asarray(turn.rest), jnp.asarray(turn.inputs), model.displacement))
+    np.testing.assert_allclose(model.transfer(turn.inputs), want, atol=1e-8)  # measured 4e-13
+    np.testing.assert_allclose(model.transfer(turn.inputs), model.transfer(turn.inputs, coefficients="none"), atol=0)
+    # measured 0.42 x DT (the grid's least map shrink, 0.03, is chosen)
+    assert np.mean(_rmse(model.transfer(turn.inputs), turn.truth)) < 0.6 * np.mean(_rmse(turn.inputs, turn.truth))
+    # "lsq": the paper's mappings on top of the map (fitted to the mapped rough shapes)
+    lsq = model.transfer(turn.inputs, coefficients="lsq")
+    paper_on_mapped = ctjax.CharacterTransfer.fit(turn.rest, turn.tris, np.asarray(model.amplify(jnp.asarray(turn.rough_train))),
+                                                  turn.fine_train, regions="single", method="paper")
+    np.testing.assert_allclose(lsq, paper_on_mapped.transfer(want), atol=1e-8)
+    # "paper": METHOD.md, no map
+    paper = ctjax.CharacterTransfer.fit(*args, regions="single", method="paper")
+    assert paper.method == "paper" and paper.displacement is None
+    # held-out sub-models refit the map to the kept pairs, same settings
+    sub = model.restricted([0, 2])
+    np.testing.assert_allclose(np.asarray(sub.displacement),
+                               _map(type("T", (), dict(rest=turn.rest, tris=turn.tris, rough_train=turn.rough_train[[0, 2]],
+                                                      fine_train=turn.fine_train[[0, 2]]))(), model.map_settings), atol=1e-12)
+    # one pair: nothing to hold out, the paper's method
+    assert ctjax.CharacterTransfer.fit(turn.rest, turn.tris, turn.rough_train[:1], turn.fine_train[:1],
+                                       regions="single").method == "paper"
+    with pytest.raises(ctjax.InputError, match="method"):
+        ctjax.CharacterTransfer.fit(*args, method="best")
+    with pytest.raises(ctjax.InputError, match="gain"):
+        ctjax.CharacterTransfer.fit(*args, gain="learned")
