@@ -26,7 +26,7 @@ KINDS = ("nan", "inf", "shape", "dtype", "index", "degenerate")
 def t():
     """The toy (16 vertices, 18 triangles, 2 pairs, 2 inputs), a model, and one warm-up of every path."""
     toy = Toy(n=4, m=2, k=2, seed=1)
-    toy.model = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single")
+    toy.model = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single", method="paper")
     for kw in ({}, {"coefficients": np.full((1, 2), 0.5)}, {"anchors": np.arange(0, 16, 5)}):
         toy.model.transfer(toy.inputs, **kw)
     ctjax.deformation_transfer(toy.rest, toy.rough_train, 1.5 * toy.rest, toy.tris)
@@ -100,7 +100,7 @@ def test_fit_refuses_a_corrupted_array_naming_it(t, data, name, kind):
     arrays[name] = bad
     # a vertex count that disagrees is reported by the array compared with the rest mesh
     also = ("rough_train", "fine_train", "triangles") if kind == "shape" else ()
-    must_refuse(lambda: ctjax.CharacterTransfer.fit(**arrays, regions="single"), name, also)
+    must_refuse(lambda: ctjax.CharacterTransfer.fit(**arrays, regions="single", method="paper"), name, also)
 
 
 @given(data=st.data(), name=st.sampled_from(["rough_inputs", "coefficients", "anchors"]), kind=st.sampled_from(KINDS))

@@ -101,7 +101,7 @@ def test_transfer_keeps_training_shapes_and_writes_sidecar(flow):
         np.testing.assert_array_equal(out[n], fine[n])  # kept exactly
     # sculpted: the library's Character Transfer of the same arrays (measured: identical)
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
-                                        np.stack([fine[n] for n in TRAIN]), levels=4)
+                                        np.stack([fine[n] for n in TRAIN]), levels=4, method="paper")
     made = model.transfer(np.stack([rough[n] for n in SCULPT]))
     np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), made, rtol=0, atol=1e-12)
     meta = json.loads((d / "out.npz.ctjax.json").read_text())
@@ -126,7 +126,7 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp.npz", "--gain", "0.5",
                "--coefficients", "none", "--regions", "single") == 0
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
-                                        np.stack([fine[n] for n in TRAIN]), regions="single", gain=0.5)
+                                        np.stack([fine[n] for n in TRAIN]), regions="single", gain=0.5, method="paper")
     out = load_rig(d / "amp.npz")
     expect = model.transfer(np.stack([rough[n] for n in SCULPT]), coefficients="none")
     np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), expect, atol=1e-9)
@@ -158,7 +158,7 @@ def test_eval_matches_library_rmse(flow, capsys):
     d = flow.dir
     rough, fine = load_rig(d / "rough.npz"), load_rig(d / "fine.npz")
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
-                                        np.stack([fine[n] for n in TRAIN]), levels=4)
+                                        np.stack([fine[n] for n in TRAIN]), levels=4, method="paper")
     made = model.transfer(np.stack([rough[n] for n in SCULPT]))
     expect = {n: float(np.sqrt(np.mean(np.sum((made[i] - flow.truth[n]) ** 2, -1)))) for i, n in enumerate(SCULPT)}
 
@@ -483,7 +483,7 @@ def test_ict_face_quads_glb_and_obj_folders(tmp_path):
     for n in train:
         np.testing.assert_array_equal(out[n], load_rig(tmp_path / "fine")[n])
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in train]),
-                                        np.stack([fine[n] for n in train]), levels=2)
+                                        np.stack([fine[n] for n in train]), levels=2, method="paper")
     # the library's transfer of the same arrays (measured: identical)
     np.testing.assert_allclose(out["mouthSmile_L"], model.transfer(rough["mouthSmile_L"]), rtol=0, atol=1e-12)
     meta = json.loads((tmp_path / "out" / "ctjax.json").read_text())

@@ -64,7 +64,7 @@ def test_transfer_chunk_and_save_regions(rigs, capsys):
     args = ("transfer", d / "rough.npz", "--fine", d / "fine.npz", "--levels", "2", "--chunk", "1",
             "--save-regions", d / "regions.npy")
     assert run("-q", *args, "-o", d / "out.npz") == 0
-    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, levels=2)
+    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, levels=2, method="paper")
     out = load_rig(d / "out.npz")
     np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), model.transfer(rough[3:]), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(np.load(d / "regions.npy"), np.asarray(model.regions))
@@ -99,7 +99,7 @@ def test_segment_levels_and_save(rigs, capsys):
     args = ("segment", d / "rough.npz", "--fine", d / "fine.npz", "--levels", "3", "--png", d / "seg.png",
             "--save", d / "seg.npy")
     assert run("-q", *args) == 0
-    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, levels=3)
+    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, levels=3, method="paper")
     np.testing.assert_array_equal(np.load(d / "seg.npy"), np.asarray(model.regions))
     assert len(np.unique(np.load(d / "seg.npy"))) == 8
     # an existing --save file is refused without --force (untouched, no picture written), replaced with it
@@ -117,7 +117,7 @@ def test_transfer_coefficients_learned_is_the_library_estimator(rigs):
     d, t, _, target, rough, fine = rigs
     assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "learned.npz",
                "--regions", "single", "--coefficients", "learned") == 0
-    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, regions="single").learn_estimator()
+    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, regions="single", method="paper").learn_estimator()
     want = model.transfer(rough[3:], coefficients="learned")
     out = load_rig(d / "learned.npz")
     np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), want, rtol=0, atol=1e-9)

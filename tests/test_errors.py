@@ -20,7 +20,7 @@ def fit(t, **kw):
     extra = {k: v for k, v in kw.items() if k not in args}
     args.update({k: v for k, v in kw.items() if k in args})
     return ctjax.CharacterTransfer.fit(args["rest"], args["triangles"], args["rough_train"], args["fine_train"],
-                                       **extra)
+                                       **extra, method="paper")
 
 
 def test_mismatched_vertex_count(t):

@@ -84,7 +84,7 @@ def test_static_anchors_fallback_is_the_least_moving_vertex():
 
 @pytest.mark.slow
 def test_transfer_uses_each_inputs_static_vertices_as_anchors(toy):
-    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single")
+    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single", method="paper")
     _, info = m.transfer(toy.inputs, return_info=True)
     n = np.linalg.norm(toy.inputs - toy.rest, axis=-1)
     np.testing.assert_array_equal(np.asarray(info.anchors), n < 1e-6 * n.max(axis=1, keepdims=True))
@@ -137,7 +137,7 @@ def test_region_coefficients_are_the_box_least_squares(toy, outside, bounds):
 @pytest.mark.slow
 @pytest.mark.parametrize("bounds", [(-0.5, 2.0)])  # fit(bounds=) and character_transfer(bounds=), end to end
 def test_coefficients_are_the_box_least_squares(toy, outside, bounds):
-    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, bounds=bounds)
+    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, bounds=bounds, method="paper")
     _, info = m.transfer(outside, return_info=True)
     got = np.asarray(info.coefficients)
     want = _scipy_coefficients(np.asarray(m.membership), toy.rest, toy.rough_train, outside, bounds)
@@ -160,7 +160,7 @@ def test_a_region_whose_training_shapes_do_not_move_gets_zero_weights(toy, outsi
     y = toy.rest[toy.tris][:, :, 1]
     hand = (y < -0.8).all(1).astype(int)
     assert 0 < hand.sum() < len(hand)
-    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions=hand)
+    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions=hand, method="paper")
     out, info = m.transfer(outside, return_info=True)
     c = np.asarray(info.coefficients)
     np.testing.assert_array_equal(c[:, 1], 0.0)

@@ -25,6 +25,7 @@ files the demo writes). Every file is written atomically (a temporary sibling, t
 from __future__ import annotations
 
 import datetime
+import functools
 import json
 import os
 import platform
@@ -325,7 +326,7 @@ def _fit_models(prog: _Progress, sc) -> tuple[dict[str, Any], int]:
     """The three CT models (automatic regions, one region, hand-made) and their common region count."""
     def fit_all():
         args = (sc.rest, sc.triangles, sc.rough_train, sc.fine_train)
-        fit = CharacterTransfer.fit
+        fit = functools.partial(CharacterTransfer.fit, method="paper")  # the demo tables show the paper and its amplitude
         return {"ct_auto": fit(*args), "ct_one": fit(*args, regions="single"),
                 "ct_subjective": fit(*args, regions=sc.subjective_regions)}
 
@@ -345,7 +346,7 @@ def _sculpt_all(prog: _Progress, sc, models: dict[str, Any], n_reg: int) -> tupl
 
     def amplitude():  # ctjax._stages.amplitude: the gain's shrink learned on held-out training pairs, same regions
         m = CharacterTransfer.fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train,
-                                  regions=np.asarray(models["ct_auto"].regions), gain="learned")
+                                  regions=np.asarray(models["ct_auto"].regions), gain="learned", method="paper")
         return m.gain_shrink, _pad_regions(m, n_reg).transfer(sc.rough_test)
 
     shrink, preds["ct_amplitude"] = prog.run(
