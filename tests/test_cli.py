@@ -433,17 +433,20 @@ def test_every_command_spells_its_output_o_out(capsys):
             "-o OUT_RIG", "-o FILE").replace("-o FILE.png", "-o FILE").replace("-o DIR", "-o FILE"), command
 
 
-def test_help_and_usage_errors_import_neither_numpy_nor_jax():
-    """The parser and the dispatch up to a usage error import no NumPy or JAX (``ctjax/__init__.py``
-    skipped here: it is the package's own import cost, not the command line's)."""
+@pytest.mark.parametrize("package_init", [True, False], ids=["as installed", "cli alone"])
+def test_help_and_usage_errors_import_neither_numpy_nor_jax(package_init):
+    """``--help`` and usage errors import no NumPy or JAX: through ``ctjax/__init__.py`` (lazy), and
+    with it skipped (the command line's own imports)."""
     pkg = Path(ctjax.__file__).parent
-    script = (f"import sys, types; pkg = types.ModuleType('ctjax'); pkg.__path__ = [{str(pkg)!r}]; "
-              "sys.modules['ctjax'] = pkg\n"
-              "from ctjax._cli.main import main\n"
+    stub = (f"import types; pkg = types.ModuleType('ctjax'); pkg.__path__ = [{str(pkg)!r}]; "
+            "sys.modules['ctjax'] = pkg\n")
+    script = ("import sys\n" + ("" if package_init else stub)
+              + "from ctjax._cli.main import main\n"
               "argvs = (['--help'], ['eval', '--help'], ['dt', 'a', 'b'], ['transfer', '--chunk', 'x'])\n"
               "codes = [main(a) for a in argvs]\n"
               "print(codes, 'jax' in sys.modules, 'numpy' in sys.modules)")
-    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False)
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, check=False,
+                         env={**os.environ, "PYTHONPATH": str(pkg.parent)})
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip().splitlines()[-1] == "[0, 0, 2, 2] False False"
 
