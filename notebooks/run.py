@@ -28,17 +28,18 @@ def notebooks() -> list[Path]:
     return sorted(HERE.glob("*.ipynb"))
 
 
-def execute(path: Path, timeout: int = TIMEOUT_S):
-    """Run the notebook at ``path`` in a fresh ``python3`` kernel; return the executed notebook
-    (``nbformat.NotebookNode``). Raises ``nbclient.exceptions.CellExecutionError`` on a failing cell."""
+def execute(notebook, timeout: int = TIMEOUT_S):
+    """Run a notebook (a path, or an ``nbformat.NotebookNode``, changed in place) in a fresh ``python3``
+    kernel from the ``notebooks/`` folder; return the executed notebook. Raises
+    ``nbclient.exceptions.CellExecutionError`` on a failing cell."""
     import nbclient
     import nbformat
 
-    nb = nbformat.read(path, as_version=4)
+    nb = nbformat.read(notebook, as_version=4) if isinstance(notebook, (str, Path)) else notebook
     env_path = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
     os.environ["PYTHONPATH"] = env_path  # the kernel inherits it: this checkout's ctjax, not an installed one
     client = nbclient.NotebookClient(nb, timeout=timeout, kernel_name="python3",
-                                     resources={"metadata": {"path": str(path.parent)}})
+                                     resources={"metadata": {"path": str(HERE)}})
     client.execute()
     for cell in nb.cells:
         cell.get("metadata", {}).pop("execution", None)
