@@ -183,6 +183,7 @@ def test_input_errors(rig):
 # ---------------------------------------------------------------- gradients
 
 
+@pytest.mark.slow
 def test_gradient_wrt_examples_matches_finite_differences(rig):
     """d(scalar of the fitted blendshapes)/d(examples), weights held fixed at the fitted values."""
     model = E.ExampleBasedRigging.fit(rig.a0, rig.shapes, rig.b0, rig.tris, rig.examples, rig.alpha, iterations=2,
@@ -217,7 +218,8 @@ def test_scenario_known_weights(scenario):
     fine = scenario["fine_test"].astype(np.float64)
     rmse = np.sqrt(np.mean(np.sum((pred - fine) ** 2, -1), -1))
     assert pred.shape == fine.shape
-    assert rmse.mean() < 0.98 * scenario["reference_rmse_dt"].mean(), rmse.mean()
+    # measured: 0.82 of DT's mean RMSE (ict_style_v1)
+    assert rmse.mean() < 0.86 * scenario["reference_rmse_dt"].mean(), rmse.mean() / scenario["reference_rmse_dt"].mean()
 
 
 def test_scenario_refuses_another_template(scenario):

@@ -50,6 +50,7 @@ def make_loss(t, regions, weights, solver="direct", **kw):
 
 
 @pytest.mark.parametrize("point", ["generic", "zero", "one_hot"])
+@pytest.mark.slow
 def test_grad_coefficients(setup, point):
     t, regions, _, weights = setup
     r, m = regions.max() + 1, t.rough_train.shape[0]
@@ -61,6 +62,7 @@ def test_grad_coefficients(setup, point):
 
 
 @pytest.mark.parametrize("solver", ["direct", "cg"])
+@pytest.mark.slow
 def test_grad_inputs_with_lsq_coefficients(setup, solver):
     """Through the box least squares (some coefficients at active bounds) and the solve."""
     t, regions, _, weights = setup
@@ -73,13 +75,13 @@ def test_grad_inputs_with_lsq_coefficients(setup, solver):
     assert ((c == 0) | (c == 1)).any() and ((c > 0) & (c < 1)).any(), "want both active and free coefficients"
     # perturb only the moving vertices, so the default (static-vertex) anchor set stays the same
     mask = (~np.asarray(info.anchors))[:, :, None].astype(float)
-    rtol = 2e-5 if solver == "direct" else 1e-3
+    # measured relative differences to the central differences: direct 6e-10, CG 5e-9
+    rtol = 6e-9 if solver == "direct" else 5e-8
     directional_check(lambda y: run(inputs=y), inputs, np.random.default_rng(2), mask=mask, rtol=rtol)
 
 
-def test_grad_active_bound_coefficient_is_clamped(setup):
+def test_grad_active_bound_coefficient_is_clamped():
     """At an active bound the coefficient's derivative w.r.t. the input is zero; free ones are not."""
-    t, regions, _, _ = setup
     from ctjax._stages.coefficients import box_lsq_one
 
     h = jnp.array([[2.0, 0.3], [0.3, 1.0]])
@@ -99,6 +101,7 @@ def test_grad_active_bound_coefficient_is_clamped(setup):
 
 
 @pytest.mark.parametrize("identity", [False, True])
+@pytest.mark.slow
 def test_grad_fine_training(setup, identity):
     """W.r.t. fine shapes, including F = R (identity mappings: repeated eigenvalues, zero angles)."""
     t, regions, _, weights = setup
@@ -107,6 +110,7 @@ def test_grad_fine_training(setup, identity):
     directional_check(lambda f: run(fine_train=f), fine, np.random.default_rng(3))
 
 
+@pytest.mark.slow
 def test_grad_rough_training_and_rest(setup):
     t, regions, _, weights = setup
     run = make_loss(t, regions, weights)
@@ -117,6 +121,7 @@ def test_grad_rough_training_and_rest(setup):
     directional_check(lambda x: run_fixed(rest=x), t.rest, np.random.default_rng(6), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_grad_model_fields(setup):
     """The model is a pytree: gradients reach its array leaves (here the rough training shapes
     used by the least squares) and are finite."""
@@ -127,11 +132,16 @@ def test_grad_model_fields(setup):
         out, _ = m.transfer_jax(jnp.asarray(t.inputs), solver="direct")
         return jnp.sum(out * weights)
 
-    g = eqx.filter_grad(loss)(model)
-    assert np.all(np.isfinite(np.asarray(g.rough_train)))
-    assert np.abs(np.asarray(g.rough_train)).max() > 0
+    g = np.asarray(eqx.filter_grad(loss)(model).rough_train)
+    assert np.abs(g).max() > 0
+    # against central differences of the model with its rough training shapes moved along v
+    def with_rough(r):
+        return loss(eqx.tree_at(lambda m: m.rough_train, model, r))
+    g_fd = directional_check(with_rough, np.asarray(model.rough_train), np.random.default_rng(7))
+    np.testing.assert_allclose(g, g_fd, rtol=1e-12, atol=1e-15)  # filter_grad reaches the same leaf gradient
 
 
+@pytest.mark.slow
 def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
     t, regions, _, weights = setup
     model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=regions)
@@ -146,5 +156,9 @@ def test_grad_through_jit_and_vmap_over_coefficient_sets(setup):
     singles = [float(jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), sets[i],
                                                 solver="cg")[0] * weights)) for i in range(3)]
     np.testing.assert_allclose(vals, singles, rtol=1e-8)
-    g = jax.grad(lambda cs: jnp.sum(losses(cs)))(sets)
-    assert np.all(np.isfinite(np.asarray(g)))
+    g = np.asarray(jax.grad(lambda cs: jnp.sum(losses(cs)))(sets))
+    # each set's gradient, taken alone without jit or vmap
+    for i in range(3):
+        one = jax.grad(lambda c: jnp.sum(model.transfer_jax(jnp.asarray(t.inputs), c, solver="cg")[0] * weights))(
+            sets[i])
+        np.testing.assert_allclose(g[i], np.asarray(one), rtol=0, atol=3e-14 * np.abs(g[i]).max())  # measured 2.9e-15

@@ -59,6 +59,7 @@ def test_vertex_and_region_rmse_match_numpy(case):
     assert np.all(np.asarray(g) == 0.0)
 
 
+@pytest.mark.slow
 def test_pipeline_loss_gradient_matches_finite_differences(case):
     # the optimiser's own compiled loss and gradient (sum over shapes of the per-shape RMSE)
     model, x = case.model, jnp.asarray(case.inputs[:2])
@@ -103,11 +104,15 @@ def test_least_squares_estimator_is_the_papers(case):
     np.testing.assert_allclose(got, info.coefficients, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_learned_estimator_beats_least_squares_on_held_out_inputs(case):
     model = case.model
     x = jnp.asarray(case.inputs)
     est, hist = L.fit_estimator(model, steps=6, lr=0.3, return_history=True)
-    assert hist[-1][0] < hist[0][0] or min(h[0] for h in hist) < hist[0][0]  # the held-out loss went down
+    losses = [h[0] for h in hist]
+    best = int(np.argmin(losses))
+    assert float(est.ridge) == hist[best][1]  # the best iterate is the one returned
+    assert losses[best] < 0.94 * losses[0], losses  # measured 0.931 of the start (best at step 3 of 6)
     c = eqx.filter_jit(L.Estimator.coefficients)(est, model, x)
     assert np.all((np.asarray(c) >= 0.0) & (np.asarray(c) <= 1.0))
     out_learned, _ = model.transfer_jax(x, c, solver="direct")
@@ -129,6 +134,7 @@ def test_task_loss_is_the_mean_ratio_plus_the_hinge_on_worse_than_dt():
     np.testing.assert_allclose(np.asarray(g), [0.25, 0.25, 31 / 4, 31 / 4])  # at r = 1: the mean's slope only
 
 
+@pytest.mark.slow
 def test_model_learned_option_matches_estimator(case):
     """Applying a learned estimator through the model equals applying it by hand.
 

@@ -102,7 +102,7 @@ def _correspondence(args: argparse.Namespace, src, tgt, corr_out: Path | None):
               "matched directly")
     if corr_out is not None:
         try:
-            corr.save(corr_out)
+            corr.save(corr_out, force=args.force)  # the output check refused an existing file without --force
         except OSError as e:
             raise CLIError(corr_out, f"cannot write ({e.strerror or e})") from None
         say(args, f"wrote {corr_out} (load it with ctjax.Correspondence.load, or reuse it with --correspondence)")
