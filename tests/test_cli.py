@@ -315,6 +315,10 @@ def test_usage_errors_exit_2(capsys):
     assert "--fine" in capsys.readouterr().err
     assert run("dt", "a", "b", "-o", "c", "--solver", "magic") == 2
     assert "magic" in capsys.readouterr().err
+    for command in (("dt", "a", "b"), ("segment", "r.npz", "--fine", "f.npz")):  # -o/--out (or --output/--png)
+        assert run(*command) == 2
+        err = capsys.readouterr().err.strip()
+        assert err == f"ctjax {command[0]}: error: the following arguments are required: -o/--out"
 
 
 @pytest.mark.parametrize("command", [None, "dt", "transfer", "segment", "eval", "demo"])

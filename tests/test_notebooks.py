@@ -1,20 +1,19 @@
-"""Every notebook in notebooks/ runs top to bottom (executed in a fresh kernel with nbclient, from the
-notebooks folder, with a timeout): a notebook that raises or hangs fails the suite.
+"""The notebooks: each runs top to bottom through ``notebooks/run.py`` (the script that also writes
+them back executed), and the committed ones carry their outputs, figures included, and no error.
 
 Notebook 01 runs on the procedural demo data here (on the ICT scenario it would repeat
 ``test_reference.py``), and a check cell appended to it asserts its results."""
 
 from __future__ import annotations
 
+import importlib.util
+import json
 from pathlib import Path
 
 import pytest
 
-nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
-
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-TIMEOUT_S = 600  # per cell; each notebook is meant to take under 3 minutes on 2 cores
+PATHS = sorted(NOTEBOOKS.glob("*.ipynb"))
 
 # notebook 01 picks the ICT scenario when it is there; the suite gives it the demo data instead
 QUICKSTART_SCENARIO = "if SCENARIO.exists():"
@@ -24,12 +23,23 @@ assert data_name.startswith("procedural demo")
 assert np.abs(dt - data["rough_test"]).max() < 1e-9  # the demo's rough shapes are this DT
 assert model.n_regions == 16 and model_one.n_regions == 1
 assert info.coefficients.shape == (len(rough), 16, model.n_examples)
-assert rows["CT, 16 automatic regions"].mean() < rows["DT (rough input)"].mean()
+assert list(names[trained]) == ["single:jawOpen"] and held.sum() == len(names) - 1
+assert rows["CT, 16 automatic regions"][held].mean() < rows["DT (rough input)"][held].mean()
+assert not set(shown) & set(np.flatnonzero(trained))  # the error maps show held-out tests only
 assert png.exists() and png.stat().st_size > 5000
 """
 
 
+def _runner():
+    spec = importlib.util.spec_from_file_location("notebooks_run", NOTEBOOKS / "run.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def _prepared(path: Path):
+    import nbformat
+
     nb = nbformat.read(path, as_version=4)
     if path.name.startswith("01_"):
         first = next(c for c in nb.cells if c.cell_type == "code" and QUICKSTART_SCENARIO in c.source)
@@ -38,12 +48,25 @@ def _prepared(path: Path):
     return nb
 
 
+def outputs(nb) -> list:
+    return [o for c in nb["cells"] if c["cell_type"] == "code" for o in c.get("outputs", [])]
+
+
+@pytest.mark.parametrize("path", PATHS, ids=lambda p: p.name)
+def test_committed_notebook_is_executed_with_figures(path):
+    """What a reader sees on the web: every code cell ran, in order, at least one figure, no error."""
+    nb = json.loads(path.read_text(encoding="utf-8"))
+    counts = [c.get("execution_count") for c in nb["cells"] if c["cell_type"] == "code"]
+    assert all(isinstance(n, int) for n in counts) and counts == sorted(counts), (path.name, counts)
+    assert not [o for o in outputs(nb) if o["output_type"] == "error"]
+    assert any("image/png" in o.get("data", {}) for o in outputs(nb)), f"{path.name}: no figure in its outputs"
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("path", sorted(NOTEBOOKS.glob("*.ipynb")), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", PATHS, ids=lambda p: p.name)
 def test_notebook_runs(path):
-    nb = _prepared(path)
-    client = nbclient.NotebookClient(nb, timeout=TIMEOUT_S, kernel_name="python3",
-                                     resources={"metadata": {"path": str(NOTEBOOKS)}})
-    client.execute()
-    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []) if o.output_type == "error"]
+    pytest.importorskip("nbclient")
+    nb = _runner().execute(_prepared(path))  # raises on the first failing cell; writes nothing
+    errors = [o for o in outputs(nb) if o["output_type"] == "error"]
     assert not errors, [e.get("evalue") for e in errors]
+    assert any("image/png" in o.get("data", {}) for o in outputs(nb))

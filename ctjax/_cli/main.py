@@ -38,7 +38,7 @@ import traceback
 from collections.abc import Sequence
 
 from .errors import PROG, CLIError
-from .parser import build_parser
+from .parser import build_parser, missing_out
 
 __all__ = ["build_parser", "main"]
 
@@ -61,6 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as e:  # --help, --version, or a usage error (argparse printed it)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
     args.argv = argv
+    if missing_out(args):
+        print(missing_out(args), file=sys.stderr)
+        return 2
     if args.command is None:
         parser.print_usage(sys.stderr)
         print(f"{PROG}: error: a command is required (dt, transfer, segment, eval or demo); see {PROG} --help",

@@ -78,11 +78,23 @@ def gain_option(text: str):
     return k
 
 
-def add_out(p: argparse.ArgumentParser, metavar: str, help: str, *, old: str | None = "--output", **kw) -> None:
-    """``-o/--out``, the one spelling of every command's output; ``old`` is still accepted, unlisted."""
-    p.add_argument("-o", "--out", metavar=metavar, help=help, **kw)
+def add_out(p: argparse.ArgumentParser, metavar: str, help: str, *, old: str | None = "--output",
+            required: bool = False) -> None:
+    """``-o/--out``, the one spelling of every command's output; ``old`` is still accepted, unlisted.
+
+    A required output is checked after parsing (:func:`missing_out`): argparse would not count the
+    unlisted spelling as giving it."""
+    p.add_argument("-o", "--out", metavar=metavar, help=help + (" (required)" if required else ""))
     if old is not None:
         p.add_argument(old, dest="out", help=argparse.SUPPRESS)
+    p.set_defaults(out_required=required)
+
+
+def missing_out(args: argparse.Namespace) -> str | None:
+    """The usage error of a command whose required ``-o/--out`` was not given, else None."""
+    if getattr(args, "out_required", False) and args.out is None:
+        return f"{PROG} {args.command}: error: the following arguments are required: -o/--out"
+    return None
 
 
 def _parents() -> types.SimpleNamespace:
