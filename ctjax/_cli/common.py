@@ -24,7 +24,7 @@ from .errors import PROG, CLIError
 
 SIDECAR_IN_FOLDER = "ctjax.json"
 SIDECAR_SUFFIX = ".ctjax.json"
-RIG_OUTPUTS = (".glb", ".npz")  # and "" (an OBJ folder); a single .obj holds no shapes
+RIG_OUTPUTS = (".glb", ".gltf", ".npz", ".fbx", ".blend", ".usd", ".usda", ".usdc")  # and "" (an OBJ folder)
 REST_TOLERANCE = 1e-6
 
 
@@ -78,8 +78,8 @@ def _check_rig_extension(path: Path) -> None:
     if ext == ".obj":
         raise CLIError(path, "a single .obj holds only a rest mesh, not shapes; write a .glb, a .npz or "
                              "an OBJ folder (a path without extension)")
-    raise CLIError(path, f"unknown rig file extension {path.suffix!r}; ctjax writes .glb and .npz files and "
-                         "OBJ folders (a path without extension)")
+    raise CLIError(path, f"unknown rig file extension {path.suffix!r}; ctjax writes {', '.join(RIG_OUTPUTS)} "
+                         "files and OBJ folders (a path without extension)")
 
 
 def check_output(path: str | Path, force: bool, inputs: Sequence[str | Path], *, rig: bool = False,
@@ -176,7 +176,11 @@ def chunked(fn: Callable[[np.ndarray], Any], data: np.ndarray, chunk: int, progr
 
 def load_pair(args: argparse.Namespace):
     """ROUGH_RIG and FINE_RIG, checked against each other; training names in FINE's order."""
-    rough, fine = load(args.rough), load(args.fine)
+    from .parts import restrict_pair
+
+    whole_rough, whole_fine = load(args.rough), load(args.fine)
+    fine, rough, index = restrict_pair(args, whole_fine, args.fine, whole_rough, args.rough)
+    args.whole = (whole_rough, whole_fine, index)  # what the output is written on (--parts)
     check_topology(rough, args.rough, fine, args.fine)
     diff = np.abs(fine.rest - rough.rest).max(axis=1)
     if diff.max() > REST_TOLERANCE:

@@ -161,8 +161,12 @@ def _write_rig(args: argparse.Namespace, rough, shapes: dict, model, out: Path, 
                regions: Any) -> Any:
     """Write the rig (ROUGH_RIG's names and order) and ``--save-regions``; return the sidecar's ``regions``."""
     from .._rigs.io import save_rig
+    from .parts import expand_transfer
 
-    save_rig(rough.with_shapes(rough.names, np.stack([shapes[n] for n in rough.names])), out, force=args.force)
+    stacked = np.stack([shapes[n] for n in rough.names])
+    whole_rough, whole_fine, index = args.whole  # load_pair: the whole rigs, and where --parts puts the result
+    train = [n for n in rough.names if n in whole_fine]
+    save_rig(expand_transfer(whole_rough, whole_fine, index, list(rough.names), stacked, train), out, force=args.force)
     reg = np.asarray(model.regions, np.int32)
     if save_regions is not None:
         write_file(save_regions, npy_bytes(reg))
@@ -184,6 +188,7 @@ def _sidecar(args, out, rough, model, train, sculpt, regions, regions_entry, coe
         "inputs": {"rough": str(args.rough), "fine": str(args.fine)},
         "output": str(out),
         "n_vertices": int(rough.n_vertices),
+        "parts": list(rough.parts),
         "n_triangles": len(rough.triangles),
         "training_names": train,
         "sculpted_names": sculpt,

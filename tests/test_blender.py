@@ -1,0 +1,254 @@
+"""Blender as a real client: scenes built in Blender (bpy), read by ctjax, transferred, written and
+read back by Blender. FBX and .blend go through ctjax's Blender reader/writer; glTF through
+Blender's own glTF exporter and importer. Skipped when bpy (``pip install "ctjax[blender]"``) is
+not importable, except the test of the error that names the extra."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import numpy as np
+import pytest
+from _blender import KEYS, build_head, scene_state
+
+from ctjax import RigError, deformation_transfer, load_rig, save_rig
+
+try:
+    import bpy
+except ImportError:
+    bpy = None
+
+needs_bpy = pytest.mark.skipif(bpy is None, reason='bpy not installed (pip install "ctjax[blender]")')
+
+#: World positions pass through Blender's float32 (and, for FBX, its axis conversion): measured at most
+#: 1.2e-7 on this head (coordinates up to ~2.5); 10x that.
+F32 = 1.2e-6
+VARIANTS = {"smooth": {}, "flat_uvs": dict(flat=True, uvs=True), "parented": dict(parented=True, uvs=True)}
+
+
+def _write_scene(path, kind):
+    if kind == "blend":
+        bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    else:
+        bpy.ops.export_scene.fbx(filepath=str(path), use_mesh_modifiers=False, bake_anim=False,
+                                 add_leaf_bones=False)
+
+
+def _read_scene(path, kind):
+    if kind == "blend":
+        bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
+    else:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        bpy.ops.import_scene.fbx(filepath=str(path))
+    return scene_state(bpy)
+
+
+def _transfer(rig, dt):
+    """New shapes for ``rig``: a DT onto its rest from a stretched copy of it (a 'human' rig of another
+    shape), or (``dt=False``, no JAX compile) a sculpt that makes every shape 1.5x stronger."""
+    if not dt:
+        return rig.with_shapes(rig.names, rig.rest + 1.5 * rig.deltas)
+    stretch = np.array([1.15, 1.0, 0.9])
+    poses = deformation_transfer(rig.rest * stretch, rig.shapes * stretch, rig.rest, rig.triangles)
+    return rig.with_shapes(rig.names, np.asarray(poses))
+
+
+def _assert_rig_is_scene(rig, state):
+    """``rig`` (world space, parts = objects) holds exactly the scene's rest and keys."""
+    assert set(rig.parts) == set(state)
+    for name in rig.parts:
+        idx, obj = rig.part_vertices(name), state[name]
+        np.testing.assert_allclose(rig.rest[idx], obj["rest"], atol=F32)
+        for key in rig.names:
+            want = obj["keys"].get(key, obj["rest"])  # a key missing on an object: zero offsets there
+            np.testing.assert_allclose(rig[key][idx], want, atol=F32, err_msg=f"{name}/{key}")
+
+
+@needs_bpy
+@pytest.mark.parametrize("kind", ["fbx", "blend"])
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_blender_scene_round_trip(tmp_path, kind, variant, dt=False):
+    build_head(bpy, **VARIANTS[variant])
+    built = scene_state(bpy)
+    src = tmp_path / f"head.{kind}"
+    _write_scene(src, kind)
+    before = _read_scene(src, kind)  # what Blender itself reads back from its own file
+    rig = load_rig(src)
+    assert rig.parts == tuple(sorted(built)) and rig.names == KEYS
+    _assert_rig_is_scene(rig, before)
+    np.testing.assert_array_equal(rig.deltas[rig.index("jawOpen"), rig.part_vertices("lashes")], 0.0)
+
+    out = _transfer(rig, dt)
+    assert np.abs(out.shapes - rig.shapes).max() > 1e-3  # the transfer changed the shapes
+    dst = save_rig(out, tmp_path / f"out.{kind}")
+    after = _read_scene(dst, kind)
+    assert src.read_bytes() == (tmp_path / f"head.{kind}").read_bytes()  # the input is untouched
+    assert set(after) == set(before)
+    for name, obj in after.items():
+        was = before[name]
+        np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
+        assert (obj["parent"], obj["materials"], obj["uvs"], obj["smooth"]) == \
+            (was["parent"], was["materials"], was["uvs"], was["smooth"])
+        assert sorted(obj["keys"]) == sorted(was["keys"])  # lashes still without jawOpen
+        np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
+    _assert_rig_is_scene(out, after)
+
+
+@needs_bpy
+@pytest.mark.parametrize("kind", ["fbx", "blend"])
+def test_write_back_refuses_a_replaced_rest(tmp_path, kind):
+    build_head(bpy, parented=True)
+    _write_scene(tmp_path / f"head.{kind}", kind)
+    rig = load_rig(tmp_path / f"head.{kind}")
+    moved = dataclasses.replace(rig, rest=rig.rest * 1.01, shapes=rig.shapes * 1.01)
+    with pytest.raises(RigError, match="rest differs from object 'eyes'"):
+        save_rig(moved, tmp_path / f"out.{kind}")
+    assert not (tmp_path / f"out.{kind}").exists()
+
+
+@needs_bpy
+def test_rig_without_blender_layout_becomes_a_new_scene(tmp_path):
+    build_head(bpy)
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "head.blend"))
+    rig = load_rig(tmp_path / "head.blend")
+    save_rig(rig, tmp_path / "head.npz")
+    plain = load_rig(tmp_path / "head.npz")  # parts kept, no Blender layout
+    assert plain.layout is None and plain.parts == rig.parts
+    dst = save_rig(plain, tmp_path / "new.fbx")
+    state = _read_scene(dst, "fbx")
+    assert sorted(state) == sorted(rig.parts)
+    for obj in state.values():
+        np.testing.assert_allclose(obj["matrix"], np.eye(4), atol=F32)
+    assert sorted(state["lashes"]["keys"]) == ["blink", "smile"]  # no key where the shape does not move it
+    _assert_rig_is_scene(plain, state)
+
+
+@needs_bpy
+@pytest.mark.parametrize("kind, how", [("fbx", "header"), ("fbx", "truncated"), ("blend", "garbage"),
+                                       ("blend", "truncated"), ("fbx", "no meshes")])
+def test_unreadable_scene_is_a_one_line_error(tmp_path, kind, how):
+    bad = tmp_path / f"broken.{kind}"
+    if how == "no meshes":
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        _write_scene(bad, kind)
+    elif how == "truncated":
+        build_head(bpy)
+        _write_scene(tmp_path / f"whole.{kind}", kind)
+        data = (tmp_path / f"whole.{kind}").read_bytes()
+        bad.write_bytes(data[: len(data) // 2])
+    else:
+        bad.write_bytes(b"Kaydara FBX Binary  \x00\x1a\x00" + b"\x00" * 40 if kind == "fbx" else b"BLENDER?" * 9)
+    with pytest.raises(RigError, match="broken") as e:
+        load_rig(bad)
+    assert str(e.value).startswith(str(bad)) and "\n" not in str(e.value)
+
+
+def test_without_bpy_the_error_names_the_extra(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "bpy", None)  # import bpy now raises ImportError
+    path = tmp_path / "head.fbx"
+    path.write_bytes(b"not read")
+    with pytest.raises(RigError, match=r'head\.fbx.*pip install "ctjax\[blender\]"'):
+        load_rig(path)
+
+
+#: Blender's Z-up world to glTF's Y-up (what its glTF exporter and importer convert): (x, y, z) -> (x, z, -y).
+Z_UP_TO_Y_UP = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+
+
+def _assert_scene_is_rig_split(rig, state):
+    """Like :func:`_assert_rig_is_scene` for a glTF rig (Y-up) and a Blender scene whose vertices are
+    split (seams, flat faces): each scene vertex is matched to the rig vertex of its part at the same
+    rest position."""
+    from scipy.spatial import cKDTree
+
+    assert set(rig.parts) == set(state)
+    for name in rig.parts:
+        idx, obj = rig.part_vertices(name), state[name]
+        dist, near = cKDTree(rig.rest[idx]).query(obj["rest"] @ Z_UP_TO_Y_UP.T)
+        assert dist.max() < F32, name
+        for key in rig.names:
+            want = rig[key][idx][near]
+            got = obj["keys"].get(key, obj["rest"]) @ Z_UP_TO_Y_UP.T
+            np.testing.assert_allclose(got, want, atol=F32, err_msg=f"{name}/{key}")
+
+
+def _import_gltf(path):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(path))
+    return scene_state(bpy)
+
+
+@needs_bpy
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_blender_gltf_round_trip(tmp_path, variant, dt=False):
+    build_head(bpy, **VARIANTS[variant])
+    src = tmp_path / "head.glb"
+    bpy.ops.export_scene.gltf(filepath=str(src), export_format="GLB", export_morph=True)
+    before = _import_gltf(src)  # Blender's own reading of its export: the split vertices
+    rig = load_rig(src)
+    assert set(rig.parts) == set(before) and rig.names == KEYS
+    built_counts = {"head": 52, "mouth": 32, "eyes": 40, "lashes": 12}  # the Blender meshes' vertices
+    assert {p: len(rig.part_vertices(p)) for p in rig.parts} == built_counts  # welded back
+    _assert_scene_is_rig_split(rig, before)
+
+    out = _transfer(rig, dt)
+    dst = save_rig(out, tmp_path / "out.glb")
+    after = _import_gltf(dst)
+    assert set(after) == set(before)
+    for name, obj in after.items():
+        was = before[name]
+        np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
+        assert (obj["parent"], obj["materials"], obj["uvs"], obj["smooth"]) == \
+            (was["parent"], was["materials"], was["uvs"], was["smooth"])
+        extra = set(obj["keys"]) - set(was["keys"])
+        # lashes still without jawOpen; after a DT the glTF writer keeps a target whose offsets are
+        # solver noise (it drops only exact zeros), which must then be zero to float32 rounding.
+        assert set(was["keys"]) <= set(obj["keys"]) and (dt or not extra)
+        for key in extra:
+            np.testing.assert_allclose(obj["keys"][key], obj["rest"], atol=F32)
+        np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
+    _assert_scene_is_rig_split(out, after)
+
+
+@needs_bpy
+@pytest.mark.slow  # one JAX compile of the DT (~5 s of CPU)
+def test_blender_dt_round_trips(tmp_path):
+    """The same round trips with a real Deformation Transfer as the ctjax step, on the parented head."""
+    for kind in ("fbx", "blend", "gltf"):
+        (tmp_path / kind).mkdir()
+    test_blender_scene_round_trip(tmp_path / "fbx", "fbx", "parented", dt=True)
+    test_blender_scene_round_trip(tmp_path / "blend", "blend", "parented", dt=True)
+    test_blender_gltf_round_trip(tmp_path / "gltf", "parented", dt=True)
+
+
+@needs_bpy
+@pytest.mark.slow  # a DT through the CLI (its own JAX compile)
+def test_cli_dt_from_fbx_onto_a_blend_character(tmp_path, capfd):
+    """``ctjax dt human.fbx character.blend -o out.blend``: the character (the same objects, no keys,
+    another shape) gets the human's keys; its objects, transforms and materials stay; Blender's own
+    chatter stays out of the terminal."""
+    from ctjax._cli.main import main
+
+    build_head(bpy, uvs=True, parented=True)
+    _write_scene(tmp_path / "human.fbx", "fbx")
+    for obj in bpy.context.scene.objects:
+        obj.shape_key_clear()
+        for v in obj.data.vertices:
+            v.co.x *= 1.2
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "character.blend"))
+    before = scene_state(bpy)
+    capfd.readouterr()
+    assert main(["dt", str(tmp_path / "human.fbx"), str(tmp_path / "character.blend"),
+                 "-o", str(tmp_path / "out.blend")]) == 0
+    printed = capfd.readouterr()
+    assert "wrote" in printed.err + printed.out and "FBX" not in printed.out + printed.err
+    after = _read_scene(tmp_path / "out.blend", "blend")
+    assert set(after) == set(before)
+    for name, obj in after.items():
+        assert sorted(obj["keys"]) == sorted(set(KEYS) - ({"jawOpen"} if name == "lashes" else set()))
+        np.testing.assert_allclose(obj["matrix"], before[name]["matrix"], atol=F32)
+        np.testing.assert_allclose(obj["rest"], before[name]["rest"], atol=F32)
+        assert (obj["parent"], obj["materials"]) == (before[name]["parent"], before[name]["materials"])
+    out = load_rig(tmp_path / "out.blend")
+    assert np.abs(out.deltas).max() > 0.05  # the keys moved the character
