@@ -144,6 +144,7 @@ def test_fixed_anchors_are_held(model, toy):
     np.testing.assert_allclose(out[:, idx], toy.inputs[:, idx], atol=1e-4)
 
 
+@pytest.mark.slow
 def test_pure_function_matches_model(model, toy):
     out_model = model.transfer(toy.inputs, solver="cg")
     out, info = ctjax.character_transfer(toy.rest, toy.tris, toy.rough_train, toy.fine_train, toy.inputs,
@@ -151,6 +152,7 @@ def test_pure_function_matches_model(model, toy):
     np.testing.assert_allclose(np.asarray(out), out_model, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_pure_function_promotes_a_float32_rest(model, toy):
     """A float32 rest (data stored as float32, like the benchmark scenario) with float64 shapes: the
     pure function computes in float64, as with a float64 rest of the same values, eager and under jit
@@ -173,6 +175,7 @@ def test_pure_function_promotes_a_float32_rest(model, toy):
     assert out32.dtype == np.float32
 
 
+@pytest.mark.slow
 def test_ct_beats_dt_on_toy_style():
     """With a consistent style (fine = rough + a fixed smooth exaggeration scaled by the weights),
     CT recovers much of it: its error is below the rough input's."""
