@@ -24,11 +24,11 @@ KINDS = ("nan", "inf", "shape", "dtype", "index", "degenerate")
 
 @pytest.fixture(scope="module")
 def t():
-    """The toy (16 vertices, 18 triangles, 2 pairs, 2 inputs), a model, and one warm-up of every path."""
+    """The toy (16 vertices, 18 triangles, 2 pairs, 2 inputs), a model, and one warm-up of each path an
+    example can reach with a valid input (a transfer, a DT): no example waits for a compilation."""
     toy = Toy(n=4, m=2, k=2, seed=1)
     toy.model = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single")
-    for kw in ({}, {"coefficients": np.full((1, 2), 0.5)}, {"anchors": np.arange(0, 16, 5)}):
-        toy.model.transfer(toy.inputs, **kw)
+    toy.model.transfer(toy.inputs)
     ctjax.deformation_transfer(toy.rest, toy.rough_train, 1.5 * toy.rest, toy.tris)
     return toy
 

@@ -59,6 +59,7 @@ def test_dt_chunk_and_solver_are_the_library_dt(rigs, solver):
     np.testing.assert_allclose(load_rig(d / f"dt_{solver}.npz").shapes, want, rtol=0, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_transfer_chunk_and_save_regions(rigs, capsys):
     d, t, _, target, rough, fine = rigs
     args = ("transfer", d / "rough.npz", "--fine", d / "fine.npz", "--levels", "2", "--chunk", "1",
@@ -80,6 +81,7 @@ def test_transfer_chunk_and_save_regions(rigs, capsys):
     np.testing.assert_array_equal(np.load(d / "regions.npy"), np.asarray(model.regions))
 
 
+@pytest.mark.slow
 def test_manifest_distributed_initialises_jax_first(rigs, monkeypatch):
     """``--distributed`` calls ``jax.distributed.initialize()`` once, before any rig is transferred."""
     import jax
