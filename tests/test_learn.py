@@ -80,6 +80,7 @@ def test_pipeline_loss_gradient_matches_finite_differences(case):
         assert abs(fd - np.sum(g * v)) <= 1e-5 * abs(fd) + 1e-10
 
 
+@pytest.mark.slow
 def test_optimise_recovers_known_coefficients_and_respects_the_box(case):
     model, x = case.model, jnp.asarray(case.inputs[:2])
     rng = np.random.default_rng(3)
@@ -97,6 +98,7 @@ def test_optimise_recovers_known_coefficients_and_respects_the_box(case):
     assert c2.max() <= 1.0 and c2.min() >= 0.0 and np.mean(c2 > 0.99) > 0.5
 
 
+@pytest.mark.slow
 def test_least_squares_estimator_is_the_papers(case):
     model, x = case.model, jnp.asarray(case.inputs)
     got = eqx.filter_jit(L.Estimator.coefficients)(L.Estimator.least_squares(), model, x)

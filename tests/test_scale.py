@@ -403,6 +403,7 @@ def test_manifest_errors(tmp_path, capsys):
         assert len(err) == 1 and needle in err[0], (argv, err)
 
 
+@pytest.mark.slow
 def test_vertex_sharded_bad_input_is_a_clear_error():
     """In this (one-device) process: a mesh without the axis, a model that was not placed, inputs of
     the wrong vertex count: each an ``InputError`` naming what is wrong; on one device the split
