@@ -183,12 +183,36 @@ def test_glb_edited_triangles_fall_back_from_stored_polygons(tmp_path):
     np.testing.assert_array_equal(loaded.polygons, rig.triangles)
 
 
+def test_glb_without_morph_targets_is_a_rest_rig(tmp_path):
+    """A character's neutral from another tool (trimesh): every mesh read, no shapes; ctjax writes one back."""
+    rig = grid_rig()
+    trimesh.Trimesh(rig.rest, rig.triangles, process=False).export(tmp_path / "plain.glb")
+    plain = load_rig(tmp_path / "plain.glb")
+    assert len(plain) == 0 and plain.n_vertices == rig.n_vertices - 1  # the unused vertex is left out
+    np.testing.assert_allclose(plain.rest, rig.rest[:-1], atol=1e-6)
+    save_rig(grid_rig(names=()), tmp_path / "rest.glb")
+    assert_same_rig(grid_rig(names=()), load_rig(tmp_path / "rest.glb"), rtol=1e-6)
+
+
 def test_npz_layout_is_documented_arrays(tmp_path):
     rig = grid_rig()
     save_rig(rig, tmp_path / "rig.npz")
     with np.load(tmp_path / "rig.npz") as z:
-        assert set(z.files) == {"rest", "polygons", "triangles", "names", "shapes", "landmarks", "landmark_names"}
+        assert set(z.files) == {"rest", "polygons", "triangles", "names", "shapes", "landmarks", "landmark_names",
+                                "parts", "vertex_part"}
         assert z["names"].tolist() == list(NAMES) and z["shapes"].shape == (4, rig.n_vertices, 3)
+        assert z["parts"].tolist() == ["mesh"] and z["vertex_part"].tolist() == [0] * rig.n_vertices
+
+
+def test_npz_round_trips_parts(tmp_path):
+    base = grid_rig()
+    labels = (base.rest[:, 0] > 0).astype(np.int32)
+    rig = Rig(base.rest, base.polygons, base.names, base.shapes, base.landmarks,
+              parts=("face", "mouth"), vertex_part=labels)
+    save_rig(rig, tmp_path / "rig.npz")
+    back = load_rig(tmp_path / "rig.npz")
+    assert_same_rig(rig, back)
+    assert back.parts == ("face", "mouth") and back.vertex_part.tolist() == labels.tolist()
 
 
 @pytest.mark.parametrize("area", ["narrow", "full"])
@@ -360,8 +384,6 @@ def test_obj_folder_refuses_unsafe_names(tmp_path, names, message):
 def test_save_errors(tmp_path):
     with pytest.raises(RigError, match=r"rig.ply: unknown rig file extension"):
         save_rig(grid_rig(), tmp_path / "rig.ply")
-    with pytest.raises(RigError, match=r"rig.glb: the rig has no shapes"):
-        save_rig(grid_rig(names=()), tmp_path / "rig.glb")
     with pytest.raises(RigError, match=r"parent folder .* does not exist"):
         save_rig(grid_rig(), tmp_path / "nope" / "rig.npz")
 
@@ -469,12 +491,6 @@ def case_bad_landmarks(tmp_path):
     return folder, "rig", "landmark 'tip': vertex 500 out of range"
 
 
-def case_glb_without_morph_targets(tmp_path):
-    mesh = trimesh.Trimesh(grid_rig().rest, grid_rig().triangles, process=False)
-    mesh.export(tmp_path / "plain.glb")
-    return tmp_path / "plain.glb", "plain.glb", "has no morph targets"
-
-
 def case_glb_garbage(tmp_path):
     # fixed bytes, not os.urandom: random garbage took different parser paths from run to run
     garbage = np.random.default_rng(7).integers(0, 256, 64, dtype=np.uint8).tobytes()
@@ -509,8 +525,8 @@ def case_gltf_missing_bin(tmp_path):
 
 
 def case_unknown_extension(tmp_path):
-    (tmp_path / "rig.fbx").write_bytes(b"Kaydara FBX Binary")
-    return tmp_path / "rig.fbx", "rig.fbx", "unknown rig file extension"
+    (tmp_path / "rig.ma").write_bytes(b"//Maya ASCII 2024 scene")  # .fbx is read through Blender
+    return tmp_path / "rig.ma", "rig.ma", "unknown rig file extension"
 
 
 def case_missing_file(tmp_path):
