@@ -73,9 +73,10 @@ MUTANTS = {
         "2-means seed tie: the highest index instead of the lowest",
         ["tests/test_rules.py", "-k", "two_means"]),
     "no_relabel": (
-        "ctjax/_stages/segment.py", "    regions = np.unique(code, return_inverse=True)[1].astype(np.int32)",
-        "    regions = code.astype(np.int32)",
-        "region ids not relabelled 0..R-1 after a split that did not happen",
+        "ctjax/_stages/segment.py",
+        "        per_level.append(np.unique(code, return_inverse=True)[1].astype(np.int32))",
+        "        per_level.append(code.astype(np.int32))",
+        "a level's region ids not relabelled 0..R-1 after a split that did not happen",
         ["tests/test_rules.py", "-k", "segment"]),
     "tikhonov_large": (
         "ctjax/_stages/coefficients.py", "_REL_TIKHONOV = 1e-15", "_REL_TIKHONOV = 1e-3",

@@ -8,7 +8,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import smooth_field
+from conftest import grid_mesh, smooth_field
 from scipy.optimize import lsq_linear
 
 import ctjax
@@ -57,10 +57,16 @@ def test_segment_keeps_an_all_equal_region_whole_and_relabels_the_ids():
     regions, per_level = segment(rest, tris, disp, levels=2, lambdas=(0.0, 0.0))
     np.testing.assert_array_equal(per_level[0], [0, 0, 1, 1, 1, 1])
     np.testing.assert_array_equal(per_level[1], [0, 0, 1, 1, 2, 2])
-    np.testing.assert_array_equal(regions, [0, 0, 1, 1, 2, 2])
+    # each of these triangles is a connected component of its own: the final regions split by component
+    np.testing.assert_array_equal(regions, np.arange(6))
     regions, per_level = segment(rest, tris, disp, levels=0)
-    np.testing.assert_array_equal(regions, 0)
+    np.testing.assert_array_equal(regions, np.arange(6))
     assert per_level == []
+    # one connected patch that does not move: every level keeps it whole, one region 0
+    grid, gtris = grid_mesh(5)
+    regions, per_level = segment(grid, gtris, np.zeros((2, len(grid), 3)), levels=3, lambdas=(0.0, 0.0, 0.0))
+    np.testing.assert_array_equal(regions, 0)
+    assert all(np.array_equal(p, np.zeros(len(gtris))) for p in per_level)
 
 
 # ---------------------------------------------------------------- the default anchors
