@@ -98,7 +98,7 @@ def test_manifest_distributed_initialises_jax_first(rigs, monkeypatch):
 
 def test_segment_levels_and_save(rigs, capsys):
     d, t, _, target, rough, fine = rigs
-    args = ("segment", d / "rough.npz", "--fine", d / "fine.npz", "--levels", "3", "--png", d / "seg.png",
+    args = ("segment", d / "rough.npz", "--fine", d / "fine.npz", "--levels", "3", "-o", d / "seg.png",
             "--save", d / "seg.npy")
     assert run("-q", *args) == 0
     model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, levels=3)
@@ -107,7 +107,7 @@ def test_segment_levels_and_save(rigs, capsys):
     # an existing --save file is refused without --force (untouched, no picture written), replaced with it
     np.save(d / "seg.npy", np.zeros(2, np.int32))
     before = (d / "seg.npy").read_bytes()
-    again = (*args[:-4], "--png", d / "seg2.png", "--save", d / "seg.npy")
+    again = (*args[:-4], "-o", d / "seg2.png", "--save", d / "seg.npy")
     assert str(d / "seg.npy") in one_line_error(capsys, run(*again))
     assert (d / "seg.npy").read_bytes() == before and not (d / "seg2.png").exists()
     assert run("-q", *again, "--force") == 0

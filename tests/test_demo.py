@@ -123,10 +123,11 @@ def test_report_md_has_the_table_and_every_expression(demo):
     assert "](error_maps.png)" in text and "](regions.png)" in text
 
 
+@pytest.mark.slow
 def test_error_maps_show_held_out_shapes_and_one_where_ct_is_worse(demo):
     """The figure's rows: no training example, and the test where CT is most worse than DT when there
     is one; one colour scale per row (the row's 99th percentile of vertex error)."""
-    _, rep = demo
+    _, rep, _ = demo
     maps, per = rep["error_maps"], rep["per_expression"]
     assert maps["method"] == "ct_auto" and len(maps["vmax_cm"]) == len(maps["shapes"]) >= 4
     assert not any(per[n]["training_example"] for n in maps["shapes"])
