@@ -130,11 +130,13 @@ def evaluate(arrays, name: str, bound: bool = False, log=print) -> dict:
         e = _rmse(run(fit, arrays, x, y), y)  # y: only the bounds read it
         r = e / dt
         rows[label] = {"ratio": float(e.mean() / dt.mean()), "n_worse": int(np.sum(r > 1.05)),
-                       "worst": f"{names[int(np.argmax(r))]} ({float(r.max()):.2f})", "seconds": time.perf_counter() - t0}
+                       "worst": f"{names[int(np.argmax(r))]} ({float(r.max()):.2f})",
+                       "seconds": time.perf_counter() - t0}
         log(f"  {label}: {rows[label]['ratio']:.3f} ({rows[label]['n_worse']}), {rows[label]['seconds']:.0f} s")
     settings = fit().map_settings
     return {"scenario": name, "n_held_out": int(keep.sum()), "n_tests": int(len(keep)), "dt_mean_cm": float(dt.mean()),
-            "fit_seconds_ctjax": fit_seconds.get((), None), "map_settings": None if settings is None else list(settings),
+            "fit_seconds_ctjax": fit_seconds.get((), None),
+            "map_settings": None if settings is None else list(settings),
             "rows": rows}
 
 
@@ -142,9 +144,11 @@ def markdown(results: list[dict]) -> str:
     lines = ["Held-out tests (a test equal to a training pair is left out): mean RMSE / DT's mean RMSE, and "
              "the number of tests more than 5 % worse than DT (worst test's ratio to DT).", ""]
     for res in results:
-        lines += [f"### {res['scenario']}: {res['n_held_out']} held-out tests of {res['n_tests']}; DT {res['dt_mean_cm']:.4f} cm; "
+        lines += [f"### {res['scenario']}: {res['n_held_out']} held-out tests of {res['n_tests']}; "
+                  f"DT {res['dt_mean_cm']:.4f} cm; "
                   f"fit with learning (`method='ctjax'`) {res['fit_seconds_ctjax']:.0f} s; learned map settings "
-                  f"{res['map_settings']}", "", "| configuration | mean / DT | tests > 5 % worse | worst |", "|---|---:|---:|---|"]
+                  f"{res['map_settings']}", "", "| configuration | mean / DT | tests > 5 % worse | worst |",
+                  "|---|---:|---:|---|"]
         for label, r in res["rows"].items():
             lines.append(f"| {label} | {r['ratio']:.3f} | {r['n_worse']} | {r['worst']} |")
         lines.append("")

@@ -123,7 +123,8 @@ def run(args):
     if not args.no_ct:
         fine_all = styled(h)
         idx = [h["names"].index(n) for n in TRAIN]
-        model, wf, cf = timed(lambda: ctjax.CharacterTransfer.fit(tgt, tris, dt_out[idx], fine_all[idx], method="paper"))
+        model, wf, cf = timed(lambda: ctjax.CharacterTransfer.fit(tgt, tris, dt_out[idx], fine_all[idx],
+                                                                  method="paper"))
         ct_out, wt0, ct0 = timed(lambda: np.asarray(model.transfer(dt_out)))
         ct_out, wt, ct = timed(lambda: np.asarray(model.transfer(dt_out)))
         from ctjax._base.metrics import part_rmse

@@ -119,7 +119,8 @@ def test_transfer_coefficients_learned_is_the_library_estimator(rigs):
     d, t, _, target, rough, fine = rigs
     assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "learned.npz",
                "--regions", "single", "--coefficients", "learned") == 0
-    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, regions="single", method="paper").learn_estimator()
+    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, regions="single",
+                                        method="paper").learn_estimator()
     want = model.transfer(rough[3:], coefficients="learned")
     out = load_rig(d / "learned.npz")
     np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), want, rtol=0, atol=1e-9)

@@ -136,7 +136,8 @@ def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
     e_dt = np.asarray(L.vertex_rmse(jnp.asarray(amp.inputs), jnp.asarray(amp.truth)))
     assert np.all(e < 0.5 * e_dt), e / e_dt  # every test input: less than half of DT's error
     # the paper's method on the same data transfers the pairs' styles, not the amplitude, and does worse
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", method="paper")
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single",
+                                        method="paper")
     e_ct = np.asarray(L.vertex_rmse(jnp.asarray(model.transfer(amp.inputs)), jnp.asarray(amp.truth)))
     assert e.mean() < 0.5 * e_ct.mean(), (e.mean(), e_ct.mean())
     with pytest.raises(ctjax.InputError, match="two training pairs"):
@@ -167,7 +168,8 @@ def test_held_out_data_without_covered_inputs_keeps_the_held_out_pairs_own(amp):
 @pytest.mark.slow
 def test_model_with_gain_amplifies_before_its_mappings(amp):
     k = 0.2
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=k, method="paper")
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=k,
+                                        method="paper")
     g = G.gain_field(jnp.asarray(amp.rest), jnp.asarray(amp.rough_train), jnp.asarray(amp.fine_train), k)
     np.testing.assert_allclose(np.asarray(model.gain), np.asarray(g), atol=1e-15)
     assert model.gain_shrink == k
@@ -193,7 +195,8 @@ def test_model_with_gain_amplifies_before_its_mappings(amp):
 
 @pytest.mark.slow
 def test_restricted_model_refits_the_gain_to_the_kept_pairs(amp):
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2, method="paper")
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2,
+                                        method="paper")
     sub = model.restricted([0, 2])
     ref = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train[[0, 2]], amp.fine_train[[0, 2]],
                                       regions="single", gain=0.2, method="paper")
@@ -201,7 +204,8 @@ def test_restricted_model_refits_the_gain_to_the_kept_pairs(amp):
     assert not np.allclose(np.asarray(sub.gain), np.asarray(model.gain))  # pair 1's part of the face: back to 1
     np.testing.assert_allclose(sub.transfer(amp.inputs), ref.transfer(amp.inputs), atol=1e-9)
     # without a gain, restricting is slicing
-    plain = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", method="paper")
+    plain = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single",
+                                        method="paper")
     ref = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train[[0, 2]], amp.fine_train[[0, 2]],
                                       regions="single", method="paper")
     np.testing.assert_allclose(plain.restricted([0, 2]).transfer(amp.inputs), ref.transfer(amp.inputs), atol=1e-9)
@@ -229,7 +233,8 @@ def test_pure_function_with_gain_is_the_model(amp):
     regions = np.zeros(len(amp.tris), np.int32)
     args = (amp.rest, amp.tris, amp.rough_train, amp.fine_train, amp.inputs[:2], regions)
     out, _ = ctjax.character_transfer(*args, gain_shrink=0.2, solver="direct")
-    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2, method="paper")
+    model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2,
+                                        method="paper")
     np.testing.assert_allclose(np.asarray(out), model.transfer(amp.inputs[:2], solver="direct"), atol=1e-8)
     for bad in (-1.0, 0.0, float("inf"), [0.1, 0.2]):
         with pytest.raises(ctjax.InputError, match="gain_shrink"):

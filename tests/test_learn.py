@@ -31,7 +31,8 @@ class Case:
         style = np.stack([smooth_field(self.rest, rng, 0.04) for _ in range(m)])
         self.rough_train = self.rest + rough
         self.fine_train = self.rough_train + style
-        self.model = ctjax.CharacterTransfer.fit(self.rest, self.tris, self.rough_train, self.fine_train, levels=2, method="paper")
+        self.model = ctjax.CharacterTransfer.fit(self.rest, self.tris, self.rough_train, self.fine_train, levels=2,
+                                                 method="paper")
         # held-out inputs: new motions (truth = the input)
         self.inputs = self.rest + np.stack([smooth_field(self.rest, rng) for _ in range(4)])
 

@@ -76,7 +76,8 @@ def test_zero_input_gives_zero_weights(model, toy):
 def test_regions_default_sixteen_deterministic(toy):
     """Invariant 5: every triangle has one region; deterministic; 16 by default."""
     a = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, method="paper")
-    b = ctjax.CharacterTransfer.fit(toy.rest.copy(), toy.tris.copy(), toy.rough_train.copy(), toy.fine_train.copy(), method="paper")
+    b = ctjax.CharacterTransfer.fit(toy.rest.copy(), toy.tris.copy(), toy.rough_train.copy(), toy.fine_train.copy(),
+                                    method="paper")
     ra, rb = np.asarray(a.regions), np.asarray(b.regions)
     assert ra.shape == (len(toy.tris),)
     np.testing.assert_array_equal(ra, rb)
@@ -92,7 +93,8 @@ def test_regions_default_sixteen_deterministic(toy):
 def test_regions_options(model, toy):
     from ctjax._stages.segment import segment
 
-    single = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single", method="paper")
+    single = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single",
+                                         method="paper")
     assert single.n_regions == 1
     np.testing.assert_array_equal(np.asarray(single.regions), 0)
     # one level is the first split of the default 4-level tree
@@ -100,12 +102,14 @@ def test_regions_options(model, toy):
     np.testing.assert_array_equal(np.asarray(two.regions), np.asarray(model.region_levels)[0])
     assert two.n_regions == 2 and np.asarray(two.region_levels).shape == (1, len(toy.tris))
     # segment_on="rough": the tree of the rough displacements, not of the fine ones (a different tree here)
-    rough_seg = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, segment_on="rough", method="paper")
+    rough_seg = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, segment_on="rough",
+                                            method="paper")
     want, _ = segment(toy.rest, toy.tris, toy.rough_train - toy.rest, levels=4, lambdas=(1, 2, 3, 4))
     np.testing.assert_array_equal(np.asarray(rough_seg.regions), np.asarray(want))
     assert not np.array_equal(np.asarray(rough_seg.regions), np.asarray(model.regions))
     # lambdas reach the segmentation: geometry weights of zero give the feature-only tree
-    flat = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, lambdas=(0, 0), method="paper")
+    flat = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, lambdas=(0, 0),
+                                       method="paper")
     want, _ = segment(toy.rest, toy.tris, toy.fine_train - toy.rest, levels=2, lambdas=(0, 0))
     np.testing.assert_array_equal(np.asarray(flat.regions), np.asarray(want))
     hand = (toy.rest[toy.tris].mean(1)[:, 0] > 0).astype(int)

@@ -90,7 +90,8 @@ def test_static_anchors_fallback_is_the_least_moving_vertex():
 
 @pytest.mark.slow
 def test_transfer_uses_each_inputs_static_vertices_as_anchors(toy):
-    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single", method="paper")
+    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, regions="single",
+                                    method="paper")
     _, info = m.transfer(toy.inputs, return_info=True)
     n = np.linalg.norm(toy.inputs - toy.rest, axis=-1)
     np.testing.assert_array_equal(np.asarray(info.anchors), n < 1e-6 * n.max(axis=1, keepdims=True))
@@ -143,7 +144,8 @@ def test_region_coefficients_are_the_box_least_squares(toy, outside, bounds):
 @pytest.mark.slow
 @pytest.mark.parametrize("bounds", [(-0.5, 2.0)])  # fit(bounds=) and character_transfer(bounds=), end to end
 def test_coefficients_are_the_box_least_squares(toy, outside, bounds):
-    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, bounds=bounds, method="paper")
+    m = ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, levels=2, bounds=bounds,
+                                    method="paper")
     _, info = m.transfer(outside, return_info=True)
     got = np.asarray(info.coefficients)
     want = _scipy_coefficients(np.asarray(m.membership), toy.rest, toy.rough_train, outside, bounds)

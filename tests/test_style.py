@@ -2,6 +2,8 @@
 against a NumPy transcription, its limits (identity pairs, the gain alone), recovery of a turning
 style a gain cannot express, and the ``"ctjax"`` / ``"paper"`` switch of ``fit``."""
 
+import types
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -35,7 +37,8 @@ def numpy_map(rest, rough, fine, tris, passes, kappa, mu):
     if mu is None:
         return g[:, None, None] * np.eye(3)
     lam = mu * s2
-    return np.stack([(fr[v] + lam * g[v] * np.eye(3)) @ np.linalg.inv(rr[v] + lam * np.eye(3)) for v in range(len(rest))])
+    eye = np.eye(3)
+    return np.stack([(fr[v] + lam * g[v] * eye) @ np.linalg.inv(rr[v] + lam * eye) for v in range(len(rest))])
 
 
 class Turning:
@@ -62,6 +65,12 @@ def turn():
     return Turning()
 
 
+def _kept(turn, keep):
+    """The case restricted to the training pairs ``keep`` (what ``_map`` reads)."""
+    return types.SimpleNamespace(rest=turn.rest, tris=turn.tris, rough_train=turn.rough_train[keep],
+                                 fine_train=turn.fine_train[keep])
+
+
 def _map(t, settings, fine=None):
     adj = S.vertex_adjacency(t.tris, len(t.rest))
     return np.asarray(S.displacement_map(jnp.asarray(t.rest), jnp.asarray(t.rough_train),
@@ -80,11 +89,12 @@ def test_map_is_the_smoothed_per_vertex_ridge_regression(turn):
 def test_map_limits(turn):
     # fine = rough: the identity, whatever the settings
     for settings in (S.MapSettings(0, 0.1, 0.03), S.MapSettings(5, 3.0, None)):
-        np.testing.assert_allclose(_map(turn, settings, turn.rough_train), np.broadcast_to(np.eye(3), (len(turn.rest), 3, 3)),
-                                   atol=1e-12)
+        eyes = np.broadcast_to(np.eye(3), (len(turn.rest), 3, 3))
+        np.testing.assert_allclose(_map(turn, settings, turn.rough_train), eyes, atol=1e-12)
     # no map, no smoothing: the amplitude's gain times I
-    g = np.asarray(G.gain_field(jnp.asarray(turn.rest), jnp.asarray(turn.rough_train), jnp.asarray(turn.fine_train), 0.3))
-    np.testing.assert_allclose(_map(turn, S.MapSettings(0, 0.3, None)), g[:, None, None] * np.eye(3), rtol=1e-12, atol=1e-14)
+    g = np.asarray(G.gain_field(*(jnp.asarray(a) for a in (turn.rest, turn.rough_train, turn.fine_train)), 0.3))
+    np.testing.assert_allclose(_map(turn, S.MapSettings(0, 0.3, None)), g[:, None, None] * np.eye(3),
+                               rtol=1e-12, atol=1e-14)
     # apply_map is linear in the displacement (mixes of expressions map to mixes)
     a = jnp.asarray(_map(turn, S.MapSettings(2, 0.3, 0.1)))
     rest = jnp.asarray(turn.rest)
@@ -101,8 +111,9 @@ def _rmse(p, t):
 def test_map_recovers_a_turning_style_that_a_gain_cannot(turn):
     rest = jnp.asarray(turn.rest)
     dt = _rmse(turn.inputs, turn.truth)
-    mapped = np.asarray(S.apply_map(rest, jnp.asarray(turn.inputs), jnp.asarray(_map(turn, S.MapSettings(0, 0.3, 1e-4)))))
-    gained = np.asarray(S.apply_map(rest, jnp.asarray(turn.inputs), jnp.asarray(_map(turn, S.MapSettings(0, 1e-4, None)))))
+    inputs = jnp.asarray(turn.inputs)
+    mapped = np.asarray(S.apply_map(rest, inputs, jnp.asarray(_map(turn, S.MapSettings(0, 0.3, 1e-4)))))
+    gained = np.asarray(S.apply_map(rest, inputs, jnp.asarray(_map(turn, S.MapSettings(0, 1e-4, None)))))
     r_map, r_gain = _rmse(mapped, turn.truth) / dt, _rmse(gained, turn.truth) / dt
     # measured: map 0.002-0.03 x DT on every input (4 pairs span the 3 directions almost everywhere), gain 0.85-0.9
     assert np.all(r_map < 0.1) and np.all(r_gain > 0.5)
@@ -125,8 +136,9 @@ def test_fit_method_switch(turn):
     assert np.mean(_rmse(model.transfer(turn.inputs), turn.truth)) < 0.6 * np.mean(_rmse(turn.inputs, turn.truth))
     # "lsq": the paper's mappings on top of the map (fitted to the mapped rough shapes)
     lsq = model.transfer(turn.inputs, coefficients="lsq")
-    paper_on_mapped = ctjax.CharacterTransfer.fit(turn.rest, turn.tris, np.asarray(model.amplify(jnp.asarray(turn.rough_train))),
-                                                  turn.fine_train, regions="single", method="paper")
+    amplified = np.asarray(model.amplify(jnp.asarray(turn.rough_train)))
+    paper_on_mapped = ctjax.CharacterTransfer.fit(turn.rest, turn.tris, amplified, turn.fine_train, regions="single",
+                                                  method="paper")
     np.testing.assert_allclose(lsq, paper_on_mapped.transfer(want), atol=1e-8)
     # "paper": METHOD.md, no map
     paper = ctjax.CharacterTransfer.fit(*args, regions="single", method="paper")
@@ -134,8 +146,7 @@ def test_fit_method_switch(turn):
     # held-out sub-models refit the map to the kept pairs, same settings
     sub = model.restricted([0, 2])
     np.testing.assert_allclose(np.asarray(sub.displacement),
-                               _map(type("T", (), dict(rest=turn.rest, tris=turn.tris, rough_train=turn.rough_train[[0, 2]],
-                                                      fine_train=turn.fine_train[[0, 2]]))(), model.map_settings), atol=1e-12)
+                               _map(_kept(turn, [0, 2]), model.map_settings), atol=1e-12)
     # one pair: nothing to hold out, the paper's method
     assert ctjax.CharacterTransfer.fit(turn.rest, turn.tris, turn.rough_train[:1], turn.fine_train[:1],
                                        regions="single").method == "paper"

@@ -326,7 +326,8 @@ def _fit_models(prog: _Progress, sc) -> tuple[dict[str, Any], int]:
     """The three CT models (automatic regions, one region, hand-made) and their common region count."""
     def fit_all():
         args = (sc.rest, sc.triangles, sc.rough_train, sc.fine_train)
-        fit = functools.partial(CharacterTransfer.fit, method="paper")  # the demo tables show the paper and its amplitude
+        # the demo tables show the paper and its amplitude
+        fit = functools.partial(CharacterTransfer.fit, method="paper")
         return {"ct_auto": fit(*args), "ct_one": fit(*args, regions="single"),
                 "ct_subjective": fit(*args, regions=sc.subjective_regions)}
 

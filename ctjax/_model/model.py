@@ -123,7 +123,8 @@ class CharacterTransfer(eqx.Module):
         if method not in ("ctjax", "paper"):
             raise InputError(f"method: expected 'ctjax' or 'paper', got {method!r}")
         if method == "ctjax" and (gain is not None or gain_options):
-            raise InputError("gain / gain_options go with method='paper' (method='ctjax' learns its own displacement map)")
+            raise InputError("gain / gain_options go with method='paper' "
+                             "(method='ctjax' learns its own displacement map)")
         method = "paper" if rough.shape[0] < 2 else method
         shrink = _gain_shrink(gain, gain_options, rest, rough, fine)
         g = None if shrink is None else gain_field(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine), shrink)

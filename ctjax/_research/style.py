@@ -120,7 +120,8 @@ def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fi
     return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
 
 
-def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a: Float[Array, "V 3 3"]) -> Float[Array, "*K V 3"]:
+def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
+              a: Float[Array, "V 3 3"]) -> Float[Array, "*K V 3"]:
     """``rest + A_v (shapes − rest)`` per vertex."""
     return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
 
