@@ -108,3 +108,36 @@ def test_dt_multi_object_onto_objects_listed_in_another_order(tmp_path):
     assert index.tolist() == list(range(9, 25)) + list(range(9))
     want = np.asarray(deformation_transfer(src.rest, src.shapes, sub.rest, sub.triangles))
     np.testing.assert_allclose(result.shapes[:, index], want, atol=4e-7)  # float32 file: measured 3.7e-8
+
+
+def test_eval_reports_each_part(tmp_path, capsys):
+    """``ctjax eval`` on a rig with part labels: each part's RMSE per shape and its held-out / all
+    means, equal to a NumPy computation on the part's own vertices."""
+    from ctjax._rigs.io import save_rig
+    from ctjax._rigs.rig import Rig
+
+    rng = np.random.default_rng(0)
+    rest = rng.normal(size=(8, 3))
+    polygons = np.array([[0, 1, 2], [1, 3, 2], [4, 5, 6], [5, 7, 6]])
+    labels = np.array([0, 0, 0, 0, 1, 1, 1, 1], np.int32)
+    names = ["a", "b", "c"]
+    truth = rest + rng.normal(size=(3, 8, 3))
+    out = truth + rng.normal(scale=0.1, size=(3, 8, 3))
+    kw = dict(polygons=polygons, names=names, parts=("face", "teeth"), vertex_part=labels)
+    save_rig(Rig(rest, shapes=out, **kw), tmp_path / "out.npz")
+    save_rig(Rig(rest, shapes=truth, **kw), tmp_path / "truth.npz")
+    assert cli(["eval", str(tmp_path / "out.npz"), str(tmp_path / "truth.npz"), "--train", "a", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["parts"] == ["face", "teeth"]
+    ref = {n: {p: float(np.sqrt(np.mean(np.sum((out[k, labels == i] - truth[k, labels == i]) ** 2, -1))))
+               for i, p in enumerate(["face", "teeth"])} for k, n in enumerate(names)}
+    for n in names:
+        for p in ("face", "teeth"):
+            assert summary["part_rmse"][n][p] == pytest.approx(ref[n][p], rel=1e-12)
+    for p in ("face", "teeth"):
+        means = summary["mean_part_rmse"][p]
+        assert means["all"] == pytest.approx(np.mean([ref[n][p] for n in names]), rel=1e-12)
+        assert means["held_out"] == pytest.approx(np.mean([ref[n][p] for n in ("b", "c")]), rel=1e-12)
+    assert cli(["eval", str(tmp_path / "out.npz"), str(tmp_path / "truth.npz"), "--train", "a"]) == 0
+    text = capsys.readouterr().out
+    assert "mean RMSE per part" in text and text.rstrip().splitlines()[-1].split()[0] == "teeth"

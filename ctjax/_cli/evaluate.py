@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from .._base.metrics import part_rmse
 from .common import load, rest_difference, say, training_names
 from .errors import CLIError
 
@@ -28,12 +29,46 @@ def run(args: argparse.Namespace) -> int:
     names = _names(args, out, truth, base)
     train = _training(args, out)
     rows = {n: _row(out[n], truth[n], None if base is None else base[n], n in train) for n in names}
+    parts = _part_rows(out, truth, names) if len(out.parts) > 1 else None
     summary = _summary(args, rows, train)
+    if parts is not None:
+        summary["parts"] = list(out.parts)
+        summary["part_rmse"] = parts
+        summary["mean_part_rmse"] = _part_means(parts, names, set(train) if train else set())
     if args.json:
         print(json.dumps(summary, indent=1))
     else:
         print(_table(rows, summary, base is not None))
+        if parts is not None:
+            print(_part_table(summary))
     return 0
+
+
+def _part_rows(out, truth, names: list[str]) -> dict[str, dict[str, float]]:
+    """Per shape, the RMSE of each part of OUT_RIG (its part labels), ``{shape: {part: rmse}}``."""
+    err = part_rmse(np.stack([out[n] for n in names]), np.stack([truth[n] for n in names]), out.vertex_part,
+                    len(out.parts))
+    return {n: {p: float(e) for p, e in zip(out.parts, row)} for n, row in zip(names, err)}
+
+
+def _part_means(parts: dict[str, dict[str, float]], names: list[str], train: set[str]) -> dict[str, dict]:
+    """Each part's mean RMSE over the held-out shapes (when training names are known) and over all."""
+    held = [n for n in names if n not in train]
+    first = parts[names[0]]
+    return {p: {"held_out": float(np.mean([parts[n][p] for n in held])) if train and held else None,
+                "all": float(np.mean([parts[n][p] for n in names]))} for p in first}
+
+
+def _part_table(summary: dict[str, Any]) -> str:
+    """The per-part means: one line per part (held-out and all shapes)."""
+    means = summary["mean_part_rmse"]
+    width = max(len("part"), *(len(p) for p in means))
+    header = f"{'part':<{width}}  {'held-out':>12}  {'all shapes':>12}"
+    lines = ["", "mean RMSE per part", header, "-" * len(header)]
+    for p, m in means.items():
+        held = f"{m['held_out']:12.6g}" if m["held_out"] is not None else f"{'-':>12}"
+        lines.append(f"{p:<{width}}  {held}  {m['all']:12.6g}")
+    return "\n".join(lines)
 
 
 def _check_comparable(args: argparse.Namespace, out, rig, path: str) -> None:
