@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import Toy
@@ -197,16 +198,28 @@ def _two_grids(n=4):
     ([0], "a single anchor cannot hold this mesh"),
     ([0, 1], "the anchored system is singular"),
 ])
-def test_unanchored_component_is_a_clear_solver_error(anchors, message, capfd):
-    """A connected component without an anchor makes the direct solve's matrix singular: the LDLᵀ
-    pivot check turns that into one SolverError (not a JaxRuntimeError with the callback's traceback,
-    nor a solution of size 1e16), and nothing is logged to stderr."""
+def test_unanchored_component_is_placed_and_the_direct_guard_stays(anchors, message, capfd):
+    """Anchors that leave a connected component free no longer fail (#17): the free grid is solved
+    with a gauge and translated into place by its attachment, its shape the same as with an anchor
+    of its own, and the anchored grid exactly as before. The direct solve's own guard still turns a
+    singular matrix (called without the gauges) into one SolverError, nothing logged."""
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._solve.direct import solve_direct, surfaces_host_errors
+    from ctjax._solve.system import PoissonSystem
+
     rest, tris, pose = _two_grids()
+    out = ctjax.deformation_transfer(rest, pose, rest, tris, anchors=anchors, solver="direct")
+    ref = ctjax.deformation_transfer(rest, pose, rest, tris, anchors=anchors + [16], solver="direct")
+    np.testing.assert_allclose(out[:16], ref[:16], atol=1e-10)            # the anchored grid: same block
+    second, ref2 = out[16:] - out[16:].mean(0), ref[16:] - ref[16:].mean(0)
+    np.testing.assert_allclose(second, ref2, atol=1e-10)                   # the free grid: same shape
+    assert np.abs(out - rest).max() < 10
+    system = PoissonSystem.assemble(jnp.asarray(rest), cached_topology(np.asarray(tris, np.int32), len(rest)))
+    a = np.zeros((1, len(rest)))
+    a[0, anchors] = 1.0
     with pytest.raises(ctjax.SolverError, match=message) as e:
-        ctjax.deformation_transfer(rest, pose, rest, tris, anchors=anchors, solver="direct")
+        surfaces_host_errors(solve_direct)(system, jnp.asarray(a), jnp.asarray(pose[None]))
     assert e.value.__cause__ is None and "Traceback" not in capfd.readouterr().err
-    out = ctjax.deformation_transfer(rest, pose, rest, tris, anchors=[0, 16], solver="direct")  # one per component
-    assert np.all(np.isfinite(out)) and np.abs(out - rest).max() < 10
 
 
 def test_rig_error_is_an_input_error():
