@@ -13,10 +13,11 @@ Public API (everything else lives in private modules and may change)::
     out = ctjax.transfer_vertex_sharded(ctjax.vertex_sharded(model), rough_inputs)   # one mesh over devices
 """
 
-from ._base import precision as _config  # noqa: F401  (float64 and XLA flags, before anything touches JAX)
 from ._base.errors import InputError as InputError
 from ._base.errors import SolverError as SolverError
+from ._base.precision import Float32SolveWarning as Float32SolveWarning
 from ._base.precision import default_dtype as default_dtype
+from ._base.precision import precision as precision
 from ._base.render import render_error_maps as render_error_maps
 from ._base.render import render_regions as render_regions
 from ._base.version import __version__ as __version__

@@ -5,11 +5,14 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from hypothesis import settings
 
-import ctjax  # noqa: F401  (turns on float64 before any test touches JAX)
+# The suite tests in float64 throughout, pure JAX functions included (as optimistix's suite does);
+# ctjax itself changes nothing at import (tests/test_precision.py checks that in a fresh process).
+jax.config.update("jax_enable_x64", True)
 
 # CI must give the same verdict on the same commit: property tests draw a fixed sequence of examples by
 # default. `HYPOTHESIS_PROFILE=explore pytest ...` searches fresh random examples (and more of them).

@@ -1,80 +1,89 @@
-"""Process-wide set-up that must happen before JAX starts: float64 and one XLA scheduler flag.
+"""The precision ctjax computes in, scoped: nothing here changes the process.
 
-ctjax computes in float64 by default because the vertex solve and the 1e-6-relative anchor rule are
-sensitive to float32 rounding (see METHOD.md §6). Importing ctjax therefore turns on JAX's
-``jax_enable_x64`` for the whole process (JAX's default dtype stays float32 for arrays you create
-with ``jnp.array(python_float)`` only when x64 is off; with it on, Python floats become float64).
-Set ``CTJAX_ENABLE_X64=0`` before importing ctjax to leave JAX's setting alone; ctjax then computes
-in float32 and says so in ``ctjax.default_dtype()``.
+Importing ctjax leaves JAX's configuration and ``XLA_FLAGS`` as they are. The functions that take
+NumPy arrays (``CharacterTransfer.fit``, ``model.transfer`` on NumPy, ``deformation_transfer``,
+``correspond``, ``ExampleBasedRigging.fit``, the CLI, the demo) are wrapped in :func:`numpy_boundary`:
+each call runs under ``jax.enable_x64(True)`` (JAX's scoped switch, thread-local) and computes in
+float64, then returns to the caller's setting. Inside ``with ctjax.precision("float32"):`` they
+compute in float32 instead and leave JAX's setting alone.
 
-Two XLA:CPU flags, against hangs seen with jaxlib 0.10 on a 2-core CPU:
+The pure JAX functions (``character_transfer``, ``ebfr_blendshapes``, ``model.transfer`` on JAX
+arrays, the kernels) follow the dtype of the arrays they are given, like equinox or optimistix. To
+give them float64 arrays, turn x64 on yourself (``jax.config.update("jax_enable_x64", True)`` or
+``with jax.enable_x64(True):``). A vertex solve traced in float32 warns with a
+:class:`Float32SolveWarning` unless the float32 was asked for with :func:`precision`.
 
-- ``--xla_cpu_enable_concurrency_optimized_scheduler=false``: a probe once saw a jitted pipeline of
-  vmapped 3x3 kernels hang, and this made it go away.
-- ``--xla_cpu_multi_thread_eigen=false``: a deadlock, caught with ``gdb``: jaxlib's batched LAPACK
-  kernels (the ``eigh`` of the stretch logs, the ``inv`` of CG's coarse matrices, the LU of the
-  coefficient solves) split a large batch into tasks on XLA's intra-op thread pool and *block* a pool
-  thread until they finish (``ParallelBatchMap``). When two such kernels run at once on a 2-thread
-  pool, both threads wait for tasks that no thread is left to run. Seen: ``jax.grad`` of the pure
-  pipeline with the CG solver hung in 4 of 5 runs (all threads idle in ``futex`` waits, the two pool
-  threads inside ``LuDecomposition`` / ``EigenvalueDecompositionSymmetric``); with this flag, 0 of 5 (same script, same machine).
-  The flag does not stop that mechanism everywhere: with 2 simulated CPU devices it hung every run
-  (each device's program in a batched ``getrf``), so the transfer's programs no longer contain a
-  batched LAPACK call at all (``ctjax/_dense.py``; ``docs/scale.md``), nor does the mapping fit
-  (its 3x3 ``eigh`` is a Jacobi solver in XLA operations since session 4). The flag stays: the EBFR
-  solve (``jax.scipy.linalg.cho_solve`` under ``vmap``) and users' own code still call batched LAPACK.
-
-When JAX has not been imported yet and the installed jaxlib is a version known to understand these
-flags, ctjax adds them to ``XLA_FLAGS`` (unless the user already set them; ``CTJAX_XLA_FLAGS=0``
-adds none). An unknown flag aborts XLA, hence the version gate.
+Float32 is not recommended for the vertex solve: on the ICT face (6.7K vertices) a float32 transfer
+lands about 0.02 cm from the float64 result with the direct solver and 0.3 cm with CG (whose
+convergence check can then only ask for a relative residual of ~1e-4), against 1e-6 cm between the
+two solvers in float64. The 1e-6-relative static-anchor rule (METHOD.md §6) also sits near float32's
+rounding.
 """
 
 from __future__ import annotations
 
-import os
-import sys
-from importlib import metadata
+import contextlib
+import contextvars
+import functools
+import warnings
 
-_FLAGS = (("--xla_cpu_enable_concurrency_optimized_scheduler", "false"), ("--xla_cpu_multi_thread_eigen", "false"))
+import numpy as np
+
+_PRECISION: contextvars.ContextVar[str | None] = contextvars.ContextVar("ctjax_precision", default=None)
+_NAMES = ("float32", "float64")
 
 
-def _jaxlib_version() -> tuple[int, ...] | None:
+class Float32SolveWarning(UserWarning):
+    """A vertex solve was traced in a dtype narrower than float64 without ``ctjax.precision("float32")``."""
+
+
+@contextlib.contextmanager
+def precision(dtype):
+    """``with ctjax.precision("float32"):`` (or ``"float64"``, the default): the dtype the NumPy-boundary
+    functions compute in inside the block (a context variable: per thread and per asyncio task).
+    Also usable as a decorator. Float32 there also silences :class:`Float32SolveWarning`."""
+    name = np.dtype(dtype).name
+    if name not in _NAMES:
+        from .errors import InputError
+
+        raise InputError(f"precision: expected 'float32' or 'float64', got {dtype!r}")
+    token = _PRECISION.set(name)
     try:
-        text = metadata.version("jaxlib")
-    except metadata.PackageNotFoundError:
-        return None
-    parts = []
-    for p in text.split(".")[:3]:
-        digits = "".join(ch for ch in p if ch.isdigit())
-        parts.append(int(digits) if digits else 0)
-    return tuple(parts)
-
-
-def _set_xla_flags() -> None:
-    if "jax" in sys.modules or os.environ.get("CTJAX_XLA_FLAGS", "1") == "0":
-        return
-    version = _jaxlib_version()
-    # The flag exists in XLA's CPU backend from jaxlib 0.4.32 through (at least) 0.10.x.
-    if version is None or not ((0, 4, 32) <= version < (0, 11, 0)):
-        return
-    flags = os.environ.get("XLA_FLAGS", "")
-    for name, value in _FLAGS:
-        if name not in flags:
-            flags = (flags + f" {name}={value}").strip()
-    os.environ["XLA_FLAGS"] = flags
-
-
-_set_xla_flags()
-
-import jax  # noqa: E402
-
-X64 = os.environ.get("CTJAX_ENABLE_X64", "1") != "0"
-if X64:
-    jax.config.update("jax_enable_x64", True)
+        yield
+    finally:
+        _PRECISION.reset(token)
 
 
 def default_dtype():
-    """The float dtype ctjax computes in: float64 unless ``CTJAX_ENABLE_X64=0``."""
-    import numpy as np
+    """The float dtype the NumPy-boundary functions compute in: ``np.float64`` unless inside
+    ``ctjax.precision("float32")``."""
+    return np.float32 if _PRECISION.get() == "float32" else np.float64
 
-    return np.float64 if jax.config.jax_enable_x64 else np.float32
+
+def numpy_boundary(fn):
+    """Decorator for a function that takes NumPy arrays: run it under ``jax.enable_x64(True)`` (scoped:
+    the caller's setting is back when it returns), or as it is inside ``ctjax.precision("float32")``."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if _PRECISION.get() == "float32":
+            return fn(*args, **kwargs)
+        import jax
+
+        with jax.enable_x64(True):
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
+def warn_if_narrow(dtype, what: str) -> None:
+    """At trace time: warn that ``what`` (a vertex solve) runs in ``dtype`` when that is narrower than
+    float64 and float32 was not asked for with :func:`precision`."""
+    dtype = np.dtype(dtype)
+    if dtype.itemsize >= 8 or _PRECISION.get() == "float32":
+        return
+    warnings.warn(
+        f"{what} in {dtype.name}: expect results about 1e-3 to 1e-2 of the mesh size off the float64 "
+        "answer (0.02 cm direct, 0.3 cm CG on a 15 cm face). For float64, pass float64 arrays with x64 "
+        "on (jax.config.update('jax_enable_x64', True) or `with jax.enable_x64(True):`); to accept "
+        "float32, run inside ctjax.precision('float32')", Float32SolveWarning, stacklevel=3)

@@ -21,12 +21,6 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
-from matplotlib import colormaps
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.cm import ScalarMappable
-from matplotlib.collections import PolyCollection
-from matplotlib.colors import Normalize
-from matplotlib.figure import Figure
 
 __all__ = ["render_error_maps", "render_regions"]
 
@@ -47,6 +41,8 @@ def _shade(verts, triangles):
 
 
 def _draw_mesh(ax, verts, triangles, rgb, limits):
+    from matplotlib.collections import PolyCollection
+
     """Draw one mesh. verts: (V,3); triangles: (T,3); rgb: (T,3) base colours; limits: (xmin, xmax, ymin, ymax)."""
     verts = np.asarray(verts, dtype=np.float64)
     triangles = np.asarray(triangles)
@@ -77,6 +73,8 @@ def _save(fig, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
     try:
         with os.fdopen(fd, "wb") as f:
             FigureCanvasAgg(fig).print_png(f)
@@ -137,6 +135,11 @@ def render_error_maps(
         raise ValueError(f"{len(row_titles)} row titles for {k} shapes")
     errors = {name: np.linalg.norm(p - truth, axis=-1) for name, p in preds.items()}  # (K, V) each
     top = max([float(e.max()) for e in errors.values()] + [1e-6]) if vmax is None else float(vmax)
+    from matplotlib import colormaps
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+
     norm = Normalize(0.0, top)
     cm = colormaps[cmap]
 
@@ -201,6 +204,9 @@ def render_regions(
             raise ValueError(f"regions of shape {r.shape}, expected ({len(tris)},)")
     if titles is not None and len(titles) != len(levels):
         raise ValueError(f"{len(titles)} titles for {len(levels)} levels")
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure
+
     cm = colormaps[cmap]
     # A listed (qualitative) colormap: index its colours; a continuous one: sample 20 colours.
     palette = np.asarray(getattr(cm, "colors", cm(np.linspace(0.0, 1.0, 20))))[:, :3]

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections import OrderedDict
 
 import equinox as eqx
 import jax
@@ -12,11 +14,12 @@ from jaxtyping import Array, Float, Int
 
 from .._base import validate as check
 from .._base.errors import InputError
-from .._base.precision import default_dtype
+from .._base.precision import default_dtype, numpy_boundary
 from .._pipelines.ct import cached_topology, ct_apply, fit_basis
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._solve.system import PoissonSystem
+from .._solve.topology import Topology
 from .._stages.amplitude import amplify, gain_field
 from .._stages.blend import BLENDS
 from .._stages.coefficients import region_membership
@@ -28,13 +31,17 @@ class CharacterTransfer(eqx.Module):
     """A character's individual-expression model: mappings from M training pairs, regions, and the
     vertex-solve system of its rest mesh. Build it with :meth:`fit`; apply it with :meth:`transfer`.
 
-    Array fields are leaves: ``rest`` ``(V, 3)``, ``rough_train``/``fine_train`` ``(M, V, 3)``,
+    A pytree of its sources: ``rest`` ``(V, 3)``, ``rough_train``/``fine_train`` ``(M, V, 3)``,
     ``regions`` ``(T,)``, ``region_levels`` ``(L, T)`` (the ids after each level of the automatic
-    segmentation; ``L = 0`` otherwise), ``membership`` ``(R, V)``, ``basis`` (the decomposed
-    mappings), ``system`` (the vertex-solve matrix), ``kept_triangles`` ``(T,)`` (indices into the
-    triangle list given to :meth:`fit`; all of them unless ``drop_degenerate`` dropped some),
-    ``gain`` ``(V,)`` or ``None`` (see :meth:`fit`; ``rough_train`` stays as given, and every rough
-    shape, training or input, is amplified by :meth:`amplify` before the mappings see it).
+    segmentation; ``L = 0`` otherwise), ``membership`` ``(R, V)`` (0/1, from the regions: no
+    gradient flows through it), ``topology`` (the mesh's integer structure), ``kept_triangles``
+    ``(T,)`` (indices into the triangle list given to :meth:`fit`; all of them unless
+    ``drop_degenerate`` dropped some) and ``gain_shrink`` (see :meth:`fit`).
+
+    What derives from them, :attr:`system` (the vertex-solve matrix of ``rest``), :attr:`basis` (the
+    decomposed mappings of the pairs) and :attr:`gain` ``(V,)`` or ``None``, is recomputed from the
+    sources wherever they are traced (``jax.grad``/``jit``/``vmap`` of the model), so gradients with
+    respect to every field are true; on concrete arrays it is computed once and cached.
     """
 
     rest: Float[Array, "V 3"]
@@ -43,20 +50,18 @@ class CharacterTransfer(eqx.Module):
     regions: Int[Array, " T"]
     region_levels: Int[Array, "L T"]
     membership: Float[Array, "R V"]
-    basis: MappingBasis
-    system: PoissonSystem
+    topology: Topology
     kept_triangles: Int[Array, " T"]
     bounds: tuple[float, float] = eqx.field(static=True)
     blend: str = eqx.field(static=True)
     names: tuple | None = eqx.field(static=True, default=None)
     estimator: object = None  # a learned ctjax._research.learn.Estimator, or None (see learn_estimator)
-    gain: Float[Array, " V"] | None = None  # the character's amplitude (ctjax._stages.amplitude), or None (the paper)
-    gain_shrink: float | None = eqx.field(static=True, default=None)  # its shrink k (refit on held-out pairs)
+    gain_shrink: float | None = eqx.field(static=True, default=None)  # the amplitude's shrink k, or None (the paper)
 
     @property
     def triangles(self) -> np.ndarray:
         """``(T, 3)`` the triangles the model uses."""
-        return np.asarray(self.system.topology.triangles)
+        return np.asarray(self.topology.triangles)
 
     @property
     def n_regions(self) -> int:
@@ -66,7 +71,40 @@ class CharacterTransfer(eqx.Module):
     def n_examples(self) -> int:
         return int(self.rough_train.shape[0])
 
+    @property
+    def system(self) -> PoissonSystem:
+        """The vertex-solve system of ``rest`` (derived; see the class docstring)."""
+        return self._derived()[0]
+
+    @property
+    def basis(self) -> MappingBasis:
+        """The polar-decomposed mappings ``fine ∘ amplified-rough⁻¹`` of every pair and triangle (derived)."""
+        return self._derived()[1]
+
+    @property
+    def gain(self) -> Float[Array, " V"] | None:
+        """The character's amplitude (``ctjax._stages.amplitude``), or ``None`` without ``gain_shrink`` (derived)."""
+        return self._derived()[2]
+
+    def _derived(self) -> tuple[PoissonSystem, MappingBasis, Array | None]:
+        """``(system, basis, gain)`` from the sources: in the trace when any source is traced, else cached."""
+        sources = (self.rest, self.rough_train, self.fine_train, self.topology)
+        leaves = jax.tree.leaves(sources)
+        if any(isinstance(a, jax.core.Tracer) for a in leaves):
+            return _derive(*sources, shrink=self.gain_shrink)
+        key = tuple(id(a) for a in leaves) + (self.gain_shrink,)
+        hit = _DERIVED_CACHE.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], leaves)):
+            _DERIVED_CACHE.move_to_end(key)
+            return hit[1]
+        derived = _derive(*sources, shrink=self.gain_shrink)
+        _DERIVED_CACHE[key] = (leaves, derived)
+        if len(_DERIVED_CACHE) > _DERIVED_CACHE_SIZE:
+            _DERIVED_CACHE.popitem(last=False)
+        return derived
+
     @classmethod
+    @numpy_boundary
     def fit(cls, rest, triangles, rough_train, fine_train, *, regions=None, levels=4, lambdas=(1, 2, 3, 4),
             segment_on="fine", bounds=(0.0, 1.0), blend="slerp", drop_degenerate=False, names=None, gain=None,
             gain_options=None):
@@ -109,10 +147,9 @@ class CharacterTransfer(eqx.Module):
         tris, kept = check.rest_mesh(rest, tris_in, "rest", drop_degenerate=drop_degenerate)
         check_mappings(rest, rough, fine, tris, names)
         shrink = _gain_shrink(gain, gain_options, rest, rough, fine)
-        g = None if shrink is None else gain_field(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine), shrink)
-        rough_used = rough if g is None else np.asarray(amplify(jnp.asarray(rest), jnp.asarray(rough), g))
-        if g is not None:
-            check_mappings(rest, rough_used, fine, tris, names)  # amplified rough shapes must stay invertible
+        if shrink is not None:  # amplified rough shapes must stay invertible
+            g = gain_field(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine), shrink)
+            check_mappings(rest, np.asarray(amplify(jnp.asarray(rest), jnp.asarray(rough), g)), fine, tris, names)
 
         per_level: list[np.ndarray] = []
         if regions is None:
@@ -132,34 +169,28 @@ class CharacterTransfer(eqx.Module):
                 reg = reg[kept]  # given for the input triangle list
         reg, n_reg = check.regions(reg, len(tris))
 
-        topo = cached_topology(tris, n_v)
-        rest_j = jnp.asarray(rest)
-        system = PoissonSystem.assemble(rest_j, topo)
-        basis = jax.jit(fit_basis)(rest_j, jnp.asarray(rough_used), jnp.asarray(fine), topo.triangles)
         levels_arr = np.stack(per_level) if per_level else np.zeros((0, len(tris)), np.int32)
-        return cls(rest=rest_j, rough_train=jnp.asarray(rough), fine_train=jnp.asarray(fine), regions=jnp.asarray(reg),
-                   region_levels=jnp.asarray(levels_arr), membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
-                   basis=basis, system=system, kept_triangles=jnp.asarray(kept, jnp.int32), bounds=bounds, blend=blend,
-                   names=None if names is None else tuple(str(n) for n in names), gain=g, gain_shrink=shrink)
+        model = cls(rest=jnp.asarray(rest), rough_train=jnp.asarray(rough), fine_train=jnp.asarray(fine),
+                    regions=jnp.asarray(reg), region_levels=jnp.asarray(levels_arr),
+                    membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
+                    topology=cached_topology(tris, n_v), kept_triangles=jnp.asarray(kept, jnp.int32), bounds=bounds,
+                    blend=blend, names=None if names is None else tuple(str(n) for n in names), gain_shrink=shrink)
+        model._derived()  # computed once here, cached for the transfers
+        return model
 
     def amplify(self, shapes: Float[Array, "*K V 3"]) -> Float[Array, "*K V 3"]:
         """Rough shapes as the mappings see them: ``rest + gain ⊙ (shapes − rest)``, or unchanged
         without a gain. jit-able and differentiable."""
-        return shapes if self.gain is None else amplify(self.rest, shapes, self.gain)
+        return shapes if self.gain_shrink is None else amplify(self.rest, shapes, self.gain)
 
     def restricted(self, keep) -> "CharacterTransfer":
         """The model on the training pairs ``keep`` only (same regions, same vertex system): the
         mappings are per pair, so this is slicing; with a gain, the gain is refitted to the kept
         pairs (same shrink) and their mappings to it. Used for held-out training tasks."""
         keep = np.asarray(keep)
-        rough, fine = self.rough_train[keep], self.fine_train[keep]
-        if self.gain is None:
-            return dataclasses.replace(self, rough_train=rough, fine_train=fine,
-                                       basis=jax.tree.map(lambda a: a[keep], self.basis), names=None)
-        g = gain_field(self.rest, rough, fine, self.gain_shrink)
-        basis = jax.jit(fit_basis)(self.rest, amplify(self.rest, rough, g), fine, self.system.topology.triangles)
-        return dataclasses.replace(self, rough_train=rough, fine_train=fine, basis=basis, gain=g, names=None)
+        return dataclasses.replace(self, rough_train=self.rough_train[keep], fine_train=self.fine_train[keep], names=None)
 
+    @numpy_boundary
     def learn_estimator(self, **kw) -> "CharacterTransfer":
         """A copy of the model with a learned coefficient estimator (``ctjax._research.learn.fit_estimator``:
         trained on held-out training pairs only, never on test shapes); then
@@ -192,23 +223,14 @@ class CharacterTransfer(eqx.Module):
             return coefficients.coefficients(self, rough_inputs)
         return coefficients
 
-    def transfer_jax(self, rough_inputs: Float[Array, "K V 3"], coefficients: Float[Array, "K R M"] | None = None,
-                     *, anchors=None, anchor_weight: float = 1.0, solver: str = "cg", blend: str | None = None):
-        """The differentiable core of :meth:`transfer`: JAX arrays in, ``(outputs, CTInfo)`` out, no
-        checks (safe under ``jit``/``vmap``/``grad``). ``anchors``: ``None`` or a ``(V,)`` bool mask.
-        ``coefficients``: ``None``/``"lsq"``, ``"learned"``, ``"none"``, an Estimator, or ``(K, R, M)``.
-        With a gain (:meth:`fit`), every rough shape is amplified first (:meth:`amplify`)."""
-        coefficients = self._resolve_coefficients(coefficients, rough_inputs)
-        blend = self.blend if blend is None else blend
-        fixed = None if anchors is None else jnp.asarray(anchors, bool)
-        return ct_apply(self.system, self.basis, self.rest, self.amplify(self.rough_train), self.membership, self.regions,
-                        self.amplify(rough_inputs), coefficients, fixed, jnp.asarray(anchor_weight, self.rest.dtype), bounds=self.bounds,
-                        solver=resolve_solver(solver), blend=blend)
-
     @surfaces_host_errors
     def transfer(self, rough_inputs, *, coefficients=None, anchors=None, anchor_weight=1.0, solver="auto", blend=None,
                  return_info=False, sharding=None):
         """Sculpt rough inputs ``(K, V, 3)`` (or one ``(V, 3)``) in the character's style.
+
+        NumPy in, NumPy out: the inputs are checked and the call computes in float64 (scoped; see
+        ``ctjax.precision``). JAX arrays in (or tracers: under ``jax.jit``, ``jax.grad``, ``jax.vmap``,
+        also of the model itself), JAX arrays out, in the dtype given, with the checks that shapes allow.
 
         ``coefficients``: ``None`` or ``"lsq"`` (the paper's per-region box least squares),
         ``"learned"`` (the estimator of :meth:`learn_estimator`), ``"none"`` (no mapping: the input
@@ -216,8 +238,9 @@ class CharacterTransfer(eqx.Module):
         ``(R, M)`` for every input or ``(K, R, M)``. ``anchors``: ``None`` (each input's static vertices, held at the
         input's positions), or a fixed set (vertex indices or a ``(V,)`` mask) for every input.
         ``solver``: ``"auto"`` (direct on CPU, CG on accelerators), ``"cg"`` or ``"direct"``.
-        Returns NumPy ``(K, V, 3)`` (``(V, 3)`` for one input), and with ``return_info=True`` also a
+        Returns ``(K, V, 3)`` (``(V, 3)`` for one input), and with ``return_info=True`` also a
         :class:`CTInfo` (``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)``, the solve's report).
+        With a gain (:meth:`fit`), every rough shape is amplified first (:meth:`amplify`).
 
         ``sharding``: ``None`` (one device), ``"auto"`` (the batch axis over all of ``jax.devices()``,
         every process's) or a ``jax.sharding.NamedSharding`` of the batch axis. Then the result is a
@@ -230,6 +253,59 @@ class CharacterTransfer(eqx.Module):
 
             return transfer_sharded(self, rough_inputs, sharding=sharding, coefficients=coefficients, anchors=anchors,
                                     anchor_weight=anchor_weight, solver=solver, blend=blend, return_info=return_info)
+        if isinstance(rough_inputs, (jax.Array, jax.core.Tracer)):
+            out, info = self._transfer_traced(rough_inputs, coefficients, anchors, anchor_weight, solver, blend)
+        else:
+            out, info = self._transfer_numpy(rough_inputs, coefficients, anchors, anchor_weight, solver, blend)
+        return (out, info) if return_info else out
+
+    def transfer_jax(self, rough_inputs, coefficients=None, *, anchors=None, anchor_weight=1.0, solver="auto",
+                     blend=None):
+        """``transfer(jnp.asarray(rough_inputs), coefficients=coefficients, ..., return_info=True)``:
+        JAX arrays in, ``(outputs, CTInfo)`` out (an alias kept for older code)."""
+        return self.transfer(jnp.asarray(rough_inputs), coefficients=coefficients, anchors=anchors,
+                             anchor_weight=anchor_weight, solver=solver, blend=blend, return_info=True)
+
+    def _apply(self, x, coef, fixed, weight, solver, blend):
+        """The core on a ``(K, V, 3)`` batch: the derived arrays from the sources (traced or cached)."""
+        system, basis, _ = self._derived()
+        membership = jax.lax.stop_gradient(self.membership)  # from the integer regions: not differentiable
+        return ct_apply(system, basis, self.rest, self.amplify(self.rough_train), membership, self.regions,
+                        self.amplify(x), coef, fixed, jnp.asarray(weight, x.dtype), bounds=self.bounds,
+                        solver=resolve_solver(solver), blend=blend)
+
+    def _options(self, solver, blend):
+        resolve_solver(solver)
+        blend = self.blend if blend is None else blend
+        if blend not in BLENDS:
+            raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+        return blend
+
+    def _transfer_traced(self, rough_inputs, coefficients, anchors, anchor_weight, solver, blend):
+        """JAX arrays or tracers in: shape checks only; the dtype is the inputs' and the model's widest."""
+        blend = self._options(solver, blend)
+        n_v = self.rest.shape[0]
+        if rough_inputs.ndim not in (2, 3) or rough_inputs.shape[-2:] != (n_v, 3):
+            raise InputError(f"rough_inputs: expected shape (K, {n_v}, 3) or ({n_v}, 3), got {rough_inputs.shape}")
+        single = rough_inputs.ndim == 2
+        x = rough_inputs[None] if single else rough_inputs
+        x = x.astype(jnp.result_type(x, self.rest))
+        coef = self._resolve_coefficients(coefficients, x)
+        if coef is not None:
+            coef = jnp.asarray(coef, x.dtype)
+            r, m = self.n_regions, self.n_examples
+            if coef.shape == (r, m):
+                coef = jnp.broadcast_to(coef, (x.shape[0], r, m))
+            if coef.shape != (x.shape[0], r, m):
+                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), got {coef.shape}")
+        fixed = None if anchors is None else _anchor_mask(anchors, n_v)
+        out, info = self._apply(x, coef, fixed, anchor_weight, solver, blend)
+        return (out[0] if single else out), info
+
+    @numpy_boundary
+    def _transfer_numpy(self, rough_inputs, coefficients, anchors, anchor_weight, solver, blend):
+        """NumPy in: every input checked, NumPy out, the solve's convergence checked."""
+        blend = self._options(solver, blend)
         dtype = self.rest.dtype
         n_v = self.rest.shape[0]
         x = check.vertices(rough_inputs, "rough_inputs", n_vertices=n_v, batched=None, dtype=dtype)
@@ -246,17 +322,36 @@ class CharacterTransfer(eqx.Module):
             if not np.all(np.isfinite(coef)):
                 raise InputError("coefficients: non-finite value")
             coef = jnp.asarray(coef)
-        fixed = None if anchors is None else check.anchors(anchors, n_v)
+        fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
         weight = check.positive(anchor_weight, "anchor_weight")
-        blend = self.blend if blend is None else blend
-        if blend not in BLENDS:
-            raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
-        out, info = self.transfer_jax(jnp.asarray(x), coef, anchors=fixed, anchor_weight=weight, solver=solver,
-                                      blend=blend)
+        out, info = self._apply(jnp.asarray(x), coef, fixed, weight, solver, blend)
         check_solve(info.solve, "transfer")
         out = np.asarray(out)
-        out = out[0] if single else out
-        return (out, info) if return_info else out
+        return (out[0] if single else out), info
+
+
+def _anchor_mask(anchors, n_v: int):
+    """A ``(V,)`` bool mask from anchors given to the traced path: a mask, or vertex indices."""
+    if not isinstance(anchors, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(check.anchors(anchors, n_v))
+    if anchors.dtype == bool:
+        if anchors.shape != (n_v,):
+            raise InputError(f"anchors: a mask must have shape ({n_v},), got {anchors.shape}")
+        return anchors
+    return jnp.zeros(n_v, bool).at[anchors.reshape(-1)].set(True)
+
+
+@functools.partial(jax.jit, static_argnames=("shrink",))
+def _derive(rest, rough_train, fine_train, topology: Topology, *, shrink):
+    """``(system, basis, gain)`` of a model's sources (as ``_pipelines.ct._ct_core`` derives them)."""
+    system = PoissonSystem.assemble(rest, topology)
+    gain = None if shrink is None else gain_field(rest, rough_train, fine_train, shrink)
+    rough = rough_train if gain is None else amplify(rest, rough_train, gain)
+    return system, fit_basis(rest, rough, fine_train, topology.triangles), gain
+
+
+_DERIVED_CACHE: OrderedDict = OrderedDict()  # source leaves' ids -> (the leaves, (system, basis, gain))
+_DERIVED_CACHE_SIZE = 8
 
 
 def _gain_shrink(gain, options, rest, rough, fine) -> float | None:

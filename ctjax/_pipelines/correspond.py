@@ -84,7 +84,7 @@ from scipy.spatial import cKDTree
 
 from .._base import validate as check
 from .._base.errors import InputError
-from .._base.precision import default_dtype
+from .._base.precision import default_dtype, numpy_boundary
 from .._geometry.gradients import deformation_gradients, rest_inverse
 from .._linalg.rotation import polar
 from .._solve.solve import solve
@@ -661,6 +661,7 @@ def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair
     return t_out, a, p, x0
 
 
+@numpy_boundary
 def deformation_transfer_corresponded(source_rest, source_poses, target_rest, target_triangles,
                                       correspondence: Correspondence, *, anchors=None, anchor_weight=1.0,
                                       solver="auto", average="mean", return_info=False, repair_flips=False):
@@ -723,7 +724,7 @@ def deformation_transfer_corresponded(source_rest, source_poses, target_rest, ta
         by_source = np.stack([np.bincount(c.pairs[:, 1], weights=fl[c.pairs[:, 0]], minlength=len(tris)) > 0
                               for fl in src_flipped])
         out, report = finish_repair(tgt_rest, system, t_out, a, p, out, by_source,
-                                    "deformation_transfer_corresponded")
+                                    "deformation_transfer_corresponded", solver)
     out = out[0] if single else out
     if not return_info:
         return out

@@ -14,7 +14,6 @@ from jaxtyping import Array, Bool, Float, Int
 
 from .._base import validate as check
 from .._base.errors import InputError
-from .._base.precision import default_dtype
 from .._geometry.gradients import deformation_gradient_components
 from .._linalg import soa
 from .._solve.solve import anchor_weights, resolve_solver, solve
@@ -87,7 +86,7 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
 
 
 def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions, *, coefficients=None,
-                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="cg", blend="slerp", gain_shrink=None):
+                       bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="auto", blend="slerp", gain_shrink=None):
     """Character Transfer as one pure, differentiable function of arrays.
 
     ``rest`` ``(V, 3)``; ``triangles`` ``(T, 3)`` ints (structure: must be concrete); ``rough_train``,
@@ -97,9 +96,10 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
 
     ``jax.grad`` flows to ``rest``, ``rough_train``, ``fine_train``, ``rough_inputs`` and
     ``coefficients``. Under ``jax.jit`` pass ``triangles`` and ``regions`` as static/closed-over
-    NumPy arrays. Input checks run when the arrays are concrete; solver default is ``"cg"`` (pure JAX)
-    so the whole function also runs on accelerators; ``"direct"`` works too. The float arrays are
-    computed in one dtype, the widest given (a float32 ``rest`` with float64 shapes: float64).
+    NumPy arrays. Input checks run when the arrays are concrete. ``solver``: ``"auto"`` (direct on
+    CPU, CG on accelerators), ``"cg"`` or ``"direct"``. The float arrays are computed in one dtype,
+    the widest given (a float32 ``rest`` with float64 shapes: float64); nothing here turns x64 on, so
+    NumPy float64 arrays become float32 unless x64 is on (``ctjax.precision`` tells the warning).
 
     ``gain_shrink``: ``None`` (the paper), or the shrink ``k > 0`` of the character's amplitude
     (``ctjax._stages.amplitude``; as ``CharacterTransfer.fit(gain=k)``): the gain is fitted to the pairs inside
@@ -124,7 +124,7 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
         arrays.append(jnp.asarray(coefficients))
     dtype = jnp.result_type(*arrays)
     if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = default_dtype()
+        dtype = jnp.result_type(float)
     rest, rough_train, fine_train, rough_inputs = (a.astype(dtype) for a in arrays[:4])
     memb = jnp.asarray(region_membership(regions_np, tris, n_v, n_regions), rest.dtype)
     if coefficients is not None:

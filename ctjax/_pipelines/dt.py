@@ -11,7 +11,7 @@ import numpy as np
 
 from .._base import validate as check
 from .._base.errors import InputError
-from .._base.precision import default_dtype
+from .._base.precision import default_dtype, numpy_boundary
 from .._geometry.gradients import deformation_gradients, rest_inverse
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import anchor_weights, check_solve, resolve_solver, solve
@@ -40,6 +40,7 @@ def dt_system(system: PoissonSystem, source_rest, source_poses, target_rest, fix
     return t_src, a, p, x0
 
 
+@numpy_boundary
 @surfaces_host_errors
 def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, anchors=None, anchor_weight=1.0,
                          solver="auto", drop_degenerate=False, return_info=False, correspondence=None,
@@ -95,7 +96,7 @@ def deformation_transfer(source_rest, source_poses, target_rest, triangles, *, a
 
         t_src, a, p, _ = dt_system(*args)
         by_source = turned_over(poses, src_rest, tris)
-        out, report = finish_repair(tgt_rest, system, t_src, a, p, out, by_source, "deformation_transfer")
+        out, report = finish_repair(tgt_rest, system, t_src, a, p, out, by_source, "deformation_transfer", solver)
     out = out[0] if single else out
     if not return_info:
         return out

@@ -17,8 +17,8 @@ no source triangle folds. :func:`repair_flips` removes those:
    least squares ``Σ_t w_t ‖T_t(x) − G_t‖²`` multiplied by ``factor``; the pose is solved again;
 3. repeated until no such triangle is left, or ``rounds`` times.
 
-Only poses with such triangles are re-solved, one at a time, with the direct (factorised) solver:
-the weights make the system too unevenly scaled for CG to be a good choice there. The result is the
+Only poses with such triangles are re-solved, one at a time, with the transfer's own solver (the
+direct one on CPU; the weights scale the system unevenly, which CG pays for in steps). The result is the
 minimiser of a reweighted Deformation Transfer energy, so it stays close to the plain transfer
 (measured on the ICT face remeshed to 10K triangles, 52 expressions: 75 triangles turned over by the
 transfer → 0, mean RMSE against the same-topology DT 0.01089 → 0.01123 cm).
@@ -26,6 +26,7 @@ transfer → 0, mean RMSE against the same-topology DT 0.01089 → 0.01123 cm).
 
 from __future__ import annotations
 
+import functools
 import warnings
 from typing import NamedTuple
 
@@ -33,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._solve.solve import check_solve, solve
+from .._solve.solve import check_solve, resolve_solver, solve
 from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
 
@@ -103,16 +104,16 @@ class FlipReport(NamedTuple):
     rounds: np.ndarray
 
 
-@jax.jit
-def _weighted_solve(rest, topology: Topology, weights, t_out, anchor_w, anchor_pos):
+@functools.partial(jax.jit, static_argnames=("solver",))
+def _weighted_solve(rest, topology: Topology, weights, t_out, anchor_w, anchor_pos, x0, solver):
     system = PoissonSystem.assemble(rest, topology, weights)
     rhs = system.rhs(t_out[None]) + anchor_w[None, :, None] * anchor_pos[None]
-    x, info = solve(system, anchor_w[None], rhs, anchor_pos[None], "direct")
+    x, info = solve(system, anchor_w[None], rhs, x0[None], solver)
     return x[0], info
 
 
 def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_source, *, rounds: int = 10,
-                 factor: float = 4.0, max_angle_deg: float = 80.0, what: str = "repair_flips"):
+                 factor: float = 4.0, max_angle_deg: float = 80.0, what: str = "repair_flips", solver: str = "auto"):
     """Remove the triangles a Deformation Transfer turned over that its source does not (module docstring).
 
     Args:
@@ -123,6 +124,7 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
         by_source: ``(K, T)`` bool, the triangles whose source triangles turn over in the pose (left alone).
         rounds, factor, max_angle_deg: the repair's loop (module docstring).
         what: the caller's name, for the error raised if a re-solve does not converge.
+        solver: the re-solves' (``"auto"``: direct on CPU, CG on accelerators; ``"cg"``, ``"direct"``).
     Returns:
         ``(x, report)``: the repaired poses ``(K, V, 3)`` (NumPy; poses without such triangles unchanged)
         and a :class:`FlipReport`.
@@ -136,6 +138,7 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
     before, after, tilted, used = (np.zeros(k_poses, np.int64) for _ in range(4))
     max_angle = np.deg2rad(max_angle_deg)
     rest_j = jnp.asarray(rest)
+    solver = resolve_solver(solver)
     for k in range(k_poses):
         bad = turned_over(x[k], rest_np, tris) & ~by_source[k]
         before[k] = bad.sum()
@@ -150,7 +153,8 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
             fixed_g[np.flatnonzero(bad)[moved]] = True
             w[bad] *= factor
             xk_j, info = _weighted_solve(rest_j, topology, jnp.asarray(w, rest_j.dtype), jnp.asarray(g, rest_j.dtype),
-                                         jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]))
+                                         jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]),
+                                         jnp.asarray(xk, rest_j.dtype), solver)
             check_solve(info, f"{what} (flip repair of pose {k}, round {r + 1})")
             xk = np.asarray(xk_j)
             used[k] = r + 1
@@ -164,9 +168,9 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
     return x, report
 
 
-def finish_repair(rest, system, t_out, a, p, x, by_source, what: str):
+def finish_repair(rest, system, t_out, a, p, x, by_source, what: str, solver: str = "auto"):
     """Run :func:`ctjax._pipelines.flips.repair_flips` on a DT result and warn about what it could not repair."""
-    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source, what=what)
+    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source, what=what, solver=solver)
     left = np.flatnonzero(report.after)
     if len(left):
         warnings.warn(f"{what}: triangles still turned over after the flip repair in pose(s) "

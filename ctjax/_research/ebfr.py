@@ -85,8 +85,9 @@ from scipy.optimize import lsq_linear
 
 from .._base import validate as check
 from .._base.errors import InputError
-from .._base.precision import default_dtype
+from .._base.precision import default_dtype, numpy_boundary
 from .._geometry.gradients import frames
+from .._linalg.dense import lu_factor, lu_solve
 from .._linalg.mat3 import inv3
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver, solve
@@ -142,9 +143,16 @@ def blendshape_step(d: Float[Array, "m T 3 3"], p: Float[Array, "n T 3 3"], w: F
     y = rhs / lam[..., None, None]  # Λ⁻¹ r
     k = jnp.einsum("mn,nt,kn->tmk", alpha, 1.0 / lam, alpha) + jnp.eye(m, dtype=d.dtype)  # (T, m, m)
     z = jnp.einsum("mn,ntij->tmij", alpha, y).reshape(k.shape[0], m, 9)
-    s = jax.vmap(lambda kk, zz: jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(kk), zz))(k, z)
+    s = jax.vmap(_solve_columns)(k, z)
     corr = jnp.einsum("mn,tmi->nti", alpha, s).reshape(y.shape) / lam[..., None, None]
     return y - corr
+
+
+def _solve_columns(k: Float[Array, "m m"], z: Float[Array, "m C"]) -> Float[Array, "m C"]:
+    """``k⁻¹ z`` for one small matrix, in XLA operations (``ctjax._linalg.dense``): a batched LAPACK
+    call under ``vmap`` can deadlock XLA's CPU thread pool."""
+    lu, perm = lu_factor(k)
+    return jax.vmap(lambda col: lu_solve(lu, perm, col), in_axes=1, out_axes=1)(z)
 
 
 class EBFRInfo(eqx.Module):
@@ -181,7 +189,7 @@ def ebfr_apply(topology: Topology, template_rest, template_shapes, target_rest, 
 
 
 def ebfr_blendshapes(template_rest, template_shapes, target_rest, triangles, examples, weights, *, beta=BETA[1],
-                     kappa=KAPPA, theta=THETA, anchor_weight=1.0, solver="direct", return_info=False):
+                     kappa=KAPPA, theta=THETA, anchor_weight=1.0, solver="auto", return_info=False):
     """The target's blendshapes for given example weights, as one pure, differentiable JAX function.
 
     ``template_rest`` ``(V, 3)``; ``template_shapes`` ``(n, V, 3)`` absolute (``A0 + A_i``);
@@ -191,15 +199,19 @@ def ebfr_blendshapes(template_rest, template_shapes, target_rest, triangles, exa
 
     ``jax.grad`` flows to every float argument (``beta``, ``kappa`` and ``theta`` too). The
     fitted rig of :meth:`ExampleBasedRigging.fit` is this function at its converged weights and
-    final β: differentiate it with the weights held fixed. ``solver``: ``"direct"`` (qdldl LDLᵀ on the
-    host, the CPU default), ``"cg"`` (pure JAX) or ``"auto"``.
+    final β: differentiate it with the weights held fixed. ``solver``: ``"auto"`` (direct on CPU, CG
+    on accelerators), ``"direct"`` (qdldl LDLᵀ on the host) or ``"cg"`` (pure JAX). Computes in the
+    widest float dtype given (float32 arrays: float32; see ``ctjax.precision``).
     """
     tris = np.asarray(triangles)
     n_v = int(np.shape(target_rest)[0])
     tris = check.triangles(tris, n_v)
     topo = Topology.build(tris, n_v)
-    dtype = default_dtype()
-    arrs = [jnp.asarray(v, dtype) for v in (template_rest, template_shapes, target_rest, examples, weights)]
+    arrs = [jnp.asarray(v) for v in (template_rest, template_shapes, target_rest, examples, weights)]
+    dtype = jnp.result_type(*arrs)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    arrs = [a.astype(dtype) for a in arrs]
     out, info = ebfr_apply(topo, *arrs, jnp.asarray(beta, dtype), jnp.asarray(kappa, dtype), jnp.asarray(theta, dtype),
                            jnp.asarray(anchor_weight, dtype), solver=resolve_solver(solver))
     return (out, info) if return_info else out
@@ -274,6 +286,7 @@ class ExampleBasedRigging(eqx.Module):
         return self.neutral + np.einsum("...n,nvc->...vc", w, self.blendshapes - self.neutral)
 
     @classmethod
+    @numpy_boundary
     @surfaces_host_errors
     def fit(cls, template_rest, template_shapes, target_rest, triangles, examples, example_weights=None, *,
             known_weights=False, iterations=ITERATIONS, beta=BETA, gamma=GAMMA, kappa=KAPPA, theta=THETA,

@@ -465,7 +465,7 @@ def vertex_sharded(model, mesh: Mesh | None = None, axis: str = VERTEX_AXIS):
     mesh = Mesh(np.array(jax.devices()), (axis,)) if mesh is None else mesh
     if axis not in mesh.shape:
         raise InputError(f"vertex_sharded: the mesh has no axis {axis!r} (axes {tuple(mesh.shape)})")
-    n_v, n_t = model.rest.shape[0], model.system.topology.triangles.shape[0]
+    n_v, n_t = model.rest.shape[0], model.topology.triangles.shape[0]
     return jax.tree.map(lambda a: _vertex_place(a, mesh, n_v, n_t, axis) if isinstance(a, jax.Array) else a, model)
 
 
@@ -494,7 +494,7 @@ def transfer_vertex_sharded(sharded_model, rough_inputs, coefficients=None, *, a
         raise InputError("transfer_vertex_sharded: pass a model from ctjax.vertex_sharded(model)")
     mesh = sharding.mesh
     dtype = m.rest.dtype
-    n_v, n_t = m.rest.shape[0], m.system.topology.triangles.shape[0]
+    n_v, n_t = m.rest.shape[0], m.topology.triangles.shape[0]
     x = _check_positions(rough_inputs, "rough_inputs", n_v, dtype, batched=True)
     k = x.shape[0]
     xs = _vertex_place(x, mesh, n_v, n_t, axis)

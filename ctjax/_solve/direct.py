@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import logging
@@ -153,16 +154,47 @@ def _host_factors(diag: np.ndarray, offdiag: np.ndarray, nbr: np.ndarray) -> _Ho
 _HOST_ERROR: list[SolverError] = []  # the last error raised inside the callback (any thread)
 
 
+class _DropSolverErrorLogs(logging.Filter):
+    """JAX logs every exception raised in a ``pure_callback`` with its traceback before re-raising it;
+    a :class:`SolverError` is re-raised cleanly by :func:`surfaces_host_errors`, so drop that log."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not (record.exc_info and isinstance(record.exc_info[1], SolverError))
+
+
+_LOG_FILTER = _DropSolverErrorLogs()
+_LOG_USERS = [0]  # calls of surfaces_host_errors in progress (any thread): the filter is on while > 0
+_LOG_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _quiet_solver_error_logs():
+    """The log filter on the ``jax._src.callback`` logger for the duration of the block only."""
+    logger = logging.getLogger("jax._src.callback")
+    with _LOG_LOCK:
+        _LOG_USERS[0] += 1
+        logger.addFilter(_LOG_FILTER)
+    try:
+        yield
+    finally:
+        with _LOG_LOCK:
+            _LOG_USERS[0] -= 1
+            if _LOG_USERS[0] == 0:
+                logger.removeFilter(_LOG_FILTER)
+
+
 def surfaces_host_errors(fn):
     """Decorator for public functions that may run the direct solve: JAX wraps an exception raised
     inside a host callback in a ``JaxRuntimeError`` carrying the whole callback traceback; re-raise
-    the :class:`SolverError` itself instead (one line naming the problem)."""
+    the :class:`SolverError` itself instead (one line naming the problem), and keep JAX from logging
+    its traceback during the call."""
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         _HOST_ERROR.clear()
         try:
-            return fn(*args, **kwargs)
+            with _quiet_solver_error_logs():
+                return fn(*args, **kwargs)
         except jax.errors.JaxRuntimeError:
             if not _HOST_ERROR:
                 raise
@@ -171,17 +203,6 @@ def surfaces_host_errors(fn):
             raise err from None
 
     return wrapper
-
-
-class _DropSolverErrorLogs(logging.Filter):
-    """JAX logs every exception raised in a callback with its traceback before re-raising it; a
-    :class:`SolverError` is re-raised cleanly by :func:`surfaces_host_errors`, so drop that log."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return not (record.exc_info and isinstance(record.exc_info[1], SolverError))
-
-
-logging.getLogger("jax._src.callback").addFilter(_DropSolverErrorLogs())
 
 
 def _host_solve(diag, offdiag, nbr, anchor_w, rhs):

@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .._base.errors import InputError, SolverError
+from .._base.precision import warn_if_narrow
 from .cg import solve_cg
 from .direct import solve_direct
 from .system import PoissonSystem, SolveInfo, static_anchors
@@ -48,6 +49,9 @@ def check_solve(info: SolveInfo, what: str, tol: float = 1e-6) -> None:
 
 
 def solve(system: PoissonSystem, anchor_w, rhs, x0, solver: str):
+    """The anchored vertex solve ``(L + diag(a)) x = rhs`` of every input with ``solver`` (``"cg"`` or
+    ``"direct"``); warns (:class:`ctjax.Float32SolveWarning`) when traced in float32 unasked."""
+    warn_if_narrow(rhs.dtype, f"the vertex solve (solver {solver!r}) runs")
     if solver == "cg":
         return solve_cg(system, anchor_w, rhs, x0)
     if solver == "direct":
