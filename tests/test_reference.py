@@ -1,6 +1,6 @@
 """Agreement with the reference implementation on ../shared/data/scenarios/ict_style_v1.npz (skipped
-when absent), and the whole pipeline at full ICT size, in a subprocess with a timeout (a hang in
-XLA's CPU scheduler was once seen on 2-core machines: the package guards against it)."""
+when absent), and the whole pipeline at full ICT size, in a subprocess with a timeout and no XLA flags
+(a deadlock of batched LAPACK kernels on XLA's CPU pool was once seen on 2-core machines)."""
 
 from __future__ import annotations
 
@@ -99,14 +99,13 @@ FULL_SIZE = textwrap.dedent("""
 
 
 def test_full_size_pipeline_does_not_hang(scenario):
-    """Fit + transfer (both solvers) at full ICT size in a fresh process with the package's own
-    set-up only (no XLA_FLAGS from the environment), bounded in time."""
+    """Fit + transfer (both solvers) at full ICT size in a fresh process without XLA_FLAGS, bounded in time."""
     _run_fresh(FULL_SIZE, timeout=400)
 
 
 def _run_fresh(template: str, timeout: float) -> None:
-    """Run a script template (``{path}`` = the scenario) in a fresh process with the package's own XLA
-    set-up only (no XLA_FLAGS from the environment); it must exit 0 and print "ok" last."""
+    """Run a script template (``{path}`` = the scenario) in a fresh process without XLA_FLAGS (ctjax
+    sets none); it must exit 0 and print "ok" last."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     proc = subprocess.run([sys.executable, "-c", template.format(path=str(SCENARIO))], env=env,
                           capture_output=True, text=True, timeout=timeout)
@@ -115,10 +114,9 @@ def _run_fresh(template: str, timeout: float) -> None:
 
 
 GRAD_FULL_SIZE = textwrap.dedent("""
-    import os
-    import ctjax  # first: its XLA flags must be set before JAX starts
-    import numpy as np, jax, jax.numpy as jnp
-    assert "--xla_cpu_multi_thread_eigen=false" in os.environ["XLA_FLAGS"]
+    import jax
+    jax.config.update("jax_enable_x64", True)  # the pure function follows the dtype given: float64 here
+    import numpy as np, jax.numpy as jnp, ctjax
     d = np.load({path!r})
     m = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"])
     sel = np.arange(0, 72, 9)
@@ -144,38 +142,7 @@ GRAD_FULL_SIZE = textwrap.dedent("""
 
 
 def test_full_size_cg_gradient_does_not_deadlock(scenario):
-    """jax.grad of the pure pipeline with CG at full ICT size: without ``--xla_cpu_multi_thread_eigen=false``
-    (which ctjax sets on import) this deadlocked in 4 of 5 runs on a 2-core CPU, two batched LAPACK
-    kernels blocking both intra-op pool threads (see ``ctjax/_config.py``). Fresh process, bounded."""
+    """jax.grad of the pure pipeline with CG at full ICT size, fresh process, no XLA flags, bounded: it
+    once deadlocked a 2-core CPU (two batched LAPACK kernels blocking both intra-op pool threads);
+    the pipeline now calls no batched LAPACK kernel (``ctjax/_linalg/dense.py``)."""
     _run_fresh(GRAD_FULL_SIZE, timeout=420)
-
-
-XLA_SETUP = textwrap.dedent("""
-    import os, ctjax
-    print(os.environ.get("XLA_FLAGS", ""))
-""")
-
-
-@pytest.mark.parametrize("given, want, absent", [
-    ("", ["--xla_cpu_enable_concurrency_optimized_scheduler=false", "--xla_cpu_multi_thread_eigen=false"], []),
-    ("--xla_cpu_multi_thread_eigen=true", ["--xla_cpu_multi_thread_eigen=true",
-                                           "--xla_cpu_enable_concurrency_optimized_scheduler=false"],
-     ["--xla_cpu_multi_thread_eigen=false"]),
-    ("OPT-OUT", [], ["--xla_cpu_multi_thread_eigen", "--xla_cpu_enable_concurrency_optimized_scheduler"]),
-])
-def test_import_sets_the_xla_flags_unless_the_user_did(given, want, absent):
-    from ctjax._base import precision as _config
-
-    if _config._jaxlib_version() is None or not ((0, 4, 32) <= _config._jaxlib_version() < (0, 11, 0)):
-        pytest.skip("ctjax sets its XLA flags only for the jaxlib versions known to have them")
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "CTJAX_XLA_FLAGS")}
-    if given == "OPT-OUT":
-        env["CTJAX_XLA_FLAGS"] = "0"
-    elif given:
-        env["XLA_FLAGS"] = given
-    out = subprocess.run([sys.executable, "-c", XLA_SETUP], env=env, capture_output=True, text=True,
-                         timeout=120, check=True).stdout.split()
-    for flag in want:
-        assert flag in out
-    for flag in absent:
-        assert not any(f.startswith(flag) for f in out)

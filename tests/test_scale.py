@@ -28,8 +28,9 @@ _PRELUDE = """
 import json, sys, time
 sys.path.insert(0, {tests!r})
 import numpy as np
-import ctjax  # float64 and the XLA flag, before JAX starts
 import jax
+jax.config.update("jax_enable_x64", True)  # these scripts compare pure-JAX calls in float64
+import ctjax
 _T0 = time.perf_counter()
 lap = lambda what: print(f"LAP {{what}} {{time.perf_counter() - _T0:.1f}} s", flush=True)
 """

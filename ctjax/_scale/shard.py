@@ -17,10 +17,10 @@ device's slice calls the direct-solve callback on its own inside ``shard_map`` (
 is per process, so shards of one process share factorisations); on accelerators that is a
 device-to-host copy per shard.
 
-The pure form needs none of this: ``jax.jit(model.transfer_jax)`` on inputs sharded with
+The pure form needs none of this: ``jax.jit(model.transfer)`` on inputs sharded with
 ``jax.device_put(x, NamedSharding(mesh, P("batch")))`` is partitioned by XLA's SPMD partitioner
 (there the CG's ``while`` condition, ``any(active)``, becomes one all-reduce per iteration; the
-result equals one device's to rounding), and ``jax.vmap(model.transfer_jax)`` over a leading axis of
+result equals one device's to rounding), and ``jax.vmap(model.transfer)`` over a leading axis of
 coefficient sets shards the same way (:func:`sweep` does it with ``shard_map``).
 """
 
@@ -38,6 +38,7 @@ from jax.sharding import PartitionSpec as P
 
 from .._base import validate as check
 from .._base.errors import InputError
+from .._base.precision import numpy_boundary
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._stages.blend import BLENDS
@@ -277,7 +278,8 @@ def _program(mesh: Mesh, axis, solver: str, blend: str, has_fixed: bool, sweep: 
     spec = P(axis)
 
     def one(model, x, coef, fixed, weight):
-        return model.transfer_jax(x, coef, anchors=fixed, anchor_weight=weight, solver=solver, blend=blend)
+        return model.transfer(x, coefficients=coef, anchors=fixed, anchor_weight=weight, solver=solver, blend=blend,
+                              return_info=True)
 
     def local(model, x, coef, fixed, weight):
         if sweep:
@@ -333,6 +335,7 @@ def _prepare(model, rough_inputs, sharding, anchors, anchor_weight, solver, blen
     return dtype, mesh, axis, n_shards, x, single, fixed, weight, resolve_shard_solver(solver, mesh), blend
 
 
+@numpy_boundary
 @surfaces_host_errors
 def transfer_sharded(model, rough_inputs, *, sharding="auto", coefficients=None, anchors=None, anchor_weight=1.0,
                      solver="auto", blend=None, return_info=False):
@@ -370,12 +373,13 @@ def transfer_sharded(model, rough_inputs, *, sharding="auto", coefficients=None,
     return (out, info) if return_info else out
 
 
+@numpy_boundary
 @surfaces_host_errors
 def sweep(model, rough_inputs, coefficient_sets, *, sharding="auto", anchors=None, anchor_weight=1.0, solver="auto",
           blend=None, return_info=False):
     """Transfer the same rough inputs ``(K, V, 3)`` (or ``(V, 3)``) with S coefficient sets
     ``(S, K, R, M)`` (or ``(S, R, M)``: one per set for every input), the sweep axis S sharded:
-    ``jax.vmap(model.transfer_jax)`` over the sets inside ``shard_map``. Returns ``(S, K, V, 3)``
+    ``jax.vmap(model.transfer)`` over the sets inside ``shard_map``. Returns ``(S, K, V, 3)``
     (``(S, V, 3)`` for one input) as a ``jax.Array`` sharded over S (padded and trimmed as in
     :func:`transfer_sharded` when the shard count does not divide S)."""
     dtype, mesh, axis, n_shards, x, single, fixed, weight, solver, blend = _prepare(
@@ -473,11 +477,12 @@ def vertex_sharded(model, mesh: Mesh | None = None, axis: str = VERTEX_AXIS):
 def _vertex_program(mesh: Mesh, axis: str, n_v: int, n_t: int, blend: str | None):
     def run(m, x, c):
         m, x = _constrain((m, x), mesh, n_v, n_t, axis)
-        out, info = m.transfer_jax(x, c, solver="cg", blend=blend)
+        out, info = m.transfer(x, coefficients=c, solver="cg", blend=blend, return_info=True)
         return _constrain(out, mesh, n_v, n_t, axis), info
     return jax.jit(run)
 
 
+@numpy_boundary
 @surfaces_host_errors
 def transfer_vertex_sharded(sharded_model, rough_inputs, coefficients=None, *, axis: str = VERTEX_AXIS,
                             blend=None, return_info=False):
