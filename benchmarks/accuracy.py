@@ -291,7 +291,11 @@ def main(argv=None) -> dict:
     p.add_argument("--methods", nargs="+", help="run only these methods (names of METHODS)")
     a = p.parse_args(argv)
 
-    import ctjax  # noqa: F401  (float64 before anything touches JAX)
+    import jax
+
+    import ctjax  # noqa: F401
+
+    jax.config.update("jax_enable_x64", True)  # pure calls in float64 too
 
     if a.demo:
         if a.scenario is not None:

@@ -27,7 +27,11 @@ SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 import equinox as eqx  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-import ctjax  # noqa: E402  (before JAX: float64 and XLA flags)
+import jax  # noqa: E402
+
+import ctjax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)  # the estimator's pure calls in float64
 from ctjax._research import learn as L  # noqa: E402
 
 

@@ -202,7 +202,9 @@ def worker(mesh: str, st: dict, save=None) -> dict:
     import jax.numpy as jnp
     from _speeddata import make_data
 
-    import ctjax  # noqa: F401  (float64 first)
+    import ctjax  # noqa: F401
+
+    jax.config.update("jax_enable_x64", True)  # the pure calls timed here in float64
     from ctjax._solve import direct as _direct
 
     repeats = st["repeats"]

@@ -185,35 +185,12 @@ def test_drop_degenerate(toy):
 
 
 def test_float32_on_request():
-    """With CTJAX_ENABLE_X64=0 ctjax leaves JAX in float32 and computes in it; results stay close to
-    float64 on a small mesh."""
-    import os
-    import subprocess
-    import sys
-    import textwrap
-
-    code = textwrap.dedent("""
-        import sys, numpy as np
-        sys.path.insert(0, "tests")
-        import ctjax
-        from conftest import Toy
-        t = Toy(n=8, m=2, k=2, seed=5)
-        m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1)
-        out = m.transfer(t.inputs, solver="cg")
-        assert ctjax.default_dtype() == np.float32 and m.rest.dtype == np.float32, m.rest.dtype
-        np.save(sys.argv[1], out)
-    """)
-    import tempfile
-
-    with tempfile.TemporaryDirectory() as d:
-        path = os.path.join(d, "out.npy")
-        env = dict(os.environ, CTJAX_ENABLE_X64="0")
-        proc = subprocess.run([sys.executable, "-c", code, path], env=env, capture_output=True, text=True, timeout=300,
-                              cwd=os.path.dirname(os.path.dirname(__file__)))
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        out32 = np.load(path)
+    """Inside ``ctjax.precision("float32")`` the model is fitted and applied in float32 (CG too: its
+    convergence check allows float32's rounding); results stay close to float64 on a small mesh."""
     t = Toy(n=8, m=2, k=2, seed=5)
-    m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1)
-    out64 = m.transfer(t.inputs)
-    assert out32.dtype == np.float32
+    with ctjax.precision("float32"):
+        m = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1)
+        out32 = m.transfer(t.inputs, solver="cg")
+    assert m.rest.dtype == np.float32 and out32.dtype == np.float32
+    out64 = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1).transfer(t.inputs)
     np.testing.assert_allclose(out32, out64, atol=1e-3)

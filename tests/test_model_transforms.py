@@ -1,0 +1,123 @@
+"""``CharacterTransfer`` is a pytree that transforms: ``model.transfer`` on JAX arrays works under
+``jax.grad``/``jit``/``vmap``, and gradients with respect to the model's own fields are true (equal
+to the pure ``character_transfer``'s, and to central differences), because what derives from them
+(system, mappings, gain) is recomputed from them in the trace."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import Toy
+
+import ctjax
+
+EPS = 1e-6
+ANCHORS = np.arange(9)  # the bottom row: static in every shape (fixed, so that moving `rest` keeps them)
+
+
+@pytest.fixture(scope="module")
+def case():
+    t = Toy(n=9, m=3, k=2, seed=2)
+    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=2)
+    weights = jnp.asarray(np.random.default_rng(0).normal(size=t.inputs.shape))
+    return t, model, weights
+
+
+def _pure_loss(t, model, weights, gain_shrink=None):
+    def loss(rest, rough, fine, c=None):
+        out, _ = ctjax.character_transfer(rest, t.tris, rough, fine, jnp.asarray(t.inputs), np.asarray(model.regions),
+                                          coefficients=c, anchors=ANCHORS, gain_shrink=gain_shrink)
+        return jnp.sum(out * weights)
+    return loss
+
+
+def _model_loss(t, weights):
+    def loss(m, c=None):
+        return jnp.sum(m.transfer(jnp.asarray(t.inputs), coefficients=c, anchors=ANCHORS) * weights)
+    return loss
+
+
+def test_grad_wrt_coefficients_equals_the_pure_function(case):
+    t, model, weights = case
+    c = jnp.asarray(np.random.default_rng(1).uniform(0.1, 0.9, (2, model.n_regions, model.n_examples)))
+    g_model = jax.grad(lambda c: _model_loss(t, weights)(model, c))(c)
+    g_pure = jax.grad(lambda c: _pure_loss(t, model, weights)(*map(jnp.asarray, (t.rest, t.rough_train,
+                                                                                    t.fine_train)), c))(c)
+    assert np.abs(np.asarray(g_pure)).max() > 0
+    np.testing.assert_allclose(np.asarray(g_model), np.asarray(g_pure), rtol=1e-10, atol=1e-12)  # same program
+
+
+@pytest.mark.parametrize("gain", [None, 0.5])
+def test_grad_wrt_model_fields_equals_the_pure_function(case, gain):
+    """``eqx.filter_grad`` w.r.t. the model: ``rest``, ``rough_train``, ``fine_train`` as the pure
+    function's gradients w.r.t. the same arrays (with an amplitude gain too: recomputed in the trace)."""
+    t, model, weights = case
+    if gain is not None:
+        model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=model.regions,
+                                            gain=gain)
+    g = eqx.filter_grad(_model_loss(t, weights))(model)
+    arrays = tuple(jnp.asarray(a) for a in (t.rest, t.rough_train, t.fine_train))
+    g_pure = jax.grad(_pure_loss(t, model, weights, gain), argnums=(0, 1, 2))(*arrays)
+    for name, ref in zip(("rest", "rough_train", "fine_train"), g_pure):
+        got = np.asarray(getattr(g, name))
+        assert np.abs(got).max() > 0, name
+        np.testing.assert_allclose(got, np.asarray(ref), rtol=1e-8, atol=1e-10 * np.abs(np.asarray(ref)).max(),
+                                   err_msg=name)
+    assert np.all(np.asarray(g.membership) == 0)  # from the integer regions: marked non-differentiable
+
+
+@pytest.mark.parametrize("field", ["fine_train", "rough_train", "rest"])
+def test_grad_wrt_model_fields_matches_finite_differences(case, field):
+    """Central differences of the model moved along a random direction (``eqx.tree_at``: the derived
+    arrays follow the moved field)."""
+    t, model, weights = case
+    loss = _model_loss(t, weights)
+    g = np.asarray(getattr(eqx.filter_grad(loss)(model), field))
+    rng = np.random.default_rng(5)
+    x0 = np.asarray(getattr(model, field))
+    for _ in range(2):
+        v = rng.normal(size=x0.shape)
+        moved = [eqx.tree_at(lambda m: getattr(m, field), model, jnp.asarray(x0 + s * EPS * v)) for s in (1, -1)]
+        fd = (float(loss(moved[0])) - float(loss(moved[1]))) / (2 * EPS)
+        an = float(np.sum(g * v))
+        # measured: relative deviation 1e-9..1e-7 (rest: 1e-6, its anchors' rows move the whole solve)
+        assert abs(an - fd) <= 1e-5 * (abs(an) + abs(fd)) + 1e-9, (field, an, fd)
+
+
+def test_jit_and_vmap_equal_eager(case):
+    t, model, _ = case
+    x = jnp.asarray(t.inputs)
+    eager = np.asarray(model.transfer(x))
+    np.testing.assert_allclose(eager, model.transfer(t.inputs), atol=1e-12)  # NumPy in: the same result
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda a: model.transfer(a))(x)), eager, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.vmap(model.transfer)(x)), eager, atol=1e-12)  # one (V, 3) each
+    out, info = eqx.filter_jit(lambda m, a: m.transfer(a, return_info=True))(model, x)  # the model traced
+    np.testing.assert_allclose(np.asarray(out), eager, atol=1e-12)
+    assert info.coefficients.shape == (2, model.n_regions, model.n_examples)
+    c = jnp.full((3, 2, model.n_regions, model.n_examples), 0.5) * jnp.arange(1, 4)[:, None, None, None] / 3
+    outs = jax.vmap(lambda cc: model.transfer(x, coefficients=cc))(c)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(outs[i]), np.asarray(model.transfer(x, coefficients=c[i])), atol=1e-12)
+
+
+def test_jax_in_jax_out_numpy_in_numpy_out(case):
+    t, model, _ = case
+    assert isinstance(model.transfer(jnp.asarray(t.inputs)), jax.Array)
+    assert isinstance(model.transfer(t.inputs), np.ndarray)
+    with pytest.raises(ctjax.InputError, match="rough_inputs"):
+        model.transfer(jnp.zeros((2, 5, 3)))
+    with pytest.raises(ctjax.InputError, match="coefficients"):
+        model.transfer(jnp.asarray(t.inputs), coefficients=jnp.zeros((7, 7)))
+
+
+def test_tree_at_on_a_source_changes_the_result(case):
+    """No stale cache: a model with moved fine shapes transfers with the moved shapes."""
+    t, model, _ = case
+    moved = eqx.tree_at(lambda m: m.fine_train, model, model.fine_train + 0.01)
+    refit = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, np.asarray(model.fine_train) + 0.01,
+                                        regions=model.regions)
+    np.testing.assert_allclose(moved.transfer(t.inputs), refit.transfer(t.inputs), atol=1e-12)
+    assert np.abs(moved.transfer(t.inputs) - model.transfer(t.inputs)).max() > 1e-4
