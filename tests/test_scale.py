@@ -145,7 +145,7 @@ out = ctjax.transfer_vertex_sharded(sm, x, rinfo.coefficients)
 n_v, n_t = t.rest.shape[0], t.tris.shape[0]
 res["vertex"] = dict(err=err(out, ref), v=n_v, t=n_t, rest_devices=ndev(sm.rest),
                      rest_split=not sm.rest.sharding.is_fully_replicated,
-                     offdiag_split=not sm.system.offdiag.sharding.is_fully_replicated)
+                     offdiag_split=not sm.topology.neighbours.sharding.is_fully_replicated)  # (V, D)
 lap("vertex")
 try:
     ctjax.transfer_vertex_sharded(model, x)

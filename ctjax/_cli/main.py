@@ -58,6 +58,8 @@ from typing import Any
 
 import numpy as np
 
+from .._base.precision import numpy_boundary
+
 __all__ = ["main"]
 
 PROG = "ctjax"
@@ -926,6 +928,7 @@ def _one_line(message: str) -> str:
     return " ".join(part.strip() for part in str(message).splitlines() if part.strip())
 
 
+@numpy_boundary
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); return the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from .._base.precision import numpy_boundary
 from .._base.version import __version__
 from .._model.model import CharacterTransfer
 from . import facegen
@@ -317,6 +318,7 @@ def _pick_rows(names: tuple[str, ...], dt_err: np.ndarray, trained: np.ndarray, 
     return rows + sorted(top_mixes)
 
 
+@numpy_boundary
 def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quiet: bool = False, seed: int = 0,
              _resolution: str | float = "default", _n_mixes: int = 8) -> dict[str, Any]:
     """Run the whole method on the procedural demo faces and write a report, pictures and OBJ files.
