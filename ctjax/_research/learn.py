@@ -4,7 +4,7 @@ The paper's estimator (METHOD.md §4) fits each region's input displacement with
 displacements. That is exact for inputs the training pairs span, but for an expression they do not
 cover it returns whatever projection least squares finds, which can be worse than doing nothing.
 This module gives the tools to measure and close that gap, all differentiable through the whole
-pipeline (:meth:`CharacterTransfer.transfer_jax`):
+pipeline (:meth:`CharacterTransfer.transfer` on JAX arrays):
 
 - **losses**: :func:`vertex_rmse` (per shape), :func:`mean_rmse`, :func:`region_rmse` (per region);
 - **upper bound**: :func:`optimise_coefficients` finds per-input coefficients in the box against
@@ -89,7 +89,7 @@ def adam_step(grads, mu, nu, t: int, lr: float, b1: float = 0.9, b2: float = 0.9
 @eqx.filter_jit
 def _rmse_and_grad(model, inputs, targets, coefficients, anchors, solver):
     def total(c):
-        out, _ = model.transfer_jax(inputs, c, anchors=anchors, solver=solver)
+        out = model.transfer(inputs, coefficients=c, anchors=anchors, solver=solver)
         e = vertex_rmse(out, targets)
         return jnp.sum(e), e
 
@@ -107,7 +107,7 @@ def least_squares_coefficients(model, inputs: Float[Array, "K V 3"]) -> Float[Ar
 
 
 def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: float = 0.05, init=None,
-                          solver: str = "direct", anchors=None, return_history: bool = False):
+                          solver: str = "auto", anchors=None, return_history: bool = False):
     """Per-input coefficients ``(K, R, M)`` in the model's box that minimise each input's RMSE against
     its target, by projected Adam through the whole pipeline: the upper bound of per-region blending.
 
@@ -121,7 +121,7 @@ def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: 
         steps: Adam steps (each one forward and one backward pass of the pipeline).
         lr: step size in coefficient units (the box is ``[0, 1]`` by default).
         init: ``(K, R, M)`` start; default the paper's least-squares coefficients.
-        solver: ``"direct"`` (CPU) or ``"cg"``, as in :meth:`CharacterTransfer.transfer_jax`.
+        solver: ``"auto"`` (direct on CPU, CG on accelerators), ``"direct"`` or ``"cg"``, as in :meth:`CharacterTransfer.transfer`.
         anchors: ``None`` (each input's static vertices) or a ``(V,)`` bool mask.
         return_history: also return the ``(steps + 1, K)`` RMSE of every iterate.
     Returns:
@@ -217,7 +217,7 @@ class Estimator(eqx.Module):
 
     def coefficients(self, model, rough_inputs: Float[Array, "K V 3"]) -> Float[Array, "K R M"]:
         """Coefficients ``(K, R, M)`` for ``model`` (a :class:`ctjax.CharacterTransfer`) and rough inputs
-        ``(K, V, 3)``; pass them to ``model.transfer_jax(rough_inputs, coefficients=...)``. jit-able,
+        ``(K, V, 3)``; pass them to ``model.transfer(rough_inputs, coefficients=...)``. jit-able,
         differentiable in the estimator's parameters, the model's arrays and the inputs."""
         from .._stages.coefficients import box_lsq_one, normal_equations
 
@@ -336,7 +336,7 @@ def task_loss(ratio: Float[Array, " K"], worse_weight: float) -> Float[Array, ""
 def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight):
     def loss(est):
         c = est.coefficients(model, inputs)
-        out, _ = model.transfer_jax(inputs, c, solver=solver)
+        out = model.transfer(inputs, coefficients=c, solver=solver)
         ratio = vertex_rmse(out, targets) / vertex_rmse(inputs, targets)
         return task_loss(ratio, worse_weight), ratio
 
@@ -345,7 +345,7 @@ def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight)
 
 def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | None = None,
                   mixes_per_fold: int = 1, local_per_fold: int = 6, worse_weight: float = 30.0, seed: int = 0,
-                  seeds=None, solver: str = "direct", verbose: bool = False, return_history: bool = False):
+                  seeds=None, solver: str = "auto", verbose: bool = False, return_history: bool = False):
     """Learn an :class:`Estimator` for ``model`` from its training pairs only (never from test shapes).
 
     The loss (:func:`task_loss`) is the mean, over the held-out tasks of :func:`held_out_tasks` (each
