@@ -268,11 +268,11 @@ class CharacterTransfer(eqx.Module):
 
     def _apply(self, x, coef, fixed, weight, solver, blend):
         """The core on a ``(K, V, 3)`` batch: the derived arrays from the sources (traced or cached)."""
-        system, basis, _ = self._derived()
+        system, basis, gain = self._derived()
+        amp = (lambda s: s) if gain is None else (lambda s: amplify(self.rest, s, gain))
         membership = jax.lax.stop_gradient(self.membership)  # from the integer regions: not differentiable
-        return ct_apply(system, basis, self.rest, self.amplify(self.rough_train), membership, self.regions,
-                        self.amplify(x), coef, fixed, jnp.asarray(weight, x.dtype), bounds=self.bounds,
-                        solver=resolve_solver(solver), blend=blend)
+        return ct_apply(system, basis, self.rest, amp(self.rough_train), membership, self.regions, amp(x), coef, fixed,
+                        jnp.asarray(weight, x.dtype), bounds=self.bounds, solver=resolve_solver(solver), blend=blend)
 
     def _options(self, solver, blend):
         resolve_solver(solver)
