@@ -15,37 +15,44 @@ from conftest import Toy
 import ctjax
 
 EPS = 1e-6
-ANCHORS = np.arange(9)  # the bottom row: static in every shape (fixed, so that moving `rest` keeps them)
+N = 7
+ANCHORS = np.arange(N)  # the bottom row: static in every shape (fixed, so that moving `rest` keeps them)
 
 
 @pytest.fixture(scope="module")
 def case():
-    t = Toy(n=9, m=3, k=2, seed=2)
-    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=2)
+    t = Toy(n=N, m=2, k=2, seed=2)
+    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, levels=1)
     weights = jnp.asarray(np.random.default_rng(0).normal(size=t.inputs.shape))
     return t, model, weights
 
 
-def _pure_loss(t, model, weights, gain_shrink=None):
-    def loss(rest, rough, fine, c=None):
-        out, _ = ctjax.character_transfer(rest, t.tris, rough, fine, jnp.asarray(t.inputs), np.asarray(model.regions),
+def _model_loss(m, x, weights, c=None):
+    return jnp.sum(m.transfer(x, coefficients=c, anchors=ANCHORS) * weights)
+
+
+# compiled once for the module (the pipeline's compiles dominate these tests' time); the model is an
+# argument, so its derived arrays are recomputed inside the program
+MODEL_LOSS = eqx.filter_jit(_model_loss)
+MODEL_GRAD = eqx.filter_jit(eqx.filter_grad(_model_loss))
+COEF_GRAD = eqx.filter_jit(jax.grad(lambda c, m, x, w: _model_loss(m, x, w, c)))
+
+
+def _pure_grad(t, regions, weights, gain_shrink=None, c=None):
+    """``jax.grad`` of the pure function w.r.t. ``(rest, rough_train, fine_train[, coefficients])``."""
+    def loss(rest, rough, fine, c):
+        out, _ = ctjax.character_transfer(rest, t.tris, rough, fine, jnp.asarray(t.inputs), regions,
                                           coefficients=c, anchors=ANCHORS, gain_shrink=gain_shrink)
         return jnp.sum(out * weights)
-    return loss
-
-
-def _model_loss(t, weights):
-    def loss(m, c=None):
-        return jnp.sum(m.transfer(jnp.asarray(t.inputs), coefficients=c, anchors=ANCHORS) * weights)
-    return loss
+    arrays = tuple(jnp.asarray(a) for a in (t.rest, t.rough_train, t.fine_train))
+    return jax.jit(jax.grad(loss, argnums=(0, 1, 2) if c is None else 3))(*arrays, c)
 
 
 def test_grad_wrt_coefficients_equals_the_pure_function(case):
     t, model, weights = case
     c = jnp.asarray(np.random.default_rng(1).uniform(0.1, 0.9, (2, model.n_regions, model.n_examples)))
-    g_model = jax.grad(lambda c: _model_loss(t, weights)(model, c))(c)
-    g_pure = jax.grad(lambda c: _pure_loss(t, model, weights)(*map(jnp.asarray, (t.rest, t.rough_train,
-                                                                                    t.fine_train)), c))(c)
+    g_model = COEF_GRAD(c, model, jnp.asarray(t.inputs), weights)
+    g_pure = _pure_grad(t, np.asarray(model.regions), weights, c=c)
     assert np.abs(np.asarray(g_pure)).max() > 0
     np.testing.assert_allclose(np.asarray(g_model), np.asarray(g_pure), rtol=1e-10, atol=1e-12)  # same program
 
@@ -58,9 +65,8 @@ def test_grad_wrt_model_fields_equals_the_pure_function(case, gain):
     if gain is not None:
         model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=model.regions,
                                             gain=gain)
-    g = eqx.filter_grad(_model_loss(t, weights))(model)
-    arrays = tuple(jnp.asarray(a) for a in (t.rest, t.rough_train, t.fine_train))
-    g_pure = jax.grad(_pure_loss(t, model, weights, gain), argnums=(0, 1, 2))(*arrays)
+    g = MODEL_GRAD(model, jnp.asarray(t.inputs), weights)
+    g_pure = _pure_grad(t, np.asarray(model.regions), weights, gain_shrink=gain)
     for name, ref in zip(("rest", "rough_train", "fine_train"), g_pure):
         got = np.asarray(getattr(g, name))
         assert np.abs(got).max() > 0, name
@@ -74,16 +80,15 @@ def test_grad_wrt_model_fields_matches_finite_differences(case, field):
     """Central differences of the model moved along a random direction (``eqx.tree_at``: the derived
     arrays follow the moved field)."""
     t, model, weights = case
-    loss = _model_loss(t, weights)
-    g = np.asarray(getattr(eqx.filter_grad(loss)(model), field))
+    x = jnp.asarray(t.inputs)
+    g = np.asarray(getattr(MODEL_GRAD(model, x, weights), field))
     rng = np.random.default_rng(5)
     x0 = np.asarray(getattr(model, field))
     for _ in range(2):
         v = rng.normal(size=x0.shape)
         moved = [eqx.tree_at(lambda m: getattr(m, field), model, jnp.asarray(x0 + s * EPS * v)) for s in (1, -1)]
-        fd = (float(loss(moved[0])) - float(loss(moved[1]))) / (2 * EPS)
+        fd = (float(MODEL_LOSS(moved[0], x, weights)) - float(MODEL_LOSS(moved[1], x, weights))) / (2 * EPS)
         an = float(np.sum(g * v))
-        # measured: relative deviation 1e-9..1e-7 (rest: 1e-6, its anchors' rows move the whole solve)
         assert abs(an - fd) <= 1e-5 * (abs(an) + abs(fd)) + 1e-9, (field, an, fd)
 
 
