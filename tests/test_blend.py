@@ -24,13 +24,14 @@ from scipy.spatial.transform import Rotation
 
 import ctjax  # noqa: F401  (float64 before anything touches JAX)
 from ctjax._linalg.rotation import quat_to_matrix
-from ctjax._stages.blend import BLENDS, blend_all, blend_one
+from ctjax._stages.blend import BLENDS, blend_one
 from ctjax._stages.mapping import decompose_one
 
 MMAX = 5  # every blend below is evaluated with 5 mappings; fewer are padded with zero weights (exact)
 
 # ---------------------------------------------------------------- helpers (tests/_jac.py)
 
+from _blend import blend_every  # noqa: E402
 from _jac import _TRANSFORMS, _ad, check_jacobians, vm  # noqa: E402,F401  (shared with the other kernel tests)
 
 
@@ -261,10 +262,10 @@ def test_slerp_equals_log_when_rotations_share_an_axis(m, seed, w):
 
 @jax.jit
 def blend_all3(rl, sl, g, w):
-    return jnp.stack([blend_all(rl, sl, g, w, b) for b in BLENDS])
+    return jnp.stack([blend_every(rl, sl, g, w, b) for b in BLENDS])
 
 
-def test_blend_all_is_blend_one_per_triangle():
+def test_component_blend_is_blend_one_per_triangle():
     rng = np.random.default_rng(9)
     t = 6
     g = random_mappings(MMAX * t, 11).reshape(t, MMAX, 3, 3)
@@ -327,6 +328,7 @@ def _jacobian_points():
     return np.stack(xs), np.stack(gs), list(cases)
 
 
+@pytest.mark.slow
 def test_blend_jacobians():
     """w.r.t. w, rot_log and stretch_log at once, for all three modes."""
     xs, gs, names = _jacobian_points()
@@ -371,6 +373,7 @@ def naive_blend(w, q, s):
     return (quat_to_matrix(out) @ naive_eigh_fn(jnp.einsum("m,mij->ij", w, logs), jnp.exp)).ravel()
 
 
+@pytest.mark.slow
 def test_nan_regression_naive_blend():
     """The naive blend is NaN in *value* wherever a rotation is the identity to rounding (slerp's 0/0:
     identity mappings, tiny angles, pure stretches), and has NaN w-gradients (eigh's derivative) wherever

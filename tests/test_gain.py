@@ -91,7 +91,10 @@ def test_gain_fixed_points_and_finite_gradients_there(amp):
     g_big = np.asarray(G.gain_field(rest, rough, jnp.asarray(amp.fine_train), 1e9))
     np.testing.assert_allclose(g_big, 1.0, atol=1e-8)
     # nothing moves at all: 1, and every gradient finite
-    f = lambda r, fi, k: jnp.sum(G.gain_field(rest, r, fi, k) ** 2)
+
+    def f(r, fi, k):
+        return jnp.sum(G.gain_field(rest, r, fi, k) ** 2)
+
     for r_, f_ in ((jnp.broadcast_to(rest, rough.shape), jnp.broadcast_to(rest, rough.shape)), (rough, rough)):
         np.testing.assert_array_equal(np.asarray(G.gain_field(rest, r_, f_, 0.3)), 1.0)
         grads = jax.grad(f, argnums=(0, 1, 2))(r_, f_, 0.3)
@@ -120,9 +123,13 @@ def test_gain_gradients_match_finite_differences(amp):
         np.testing.assert_allclose(float(jnp.sum(grad * v)), float(fd), rtol=1e-6, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_learned_shrink_recovers_the_amplitude_on_held_out_pairs(amp):
     k, hist = learn_shrink(amp.rest, amp.rough_train, amp.fine_train, seeds=(0, 1), steps=30, return_history=True)
-    assert min(h[0] for h in hist) < hist[0][0]  # the held-out loss went down from k = 1
+    losses = [h[0] for h in hist]
+    best = int(np.argmin(losses))
+    assert k == hist[best][1]  # the best iterate is the one returned
+    assert losses[best] < 0.75 * losses[0], losses  # measured 0.730 of the start (k = 1)
     g = G.gain_field(jnp.asarray(amp.rest), jnp.asarray(amp.rough_train), jnp.asarray(amp.fine_train), k)
     out = G.amplify(jnp.asarray(amp.rest), jnp.asarray(amp.inputs), g)
     e = np.asarray(L.vertex_rmse(out, jnp.asarray(amp.truth)))
@@ -157,6 +164,7 @@ def test_held_out_data_without_covered_inputs_keeps_the_held_out_pairs_own(amp):
         assert along[take].min() > along[dropped].max(), along
 
 
+@pytest.mark.slow
 def test_model_with_gain_amplifies_before_its_mappings(amp):
     k = 0.2
     model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=k)
@@ -183,6 +191,7 @@ def test_model_with_gain_amplifies_before_its_mappings(amp):
     np.testing.assert_allclose(model.transfer(amp.inputs, coefficients=est), out, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_restricted_model_refits_the_gain_to_the_kept_pairs(amp):
     model = ctjax.CharacterTransfer.fit(amp.rest, amp.tris, amp.rough_train, amp.fine_train, regions="single", gain=0.2)
     sub = model.restricted([0, 2])
@@ -213,6 +222,7 @@ def test_fit_gain_learned_and_bad_options(amp):
         ctjax.CharacterTransfer.fit(*args, regions="single", gain_options=opts)
 
 
+@pytest.mark.slow
 def test_pure_function_with_gain_is_the_model(amp):
     """``character_transfer(gain_shrink=k)`` is ``fit(gain=k)`` + ``transfer`` (its gradient in ``k``
     is the gain field's, checked above, composed with the pipeline's, checked in test_grad.py)."""

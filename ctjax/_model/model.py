@@ -22,7 +22,7 @@ from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
 from .._stages.amplitude import amplify, gain_field
 from .._stages.blend import BLENDS
-from .._stages.coefficients import region_membership
+from .._stages.coefficients import check_coefficients, region_membership
 from .._stages.mapping import MappingBasis, check_mappings
 from .._stages.segment import segment
 
@@ -188,7 +188,8 @@ class CharacterTransfer(eqx.Module):
         mappings are per pair, so this is slicing; with a gain, the gain is refitted to the kept
         pairs (same shrink) and their mappings to it. Used for held-out training tasks."""
         keep = np.asarray(keep)
-        return dataclasses.replace(self, rough_train=self.rough_train[keep], fine_train=self.fine_train[keep], names=None)
+        return dataclasses.replace(self, rough_train=self.rough_train[keep], fine_train=self.fine_train[keep],
+                                   names=None)
 
     @numpy_boundary
     def learn_estimator(self, **kw) -> "CharacterTransfer":
@@ -297,7 +298,8 @@ class CharacterTransfer(eqx.Module):
             if coef.shape == (r, m):
                 coef = jnp.broadcast_to(coef, (x.shape[0], r, m))
             if coef.shape != (x.shape[0], r, m):
-                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), got {coef.shape}")
+                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), "
+                                 f"got {coef.shape}")
         fixed = None if anchors is None else _anchor_mask(anchors, n_v)
         out, info = self._apply(x, coef, fixed, anchor_weight, solver, blend)
         return (out[0] if single else out), info
@@ -313,18 +315,20 @@ class CharacterTransfer(eqx.Module):
         x = x[None] if single else x
         coef = self._resolve_coefficients(coefficients, jnp.asarray(x))
         if coef is not None:
-            coef = np.asarray(coef, dtype)
+            coef = check.real(coef, "coefficients", dtype)
             r, m = self.n_regions, self.n_examples
             if coef.shape == (r, m):
                 coef = np.broadcast_to(coef, (x.shape[0], r, m))
             if coef.shape != (x.shape[0], r, m):
-                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), got {coef.shape}")
+                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), "
+                                 f"got {coef.shape}")
             if not np.all(np.isfinite(coef)):
                 raise InputError("coefficients: non-finite value")
             coef = jnp.asarray(coef)
         fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
         weight = check.positive(anchor_weight, "anchor_weight")
         out, info = self._apply(jnp.asarray(x), coef, fixed, weight, solver, blend)
+        check_coefficients(info.coefficients_result, "transfer")
         check_solve(info.solve, "transfer")
         out = np.asarray(out)
         return (out[0] if single else out), info

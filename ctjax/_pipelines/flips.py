@@ -20,8 +20,7 @@ no source triangle folds. :func:`repair_flips` removes those:
 Only poses with such triangles are re-solved, one at a time, with the transfer's own solver (the
 direct one on CPU; the weights scale the system unevenly, which CG pays for in steps). The result is the
 minimiser of a reweighted Deformation Transfer energy, so it stays close to the plain transfer
-(measured on the ICT face remeshed to 10K triangles, 52 expressions: 75 triangles turned over by the
-transfer → 0, mean RMSE against the same-topology DT 0.01089 → 0.01123 cm).
+(measured on a remeshed ICT face: docs/notes.md).
 """
 
 from __future__ import annotations
@@ -105,15 +104,16 @@ class FlipReport(NamedTuple):
 
 
 @functools.partial(jax.jit, static_argnames=("solver",))
-def _weighted_solve(rest, topology: Topology, weights, t_out, anchor_w, anchor_pos, x0, solver):
-    system = PoissonSystem.assemble(rest, topology, weights)
+def _weighted_solve(rest, topology: Topology, weights, t_out, anchor_w, anchor_pos, x_prev, attachment, solver):
+    system = PoissonSystem.assemble(rest, topology, weights, attachment)
     rhs = system.rhs(t_out[None]) + anchor_w[None, :, None] * anchor_pos[None]
-    x, info = solve(system, anchor_w[None], rhs, x0[None], solver)
+    x, info = solve(system, anchor_w[None], rhs, x_prev[None], solver)
     return x[0], info
 
 
 def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_source, *, rounds: int = 10,
-                 factor: float = 4.0, max_angle_deg: float = 80.0, what: str = "repair_flips", solver: str = "auto"):
+                 factor: float = 4.0, max_angle_deg: float = 80.0, what: str = "repair_flips", attachment=None,
+                 solver: str = "auto"):
     """Remove the triangles a Deformation Transfer turned over that its source does not (module docstring).
 
     Args:
@@ -125,6 +125,8 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
         rounds, factor, max_angle_deg: the repair's loop (module docstring).
         what: the caller's name, for the error raised if a re-solve does not converge.
         solver: the re-solves' (``"auto"``: direct on CPU, CG on accelerators; ``"cg"``, ``"direct"``).
+        attachment: how floating components are placed (:func:`ctjax._solve.parts.attachment`; ``None``:
+            they keep their centroids from ``x``).
     Returns:
         ``(x, report)``: the repaired poses ``(K, V, 3)`` (NumPy; poses without such triangles unchanged)
         and a :class:`FlipReport`.
@@ -154,7 +156,7 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
             w[bad] *= factor
             xk_j, info = _weighted_solve(rest_j, topology, jnp.asarray(w, rest_j.dtype), jnp.asarray(g, rest_j.dtype),
                                          jnp.asarray(anchor_w[k]), jnp.asarray(anchor_pos[k]),
-                                         jnp.asarray(xk, rest_j.dtype), solver)
+                                         jnp.asarray(xk, rest_j.dtype), attachment, solver)
             check_solve(info, f"{what} (flip repair of pose {k}, round {r + 1})")
             xk = np.asarray(xk_j)
             used[k] = r + 1
@@ -170,7 +172,8 @@ def repair_flips(rest, topology: Topology, t_out, anchor_w, anchor_pos, x, by_so
 
 def finish_repair(rest, system, t_out, a, p, x, by_source, what: str, solver: str = "auto"):
     """Run :func:`ctjax._pipelines.flips.repair_flips` on a DT result and warn about what it could not repair."""
-    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source, what=what, solver=solver)
+    out, report = repair_flips(rest, system.topology, t_out, a, p, x, by_source, what=what,
+                               attachment=system.attachment, solver=solver)
     left = np.flatnonzero(report.after)
     if len(left):
         warnings.warn(f"{what}: triangles still turned over after the flip repair in pose(s) "

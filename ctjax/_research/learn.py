@@ -121,7 +121,8 @@ def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: 
         steps: Adam steps (each one forward and one backward pass of the pipeline).
         lr: step size in coefficient units (the box is ``[0, 1]`` by default).
         init: ``(K, R, M)`` start; default the paper's least-squares coefficients.
-        solver: ``"auto"`` (direct on CPU, CG on accelerators), ``"direct"`` or ``"cg"``, as in :meth:`CharacterTransfer.transfer`.
+        solver: ``"auto"`` (direct on CPU, CG on accelerators), ``"direct"`` or ``"cg"``, as in
+            :meth:`CharacterTransfer.transfer`.
         anchors: ``None`` (each input's static vertices) or a ``(V,)`` bool mask.
         return_history: also return the ``(steps + 1, K)`` RMSE of every iterate.
     Returns:

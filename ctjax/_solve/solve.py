@@ -11,6 +11,7 @@ from .._base.errors import InputError, SolverError
 from .._base.precision import warn_if_narrow
 from .cg import solve_cg
 from .direct import solve_direct
+from .parts import add_gauges, place_floating
 from .system import PoissonSystem, SolveInfo, static_anchors
 
 SOLVERS = ("auto", "cg", "direct")
@@ -49,11 +50,19 @@ def check_solve(info: SolveInfo, what: str, tol: float = 1e-6) -> None:
 
 
 def solve(system: PoissonSystem, anchor_w, rhs, x0, solver: str):
-    """The anchored vertex solve ``(L + diag(a)) x = rhs`` of every input with ``solver`` (``"cg"`` or
-    ``"direct"``); warns (:class:`ctjax.Float32SolveWarning`) when traced in float32 unasked."""
+    """Solve ``(L + diag(anchor_w_k)) x_k = rhs_k`` for every input, ``x0`` ``(K, V, 3)`` the start.
+
+    A connected component without an anchor in an input gets a gauge anchor for the solve and is
+    then translated into place from ``x0`` (:mod:`ctjax._solve.parts`). Warns
+    (:class:`ctjax.Float32SolveWarning`) when traced in float32 unasked."""
     warn_if_narrow(rhs.dtype, f"the vertex solve (solver {solver!r}) runs")
-    if solver == "cg":
-        return solve_cg(system, anchor_w, rhs, x0)
-    if solver == "direct":
-        return solve_direct(system, anchor_w, rhs)
-    raise ValueError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
+    if solver not in ("cg", "direct"):
+        raise InputError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
+    topo = system.topology
+    several = topo.n_components > 1
+    if several:
+        anchor_w, rhs, free = add_gauges(anchor_w, rhs, x0, topo)
+    x, info = solve_cg(system, anchor_w, rhs, x0) if solver == "cg" else solve_direct(system, anchor_w, rhs)
+    if several:
+        x = place_floating(x, x0, free, topo, system.attachment)
+    return x, info
