@@ -302,7 +302,11 @@ def main(argv=None) -> dict:
     if a.held_out:
         return held_out_main(a)
 
-    import ctjax._base.precision  # noqa: F401  (float64 before anything touches JAX: import ctjax is lazy)
+    import jax
+
+    import ctjax  # noqa: F401
+
+    jax.config.update("jax_enable_x64", True)  # pure calls in float64 too
 
     if a.demo:
         if a.scenario is not None:

@@ -29,10 +29,12 @@ from _common import add_save_option, output_dir  # noqa: E402
 SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 
 import equinox as eqx  # noqa: E402
+import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import ctjax  # noqa: E402
-import ctjax._base.precision  # noqa: E402  (float64 first: import ctjax is lazy)
+
+jax.config.update("jax_enable_x64", True)  # the estimator's pure calls in float64
 from ctjax._research import learn as L  # noqa: E402
 
 

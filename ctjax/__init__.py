@@ -40,6 +40,8 @@ _TIERS: dict[str, dict[str, str]] = {
         "InputError": "_base.errors",
         "SolverError": "_base.errors",
         "default_dtype": "_base.precision",
+        "precision": "_base.precision",
+        "Float32SolveWarning": "_base.precision",
     },
     "the pure functions": {
         "character_transfer": "_pipelines.ct",
@@ -101,6 +103,7 @@ __all__ = [
     # the method
     "CharacterTransfer", "deformation_transfer", "correspond", "Correspondence", "ExampleBasedRigging",
     "turned_over", "repair_flips", "FlipReport", "InputError", "SolverError", "default_dtype",
+    "precision", "Float32SolveWarning",
     # the pure functions
     "character_transfer", "CTInfo", "ebfr_blendshapes", "segment", "blend_one", "polar", "SolveInfo",
     # rigs and I/O
@@ -122,7 +125,6 @@ def __getattr__(name: str):
     module = _WHERE.get(name)
     if module is None:
         raise AttributeError(f"module 'ctjax' has no attribute {name!r}")
-    importlib.import_module("._base.precision", __name__)  # ctjax's dtype policy before any other floor
     value = getattr(importlib.import_module("." + module, __name__), name)
     globals()[name] = value
     return value
@@ -135,7 +137,9 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._base.errors import InputError as InputError
     from ._base.errors import SolverError as SolverError
+    from ._base.precision import Float32SolveWarning as Float32SolveWarning
     from ._base.precision import default_dtype as default_dtype
+    from ._base.precision import precision as precision
     from ._base.render import render_error_maps as render_error_maps
     from ._base.render import render_regions as render_regions
     from ._demo.facegen import DemoScenario as DemoScenario

@@ -6,11 +6,14 @@ import os
 from datetime import timedelta
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from hypothesis import settings
 
-import ctjax._base.precision  # noqa: F401  (turns on float64 before any test touches JAX; `import ctjax` is lazy)
+# The suite tests in float64 throughout, pure JAX functions included (as optimistix's suite does);
+# ctjax itself changes nothing at import (tests/test_precision.py checks that in a fresh process).
+jax.config.update("jax_enable_x64", True)
 
 # CI must give the same verdict on the same commit: property tests draw a fixed sequence of examples by
 # default. `HYPOTHESIS_PROFILE=explore pytest ...` searches fresh random examples (and more of them).

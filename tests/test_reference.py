@@ -1,6 +1,6 @@
 """Agreement with the reference implementation on ../shared/data/scenarios/ict_style_v1.npz (skipped
-when absent), and the whole pipeline at full ICT size, in a subprocess with a timeout (a hang in
-XLA's CPU scheduler was once seen on 2-core machines: the package guards against it)."""
+when absent), and the whole pipeline at full ICT size, in a subprocess with a timeout and no XLA flags
+(a deadlock of batched LAPACK kernels on XLA's CPU pool was once seen on 2-core machines)."""
 
 from __future__ import annotations
 
@@ -97,10 +97,9 @@ def test_invariants_on_ict_face():
 
 
 FULL_SIZE = textwrap.dedent("""
-    import os
-    import ctjax, ctjax._base.precision  # first: its XLA flags must be set before JAX starts (import ctjax is lazy)
-    import numpy as np, jax, jax.numpy as jnp
-    assert "--xla_cpu_multi_thread_eigen=false" in os.environ["XLA_FLAGS"]
+    import jax
+    jax.config.update("jax_enable_x64", True)  # the pure function follows the dtype given: float64 here
+    import numpy as np, jax.numpy as jnp, ctjax
     d = np.load({path!r})
     m = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
     # both solvers against the reference outputs (measured 4.8e-7 max abs for each: the reference is
@@ -135,50 +134,18 @@ FULL_SIZE = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_full_size_fresh_process(scenario):
-    """At full ICT size, in one fresh process with the package's own XLA set-up only (no XLA_FLAGS from
-    the environment), bounded in time: fit, transfer with both solvers (against the reference), and
-    jax.grad of the pure pipeline with CG and direct. A hang in XLA's CPU scheduler was once seen on
-    2-core machines, and without ``--xla_cpu_multi_thread_eigen=false`` (set on import) the CG gradient
-    deadlocked in 4 of 5 runs: two batched LAPACK kernels blocking both intra-op pool threads."""
+    """At full ICT size, in one fresh process without XLA flags (ctjax sets none), bounded in time: fit,
+    transfer with both solvers (against the reference), and jax.grad of the pure pipeline with CG and
+    direct. The CG gradient once deadlocked a 2-core CPU (two batched LAPACK kernels blocking both
+    intra-op pool threads); the pipeline now calls no batched LAPACK kernel (``ctjax/_linalg/dense.py``)."""
     _run_fresh(FULL_SIZE, timeout=600)
 
 
 def _run_fresh(template: str, timeout: float) -> None:
-    """Run a script template (``{path}`` = the scenario) in a fresh process with the package's own XLA
-    set-up only (no XLA_FLAGS from the environment); it must exit 0 and print "ok" last."""
+    """Run a script template (``{path}`` = the scenario) in a fresh process without XLA_FLAGS; it must
+    exit 0 and print "ok" last."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     proc = subprocess.run([sys.executable, "-c", template.format(path=str(SCENARIO))], env=env,
                           capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip().endswith("ok")
-
-
-XLA_SETUP = textwrap.dedent("""
-    import os, ctjax._base.precision  # what sets the flags (import ctjax is lazy)
-    print(os.environ.get("XLA_FLAGS", ""))
-""")
-
-
-@pytest.mark.parametrize("given, want, absent", [
-    ("", ["--xla_cpu_enable_concurrency_optimized_scheduler=false", "--xla_cpu_multi_thread_eigen=false"], []),
-    ("--xla_cpu_multi_thread_eigen=true", ["--xla_cpu_multi_thread_eigen=true",
-                                           "--xla_cpu_enable_concurrency_optimized_scheduler=false"],
-     ["--xla_cpu_multi_thread_eigen=false"]),
-    ("OPT-OUT", [], ["--xla_cpu_multi_thread_eigen", "--xla_cpu_enable_concurrency_optimized_scheduler"]),
-])
-def test_import_sets_the_xla_flags_unless_the_user_did(given, want, absent):
-    from ctjax._base import precision as _config
-
-    if _config._jaxlib_version() is None or not ((0, 4, 32) <= _config._jaxlib_version() < (0, 11, 0)):
-        pytest.skip("ctjax sets its XLA flags only for the jaxlib versions known to have them")
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "CTJAX_XLA_FLAGS")}
-    if given == "OPT-OUT":
-        env["CTJAX_XLA_FLAGS"] = "0"
-    elif given:
-        env["XLA_FLAGS"] = given
-    out = subprocess.run([sys.executable, "-c", XLA_SETUP], env=env, capture_output=True, text=True,
-                         timeout=120, check=True).stdout.split()
-    for flag in want:
-        assert flag in out
-    for flag in absent:
-        assert not any(f.startswith(flag) for f in out)

@@ -28,8 +28,9 @@ _PRELUDE = """
 import json, sys, time
 sys.path.insert(0, {tests!r})
 import numpy as np
-import ctjax, ctjax._base.precision  # float64 and the XLA flag, before JAX starts (import ctjax is lazy)
 import jax
+jax.config.update("jax_enable_x64", True)  # these scripts compare pure-JAX calls in float64
+import ctjax
 _T0 = time.perf_counter()
 lap = lambda what: print(f"LAP {{what}} {{time.perf_counter() - _T0:.1f}} s", flush=True)
 """
@@ -145,7 +146,7 @@ out = ctjax.transfer_vertex_sharded(sm, x, rinfo.coefficients)
 n_v, n_t = t.rest.shape[0], t.tris.shape[0]
 res["vertex"] = dict(err=err(out, ref), v=n_v, t=n_t, rest_devices=ndev(sm.rest),
                      rest_split=not sm.rest.sharding.is_fully_replicated,
-                     offdiag_split=not sm.system.offdiag.sharding.is_fully_replicated)
+                     offdiag_split=not sm.topology.neighbours.sharding.is_fully_replicated)  # (V, D)
 lap("vertex")
 try:
     ctjax.transfer_vertex_sharded(model, x)

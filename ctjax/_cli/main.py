@@ -37,6 +37,7 @@ import sys
 import traceback
 from collections.abc import Sequence
 
+from .._base.precision import numpy_boundary
 from .errors import PROG, CLIError
 from .parser import build_parser, missing_out
 
@@ -52,6 +53,7 @@ def _command(name: str):
     return importlib.import_module(f"{__package__}.{name}").run
 
 
+@numpy_boundary
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); return the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from .._base.files import write_atomic
+from .._base.precision import numpy_boundary
 from .._base.version import __version__
 from .._model.model import CharacterTransfer
 from . import facegen
@@ -443,6 +444,7 @@ def _report(out: Path, seed: int, resolution, n_mixes: int, sc, models, n_levels
     }  # fmt: skip
 
 
+@numpy_boundary
 def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quiet: bool = False, seed: int = 0,
              _resolution: str | float = "default", _n_mixes: int = 8) -> dict[str, Any]:
     """Run the whole method on the procedural demo faces and write a report, pictures and OBJ files.

@@ -8,6 +8,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .._base.errors import InputError, SolverError
+from .._base.precision import warn_if_narrow
 from .cg import solve_cg
 from .direct import solve_direct
 from .parts import add_gauges, place_floating
@@ -52,7 +53,9 @@ def solve(system: PoissonSystem, anchor_w, rhs, x0, solver: str):
     """Solve ``(L + diag(anchor_w_k)) x_k = rhs_k`` for every input, ``x0`` ``(K, V, 3)`` the start.
 
     A connected component without an anchor in an input gets a gauge anchor for the solve and is
-    then translated into place from ``x0`` (:mod:`ctjax._solve.parts`)."""
+    then translated into place from ``x0`` (:mod:`ctjax._solve.parts`). Warns
+    (:class:`ctjax.Float32SolveWarning`) when traced in float32 unasked."""
+    warn_if_narrow(rhs.dtype, f"the vertex solve (solver {solver!r}) runs")
     if solver not in ("cg", "direct"):
         raise InputError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
     topo = system.topology
