@@ -296,8 +296,6 @@ def main(argv=None) -> dict:
     p.add_argument("--held-out", action="store_true", help="every scenario in ../shared/data/scenarios and the demo "
                    "face: method='ctjax', its ablations and the paper on the held-out tests (benchmarks/_heldout.py)")
     p.add_argument("--bound", action="store_true", help="with --held-out: also the per-test upper bounds (slow)")
-    p.add_argument("--save", action="store_true", help="with --held-out: write to benchmarks/results,"
-                   "not benchmarks/out")
     a = p.parse_args(argv)
     if a.held_out:
         return held_out_main(a)

@@ -119,10 +119,12 @@ def test_jax_in_jax_out_numpy_in_numpy_out(case):
 
 
 def test_tree_at_on_a_source_changes_the_result(case):
-    """No stale cache: a model with moved fine shapes transfers with the moved shapes."""
+    """No stale cache: a model with moved fine shapes transfers with the moved shapes (moved by more
+    motion, not a translation, which leaves every deformation gradient as it was)."""
     t, model, _ = case
-    moved = eqx.tree_at(lambda m: m.fine_train, model, model.fine_train + 0.01)
-    refit = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, np.asarray(model.fine_train) + 0.01,
+    fine = model.fine_train + 0.1 * (model.fine_train - model.rest)
+    moved = eqx.tree_at(lambda m: m.fine_train, model, fine)
+    refit = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, np.asarray(fine),
                                         regions=model.regions, method="paper")
     np.testing.assert_allclose(moved.transfer(t.inputs), refit.transfer(t.inputs), atol=1e-12)
     assert np.abs(moved.transfer(t.inputs) - model.transfer(t.inputs)).max() > 1e-4

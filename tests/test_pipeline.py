@@ -173,9 +173,10 @@ def test_pure_function_promotes_a_float32_rest(model, toy):
     assert got.dtype == np.float64
     np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(jax.jit(lambda r: run(r))(rest32)), want, rtol=0, atol=1e-9)
-    # every array float32: the caller's dtype is kept
+    # every array float32: the caller's dtype is kept, and the float32 solve says so
     f32 = [a.astype(np.float32) for a in (toy.rough_train, toy.fine_train, toy.inputs)]
-    out32 = ctjax.character_transfer(rest32, toy.tris, *f32, regions, solver="direct")[0]
+    with pytest.warns(ctjax.Float32SolveWarning, match="runs in float32"):
+        out32 = ctjax.character_transfer(rest32, toy.tris, *f32, regions, solver="direct")[0]
     assert out32.dtype == np.float32
 
 

@@ -27,8 +27,6 @@ import contextvars
 import functools
 import warnings
 
-import numpy as np
-
 _PRECISION: contextvars.ContextVar[str | None] = contextvars.ContextVar("ctjax_precision", default=None)
 _NAMES = ("float32", "float64")
 
@@ -42,6 +40,8 @@ def precision(dtype):
     """``with ctjax.precision("float32"):`` (or ``"float64"``, the default): the dtype the NumPy-boundary
     functions compute in inside the block (a context variable: per thread and per asyncio task).
     Also usable as a decorator. Float32 there also silences :class:`Float32SolveWarning`."""
+    import numpy as np  # here, not at import: the CLI's --help imports this module and no NumPy
+
     name = np.dtype(dtype).name
     if name not in _NAMES:
         from .errors import InputError
@@ -57,6 +57,8 @@ def precision(dtype):
 def default_dtype():
     """The float dtype the NumPy-boundary functions compute in: ``np.float64`` unless inside
     ``ctjax.precision("float32")``."""
+    import numpy as np
+
     return np.float32 if _PRECISION.get() == "float32" else np.float64
 
 
@@ -79,6 +81,8 @@ def numpy_boundary(fn):
 def warn_if_narrow(dtype, what: str) -> None:
     """At trace time: warn that ``what`` (a vertex solve) runs in ``dtype`` when that is narrower than
     float64 and float32 was not asked for with :func:`precision`."""
+    import numpy as np
+
     dtype = np.dtype(dtype)
     if dtype.itemsize >= 8 or _PRECISION.get() == "float32":
         return

@@ -53,7 +53,6 @@ def _command(name: str):
     return importlib.import_module(f"{__package__}.{name}").run
 
 
-@numpy_boundary
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line with ``argv`` (default ``sys.argv[1:]``); return the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -85,7 +84,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return code
 
     try:
-        return int(_command(args.command_module)(args) or 0)
+        return int(numpy_boundary(_command(args.command_module))(args) or 0)  # float64, scoped to the command
     except (CLIError, RigError, InputError) as e:
         return fail(2, str(e))
     except BrokenPipeError:  # e.g. `ctjax eval ... | head`: the reader left; say nothing more

@@ -55,9 +55,9 @@ def solve(system: PoissonSystem, anchor_w, rhs, x0, solver: str):
     A connected component without an anchor in an input gets a gauge anchor for the solve and is
     then translated into place from ``x0`` (:mod:`ctjax._solve.parts`). Warns
     (:class:`ctjax.Float32SolveWarning`) when traced in float32 unasked."""
-    warn_if_narrow(rhs.dtype, f"the vertex solve (solver {solver!r}) runs")
     if solver not in ("cg", "direct"):
         raise InputError(f"solver must be 'cg' or 'direct' (or 'auto' at the API), got {solver!r}")
+    warn_if_narrow(rhs.dtype, f"the vertex solve (solver {solver!r}) runs")
     topo = system.topology
     several = topo.n_components > 1
     if several:

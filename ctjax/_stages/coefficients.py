@@ -141,7 +141,7 @@ def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, " M"], lo: float,
 
 def _result_code(w: Float[Array, " M"], args, code: Int[Array, ""]) -> Int[Array, ""]:
     """0 when ``w`` is finite and solves the KKT system to rounding (a backward-error test:
-    ``|r| ≤ 1e-8 (|H||w| + |g| + |c|)`` per entry), else the root find's code (at least 1).
+    ``|r| ≤ tol (|H||w| + |g| + |c|)`` per entry, ``tol``: 1e-8, or 1000 ulps), else the root find's code (at least 1).
 
     Newton's step test can stall at rounding on a nearly singular ``H`` (two training pairs that
     move a region alike) and report "max steps" although the residual is at rounding level; a
@@ -149,7 +149,8 @@ def _result_code(w: Float[Array, " M"], args, code: Int[Array, ""]) -> Int[Array
     h, g, free, c = args
     r = _kkt(w, args)
     scale = free * (jnp.abs(h) @ jnp.abs(w) + jnp.abs(g)) + (1.0 - free) * (jnp.abs(w) + jnp.abs(c))
-    ok = jnp.all(jnp.isfinite(w)) & jnp.all(jnp.abs(r) <= 1e-8 * scale + jnp.finfo(w.dtype).tiny)
+    tol = max(1e-8, 1000 * float(jnp.finfo(w.dtype).eps))  # float32: 1.2e-4
+    ok = jnp.all(jnp.isfinite(w)) & jnp.all(jnp.abs(r) <= tol * scale + jnp.finfo(w.dtype).tiny)
     return jnp.where(ok, 0, jnp.maximum(jnp.asarray(code, jnp.int32), 1)).astype(jnp.int32)
 
 
