@@ -6,6 +6,7 @@ not importable, except the test of the error that names the extra."""
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 
 import numpy as np
@@ -14,12 +15,19 @@ from _blender import KEYS, build_head, scene_state
 
 from ctjax import RigError, deformation_transfer, load_rig, save_rig
 
+#: bpy is imported only in a process of its own: loaded beside JAX, its bundled libraries once
+#: aborted XLA's compiler in a *later* test of the same pytest worker ("Fatal Python error: Aborted"
+#: in backend_compile_and_load). ``.ci/run`` runs this file alone, with CTJAX_BLENDER_TESTS=1.
+OWN_PROCESS = os.environ.get("CTJAX_BLENDER_TESTS") == "1"
 try:
+    if not OWN_PROCESS:
+        raise ImportError
     import bpy
 except ImportError:
     bpy = None
 
-needs_bpy = pytest.mark.skipif(bpy is None, reason='bpy not installed (pip install "ctjax[blender]")')
+needs_bpy = pytest.mark.skipif(bpy is None, reason="needs bpy (pip install \"ctjax[blender]\"), in a process of "
+                               "its own: CTJAX_BLENDER_TESTS=1 python -m pytest tests/test_blender.py")
 
 #: World positions pass through Blender's float32 (and, for FBX, its axis conversion): measured at most
 #: 1.2e-7 on this head (coordinates up to ~2.5); 10x that.
