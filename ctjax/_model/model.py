@@ -317,6 +317,16 @@ class CharacterTransfer(eqx.Module):
             raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
         return blend
 
+    def _coefficient_batch(self, coef, k: int, xp):
+        """Coefficients as ``(K, R, M)``: one ``(R, M)`` set broadcast over the ``k`` inputs, or
+        checked (``xp``: ``np`` or ``jnp``, the array module of ``coef``)."""
+        r, m = self.n_regions, self.n_examples
+        if coef.shape == (r, m):
+            coef = xp.broadcast_to(coef, (k, r, m))
+        if coef.shape != (k, r, m):
+            raise InputError(f"coefficients: expected shape ({r}, {m}) or ({k}, {r}, {m}), got {coef.shape}")
+        return coef
+
     def _transfer_traced(self, rough_inputs, coefficients, anchors, anchor_weight, solver, blend):
         """JAX arrays or tracers in: shape checks only; the dtype is the inputs' and the model's widest."""
         blend = self._options(solver, blend)
@@ -328,13 +338,7 @@ class CharacterTransfer(eqx.Module):
         x = x.astype(jnp.result_type(x, self.rest))
         coef = self._resolve_coefficients(coefficients, x)
         if coef is not None:
-            coef = jnp.asarray(coef, x.dtype)
-            r, m = self.n_regions, self.n_examples
-            if coef.shape == (r, m):
-                coef = jnp.broadcast_to(coef, (x.shape[0], r, m))
-            if coef.shape != (x.shape[0], r, m):
-                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), "
-                                 f"got {coef.shape}")
+            coef = self._coefficient_batch(jnp.asarray(coef, x.dtype), x.shape[0], jnp)
         fixed = None if anchors is None else _anchor_mask(anchors, n_v)
         out, info = self._apply(x, coef, fixed, anchor_weight, solver, blend)
         return (out[0] if single else out), info
@@ -350,13 +354,7 @@ class CharacterTransfer(eqx.Module):
         x = x[None] if single else x
         coef = self._resolve_coefficients(coefficients, jnp.asarray(x))
         if coef is not None:
-            coef = check.real(coef, "coefficients", dtype)
-            r, m = self.n_regions, self.n_examples
-            if coef.shape == (r, m):
-                coef = np.broadcast_to(coef, (x.shape[0], r, m))
-            if coef.shape != (x.shape[0], r, m):
-                raise InputError(f"coefficients: expected shape ({r}, {m}) or ({x.shape[0]}, {r}, {m}), "
-                                 f"got {coef.shape}")
+            coef = self._coefficient_batch(check.real(coef, "coefficients", dtype), x.shape[0], np)
             if not np.all(np.isfinite(coef)):
                 raise InputError("coefficients: non-finite value")
             coef = jnp.asarray(coef)
