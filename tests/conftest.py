@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import os
 from datetime import timedelta
 from pathlib import Path
@@ -22,6 +23,31 @@ jax.config.update("jax_enable_x64", True)
 settings.register_profile("ci", derandomize=True, database=None, max_examples=60, deadline=timedelta(seconds=10))
 settings.register_profile("explore", max_examples=500, deadline=timedelta(seconds=10))
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+# Every jit compilation maps memory for its code, and JAX keeps the executables in its caches for the
+# life of the process. A worker that runs a few hundred tests of many shapes reaches Linux's
+# vm.max_map_count (65,530): the next compilation's mmap fails and XLA segfaults inside
+# backend_compile (seen in CI and here: a worker at 38,700 maps and 5.5 GB after 15 min). So a worker
+# drops JAX's caches after a test module once it holds many maps; a repeated identical ctjax call
+# maps nothing new (checked: 2,185 maps after each of 4 fit+transfer of the demo).
+_MAPS_LIMIT = 20_000
+
+
+def _mapped_regions() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux: always release
+        return _MAPS_LIMIT + 1
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_code():
+    yield
+    if _mapped_regions() > _MAPS_LIMIT:
+        jax.clear_caches()
+        gc.collect()
+
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 SCENARIO = SHARED / "data" / "scenarios" / "ict_style_v1.npz"
