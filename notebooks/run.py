@@ -13,6 +13,8 @@ diffs). It is written atomically, and only when every cell ran.
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import os
 import sys
 import tempfile
@@ -28,9 +30,18 @@ def notebooks() -> list[Path]:
     return sorted(HERE.glob("*.ipynb"))
 
 
+def code_fingerprint(nb) -> str:
+    """SHA-256 of the notebook's code cells' sources, in order: what an executed notebook's outputs
+    came from (``execute`` records it in ``metadata.ctjax.code_sha256``)."""
+    cells = [c["source"] if isinstance(c["source"], str) else "".join(c["source"])
+             for c in nb["cells"] if c["cell_type"] == "code"]
+    return hashlib.sha256(json.dumps(cells).encode("utf-8")).hexdigest()
+
+
 def execute(notebook, timeout: int = TIMEOUT_S):
     """Run a notebook (a path, or an ``nbformat.NotebookNode``, changed in place) in a fresh ``python3``
-    kernel from the ``notebooks/`` folder; return the executed notebook. Raises
+    kernel from the ``notebooks/`` folder; return the executed notebook, its code's fingerprint in its
+    metadata. Raises
     ``nbclient.exceptions.CellExecutionError`` on a failing cell."""
     import nbclient
     import nbformat
@@ -43,6 +54,7 @@ def execute(notebook, timeout: int = TIMEOUT_S):
     client.execute()
     for cell in nb.cells:
         cell.get("metadata", {}).pop("execution", None)
+    nb.metadata["ctjax"] = {"code_sha256": code_fingerprint(nb)}
     return nb
 
 

@@ -1,8 +1,13 @@
-"""The notebooks: each runs top to bottom through ``notebooks/run.py`` (the script that also writes
-them back executed), and the committed ones carry their outputs, figures included, and no error.
+"""The notebooks: the committed ones carry their outputs, figures included, no error, and the
+fingerprint of the code they were executed from (``notebooks/run.py`` writes it), which must be the
+code they hold now: a cell edited after its notebook ran fails here until the notebook is executed
+again.
 
-Notebook 01 runs on the procedural demo data here (on the ICT scenario it would repeat
-``test_reference.py``), and a check cell appended to it asserts its results."""
+Notebooks 01 and 02 also run top to bottom here, through ``notebooks/run.py``, on the procedural demo
+data (on the ICT scenario they would repeat ``test_reference.py`` and ``test_grad.py``); a check cell
+appended to notebook 01 asserts its results, notebook 02 asserts its gradients against finite
+differences itself. Notebook 03 trains estimators on the ICT scenarios (minutes): it is executed by
+``python notebooks/run.py 03_learned_coefficients.ipynb`` whenever it is written, not by the suite."""
 
 from __future__ import annotations
 
@@ -14,9 +19,10 @@ import pytest
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 PATHS = sorted(NOTEBOOKS.glob("*.ipynb"))
+RUN_HERE = [p for p in PATHS if p.name.startswith(("01_", "02_"))]  # the cheap ones, on the demo data
 
-# notebook 01 picks the ICT scenario when it is there; the suite gives it the demo data instead
-QUICKSTART_SCENARIO = "if SCENARIO.exists():"
+# notebooks 01 and 02 pick the ICT scenario when it is there; the suite gives them the demo data instead
+SCENARIO_BRANCH = "if SCENARIO.exists():"
 QUICKSTART_CHECKS = """
 # appended by tests/test_notebooks.py
 assert data_name.startswith("procedural demo")
@@ -41,9 +47,9 @@ def _prepared(path: Path):
     import nbformat
 
     nb = nbformat.read(path, as_version=4)
+    first = next(c for c in nb.cells if c.cell_type == "code" and SCENARIO_BRANCH in c.source)
+    first.source = first.source.replace(SCENARIO_BRANCH, "if False:  # " + SCENARIO_BRANCH, 1)
     if path.name.startswith("01_"):
-        first = next(c for c in nb.cells if c.cell_type == "code" and QUICKSTART_SCENARIO in c.source)
-        first.source = first.source.replace(QUICKSTART_SCENARIO, "if False:  # " + QUICKSTART_SCENARIO)
         nb.cells.append(nbformat.v4.new_code_cell(QUICKSTART_CHECKS))
     return nb
 
@@ -54,16 +60,33 @@ def outputs(nb) -> list:
 
 @pytest.mark.parametrize("path", PATHS, ids=lambda p: p.name)
 def test_committed_notebook_is_executed_with_figures(path):
-    """What a reader sees on the web: every code cell ran, in order, at least one figure, no error."""
+    """What a reader sees on the web: every code cell ran, in order, at least one figure, no error, and
+    the outputs came from the code the notebook holds."""
     nb = json.loads(path.read_text(encoding="utf-8"))
     counts = [c.get("execution_count") for c in nb["cells"] if c["cell_type"] == "code"]
     assert all(isinstance(n, int) for n in counts) and counts == sorted(counts), (path.name, counts)
     assert not [o for o in outputs(nb) if o["output_type"] == "error"]
     assert any("image/png" in o.get("data", {}) for o in outputs(nb)), f"{path.name}: no figure in its outputs"
+    recorded = nb["metadata"].get("ctjax", {}).get("code_sha256")
+    assert recorded == _runner().code_fingerprint(nb), (
+        f"{path.name}: its code is not what its outputs came from: run python notebooks/run.py {path.name}")
+
+
+def test_fingerprint_follows_the_code():
+    nb = json.loads(PATHS[0].read_text(encoding="utf-8"))
+    fp = _runner().code_fingerprint
+    before = fp(nb)
+    code = next(c for c in nb["cells"] if c["cell_type"] == "code")
+    code["source"] = "".join(code["source"]) + "\n# edited"
+    edited = fp(nb)
+    assert edited != before
+    nb["cells"].append({"cell_type": "markdown", "metadata": {}, "source": "prose"})
+    code["outputs"] = []
+    assert fp(nb) == edited  # prose and outputs are not the code
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", PATHS, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", RUN_HERE, ids=lambda p: p.name)
 def test_notebook_runs(path):
     pytest.importorskip("nbclient")
     nb = _runner().execute(_prepared(path))  # raises on the first failing cell; writes nothing
