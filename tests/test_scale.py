@@ -160,15 +160,18 @@ except ctjax.InputError as e:
 print("RESULT " + json.dumps(res), flush=True)
 """
 
-# The configuration that hung every time before session 4 (the coarse demo face, 2 devices on the 2 cores
-# CI has): each device's program ran a batched LAPACK kernel (the CG coarse inverse, the least squares'
-# LU) that blocks an XLA pool thread while it waits for chunks scheduled on the same pool, and the
-# direct solve's pure_callback waited inside a pool thread for a copy that needed one. See ctjax/_dense.py.
+# The configuration that hung every time before session 4 (the coarse demo face, 16 regions, 32 inputs,
+# 2 devices on the 2 cores CI has): each device's program ran a batched LAPACK kernel (the CG coarse
+# inverse, the least squares' LU) that blocks an XLA pool thread while it waits for chunks scheduled on
+# the same pool, and the direct solve's pure_callback waited inside a pool thread for a copy that needed
+# one. See ctjax/_linalg/dense.py. The hang did not depend on the mesh's size: the same programs (16
+# automatic regions, 32 inputs, both solvers) on a small generated grid, so that compiling them is cheap.
 _TWO_DEVICES = """
-scen = ctjax.make_demo_scenario(resolution="coarse", n_mixes=2)
-model = ctjax.CharacterTransfer.fit(scen.rest, scen.triangles, scen.rough_train, scen.fine_train, method="paper")
-x = np.concatenate([scen.rough_test] * 8)[:32]
-res = {{"n_devices": jax.device_count()}}
+from conftest import Toy
+t = Toy(n=12, m=3, k=32, seed=5)
+model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, method="paper")
+x = t.inputs
+res = {{"n_devices": jax.device_count(), "n_regions": model.n_regions}}
 for solver in ("cg", "direct"):
     ref = model.transfer(x, solver=solver)
     out = model.transfer(x, solver=solver, sharding="auto")
@@ -287,11 +290,11 @@ def four(runs):
 
 
 @pytest.mark.slow
-def test_two_devices_demo_face_finishes_and_equals_one_device(runs):
-    """2 simulated devices on the demo face (1,581 vertices, 16 regions, 32 inputs), both solvers:
-    it finishes (it used to hang every time: see ``_TWO_DEVICES``) and equals one device's result."""
+def test_two_devices_finish_and_equal_one_device(runs):
+    """2 simulated devices, 16 automatic regions, 32 inputs, both solvers: it finishes (the demo face
+    used to hang every time: see ``_TWO_DEVICES``) and equals one device's result."""
     res = _result(runs, "two_devices", "finished_two", "2 devices: no result within 150 s (hung?):")
-    assert res["n_devices"] == 2
+    assert res["n_devices"] == 2 and res["n_regions"] == 16
     for solver in ("cg", "direct"):
         assert res[solver]["devices"] == 2, res
         assert res[solver]["err"] < TOL, res
