@@ -4,13 +4,24 @@ from __future__ import annotations
 
 import gc
 import os
+import resource
+import time
 from datetime import timedelta
 from pathlib import Path
 
-import jax
-import numpy as np
-import pytest
-from hypothesis import settings
+# Compiling dominates the suite's time (hundreds of small programs, each run once or twice on small
+# meshes): XLA's cheapest CPU optimisation level compiles them about 30 % faster (measured: the
+# gradient tests, 21 vs 31 CPU s for a fixture and its first test). Set before JAX starts, for this
+# process and the subprocesses it starts; each comparison is made under one setting. The fresh
+# processes of test_reference.py (full ICT size) and test_precision.py run with no XLA flags: what a
+# user gets.
+_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_FAST_COMPILE]).strip()
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
 
 # The suite tests in float64 throughout, pure JAX functions included (as optimistix's suite does);
 # ctjax itself changes nothing at import (tests/test_precision.py checks that in a fresh process).
@@ -47,6 +58,24 @@ def _release_compiled_code():
     if _mapped_regions() > _MAPS_LIMIT:
         jax.clear_caches()
         gc.collect()
+
+
+def _cpu_seconds() -> float:
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    """With ``CTJAX_TEST_TIMES=file``, append each test's wall and CPU seconds (this process and the
+    subprocesses it waited for, setup and teardown included) as ``nodeid<TAB>wall<TAB>cpu``. CPU
+    seconds measure a test's cost on a shared machine, where wall times measure the other jobs too."""
+    path = os.environ.get("CTJAX_TEST_TIMES")
+    wall, cpu = time.perf_counter(), _cpu_seconds()
+    yield
+    if path:
+        with open(path, "a", encoding="utf-8") as f:
+            f.write(f"{item.nodeid}\t{time.perf_counter() - wall:.2f}\t{_cpu_seconds() - cpu:.2f}\n")
 
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
