@@ -48,6 +48,7 @@ def _pure_grad(t, regions, weights, gain_shrink=None, c=None):
     return jax.jit(jax.grad(loss, argnums=(0, 1, 2) if c is None else 3))(*arrays, c)
 
 
+@pytest.mark.slow
 def test_grad_wrt_coefficients_equals_the_pure_function(case):
     t, model, weights = case
     c = jnp.asarray(np.random.default_rng(1).uniform(0.1, 0.9, (2, model.n_regions, model.n_examples)))
@@ -57,6 +58,7 @@ def test_grad_wrt_coefficients_equals_the_pure_function(case):
     np.testing.assert_allclose(np.asarray(g_model), np.asarray(g_pure), rtol=1e-10, atol=1e-12)  # same program
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("gain", [None, 0.5])
 def test_grad_wrt_model_fields_equals_the_pure_function(case, gain):
     """``eqx.filter_grad`` w.r.t. the model: ``rest``, ``rough_train``, ``fine_train`` as the pure
@@ -75,6 +77,7 @@ def test_grad_wrt_model_fields_equals_the_pure_function(case, gain):
     assert np.all(np.asarray(g.membership) == 0)  # from the integer regions: marked non-differentiable
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("field", ["fine_train", "rough_train", "rest"])
 def test_grad_wrt_model_fields_matches_finite_differences(case, field):
     """Central differences of the model moved along a random direction (``eqx.tree_at``: the derived
@@ -92,6 +95,7 @@ def test_grad_wrt_model_fields_matches_finite_differences(case, field):
         assert abs(an - fd) <= 1e-5 * (abs(an) + abs(fd)) + 1e-9, (field, an, fd)
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_equal_eager(case):
     t, model, _ = case
     x = jnp.asarray(t.inputs)

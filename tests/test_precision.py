@@ -80,7 +80,8 @@ def _pure_call(t: Toy, dtype):
     return out
 
 
-def test_pure_function_follows_the_dtype_and_warns_in_float32():
+@pytest.mark.slow
+def test_pure_function_follows_the_dtype_and_warns_in_float32():  # three traces (a warning is a trace's)
     t = Toy(n=6, m=2, k=2)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
