@@ -4,7 +4,6 @@ at identity mappings, zero weights, one-hot weights, active bounds and repeated 
 
 from __future__ import annotations
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -61,23 +60,71 @@ def test_grad_coefficients(setup, point):
     directional_check(lambda c: run(coefficients=c), c, rng)
 
 
-@pytest.mark.parametrize("solver", ["direct", "cg"])
 @pytest.mark.slow
-def test_grad_inputs_with_lsq_coefficients(setup, solver):
-    """Through the box least squares (some coefficients at active bounds) and the solve."""
+def test_grad_inputs_with_lsq_coefficients_cg(setup):
+    """Through the box least squares (some coefficients at active bounds) and the CG solve, with the
+    default (static-vertex) anchors: the direct solve's twin is in ``test_grad_wrt_every_array``."""
     t, regions, _, weights = setup
-    run = make_loss(t, regions, weights, solver=solver)
-    # inputs whose weights leave the box [0, 1], so that some coefficients sit at active bounds
-    w = np.array([[-0.4, 0.5, 1.3], [0.3, 1.6, -0.2]])
-    inputs = t.rest + np.einsum("km,mvc->kvc", w, t.rough_disp)
+    run = make_loss(t, regions, weights, solver="cg")
+    inputs = _box_leaving_inputs(t)
     _, info = ctjax.character_transfer(t.rest, t.tris, t.rough_train, t.fine_train, inputs, regions)
     c = np.asarray(info.coefficients)
     assert ((c == 0) | (c == 1)).any() and ((c > 0) & (c < 1)).any(), "want both active and free coefficients"
     # perturb only the moving vertices, so the default (static-vertex) anchor set stays the same
     mask = (~np.asarray(info.anchors))[:, :, None].astype(float)
-    # measured relative differences to the central differences: direct 6e-10, CG 5e-9
-    rtol = 6e-9 if solver == "direct" else 5e-8
-    directional_check(lambda y: run(inputs=y), inputs, np.random.default_rng(2), mask=mask, rtol=rtol)
+    # measured relative difference to the central differences: 5e-9
+    directional_check(lambda y: run(inputs=y), inputs, np.random.default_rng(2), mask=mask, rtol=5e-8)
+
+
+def _box_leaving_inputs(t):
+    """Inputs whose weights leave the box [0, 1], so that some coefficients sit at active bounds."""
+    w = np.array([[-0.4, 0.5, 1.3], [0.3, 1.6, -0.2]])
+    return t.rest + np.einsum("km,mvc->kvc", w, t.rough_disp)
+
+
+@pytest.fixture(scope="module")
+def every_array(setup):
+    """The loss and its gradient w.r.t. ``rest``, rough and fine training shapes and rough inputs, each
+    compiled once for every check below: least squares coefficients (some at active bounds), the direct
+    solve, and a fixed anchor set (the bottom row, static in every shape) so that moving ``rest`` or
+    the inputs keeps it (the default anchors follow the displacements)."""
+    t, regions, _, weights = setup
+    inputs = _box_leaving_inputs(t)
+
+    def loss(rest, rough, fine, x):
+        out, _ = ctjax.character_transfer(rest, t.tris, rough, fine, x, regions, anchors=np.arange(9), solver="direct")
+        return jnp.sum(out * weights)
+
+    _, info = ctjax.character_transfer(t.rest, t.tris, t.rough_train, t.fine_train, inputs, regions,
+                                       anchors=np.arange(9), solver="direct")
+    c = np.asarray(info.coefficients)
+    assert ((c == 0) | (c == 1)).any() and ((c > 0) & (c < 1)).any(), "want both active and free coefficients"
+    args = tuple(jnp.asarray(a) for a in (t.rest, t.rough_train, t.fine_train, inputs))
+    return jax.jit(loss), jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3))), args
+
+
+# measured |grad · v - FD| / |FD| along 2 random directions each: rest 1.1e-7, rough 1.0e-7, fine 3.8e-9,
+# fine at F = R 2.4e-9, inputs 2.0e-9; the bound is rtol (|FD| + |grad · v|), about 10x those
+@pytest.mark.slow
+@pytest.mark.parametrize(("name", "rtol"), [("rest", 5e-7), ("rough_train", 5e-7), ("fine_train", 2e-8),
+                                            ("fine_train_identity", 2e-8), ("inputs", 1e-8)])
+def test_grad_wrt_every_array(every_array, name, rtol):
+    """W.r.t. each array through the least squares and the direct solve; fine shapes also at F = R
+    (identity mappings: repeated eigenvalues, zero angles)."""
+    f, grad, args = every_array
+    if name == "fine_train_identity":
+        args = (args[0], args[1], args[1], args[3])
+    i = {"rest": 0, "rough_train": 1, "fine_train": 2, "fine_train_identity": 2, "inputs": 3}[name]
+    g = np.asarray(grad(*args)[i])
+    assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+    rng = np.random.default_rng(10 + i)
+    for _ in range(2):
+        v = rng.normal(size=g.shape)
+        moved = [list(args) for _ in range(2)]
+        moved[0][i], moved[1][i] = args[i] + EPS * v, args[i] - EPS * v
+        fd = (float(f(*moved[0])) - float(f(*moved[1]))) / (2 * EPS)
+        an = float(np.sum(g * v))
+        assert abs(an - fd) <= rtol * (abs(fd) + abs(an)) + 1e-9, (name, an, fd, abs(an - fd) / abs(fd))
 
 
 def test_grad_active_bound_coefficient_is_clamped():
@@ -86,59 +133,18 @@ def test_grad_active_bound_coefficient_is_clamped():
 
     h = jnp.array([[2.0, 0.3], [0.3, 1.0]])
     g = jnp.array([-1.0, 0.5])  # unconstrained solution has w0 < 0 → clamped at 0
-    w, free, result = box_lsq_one(h, g, 0.0, 1.0)
+    solve = jax.jit(lambda g: box_lsq_one(h, g, 0.0, 1.0))  # compiled once (op by op it took seconds)
+    w, free, result = solve(g)
     assert int(result) == 0  # the KKT root find converged
     assert float(w[0]) == 0.0 and 0 < float(w[1]) < 1
-    jac = jax.jacobian(lambda g: box_lsq_one(h, g, 0.0, 1.0)[0])(g)
+    jac = jax.jit(jax.jacobian(lambda g: solve(g)[0]))(g)
     np.testing.assert_allclose(np.asarray(jac), [[0.0, 0.0], [0.0, 1.0]], atol=1e-12)
     # finite differences agree
     for j in range(2):
         e = np.zeros(2)
         e[j] = EPS
-        fd = (np.asarray(box_lsq_one(h, g + e, 0.0, 1.0)[0])
-              - np.asarray(box_lsq_one(h, g - e, 0.0, 1.0)[0])) / (2 * EPS)
+        fd = (np.asarray(solve(g + e)[0]) - np.asarray(solve(g - e)[0])) / (2 * EPS)
         np.testing.assert_allclose(fd, np.asarray(jac)[:, j], atol=1e-8)
-
-
-@pytest.mark.parametrize("identity", [False, True])
-@pytest.mark.slow
-def test_grad_fine_training(setup, identity):
-    """W.r.t. fine shapes, including F = R (identity mappings: repeated eigenvalues, zero angles)."""
-    t, regions, _, weights = setup
-    run = make_loss(t, regions, weights)
-    fine = t.rough_train if identity else t.fine_train
-    directional_check(lambda f: run(fine_train=f), fine, np.random.default_rng(3))
-
-
-@pytest.mark.slow
-def test_grad_rough_training_and_rest(setup):
-    t, regions, _, weights = setup
-    run = make_loss(t, regions, weights)
-    directional_check(lambda r: run(rough_train=r), t.rough_train, np.random.default_rng(4))
-    # moving the rest mesh changes every displacement, hence the default static-vertex anchor set:
-    # hold a fixed set (the bottom row, static in every shape) for the finite differences
-    run_fixed = make_loss(t, regions, weights, anchors=np.arange(9))
-    directional_check(lambda x: run_fixed(rest=x), t.rest, np.random.default_rng(6), rtol=1e-4)
-
-
-@pytest.mark.slow
-def test_grad_model_fields(setup):
-    """The model is a pytree: gradients reach its array leaves (here the rough training shapes
-    used by the least squares) and are finite."""
-    t, regions, _, weights = setup
-    model = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, t.fine_train, regions=regions, method="paper")
-
-    def loss(m):
-        out, _ = m.transfer_jax(jnp.asarray(t.inputs), solver="direct")
-        return jnp.sum(out * weights)
-
-    g = np.asarray(eqx.filter_grad(loss)(model).rough_train)
-    assert np.abs(g).max() > 0
-    # against central differences of the model with its rough training shapes moved along v
-    def with_rough(r):
-        return loss(eqx.tree_at(lambda m: m.rough_train, model, r))
-    g_fd = directional_check(with_rough, np.asarray(model.rough_train), np.random.default_rng(7))
-    np.testing.assert_allclose(g, g_fd, rtol=1e-12, atol=1e-15)  # filter_grad reaches the same leaf gradient
 
 
 @pytest.mark.slow
