@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 from conftest import Toy
 
 import ctjax
@@ -33,6 +34,7 @@ def _compiles(fn) -> int:
     return len(_COMPILES)
 
 
+@pytest.mark.slow  # the first fit + transfer compiles (about 9 CPU s)
 def test_repeated_fit_and_transfer_compile_nothing_new():
     t = Toy(n=6, m=2, k=2, seed=3)
 
