@@ -34,9 +34,10 @@ def test_batched_blend_equals_per_triangle_kernel(blend):
     w[0, 0] = 0.0  # zero weights
     w[1, 2, :, :] = np.eye(m)[1]  # one-hot
     w = jnp.asarray(w)
-    got = blend_every(basis.rot_log, basis.stretch_log, basis.g, w, blend)
+    # each side compiled as one program (op by op, their dispatch took most of this test's time)
+    got = jax.jit(blend_every, static_argnums=4)(basis.rot_log, basis.stretch_log, basis.g, w, blend)
     one = jax.vmap(lambda r, s, g, ww: blend_one(r, s, g, ww, blend), in_axes=(1, 1, 1, 0))
-    want = jax.vmap(jax.vmap(lambda ww: one(basis.rot_log, basis.stretch_log, basis.g, ww)))(w)
+    want = jax.jit(jax.vmap(jax.vmap(lambda ww: one(basis.rot_log, basis.stretch_log, basis.g, ww))))(w)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-12)
     np.testing.assert_allclose(np.asarray(got[0, 0]), np.broadcast_to(np.eye(3), (t, 3, 3)), atol=1e-14)
     np.testing.assert_allclose(np.asarray(got[1, 2]), np.asarray(basis.g[1]), atol=1e-10)
@@ -52,7 +53,7 @@ def test_batched_blend_gradient_matches_kernel():
     f_all = lambda w: jnp.sum(blend_every(basis.rot_log, basis.stretch_log, basis.g, w) * c)  # noqa: E731
     one = jax.vmap(lambda r, s, g, ww: blend_one(r, s, g, ww), in_axes=(1, 1, 1, 0))
     f_one = lambda w: jnp.sum(one(basis.rot_log, basis.stretch_log, basis.g, w) * c)  # noqa: E731
-    g_all, g_one = jax.grad(f_all)(w), jax.grad(f_one)(w)
+    g_all, g_one = jax.jit(jax.grad(f_all))(w), jax.jit(jax.grad(f_one))(w)
     assert np.all(np.isfinite(np.asarray(g_all)))
     np.testing.assert_allclose(np.asarray(g_all), np.asarray(g_one), atol=1e-11)
 

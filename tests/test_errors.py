@@ -246,6 +246,7 @@ def test_stage_arguments_raise_input_errors(t):
         solve(None, None, None, None, "lu")
 
 
+@pytest.mark.slow
 def test_coefficient_root_find_failure_is_reported():
     """The KKT root find's result code reaches the caller: 0 where it converged, non-zero where it
     could not (non-finite normal equations), and ``check_coefficients`` names the input and region."""
@@ -268,6 +269,7 @@ def test_coefficient_root_find_failure_is_reported():
         check_coefficients(result, "test")
 
 
+@pytest.mark.slow
 def test_transfer_info_carries_coefficient_results(t):
     m = fit(t)
     _, info = m.transfer(t.inputs, return_info=True)
@@ -367,6 +369,7 @@ def test_names_name_the_training_pair_at_fault(t):
     assert fit(t, regions="single", names=("jaw", "smile")).names == ("jaw", "smile")
 
 
+@pytest.mark.slow
 def test_a_collapsed_input_through_the_api(t):
     """An input with a collapsed triangle is a valid shape (its gradient is singular, never inverted):
     DT and CT return finite outputs that hold the collapse where the input has it."""
@@ -380,6 +383,7 @@ def test_a_collapsed_input_through_the_api(t):
     np.testing.assert_allclose(out, y, rtol=0, atol=1e-7)  # DT onto the source itself: the input back
 
 
+@pytest.mark.slow
 def test_cg_not_converging_is_a_solver_error(monkeypatch, capsys, tmp_path):
     """CG held to one step cannot converge: ``check_solve`` turns that into a SolverError (the API) and
     exit code 1 with one line (the CLI). A mesh size of its own, so that nothing compiled is reused."""
