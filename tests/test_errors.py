@@ -409,6 +409,7 @@ def test_cg_not_converging_is_a_solver_error(monkeypatch, capsys, tmp_path):
     assert not (tmp / "out.npz").exists()
 
 
+@pytest.mark.slow
 def test_coefficients_of_a_nearly_singular_region_converge():
     """Two training pairs that move a region (almost) alike make ``H`` singular up to the 1e-15
     Tikhonov term; Newton's step test then stalls at rounding ("max steps", code 7, seen on the demo

@@ -149,6 +149,7 @@ def test_repair_tilts_a_gradient_that_folds_its_own_triangle_and_leaves_source_f
     assert np.array_equal(z, x) and rep2.before.tolist() == [0] and rep2.by_source.tolist() == [len(tris)]
 
 
+@pytest.mark.slow
 def test_repair_leaves_poses_without_flips_unchanged_and_the_default_is_sumners():
     rest, tris = grid_mesh(10)
     rng = np.random.default_rng(3)
