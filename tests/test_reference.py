@@ -21,29 +21,28 @@ def rmse(a, b):
 
 
 @pytest.fixture(scope="module")
-def auto(scenario):
-    d = scenario
-    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
-    out, info = model.transfer(d["rough_test"], return_info=True)
-    return model, out, info
+def full(scenario, tmp_path_factory):
+    """The fresh full-size process (``FULL_SIZE``), run once: its model's regions, coefficients and
+    outputs on the 72 tests, for the comparisons below."""
+    path = tmp_path_factory.mktemp("reference") / "auto.npz"
+    _run_fresh(FULL_SIZE, timeout=600, out=path)
+    return dict(np.load(path))
 
 
 @pytest.mark.slow
-def test_regions_equal_reference(scenario, auto):
-    model, _, _ = auto
-    np.testing.assert_array_equal(np.asarray(model.regions), scenario["reference_regions"])
+def test_regions_equal_reference(scenario, full):
+    np.testing.assert_array_equal(full["regions"], scenario["reference_regions"])
 
 
 @pytest.mark.slow
-def test_coefficients_match_reference(scenario, auto):
-    _, _, info = auto
+def test_coefficients_match_reference(scenario, full):
     # measured 3.5e-8 (max abs, ict_style_v1, this machine's LAPACK)
-    np.testing.assert_allclose(np.asarray(info.coefficients), scenario["reference_coefficients"], atol=4e-7)
+    np.testing.assert_allclose(full["coefficients"], scenario["reference_coefficients"], atol=4e-7)
 
 
 @pytest.mark.slow
-def test_outputs_and_rmse_match_reference(scenario, auto):
-    _, out, _ = auto
+def test_outputs_and_rmse_match_reference(scenario, full):
+    out = full["outputs"]
     # measured: outputs 4.8e-7 (max abs), per-test RMSE 2.6e-10
     np.testing.assert_allclose(out, scenario["reference_auto_test"], rtol=0, atol=5e-6)
     np.testing.assert_allclose(rmse(out, scenario["fine_test"]), scenario["reference_rmse_auto"], rtol=0, atol=3e-9)
@@ -102,12 +101,14 @@ FULL_SIZE = textwrap.dedent("""
     import numpy as np, jax.numpy as jnp, ctjax
     d = np.load({path!r})
     m = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
-    # both solvers against the reference outputs (measured 4.8e-7 max abs for each: the reference is
+    # the direct solve on every test (what solver="auto" runs on a CPU), compared in pytest
+    out, info = m.transfer(d["rough_test"], solver="direct", return_info=True)
+    np.savez({out!r}, regions=np.asarray(m.regions), coefficients=np.asarray(info.coefficients), outputs=out)
+    # CG against the reference outputs (measured 4.8e-7 max abs, as the direct solve: the reference is
     # stored in float32)
-    for solver in ("direct", "cg"):
-        out = m.transfer(d["rough_test"][:6], solver=solver)
-        err = float(np.abs(out - d["reference_auto_test"][:6]).max())
-        assert err < 5e-6, (solver, err)
+    out = m.transfer(d["rough_test"][:6], solver="cg")
+    err = float(np.abs(out - d["reference_auto_test"][:6]).max())
+    assert err < 5e-6, ("cg", err)
 
     sel = np.arange(0, 72, 9)
     args = tuple(jnp.asarray(a, jnp.float64) for a in (d["rest"], d["rough_train"], d["rough_test"][sel],
@@ -133,19 +134,20 @@ FULL_SIZE = textwrap.dedent("""
 
 
 @pytest.mark.slow
-def test_full_size_fresh_process(scenario):
+def test_full_size_fresh_process(full):
     """At full ICT size, in one fresh process without XLA flags (ctjax sets none), bounded in time: fit,
-    transfer with both solvers (against the reference), and jax.grad of the pure pipeline with CG and
-    direct. The CG gradient once deadlocked a 2-core CPU (two batched LAPACK kernels blocking both
-    intra-op pool threads); the pipeline now calls no batched LAPACK kernel (``ctjax/_linalg/dense.py``)."""
-    _run_fresh(FULL_SIZE, timeout=600)
+    transfer with both solvers (the direct one's results checked above, CG's against the reference in
+    the process), and jax.grad of the pure pipeline with CG and direct. The CG gradient once deadlocked
+    a 2-core CPU (two batched LAPACK kernels blocking both intra-op pool threads); the pipeline now calls
+    no batched LAPACK kernel (``ctjax/_linalg/dense.py``). The fixture ran it: it exited 0, printed "ok"."""
+    assert set(full) == {"regions", "coefficients", "outputs"}
 
 
-def _run_fresh(template: str, timeout: float) -> None:
-    """Run a script template (``{path}`` = the scenario) in a fresh process without XLA_FLAGS; it must
-    exit 0 and print "ok" last."""
+def _run_fresh(template: str, timeout: float, out) -> None:
+    """Run a script template (``{path}`` = the scenario, ``{out}`` = the file it writes) in a fresh
+    process without XLA_FLAGS; it must exit 0 and print "ok" last."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    proc = subprocess.run([sys.executable, "-c", template.format(path=str(SCENARIO))], env=env,
+    proc = subprocess.run([sys.executable, "-c", template.format(path=str(SCENARIO), out=str(out))], env=env,
                           capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip().endswith("ok")
