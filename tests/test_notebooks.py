@@ -3,11 +3,12 @@ fingerprint of the code they were executed from (``notebooks/run.py`` writes it)
 code they hold now: a cell edited after its notebook ran fails here until the notebook is executed
 again.
 
-Notebooks 01 and 02 also run top to bottom here, through ``notebooks/run.py``, on the procedural demo
-data (on the ICT scenario they would repeat ``test_reference.py`` and ``test_grad.py``); a check cell
-appended to notebook 01 asserts its results, notebook 02 asserts its gradients against finite
-differences itself. Notebook 03 trains estimators on the ICT scenarios (minutes): it is executed by
-``python notebooks/run.py 03_learned_coefficients.ipynb`` whenever it is written, not by the suite."""
+Notebook 01 also runs top to bottom here, through ``notebooks/run.py``, on the procedural demo data
+(on the ICT scenario it would repeat ``test_reference.py``), and a check cell appended to it asserts
+its results. Notebooks 02 (gradients against finite differences: ``test_grad.py`` checks the same at
+tighter tolerances) and 03 (estimators trained on the ICT scenarios) are executed by
+``python notebooks/run.py NAME.ipynb`` whenever they are written (``--check``: execute, write nothing),
+not by the suite."""
 
 from __future__ import annotations
 
@@ -19,9 +20,9 @@ import pytest
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 PATHS = sorted(NOTEBOOKS.glob("*.ipynb"))
-RUN_HERE = [p for p in PATHS if p.name.startswith(("01_", "02_"))]  # the cheap ones, on the demo data
+RUN_HERE = [p for p in PATHS if p.name.startswith("01_")]  # the cheap one, on the demo data
 
-# notebooks 01 and 02 pick the ICT scenario when it is there; the suite gives them the demo data instead
+# notebook 01 picks the ICT scenario when it is there; the suite gives it the demo data instead
 SCENARIO_BRANCH = "if SCENARIO.exists():"
 QUICKSTART_CHECKS = """
 # appended by tests/test_notebooks.py
