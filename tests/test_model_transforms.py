@@ -112,6 +112,7 @@ def test_jit_and_vmap_equal_eager(case):
         np.testing.assert_allclose(np.asarray(outs[i]), np.asarray(model.transfer(x, coefficients=c[i])), atol=1e-12)
 
 
+@pytest.mark.slow
 def test_jax_in_jax_out_numpy_in_numpy_out(case):
     t, model, _ = case
     assert isinstance(model.transfer(jnp.asarray(t.inputs)), jax.Array)
@@ -122,6 +123,7 @@ def test_jax_in_jax_out_numpy_in_numpy_out(case):
         model.transfer(jnp.asarray(t.inputs), coefficients=jnp.zeros((7, 7)))
 
 
+@pytest.mark.slow
 def test_tree_at_on_a_source_changes_the_result(case):
     """No stale cache: a model with moved fine shapes transfers with the moved shapes (moved by more
     motion, not a translation, which leaves every deformation gradient as it was)."""

@@ -16,6 +16,7 @@ def model(toy):
     return ctjax.CharacterTransfer.fit(toy.rest, toy.tris, toy.rough_train, toy.fine_train, method="paper")
 
 
+@pytest.mark.slow
 def test_dt_onto_source_reproduces_poses(toy):
     """Invariant 1: DT onto the source itself reproduces every source pose (to solver tolerance)."""
     for solver in ("direct", "cg"):
@@ -128,6 +129,7 @@ def test_blended_mappings_have_positive_det(model, toy):
         assert np.all(np.linalg.det(np.asarray(g)) > 0)
 
 
+@pytest.mark.slow
 def test_solvers_agree(model, toy):
     a = model.transfer(toy.inputs, solver="direct")
     b = model.transfer(toy.inputs, solver="cg")
@@ -142,6 +144,7 @@ def test_single_input_shape_and_info(model, toy):
     assert bool(np.asarray(info.anchors).any())
 
 
+@pytest.mark.slow
 def test_fixed_anchors_are_held(model, toy):
     idx = np.array([0, 5, 77])
     out = model.transfer(toy.inputs, anchors=idx, anchor_weight=1e6)

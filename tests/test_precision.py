@@ -47,6 +47,7 @@ FRESH = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a fresh process each
 @pytest.mark.parametrize("xla_flags", [None, "--xla_cpu_multi_thread_eigen=true"])
 def test_import_and_calls_leave_the_process_alone(xla_flags):
     """In a fresh process with x64 off (JAX's default): config and XLA_FLAGS unchanged by ``import
