@@ -98,6 +98,7 @@ def test_pure_function_follows_the_dtype_and_warns_in_float32():  # three traces
                 _pure_call(Toy(n=8, m=2, k=2), jnp.float32)
 
 
+@pytest.mark.slow
 def test_numpy_call_is_float64_even_with_x64_off():
     t = Toy(n=6, m=2, k=2)
     with jax.enable_x64(False):

@@ -124,6 +124,7 @@ def test_map_recovers_a_turning_style_that_a_gain_cannot(turn):
     assert len(scores) == np.prod([len(v) for v in S.GRID.values()])
 
 
+@pytest.mark.slow
 def test_fit_method_switch(turn):
     args = (turn.rest, turn.tris, turn.rough_train, turn.fine_train)
     model = ctjax.CharacterTransfer.fit(*args, regions="single")
