@@ -308,10 +308,22 @@ def _glb_parts(path: Path) -> tuple[dict, bytes]:
 
 
 def _decode(doc: dict, blob: bytes, index: int) -> np.ndarray:
+    """A float VEC3 accessor's values, dense or sparse (zeros plus the sparse rows)."""
     acc = doc["accessors"][index]
-    bv = doc["bufferViews"][acc["bufferView"]]
-    start = bv.get("byteOffset", 0) + acc.get("byteOffset", 0)
-    return np.frombuffer(blob, "<f4", acc["count"] * 3, start).reshape(-1, 3)
+
+    def at(view: int, offset: int, dtype: str, count: int) -> np.ndarray:
+        return np.frombuffer(blob, dtype, count, doc["bufferViews"][view].get("byteOffset", 0) + offset)
+
+    out = np.zeros((acc["count"], 3), np.float32)
+    if "bufferView" in acc:
+        out[:] = at(acc["bufferView"], acc.get("byteOffset", 0), "<f4", acc["count"] * 3).reshape(-1, 3)
+    if "sparse" in acc:
+        sp = acc["sparse"]
+        dtype = {5121: "<u1", 5123: "<u2", 5125: "<u4"}[sp["indices"]["componentType"]]
+        rows = at(sp["indices"]["bufferView"], sp["indices"].get("byteOffset", 0), dtype, sp["count"])
+        out[rows] = at(sp["values"]["bufferView"], sp["values"].get("byteOffset", 0), "<f4", sp["count"] * 3
+                       ).reshape(-1, 3)
+    return out
 
 
 def _moved(rig, scale=0.05, seed=6):
@@ -375,6 +387,70 @@ def test_write_back_adds_a_shape_only_where_it_moves(tmp_path):
     assert bin_out[:len(bin_in)] != bin_in and len(bin_out) > len(bin_in)
     back = load_rig(tmp_path / "out.glb")
     np.testing.assert_allclose(back.shapes, moved, atol=5e-7)
+
+
+def _face_and_eye(tmp_path: Path) -> Path:
+    """A 'face' (12 x 12 grid) whose targets a, b each move 10 vertices, stored sparsely as Blender's
+    exporter does, and an 'eye' (3 x 3) with a dense target a that moves 3 of its vertices."""
+    s = Scene()
+    fv, ft = grid(12, 4)
+    ev, et = grid(3, 5)
+    fd = np.zeros((2, len(fv), 3))
+    fd[0, 10:20] = 0.3
+    fd[1, 100:110] = -0.2
+    ed = np.zeros((1, len(ev), 3))
+    ed[0, [2, 5, 8]] = [0.0, 0.1, 0.0]
+    s.node(name="face", mesh=s.mesh([s.prim(fv, ft, fd, sparse=True)], ["a", "b"]))
+    s.node(name="eye", mesh=s.mesh([s.prim(ev + [0, 0, 1], et, ed)], ["a"]), translation=[0.0, 0.0, 0.5])
+    return s.save(tmp_path / "face.glb")
+
+
+def test_write_back_writes_exact_zeros_where_a_part_does_not_move(tmp_path):
+    """Offsets of float-rounding size (what a solve leaves where a part does not move) are written as
+    exact zeros: no new target for them, sparse targets (the input's convention) stay sparse with
+    only the moving vertices, dense ones get zeros in place; an offset above the tolerance is kept."""
+    path = _face_and_eye(tmp_path)
+    rig = load_rig(path)
+    size = np.linalg.norm(np.ptp(rig.rest, axis=0))
+    moved = rig.shapes + np.random.default_rng(3).uniform(-1e-13, 1e-13, rig.shapes.shape) * size  # a DT: 8e-16
+    face = rig.part_vertices("face")
+    moved[1, face[0]] += [1e-6 * size, 0.0, 0.0]  # 10x STILL_TOLERANCE: a real (tiny) motion, kept
+    save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.glb")
+    doc_in, bin_in = _glb_parts(path)
+    doc, blob = _glb_parts(tmp_path / "out.glb")
+    assert [m["extras"]["targetNames"] for m in doc["meshes"]] == [["a", "b"], ["a"]]  # no b on the eye
+    assert len(doc["meshes"][1]["primitives"][0]["targets"]) == 1
+    for mesh_in, mesh in zip(doc_in["meshes"], doc["meshes"]):
+        for j, (t_in, t) in enumerate(zip(mesh_in["primitives"][0]["targets"], mesh["primitives"][0]["targets"])):
+            was, got = _decode(doc_in, bin_in, t_in["POSITION"]), _decode(doc, blob, t["POSITION"])
+            moving = was.any(axis=1)
+            moving[0] |= mesh is doc["meshes"][0] and j == 1
+            assert np.all(got[~moving] == 0.0) and np.all(got[moving] != 0.0)  # exact zeros, not 1e-13
+            acc = doc["accessors"][t["POSITION"]]
+            if "sparse" in doc_in["accessors"][t_in["POSITION"]]:
+                assert "bufferView" not in acc and acc["sparse"]["count"] == moving.sum()  # only those rows
+            else:
+                assert t["POSITION"] == t_in["POSITION"] and "sparse" not in acc  # in place
+    back = load_rig(tmp_path / "out.glb")
+    np.testing.assert_allclose(back.shapes, moved, atol=5e-7)  # float32 round trip: measured 3e-8
+    assert back.deltas[1, face[0], 0] == pytest.approx(1e-6 * size, rel=1e-5)  # float32: measured 6e-7
+
+
+def test_sparse_target_of_a_still_part_is_one_stored_zero(tmp_path):
+    """A part that keeps a target which no longer moves it gets Blender's exporter's form of an
+    all-zero target: a sparse accessor with one zero row; it reads back as zeros."""
+    path = _face_and_eye(tmp_path)
+    rig = load_rig(path)
+    shapes = rig.shapes.copy()
+    face = rig.part_vertices("face")
+    shapes[rig.index("b"), face] = rig.rest[face]
+    save_rig(rig.with_shapes(rig.names, shapes), tmp_path / "out.glb")
+    doc, blob = _glb_parts(tmp_path / "out.glb")
+    index = doc["meshes"][0]["primitives"][0]["targets"][1]["POSITION"]
+    acc = doc["accessors"][index]
+    assert acc["sparse"]["count"] == 1 and acc["min"] == acc["max"] == [0.0, 0.0, 0.0]
+    assert np.all(_decode(doc, blob, index) == 0.0)
+    np.testing.assert_allclose(load_rig(tmp_path / "out.glb").shapes, shapes, atol=5e-7)
 
 
 def test_write_back_new_names_onto_a_character_without_targets(tmp_path):

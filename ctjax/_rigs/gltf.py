@@ -650,26 +650,44 @@ class _Writer:
         self.doc.setdefault("accessors", [])
         self.doc.setdefault("bufferViews", [])
 
-    def new(self, values: np.ndarray, bounds: bool) -> int:
-        data = np.ascontiguousarray(values, dtype="<f4")
+    def view(self, data: np.ndarray, target: int | None) -> int:
+        """A new buffer view holding ``data``'s bytes (4-byte aligned), its index."""
         self.blob.extend(b"\0" * (-len(self.blob) % 4))
-        self.doc["bufferViews"].append({"buffer": 0, "byteOffset": len(self.blob), "byteLength": data.nbytes,
-                                        "target": _ARRAY_BUFFER})
+        bv = {"buffer": 0, "byteOffset": len(self.blob), "byteLength": data.nbytes}
+        self.doc["bufferViews"].append(bv if target is None else {**bv, "target": target})
         self.blob.extend(data.tobytes())
-        acc = {"bufferView": len(self.doc["bufferViews"]) - 1, "componentType": _FLOAT, "count": len(data),
-               "type": "VEC3"}
+        return len(self.doc["bufferViews"]) - 1
+
+    def new(self, values: np.ndarray, bounds: bool, sparse: bool = False) -> int:
+        """A new float VEC3 accessor; with ``sparse``, as a sparse accessor (only the non-zero rows,
+        at least one) when that is smaller, the rule of Blender's glTF exporter for shape keys."""
+        data = np.ascontiguousarray(values, dtype="<f4")
+        acc: dict[str, Any] = {"componentType": _FLOAT, "count": len(data), "type": "VEC3"}
+        rows = np.flatnonzero(data.any(axis=1)) if sparse else None
+        if rows is not None and not rows.size and len(data):
+            rows = np.zeros(1, np.int64)  # all zero: one stored zero (an empty sparse is poorly supported)
+        top = int(rows[-1]) if rows is not None and rows.size else 0
+        itype = 5121 if top <= 255 else 5123 if top <= 65535 else _UINT32
+        isize = {5121: 1, 5123: 2, _UINT32: 4}[itype]
+        if rows is not None and rows.size and rows.size * (isize + 12) + 234 < data.nbytes:
+            idx = self.view(rows.astype(np.dtype(_COMPONENT[itype])), None)
+            acc["sparse"] = {"count": int(rows.size), "indices": {"bufferView": idx, "componentType": itype},
+                             "values": {"bufferView": self.view(data[rows], None)}}
+        else:
+            acc["bufferView"] = self.view(data, _ARRAY_BUFFER)
         if bounds:
             acc["min"], acc["max"] = data.min(axis=0).tolist(), data.max(axis=0).tolist()
         self.doc["accessors"].append(acc)
         return len(self.doc["accessors"]) - 1
 
-    def put(self, index: Any, values: np.ndarray, bounds: bool) -> int:
-        """Write ``values`` into accessor ``index`` if it is a dense float VEC3 used once, else a new one."""
+    def put(self, index: Any, values: np.ndarray, bounds: bool, sparse: bool = False) -> int:
+        """Write ``values`` into accessor ``index`` if it is a dense float VEC3 used once, else a new one
+        (sparse where it saves space if ``sparse``)."""
         accs = self.doc["accessors"]
         acc = accs[index] if isinstance(index, int) and 0 <= index < len(accs) else None
         if (acc is None or self.refs.get(index) != 1 or acc.get("componentType") != _FLOAT or acc.get("type") != "VEC3"
                 or acc.get("bufferView") is None or acc.get("sparse") is not None or acc.get("count") != len(values)):
-            return self.new(values, bounds)
+            return self.new(values, bounds, sparse)
         bv = self.doc["bufferViews"][acc["bufferView"]]
         start = bv.get("byteOffset", 0) + acc.get("byteOffset", 0)
         stride = bv.get("byteStride", 12)
@@ -731,11 +749,19 @@ def _local_offsets(g: _Doc, rig: Rig, part: _Part) -> tuple[np.ndarray, np.ndarr
         raise fail(g.path, f"the rig's rest differs from the file's by up to {moved:.3g}: writing back changes "
                            "only the shape keys; save this rig to another format (.npz, an OBJ folder)")
     local = np.zeros((len(rig), len(rest), 3))
-    local[:, mapped] = _apply(np.linalg.inv(part.linear), rig.shapes[:, ids] - rig.rest[ids])
+    local[:, mapped] = _apply(np.linalg.inv(part.linear), _still_zeroed(rig.shapes[:, ids] - rig.rest[ids], size))
     for j, name in enumerate(rig.names):
         if name in part.target_names:
             local[j, ~mapped] = old[part.target_names.index(name)][~mapped]
     return rest, local
+
+
+def _still_zeroed(offsets: Float[np.ndarray, "N F 3"], size: float) -> Float[np.ndarray, "N F 3"]:
+    """``offsets`` with every vertex offset below :data:`STILL_TOLERANCE` times ``size`` (the rig's
+    bounding-box diagonal) set to exactly 0: where a part does not move, a solve leaves offsets of
+    float rounding size (about 1e-15 of the mesh), which would otherwise be written as data."""
+    still = np.abs(offsets).max(axis=-1, keepdims=True) <= STILL_TOLERANCE * size
+    return np.where(still, 0.0, offsets)
 
 
 def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> None:
@@ -745,13 +771,12 @@ def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> 
         obj["weights"] = [before.get(n, 0.0) for n in new]
 
 
-def _part_names(rig: Rig, part: _Part, rest: np.ndarray, local: np.ndarray) -> tuple[str, ...]:
+def _part_names(rig: Rig, part: _Part, local: np.ndarray) -> tuple[str, ...]:
     """The targets a part is written with: the input's (those the rig still has), then the rig's
-    other shapes that move this part (more than :data:`STILL_TOLERANCE` of its size); all of the
+    other shapes that move this part (a non-zero offset after :func:`_still_zeroed`); all of the
     rig's if that leaves none."""
     kept = [n for n in part.target_names if n in rig.names]
-    size = float(np.linalg.norm(np.ptp(rest, axis=0))) if len(rest) else 0.0
-    moving = np.abs(local).max(axis=(1, 2)) > STILL_TOLERANCE * size if local.size else np.zeros(len(rig), bool)
+    moving = local.reshape(len(rig), -1).any(axis=1)
     added = [n for j, n in enumerate(rig.names) if n not in part.target_names and moving[j]]
     if not kept and not added:  # a part must keep some target, or a reader would not see it as a part
         return rig.names
@@ -761,23 +786,27 @@ def _part_names(rig: Rig, part: _Part, rest: np.ndarray, local: np.ndarray) -> t
 def _write_part(g: _Doc, w: _Writer, rig: Rig, part: _Part) -> None:
     mesh = w.doc["meshes"][part.mesh]
     rest, local = _local_offsets(g, rig, part)
-    names = _part_names(rig, part, rest, local)
+    names = _part_names(rig, part, local)
     local = local[[rig.names.index(n) for n in names]]
     same = names == part.target_names
     prims = mesh["primitives"]
-    had_normals = any("NORMAL" in t for p in prims for t in (p.get("targets") or []))
+    targets = [t for p in prims for t in (p.get("targets") or []) if isinstance(t, dict)]
+    had_normals = any("NORMAL" in t for t in targets)
+    accessors = w.doc["accessors"]
+    sparse = any(isinstance(t.get(k), int) and 0 <= t[k] < len(accessors) and "sparse" in accessors[t[k]]
+                 for t in targets for k in ("POSITION", "NORMAL"))  # the exporter's convention: keep it
     for p in part.prims:
         prim, sl = prims[p.index], slice(p.start, p.start + p.count)
         normals = had_normals or (not part.target_names and "NORMAL" in (prim.get("attributes") or {}))
         nd = _normal_offsets(rest[sl], local[:, sl], p.triangles) if normals and names else None
         if same:
             for j, t in enumerate(prim.get("targets") or []):
-                t["POSITION"] = w.put(t.get("POSITION"), local[j, sl], bounds=True)
+                t["POSITION"] = w.put(t.get("POSITION"), local[j, sl], True, sparse)
                 if "NORMAL" in t and nd is not None:
-                    t["NORMAL"] = w.put(t["NORMAL"], nd[j], bounds=False)
+                    t["NORMAL"] = w.put(t["NORMAL"], nd[j], False, sparse)
         else:
-            prim["targets"] = [{"POSITION": w.new(local[j, sl], True),
-                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})}
+            prim["targets"] = [{"POSITION": w.new(local[j, sl], True, sparse),
+                                **({"NORMAL": w.new(nd[j], False, sparse)} if nd is not None else {})}
                                for j in range(len(names))]
     if not same:
         _retarget_mesh(w, part, mesh, names)
