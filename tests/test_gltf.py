@@ -685,3 +685,109 @@ def test_gltf_with_external_buffers_written_back_as_one_glb_buffer(tmp_path):
     np.testing.assert_allclose(load_rig(tmp_path / "out.glb").shapes, moved, atol=5e-7)
     save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.gltf")  # embedded .gltf
     np.testing.assert_allclose(load_rig(tmp_path / "out.gltf").shapes, moved, atol=5e-7)
+
+
+def _textured_gltf(tmp_path: Path) -> Path:
+    """``src/scene.gltf`` (JSON) + ``src/scene.bin`` + textures in ``src/tex/`` by relative URIs,
+    as exporters write a "glTF Separate" scene: the two-object scene with a textured material."""
+    from PIL import Image
+
+    glb, _ = two_object_scene(tmp_path, normals=True)
+    doc, blob = _glb_parts(glb)
+    src = tmp_path / "src"
+    (src / "tex").mkdir(parents=True)
+    Image.new("RGB", (4, 4), (200, 120, 90)).save(src / "tex" / "skin_1.png")
+    Image.new("RGB", (2, 2), (250, 250, 250)).save(src / "tex" / "eye white.png")
+    blob = bytearray(blob)
+    for mesh in doc["meshes"]:  # UVs: the texture's coordinates
+        for prim in mesh["primitives"]:
+            count = doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+            uv = np.random.default_rng(count).uniform(size=(count, 2)).astype("<f4")
+            blob.extend(b"\0" * (-len(blob) % 4))
+            doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": uv.nbytes})
+            blob.extend(uv.tobytes())
+            doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126,
+                                     "count": count, "type": "VEC2"})
+            prim["attributes"]["TEXCOORD_0"] = len(doc["accessors"]) - 1
+            prim["material"] = 0
+    doc["buffers"] = [{"uri": "scene.bin", "byteLength": len(blob)}]
+    doc["images"] = [{"uri": "tex/skin_1.png"}, {"uri": "tex/eye%20white.png"}]  # (URIs are %-quoted)
+    doc["textures"] = [{"source": 0}]
+    doc["materials"] = [{"name": "skin", "pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
+    (src / "scene.bin").write_bytes(blob)
+    (src / "scene.gltf").write_text(json.dumps(doc))
+    return src / "scene.gltf"
+
+
+def _inputs(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_separate_gltf_written_elsewhere_keeps_its_bin_and_texture_valid(tmp_path):
+    """A .gltf with an external .bin and textures: written into another folder, the output is
+    ``result.gltf`` + ``result.bin`` there and the textures copied under the same relative URIs, so
+    that a third-party reader (trimesh) resolves the buffer, the texture and the UVs; the inputs
+    are untouched."""
+    import trimesh
+
+    path = _textured_gltf(tmp_path)
+    before, doc_in = _inputs(path.parent), json.loads(path.read_text())
+    rig = load_rig(path)
+    moved = _moved(rig)
+    out = tmp_path / "out" / "deeper"
+    out.mkdir(parents=True)
+    save_rig(rig.with_shapes(rig.names, moved), out / "result.gltf")
+    written = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    assert written == ["result.bin", "result.gltf", "tex", "tex/eye white.png", "tex/skin_1.png"]  # no temp files
+    doc = json.loads((out / "result.gltf").read_text())
+    assert doc["buffers"] == [{"uri": "result.bin", "byteLength": (out / "result.bin").stat().st_size}]
+    assert doc["images"] == doc_in["images"]
+    assert all((out / "tex" / n).read_bytes() == before[f"tex/{n}"] for n in ("skin_1.png", "eye white.png"))
+    assert _inputs(path.parent) == before
+    back = load_rig(out / "result.gltf")
+    assert back.parts == rig.parts and back.names == rig.names
+    np.testing.assert_allclose(back.shapes, moved, atol=5e-7)  # float32 round trip: measured 3e-8
+    scene = trimesh.load(out / "result.gltf", force="scene")
+    geoms = list(scene.geometry.values())
+    assert len(geoms) == 3 and all(g.visual.material.baseColorTexture.size == (4, 4) for g in geoms)  # 3 primitives
+    uvs = [g.visual.uv for g in trimesh.load(path, force="scene").geometry.values()]
+    assert all(np.array_equal(g.visual.uv, uv) for g, uv in zip(geoms, uvs))  # the UVs kept
+    # Into the input's own folder under another name: the image URI stays as it was.
+    save_rig(rig.with_shapes(rig.names, moved), path.with_name("edited.gltf"))
+    assert json.loads(path.with_name("edited.gltf").read_text())["images"] == doc_in["images"]
+    # As .glb into the same folder: the buffer goes into the GLB; the textures there already match.
+    save_rig(rig.with_shapes(rig.names, moved), out / "result.glb")
+    assert _glb_parts(out / "result.glb")[0]["images"] == doc_in["images"]
+    # A texture outside the input's folder is referenced from the output's folder, not copied.
+    doc_in["images"][1]["uri"] = "../shared%20tex/eye.png"
+    (tmp_path / "shared tex").mkdir()
+    (tmp_path / "shared tex" / "eye.png").write_bytes(before["tex/eye white.png"])
+    path.write_text(json.dumps(doc_in))
+    save_rig(load_rig(path), out / "other.gltf")
+    assert json.loads((out / "other.gltf").read_text())["images"][1] == {"uri": "../../shared%20tex/eye.png"}
+
+
+def test_separate_gltf_never_overwrites_its_inputs_or_an_output(tmp_path):
+    path = _textured_gltf(tmp_path)
+    before = _inputs(path.parent)
+    rig = load_rig(path)
+    # out.gltf beside the input whose buffer is scene.bin: fine; scene.gltf itself with force: the
+    # companion scene.bin is the input's buffer, refused (force or not), nothing written.
+    for force in (False, True):
+        with pytest.raises(RigError, match=r"scene\.gltf: its scene\.bin would overwrite a file of the input"):
+            save_rig(rig, path, force=force)
+    assert _inputs(path.parent) == before
+    (tmp_path / "o.bin").write_bytes(b"someone else's")
+    with pytest.raises(RigError, match=r"o\.bin: already exists"):
+        save_rig(rig, tmp_path / "o.gltf")
+    assert not (tmp_path / "o.gltf").exists() and (tmp_path / "o.bin").read_bytes() == b"someone else's"
+    assert not (tmp_path / "tex").exists()  # nothing written: the textures neither
+    (tmp_path / "o.bin").unlink()
+    (tmp_path / "tex").mkdir()
+    (tmp_path / "tex" / "skin_1.png").write_bytes(b"another texture")
+    with pytest.raises(RigError, match=r"skin_1\.png: already exists"):
+        save_rig(rig, tmp_path / "o.gltf")
+    assert not (tmp_path / "o.gltf").exists() and not (tmp_path / "o.bin").exists()
+    assert (tmp_path / "tex" / "skin_1.png").read_bytes() == b"another texture"
+    save_rig(rig, tmp_path / "o.gltf", force=True)
+    np.testing.assert_allclose(load_rig(tmp_path / "o.gltf").shapes, rig.shapes, atol=5e-7)

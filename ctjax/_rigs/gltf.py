@@ -15,7 +15,7 @@ Reading (:func:`load_gltf`)
     part), vertices no triangle uses are left out, and degenerate triangles are dropped. A mirroring
     node transform (negative determinant) reverses the part's winding, so that the rig's faces
     face outward in world space.
-Writing back (:func:`gltf_bytes` of a rig read from glTF)
+Writing back (:func:`gltf_files` of a rig read from glTF)
     The input file itself, with only its morph targets replaced: each target's ``POSITION`` (the
     rig's offsets taken back to the mesh's own frame and expanded to the file's own split vertices)
     and, where the input has them, its ``NORMAL`` offsets (recomputed from the new shape). Nodes,
@@ -27,8 +27,10 @@ Writing back (:func:`gltf_bytes` of a rig read from glTF)
     otherwise the part's targets are rebuilt (appended to the binary buffer) and ``targetNames``
     and the weights follow by name. The rig's shape order goes into the root's
     ``extras.ctjaxShapeNames`` where reading would order them otherwise. A rig whose rest was
-    replaced after reading is refused. Several input buffers are packed into one. ``.gltf`` is
-    written with its buffer as a ``data:`` URI; images referenced by a relative URI are not copied.
+    replaced after reading is refused. Several input buffers are packed into one: a ``.gltf`` read
+    with its buffer in files is written with ``<stem>.bin`` beside it, else (and a ``.glb`` read and
+    written as ``.gltf``) with a ``data:`` URI. Images inside the buffer stay there; image files at
+    relative URIs are copied beside the output (those outside the input's folder are referenced).
 Writing a rig from another format
     One node and mesh per part (one mesh for all parts if a polygon crosses parts, the parts then
     in ``mesh.extras.ctjaxParts``), float32 positions, uint32 indices, one morph target per shape,
@@ -44,10 +46,11 @@ import base64
 import binascii
 import dataclasses
 import json
+import os
 import struct
 from pathlib import Path
 from typing import Any
-from urllib.parse import unquote
+from urllib.parse import quote, unquote
 
 import numpy as np
 from jaxtyping import Float, Int
@@ -56,7 +59,7 @@ from .common import fail, read_bytes
 from .rig import STILL_TOLERANCE, Rig, triangulate
 from .weld import WELD_TOLERANCE, overshared_vertices, unweld, weld_map
 
-__all__ = ["GltfLayout", "gltf_bytes", "load_gltf"]
+__all__ = ["GltfLayout", "gltf_files", "load_gltf"]
 
 _FLOAT, _UINT32 = 5126, 5125
 _COMPONENT = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
@@ -365,7 +368,7 @@ class _Part:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class GltfLayout:
-    """What :func:`gltf_bytes` needs to write a rig back into the glTF file it was read from."""
+    """What :func:`gltf_files` needs to write a rig back into the glTF file it was read from."""
 
     source: str
     document: str  # the input's JSON text
@@ -857,11 +860,13 @@ def _keep_name_order(doc: dict, layout: GltfLayout, names: tuple[str, ...]) -> N
         doc["extras"] = {**(extras if isinstance(extras, dict) else {}), "ctjaxShapeNames": list(names)}
 
 
-def _serialize(doc: dict, blob: bytearray, gltf: bool) -> bytes:
+def _serialize(doc: dict, blob: bytearray, gltf: bool, bin_uri: str | None = None) -> bytes:
+    """The ``.glb`` bytes, or the ``.gltf`` JSON with the buffer at ``bin_uri`` (else a ``data:`` URI)."""
     if doc.get("buffers"):
         doc["buffers"][0]["byteLength"] = len(blob)
         if gltf:
-            doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+            embedded = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+            doc["buffers"][0]["uri"] = bin_uri or embedded
     text = json.dumps(doc, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
     if gltf:
         return text
@@ -871,6 +876,42 @@ def _serialize(doc: dict, blob: bytearray, gltf: bool) -> bytes:
     if data:
         chunks += struct.pack("<II", len(data), _BIN_CHUNK) + data
     return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
+
+
+def _file_uri(uri: Any) -> bool:
+    """A relative file URI (not ``data:``, not ``scheme://``, not absolute)."""
+    return isinstance(uri, str) and bool(uri) and not uri.startswith("data:") and "://" not in uri \
+        and not Path(unquote(uri)).is_absolute()
+
+
+def _input_files(layout: GltfLayout) -> set[Path]:
+    """The files a glTF input is made of: the file itself, its buffers' and images' files."""
+    doc, src = json.loads(layout.document), Path(layout.source)
+    uris = [b.get("uri") for b in doc.get("buffers") or [] if isinstance(b, dict)]
+    uris += [im.get("uri") for im in doc.get("images") or [] if isinstance(im, dict)]
+    return {src.resolve()} | {(src.parent / unquote(u)).resolve() for u in uris if _file_uri(u)}
+
+
+def _images(doc: dict, source: Path, path: Path) -> dict[Path, bytes]:
+    """The input's image files that ``path``'s folder needs: an image at a relative URI inside the
+    input's folder is copied to the same URI beside ``path``; one outside it (``../``) or missing
+    stays where it is, its URI rewritten to reach it from ``path``'s folder."""
+    src, dst = source.resolve().parent, path.resolve().parent
+    copies: dict[Path, bytes] = {}
+    if src == dst:
+        return copies
+    for image in doc.get("images") or []:
+        if not (isinstance(image, dict) and _file_uri(image.get("uri"))):
+            continue
+        target = (src / unquote(image["uri"])).resolve()
+        if target.is_relative_to(src) and target.is_file():
+            copies[dst / target.relative_to(src)] = read_bytes(target)
+            continue
+        try:
+            image["uri"] = quote(Path(os.path.relpath(target, dst)).as_posix())
+        except ValueError:  # another drive (Windows): no relative path exists
+            image["uri"] = target.as_uri()
+    return copies
 
 
 def _groups(rig: Rig) -> list[tuple[str, np.ndarray]]:
@@ -922,15 +963,28 @@ def _fresh(rig: Rig) -> tuple[dict, bytearray]:
     return doc, w.blob
 
 
-def gltf_bytes(rig: Rig, path: Path) -> bytes:
-    """The ``.glb`` (or, for a ``.gltf`` path, embedded ``.gltf``) bytes of ``rig`` (see the module doc).
+def gltf_files(rig: Rig, path: Path) -> dict[Path, bytes]:
+    """The files that write ``rig`` at ``path`` (see the module doc), ``path``'s own first.
 
-    A rig read from glTF (its layout) is written back into that file's own structure; any other
-    rig is written fresh, one node and mesh per part.
+    A rig read from glTF (its layout) is written back into that file's own structure, with the
+    image files its relative URIs need in ``path``'s folder (:func:`_images`); a ``.gltf`` read
+    with its buffer in a file gets ``<stem>.bin`` beside ``path``. A RigError if one of these
+    companions would replace a file of the input.
+    Any other rig is written fresh, one node and mesh per part, a ``.gltf`` with an embedded buffer.
     """
-    layout = rig.layout
-    if isinstance(layout, GltfLayout) and layout.n_vertices == rig.n_vertices and layout.part_names == rig.parts:
-        doc, blob = _write_back(rig, layout, path)
-    else:
-        doc, blob = _fresh(rig)
-    return _serialize(doc, blob, path.suffix.lower() == ".gltf")
+    layout, gltf = rig.layout, path.suffix.lower() == ".gltf"
+    if not (isinstance(layout, GltfLayout) and layout.n_vertices == rig.n_vertices and layout.part_names == rig.parts):
+        return {path: _serialize(*_fresh(rig), gltf)}
+    doc, blob = _write_back(rig, layout, path)
+    files = _images(doc, Path(layout.source), path)
+    buffers = json.loads(layout.document).get("buffers") or []
+    bin_uri = None
+    if gltf and any(isinstance(b, dict) and _file_uri(b.get("uri")) for b in buffers):
+        files[path.with_suffix(".bin")] = bytes(blob)
+        bin_uri = quote(path.with_suffix(".bin").name)
+    inputs = _input_files(layout)
+    for companion in files:
+        if companion.resolve() in inputs:
+            raise fail(path, f"its {companion.name} would overwrite a file of the input {layout.source}; "
+                             "write to another name or folder")
+    return {path: _serialize(doc, blob, gltf, bin_uri), **files}

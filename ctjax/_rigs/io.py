@@ -68,7 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import fail, read_bytes, read_json
-from .gltf import GltfLayout, gltf_bytes, load_gltf
+from .gltf import GltfLayout, gltf_files, load_gltf
 from .obj import (
     NEUTRAL,
     check_file_name,
@@ -349,9 +349,10 @@ def save_rig(rig: Rig, path: str | os.PathLike, *, force: bool = False) -> Path:
 
     Args:
         rig: the rig.
-        path: ``.glb``, ``.npz``, ``.obj`` (rest mesh only, for a rig without shapes), or a path
-            without extension for an OBJ rig folder (``neutral.obj``, ``<name>.obj``, ``shapes.txt``
-            and, with landmarks, ``landmarks.json``). The parent folder must exist.
+        path: ``.glb``, ``.gltf`` (with ``<stem>.bin`` beside it when the rig was read from a
+            ``.gltf`` with its buffer in a file), ``.npz``, ``.obj`` (rest mesh only, for a rig
+            without shapes), or a path without extension for an OBJ rig folder (``neutral.obj``,
+            ``<name>.obj``, ``shapes.txt`` and, with landmarks, ``landmarks.json``). The parent folder must exist.
         force: replace an existing output (a folder only if it is an OBJ rig folder).
 
     Returns:
@@ -363,16 +364,45 @@ def save_rig(rig: Rig, path: str | os.PathLike, *, force: bool = False) -> Path:
     """
     path = Path(path)
     suffix = path.suffix.lower()
-    writers: dict[str, Callable[[Rig, Path], bytes]] = {".glb": gltf_bytes, ".gltf": gltf_bytes, ".npz": _npz_bytes,
-                                                        ".obj": single_obj_bytes, ".fbx": _blender_bytes,
-                                                        ".blend": _blender_bytes, ".usd": _usd_bytes,
-                                                        ".usda": _usd_bytes, ".usdc": _usd_bytes}
+    writers: dict[str, Callable[[Rig, Path], bytes]] = {".npz": _npz_bytes, ".obj": single_obj_bytes,
+                                                        ".fbx": _blender_bytes, ".blend": _blender_bytes,
+                                                        ".usd": _usd_bytes, ".usda": _usd_bytes, ".usdc": _usd_bytes}
+    if suffix in (".glb", ".gltf"):
+        _write_files(gltf_files(rig, path), force)
+        return path
     if suffix == "":
         content: bytes | dict[str, bytes] = obj_folder_files(rig, path)
     elif suffix in writers:
         content = writers[suffix](rig, path)
     else:
-        raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax writes {sorted(writers)} "
-                          "files and OBJ folders (a path without extension)")
+        known = sorted([*writers, ".glb", ".gltf"])
+        raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax writes {known} files "
+                          "and OBJ folders (a path without extension)")
     _write_atomic(path, content, force)
     return path
+
+
+def _write_files(files: dict[Path, bytes], force: bool) -> None:
+    """Write a file and its companions (a ``.gltf``'s ``.bin``, its textures), each atomically, the
+    companions first (those already there with the same bytes are left alone, their folders made);
+    none is written if any exists without ``force``, and new companions are removed if a later write fails."""
+    main, *companions = files
+    same = {p for p in companions if p.is_file() and not p.is_symlink() and p.read_bytes() == files[p]}
+    for path in files:
+        if (path.exists() or path.is_symlink()) and not force and path not in same:
+            raise _fail(path, "already exists; pass force=True to overwrite it")
+    created = []
+    try:
+        for path in [*companions, main]:
+            if path in same:
+                continue
+            existed = path.exists() or path.is_symlink()
+            if path != main:
+                path.parent.mkdir(parents=True, exist_ok=True)
+            _write_atomic(path, files[path], force)
+            if not existed:
+                created.append(path)
+    except BaseException:
+        for path in created:
+            _remove(path)
+        raise
