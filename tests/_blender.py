@@ -128,8 +128,8 @@ def _add_uvs(mesh, verts: np.ndarray) -> None:
 
 
 def scene_state(bpy) -> dict[str, dict]:
-    """Per mesh object: its world matrix, parent name, materials, UV layer names, world rest and
-    world key positions (name → ``(V, 3)`` float64)."""
+    """Per mesh object: its world matrix, parent name, materials, UV layer names and their per-loop
+    values (name → ``(L, 2)``), world rest and world key positions (name → ``(V, 3)`` float64)."""
     out = {}
     for obj in bpy.context.scene.objects:
         if obj.type != "MESH":
@@ -149,8 +149,13 @@ def scene_state(bpy) -> dict[str, dict]:
             ref = mesh.shape_keys.reference_key.name
             rest = world(mesh.shape_keys.reference_key.data)
             keys = {kb.name: world(kb.data) for kb in mesh.shape_keys.key_blocks if kb.name != ref}
+        uv_values = {}
+        for layer in mesh.uv_layers:
+            flat = np.empty(2 * len(mesh.loops), np.float32)
+            layer.data.foreach_get("uv", flat)
+            uv_values[layer.name] = flat.reshape(-1, 2)
         out[obj.name] = dict(matrix=m, parent=obj.parent.name if obj.parent else None,
                              materials=[s.material.name for s in obj.material_slots if s.material],
-                             uvs=[layer.name for layer in mesh.uv_layers], rest=rest, keys=keys,
+                             uvs=[layer.name for layer in mesh.uv_layers], uv_values=uv_values, rest=rest, keys=keys,
                              smooth=bool(np.all([p.use_smooth for p in mesh.polygons])))
     return out

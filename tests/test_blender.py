@@ -6,7 +6,7 @@ not importable, except the test of the error that names the extra."""
 from __future__ import annotations
 
 import dataclasses
-import os
+import importlib.util
 import sys
 
 import numpy as np
@@ -15,19 +15,26 @@ from _blender import KEYS, build_head, scene_state
 
 from ctjax import RigError, deformation_transfer, load_rig, save_rig
 
-#: bpy is imported only in a process of its own: loaded beside JAX, its bundled libraries once
-#: aborted XLA's compiler in a *later* test of the same pytest worker ("Fatal Python error: Aborted"
-#: in backend_compile_and_load). ``.ci/run`` runs this file alone, with CTJAX_BLENDER_TESTS=1.
-OWN_PROCESS = os.environ.get("CTJAX_BLENDER_TESTS") == "1"
-try:
-    if not OWN_PROCESS:
-        raise ImportError
-    import bpy
-except ImportError:
-    bpy = None
+#: bpy beside JAX in one process is sound (a pytest worker of the suite runs this file among
+#: others): bpy's import maps about 300 regions and a scene round trip none more (measured), far
+#: from the map limit that once crashed a long-lived worker (see tests/conftest.py).
+HAVE_BPY = importlib.util.find_spec("bpy") is not None
+needs_bpy = pytest.mark.skipif(not HAVE_BPY, reason='needs bpy (pip install "ctjax[blender]")')
 
-needs_bpy = pytest.mark.skipif(bpy is None, reason="needs bpy (pip install \"ctjax[blender]\"), in a process of "
-                               "its own: CTJAX_BLENDER_TESTS=1 python -m pytest tests/test_blender.py")
+
+class _Bpy:
+    """The ``bpy`` module, imported on first use (so that only the worker that runs these tests
+    loads Blender); a bpy that is installed but cannot be imported skips the test, saying why."""
+
+    def __getattr__(self, name):
+        try:
+            import bpy as module
+        except ImportError as e:  # e.g. its own requirements missing
+            pytest.skip(f"bpy is installed but its import fails: {e}")
+        return getattr(module, name)
+
+
+bpy = _Bpy()
 
 #: World positions pass through Blender's float32 (and, for FBX, its axis conversion): measured at most
 #: 1.2e-7 on this head (coordinates up to ~2.5); 10x that.
@@ -98,6 +105,8 @@ def test_blender_scene_round_trip(tmp_path, kind, variant, dt=False):
         np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
         assert (obj["parent"], obj["materials"], obj["uvs"], obj["smooth"]) == \
             (was["parent"], was["materials"], was["uvs"], was["smooth"])
+        for layer, uv in was["uv_values"].items():
+            np.testing.assert_array_equal(obj["uv_values"][layer], uv)  # the mesh itself is kept
         assert sorted(obj["keys"]) == sorted(was["keys"])  # lashes still without jawOpen
         np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
     _assert_rig_is_scene(out, after)
@@ -209,12 +218,10 @@ def test_blender_gltf_round_trip(tmp_path, variant, dt=False):
         np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
         assert (obj["parent"], obj["materials"], obj["uvs"], obj["smooth"]) == \
             (was["parent"], was["materials"], was["uvs"], was["smooth"])
-        extra = set(obj["keys"]) - set(was["keys"])
-        # lashes still without jawOpen; after a DT the glTF writer keeps a target whose offsets are
-        # solver noise (it drops only exact zeros), which must then be zero to float32 rounding.
-        assert set(was["keys"]) <= set(obj["keys"]) and (dt or not extra)
-        for key in extra:
-            np.testing.assert_allclose(obj["keys"][key], obj["rest"], atol=F32)
+        for layer, uv in was["uv_values"].items():  # the same split vertices and loops: exact
+            np.testing.assert_array_equal(obj["uv_values"][layer], uv)
+        # lashes still without jawOpen, also after a DT (whose offsets there are float noise, 8e-16)
+        assert sorted(obj["keys"]) == sorted(was["keys"])
         np.testing.assert_allclose(obj["rest"], was["rest"], atol=F32)
     _assert_scene_is_rig_split(out, after)
 
