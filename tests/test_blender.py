@@ -226,6 +226,49 @@ def test_blender_gltf_round_trip(tmp_path, variant, dt=False):
     _assert_scene_is_rig_split(out, after)
 
 
+def _textured(folder) -> None:
+    """Every material of the scene gets one image texture (``folder/skin.png``) on its base colour."""
+    img = bpy.data.images.new("skin", 8, 8)
+    img.pixels.foreach_set(np.linspace(0, 1, 8 * 8 * 4, dtype=np.float32))
+    img.filepath_raw, img.file_format = str(folder / "skin.png"), "PNG"
+    img.save()
+    for mat in bpy.data.materials:
+        mat.use_nodes = True
+        tex = mat.node_tree.nodes.new("ShaderNodeTexImage")
+        tex.image = img
+        mat.node_tree.links.new(tex.outputs["Color"], mat.node_tree.nodes["Principled BSDF"].inputs["Base Color"])
+
+
+@needs_bpy
+def test_blender_gltf_separate_written_into_another_folder(tmp_path):
+    """Blender's *glTF Separate* export (``.gltf`` + ``.bin`` + ``textures/``), written by ctjax into
+    another folder, re-imports in Blender as the same scene, its texture found."""
+    build_head(bpy, **VARIANTS["parented"])
+    _textured(tmp_path)
+    src = tmp_path / "head.gltf"
+    bpy.ops.export_scene.gltf(filepath=str(src), export_format="GLTF_SEPARATE", export_morph=True,
+                              export_texture_dir="textures")
+    before = _import_gltf(src)
+    pixels = np.array(bpy.data.images["skin"].pixels[:])
+    rig = load_rig(src)
+    out = _transfer(rig, dt=False)
+    (tmp_path / "out").mkdir()
+    dst = save_rig(out, tmp_path / "out" / "rough.gltf")
+    assert sorted(p.name for p in dst.parent.iterdir()) == ["rough.bin", "rough.gltf", "textures"]
+    after = _import_gltf(dst)
+    assert set(after) == set(before)
+    for name, obj in after.items():
+        was = before[name]
+        np.testing.assert_allclose(obj["matrix"], was["matrix"], atol=F32)
+        assert (obj["parent"], obj["materials"], sorted(obj["keys"])) == \
+            (was["parent"], was["materials"], sorted(was["keys"]))
+        for layer, uv in was["uv_values"].items():
+            np.testing.assert_array_equal(obj["uv_values"][layer], uv)
+    image = bpy.data.images["skin"]
+    assert tuple(image.size) == (8, 8) and np.array_equal(np.array(image.pixels[:]), pixels)  # the texture found
+    _assert_scene_is_rig_split(out, after)
+
+
 @needs_bpy
 @pytest.mark.slow  # one JAX compile of the DT (~5 s of CPU)
 def test_blender_dt_round_trips(tmp_path):

@@ -141,7 +141,7 @@ def test_file_built_with_the_usd_api(tmp_path):
     out = rig.with_shapes(rig.names, rig.rest + 1.5 * rig.deltas)  # a sculpt: every shape 1.5x
     dst = save_rig(out, tmp_path / "out.usdc")
     stage = Usd.Stage.Open(str(dst))
-    assert [e for e in _validation_errors(stage) if "SkelBinding" in e] == []
+    assert _validation_errors(stage) == []  # every usd-core validator, as for the input
     head = UsdGeom.Xform(stage.GetPrimAtPath("/Char/Head"))
     np.testing.assert_allclose(np.array(head.ComputeLocalToWorldTransform(Usd.TimeCode.Default())), m)
     assert UsdGeom.GetStageMetersPerUnit(stage) == 0.01
