@@ -791,3 +791,16 @@ def test_separate_gltf_never_overwrites_its_inputs_or_an_output(tmp_path):
     assert (tmp_path / "tex" / "skin_1.png").read_bytes() == b"another texture"
     save_rig(rig, tmp_path / "o.gltf", force=True)
     np.testing.assert_allclose(load_rig(tmp_path / "o.gltf").shapes, rig.shapes, atol=5e-7)
+
+
+def test_odd_image_uris_are_kept_as_they_are(tmp_path):
+    """Image URIs ctjax cannot resolve to a file (a NUL byte, a web address, a missing file) are
+    no error: written elsewhere, the first two stay as they were, a missing file is referenced."""
+    path = _textured_gltf(tmp_path)
+    doc = json.loads(path.read_text())
+    doc["images"] = [{"uri": "a%00b.png"}, {"uri": "https://example.com/t.png"}, {"uri": "gone.png"}]
+    path.write_text(json.dumps(doc))
+    (tmp_path / "out").mkdir()
+    save_rig(load_rig(path), tmp_path / "out" / "o.gltf")
+    images = json.loads((tmp_path / "out" / "o.gltf").read_text())["images"]
+    assert images == [{"uri": "a%00b.png"}, {"uri": "https://example.com/t.png"}, {"uri": "../src/gone.png"}]

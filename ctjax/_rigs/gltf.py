@@ -879,9 +879,9 @@ def _serialize(doc: dict, blob: bytearray, gltf: bool, bin_uri: str | None = Non
 
 
 def _file_uri(uri: Any) -> bool:
-    """A relative file URI (not ``data:``, not ``scheme://``, not absolute)."""
+    """A relative file URI (not ``data:``, not ``scheme://``, not absolute, no NUL byte)."""
     return isinstance(uri, str) and bool(uri) and not uri.startswith("data:") and "://" not in uri \
-        and not Path(unquote(uri)).is_absolute()
+        and "\0" not in unquote(uri) and not Path(unquote(uri)).is_absolute()
 
 
 def _input_files(layout: GltfLayout) -> set[Path]:
