@@ -12,6 +12,8 @@ import sys
 import numpy as np
 import pytest
 from _blender import key_offsets, sphere, torus
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ctjax import RigError, load_rig, save_rig
 from ctjax._rigs.rig import Rig
@@ -233,3 +235,43 @@ def test_without_usd_core_the_error_names_the_extra(tmp_path, monkeypatch):
     path.write_text("#usda 1.0\n")
     with pytest.raises(RigError, match=r'rig\.usda.*pip install "ctjax\[usd\]"'):
         load_rig(path)
+
+
+
+@pytest.fixture(scope="module")
+def usda_seed(tmp_path_factory):
+    """The fuzz seed: ctjax's .usda of the two-part rig (meshes, blend shapes, pointIndices)."""
+    return save_rig(_two_part_rig(), tmp_path_factory.mktemp("seed") / "seed.usda").read_text()
+
+
+@needs_usd
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.data())
+def test_fuzz_usda_gives_rig_or_one_line_error(tmp_path, usda_seed, data):
+    """Lines deleted, duplicated, cut short or swapped in a two-mesh blend-shape .usda: a rig (which
+    writes back and reads again) or a one-line RigError naming the file, never another exception."""
+    lines = usda_seed.splitlines()
+    for _ in range(data.draw(st.integers(1, 3))):
+        at = data.draw(st.integers(0, len(lines) - 1))
+        kind = data.draw(st.sampled_from(["drop", "repeat", "cut", "swap"]))
+        if kind == "drop":
+            del lines[at]
+        elif kind == "repeat":
+            lines.insert(at, lines[at])
+        elif kind == "cut":
+            lines[at] = lines[at][: data.draw(st.integers(0, len(lines[at])))]
+        else:
+            other = data.draw(st.integers(0, len(lines) - 1))
+            lines[at], lines[other] = lines[other], lines[at]
+        if not lines:
+            break
+    path = tmp_path / "fuzz.usda"
+    path.write_text("\n".join(lines))
+    try:
+        rig = load_rig(path)
+    except RigError as e:
+        assert str(e).startswith(f"{path}: ") and "\n" not in str(e), str(e)
+        return
+    sculpt = rig.rest + 1.5 * rig.deltas
+    out = save_rig(rig.with_shapes(rig.names, sculpt), tmp_path / "out.usda", force=True)
+    np.testing.assert_allclose(load_rig(out).shapes, sculpt, atol=F32 * 4)
