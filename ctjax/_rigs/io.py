@@ -23,7 +23,8 @@ A single ``.obj`` file (read and write)
 glTF 2.0 ``.glb`` / ``.gltf`` (read and write; :mod:`ctjax._rigs.gltf`)
     Multi-object scenes as exporters write them: one part per mesh with morph targets (or every
     mesh, in a file without any), node transforms applied, split vertices welded; a rig read from
-    glTF is written back into the same file with only its morph targets replaced. **Precision**:
+    glTF is written back into the same file with only its morph targets replaced (a ``.gltf`` with
+    its ``.bin`` and the textures it references beside it, never over an input). **Precision**:
     float32 storage, a round trip is exact to about 1e-6 relative to the coordinates' size.
 ``.npz`` (read and write)
     Arrays ``rest`` (V, 3), ``polygons`` (P, K) int padded with -1, ``triangles`` (T, 3) int
