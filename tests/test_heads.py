@@ -283,3 +283,23 @@ def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
     h = 1e-5
     fd = (float(loss(p0 + h * direction)) - float(loss(p0 - h * direction))) / (2 * h)
     assert abs(g - fd) <= 1e-10 * max(abs(fd), 1.0)  # measured 6e-12 relative
+
+
+@pytest.mark.slow  # compiles a fit and a CT solve: ~20 s on the shared 2-core box
+def test_unmapped_transfer_skips_a_solve_that_returns_its_input(lip_scene):
+    """``coefficients="none"`` (zero coefficients: identity mappings) returns the rough input without
+    the solve, on a mesh with a floating part; the solve with the same zero coefficients by hand gives
+    the same shapes and the same anchors (measured 1.6e-14 here, 1.8e-9 cm on the ICT head)."""
+    verts, tris, part, pose, rot, d = lip_scene
+    rough = np.stack([pose, verts + 0.5 * (pose - verts)])
+    fine = rough + 0.05 * (rough - verts)  # a mild exaggeration
+    model = ctjax.CharacterTransfer.fit(verts, tris, rough, fine, regions="single", method="paper")
+    inputs = np.stack([verts + 0.7 * (pose - verts), pose])
+    out, info = model.transfer(inputs, coefficients="none", return_info=True)
+    np.testing.assert_array_equal(out, inputs)  # no map, no gain: the input itself
+    zeros = np.zeros((model.n_regions, model.n_examples))
+    ref, ref_info = model.transfer(inputs, coefficients=zeros, solver="direct", return_info=True)
+    assert np.abs(out - ref).max() < 1e-10
+    np.testing.assert_array_equal(np.asarray(info.anchors), np.asarray(ref_info.anchors))
+    assert np.asarray(info.coefficients).shape == (2, model.n_regions, model.n_examples)
+    assert not np.asarray(info.coefficients).any() and not np.asarray(info.solve.result).any()

@@ -15,7 +15,7 @@ from jaxtyping import Array, Float, Int
 from .._base import validate as check
 from .._base.errors import InputError
 from .._base.precision import default_dtype, numpy_boundary
-from .._pipelines.ct import cached_topology, ct_apply, fit_basis
+from .._pipelines.ct import cached_topology, ct_apply, fit_basis, unmapped_apply
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._solve.system import PoissonSystem
@@ -302,10 +302,15 @@ class CharacterTransfer(eqx.Module):
         return self.transfer(jnp.asarray(rough_inputs), coefficients=coefficients, anchors=anchors,
                              anchor_weight=anchor_weight, solver=solver, blend=blend, return_info=True)
 
-    def _apply(self, x, coef, fixed, weight, solver, blend):
-        """The core on a ``(K, V, 3)`` batch: the derived arrays from the sources (traced or cached)."""
+    def _apply(self, x, coef, fixed, weight, solver, blend, unmapped=False):
+        """The core on a ``(K, V, 3)`` batch: the derived arrays from the sources (traced or cached).
+        ``unmapped``: the coefficients are ``"none"`` (zero), so the solve would return its input:
+        it is skipped (``ctjax._pipelines.ct.unmapped_apply``)."""
         system, basis, gain, dmap = self._derived()
         amp = functools.partial(_amplified, self.rest, gain=gain, dmap=dmap)
+        if unmapped:
+            return unmapped_apply(system, amp(x), fixed, jnp.asarray(weight, x.dtype), self.rest,
+                                  n_regions=self.n_regions, n_examples=self.n_examples)
         membership = jax.lax.stop_gradient(self.membership)  # from the integer regions: not differentiable
         return ct_apply(system, basis, self.rest, amp(self.rough_train), membership, self.regions, amp(x), coef, fixed,
                         jnp.asarray(weight, x.dtype), bounds=self.bounds, solver=resolve_solver(solver), blend=blend)
@@ -340,7 +345,8 @@ class CharacterTransfer(eqx.Module):
         if coef is not None:
             coef = self._coefficient_batch(jnp.asarray(coef, x.dtype), x.shape[0], jnp)
         fixed = None if anchors is None else _anchor_mask(anchors, n_v)
-        out, info = self._apply(x, coef, fixed, anchor_weight, solver, blend)
+        out, info = self._apply(x, coef, fixed, anchor_weight, solver, blend,
+                                unmapped=isinstance(coefficients, str) and coefficients == "none")
         return (out[0] if single else out), info
 
     @numpy_boundary
@@ -360,7 +366,8 @@ class CharacterTransfer(eqx.Module):
             coef = jnp.asarray(coef)
         fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
         weight = check.positive(anchor_weight, "anchor_weight")
-        out, info = self._apply(jnp.asarray(x), coef, fixed, weight, solver, blend)
+        out, info = self._apply(jnp.asarray(x), coef, fixed, weight, solver, blend,
+                                unmapped=isinstance(coefficients, str) and coefficients == "none")
         check_coefficients(info.coefficients_result, "transfer")
         check_solve(info.solve, "transfer")
         out = np.asarray(out)

@@ -88,6 +88,24 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
     return x, CTInfo(coefficients=coefficients, anchors=a > 0, solve=sinfo, coefficients_result=result)
 
 
+@functools.partial(jax.jit, static_argnames=("n_regions", "n_examples"))
+def unmapped_apply(system: PoissonSystem, inputs: Float[Array, "K V 3"], fixed_anchors: Bool[Array, " V"] | None,
+                   anchor_weight, rest: Float[Array, "V 3"], n_regions: int, n_examples: int):
+    """:func:`ct_apply` with every coefficient zero, without its solve: the blended mappings are then
+    the identity, the right-hand side is the inputs' own, ``b = L x_in``, and the anchored solve
+    ``(L + A) x = L x_in + A x_in`` returns the inputs exactly, whatever the anchors (a floating
+    component's gauge is held at the input too). Returns ``(inputs, CTInfo)`` with the info that
+    solve reports: zero coefficients, the anchors, converged with a zero residual. ``n_regions``
+    and ``n_examples`` are static (the coefficients' shape)."""
+    k = inputs.shape[0]
+    a = anchor_weights(inputs - rest, fixed_anchors, system.topology.orphans, anchor_weight)
+    zeros3 = jnp.zeros((k, 3), jnp.int32)
+    info = CTInfo(coefficients=jnp.zeros((k, n_regions, n_examples), inputs.dtype), anchors=a > 0,
+                  solve=SolveInfo(result=zeros3, steps=zeros3, residual=jnp.zeros((k, 3), inputs.dtype)),
+                  coefficients_result=jnp.zeros((k, n_regions), jnp.int32))
+    return inputs, info
+
+
 def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions, *, coefficients=None,
                        bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="auto", blend="slerp",
                        gain_shrink=None):
