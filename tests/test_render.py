@@ -95,3 +95,26 @@ def test_regions(rig, tmp_path):
     assert hues[3] > hues[0]
     with pytest.raises(ValueError):
         render_regions(tmp_path / "bad.png", rig.rest, rig.triangles, [np.zeros(3, int)])
+
+
+@pytest.mark.parametrize("n_methods, vmax", [(1, None), (2, None), (1, [1.0, 2.0])])
+def test_error_maps_colour_bar_label_inside_the_figure(rig, tmp_path, monkeypatch, n_methods, vmax):
+    """The colour bar's label (and its tick labels) end inside the figure, with one or two methods and
+    one scale per row (the one-method figure's label used to fall off its right edge)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from ctjax._base import render
+
+    figures = []
+    monkeypatch.setattr(render, "_save", lambda fig, path: figures.append(fig) or path)
+    truth = rig.shapes[:2]
+    render_error_maps(tmp_path / "e.png", rig.triangles, truth, {f"m{i}": rig.rest[None].repeat(2, 0)
+                                                                  for i in range(n_methods)}, vmax=vmax)
+    fig = figures[0]
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    width = fig.get_figwidth() * fig.dpi
+    bars = [ax for ax in fig.axes if ax.get_ylabel()]
+    assert bars
+    for ax in bars:
+        assert ax.yaxis.label.get_window_extent(renderer).x1 <= width
+        assert ax.get_tightbbox(renderer).x1 <= width

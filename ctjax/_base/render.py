@@ -169,8 +169,9 @@ def render_error_maps(
     fig = Figure(figsize=(panel_inches * ncol + 0.9 + 0.3 * per_row, panel_inches * aspect * k + 0.5 + head), dpi=dpi)
     fig.patch.set_facecolor(_BACKGROUND)
     top = 0.95 - head / fig.get_figheight()
+    right = 1.0 - (0.6 if per_row else 0.65) / fig.get_figwidth()  # room for the bar's ticks and label
     grid = fig.add_gridspec(k, ncol + 1, width_ratios=[1.0] * ncol + [0.06], wspace=0.04, hspace=0.12,
-                            left=0.06 if row_titles is not None else 0.01, right=0.90 if per_row else 0.93,
+                            left=0.06 if row_titles is not None else 0.01, right=right,
                             top=top, bottom=0.02)  # fmt: skip
     if title:
         fig.suptitle(title, fontsize=9, y=0.995)
