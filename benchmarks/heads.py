@@ -72,6 +72,69 @@ def rigidity(src_rest, src_poses, tgt_rest, out, labels, teeth):
     return src, tgt
 
 
+def true_attachment(h, out, ref, labels):
+    """DT's output with every floating component (no static vertex in the source's expression)
+    translated by the mean error of its attachment vertices: the part as the attachment rule would
+    place it on a face without DT's error there (an upper bound for the rule)."""
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._solve.parts import attachment
+
+    att = attachment(h["char"], cached_topology(h["tris"], len(h["char"])))
+    n = np.linalg.norm(h["deltas"], axis=-1)
+    static = n < 1e-6 * n.max(1, keepdims=True)  # as ctjax._solve.system.static_anchors
+    up = out.copy()
+    for a, comp in zip(att.a, att.comp):
+        a, comp = np.asarray(a), np.asarray(comp)
+        for c in np.unique(comp):
+            m = labels == c
+            free = ~static[:, m].any(1)
+            up[np.ix_(free, m)] += (ref[free][:, a[comp == c]] - out[free][:, a[comp == c]]).mean(1)[:, None]
+    return up
+
+
+def aggregate(out, ref, deltas, vertex_part, n_parts):
+    """``(P,)`` RMSE over all expressions / RMS source motion over all expressions, per part."""
+    e2 = ((out - ref) ** 2).sum(-1).mean(0)
+    m2 = (deltas**2).sum(-1).mean(0)
+    count = np.maximum(np.bincount(vertex_part, minlength=n_parts), 1)
+    err, mot = (np.sqrt(np.bincount(vertex_part, x, minlength=n_parts) / count) for x in (e2, m2))
+    return np.where(mot > 0, err / np.where(mot > 0, mot, 1.0), np.nan)
+
+
+def stages(model, inputs):
+    """Warm wall and CPU seconds of the paper's CT stages on a batch: the coefficients (normal
+    equations and box least squares), the blended right-hand side, the anchored vertex solve."""
+    import jax
+
+    from ctjax._pipelines.ct import blended_rhs
+    from ctjax._solve.solve import anchor_weights, solve
+    from ctjax._stages.coefficients import normal_equations, region_coefficients
+
+    system, basis, _, _ = model._derived()
+    x = jax.numpy.asarray(inputs)
+
+    def coef(x, membership, rest, rough_train):  # the model's arrays as arguments: not folded as constants
+        hh, g = normal_equations(membership, rest, rough_train, x)
+        return region_coefficients(hh, g, model.bounds)
+
+    def solved(rhs, x):
+        a = anchor_weights(x - model.rest, None, system.topology.orphans, 1.0)
+        return solve(system, a, rhs + a[..., None] * x, x, "direct")[0]
+
+    fns = {"coefficients": jax.jit(coef), "blended rhs": jax.jit(lambda c, x: blended_rhs(
+        system, basis, model.regions, c, x, model.blend)), "solve": jax.jit(solved)}
+    src = (x, model.membership, model.rest, model.rough_train)
+    c = jax.block_until_ready(fns["coefficients"](*src))
+    r = jax.block_until_ready(fns["blended rhs"](c, x))
+    args = {"coefficients": src, "blended rhs": (c, x), "solve": (r, x)}
+    out = {}
+    for name, fn in fns.items():
+        jax.block_until_ready(fn(*args[name]))  # compiled
+        _, wall, cpu = timed(lambda: jax.block_until_ready(fn(*args[name])))  # noqa: B023
+        out[name] = {"warm_s": wall, "warm_cpu_s": cpu}
+    return out
+
+
 def styled(h):
     """The styled head's 53 expressions: motion scaled by ``1 + 0.6 s(−y)`` (more towards the jaw),
     per component at its centroid for every component but the largest."""
@@ -109,9 +172,11 @@ def run(args):
                      "max_diff_to_direct_cm": float(np.abs(out - dt_out[idx]).max())}
     ratio, motion, err = ratios(dt_out, ref, deltas, vp, n_parts)
     res["ratio"], res["motion"], res["rmse"] = ratio.tolist(), motion.tolist(), err.tolist()
+    labels = np.asarray(cached_topology(tris, len(src)).components)
+    res["ratio_true_attachment"] = ratios(true_attachment(h, dt_out, ref, labels), ref, deltas, vp, n_parts)[0].tolist()
+    res["aggregate"] = aggregate(dt_out, ref, deltas, vp, n_parts).tolist()
     eyes = np.isin(vp, [h["parts"].index("eyeball_left"), h["parts"].index("eyeball_right")])
     res["eyeball_max_motion_cm"] = float(np.abs(dt_out[:, eyes] - tgt[eyes]).max())
-    labels = np.asarray(cached_topology(tris, len(src)).components)
     teeth = [c for c in np.unique(labels[vp == h["parts"].index("teeth")])]
     rs, rt = rigidity(src, poses, tgt, dt_out, labels, teeth)
     moving_tooth = np.array([[np.sqrt((deltas[k][labels == c] ** 2).sum(1).mean()) > MOVING for c in teeth]
@@ -129,30 +194,47 @@ def run(args):
         ct_out, wt, ct = timed(lambda: np.asarray(model.transfer(dt_out)))
         from ctjax._base.metrics import part_rmse
 
-        res["ct"] = {"fit_s": wf, "transfer_cold_s": wt0, "transfer_warm_s": wt, "transfer_warm_cpu_s": ct,
+        res["ct"] = {"method": "paper", "fit_s": wf, "transfer_cold_s": wt0, "transfer_warm_s": wt,
+                     "transfer_warm_cpu_s": ct,
                      "ms_per_shape": 1000 * wt / len(dt_out), "regions": int(model.n_regions),
                      "rmse_ct": part_rmse(ct_out, fine_all, vp, n_parts).tolist(),
                      "rmse_dt": part_rmse(dt_out, fine_all, vp, n_parts).tolist(), "train": list(TRAIN)}
         res["ct"]["eyeball_max_motion_cm"] = float(np.abs(ct_out[:, eyes] - tgt[eyes]).max())
+        res["ct"]["stages"] = stages(model, dt_out)
+        model, wf, cf = timed(lambda: ctjax.CharacterTransfer.fit(tgt, tris, dt_out[idx], fine_all[idx]))
+        ct_out, wt0, ct0 = timed(lambda: np.asarray(model.transfer(dt_out)))
+        ct_out, wt, ct = timed(lambda: np.asarray(model.transfer(dt_out)))
+        res["ct_default"] = {"method": model.method, "fit_s": wf, "transfer_cold_s": wt0, "transfer_warm_s": wt,
+                             "transfer_warm_cpu_s": ct, "ms_per_shape": 1000 * wt / len(dt_out),
+                             "rmse_ct": part_rmse(ct_out, fine_all, vp, n_parts).tolist()}
     res["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     if args.picture:
         picture(h, dt_out, ref, args.out)
     return res
 
 
-def picture(h, out, ref, folder):
+def picture(h, out, ref, folder, tilt_deg=12.0):
+    """The open mouth, cut away (``heads_mouth_open.png``): the mouth region (within 4 cm of the
+    upper-lip centre, vertex 0, in the front view) without the head and neck, and with the face cut
+    by a plane just in front of the front teeth (the lips, nose and chin in front of it left out, by
+    their rest positions), seen from the front and a little from below (``tilt_deg``): teeth, gums,
+    tongue and the mouth socket in place, DT coloured by its error beside ICT's own shape."""
     from ctjax._base.render import render_error_maps
 
-    """The mouth (within 4 cm of the upper-lip centre, vertex 0, in the front view), head and neck left
-    out: lips, teeth, gums and tongue."""
-    near = np.linalg.norm(h["char"][:, :2] - h["char"][0, :2], axis=1) < 4.0
-    keep = near & (h["vertex_part"] != h["parts"].index("head_and_neck"))
+    rest, vp, parts = h["char"], h["vertex_part"], h["parts"]
+    near = np.linalg.norm(rest[:, :2] - rest[0, :2], axis=1) < 4.0
+    front = rest[vp == parts.index("teeth"), 2].max() + 0.1  # the plane: 1 mm in front of the front teeth
+    keep = near & (vp != parts.index("head_and_neck")) & ~((vp == parts.index("face")) & (rest[:, 2] > front))
     tris = h["tris"][keep[h["tris"]].all(1)]
     used = np.unique(tris)
     tris = np.searchsorted(used, tris)  # the kept vertices only, so that the panels frame the mouth
     idx = [h["names"].index(n) for n in PICTURE] if len(out) == len(h["names"]) else list(range(len(out)))
-    render_error_maps(Path(folder) / "heads_mouth_open.png", tris, ref[idx][:, used], {"DT": out[idx][:, used]},
-                      row_titles=list(PICTURE))
+    a = np.deg2rad(tilt_deg)  # about x: the camera a little below the mouth, looking up into it
+    rot = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    view = lambda x: x[:, used] @ rot.T  # noqa: E731  (a rotation: the errors are unchanged)
+    return render_error_maps(Path(folder) / "heads_mouth_open.png", tris, view(ref[idx]), {"DT": view(out[idx])},
+                             row_titles=list(PICTURE), title="the mouth cut away in front of the teeth, seen from "
+                             "slightly below", bar_label="vertex error (cm)")
 
 
 def table(res) -> str:
@@ -162,16 +244,20 @@ def table(res) -> str:
     lines = [f"ICT head: {res['vertices']} vertices, {res['triangles']} triangles, {len(parts)} parts; DT of "
              f"{len(names)} expressions onto the character (identity modes {sorted(W_ID)}).", "",
              "| part | expressions moving | median ratio | max ratio | face's median (same) | median / face's "
-             "| expressions > 2x face's |", "|---|---:|---:|---:|---:|---:|---:|"]
+             "| expressions > 2x face's | same, true attachment | all expressions: ratio | / face's |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    true_att, agg = np.array(res["ratio_true_attachment"], dtype=float), np.array(res["aggregate"], dtype=float)
+    f_agg = agg[parts.index("face")]
     for p, name in enumerate(parts):
         m = np.isfinite(ratio[:, p])
         if not m.any():
-            lines.append(f"| {name} | 0 | — | — | — | — | — |")
+            lines.append(f"| {name} | 0 | — | — | — | — | — | — | — | — |")
             continue
         med, fmed = np.median(ratio[m, p]), np.median(face[m])
         over = int(np.sum(ratio[m, p] > 2 * face[m]))
+        over_t = int(np.sum(true_att[m, p] > 2 * face[m]))
         lines.append(f"| {name} | {m.sum()} | {med:.4f} | {ratio[m, p].max():.4f} | {fmed:.4f} | {med / fmed:.2f} "
-                     f"| {over} |")
+                     f"| {over} | {over_t} | {agg[p]:.4f} | {agg[p] / f_agg:.2f} |")
     d, c = res["direct"], res.get("cg")
     r = res["teeth_rigidity"]
     lines += ["", f"Eyeballs: largest motion {res['eyeball_max_motion_cm']:.2e} cm. Teeth (Procrustes residual / tooth "
@@ -183,16 +269,23 @@ def table(res) -> str:
         lines.append(f"| DT {len(c['poses'])}, cg | {c['cold_s']:.1f} | — | — |")
     if "ct" in res:
         t = res["ct"]
-        lines.append(f"| CT transfer 53 ({t['regions']} regions) | {t['transfer_cold_s']:.1f} | "
+        lines.append(f"| CT transfer 53, method='paper' ({t['regions']} regions) | {t['transfer_cold_s']:.1f} | "
                      f"{t['transfer_warm_s']:.1f} | {t['transfer_warm_cpu_s']:.1f} |")
+        for stage, v in t["stages"].items():
+            lines.append(f"| — its {stage} | — | {v['warm_s']:.2f} | {v['warm_cpu_s']:.2f} |")
+        u = res["ct_default"]
+        lines.append(f"| CT transfer 53, method={u['method']!r} (the default) | {u['transfer_cold_s']:.1f} | "
+                     f"{u['transfer_warm_s']:.2f} | {u['transfer_warm_cpu_s']:.2f} |")
         cg = f"CG − direct: {c['max_diff_to_direct_cm']:.1e} cm. " if c else ""
-        lines += ["", f"CT fit {t['fit_s']:.1f} s; transfer {t['ms_per_shape']:.0f} ms per blendshape (warm). "
+        lines += ["", f"CT fit {t['fit_s']:.1f} s ('paper'), {u['fit_s']:.1f} s ({u['method']!r}); transfer "
+                  f"{t['ms_per_shape']:.0f} ms ('paper'), {u['ms_per_shape']:.1f} ms ({u['method']!r}) per blendshape "
+                  "(warm, wall). "
                   f"{cg}Peak RSS {res['peak_rss_gb']:.2f} GB (after DT: {res['peak_rss_gb_after_dt']:.2f}).", "",
                   f"CT against the styled head (5 pairs: {', '.join(t['train'])}), RMSE (cm) per part, mean over the "
-                  "53 expressions:", "", "| part | DT | CT |", "|---|---:|---:|"]
+                  "53 expressions:", "", f"| part | DT | CT 'paper' | CT {u['method']!r} |", "|---|---:|---:|---:|"]
         for p, name in enumerate(parts):
             lines.append(f"| {name} | {np.mean(np.array(t['rmse_dt'])[:, p]):.4f} | "
-                         f"{np.mean(np.array(t['rmse_ct'])[:, p]):.4f} |")
+                         f"{np.mean(np.array(t['rmse_ct'])[:, p]):.4f} | {np.mean(np.array(u['rmse_ct'])[:, p]):.4f} |")
     return "\n".join(lines) + "\n"
 
 
