@@ -7,9 +7,14 @@ expressions do not depend on identity). Per part and expression the RMSE against
 the part's RMS source motion; a part counts as moving in an expression when that motion is above
 ``MOVING`` cm.
 
+Also per part: the same ratio with every floating part placed by the reference's motion of its
+attachment vertices (an upper bound for the attachment rule), and the RMSE over all expressions /
+the RMS motion over all expressions.
+
 CT: a styled head made from the reference (each vertex's expression motion scaled by a gain that
 grows towards the jaw; a component's gain is its centroid's, so parts stay nearly rigid), 5
-training pairs, fitted on the DT outputs and transferring all 53.
+training pairs, fitted on the DT outputs and transferring all 53, with ``method="paper"`` (and the
+warm time of each of its stages) and with the default method.
 
     python benchmarks/heads.py [--out DIR] [--save] [--picture] [--cg] [--no-ct]
 
