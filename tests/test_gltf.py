@@ -308,10 +308,22 @@ def _glb_parts(path: Path) -> tuple[dict, bytes]:
 
 
 def _decode(doc: dict, blob: bytes, index: int) -> np.ndarray:
+    """A float VEC3 accessor's values, dense or sparse (zeros plus the sparse rows)."""
     acc = doc["accessors"][index]
-    bv = doc["bufferViews"][acc["bufferView"]]
-    start = bv.get("byteOffset", 0) + acc.get("byteOffset", 0)
-    return np.frombuffer(blob, "<f4", acc["count"] * 3, start).reshape(-1, 3)
+
+    def at(view: int, offset: int, dtype: str, count: int) -> np.ndarray:
+        return np.frombuffer(blob, dtype, count, doc["bufferViews"][view].get("byteOffset", 0) + offset)
+
+    out = np.zeros((acc["count"], 3), np.float32)
+    if "bufferView" in acc:
+        out[:] = at(acc["bufferView"], acc.get("byteOffset", 0), "<f4", acc["count"] * 3).reshape(-1, 3)
+    if "sparse" in acc:
+        sp = acc["sparse"]
+        dtype = {5121: "<u1", 5123: "<u2", 5125: "<u4"}[sp["indices"]["componentType"]]
+        rows = at(sp["indices"]["bufferView"], sp["indices"].get("byteOffset", 0), dtype, sp["count"])
+        out[rows] = at(sp["values"]["bufferView"], sp["values"].get("byteOffset", 0), "<f4", sp["count"] * 3
+                       ).reshape(-1, 3)
+    return out
 
 
 def _moved(rig, scale=0.05, seed=6):
@@ -375,6 +387,70 @@ def test_write_back_adds_a_shape_only_where_it_moves(tmp_path):
     assert bin_out[:len(bin_in)] != bin_in and len(bin_out) > len(bin_in)
     back = load_rig(tmp_path / "out.glb")
     np.testing.assert_allclose(back.shapes, moved, atol=5e-7)
+
+
+def _face_and_eye(tmp_path: Path) -> Path:
+    """A 'face' (12 x 12 grid) whose targets a, b each move 10 vertices, stored sparsely as Blender's
+    exporter does, and an 'eye' (3 x 3) with a dense target a that moves 3 of its vertices."""
+    s = Scene()
+    fv, ft = grid(12, 4)
+    ev, et = grid(3, 5)
+    fd = np.zeros((2, len(fv), 3))
+    fd[0, 10:20] = 0.3
+    fd[1, 100:110] = -0.2
+    ed = np.zeros((1, len(ev), 3))
+    ed[0, [2, 5, 8]] = [0.0, 0.1, 0.0]
+    s.node(name="face", mesh=s.mesh([s.prim(fv, ft, fd, sparse=True)], ["a", "b"]))
+    s.node(name="eye", mesh=s.mesh([s.prim(ev + [0, 0, 1], et, ed)], ["a"]), translation=[0.0, 0.0, 0.5])
+    return s.save(tmp_path / "face.glb")
+
+
+def test_write_back_writes_exact_zeros_where_a_part_does_not_move(tmp_path):
+    """Offsets of float-rounding size (what a solve leaves where a part does not move) are written as
+    exact zeros: no new target for them, sparse targets (the input's convention) stay sparse with
+    only the moving vertices, dense ones get zeros in place; an offset above the tolerance is kept."""
+    path = _face_and_eye(tmp_path)
+    rig = load_rig(path)
+    size = np.linalg.norm(np.ptp(rig.rest, axis=0))
+    moved = rig.shapes + np.random.default_rng(3).uniform(-1e-13, 1e-13, rig.shapes.shape) * size  # a DT: 8e-16
+    face = rig.part_vertices("face")
+    moved[1, face[0]] += [1e-6 * size, 0.0, 0.0]  # 10x STILL_TOLERANCE: a real (tiny) motion, kept
+    save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.glb")
+    doc_in, bin_in = _glb_parts(path)
+    doc, blob = _glb_parts(tmp_path / "out.glb")
+    assert [m["extras"]["targetNames"] for m in doc["meshes"]] == [["a", "b"], ["a"]]  # no b on the eye
+    assert len(doc["meshes"][1]["primitives"][0]["targets"]) == 1
+    for mesh_in, mesh in zip(doc_in["meshes"], doc["meshes"]):
+        for j, (t_in, t) in enumerate(zip(mesh_in["primitives"][0]["targets"], mesh["primitives"][0]["targets"])):
+            was, got = _decode(doc_in, bin_in, t_in["POSITION"]), _decode(doc, blob, t["POSITION"])
+            moving = was.any(axis=1)
+            moving[0] |= mesh is doc["meshes"][0] and j == 1
+            assert np.all(got[~moving] == 0.0) and np.all(got[moving] != 0.0)  # exact zeros, not 1e-13
+            acc = doc["accessors"][t["POSITION"]]
+            if "sparse" in doc_in["accessors"][t_in["POSITION"]]:
+                assert "bufferView" not in acc and acc["sparse"]["count"] == moving.sum()  # only those rows
+            else:
+                assert t["POSITION"] == t_in["POSITION"] and "sparse" not in acc  # in place
+    back = load_rig(tmp_path / "out.glb")
+    np.testing.assert_allclose(back.shapes, moved, atol=5e-7)  # float32 round trip: measured 3e-8
+    assert back.deltas[1, face[0], 0] == pytest.approx(1e-6 * size, rel=1e-5)  # float32: measured 6e-7
+
+
+def test_sparse_target_of_a_still_part_is_one_stored_zero(tmp_path):
+    """A part that keeps a target which no longer moves it gets Blender's exporter's form of an
+    all-zero target: a sparse accessor with one zero row; it reads back as zeros."""
+    path = _face_and_eye(tmp_path)
+    rig = load_rig(path)
+    shapes = rig.shapes.copy()
+    face = rig.part_vertices("face")
+    shapes[rig.index("b"), face] = rig.rest[face]
+    save_rig(rig.with_shapes(rig.names, shapes), tmp_path / "out.glb")
+    doc, blob = _glb_parts(tmp_path / "out.glb")
+    index = doc["meshes"][0]["primitives"][0]["targets"][1]["POSITION"]
+    acc = doc["accessors"][index]
+    assert acc["sparse"]["count"] == 1 and acc["min"] == acc["max"] == [0.0, 0.0, 0.0]
+    assert np.all(_decode(doc, blob, index) == 0.0)
+    np.testing.assert_allclose(load_rig(tmp_path / "out.glb").shapes, shapes, atol=5e-7)
 
 
 def test_write_back_new_names_onto_a_character_without_targets(tmp_path):
@@ -609,3 +685,122 @@ def test_gltf_with_external_buffers_written_back_as_one_glb_buffer(tmp_path):
     np.testing.assert_allclose(load_rig(tmp_path / "out.glb").shapes, moved, atol=5e-7)
     save_rig(rig.with_shapes(rig.names, moved), tmp_path / "out.gltf")  # embedded .gltf
     np.testing.assert_allclose(load_rig(tmp_path / "out.gltf").shapes, moved, atol=5e-7)
+
+
+def _textured_gltf(tmp_path: Path) -> Path:
+    """``src/scene.gltf`` (JSON) + ``src/scene.bin`` + textures in ``src/tex/`` by relative URIs,
+    as exporters write a "glTF Separate" scene: the two-object scene with a textured material."""
+    from PIL import Image
+
+    glb, _ = two_object_scene(tmp_path, normals=True)
+    doc, blob = _glb_parts(glb)
+    src = tmp_path / "src"
+    (src / "tex").mkdir(parents=True)
+    Image.new("RGB", (4, 4), (200, 120, 90)).save(src / "tex" / "skin_1.png")
+    Image.new("RGB", (2, 2), (250, 250, 250)).save(src / "tex" / "eye white.png")
+    blob = bytearray(blob)
+    for mesh in doc["meshes"]:  # UVs: the texture's coordinates
+        for prim in mesh["primitives"]:
+            count = doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+            uv = np.random.default_rng(count).uniform(size=(count, 2)).astype("<f4")
+            blob.extend(b"\0" * (-len(blob) % 4))
+            doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": uv.nbytes})
+            blob.extend(uv.tobytes())
+            doc["accessors"].append({"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126,
+                                     "count": count, "type": "VEC2"})
+            prim["attributes"]["TEXCOORD_0"] = len(doc["accessors"]) - 1
+            prim["material"] = 0
+    doc["buffers"] = [{"uri": "scene.bin", "byteLength": len(blob)}]
+    doc["images"] = [{"uri": "tex/skin_1.png"}, {"uri": "tex/eye%20white.png"}]  # (URIs are %-quoted)
+    doc["textures"] = [{"source": 0}]
+    doc["materials"] = [{"name": "skin", "pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
+    (src / "scene.bin").write_bytes(blob)
+    (src / "scene.gltf").write_text(json.dumps(doc))
+    return src / "scene.gltf"
+
+
+def _inputs(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_separate_gltf_written_elsewhere_keeps_its_bin_and_texture_valid(tmp_path):
+    """A .gltf with an external .bin and textures: written into another folder, the output is
+    ``result.gltf`` + ``result.bin`` there and the textures copied under the same relative URIs, so
+    that a third-party reader (trimesh) resolves the buffer, the texture and the UVs; the inputs
+    are untouched."""
+    import trimesh
+
+    path = _textured_gltf(tmp_path)
+    before, doc_in = _inputs(path.parent), json.loads(path.read_text())
+    rig = load_rig(path)
+    moved = _moved(rig)
+    out = tmp_path / "out" / "deeper"
+    out.mkdir(parents=True)
+    save_rig(rig.with_shapes(rig.names, moved), out / "result.gltf")
+    written = sorted(str(p.relative_to(out)) for p in out.rglob("*"))
+    assert written == ["result.bin", "result.gltf", "tex", "tex/eye white.png", "tex/skin_1.png"]  # no temp files
+    doc = json.loads((out / "result.gltf").read_text())
+    assert doc["buffers"] == [{"uri": "result.bin", "byteLength": (out / "result.bin").stat().st_size}]
+    assert doc["images"] == doc_in["images"]
+    assert all((out / "tex" / n).read_bytes() == before[f"tex/{n}"] for n in ("skin_1.png", "eye white.png"))
+    assert _inputs(path.parent) == before
+    back = load_rig(out / "result.gltf")
+    assert back.parts == rig.parts and back.names == rig.names
+    np.testing.assert_allclose(back.shapes, moved, atol=5e-7)  # float32 round trip: measured 3e-8
+    scene = trimesh.load(out / "result.gltf", force="scene")
+    geoms = list(scene.geometry.values())
+    assert len(geoms) == 3 and all(g.visual.material.baseColorTexture.size == (4, 4) for g in geoms)  # 3 primitives
+    uvs = [g.visual.uv for g in trimesh.load(path, force="scene").geometry.values()]
+    assert all(np.array_equal(g.visual.uv, uv) for g, uv in zip(geoms, uvs))  # the UVs kept
+    # Into the input's own folder under another name: the image URI stays as it was.
+    save_rig(rig.with_shapes(rig.names, moved), path.with_name("edited.gltf"))
+    assert json.loads(path.with_name("edited.gltf").read_text())["images"] == doc_in["images"]
+    # As .glb into the same folder: the buffer goes into the GLB; the textures there already match.
+    save_rig(rig.with_shapes(rig.names, moved), out / "result.glb")
+    assert _glb_parts(out / "result.glb")[0]["images"] == doc_in["images"]
+    # A texture outside the input's folder is referenced from the output's folder, not copied.
+    doc_in["images"][1]["uri"] = "../shared%20tex/eye.png"
+    (tmp_path / "shared tex").mkdir()
+    (tmp_path / "shared tex" / "eye.png").write_bytes(before["tex/eye white.png"])
+    path.write_text(json.dumps(doc_in))
+    save_rig(load_rig(path), out / "other.gltf")
+    assert json.loads((out / "other.gltf").read_text())["images"][1] == {"uri": "../../shared%20tex/eye.png"}
+
+
+def test_separate_gltf_never_overwrites_its_inputs_or_an_output(tmp_path):
+    path = _textured_gltf(tmp_path)
+    before = _inputs(path.parent)
+    rig = load_rig(path)
+    # out.gltf beside the input whose buffer is scene.bin: fine; scene.gltf itself with force: the
+    # companion scene.bin is the input's buffer, refused (force or not), nothing written.
+    for force in (False, True):
+        with pytest.raises(RigError, match=r"scene\.gltf: its scene\.bin would overwrite a file of the input"):
+            save_rig(rig, path, force=force)
+    assert _inputs(path.parent) == before
+    (tmp_path / "o.bin").write_bytes(b"someone else's")
+    with pytest.raises(RigError, match=r"o\.bin: already exists"):
+        save_rig(rig, tmp_path / "o.gltf")
+    assert not (tmp_path / "o.gltf").exists() and (tmp_path / "o.bin").read_bytes() == b"someone else's"
+    assert not (tmp_path / "tex").exists()  # nothing written: the textures neither
+    (tmp_path / "o.bin").unlink()
+    (tmp_path / "tex").mkdir()
+    (tmp_path / "tex" / "skin_1.png").write_bytes(b"another texture")
+    with pytest.raises(RigError, match=r"skin_1\.png: already exists"):
+        save_rig(rig, tmp_path / "o.gltf")
+    assert not (tmp_path / "o.gltf").exists() and not (tmp_path / "o.bin").exists()
+    assert (tmp_path / "tex" / "skin_1.png").read_bytes() == b"another texture"
+    save_rig(rig, tmp_path / "o.gltf", force=True)
+    np.testing.assert_allclose(load_rig(tmp_path / "o.gltf").shapes, rig.shapes, atol=5e-7)
+
+
+def test_odd_image_uris_are_kept_as_they_are(tmp_path):
+    """Image URIs ctjax cannot resolve to a file (a NUL byte, a web address, a missing file) are
+    no error: written elsewhere, the first two stay as they were, a missing file is referenced."""
+    path = _textured_gltf(tmp_path)
+    doc = json.loads(path.read_text())
+    doc["images"] = [{"uri": "a%00b.png"}, {"uri": "https://example.com/t.png"}, {"uri": "gone.png"}]
+    path.write_text(json.dumps(doc))
+    (tmp_path / "out").mkdir()
+    save_rig(load_rig(path), tmp_path / "out" / "o.gltf")
+    images = json.loads((tmp_path / "out" / "o.gltf").read_text())["images"]
+    assert images == [{"uri": "a%00b.png"}, {"uri": "https://example.com/t.png"}, {"uri": "../src/gone.png"}]
