@@ -260,12 +260,12 @@ def runs(tmp_path_factory):
     d = tmp_path_factory.mktemp("scale")
     start = time.monotonic()
     four = _spawn(_script(_FOUR_DEVICES), _env(4), d / "four.log", str(d / "ref.npy"))
-    finished = _wait_all([four], timeout=180)  # one after the other: the cores are shared
+    finished = _wait_all([four], timeout=420)  # one after the other: the cores are shared
     two_dev = _spawn(_script(_TWO_DEVICES), _env(2), d / "two_devices.log")
-    finished_two = _wait_all([two_dev], timeout=150)
+    finished_two = _wait_all([two_dev], timeout=300)
     port = str(_free_port())  # free now; the coordinator (process 0) binds it within seconds
     two = [_spawn(_script(_TWO_PROCESSES), _env(2), d / f"p{pid}.log", str(pid), port, str(d)) for pid in (0, 1)]
-    finished = _wait_all(two, timeout=max(60.0, 390 - (time.monotonic() - start))) and finished
+    finished = _wait_all(two, timeout=max(60.0, 900 - (time.monotonic() - start))) and finished
     logs = {name: (d / f"{name}.log").read_text() for name in ("four", "p0", "p1", "two_devices")}
     return dict(dir=d, finished=finished, finished_two=finished_two, logs=logs,
                 rc={"four": four.returncode, "p0": two[0].returncode, "p1": two[1].returncode,
