@@ -77,6 +77,11 @@ def _map(t, settings, fine=None):
                                          jnp.asarray(t.fine_train if fine is None else fine), adj, settings))
 
 
+def _map_fields(t, settings):
+    adj = S.vertex_adjacency(t.tris, len(t.rest))
+    return S.displacement_map(jnp.asarray(t.rest), jnp.asarray(t.rough_train), jnp.asarray(t.fine_train), adj, settings)
+
+
 def test_map_is_the_smoothed_per_vertex_ridge_regression(turn):
     rng = np.random.default_rng(1)
     fine = turn.fine_train + 0.01 * rng.normal(size=turn.fine_train.shape)
@@ -145,8 +150,8 @@ def test_fit_method_switch(turn):
     assert paper.method == "paper" and paper.displacement is None
     # held-out sub-models refit the map to the kept pairs, same settings
     sub = model.restricted([0, 2])
-    np.testing.assert_allclose(np.asarray(sub.displacement),
-                               _map(_kept(turn, [0, 2]), model.map_settings), atol=1e-12)
+    for got, want in zip(sub.displacement, _map_fields(_kept(turn, [0, 2]), model.map_settings)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-12)
     # one pair: nothing to hold out, the paper's method
     assert ctjax.CharacterTransfer.fit(turn.rest, turn.tris, turn.rough_train[:1], turn.fine_train[:1],
                                        regions="single").method == "paper"
@@ -154,3 +159,66 @@ def test_fit_method_switch(turn):
         ctjax.CharacterTransfer.fit(*args, method="best")
     with pytest.raises(ctjax.InputError, match="gain"):
         ctjax.CharacterTransfer.fit(*args, gain="learned")
+
+
+def test_coverage_against_numpy_and_its_limits():
+    rng = np.random.default_rng(3)
+    rest = rng.normal(size=(5, 3))
+    rr = np.einsum("mvi,mvj->vij", *(2 * [rng.normal(size=(2, 5, 3))]))
+    rr[4] = 0.0  # a vertex no pair moves
+    x = rest + rng.normal(size=(3, 5, 3))
+    x[0, 1] = rest[1]  # an input that leaves vertex 1 alone
+    got = np.asarray(S.coverage(jnp.asarray(rest), jnp.asarray(x), jnp.asarray(rr)))
+    r = x - rest
+    want = np.einsum("kvi,vij,kvj->kv", r, rr, r) / np.maximum(np.sum(r * r, -1) * np.trace(rr, axis1=1, axis2=2),
+                                                              1e-300)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert np.all(got >= 0) and np.all(got <= 1 + 1e-12) and got[0, 1] == 0 and np.all(got[:, 4] == 0)
+    one = np.zeros((1, 3, 3))
+    one[0, 0, 0] = 2.0  # the pairs move the vertex along x only
+    assert float(S.coverage(jnp.zeros((1, 3)), jnp.asarray([[[0.3, 0, 0]]]), jnp.asarray(one))[0, 0]) == 1.0
+    assert float(S.coverage(jnp.zeros((1, 3)), jnp.asarray([[[0, 0.3, 0.1]]]), jnp.asarray(one))[0, 0]) == 0.0
+
+
+def test_gate_falls_back_to_the_safe_map_and_to_dt():
+    """On a patch whose pairs move only its left half, along x: an input moving the right half is
+    DT there exactly, an input moving along y (a motion no pair shows) gets the low map, and one
+    moving along x the high map."""
+    rest, tris = grid_mesh(7)
+    left = (rest[:, 0] < -0.05)[:, None]
+    rough = rest + left * np.array([[0.1, 0.0, 0.0]]) * np.array([1.0, 0.6])[:, None, None]
+    fine = rest + 1.5 * (rough - rest) + left * np.array([[0.0, 0.0, 0.02]]) * np.array([1.0, 0.6])[:, None, None]
+    adj = S.vertex_adjacency(tris, len(rest))
+    settings = S.GatedSettings(S.MapSettings(0, 1.0, 3.0), S.MapSettings(0, 0.1, 0.03), threshold=0.5)
+    gm = S.displacement_map(*(jnp.asarray(a) for a in (rest, rough, fine)), adj, settings)
+    low = lambda x: np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(x), gm.low))  # noqa: E731
+    high = lambda x: np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(x), gm.high))  # noqa: E731
+    gated = lambda x: np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(x), gm))  # noqa: E731
+    assert np.abs(high(rough[:1]) - low(rough[:1])).max() > 1e-3  # the two maps differ where the pairs move
+    right = rest + (rest[:, 0] > 0.05)[:, None] * np.array([0.05, 0.03, 0.0])
+    np.testing.assert_allclose(gated(right), right, atol=1e-15)  # no pair moves there: DT
+    along_y = rest + left * np.array([0.0, 0.04, 0.0])
+    np.testing.assert_allclose(gated(along_y), low(along_y), atol=1e-15)
+    along_x = rest + left * np.array([0.07, 0.0, 0.0])
+    np.testing.assert_allclose(gated(along_x), high(along_x), atol=1e-15)
+    # an infinite threshold is the low map everywhere
+    np.testing.assert_allclose(np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(along_x),
+                                                      gm._replace(threshold=jnp.inf))), low(along_x), atol=0)
+
+
+def test_motion_loss_reference():
+    e, d = jnp.asarray([0.5, 2.0, 1.0]), jnp.asarray([1.0, 1.0, 2.0])
+    assert float(S.motion_loss(e, d, 10.0)) == pytest.approx((3.5 + 10.0 * 1.0) / 4.0, rel=1e-14)
+
+
+def test_learn_gated_map_combines_the_two_choices(turn):
+    kw = dict(seeds=(0,), local_per_fold=2)
+    settings, scores = S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, return_scores=True,
+                                         **kw)
+    assert settings.low == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="ratio", **kw)
+    assert settings.high == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="motion", **kw)
+    assert len(scores) == len(S.THRESHOLDS) * len(S.FIELD_PASSES)
+    best = min(scores, key=lambda s: s[0])
+    assert (settings.threshold, settings.field_passes) == best[1:]
+    with pytest.raises(ctjax.InputError, match="loss"):
+        S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="l2")

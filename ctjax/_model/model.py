@@ -41,7 +41,7 @@ class CharacterTransfer(eqx.Module):
 
     What derives from them, :attr:`system` (the vertex-solve matrix of ``rest``), :attr:`basis` (the
     decomposed mappings of the pairs), :attr:`gain` ``(V,)`` or ``None`` and :attr:`displacement`
-    ``(V, 3, 3)`` or ``None`` (the displacement map of ``ctjax._research.style``), is recomputed from the
+    (a gated pair of ``(V, 3, 3)`` maps of ``ctjax._research.style``, or ``None``), is recomputed from the
     sources wherever they are traced (``jax.grad``/``jit``/``vmap`` of the model), so gradients with
     respect to every field are true; on concrete arrays it is computed once and cached.
     """
@@ -59,7 +59,7 @@ class CharacterTransfer(eqx.Module):
     names: tuple | None = eqx.field(static=True, default=None)
     estimator: object = None  # a learned ctjax._research.learn.Estimator, or None (see learn_estimator)
     gain_shrink: float | None = eqx.field(static=True, default=None)  # the amplitude's shrink k, or None (the paper)
-    map_settings: object = eqx.field(static=True, default=None)  # method="ctjax": the map's MapSettings, else None
+    map_settings: object = eqx.field(static=True, default=None)  # method="ctjax": the map's GatedSettings, else None
     adjacency: tuple | None = None  # method="ctjax": the one-ring (senders, receivers, 1 / size), from the triangles
     method: str = eqx.field(static=True, default="paper")  # "paper" or "ctjax" (see fit)
 
@@ -92,8 +92,9 @@ class CharacterTransfer(eqx.Module):
         return self._derived()[2]
 
     @property
-    def displacement(self) -> Float[Array, "V 3 3"] | None:
-        """``method="ctjax"``: the character's displacement map (``ctjax._research.style``), else ``None`` (derived)."""
+    def displacement(self):
+        """``method="ctjax"``: the character's displacement map (``ctjax._research.style``: a gated
+        pair of ``(V, 3, 3)`` maps, :class:`~ctjax._research.style.GatedMap`), else ``None`` (derived)."""
         return self._derived()[3]
 
     def _derived(self) -> tuple[PoissonSystem, MappingBasis, Array | None, Array | None]:
@@ -416,10 +417,10 @@ def _check_method(method, gain, gain_options, n_pairs: int) -> str:
 
 def _map_settings(rest, rough, fine, tris):
     """``method="ctjax"``: the displacement map's settings learned from the pairs, and the one-ring."""
-    from .._research.style import learn_map, vertex_adjacency
+    from .._research.style import learn_gated_map, vertex_adjacency
 
     senders, receivers, weight = vertex_adjacency(tris, rest.shape[0])
-    settings = learn_map(rest, rough, fine, tris)
+    settings = learn_gated_map(rest, rough, fine, tris)
     return settings, (jnp.asarray(senders), jnp.asarray(receivers), jnp.asarray(weight, rest.dtype))
 
 

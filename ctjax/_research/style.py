@@ -39,7 +39,8 @@ from .._base.errors import InputError
 from .._linalg.mat3 import inv3
 from .learn import held_out_data, task_loss
 
-__all__ = ["MapSettings", "apply_map", "displacement_map", "learn_map", "map_statistics", "vertex_adjacency"]
+__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_gated_map",
+           "learn_map", "map_statistics", "motion_loss", "vertex_adjacency"]
 
 
 class MapSettings(NamedTuple):
@@ -130,42 +131,97 @@ def _rmse(pred, truth):
     return jnp.sqrt(jnp.mean(jnp.sum((pred - truth) ** 2, -1), -1))
 
 
+class GatedSettings(NamedTuple):
+    """A gated pair of maps: ``low`` (chosen for safety) and ``high`` (chosen for accuracy), the
+    ``high`` one used at a vertex only where the input moves it in a direction the training pairs
+    move it in (coverage above ``threshold``, ramping over ``width``). See :func:`apply_map`. Both
+    maps are then smoothed over ``field_passes`` one-ring averages (of the 3×3 fields)."""
+
+    low: MapSettings
+    high: MapSettings
+    threshold: float
+    width: float = 0.2
+    field_passes: int = 0
+
+
+class GatedMap(NamedTuple):
+    """The arrays of a :class:`GatedSettings` map: ``low``, ``high`` ``(V, 3, 3)`` and ``rr`` ``(V, 3, 3)``,
+    the smoothed ``Σ_m r_m r_mᵀ`` of the training pairs that measures coverage."""
+
+    low: Array
+    high: Array
+    rr: Array
+    threshold: Array
+    width: Array
+
+
+def coverage(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], rr: Float[Array, "V 3 3"]) -> Float[Array, "*K V"]:
+    """Per vertex, how much of the input's displacement ``r`` lies where the training pairs move it:
+    ``rᵀ RR r / (‖r‖² tr RR)`` in ``[0, 1]`` (1: along the only direction the pairs move the vertex
+    in; 0: a vertex no pair moves, or a motion orthogonal to theirs; 0 where ``r = 0``)."""
+    r = shapes - rest
+    num = jnp.einsum("...vi,vij,...vj->...v", r, rr, r)
+    den = jnp.sum(r * r, -1) * jnp.trace(rr, axis1=-2, axis2=-1)
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[Array, "*K V 3"]:
+    """``rest + A_v (shapes − rest)`` per vertex, ``a`` ``(V, 3, 3)``. With a :class:`GatedMap`:
+    ``rest + A_low r + c (A_high − A_low) r``, the gate ``c = clip((coverage − threshold) / width, 0, 1)``
+    per vertex and input (:func:`coverage`): where the pairs say nothing about the input's motion,
+    the safe map (which is the gain there, and the identity, DT, where no pair moves)."""
+    if not isinstance(a, GatedMap):
+        return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
+    r = shapes - rest
+    low = jnp.einsum("vij,...vj->...vi", a.low, r)
+    high = jnp.einsum("vij,...vj->...vi", a.high, r)
+    c = jnp.clip((coverage(rest, shapes, a.rr) - a.threshold) / a.width, 0.0, 1.0)
+    return rest + low + c[..., None] * (high - low)
+
+
+def _smoothed_rr(rest, rough, adjacency, passes: int) -> Float[Array, "V 3 3"]:
+    stats = map_statistics(rest, rough, rough, adjacency, passes)
+    return jnp.sum(stats, 0)[:, :9].reshape(-1, 3, 3)
+
+
+def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fine: Float[Array, "M V 3"],
+                     adjacency, settings):
+    """The character's displacement map ``(V, 3, 3)`` from M training pairs (``adjacency``:
+    :func:`vertex_adjacency`); a :class:`GatedMap` for :class:`GatedSettings`. Pairs whose fine shape
+    equals the rough one give the identity."""
+    if isinstance(settings, GatedSettings):
+        low, high = (_smooth(displacement_map(rest, rough, fine, adjacency, s).reshape(-1, 9), adjacency,
+                             int(settings.field_passes)).reshape(-1, 3, 3) for s in (settings.low, settings.high))
+        rr = _smoothed_rr(rest, rough, adjacency, int(settings.high.smoothing))
+        return GatedMap(low, high, rr, jnp.asarray(settings.threshold, rest.dtype),
+                        jnp.asarray(settings.width, rest.dtype))
+    stats = map_statistics(rest, rough, fine, adjacency, int(settings.smoothing))
+    return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
+
+
 @jax.jit
-def _fold_ratios(stats, s2, rest, x, y, dt, kappas, mus, gain_only) -> Float[Array, "C K"]:
-    """RMSE ratios to DT ``(C, K)`` of one fold's held-out inputs under every combination ``C`` of
-    settings (``gain_only``: the gain alone for that combination)."""
+def _fold_errors(stats, s2, rest, x, y, kappas, mus, gain_only) -> Float[Array, "C K"]:
+    """RMSE ``(C, K)`` of one fold's held-out inputs under every combination ``C`` of settings
+    (``gain_only``: the gain alone for that combination)."""
 
     def one(kappa, mu, only):
         mu = jnp.where(only, 1.0, mu)
         a = jnp.where(only, map_from_statistics(stats, s2, kappa, None), map_from_statistics(stats, s2, kappa, mu))
-        return _rmse(apply_map(rest, x, a), y) / dt
+        return _rmse(apply_map(rest, x, a), y)
 
     return jax.lax.map(lambda c: one(*c), (kappas, mus, gain_only))
 
 
-def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tuple(range(5)), local_per_fold: int = 6,
-              worse_weight: float = 30.0, return_scores: bool = False):
-    """Choose the :class:`MapSettings` from the training pairs only (never from test shapes).
+def motion_loss(err: Float[Array, " K"], dt: Float[Array, " K"], worse_weight: float) -> Float[Array, ""]:
+    """``Σ (e + worse_weight · max(e − d, 0)) / Σ d`` over inputs: the error summed over inputs (large
+    motions count more) relative to DT's, plus a hinge on doing worse than DT."""
+    return jnp.sum(err + worse_weight * jax.nn.relu(err - dt)) / jnp.sum(dt)
 
-    Every combination of ``grid`` (default :data:`GRID`) is scored on held-out training pairs: pair
-    ``h`` left out in turn, the map fitted to the others, and applied to the held-out inputs of
-    :func:`ctjax._research.learn.held_out_data` (``covered=False``: pair ``h`` at random strengths,
-    mixed with the others, and cut into ``local_per_fold`` local pieces; one draw per seed in
-    ``seeds``). The score is :func:`ctjax._research.learn.task_loss`: the mean ratio of the mapped
-    input's RMSE to the input's own (DT's), plus ``worse_weight`` times the hinge on doing worse than
-    DT. The lowest score wins (ties: the first in grid order). Needs two pairs or more.
 
-    Returns the settings, and with ``return_scores`` also a list of ``(score, mean ratio, settings)``
-    for every combination, best first.
-    """
-    rest = jnp.asarray(rest, jnp.float64)
-    rough = jnp.asarray(rough_train, jnp.float64)
-    fine = jnp.asarray(fine_train, jnp.float64)
+def _folds(rest, rough, fine, seeds, local_per_fold):
+    """The held-out folds ``(keep, inputs, targets, DT's RMSE)`` (inputs that move, see :func:`learn_map`)."""
     n_m = rough.shape[0]
-    if n_m < 2:
-        raise InputError("learn_map: needs at least two training pairs (each is held out in turn)")
-    grid = dict(GRID, **(grid or {}))
-    adjacency = vertex_adjacency(triangles, rest.shape[0])
     per_seed = [held_out_data(np.asarray(rest), np.asarray(rough), np.asarray(fine), local_per_fold=local_per_fold,
                               seed=s, covered=False) for s in seeds]
     folds = []
@@ -176,21 +232,107 @@ def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tupl
         dt = _rmse(x, y)
         ok = np.asarray(dt > 1e-12 * max(float(jnp.max(jnp.abs(x - rest))), 1e-300))
         if ok.any():
-            folds.append((keep, x[ok], y[ok], dt[ok], _training_s2(rest, rough[keep])))
+            folds.append((keep, x[ok], y[ok], dt[ok]))
     if not folds:
         raise InputError("learn_map: every fine training shape equals its rough shape: no style to learn")
+    return folds
+
+
+def _errors(rest, rough, fine, adjacency, folds, grid):
+    """``(settings, err)``: every combination of ``grid`` in grid order, and the held-out inputs' RMSE
+    under each ``(C, K)`` (the inputs of all ``folds`` in turn)."""
     combos = list(itertools.product(grid["gain_shrink"], grid["map_shrink"]))
     kappas = jnp.asarray([k for k, _ in combos], rest.dtype)
     mus = jnp.asarray([1.0 if m is None else m for _, m in combos], rest.dtype)
     gain_only = jnp.asarray([m is None for _, m in combos])
-    scores = []
+    settings, errs = [], []
     for passes in grid["smoothing"]:
         stats = map_statistics(rest, rough, fine, adjacency, int(passes))
-        ratios = jnp.concatenate([_fold_ratios(jnp.sum(stats[keep], 0), s2, rest, x, y, dt, kappas, mus, gain_only)
-                                  for keep, x, y, dt, s2 in folds], axis=1)  # (combos, inputs)
-        losses = jax.vmap(task_loss, in_axes=(0, None))(ratios, worse_weight)
-        for (kappa, mu), loss, r in zip(combos, np.asarray(losses), np.asarray(jnp.mean(ratios, 1))):
-            scores.append((float(loss), float(r), MapSettings(int(passes), kappa, mu)))
-    best = min(range(len(scores)), key=lambda i: scores[i][0])
-    order = sorted(range(len(scores)), key=lambda i: scores[i][0])
-    return (scores[best][2], [scores[i] for i in order]) if return_scores else scores[best][2]
+        errs.append(jnp.concatenate([_fold_errors(jnp.sum(stats[keep], 0), _training_s2(rest, rough[keep]), rest, x, y,
+                                                  kappas, mus, gain_only) for keep, x, y, _ in folds], axis=1))
+        settings += [MapSettings(int(passes), kappa, mu) for kappa, mu in combos]
+    return settings, jnp.concatenate(errs)
+
+
+def _scores(settings, err, dt, loss, worse_weight):
+    """``[(score, mean ratio to DT, MapSettings)]`` per combination (grid order)."""
+    losses = jax.vmap(_LOSSES[loss], in_axes=(0, None, None))(err, dt, worse_weight)
+    return [(float(v), float(r), s) for v, r, s in zip(np.asarray(losses), np.asarray(jnp.mean(err / dt, 1)), settings)]
+
+
+_LOSSES = {"ratio": lambda err, dt, w: task_loss(err / dt, w), "motion": motion_loss}
+
+
+def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tuple(range(5)), local_per_fold: int = 6,
+              worse_weight: float = 30.0, loss: str = "ratio", return_scores: bool = False):
+    """Choose the :class:`MapSettings` from the training pairs only (never from test shapes).
+
+    Every combination of ``grid`` (default :data:`GRID`) is scored on held-out training pairs: pair
+    ``h`` left out in turn, the map fitted to the others, and applied to the held-out inputs of
+    :func:`ctjax._research.learn.held_out_data` (``covered=False``: pair ``h`` at random strengths,
+    mixed with the others, and cut into ``local_per_fold`` local pieces; one draw per seed in
+    ``seeds``). The score, ``loss="ratio"``: :func:`ctjax._research.learn.task_loss`, the mean ratio
+    of the mapped input's RMSE to the input's own (DT's), plus ``worse_weight`` times the hinge on
+    doing worse than DT (every input counts the same: the safe choice); ``loss="motion"``:
+    :func:`motion_loss` (large motions count more: the accurate choice). The lowest score wins
+    (ties: the first in grid order). Needs two pairs or more.
+
+    Returns the settings, and with ``return_scores`` also a list of ``(score, mean ratio, settings)``
+    for every combination, best first.
+    """
+    if loss not in _LOSSES:
+        raise InputError(f"learn_map: loss must be one of {sorted(_LOSSES)}, got {loss!r}")
+    rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
+    folds = _folds(rest, rough, fine, seeds, local_per_fold)
+    settings, err = _errors(rest, rough, fine, adjacency, folds, dict(GRID, **(grid or {})))
+    scores = _scores(settings, err, jnp.concatenate([f[3] for f in folds]), loss, worse_weight)
+    order = sorted(range(len(scores)), key=lambda i: scores[i][0])  # stable: ties keep grid order
+    return (scores[order[0]][2], [scores[i] for i in order]) if return_scores else scores[order[0]][2]
+
+
+def _arrays(rest, rough_train, fine_train, triangles):
+    rest = jnp.asarray(rest, jnp.float64)
+    rough = jnp.asarray(rough_train, jnp.float64)
+    fine = jnp.asarray(fine_train, jnp.float64)
+    if rough.shape[0] < 2:
+        raise InputError("learn_map: needs at least two training pairs (each is held out in turn)")
+    return rest, rough, fine, vertex_adjacency(triangles, rest.shape[0])
+
+
+#: the coverage thresholds :func:`learn_gated_map` chooses from (``inf``: the safe map alone)
+THRESHOLDS = (0.0, 0.2, 0.35, 0.5, 0.7, float("inf"))
+#: the smoothing passes of the maps' fields it chooses from
+FIELD_PASSES = (0, 10, 20)
+
+
+def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
+                    seeds=tuple(range(5)),
+                    local_per_fold: int = 6, worse_weight: float = 30.0, gate_loss: str = "ratio",
+                    return_scores: bool = False):
+    """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
+
+    Two :func:`learn_map` choices on the same held-out folds: ``low`` with ``loss="ratio"`` (safe)
+    and ``high`` with ``loss="motion"`` (accurate, but it may do much worse than DT on a motion
+    the pairs do not show). Then the gate's threshold (:func:`apply_map`) is chosen from
+    ``thresholds`` on the same folds with the safe score (``loss="ratio"``). Returns a
+    :class:`GatedSettings`, or the ``low`` :class:`MapSettings` when the folds choose no gate (an
+    infinite threshold) or both choices agree; with ``return_scores`` also ``[(score, threshold)]``.
+    """
+    rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
+    folds = _folds(rest, rough, fine, seeds, local_per_fold)
+    settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
+    dt = jnp.concatenate([f[3] for f in folds])
+    low, high = (min(_scores(settings, err, dt, loss, worse_weight), key=lambda s: s[0])[2]
+                 for loss in ("ratio", "motion"))
+    scores = []
+    for passes in field_passes:
+        err = [[] for _ in thresholds]
+        for keep, x, y, _ in folds:
+            gm = displacement_map(rest, rough[keep], fine[keep], adjacency, GatedSettings(low, high, 0.0, 0.2, passes))
+            for i, t in enumerate(thresholds):
+                err[i].append(_rmse(apply_map(rest, x, gm._replace(threshold=jnp.asarray(t, rest.dtype))), y))
+        scores += [(float(_LOSSES[gate_loss](jnp.concatenate(e), dt, worse_weight)), t, int(passes))
+                   for e, t in zip(err, thresholds)]
+    _, threshold, passes = min(scores, key=lambda s: s[0])
+    settings = GatedSettings(low, high, float(threshold), 0.2, passes)
+    return (settings, scores) if return_scores else settings
