@@ -4,11 +4,13 @@
 Per scenario: mean RMSE over DT's mean over the held-out tests (a test whose ``test_weights`` row
 equals a training pair's is left out, see the scenarios' README) and the number of held-out tests
 more than 5 % worse than DT, for DT, the paper (``method="paper"``), the amplitude, the default
-configuration (``method="ctjax"``: the displacement map alone), its ablations, and with ``--bound``
-the per-test upper bound of per-region blending (coefficients optimised against the truth) on the
-paper's model and on the map's. Also the fit time with learning (``method="ctjax"``) and a third
-character: ctjax's procedural demo face (``make_demo_scenario``, a style family of changed mechanisms,
-a jaw that hinges elsewhere, lids that close further, not used to design the method).
+configuration (``method="ctjax"``: the gated displacement maps of ``ctjax._research.style``), its
+ablations, and with ``--bound`` the per-test upper bounds: the gate's threshold chosen against the
+truth, and per-region blending (coefficients optimised against the truth) on the paper's model and
+on the default's. Also the fit time with learning (``method="ctjax"``), a third character of a style
+family of its own (:func:`soft_character`: spread-out motion with a saturating intensity response,
+built on v1's rough shapes), and ctjax's procedural demo face (``make_demo_scenario``: changed
+mechanisms, a jaw that hinges elsewhere, lids that close further). Neither was used to design the method.
 """
 
 from __future__ import annotations
@@ -16,6 +18,43 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
+
+def soft_character(arrays) -> dict:
+    """A third character of its own style family, built on ``ict_style_v1.npz``'s rough (DT) shapes:
+    a *soft* character whose skin motion is the human's spread out (a spatial low-pass of the rough
+    displacement field: 12 one-ring averages below the nose, 3 above, blended smoothly) with a
+    *saturating* intensity response (each vertex's displacement length ``d`` becomes ``a tanh(d / a)``,
+    ``a`` = 0.6 × the 99th percentile of the training displacement lengths): no gain, no turn, no
+    bulge, no corrective. The fine shapes are that style of the rough ones; the rough shapes, test
+    names and weights are v1's (so the same held-out tests)."""
+    from scipy import sparse
+
+    from ctjax._research.style import vertex_adjacency
+
+    rest = np.asarray(arrays["rest"], np.float64)
+    send, recv, inv = vertex_adjacency(arrays["triangles"], len(rest))
+    avg = sparse.csr_matrix((inv[recv], (recv, send)), shape=(len(rest), len(rest)))
+    y = rest[:, 1]
+    lower = 1.0 / (1.0 + np.exp((y - np.percentile(y, 40)) / (0.05 * np.ptp(y))))  # 1 below the nose
+    disp_train = np.asarray(arrays["rough_train"], np.float64) - rest
+    a = 0.6 * np.percentile(np.linalg.norm(disp_train, axis=-1), 99)
+
+    def style(shapes):
+        out = []
+        for d in np.asarray(shapes, np.float64) - rest:
+            smooth = [d]
+            for _ in range(12):
+                smooth.append(avg @ smooth[-1])
+            d = lower[:, None] * smooth[12] + (1 - lower[:, None]) * smooth[3]
+            n = np.linalg.norm(d, axis=-1, keepdims=True)
+            out.append(rest + d * np.where(n > 0, a * np.tanh(n / a) / np.where(n > 0, n, 1.0), 1.0))
+        return np.stack(out)
+
+    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights")
+    third = {k: arrays[k] for k in keys}
+    third["fine_train"], third["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
+    return third
 
 
 def held_out_mask(arrays) -> np.ndarray:
@@ -43,52 +82,69 @@ def _transfer(model, x, coefficients=None):
     return np.asarray(out)
 
 
+def _mapped(arrays, settings, x):
+    """``x`` under the displacement map of ``settings`` learned from the scenario's pairs (applied
+    directly, no vertex solve)."""
+    import jax.numpy as jnp
+
+    from ctjax._research import style as S
+
+    rest = jnp.asarray(arrays["rest"], jnp.float64)
+    rough, fine = (jnp.asarray(arrays[k], jnp.float64) for k in ("rough_train", "fine_train"))
+    a = S.displacement_map(rest, rough, fine, S.vertex_adjacency(arrays["triangles"], len(rest)), settings)
+    return np.asarray(S.apply_map(rest, jnp.asarray(x, jnp.float64), a))
+
+
 def configurations(bound: bool):
     """name -> callable(fit, arrays, x, y) -> (K, V, 3) outputs for the held-out rough inputs ``x``
     (the truth ``y`` is read by the upper bounds only)
     (``fit(**kw)``: a cached ``CharacterTransfer.fit`` of the scenario)."""
     from ctjax._research import style as S
 
-    def ctjax_grid(**grid):
+    def learned(**kw):
         def run(fit, arrays, x, y):
-            import jax.numpy as jnp
-
-            rest = np.asarray(arrays["rest"], np.float64)
-            rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rough_train", "fine_train"))
-            settings = S.learn_map(rest, rough, fine, arrays["triangles"], grid=grid)
-            a = S.displacement_map(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
-                                   S.vertex_adjacency(arrays["triangles"], len(rest)), settings)
-            return np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(x, jnp.float64), a))
+            settings = S.learn_map(np.asarray(arrays["rest"], np.float64), np.asarray(arrays["rough_train"], np.float64),
+                                   np.asarray(arrays["fine_train"], np.float64), arrays["triangles"], **kw)
+            return _mapped(arrays, settings, x)
         return run
+
+    def default_variant(change):
+        return lambda fit, arrays, x, y: _mapped(arrays, change(fit().map_settings), x)
 
     rows = {
         "DT": lambda fit, arrays, x, y: np.asarray(x, np.float64),
         "paper (method='paper')": lambda fit, arrays, x, y: _transfer(fit(method="paper"), x),
         "amplitude alone (paper + gain='learned', coefficients='none')":
             lambda fit, arrays, x, y: _transfer(fit(method="paper", gain="learned"), x, "none"),
-        "**ctjax default** (method='ctjax': displacement map)": lambda fit, arrays, x, y: _transfer(fit(), x),
-        "ablation: map + the paper's mappings on top (coefficients='lsq')":
+        "**ctjax default** (method='ctjax': gated displacement maps)": lambda fit, arrays, x, y: _transfer(fit(), x),
+        "ablation: the safe map alone (no gate; the previous default)": default_variant(lambda s: s.low),
+        "ablation: the accurate map alone (no gate)": default_variant(lambda s: s.high),
+        "ablation: the gate without smoothing the maps' fields": default_variant(lambda s: s._replace(field_passes=0)),
+        "ablation: the other fallback where the gate is shut (low map <-> DT)":
+            default_variant(lambda s: s._replace(fallback="dt" if s.fallback == "low" else "low")),
+        "ablation: default + the paper's mappings on top (coefficients='lsq')":
             lambda fit, arrays, x, y: _transfer(fit(), x, "lsq"),
-        "ablation: no smoothing of the map's statistics": ctjax_grid(smoothing=(0,)),
-        "ablation: gain only (no 3x3 map), same learning": ctjax_grid(map_shrink=(None,)),
-        "ablation: map without the hinge on doing worse than DT": None,  # filled below
+        "learned estimator (paper + learn_estimator(), coefficients='learned')":
+            lambda fit, arrays, x, y: _transfer(fit(method="paper").learn_estimator(), x, "learned"),
+        "amplitude + learned estimator (gain='learned', coefficients='learned')":
+            lambda fit, arrays, x, y: _transfer(fit(method="paper", gain="learned").learn_estimator(), x, "learned"),
+        "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
+        "ablation: safe map, gain only (no 3x3 map)": learned(grid=dict(map_shrink=(None,))),
     }
-
-    def no_hinge(fit, arrays, x, y):
-        import jax.numpy as jnp
-
-        rest = np.asarray(arrays["rest"], np.float64)
-        rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rough_train", "fine_train"))
-        settings = S.learn_map(rest, rough, fine, arrays["triangles"], worse_weight=0.0)
-        a = S.displacement_map(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
-                               S.vertex_adjacency(arrays["triangles"], len(rest)), settings)
-        return np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(x, jnp.float64), a))
-
-    rows["ablation: map without the hinge on doing worse than DT"] = no_hinge
     if bound:
+        rows["bound: the gate's threshold chosen per test against the truth"] = _gate_bound
         rows["bound: per-region blending on the paper's model (per-test optimum)"] = _bound("paper")
-        rows["bound: per-region blending on the map (per-test optimum)"] = _bound("ctjax")
+        rows["bound: per-region blending on the default model (per-test optimum)"] = _bound("ctjax")
     return rows
+
+
+def _gate_bound(fit, arrays, x, y):
+    """Per test, the best of the default's gate thresholds (``THRESHOLDS``) against the truth."""
+    from ctjax._research import style as S
+
+    outs = np.stack([_mapped(arrays, fit().map_settings._replace(threshold=t), x) for t in S.THRESHOLDS])
+    best = np.argmin(np.stack([_rmse(o, y) for o in outs]), axis=0)
+    return outs[best, np.arange(len(x))]
 
 
 def _bound(method):
@@ -136,7 +192,7 @@ def evaluate(arrays, name: str, bound: bool = False, log=print) -> dict:
     settings = fit().map_settings
     return {"scenario": name, "n_held_out": int(keep.sum()), "n_tests": int(len(keep)), "dt_mean_cm": float(dt.mean()),
             "fit_seconds_ctjax": fit_seconds.get((), None),
-            "map_settings": None if settings is None else list(settings),
+            "map_settings": None if settings is None else repr(settings),
             "rows": rows}
 
 

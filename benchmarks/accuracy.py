@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import add_save_option, output_dir  # noqa: E402
+from _heldout import held_out_mask  # noqa: E402
 
 #: The paper's monkey (Kato et al., section 4): RMSE in cm, inner eye corners 50 cm apart.
 PAPER_EYE_DISTANCE = 50.0
@@ -175,8 +176,9 @@ def demo_arrays(resolution: str = "coarse", n_mixes: int = 8, seed: int = 0) -> 
 def evaluate(scn: Scenario, methods: Mapping[str, Callable] | None = None, log=print) -> dict:
     methods = METHODS if methods is None else methods
     names = [str(n) for n in scn["test_names"]]
-    is_single = np.array([n.startswith("single:") for n in names])
-    is_mix = np.array([n.startswith("mix:") for n in names])
+    held = held_out_mask(scn)  # every mean is over the held-out tests (repeats of a training pair left out)
+    is_single = np.array([n.startswith("single:") for n in names]) & held
+    is_mix = np.array([n.startswith("mix:") for n in names]) & held
     fine = np.asarray(scn["fine_test"], np.float64)
     rest = np.asarray(scn["rest"], np.float64)
     lm = np.asarray(scn["landmarks"])
@@ -201,29 +203,33 @@ def evaluate(scn: Scenario, methods: Mapping[str, Callable] | None = None, log=p
         log(f"  {name}: {seconds:.1f} s (fit, compile and run)")
 
     dt = per_test.get("DT")
-    for name, e in per_test.items():
+    for name, e_all in per_test.items():
+        e = e_all[held]
         worst = int(np.nanargmax(e))
         r = results[name]
         r.update(
-            mean_single=float(e[is_single].mean()) if is_single.any() else None,
-            mean_mix=float(e[is_mix].mean()) if is_mix.any() else None,
+            mean_single=float(e_all[is_single].mean()) if is_single.any() else None,
+            mean_mix=float(e_all[is_mix].mean()) if is_mix.any() else None,
             mean_all=float(e.mean()),
-            worst_test=names[worst],
+            worst_test=list(np.asarray(names)[held])[worst],
             worst_rmse=float(e[worst]),
-            n_worse_than_dt=None if dt is None else int(np.sum(e > dt)),
-            vs_dt=None if dt is None else float(e.mean() / dt.mean() - 1.0),
+            n_worse_than_dt=None if dt is None else int(np.sum(e > dt[held])),
+            vs_dt=None if dt is None else float(e.mean() / dt[held].mean() - 1.0),
             ratio_to_eye=float(e.mean() / eye),
         )
         key = REFERENCE_KEYS.get(name)
         if key is not None and key in scn:
             ref = np.asarray(scn[key], np.float64)
-            r.update(reference_mean_all=float(ref.mean()), reference_max_abs_diff=float(np.max(np.abs(e - ref))))
+            r.update(reference_mean_all=float(ref[held].mean()),
+                     reference_max_abs_diff=float(np.max(np.abs(e_all - ref))))
     return {
         "scenario": scn.name,
         "n_vertices": int(rest.shape[0]),
         "n_triangles": int(np.asarray(scn["triangles"]).shape[0]),
         "n_train": int(np.asarray(scn["rough_train"]).shape[0]),
         "n_tests": len(names),
+        "n_held_out": int(held.sum()),
+        "repeats_left_out": [n for n, h in zip(names, held) if not h],
         "n_single": int(is_single.sum()),
         "n_mix": int(is_mix.sum()),
         "inner_eye_distance_cm": eye,
@@ -238,14 +244,21 @@ def _f(x, fmt="{:.4f}"):
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
 
 
+def _others(res: dict) -> str:
+    n = res["n_held_out"] - res["n_single"] - res["n_mix"]
+    return f", {n} other" if n else ""
+
+
 def markdown(res: dict) -> str:
     eye = res["inner_eye_distance_cm"]
     lines = [
         f"Scenario `{res['scenario']}`: {res['n_vertices']} vertices, {res['n_train']} training pairs, "
-        f"{res['n_tests']} tests ({res['n_single']} single expressions, {res['n_mix']} mixes); "
-        f"inner eye corners {eye:.3f} cm apart. RMSE in cm (mean over tests of the per-test RMSE).",
+        f"{res['n_tests']} tests; inner eye corners {eye:.3f} cm apart. RMSE in cm (mean over tests of the "
+        f"per-test RMSE) over the {res['n_held_out']} held-out tests ({res['n_single']} single expressions, "
+        f"{res['n_mix']} mixes{_others(res)}): the tests that repeat a training pair are left out "
+        f"({', '.join(res['repeats_left_out']) or 'none'}).",
         "",
-        f"| method | singles ({res['n_single']}) | mixes ({res['n_mix']}) | all ({res['n_tests']}) | vs DT | "
+        f"| method | singles ({res['n_single']}) | mixes ({res['n_mix']}) | held-out ({res['n_held_out']}) | vs DT | "
         "worst test (cm) | tests worse than DT | all / eye distance |",
         "|---|---:|---:|---:|---:|---|---:|---:|",
     ]
@@ -262,8 +275,8 @@ def markdown(res: dict) -> str:
         lines.append(f"| {k} | {v:.3f} | {v / PAPER_EYE_DISTANCE:.5f} |")
     refs = [(n, r) for n, r in res["methods"].items() if "reference_mean_all" in r]
     if refs:
-        lines += ["", "Against the scenario's reference implementation (mean over all tests, cm; "
-                  "max |difference| over the per-test RMSEs):", "",
+        lines += ["", "Against the scenario's reference implementation (mean over the held-out tests, cm; "
+                  "max |difference| over every test's RMSE, the repeats included):", "",
                   "| method | ours | reference | max abs diff per test |", "|---|---:|---:|---:|"]
         for n, r in refs:
             ok = "" if r["reference_max_abs_diff"] < 1e-4 else " **(> 1e-4)**"
@@ -349,7 +362,14 @@ def held_out_main(a) -> dict:
         print(path.name, flush=True)
         with np.load(path) as z:
             results.append(_heldout.evaluate({k: z[k] for k in z.files}, path.name, bound=a.bound))
-    print("third character: ctjax demo face", flush=True)
+    v1 = DEFAULT_SCENARIO.parent / "ict_style_v1.npz"
+    if v1.exists():
+        print("third character: soft (benchmarks/_heldout.py soft_character, on v1's rough shapes)", flush=True)
+        with np.load(v1) as z:
+            third = _heldout.soft_character({k: z[k] for k in z.files})
+        results.append(_heldout.evaluate(third, "soft character (spread-out, saturating motion; on v1's rough shapes)",
+                                         bound=a.bound))
+    print("fourth character: ctjax demo face", flush=True)
     results.append(_heldout.evaluate(demo_arrays("default", 8), "ctjax demo face (make_demo_scenario, 8 mixes)",
                                      bound=a.bound))
     out = ROOT / "benchmarks" / ("results" if a.save else "out")

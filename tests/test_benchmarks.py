@@ -45,7 +45,9 @@ def test_accuracy_on_demo(accuracy, demo, tmp_path):
 
     res = json.loads((out / "accuracy.json").read_text())
     assert set(res["methods"]) == set(accuracy.METHODS)
-    assert res["n_tests"] == 23 and res["n_single"] == 21 and res["n_mix"] == 2
+    held = accuracy.held_out_mask(arrays)  # the means leave out the tests that repeat a training pair
+    assert res["n_tests"] == 23 and res["n_held_out"] == int(held.sum()) < 23
+    assert res["n_single"] + res["n_mix"] == res["n_held_out"] and res["n_mix"] == 2
     assert 2.0 < res["inner_eye_distance_cm"] < 5.0  # a face-sized eye-corner distance
     for name, r in res["methods"].items():
         assert "error" not in r, (name, r)
@@ -58,7 +60,8 @@ def test_accuracy_on_demo(accuracy, demo, tmp_path):
     dt = np.sqrt(((rough - fine) ** 2).sum(-1).mean(-1))
     np.testing.assert_allclose(res["per_test"]["DT"], dt, rtol=1e-12)
     for name, r in res["methods"].items():
-        assert r["n_worse_than_dt"] == int(np.sum(np.array(res["per_test"][name]) > dt)), name
+        assert r["n_worse_than_dt"] == int(np.sum(np.array(res["per_test"][name])[held] > dt[held])), name
+        assert r["mean_all"] == pytest.approx(np.mean(np.array(res["per_test"][name])[held]), rel=1e-12), name
     assert res["methods"]["CT auto 16 regions"]["mean_all"] < res["methods"]["DT"]["mean_all"]
 
     rows = (out / "accuracy.csv").read_text().splitlines()

@@ -61,7 +61,7 @@ def flow(tmp_path_factory):
     save_rig(truth, d / "truth.npz")
     assert run("dt", d / "source.npz", d / "neutral.obj", "-o", d / "rough.npz", "--quiet") == 0
     save_rig(truth.subset(TRAIN), d / "fine.npz")  # the artist's sculpts: the truth, for four shapes
-    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out.npz") == 0
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out.npz", "--method", "paper") == 0
     return types.SimpleNamespace(dir=d, src=src, char=char, truth=truth)
 
 
@@ -123,7 +123,7 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     the shrink as the library does; the sidecar records both; bad values are usage errors."""
     d = flow.dir
     rough, fine = load_rig(d / "rough.npz"), load_rig(d / "fine.npz")
-    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp.npz", "--gain", "0.5",
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp.npz", "--gain", "0.5", "--method", "paper",
                "--coefficients", "none", "--regions", "single") == 0
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
                                         np.stack([fine[n] for n in TRAIN]), regions="single", gain=0.5, method="paper")
@@ -135,7 +135,7 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     meta = json.loads((d / "amp.npz.ctjax.json").read_text())
     assert meta["gain"]["mode"] == "given" and meta["gain"]["shrink"] == 0.5 and meta["coefficients_mode"] == "none"
     assert all(np.max(np.abs(c)) == 0.0 for c in meta["coefficients"].values()) and meta["estimator"] is None
-    assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp2.npz", "--gain", "learned",
+    assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp2.npz", "--gain", "learned", "--method", "paper",
                "--coefficients", "none", "--regions", "single") == 0
     said = capsys.readouterr()
     assert "amplitude: gain" in said.out + said.err
@@ -231,7 +231,7 @@ def test_transfer_with_regions_file_and_folder_output(flow, capsys):
     auto = np.asarray(json.loads((d / "out.npz.ctjax.json").read_text())["regions"])
     np.save(d / "relabelled.npy", (auto + 5) % 16)
     assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "folder_out", "--regions",
-               d / "relabelled.npy", "-q") == 0
+               d / "relabelled.npy", "-q", "--method", "paper") == 0
     out = load_rig(d / "folder_out")
     meta = json.loads((d / "folder_out" / "ctjax.json").read_text())
     assert meta["regions_mode"] == "file" and meta["regions"] == str((d / "relabelled.npy").resolve())
@@ -484,7 +484,7 @@ def test_ict_face_quads_glb_and_obj_folders(tmp_path):
     fine = rough.with_shapes(train, np.stack([rough.rest + 1.3 * (rough[n] - rough.rest) for n in train]))
     save_rig(fine, tmp_path / "fine")
     assert run("-q", "transfer", tmp_path / "rough.glb", "--fine", tmp_path / "fine", "-o", tmp_path / "out",
-               "--levels", "2") == 0
+               "--levels", "2", "--method", "paper") == 0
     out = load_rig(tmp_path / "out")
     np.testing.assert_array_equal(out.polygons, ict.polygons)
     for n in train:

@@ -62,7 +62,7 @@ def test_dt_chunk_and_solver_are_the_library_dt(rigs, solver):
 @pytest.mark.slow
 def test_transfer_chunk_and_save_regions(rigs, capsys):
     d, t, _, target, rough, fine = rigs
-    args = ("transfer", d / "rough.npz", "--fine", d / "fine.npz", "--levels", "2", "--chunk", "1",
+    args = ("transfer", d / "rough.npz", "--fine", d / "fine.npz", "--levels", "2", "--chunk", "1", "--method", "paper",
             "--save-regions", d / "regions.npy")
     assert run("-q", *args, "-o", d / "out.npz") == 0
     model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, levels=2, method="paper")
@@ -118,7 +118,7 @@ def test_segment_levels_and_save(rigs, capsys):
 def test_transfer_coefficients_learned_is_the_library_estimator(rigs):
     d, t, _, target, rough, fine = rigs
     assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "learned.npz",
-               "--regions", "single", "--coefficients", "learned") == 0
+               "--regions", "single", "--coefficients", "learned", "--method", "paper") == 0
     model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, regions="single",
                                         method="paper").learn_estimator()
     want = model.transfer(rough[3:], coefficients="learned")
@@ -126,3 +126,21 @@ def test_transfer_coefficients_learned_is_the_library_estimator(rigs):
     np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), want, rtol=0, atol=1e-9)
     meta = json.loads((d / "learned.npz.ctjax.json").read_text())
     assert meta["coefficients_mode"] == "learned" and meta["estimator"] is not None
+
+
+@pytest.mark.slow
+def test_transfer_default_method_is_the_library_default(rigs, capsys):
+    """``ctjax transfer`` without ``--method`` is ``fit()``'s default (``method="ctjax"``, its default
+    coefficients); ``--gain`` needs ``--method paper``."""
+    d, t, _, target, rough, fine = rigs
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "default.npz",
+               "--regions", "single") == 0
+    model = ctjax.CharacterTransfer.fit(target, t.tris, rough[:3], fine, regions="single")
+    assert model.method == "ctjax"
+    out = load_rig(d / "default.npz")
+    np.testing.assert_allclose(np.stack([out[n] for n in SCULPT]), model.transfer(rough[3:]), rtol=0, atol=1e-9)
+    meta = json.loads((d / "default.npz.ctjax.json").read_text())
+    assert meta["method"] == "ctjax" and meta["coefficients_mode"] == "none"
+    code = run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "g.npz", "--gain", "learned")
+    assert code != 0 and "--method paper" in capsys.readouterr().err
+    assert not (d / "g.npz").exists()

@@ -103,6 +103,7 @@ compiled = []
 jax.monitoring.register_event_duration_secs_listener(
     lambda event, secs, **kw: compiled.append(event) if "backend_compile" in event else None)
 rc = _cli.main(["-q", "transfer", "--manifest", f"{{mdir}}/m.json", "--regions", "single", "--solver", "cg",
+                "--method", "paper",
                 "--process-index", "0", "--process-count", "2"])
 n_compiles = len(compiled)
 outs = [load_rig(f"{{mdir}}/out{{j}}.npz") for j in (0, 2)]

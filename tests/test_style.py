@@ -129,6 +129,7 @@ def test_map_recovers_a_turning_style_that_a_gain_cannot(turn):
     assert len(scores) == np.prod([len(v) for v in S.GRID.values()])
 
 
+@pytest.mark.slow
 def test_fit_method_switch(turn):
     args = (turn.rest, turn.tris, turn.rough_train, turn.fine_train)
     model = ctjax.CharacterTransfer.fit(*args, regions="single")
@@ -211,14 +212,15 @@ def test_motion_loss_reference():
     assert float(S.motion_loss(e, d, 10.0)) == pytest.approx((3.5 + 10.0 * 1.0) / 4.0, rel=1e-14)
 
 
+@pytest.mark.slow
 def test_learn_gated_map_combines_the_two_choices(turn):
     kw = dict(seeds=(0,), local_per_fold=2)
     settings, scores = S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, return_scores=True,
                                          **kw)
     assert settings.low == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="ratio", **kw)
     assert settings.high == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="motion", **kw)
-    assert len(scores) == len(S.THRESHOLDS) * len(S.FIELD_PASSES)
+    assert len(scores) == len(S.THRESHOLDS) * len(S.FIELD_PASSES) * 2
     best = min(scores, key=lambda s: s[0])
-    assert (settings.threshold, settings.field_passes) == best[1:]
+    assert (settings.threshold, settings.field_passes, settings.fallback) == best[1:]
     with pytest.raises(ctjax.InputError, match="loss"):
         S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="l2")

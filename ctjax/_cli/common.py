@@ -199,7 +199,8 @@ def load_pair(args: argparse.Namespace):
 
 
 def fit(args: argparse.Namespace, rough, fine, train: list[str], regions: Any):
-    """:meth:`CharacterTransfer.fit` on the training shapes ``train`` of the pair, errors blamed on files."""
+    """:meth:`CharacterTransfer.fit` on the training shapes ``train`` of the pair, errors blamed on files
+    (``args.method``: ``transfer --method``; the paper's where a command has none, e.g. ``segment``)."""
     from .._model.model import CharacterTransfer
 
     rough_train = np.stack([rough[n] for n in train])
@@ -210,4 +211,4 @@ def fit(args: argparse.Namespace, rough, fine, train: list[str], regions: Any):
     with blame(args.fine, **by_prefix):
         return CharacterTransfer.fit(rough.rest, rough.triangles, rough_train, fine_train, regions=regions,
                                      levels=args.levels, lambdas=tuple(range(1, args.levels + 1)), names=train,
-                                     gain=getattr(args, "gain", None), method="paper")
+                                     gain=getattr(args, "gain", None), method=getattr(args, "method", "paper"))

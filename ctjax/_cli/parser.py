@@ -189,7 +189,8 @@ def _add_transfer(sub, shared) -> None:
                        epilog=example("""
                            ctjax transfer rough.glb --fine fine.glb -o character.glb
                            ctjax transfer rough.npz --fine sculpts/ -o character/ --regions regions.npy --force
-                           ctjax transfer rough.glb --fine fine.glb -o styled.glb --gain learned --coefficients learned
+                           ctjax transfer rough.glb --fine fine.glb -o paper.glb --method paper
+                           ctjax transfer rough.glb --fine fine.glb -o styled.glb --method paper --gain learned --coefficients learned
                            ctjax transfer --manifest characters.json  # [{"rough": ..., "fine": ..., "out": ...}, ...]
                            ctjax transfer --manifest characters.json --process-index 1 --process-count 4"""))
     _add_pair(p, required=False)
@@ -198,12 +199,16 @@ def _add_transfer(sub, shared) -> None:
                    help="automatic segmentation (default), one region, or one region id per triangle in a .npy "
                         "(e.g. from ctjax segment --save)")
     p.add_argument("--save-regions", metavar="FILE.npy", help="also write the regions used, as a .npy")
+    p.add_argument("--method", choices=("ctjax", "paper"), default="ctjax",
+                   help="ctjax (default, the library's fit default): a displacement map learned from held-out "
+                        "training shapes; paper: the paper's method exactly (METHOD.md)")
     p.add_argument("--gain", type=gain_option, default=None, metavar="none|learned|K",
-                   help="first estimate the character's amplitude, a per-vertex gain on the rough motion fitted to "
+                   help="with --method paper: first estimate the character's amplitude, a per-vertex gain on the rough motion fitted to "
                         "the training shapes (shrink K toward DT; 'learned': K from held-out training shapes), and "
                         "sculpt the amplified shapes (default: none, the paper's method)")
-    p.add_argument("--coefficients", choices=("lsq", "learned", "none"), default="lsq",
-                   help="the region coefficients: the paper's least squares (default), an estimator learned on "
+    p.add_argument("--coefficients", choices=("lsq", "learned", "none"), default=None,
+                   help="the region coefficients (default: the method's, none for ctjax, lsq for paper): the paper's "
+                        "least squares, an estimator learned on "
                         "held-out training shapes (slower: tens of seconds on a 6K-vertex face), or none (no "
                         "mapping: with --gain, the amplitude alone)")
     _add_manifest_options(p)

@@ -12,7 +12,8 @@ coefficients), ``sculpted_names`` (the shapes Character Transfer made, in ROUGH_
 ``regions_mode`` (``"auto"``, ``"single"`` or ``"file"``), ``regions`` (one region id per triangle,
 as a list; or, with ``--regions FILE.npy`` or ``--save-regions FILE.npy``, the absolute path of that
 ``.npy``), ``n_regions`` (R), ``levels`` (segmentation levels; used with ``auto`` only), ``bounds``
-(the coefficient box ``[lo, hi]``), ``gain``, ``coefficients_mode``, ``estimator``,
+(the coefficient box ``[lo, hi]``), ``gain``, ``method`` (``fit``'s: ``"ctjax"`` or ``"paper"``),
+``coefficients_mode``, ``estimator``,
 ``coefficients`` (shape name → R×M nested list: row r is the region, column m the training shape
 ``training_names[m]``), ``solver`` (the one used) and ``solver_requested``, ``chunk`` (shapes per
 solve), ``timings_s`` (``load``, ``fit``, ``transfer``, ``write``, ``total``, in seconds).
@@ -127,6 +128,9 @@ def _fit_model(args: argparse.Namespace, rough, fine, train: list[str], regions:
     if (args.coefficients == "learned" or args.gain == "learned") and len(train) < 2:
         raise CLIError(args.fine, f"--gain learned and --coefficients learned learn from held-out training shapes: "
                                   f"they need at least 2, {args.fine} has {len(train)}")
+    if args.gain is not None and args.method != "paper":
+        raise CLIError("transfer", "--gain goes with --method paper (--method ctjax, the default, learns its own "
+                                   "displacement map)")
     say(args, f"fitting on {len(train)} training shape(s) from {args.fine}: {', '.join(train)}")
     model = fit(args, rough, fine, train, regions)
     if model.gain is not None:
@@ -146,7 +150,8 @@ def _sculpt(args: argparse.Namespace, model, rough, sculpt: list[str], solver: s
 
     def one(rough_inputs):
         with blame(args.rough):
-            out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=args.coefficients,
+            out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=model.default_coefficients(
+                                         args.coefficients),
                                          return_info=True)
         return np.asarray(out_k), np.asarray(info.coefficients)
 
@@ -200,7 +205,8 @@ def _sidecar(args, out, rough, model, train, sculpt, regions, regions_entry, coe
         "gain": None if model.gain is None else {"mode": "learned" if args.gain == "learned" else "given",
                                                  "shrink": float(model.gain_shrink),
                                                  "range": [float(np.min(model.gain)), float(np.max(model.gain))]},
-        "coefficients_mode": args.coefficients,
+        "method": model.method,
+        "coefficients_mode": model.default_coefficients(args.coefficients),
         "estimator": None if model.estimator is None else {
             "ridge": float(model.estimator.ridge), "prior": float(model.estimator.prior(model.bounds)),
             "smoothing": float(model.estimator.smoothing), "confidence_power": float(model.estimator.confidence_power)},

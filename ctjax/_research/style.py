@@ -135,13 +135,16 @@ class GatedSettings(NamedTuple):
     """A gated pair of maps: ``low`` (chosen for safety) and ``high`` (chosen for accuracy), the
     ``high`` one used at a vertex only where the input moves it in a direction the training pairs
     move it in (coverage above ``threshold``, ramping over ``width``). See :func:`apply_map`. Both
-    maps are then smoothed over ``field_passes`` one-ring averages (of the 3×3 fields)."""
+    maps are then smoothed over ``field_passes`` one-ring averages (of the 3×3 fields). ``fallback``:
+    ``"low"``, or ``"dt"`` for the identity in place of the low map (DT wherever the gate is shut; with
+    an infinite threshold, DT everywhere)."""
 
     low: MapSettings
     high: MapSettings
     threshold: float
     width: float = 0.2
     field_passes: int = 0
+    fallback: str = "low"
 
 
 class GatedMap(NamedTuple):
@@ -191,13 +194,23 @@ def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fi
     :func:`vertex_adjacency`); a :class:`GatedMap` for :class:`GatedSettings`. Pairs whose fine shape
     equals the rough one give the identity."""
     if isinstance(settings, GatedSettings):
-        low, high = (_smooth(displacement_map(rest, rough, fine, adjacency, s).reshape(-1, 9), adjacency,
-                             int(settings.field_passes)).reshape(-1, 3, 3) for s in (settings.low, settings.high))
-        rr = _smoothed_rr(rest, rough, adjacency, int(settings.high.smoothing))
-        return GatedMap(low, high, rr, jnp.asarray(settings.threshold, rest.dtype),
-                        jnp.asarray(settings.width, rest.dtype))
+        if settings.fallback not in ("low", "dt"):
+            raise InputError(f"GatedSettings.fallback: expected 'low' or 'dt', got {settings.fallback!r}")
+        return _gated_map(rest, rough, fine, tuple(jnp.asarray(a) for a in adjacency), settings)
     stats = map_statistics(rest, rough, fine, adjacency, int(settings.smoothing))
     return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
+
+
+@functools.partial(jax.jit, static_argnames="settings")
+def _gated_map(rest, rough, fine, adjacency, settings: GatedSettings) -> GatedMap:
+    """:func:`displacement_map` of :class:`GatedSettings`."""
+    low, high = (_smooth(displacement_map(rest, rough, fine, adjacency, s).reshape(-1, 9), adjacency,
+                         int(settings.field_passes)).reshape(-1, 3, 3) for s in (settings.low, settings.high))
+    if settings.fallback == "dt":
+        low = jnp.broadcast_to(jnp.eye(3, dtype=low.dtype), low.shape)
+    rr = _smoothed_rr(rest, rough, adjacency, int(settings.high.smoothing))
+    return GatedMap(low, high, rr, jnp.asarray(settings.threshold, rest.dtype),
+                    jnp.asarray(settings.width, rest.dtype))
 
 
 @jax.jit
@@ -299,6 +312,12 @@ def _arrays(rest, rough_train, fine_train, triangles):
     return rest, rough, fine, vertex_adjacency(triangles, rest.shape[0])
 
 
+@jax.jit
+def _gate_errors(gm: GatedMap, rest, x, y, thresholds) -> Float[Array, "N K"]:
+    """RMSE ``(N, K)`` of the inputs ``x`` under the gated map ``gm`` at each of N thresholds."""
+    return jax.lax.map(lambda t: _rmse(apply_map(rest, x, gm._replace(threshold=t)), y), thresholds)
+
+
 #: the coverage thresholds :func:`learn_gated_map` chooses from (``inf``: the safe map alone)
 THRESHOLDS = (0.0, 0.2, 0.35, 0.5, 0.7, float("inf"))
 #: the smoothing passes of the maps' fields it chooses from
@@ -306,17 +325,18 @@ FIELD_PASSES = (0, 10, 20)
 
 
 def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
-                    seeds=tuple(range(5)),
-                    local_per_fold: int = 6, worse_weight: float = 30.0, gate_loss: str = "ratio",
+                    seeds=tuple(range(5)), local_per_fold: int = 6, worse_weight: float = 30.0, gate_loss: str = "ratio",
                     return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
 
     Two :func:`learn_map` choices on the same held-out folds: ``low`` with ``loss="ratio"`` (safe)
     and ``high`` with ``loss="motion"`` (accurate, but it may do much worse than DT on a motion
-    the pairs do not show). Then the gate's threshold (:func:`apply_map`) is chosen from
-    ``thresholds`` on the same folds with the safe score (``loss="ratio"``). Returns a
-    :class:`GatedSettings`, or the ``low`` :class:`MapSettings` when the folds choose no gate (an
-    infinite threshold) or both choices agree; with ``return_scores`` also ``[(score, threshold)]``.
+    the pairs do not show). Then the gate's threshold (:func:`apply_map`), the fields' smoothing and
+    the fallback (the low map or DT) are chosen from ``thresholds`` × ``field_passes`` × ``("low",
+    "dt")`` on the same folds with the safe score (``loss="ratio"``, or ``gate_loss``). DT itself (an
+    infinite threshold with the DT fallback) is one of the choices, so where the folds say the maps
+    do worse than DT, the model is DT. Returns a :class:`GatedSettings`; with ``return_scores`` also
+    ``[(score, threshold, field passes, fallback)]``.
     """
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
@@ -326,13 +346,15 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
                  for loss in ("ratio", "motion"))
     scores = []
     for passes in field_passes:
-        err = [[] for _ in thresholds]
-        for keep, x, y, _ in folds:
-            gm = displacement_map(rest, rough[keep], fine[keep], adjacency, GatedSettings(low, high, 0.0, 0.2, passes))
-            for i, t in enumerate(thresholds):
-                err[i].append(_rmse(apply_map(rest, x, gm._replace(threshold=jnp.asarray(t, rest.dtype))), y))
-        scores += [(float(_LOSSES[gate_loss](jnp.concatenate(e), dt, worse_weight)), t, int(passes))
-                   for e, t in zip(err, thresholds)]
-    _, threshold, passes = min(scores, key=lambda s: s[0])
-    settings = GatedSettings(low, high, float(threshold), 0.2, passes)
+        for fallback in ("low", "dt"):
+            err = []
+            for keep, x, y, _ in folds:
+                gm = displacement_map(rest, rough[keep], fine[keep], adjacency,
+                                      GatedSettings(low, high, 0.0, 0.2, passes, fallback))
+                err.append(_gate_errors(gm, rest, x, y, jnp.asarray(thresholds, rest.dtype)))
+            err = jnp.concatenate(err, axis=1)  # (thresholds, inputs)
+            scores += [(float(_LOSSES[gate_loss](e, dt, worse_weight)), t, int(passes), fallback)
+                       for e, t in zip(err, thresholds)]
+    _, threshold, passes, fallback = min(scores, key=lambda s: s[0])
+    settings = GatedSettings(low, high, float(threshold), 0.2, passes, fallback)
     return (settings, scores) if return_scores else settings
