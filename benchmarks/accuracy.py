@@ -352,7 +352,11 @@ def main(argv=None) -> dict:
 
 def held_out_main(a) -> dict:
     """``--held-out``: every scenario found by glob, then the demo face; ``held_out.md`` / ``.json``."""
-    import ctjax  # noqa: F401  (float64 before anything touches JAX)
+    import jax
+
+    import ctjax  # noqa: F401
+
+    jax.config.update("jax_enable_x64", True)  # the held-out figures in float64, as the classic table's
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import _heldout
