@@ -72,6 +72,9 @@ _TIERS: dict[str, dict[str, str]] = {
         "task_loss": "_research.learn",
         "learn_shrink": "_research.shrink",
         "MapSettings": "_research.style",
+        "GatedSettings": "_research.style",
+        "learn_gated_map": "_research.style",
+        "coverage": "_research.style",
         "learn_map": "_research.style",
         "displacement_map": "_research.style",
         "apply_map": "_research.style",
@@ -111,7 +114,8 @@ __all__ = [
     # research: estimators, the per-test upper bound, held-out tasks, losses, the amplitude
     "Estimator", "fit_estimator", "least_squares_coefficients", "optimise_coefficients", "held_out_data",
     "held_out_tasks", "mean_rmse", "vertex_rmse", "region_rmse", "task_loss", "learn_shrink", "gain_field",
-    "amplify", "MapSettings", "learn_map", "displacement_map", "apply_map", "vertex_adjacency",
+    "amplify", "MapSettings", "learn_map", "displacement_map", "apply_map", "vertex_adjacency", "GatedSettings",
+    "learn_gated_map", "coverage",
     # scale-out
     "sweep", "gather", "global_batch", "vertex_sharded", "transfer_vertex_sharded",
     # the demo data
@@ -170,7 +174,10 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._research.learn import task_loss as task_loss
     from ._research.learn import vertex_rmse as vertex_rmse
     from ._research.shrink import learn_shrink as learn_shrink
+    from ._research.style import GatedSettings as GatedSettings
     from ._research.style import MapSettings as MapSettings
+    from ._research.style import coverage as coverage
+    from ._research.style import learn_gated_map as learn_gated_map
     from ._research.style import apply_map as apply_map
     from ._research.style import displacement_map as displacement_map
     from ._research.style import learn_map as learn_map
