@@ -95,7 +95,7 @@ def _mapped(arrays, settings, x):
     return np.asarray(S.apply_map(rest, jnp.asarray(x, jnp.float64), a))
 
 
-def configurations(bound: bool):
+def configurations(bound: bool, estimators: bool = True):
     """name -> callable(fit, arrays, x, y) -> (K, V, 3) outputs for the held-out rough inputs ``x``
     (the truth ``y`` is read by the upper bounds only)
     (``fit(**kw)``: a cached ``CharacterTransfer.fit`` of the scenario)."""
@@ -124,13 +124,14 @@ def configurations(bound: bool):
             default_variant(lambda s: s._replace(fallback="dt" if s.fallback == "low" else "low")),
         "ablation: default + the paper's mappings on top (coefficients='lsq')":
             lambda fit, arrays, x, y: _transfer(fit(), x, "lsq"),
-        "learned estimator (paper + learn_estimator(), coefficients='learned')":
-            lambda fit, arrays, x, y: _transfer(fit(method="paper").learn_estimator(), x, "learned"),
-        "amplitude + learned estimator (gain='learned', coefficients='learned')":
-            lambda fit, arrays, x, y: _transfer(fit(method="paper", gain="learned").learn_estimator(), x, "learned"),
         "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
         "ablation: safe map, gain only (no 3x3 map)": learned(grid=dict(map_shrink=(None,))),
     }
+    if estimators:  # minutes each on 2 cores
+        rows["learned estimator (paper + learn_estimator(), coefficients='learned')"] = \
+            lambda fit, arrays, x, y: _transfer(fit(method="paper").learn_estimator(), x, "learned")
+        rows["amplitude + learned estimator (gain='learned', coefficients='learned')"] = \
+            lambda fit, arrays, x, y: _transfer(fit(method="paper", gain="learned").learn_estimator(), x, "learned")
     if bound:
         rows["bound: the gate's threshold chosen per test against the truth"] = _gate_bound
         rows["bound: per-region blending on the paper's model (per-test optimum)"] = _bound("paper")
@@ -159,7 +160,7 @@ def _bound(method):
     return run
 
 
-def evaluate(arrays, name: str, bound: bool = False, log=print) -> dict:
+def evaluate(arrays, name: str, bound: bool = False, estimators: bool = True, log=print) -> dict:
     """Rows ``{config: {"ratio", "n_worse", "worst", "seconds"}}`` on the held-out tests of one scenario."""
     import ctjax
 
@@ -181,7 +182,7 @@ def evaluate(arrays, name: str, bound: bool = False, log=print) -> dict:
 
     dt = _rmse(x, y)
     rows = {}
-    for label, run in configurations(bound).items():
+    for label, run in configurations(bound, estimators).items():
         t0 = time.perf_counter()
         e = _rmse(run(fit, arrays, x, y), y)  # y: only the bounds read it
         r = e / dt

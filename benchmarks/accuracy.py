@@ -350,6 +350,13 @@ def main(argv=None) -> dict:
     return res
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename (never half-written)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def held_out_main(a) -> dict:
     """``--held-out``: every scenario found by glob, then the demo face; ``held_out.md`` / ``.json``."""
     import jax
@@ -361,26 +368,29 @@ def held_out_main(a) -> dict:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import _heldout
 
+    out = ROOT / "benchmarks" / ("results" if a.save else "out")
+    out.mkdir(parents=True, exist_ok=True)
     results = []
+
+    def run(arrays, name, **kw):
+        results.append(_heldout.evaluate(arrays, name, bound=a.bound, **kw))
+        md = _heldout.markdown(results)  # written after each character (a long run keeps what it measured)
+        write_atomic(out / "held_out.md", md)
+        write_atomic(out / "held_out.json", json.dumps(results, indent=1) + "\n")
+        return md
+
     for path in sorted(DEFAULT_SCENARIO.parent.glob("*.npz")):
         print(path.name, flush=True)
         with np.load(path) as z:
-            results.append(_heldout.evaluate({k: z[k] for k in z.files}, path.name, bound=a.bound))
+            md = run({k: z[k] for k in z.files}, path.name, estimators=path.name == "ict_style_v1.npz")
     v1 = DEFAULT_SCENARIO.parent / "ict_style_v1.npz"
     if v1.exists():
         print("third character: soft (benchmarks/_heldout.py soft_character, on v1's rough shapes)", flush=True)
         with np.load(v1) as z:
             third = _heldout.soft_character({k: z[k] for k in z.files})
-        results.append(_heldout.evaluate(third, "soft character (spread-out, saturating motion; on v1's rough shapes)",
-                                         bound=a.bound))
+        md = run(third, "soft character (spread-out, saturating motion; on v1's rough shapes)", estimators=False)
     print("fourth character: ctjax demo face", flush=True)
-    results.append(_heldout.evaluate(demo_arrays("default", 8), "ctjax demo face (make_demo_scenario, 8 mixes)",
-                                     bound=a.bound))
-    out = ROOT / "benchmarks" / ("results" if a.save else "out")
-    out.mkdir(parents=True, exist_ok=True)
-    md = _heldout.markdown(results)
-    (out / "held_out.md").write_text(md)
-    (out / "held_out.json").write_text(json.dumps(results, indent=1) + "\n")
+    md = run(demo_arrays("default", 8), "ctjax demo face (make_demo_scenario, 8 mixes)", estimators=False)
     print(md)
     print(f"wrote {out / 'held_out.md'}, .json")
     return {"results": results}
