@@ -103,8 +103,8 @@ def configurations(bound: bool, estimators: bool = True):
 
     def learned(**kw):
         def run(fit, arrays, x, y):
-            settings = S.learn_map(np.asarray(arrays["rest"], np.float64), np.asarray(arrays["rough_train"], np.float64),
-                                   np.asarray(arrays["fine_train"], np.float64), arrays["triangles"], **kw)
+            rest, rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rest", "rough_train", "fine_train"))
+            settings = S.learn_map(rest, rough, fine, arrays["triangles"], **kw)
             return _mapped(arrays, settings, x)
         return run
 

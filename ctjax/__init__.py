@@ -176,10 +176,10 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._research.shrink import learn_shrink as learn_shrink
     from ._research.style import GatedSettings as GatedSettings
     from ._research.style import MapSettings as MapSettings
-    from ._research.style import coverage as coverage
-    from ._research.style import learn_gated_map as learn_gated_map
     from ._research.style import apply_map as apply_map
+    from ._research.style import coverage as coverage
     from ._research.style import displacement_map as displacement_map
+    from ._research.style import learn_gated_map as learn_gated_map
     from ._research.style import learn_map as learn_map
     from ._research.style import vertex_adjacency as vertex_adjacency
     from ._rigs.io import load_rig as load_rig

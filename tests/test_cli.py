@@ -61,7 +61,8 @@ def flow(tmp_path_factory):
     save_rig(truth, d / "truth.npz")
     assert run("dt", d / "source.npz", d / "neutral.obj", "-o", d / "rough.npz", "--quiet") == 0
     save_rig(truth.subset(TRAIN), d / "fine.npz")  # the artist's sculpts: the truth, for four shapes
-    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out.npz", "--method", "paper") == 0
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out.npz",
+               "--method", "paper") == 0
     return types.SimpleNamespace(dir=d, src=src, char=char, truth=truth)
 
 
@@ -123,8 +124,8 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     the shrink as the library does; the sidecar records both; bad values are usage errors."""
     d = flow.dir
     rough, fine = load_rig(d / "rough.npz"), load_rig(d / "fine.npz")
-    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp.npz", "--gain", "0.5", "--method", "paper",
-               "--coefficients", "none", "--regions", "single") == 0
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp.npz", "--gain", "0.5",
+               "--method", "paper", "--coefficients", "none", "--regions", "single") == 0
     model = ctjax.CharacterTransfer.fit(rough.rest, rough.triangles, np.stack([rough[n] for n in TRAIN]),
                                         np.stack([fine[n] for n in TRAIN]), regions="single", gain=0.5, method="paper")
     out = load_rig(d / "amp.npz")
@@ -135,8 +136,8 @@ def test_transfer_gain_and_coefficient_options_are_the_library_calls(flow, capsy
     meta = json.loads((d / "amp.npz.ctjax.json").read_text())
     assert meta["gain"]["mode"] == "given" and meta["gain"]["shrink"] == 0.5 and meta["coefficients_mode"] == "none"
     assert all(np.max(np.abs(c)) == 0.0 for c in meta["coefficients"].values()) and meta["estimator"] is None
-    assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp2.npz", "--gain", "learned", "--method", "paper",
-               "--coefficients", "none", "--regions", "single") == 0
+    assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "amp2.npz", "--gain", "learned",
+               "--method", "paper", "--coefficients", "none", "--regions", "single") == 0
     said = capsys.readouterr()
     assert "amplitude: gain" in said.out + said.err
     meta = json.loads((d / "amp2.npz.ctjax.json").read_text())

@@ -190,7 +190,8 @@ def _add_transfer(sub, shared) -> None:
                            ctjax transfer rough.glb --fine fine.glb -o character.glb
                            ctjax transfer rough.npz --fine sculpts/ -o character/ --regions regions.npy --force
                            ctjax transfer rough.glb --fine fine.glb -o paper.glb --method paper
-                           ctjax transfer rough.glb --fine fine.glb -o styled.glb --method paper --gain learned --coefficients learned
+                           ctjax transfer rough.glb --fine fine.glb -o styled.glb --method paper --gain learned \\
+                               --coefficients learned
                            ctjax transfer --manifest characters.json  # [{"rough": ..., "fine": ..., "out": ...}, ...]
                            ctjax transfer --manifest characters.json --process-index 1 --process-count 4"""))
     _add_pair(p, required=False)
@@ -203,7 +204,8 @@ def _add_transfer(sub, shared) -> None:
                    help="ctjax (default, the library's fit default): a displacement map learned from held-out "
                         "training shapes; paper: the paper's method exactly (METHOD.md)")
     p.add_argument("--gain", type=gain_option, default=None, metavar="none|learned|K",
-                   help="with --method paper: first estimate the character's amplitude, a per-vertex gain on the rough motion fitted to "
+                   help="with --method paper: first estimate the character's amplitude, a per-vertex gain on the "
+                        "rough motion fitted to "
                         "the training shapes (shrink K toward DT; 'learned': K from held-out training shapes), and "
                         "sculpt the amplified shapes (default: none, the paper's method)")
     p.add_argument("--coefficients", choices=("lsq", "learned", "none"), default=None,

@@ -141,7 +141,8 @@ class CharacterTransfer(eqx.Module):
         ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
         (``ctjax._research.style.learn_gated_map``: two per-vertex 3×3 maps of the rough motion, a safe
         and an accurate one, and a gate that uses the accurate one only where the input moves a vertex
-        along the pairs' motion; every setting chosen on held-out training pairs), and :meth:`transfer` then applies it with no mapping by default
+        along the pairs' motion; every setting chosen on held-out training pairs), and :meth:`transfer`
+        then applies it with no mapping by default
         (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of it). ``"paper"`` is
         METHOD.md exactly (with ``gain`` its amplitude variant). With one training pair nothing can be
         held out, and ``"ctjax"`` is the paper's method. ``gain`` goes with ``method="paper"`` only.

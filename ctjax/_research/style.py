@@ -113,20 +113,6 @@ def _training_s2(rest, rough) -> Float[Array, ""]:
     return jnp.mean(jnp.sum((rough - rest) ** 2, axis=(0, -1)))
 
 
-def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fine: Float[Array, "M V 3"],
-                     adjacency, settings: MapSettings) -> Float[Array, "V 3 3"]:
-    """The character's displacement map ``(V, 3, 3)`` from M training pairs (``adjacency``:
-    :func:`vertex_adjacency`). Pairs whose fine shape equals the rough one give the identity."""
-    stats = map_statistics(rest, rough, fine, adjacency, int(settings.smoothing))
-    return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
-
-
-def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
-              a: Float[Array, "V 3 3"]) -> Float[Array, "*K V 3"]:
-    """``rest + A_v (shapes − rest)`` per vertex."""
-    return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
-
-
 def _rmse(pred, truth):
     return jnp.sqrt(jnp.mean(jnp.sum((pred - truth) ** 2, -1), -1))
 
@@ -158,7 +144,8 @@ class GatedMap(NamedTuple):
     width: Array
 
 
-def coverage(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], rr: Float[Array, "V 3 3"]) -> Float[Array, "*K V"]:
+def coverage(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
+             rr: Float[Array, "V 3 3"]) -> Float[Array, "*K V"]:
     """Per vertex, how much of the input's displacement ``r`` lies where the training pairs move it:
     ``rᵀ RR r / (‖r‖² tr RR)`` in ``[0, 1]`` (1: along the only direction the pairs move the vertex
     in; 0: a vertex no pair moves, or a motion orthogonal to theirs; 0 where ``r = 0``)."""
@@ -325,7 +312,8 @@ FIELD_PASSES = (0, 10, 20)
 
 
 def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
-                    seeds=tuple(range(5)), local_per_fold: int = 6, worse_weight: float = 30.0, gate_loss: str = "ratio",
+                    seeds=tuple(range(5)), local_per_fold: int = 6, worse_weight: float = 30.0,
+                    gate_loss: str = "ratio",
                     return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
 
