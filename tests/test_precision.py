@@ -47,6 +47,7 @@ FRESH = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a fresh process each
 @pytest.mark.parametrize("xla_flags", [None, "--xla_cpu_multi_thread_eigen=true"])
 def test_import_and_calls_leave_the_process_alone(xla_flags):
     """In a fresh process with x64 off (JAX's default): config and XLA_FLAGS unchanged by ``import
@@ -80,7 +81,8 @@ def _pure_call(t: Toy, dtype):
     return out
 
 
-def test_pure_function_follows_the_dtype_and_warns_in_float32():
+@pytest.mark.slow
+def test_pure_function_follows_the_dtype_and_warns_in_float32():  # three traces (a warning is a trace's)
     t = Toy(n=6, m=2, k=2)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -96,6 +98,7 @@ def test_pure_function_follows_the_dtype_and_warns_in_float32():
                 _pure_call(Toy(n=8, m=2, k=2), jnp.float32)
 
 
+@pytest.mark.slow
 def test_numpy_call_is_float64_even_with_x64_off():
     t = Toy(n=6, m=2, k=2)
     with jax.enable_x64(False):

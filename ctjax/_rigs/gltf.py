@@ -15,7 +15,7 @@ Reading (:func:`load_gltf`)
     part), vertices no triangle uses are left out, and degenerate triangles are dropped. A mirroring
     node transform (negative determinant) reverses the part's winding, so that the rig's faces
     face outward in world space.
-Writing back (:func:`gltf_bytes` of a rig read from glTF)
+Writing back (:func:`gltf_files` of a rig read from glTF)
     The input file itself, with only its morph targets replaced: each target's ``POSITION`` (the
     rig's offsets taken back to the mesh's own frame and expanded to the file's own split vertices)
     and, where the input has them, its ``NORMAL`` offsets (recomputed from the new shape). Nodes,
@@ -27,8 +27,10 @@ Writing back (:func:`gltf_bytes` of a rig read from glTF)
     otherwise the part's targets are rebuilt (appended to the binary buffer) and ``targetNames``
     and the weights follow by name. The rig's shape order goes into the root's
     ``extras.ctjaxShapeNames`` where reading would order them otherwise. A rig whose rest was
-    replaced after reading is refused. Several input buffers are packed into one. ``.gltf`` is
-    written with its buffer as a ``data:`` URI; images referenced by a relative URI are not copied.
+    replaced after reading is refused. Several input buffers are packed into one: a ``.gltf`` read
+    with its buffer in files is written with ``<stem>.bin`` beside it, else (and a ``.glb`` read and
+    written as ``.gltf``) with a ``data:`` URI. Images inside the buffer stay there; image files at
+    relative URIs are copied beside the output (those outside the input's folder are referenced).
 Writing a rig from another format
     One node and mesh per part (one mesh for all parts if a polygon crosses parts, the parts then
     in ``mesh.extras.ctjaxParts``), float32 positions, uint32 indices, one morph target per shape,
@@ -44,10 +46,11 @@ import base64
 import binascii
 import dataclasses
 import json
+import os
 import struct
 from pathlib import Path
 from typing import Any
-from urllib.parse import unquote
+from urllib.parse import quote, unquote
 
 import numpy as np
 from jaxtyping import Float, Int
@@ -56,7 +59,7 @@ from .common import fail, read_bytes
 from .rig import STILL_TOLERANCE, Rig, triangulate
 from .weld import WELD_TOLERANCE, overshared_vertices, unweld, weld_map
 
-__all__ = ["GltfLayout", "gltf_bytes", "load_gltf"]
+__all__ = ["GltfLayout", "gltf_files", "load_gltf"]
 
 _FLOAT, _UINT32 = 5126, 5125
 _COMPONENT = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
@@ -365,7 +368,7 @@ class _Part:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class GltfLayout:
-    """What :func:`gltf_bytes` needs to write a rig back into the glTF file it was read from."""
+    """What :func:`gltf_files` needs to write a rig back into the glTF file it was read from."""
 
     source: str
     document: str  # the input's JSON text
@@ -650,26 +653,44 @@ class _Writer:
         self.doc.setdefault("accessors", [])
         self.doc.setdefault("bufferViews", [])
 
-    def new(self, values: np.ndarray, bounds: bool) -> int:
-        data = np.ascontiguousarray(values, dtype="<f4")
+    def view(self, data: np.ndarray, target: int | None) -> int:
+        """A new buffer view holding ``data``'s bytes (4-byte aligned), its index."""
         self.blob.extend(b"\0" * (-len(self.blob) % 4))
-        self.doc["bufferViews"].append({"buffer": 0, "byteOffset": len(self.blob), "byteLength": data.nbytes,
-                                        "target": _ARRAY_BUFFER})
+        bv = {"buffer": 0, "byteOffset": len(self.blob), "byteLength": data.nbytes}
+        self.doc["bufferViews"].append(bv if target is None else {**bv, "target": target})
         self.blob.extend(data.tobytes())
-        acc = {"bufferView": len(self.doc["bufferViews"]) - 1, "componentType": _FLOAT, "count": len(data),
-               "type": "VEC3"}
+        return len(self.doc["bufferViews"]) - 1
+
+    def new(self, values: np.ndarray, bounds: bool, sparse: bool = False) -> int:
+        """A new float VEC3 accessor; with ``sparse``, as a sparse accessor (only the non-zero rows,
+        at least one) when that is smaller, the rule of Blender's glTF exporter for shape keys."""
+        data = np.ascontiguousarray(values, dtype="<f4")
+        acc: dict[str, Any] = {"componentType": _FLOAT, "count": len(data), "type": "VEC3"}
+        rows = np.flatnonzero(data.any(axis=1)) if sparse else None
+        if rows is not None and not rows.size and len(data):
+            rows = np.zeros(1, np.int64)  # all zero: one stored zero (an empty sparse is poorly supported)
+        top = int(rows[-1]) if rows is not None and rows.size else 0
+        itype = 5121 if top <= 255 else 5123 if top <= 65535 else _UINT32
+        isize = {5121: 1, 5123: 2, _UINT32: 4}[itype]
+        if rows is not None and rows.size and rows.size * (isize + 12) + 234 < data.nbytes:
+            idx = self.view(rows.astype(np.dtype(_COMPONENT[itype])), None)
+            acc["sparse"] = {"count": int(rows.size), "indices": {"bufferView": idx, "componentType": itype},
+                             "values": {"bufferView": self.view(data[rows], None)}}
+        else:
+            acc["bufferView"] = self.view(data, _ARRAY_BUFFER)
         if bounds:
             acc["min"], acc["max"] = data.min(axis=0).tolist(), data.max(axis=0).tolist()
         self.doc["accessors"].append(acc)
         return len(self.doc["accessors"]) - 1
 
-    def put(self, index: Any, values: np.ndarray, bounds: bool) -> int:
-        """Write ``values`` into accessor ``index`` if it is a dense float VEC3 used once, else a new one."""
+    def put(self, index: Any, values: np.ndarray, bounds: bool, sparse: bool = False) -> int:
+        """Write ``values`` into accessor ``index`` if it is a dense float VEC3 used once, else a new one
+        (sparse where it saves space if ``sparse``)."""
         accs = self.doc["accessors"]
         acc = accs[index] if isinstance(index, int) and 0 <= index < len(accs) else None
         if (acc is None or self.refs.get(index) != 1 or acc.get("componentType") != _FLOAT or acc.get("type") != "VEC3"
                 or acc.get("bufferView") is None or acc.get("sparse") is not None or acc.get("count") != len(values)):
-            return self.new(values, bounds)
+            return self.new(values, bounds, sparse)
         bv = self.doc["bufferViews"][acc["bufferView"]]
         start = bv.get("byteOffset", 0) + acc.get("byteOffset", 0)
         stride = bv.get("byteStride", 12)
@@ -731,11 +752,19 @@ def _local_offsets(g: _Doc, rig: Rig, part: _Part) -> tuple[np.ndarray, np.ndarr
         raise fail(g.path, f"the rig's rest differs from the file's by up to {moved:.3g}: writing back changes "
                            "only the shape keys; save this rig to another format (.npz, an OBJ folder)")
     local = np.zeros((len(rig), len(rest), 3))
-    local[:, mapped] = _apply(np.linalg.inv(part.linear), rig.shapes[:, ids] - rig.rest[ids])
+    local[:, mapped] = _apply(np.linalg.inv(part.linear), _still_zeroed(rig.shapes[:, ids] - rig.rest[ids], size))
     for j, name in enumerate(rig.names):
         if name in part.target_names:
             local[j, ~mapped] = old[part.target_names.index(name)][~mapped]
     return rest, local
+
+
+def _still_zeroed(offsets: Float[np.ndarray, "N F 3"], size: float) -> Float[np.ndarray, "N F 3"]:
+    """``offsets`` with every vertex offset below :data:`STILL_TOLERANCE` times ``size`` (the rig's
+    bounding-box diagonal) set to exactly 0: where a part does not move, a solve leaves offsets of
+    float rounding size (about 1e-15 of the mesh), which would otherwise be written as data."""
+    still = np.abs(offsets).max(axis=-1, keepdims=True) <= STILL_TOLERANCE * size
+    return np.where(still, 0.0, offsets)
 
 
 def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> None:
@@ -745,13 +774,12 @@ def _retarget_weights(obj: dict, old: tuple[str, ...], new: tuple[str, ...]) -> 
         obj["weights"] = [before.get(n, 0.0) for n in new]
 
 
-def _part_names(rig: Rig, part: _Part, rest: np.ndarray, local: np.ndarray) -> tuple[str, ...]:
+def _part_names(rig: Rig, part: _Part, local: np.ndarray) -> tuple[str, ...]:
     """The targets a part is written with: the input's (those the rig still has), then the rig's
-    other shapes that move this part (more than :data:`STILL_TOLERANCE` of its size); all of the
+    other shapes that move this part (a non-zero offset after :func:`_still_zeroed`); all of the
     rig's if that leaves none."""
     kept = [n for n in part.target_names if n in rig.names]
-    size = float(np.linalg.norm(np.ptp(rest, axis=0))) if len(rest) else 0.0
-    moving = np.abs(local).max(axis=(1, 2)) > STILL_TOLERANCE * size if local.size else np.zeros(len(rig), bool)
+    moving = local.reshape(len(rig), -1).any(axis=1)
     added = [n for j, n in enumerate(rig.names) if n not in part.target_names and moving[j]]
     if not kept and not added:  # a part must keep some target, or a reader would not see it as a part
         return rig.names
@@ -761,23 +789,27 @@ def _part_names(rig: Rig, part: _Part, rest: np.ndarray, local: np.ndarray) -> t
 def _write_part(g: _Doc, w: _Writer, rig: Rig, part: _Part) -> None:
     mesh = w.doc["meshes"][part.mesh]
     rest, local = _local_offsets(g, rig, part)
-    names = _part_names(rig, part, rest, local)
+    names = _part_names(rig, part, local)
     local = local[[rig.names.index(n) for n in names]]
     same = names == part.target_names
     prims = mesh["primitives"]
-    had_normals = any("NORMAL" in t for p in prims for t in (p.get("targets") or []))
+    targets = [t for p in prims for t in (p.get("targets") or []) if isinstance(t, dict)]
+    had_normals = any("NORMAL" in t for t in targets)
+    accessors = w.doc["accessors"]
+    sparse = any(isinstance(t.get(k), int) and 0 <= t[k] < len(accessors) and "sparse" in accessors[t[k]]
+                 for t in targets for k in ("POSITION", "NORMAL"))  # the exporter's convention: keep it
     for p in part.prims:
         prim, sl = prims[p.index], slice(p.start, p.start + p.count)
         normals = had_normals or (not part.target_names and "NORMAL" in (prim.get("attributes") or {}))
         nd = _normal_offsets(rest[sl], local[:, sl], p.triangles) if normals and names else None
         if same:
             for j, t in enumerate(prim.get("targets") or []):
-                t["POSITION"] = w.put(t.get("POSITION"), local[j, sl], bounds=True)
+                t["POSITION"] = w.put(t.get("POSITION"), local[j, sl], True, sparse)
                 if "NORMAL" in t and nd is not None:
-                    t["NORMAL"] = w.put(t["NORMAL"], nd[j], bounds=False)
+                    t["NORMAL"] = w.put(t["NORMAL"], nd[j], False, sparse)
         else:
-            prim["targets"] = [{"POSITION": w.new(local[j, sl], True),
-                                **({"NORMAL": w.new(nd[j], False)} if nd is not None else {})}
+            prim["targets"] = [{"POSITION": w.new(local[j, sl], True, sparse),
+                                **({"NORMAL": w.new(nd[j], False, sparse)} if nd is not None else {})}
                                for j in range(len(names))]
     if not same:
         _retarget_mesh(w, part, mesh, names)
@@ -828,11 +860,13 @@ def _keep_name_order(doc: dict, layout: GltfLayout, names: tuple[str, ...]) -> N
         doc["extras"] = {**(extras if isinstance(extras, dict) else {}), "ctjaxShapeNames": list(names)}
 
 
-def _serialize(doc: dict, blob: bytearray, gltf: bool) -> bytes:
+def _serialize(doc: dict, blob: bytearray, gltf: bool, bin_uri: str | None = None) -> bytes:
+    """The ``.glb`` bytes, or the ``.gltf`` JSON with the buffer at ``bin_uri`` (else a ``data:`` URI)."""
     if doc.get("buffers"):
         doc["buffers"][0]["byteLength"] = len(blob)
         if gltf:
-            doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+            embedded = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+            doc["buffers"][0]["uri"] = bin_uri or embedded
     text = json.dumps(doc, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
     if gltf:
         return text
@@ -842,6 +876,42 @@ def _serialize(doc: dict, blob: bytearray, gltf: bool) -> bytes:
     if data:
         chunks += struct.pack("<II", len(data), _BIN_CHUNK) + data
     return b"glTF" + struct.pack("<II", 2, 12 + len(chunks)) + chunks
+
+
+def _file_uri(uri: Any) -> bool:
+    """A relative file URI (not ``data:``, not ``scheme://``, not absolute, no NUL byte)."""
+    return isinstance(uri, str) and bool(uri) and not uri.startswith("data:") and "://" not in uri \
+        and "\0" not in unquote(uri) and not Path(unquote(uri)).is_absolute()
+
+
+def _input_files(layout: GltfLayout) -> set[Path]:
+    """The files a glTF input is made of: the file itself, its buffers' and images' files."""
+    doc, src = json.loads(layout.document), Path(layout.source)
+    uris = [b.get("uri") for b in doc.get("buffers") or [] if isinstance(b, dict)]
+    uris += [im.get("uri") for im in doc.get("images") or [] if isinstance(im, dict)]
+    return {src.resolve()} | {(src.parent / unquote(u)).resolve() for u in uris if _file_uri(u)}
+
+
+def _images(doc: dict, source: Path, path: Path) -> dict[Path, bytes]:
+    """The input's image files that ``path``'s folder needs: an image at a relative URI inside the
+    input's folder is copied to the same URI beside ``path``; one outside it (``../``) or missing
+    stays where it is, its URI rewritten to reach it from ``path``'s folder."""
+    src, dst = source.resolve().parent, path.resolve().parent
+    copies: dict[Path, bytes] = {}
+    if src == dst:
+        return copies
+    for image in doc.get("images") or []:
+        if not (isinstance(image, dict) and _file_uri(image.get("uri"))):
+            continue
+        target = (src / unquote(image["uri"])).resolve()
+        if target.is_relative_to(src) and target.is_file():
+            copies[dst / target.relative_to(src)] = read_bytes(target)
+            continue
+        try:
+            image["uri"] = quote(Path(os.path.relpath(target, dst)).as_posix())
+        except ValueError:  # another drive (Windows): no relative path exists
+            image["uri"] = target.as_uri()
+    return copies
 
 
 def _groups(rig: Rig) -> list[tuple[str, np.ndarray]]:
@@ -893,15 +963,28 @@ def _fresh(rig: Rig) -> tuple[dict, bytearray]:
     return doc, w.blob
 
 
-def gltf_bytes(rig: Rig, path: Path) -> bytes:
-    """The ``.glb`` (or, for a ``.gltf`` path, embedded ``.gltf``) bytes of ``rig`` (see the module doc).
+def gltf_files(rig: Rig, path: Path) -> dict[Path, bytes]:
+    """The files that write ``rig`` at ``path`` (see the module doc), ``path``'s own first.
 
-    A rig read from glTF (its layout) is written back into that file's own structure; any other
-    rig is written fresh, one node and mesh per part.
+    A rig read from glTF (its layout) is written back into that file's own structure, with the
+    image files its relative URIs need in ``path``'s folder (:func:`_images`); a ``.gltf`` read
+    with its buffer in a file gets ``<stem>.bin`` beside ``path``. A RigError if one of these
+    companions would replace a file of the input.
+    Any other rig is written fresh, one node and mesh per part, a ``.gltf`` with an embedded buffer.
     """
-    layout = rig.layout
-    if isinstance(layout, GltfLayout) and layout.n_vertices == rig.n_vertices and layout.part_names == rig.parts:
-        doc, blob = _write_back(rig, layout, path)
-    else:
-        doc, blob = _fresh(rig)
-    return _serialize(doc, blob, path.suffix.lower() == ".gltf")
+    layout, gltf = rig.layout, path.suffix.lower() == ".gltf"
+    if not (isinstance(layout, GltfLayout) and layout.n_vertices == rig.n_vertices and layout.part_names == rig.parts):
+        return {path: _serialize(*_fresh(rig), gltf)}
+    doc, blob = _write_back(rig, layout, path)
+    files = _images(doc, Path(layout.source), path)
+    buffers = json.loads(layout.document).get("buffers") or []
+    bin_uri = None
+    if gltf and any(isinstance(b, dict) and _file_uri(b.get("uri")) for b in buffers):
+        files[path.with_suffix(".bin")] = bytes(blob)
+        bin_uri = quote(path.with_suffix(".bin").name)
+    inputs = _input_files(layout)
+    for companion in files:
+        if companion.resolve() in inputs:
+            raise fail(path, f"its {companion.name} would overwrite a file of the input {layout.source}; "
+                             "write to another name or folder")
+    return {path: _serialize(doc, blob, gltf, bin_uri), **files}
