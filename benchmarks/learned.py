@@ -4,9 +4,10 @@
 
 For each seed of the held-out training tasks (``ctjax._research.learn.held_out_tasks``: random strengths,
 mixes and local pieces of the four training pairs, never a test shape), the estimator is learned
-with and without the hinge on doing worse than DT (``worse_weight`` 30 / 0), and scored on the 72
-tests beside the paper's least squares: mean RMSE over DT's, the worst test's ratio, how many tests
-are more than 5 % worse than DT, and the learned confidence power. Then the character's amplitude
+with and without the hinge on doing worse than DT (``worse_weight`` 30 / 0), and scored on the 71
+held-out tests (``single:jawOpen`` repeats a training pair and is left out:
+``_heldout.held_out_mask``) beside the paper's least squares: mean RMSE over DT's, the worst test's
+ratio, how many tests are more than 5 % worse than DT, and the learned confidence power. Then the character's amplitude
 (``ctjax._stages.amplitude``): its shrink learned on three disjoint sets of 40 seeds, the amplitude alone
 scored, and the estimator learned on top of it for each seed and on two pools of five seeds.
 Writes ``learned.md`` to ``benchmarks/out/`` (``benchmarks/results/`` with ``--save``) and prints it.
@@ -25,6 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 from _common import add_save_option, output_dir  # noqa: E402
+from _heldout import held_out_mask  # noqa: E402
 
 SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
 
@@ -51,8 +53,9 @@ def main() -> None:
         sys.exit(f"{SCENARIO} not present")
     d = np.load(SCENARIO)
     model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
-    x = jnp.asarray(d["rough_test"], jnp.float64)
-    y = jnp.asarray(d["fine_test"], jnp.float64)
+    keep = held_out_mask(d)
+    x = jnp.asarray(d["rough_test"][keep], jnp.float64)
+    y = jnp.asarray(d["fine_test"][keep], jnp.float64)
     run = eqx.filter_jit(lambda m, inputs, c: m.transfer_jax(inputs, c, solver="direct")[0])
     coefficients = eqx.filter_jit(L.Estimator.coefficients)
     e_dt = np.asarray(L.vertex_rmse(x, y))
@@ -115,7 +118,8 @@ def main() -> None:
         learned_row(gained, "+ learned, hinge 30, pooled", f"{pool[0]}-{pool[-1]}", seeds=pool)
     text = "\n".join(lines)
     print("\n" + text)
-    Path(args.out).write_text(f"Learned estimators on ict_style_v1 (72 tests), {args.steps} Adam steps, 6 local pieces "
+    Path(args.out).write_text(f"Learned estimators on ict_style_v1 ({int(keep.sum())} held-out tests of "
+                              f"{len(keep)}), {args.steps} Adam steps, 6 local pieces "
                               f"per fold\n\n{text}\n")
 
 
