@@ -279,6 +279,7 @@ def table(res) -> str:
         for stage, v in t["stages"].items():
             lines.append(f"| — its {stage} | — | {v['warm_s']:.2f} | {v['warm_cpu_s']:.2f} |")
         u = res["ct_default"]
+        held = ~np.isin(np.asarray(res["expressions"]), t["train"])  # (53,) the expressions not used to fit
         lines.append(f"| CT transfer 53, method={u['method']!r} (the default) | {u['transfer_cold_s']:.1f} | "
                      f"{u['transfer_warm_s']:.2f} | {u['transfer_warm_cpu_s']:.2f} |")
         cg = f"CG − direct: {c['max_diff_to_direct_cm']:.1e} cm. " if c else ""
@@ -287,10 +288,12 @@ def table(res) -> str:
                   "(warm, wall). "
                   f"{cg}Peak RSS {res['peak_rss_gb']:.2f} GB (after DT: {res['peak_rss_gb_after_dt']:.2f}).", "",
                   f"CT against the styled head (5 pairs: {', '.join(t['train'])}), RMSE (cm) per part, mean over the "
-                  "53 expressions:", "", f"| part | DT | CT 'paper' | CT {u['method']!r} |", "|---|---:|---:|---:|"]
+                  f"{int(held.sum())} held-out expressions (the training pairs left out):", "",
+                  f"| part | DT | CT 'paper' | CT {u['method']!r} |", "|---|---:|---:|---:|"]
         for p, name in enumerate(parts):
-            lines.append(f"| {name} | {np.mean(np.array(t['rmse_dt'])[:, p]):.4f} | "
-                         f"{np.mean(np.array(t['rmse_ct'])[:, p]):.4f} | {np.mean(np.array(u['rmse_ct'])[:, p]):.4f} |")
+            lines.append(f"| {name} | {np.mean(np.array(t['rmse_dt'])[held, p]):.4f} | "
+                         f"{np.mean(np.array(t['rmse_ct'])[held, p]):.4f} | "
+                         f"{np.mean(np.array(u['rmse_ct'])[held, p]):.4f} |")
     return "\n".join(lines) + "\n"
 
 
