@@ -22,6 +22,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from hypothesis import settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
 
 # The suite tests in float64 throughout, pure JAX functions included (as optimistix's suite does);
 # ctjax itself changes nothing at import (tests/test_precision.py checks that in a fresh process).
@@ -103,6 +104,27 @@ def smooth_field(rest: np.ndarray, rng: np.random.Generator, amp: float = 0.1) -
     basis = np.stack([np.ones_like(x), x, y, x * y, x**2, y**2], -1)
     window = np.clip((y + 0.8) / 0.6, 0.0, 1.0) ** 2
     return amp * window[:, None] * (basis @ rng.normal(size=(6, 3)))
+
+
+def mutated_lines(data, lines: list[str], max_edits: int) -> list[str]:
+    """A fuzzed copy of a text file's ``lines`` for the readers' fuzz tests: 1 to ``max_edits`` lines
+    dropped, repeated, cut short or swapped, drawn from hypothesis' ``st.data()`` object ``data``."""
+    lines = list(lines)
+    for _ in range(data.draw(st.integers(1, max_edits))):
+        at = data.draw(st.integers(0, len(lines) - 1))
+        kind = data.draw(st.sampled_from(["drop", "repeat", "cut", "swap"]))
+        if kind == "drop":
+            del lines[at]
+        elif kind == "repeat":
+            lines.insert(at, lines[at])
+        elif kind == "cut":
+            lines[at] = lines[at][: data.draw(st.integers(0, len(lines[at])))]
+        else:
+            other = data.draw(st.integers(0, len(lines) - 1))
+            lines[at], lines[other] = lines[other], lines[at]
+        if not lines:
+            break
+    return lines
 
 
 class Toy:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import mutated_lines
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -137,21 +138,7 @@ def test_fuzz_grouped_obj_gives_rig_or_one_line_error(tmp_path, data):
     """Lines deleted, duplicated or cut short in a Blender-style OBJ with objects, UVs and materials."""
     from ctjax._rigs.rig import RigError
 
-    lines = BLENDER.format(head=vlines(HEAD), mouth=vlines(MOUTH)).splitlines()
-    for _ in range(data.draw(st.integers(1, 4))):
-        at = data.draw(st.integers(0, len(lines) - 1))
-        kind = data.draw(st.sampled_from(["drop", "repeat", "cut", "swap"]))
-        if kind == "drop":
-            del lines[at]
-        elif kind == "repeat":
-            lines.insert(at, lines[at])
-        elif kind == "cut":
-            lines[at] = lines[at][: data.draw(st.integers(0, len(lines[at])))]
-        else:
-            other = data.draw(st.integers(0, len(lines) - 1))
-            lines[at], lines[other] = lines[other], lines[at]
-        if not lines:
-            break
+    lines = mutated_lines(data, BLENDER.format(head=vlines(HEAD), mouth=vlines(MOUTH)).splitlines(), max_edits=4)
     path = tmp_path / "fuzz.obj"
     path.write_text("\n".join(lines))
     try:

@@ -12,6 +12,7 @@ import sys
 import numpy as np
 import pytest
 from _blender import key_offsets, sphere, torus
+from conftest import mutated_lines
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -250,21 +251,7 @@ def usda_seed(tmp_path_factory):
 def test_fuzz_usda_gives_rig_or_one_line_error(tmp_path, usda_seed, data):
     """Lines deleted, duplicated, cut short or swapped in a two-mesh blend-shape .usda: a rig (which
     writes back and reads again) or a one-line RigError naming the file, never another exception."""
-    lines = usda_seed.splitlines()
-    for _ in range(data.draw(st.integers(1, 3))):
-        at = data.draw(st.integers(0, len(lines) - 1))
-        kind = data.draw(st.sampled_from(["drop", "repeat", "cut", "swap"]))
-        if kind == "drop":
-            del lines[at]
-        elif kind == "repeat":
-            lines.insert(at, lines[at])
-        elif kind == "cut":
-            lines[at] = lines[at][: data.draw(st.integers(0, len(lines[at])))]
-        else:
-            other = data.draw(st.integers(0, len(lines) - 1))
-            lines[at], lines[other] = lines[other], lines[at]
-        if not lines:
-            break
+    lines = mutated_lines(data, usda_seed.splitlines(), max_edits=3)
     path = tmp_path / "fuzz.usda"
     path.write_text("\n".join(lines))
     try:
