@@ -224,3 +224,13 @@ def test_learn_gated_map_combines_the_two_choices(turn):
     assert (settings.threshold, settings.field_passes, settings.fallback) == best[1:]
     with pytest.raises(ctjax.InputError, match="loss"):
         S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="l2")
+
+
+@pytest.mark.parametrize("learner", [S.learn_map, S.learn_gated_map])
+def test_learners_refuse_bad_training_arrays_naming_them(turn, learner):
+    rough = np.array(turn.rough_train)
+    rough[0, 3, 1] = np.nan
+    with pytest.raises(ctjax.InputError, match=r"rough_train: non-finite value at shape 0, vertex 3"):
+        learner(turn.rest, rough, turn.fine_train, turn.tris)
+    with pytest.raises(ctjax.InputError, match=r"fine_train: has \d+ vertices, expected"):
+        learner(turn.rest, turn.rough_train, turn.fine_train[:, :-1], turn.tris)

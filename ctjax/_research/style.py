@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from .._base import validate as check
 from .._base.errors import InputError
 from .._linalg.mat3 import inv3
 from .learn import held_out_data, task_loss
@@ -291,9 +292,15 @@ def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tupl
 
 
 def _arrays(rest, rough_train, fine_train, triangles):
-    rest = jnp.asarray(rest, jnp.float64)
-    rough = jnp.asarray(rough_train, jnp.float64)
-    fine = jnp.asarray(fine_train, jnp.float64)
+    """The learners' inputs checked (a clear ``InputError`` naming the array) and as float64 arrays."""
+    rest = check.vertices(rest, "rest", dtype=np.float64)
+    n_v = rest.shape[0]
+    triangles = check.triangles(triangles, n_v)
+    rough = jnp.asarray(check.vertices(rough_train, "rough_train", n_vertices=n_v, batched=True, dtype=np.float64))
+    fine = jnp.asarray(check.vertices(fine_train, "fine_train", n_vertices=n_v, batched=True, dtype=np.float64))
+    if rough.shape != fine.shape:
+        raise InputError(f"rough_train {rough.shape} and fine_train {fine.shape} differ in shape")
+    rest = jnp.asarray(rest)
     if rough.shape[0] < 2:
         raise InputError("learn_map: needs at least two training pairs (each is held out in turn)")
     return rest, rough, fine, vertex_adjacency(triangles, rest.shape[0])
