@@ -213,17 +213,45 @@ def test_motion_loss_reference():
 
 
 @pytest.mark.slow
-def test_learn_gated_map_combines_the_two_choices(turn):
+def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
     kw = dict(seeds=(0,), local_per_fold=2)
     settings, scores = S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, return_scores=True,
                                          **kw)
-    assert settings.low == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="ratio", **kw)
-    assert settings.high == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="motion", **kw)
-    assert len(scores) == len(S.THRESHOLDS) * len(S.FIELD_PASSES) * 2
+    proposals = list(dict.fromkeys((s[4], s[5]) for s in scores))
+    assert 1 <= len(proposals) <= 2
+    assert len(scores) == len(proposals) * len(S.THRESHOLDS) * len(S.FIELD_PASSES) * 2
+    # the first proposal is learn_map's two choices on every held-out input
+    assert proposals[0] == tuple(S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss=loss, **kw)
+                                 for loss in ("ratio", "motion"))
     best = min(scores, key=lambda s: s[0])
-    assert (settings.threshold, settings.field_passes, settings.fallback) == best[1:]
+    assert (settings.threshold, settings.field_passes, settings.fallback, settings.low, settings.high) == best[1:]
     with pytest.raises(ctjax.InputError, match="loss"):
         S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="l2")
+
+
+def _learned_ratio(rest, tris, rough, fine, inputs, truth):
+    """Mean RMSE ratio to DT of the learned gated map on new inputs, and the settings."""
+    settings = S.learn_gated_map(rest, rough, fine, tris, seeds=(0, 1), local_per_fold=2)
+    gm = S.displacement_map(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
+                            S.vertex_adjacency(tris, len(rest)), settings)
+    out = np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(inputs), gm))
+    return _rmse(out, truth) / _rmse(inputs, truth), settings
+
+
+@pytest.mark.slow
+def test_learned_gated_map_is_dt_where_the_pairs_share_no_style_and_the_map_where_they_do(turn):
+    # a style every expression shares (the turn): the held-out pairs confirm the map, which wins by far
+    ratio, _ = _learned_ratio(turn.rest, turn.tris, turn.rough_train, turn.fine_train, turn.inputs, turn.truth)
+    assert np.all(ratio < 0.6)  # measured 0.39-0.45 (the gain alone: 0.85-0.9)
+    # each pair's fine shape adds its own unrelated field: no pair says anything about another, and
+    # a test's truth is its rough shape plus a field of its own. The learned map must stay DT there.
+    rng = np.random.default_rng(3)
+    own = lambda k: np.stack([smooth_field(turn.rest, rng, 0.05) for _ in range(k)])  # noqa: E731
+    fine = turn.rough_train + own(len(turn.rough_train))
+    truth = turn.inputs + own(len(turn.inputs))
+    ratio, settings = _learned_ratio(turn.rest, turn.tris, turn.rough_train, fine, turn.inputs, truth)
+    print("RATIO", ratio, settings)
+    assert np.all(ratio < 1.01), (ratio, settings)
 
 
 @pytest.mark.parametrize("learner", [S.learn_map, S.learn_gated_map])

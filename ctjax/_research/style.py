@@ -54,7 +54,7 @@ class MapSettings(NamedTuple):
 
 
 #: the settings :func:`learn_map` chooses from (every combination)
-GRID = {"smoothing": (0, 5, 10, 20, 40), "gain_shrink": (0.1, 0.3, 1.0, 3.0),
+GRID = {"smoothing": (0, 10, 20, 40), "gain_shrink": (0.1, 0.3, 1.0, 3.0, 10.0, 30.0, 100.0),
         "map_shrink": (0.03, 0.1, 0.3, 1.0, 3.0, None)}
 
 
@@ -221,7 +221,9 @@ def motion_loss(err: Float[Array, " K"], dt: Float[Array, " K"], worse_weight: f
 
 
 def _folds(rest, rough, fine, seeds, local_per_fold):
-    """The held-out folds ``(keep, inputs, targets, DT's RMSE)`` (inputs that move, see :func:`learn_map`)."""
+    """The held-out folds ``(keep, inputs, targets, DT's RMSE, own)`` (inputs that move, see :func:`learn_map`);
+    ``own`` ``(K,)`` bool: the input is made of the held-out pair alone (its scaled copy or a local
+    piece of it), not a mix with the kept pairs, whose part of a mix is in-sample for a per-vertex map."""
     n_m = rough.shape[0]
     per_seed = [held_out_data(np.asarray(rest), np.asarray(rough), np.asarray(fine), local_per_fold=local_per_fold,
                               seed=s, covered=False) for s in seeds]
@@ -230,10 +232,11 @@ def _folds(rest, rough, fine, seeds, local_per_fold):
         keep = np.array([j for j in range(n_m) if j != h])
         x = jnp.asarray(np.concatenate([f[h][1] for f in per_seed]))
         y = jnp.asarray(np.concatenate([f[h][2] for f in per_seed]))
+        own = np.concatenate([np.arange(len(f[h][1])) != 1 for f in per_seed])  # input 1 of a draw: the mix
         dt = _rmse(x, y)
         ok = np.asarray(dt > 1e-12 * max(float(jnp.max(jnp.abs(x - rest))), 1e-300))
         if ok.any():
-            folds.append((keep, x[ok], y[ok], dt[ok]))
+            folds.append((keep, x[ok], y[ok], dt[ok], own[ok]))
     if not folds:
         raise InputError("learn_map: every fine training shape equals its rough shape: no style to learn")
     return folds
@@ -250,7 +253,7 @@ def _errors(rest, rough, fine, adjacency, folds, grid):
     for passes in grid["smoothing"]:
         stats = map_statistics(rest, rough, fine, adjacency, int(passes))
         errs.append(jnp.concatenate([_fold_errors(jnp.sum(stats[keep], 0), _training_s2(rest, rough[keep]), rest, x, y,
-                                                  kappas, mus, gain_only) for keep, x, y, _ in folds], axis=1))
+                                                  kappas, mus, gain_only) for keep, x, y, *_ in folds], axis=1))
         settings += [MapSettings(int(passes), kappa, mu) for kappa, mu in combos]
     return settings, jnp.concatenate(errs)
 
@@ -324,32 +327,50 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
                     return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
 
-    Two :func:`learn_map` choices on the same held-out folds: ``low`` with ``loss="ratio"`` (safe)
-    and ``high`` with ``loss="motion"`` (accurate, but it may do much worse than DT on a motion
-    the pairs do not show). Then the gate's threshold (:func:`apply_map`), the fields' smoothing and
-    the fallback (the low map or DT) are chosen from ``thresholds`` × ``field_passes`` × ``("low",
-    "dt")`` on the same folds with the safe score (``loss="ratio"``, or ``gate_loss``). DT itself (an
-    infinite threshold with the DT fallback) is one of the choices, so where the folds say the maps
-    do worse than DT, the model is DT. Returns a :class:`GatedSettings`; with ``return_scores`` also
-    ``[(score, threshold, field passes, fallback)]``.
+    The held-out folds of :func:`learn_map` hold two kinds of input: the held-out pair alone (scaled,
+    or a local piece of it: *own* inputs) and its mixes with the kept pairs, whose kept part is
+    in-sample for a map fitted per vertex to those pairs, so mixes reward a tight fit whether or not
+    it carries over to a motion the pairs do not show. Hence two proposals of a ``(low, high)`` pair
+    of maps, each two :func:`learn_map` choices (``low`` with ``loss="ratio"``: safe; ``high`` with
+    ``loss="motion"``: accurate): one scored on every input, one on the own inputs only. Then the
+    proposal, the gate's threshold (:func:`apply_map`), the fields' smoothing and the fallback (the
+    low map or DT) are chosen from ``proposals × thresholds × field_passes × ("low", "dt")`` on the
+    own inputs only, with the safe score (``loss="ratio"``, or ``gate_loss``). DT itself (an infinite
+    threshold with the DT fallback) is one of the choices, so where the held-out pairs say the maps do
+    worse than DT, the model is DT. Returns a :class:`GatedSettings`; with ``return_scores`` also
+    ``[(score, threshold, field passes, fallback, low, high)]``.
     """
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
     dt = jnp.concatenate([f[3] for f in folds])
-    low, high = (min(_scores(settings, err, dt, loss, worse_weight), key=lambda s: s[0])[2]
-                 for loss in ("ratio", "motion"))
+    own = np.concatenate([f[4] for f in folds])
+    proposals = []
+    for take in (np.ones_like(own), own):
+        pair = tuple(min(_scores(settings, err[:, take], dt[take], loss, worse_weight), key=lambda s: s[0])[2]
+                     for loss in ("ratio", "motion"))
+        if pair not in proposals:
+            proposals.append(pair)
     scores = []
+    for low, high in proposals:
+        scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes,
+                               lambda e: float(_LOSSES[gate_loss](e[own], dt[own], worse_weight)))
+    _, threshold, passes, fallback, low, high = min(scores, key=lambda s: s[0])
+    settings = GatedSettings(low, high, float(threshold), 0.2, passes, fallback)
+    return (settings, scores) if return_scores else settings
+
+
+def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, score):
+    """``[(score, threshold, field passes, fallback, low, high)]`` of the gated maps of ``low`` and
+    ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs."""
+    out = []
     for passes in field_passes:
         for fallback in ("low", "dt"):
             err = []
-            for keep, x, y, _ in folds:
+            for keep, x, y, *_ in folds:
                 gm = displacement_map(rest, rough[keep], fine[keep], adjacency,
                                       GatedSettings(low, high, 0.0, 0.2, passes, fallback))
                 err.append(_gate_errors(gm, rest, x, y, jnp.asarray(thresholds, rest.dtype)))
             err = jnp.concatenate(err, axis=1)  # (thresholds, inputs)
-            scores += [(float(_LOSSES[gate_loss](e, dt, worse_weight)), t, int(passes), fallback)
-                       for e, t in zip(err, thresholds)]
-    _, threshold, passes, fallback = min(scores, key=lambda s: s[0])
-    settings = GatedSettings(low, high, float(threshold), 0.2, passes, fallback)
-    return (settings, scores) if return_scores else settings
+            out += [(score(e), t, int(passes), fallback, low, high) for e, t in zip(err, thresholds)]
+    return out
