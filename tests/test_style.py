@@ -231,7 +231,7 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
 
 def _learned_ratio(rest, tris, rough, fine, inputs, truth):
     """Mean RMSE ratio to DT of the learned gated map on new inputs, and the settings."""
-    settings = S.learn_gated_map(rest, rough, fine, tris, seeds=(0, 1), local_per_fold=2)
+    settings = S.learn_gated_map(rest, rough, fine, tris, seeds=(0, 1, 2, 3), local_per_fold=4)
     gm = S.displacement_map(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
                             S.vertex_adjacency(tris, len(rest)), settings)
     out = np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(inputs), gm))
@@ -250,8 +250,8 @@ def test_learned_gated_map_is_dt_where_the_pairs_share_no_style_and_the_map_wher
     fine = turn.rough_train + own(len(turn.rough_train))
     truth = turn.inputs + own(len(turn.inputs))
     ratio, settings = _learned_ratio(turn.rest, turn.tris, turn.rough_train, fine, turn.inputs, truth)
-    print("RATIO", ratio, settings)
-    assert np.all(ratio < 1.01), (ratio, settings)
+    assert (settings.threshold, settings.fallback) == (np.inf, "dt")  # measured: the held-out pairs score DT best
+    np.testing.assert_allclose(ratio, 1.0, atol=1e-12)
 
 
 @pytest.mark.parametrize("learner", [S.learn_map, S.learn_gated_map])
