@@ -149,9 +149,12 @@ def test_fit_method_switch(turn):
     # "paper": METHOD.md, no map
     paper = ctjax.CharacterTransfer.fit(*args, regions="single", method="paper")
     assert paper.method == "paper" and paper.displacement is None
-    # held-out sub-models refit the map to the kept pairs, same settings
+    # held-out sub-models refit the map to the kept pairs, same settings and the model's confidence
     sub = model.restricted([0, 2])
-    for got, want in zip(sub.displacement, _map_fields(_kept(turn, [0, 2]), model.map_settings)):
+    conf = np.asarray(model.map_confidence)
+    assert conf.shape == (len(turn.rest),) and np.all((conf >= 0) & (conf <= 1))
+    want = _map_fields(_kept(turn, [0, 2]), model.map_settings)._replace(confidence=model.map_confidence)
+    for got, want in zip(sub.displacement, want):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-12)
     # one pair: nothing to hold out, the paper's method
     assert ctjax.CharacterTransfer.fit(turn.rest, turn.tris, turn.rough_train[:1], turn.fine_train[:1],
@@ -262,3 +265,35 @@ def test_learners_refuse_bad_training_arrays_naming_them(turn, learner):
         learner(turn.rest, rough, turn.fine_train, turn.tris)
     with pytest.raises(ctjax.InputError, match=r"fine_train: has \d+ vertices, expected"):
         learner(turn.rest, turn.rough_train, turn.fine_train[:, :-1], turn.tris)
+
+
+def _numpy_confidence(t, fine, settings, seeds, local_per_fold, passes, prior):
+    """learn_confidence transcribed: per-vertex weighted ⟨y − x, d⟩ and ‖d‖² over the folds' own inputs."""
+    rest, rough, fine_ = (jnp.asarray(a) for a in (t.rest, t.rough_train, fine))
+    adj = S.vertex_adjacency(t.tris, len(t.rest))
+    num, den = np.zeros(len(t.rest)), np.zeros(len(t.rest))
+    for keep, x, y, dt, own in S._folds(rest, rough, fine_, seeds, local_per_fold):
+        d = np.asarray(S.apply_map(rest, x, S.displacement_map(rest, rough[keep], fine_[keep], adj, settings)) - x)
+        w = np.asarray(own, float) / np.asarray(dt) ** 2
+        num += np.einsum("k,kvc->v", w, (np.asarray(y) - np.asarray(x)) * d)
+        den += np.einsum("k,kvc->v", w, d * d)
+    num, den = numpy_smooth(np.stack([num, den], -1), t.tris, passes).T
+    p = prior * den.mean()
+    return np.clip((num + p) / (den + p), 0.0, 1.0)
+
+
+def test_confidence_against_numpy_dt_where_the_pairs_share_no_style_one_where_they_do(turn):
+    settings = S.GatedSettings(S.MapSettings(0, 0.1, 0.03), S.MapSettings(0, 0.1, 0.03), 0.0)
+    kw = dict(seeds=(0, 1), local_per_fold=2, smoothing=3, prior=0.5)
+    shared = S.learn_confidence(turn.rest, turn.rough_train, turn.fine_train, turn.tris, settings, **kw)
+    want = _numpy_confidence(turn, turn.fine_train, settings, (0, 1), 2, 3, 0.5)
+    np.testing.assert_allclose(shared, want, rtol=1e-9, atol=1e-12)  # measured ~1e-15
+    # each pair's fine shape adds its own unrelated field (as in the test above): no held-out pair is
+    # predicted by the others, and the confidence falls toward 0 (DT) where their maps changed it
+    rng = np.random.default_rng(3)
+    fine = turn.rough_train + np.stack([smooth_field(turn.rest, rng, 0.05) for _ in range(len(turn.rough_train))])
+    alone = S.learn_confidence(turn.rest, turn.rough_train, fine, turn.tris, settings, **kw)
+    np.testing.assert_allclose(alone, _numpy_confidence(turn, fine, settings, (0, 1), 2, 3, 0.5), rtol=1e-9,
+                               atol=1e-12)
+    # measured: 1.0 at every vertex for the shared turn; mean 0.53 for the unrelated fields
+    assert np.all(shared > 0.999) and alone.mean() < 0.75

@@ -37,7 +37,8 @@ class CharacterTransfer(eqx.Module):
     gradient flows through it), ``topology`` (the mesh's integer structure), ``kept_triangles``
     ``(T,)`` (indices into the triangle list given to :meth:`fit`; all of them unless
     ``drop_degenerate`` dropped some), ``gain_shrink``, and for ``method="ctjax"`` the displacement
-    map's ``map_settings`` and the mesh's one-ring ``adjacency`` (see :meth:`fit`).
+    map's ``map_settings``, its per-vertex ``map_confidence`` and the mesh's one-ring ``adjacency``
+    (see :meth:`fit`).
 
     What derives from them, :attr:`system` (the vertex-solve matrix of ``rest``), :attr:`basis` (the
     decomposed mappings of the pairs), :attr:`gain` ``(V,)`` or ``None`` and :attr:`displacement`
@@ -61,6 +62,7 @@ class CharacterTransfer(eqx.Module):
     gain_shrink: float | None = eqx.field(static=True, default=None)  # the amplitude's shrink k, or None (the paper)
     map_settings: object = eqx.field(static=True, default=None)  # method="ctjax": the map's GatedSettings, else None
     adjacency: tuple | None = None  # method="ctjax": the one-ring (senders, receivers, 1 / size), from the triangles
+    map_confidence: Array | None = None  # method="ctjax": the map's per-vertex confidence (V,), learn_confidence
     method: str = eqx.field(static=True, default="paper")  # "paper" or "ctjax" (see fit)
 
     @property
@@ -100,7 +102,7 @@ class CharacterTransfer(eqx.Module):
     def _derived(self) -> tuple[PoissonSystem, MappingBasis, Array | None, Array | None]:
         """``(system, basis, gain, displacement)`` from the sources: in the trace when any source is
         traced, else cached."""
-        sources = (self.rest, self.rough_train, self.fine_train, self.topology, self.adjacency)
+        sources = (self.rest, self.rough_train, self.fine_train, self.topology, self.adjacency, self.map_confidence)
         leaves = jax.tree.leaves(sources)
         statics = dict(shrink=self.gain_shrink, settings=self.map_settings)
         if any(isinstance(a, jax.core.Tracer) for a in leaves):
@@ -141,7 +143,9 @@ class CharacterTransfer(eqx.Module):
         ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
         (``ctjax._research.style.learn_gated_map``: two per-vertex 3×3 maps of the rough motion, a safe
         and an accurate one, and a gate that uses the accurate one only where the input moves a vertex
-        along the pairs' motion; every setting chosen on held-out training pairs), and :meth:`transfer`
+        along the pairs' motion; every setting chosen on held-out training pairs, then a per-vertex
+        confidence, ``learn_confidence``, that falls back to DT where the held-out pairs say the map
+        moves away from the fine shapes), and :meth:`transfer`
         then applies it with no mapping by default
         (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of it). ``"paper"`` is
         METHOD.md exactly (with ``gain`` its amplitude variant). With one training pair nothing can be
@@ -170,10 +174,10 @@ class CharacterTransfer(eqx.Module):
         check_mappings(rest, rough, fine, tris, names)
         method = _check_method(method, gain, gain_options, rough.shape[0])
         shrink = _gain_shrink(gain, gain_options, rest, rough, fine)
-        settings, adjacency = _map_settings(rest, rough, fine, tris) if method == "ctjax" else (None, None)
+        settings, adjacency, confidence = _map_settings(rest, rough, fine, tris) if method == "ctjax" else (None,) * 3
         if shrink is not None or settings is not None:  # amplified rough shapes must stay invertible
             _, _, g, dmap = _derive(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
-                                    cached_topology(tris, n_v), adjacency, shrink=shrink, settings=settings)
+                                    cached_topology(tris, n_v), adjacency, confidence, shrink=shrink, settings=settings)
             amplified = _amplified(jnp.asarray(rest), jnp.asarray(rough), g, dmap)
             check_mappings(rest, np.asarray(amplified), fine, tris, names)
 
@@ -201,7 +205,7 @@ class CharacterTransfer(eqx.Module):
                     membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
                     topology=cached_topology(tris, n_v), kept_triangles=jnp.asarray(kept, jnp.int32), bounds=bounds,
                     blend=blend, names=None if names is None else tuple(str(n) for n in names), gain_shrink=shrink,
-                    map_settings=settings, adjacency=adjacency, method=method)
+                    map_settings=settings, adjacency=adjacency, map_confidence=confidence, method=method)
         model._derived()  # computed once here, cached for the transfers
         return model
 
@@ -389,7 +393,7 @@ def _anchor_mask(anchors, n_v: int):
 
 
 @functools.partial(jax.jit, static_argnames=("shrink", "settings"))
-def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, *, shrink, settings):
+def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, confidence=None, *, shrink, settings):
     """``(system, basis, gain, displacement)`` of a model's sources (as ``_pipelines.ct._ct_core``
     derives them; the displacement map as ``ctjax._research.style.displacement_map``)."""
     from .._research.style import displacement_map
@@ -400,7 +404,7 @@ def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, *, shr
     if settings is not None:
         senders, receivers, weight = adjacency
         dmap = displacement_map(rest, rough_train, fine_train, (senders, receivers, jax.lax.stop_gradient(weight)),
-                                settings)
+                                settings, confidence)
     rough = _amplified(rest, rough_train, gain, dmap)
     return system, fit_basis(rest, rough, fine_train, topology.triangles), gain, dmap
 
@@ -425,12 +429,14 @@ def _check_method(method, gain, gain_options, n_pairs: int) -> str:
 
 
 def _map_settings(rest, rough, fine, tris):
-    """``method="ctjax"``: the displacement map's settings learned from the pairs, and the one-ring."""
-    from .._research.style import learn_gated_map, vertex_adjacency
+    """``method="ctjax"``: the displacement map's settings and per-vertex confidence learned from the
+    pairs, and the one-ring."""
+    from .._research.style import learn_confidence, learn_gated_map, vertex_adjacency
 
     senders, receivers, weight = vertex_adjacency(tris, rest.shape[0])
     settings = learn_gated_map(rest, rough, fine, tris)
-    return settings, (jnp.asarray(senders), jnp.asarray(receivers), jnp.asarray(weight, rest.dtype))
+    confidence = jnp.asarray(learn_confidence(rest, rough, fine, tris, settings), rest.dtype)
+    return settings, (jnp.asarray(senders), jnp.asarray(receivers), jnp.asarray(weight, rest.dtype)), confidence
 
 
 _DERIVED_CACHE: OrderedDict = OrderedDict()  # source leaves' ids -> (the leaves, (system, basis, gain))

@@ -40,8 +40,8 @@ from .._base.errors import InputError
 from .._linalg.mat3 import inv3
 from .learn import held_out_data, task_loss
 
-__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_gated_map",
-           "learn_map", "map_statistics", "motion_loss", "vertex_adjacency"]
+__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_confidence",
+           "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "vertex_adjacency"]
 
 
 class MapSettings(NamedTuple):
@@ -135,14 +135,17 @@ class GatedSettings(NamedTuple):
 
 
 class GatedMap(NamedTuple):
-    """The arrays of a :class:`GatedSettings` map: ``low``, ``high`` ``(V, 3, 3)`` and ``rr`` ``(V, 3, 3)``,
-    the smoothed ``Σ_m r_m r_mᵀ`` of the training pairs that measures coverage."""
+    """The arrays of a :class:`GatedSettings` map: ``low``, ``high`` ``(V, 3, 3)``, ``rr`` ``(V, 3, 3)``,
+    the smoothed ``Σ_m r_m r_mᵀ`` of the training pairs that measures coverage, and ``confidence``
+    ``(V,)`` in ``[0, 1]`` (:func:`learn_confidence`; ``None``: 1 everywhere), how much of the map's
+    change to DT each vertex keeps."""
 
     low: Array
     high: Array
     rr: Array
     threshold: Array
     width: Array
+    confidence: Array | None = None
 
 
 def coverage(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
@@ -161,14 +164,18 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     """``rest + A_v (shapes − rest)`` per vertex, ``a`` ``(V, 3, 3)``. With a :class:`GatedMap`:
     ``rest + A_low r + c (A_high − A_low) r``, the gate ``c = clip((coverage − threshold) / width, 0, 1)``
     per vertex and input (:func:`coverage`): where the pairs say nothing about the input's motion,
-    the safe map (which is the gain there, and the identity, DT, where no pair moves)."""
+    the safe map (which is the gain there, and the identity, DT, where no pair moves). With a
+    ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``."""
     if not isinstance(a, GatedMap):
         return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
     r = shapes - rest
     low = jnp.einsum("vij,...vj->...vi", a.low, r)
     high = jnp.einsum("vij,...vj->...vi", a.high, r)
     c = jnp.clip((coverage(rest, shapes, a.rr) - a.threshold) / a.width, 0.0, 1.0)
-    return rest + low + c[..., None] * (high - low)
+    mapped = low + c[..., None] * (high - low)
+    if a.confidence is None:
+        return rest + mapped
+    return rest + r + a.confidence[:, None] * (mapped - r)
 
 
 def _smoothed_rr(rest, rough, adjacency, passes: int) -> Float[Array, "V 3 3"]:
@@ -177,14 +184,16 @@ def _smoothed_rr(rest, rough, adjacency, passes: int) -> Float[Array, "V 3 3"]:
 
 
 def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fine: Float[Array, "M V 3"],
-                     adjacency, settings):
+                     adjacency, settings, confidence: Float[Array, " V"] | None = None):
     """The character's displacement map ``(V, 3, 3)`` from M training pairs (``adjacency``:
-    :func:`vertex_adjacency`); a :class:`GatedMap` for :class:`GatedSettings`. Pairs whose fine shape
-    equals the rough one give the identity."""
+    :func:`vertex_adjacency`); a :class:`GatedMap` for :class:`GatedSettings` (with ``confidence``
+    ``(V,)``, :func:`learn_confidence`, if given). Pairs whose fine shape equals the rough one give
+    the identity."""
     if isinstance(settings, GatedSettings):
         if settings.fallback not in ("low", "dt"):
             raise InputError(f"GatedSettings.fallback: expected 'low' or 'dt', got {settings.fallback!r}")
-        return _gated_map(rest, rough, fine, tuple(jnp.asarray(a) for a in adjacency), settings)
+        gm = _gated_map(rest, rough, fine, tuple(jnp.asarray(a) for a in adjacency), settings)
+        return gm if confidence is None else gm._replace(confidence=jnp.asarray(confidence, rest.dtype))
     stats = map_statistics(rest, rough, fine, adjacency, int(settings.smoothing))
     return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
 
@@ -192,13 +201,25 @@ def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fi
 @functools.partial(jax.jit, static_argnames="settings")
 def _gated_map(rest, rough, fine, adjacency, settings: GatedSettings) -> GatedMap:
     """:func:`displacement_map` of :class:`GatedSettings`."""
-    low, high = (_smooth(displacement_map(rest, rough, fine, adjacency, s).reshape(-1, 9), adjacency,
-                         int(settings.field_passes)).reshape(-1, 3, 3) for s in (settings.low, settings.high))
-    if settings.fallback == "dt":
+    low, high, rr = _raw_gated(rest, rough, fine, adjacency, settings.low, settings.high)
+    return _finish_gated(low, high, rr, adjacency, passes=int(settings.field_passes), fallback=settings.fallback,
+                         threshold=jnp.asarray(settings.threshold, rest.dtype),
+                         width=jnp.asarray(settings.width, rest.dtype))
+
+
+def _raw_gated(rest, rough, fine, adjacency, low: MapSettings, high: MapSettings):
+    """The two maps before their fields are smoothed, and the coverage statistics ``rr``."""
+    return (displacement_map(rest, rough, fine, adjacency, low), displacement_map(rest, rough, fine, adjacency, high),
+            _smoothed_rr(rest, rough, adjacency, int(high.smoothing)))
+
+
+@functools.partial(jax.jit, static_argnames=("passes", "fallback"))
+def _finish_gated(low, high, rr, adjacency, passes: int, fallback: str, threshold, width) -> GatedMap:
+    """The :class:`GatedMap` of :func:`_raw_gated`'s arrays: fields smoothed, the fallback applied."""
+    low, high = (_smooth(a.reshape(-1, 9), adjacency, passes).reshape(-1, 3, 3) for a in (low, high))
+    if fallback == "dt":
         low = jnp.broadcast_to(jnp.eye(3, dtype=low.dtype), low.shape)
-    rr = _smoothed_rr(rest, rough, adjacency, int(settings.high.smoothing))
-    return GatedMap(low, high, rr, jnp.asarray(settings.threshold, rest.dtype),
-                    jnp.asarray(settings.width, rest.dtype))
+    return GatedMap(low, high, rr, threshold, width)
 
 
 @jax.jit
@@ -362,15 +383,52 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
 
 def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, score):
     """``[(score, threshold, field passes, fallback, low, high)]`` of the gated maps of ``low`` and
-    ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs."""
-    out = []
-    for passes in field_passes:
-        for fallback in ("low", "dt"):
-            err = []
-            for keep, x, y, *_ in folds:
-                gm = displacement_map(rest, rough[keep], fine[keep], adjacency,
-                                      GatedSettings(low, high, 0.0, 0.2, passes, fallback))
-                err.append(_gate_errors(gm, rest, x, y, jnp.asarray(thresholds, rest.dtype)))
-            err = jnp.concatenate(err, axis=1)  # (thresholds, inputs)
-            out += [(score(e), t, int(passes), fallback, low, high) for e, t in zip(err, thresholds)]
-    return out
+    ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs (each
+    fold's two maps computed once, then smoothed and gated every way)."""
+    adjacency = tuple(jnp.asarray(a) for a in adjacency)
+    ts = jnp.asarray(thresholds, rest.dtype)
+    err = {}
+    for keep, x, y, *_ in folds:
+        raw = _raw_gated(rest, rough[keep], fine[keep], adjacency, low, high)
+        for passes in field_passes:
+            for fallback in ("low", "dt"):
+                gm = _finish_gated(*raw, adjacency, passes=int(passes), fallback=fallback, threshold=ts[0],
+                                   width=jnp.asarray(0.2, rest.dtype))
+                err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts))
+    return [(score(e), t, passes, fallback, low, high) for (passes, fallback), errs in err.items()
+            for e, t in zip(jnp.concatenate(errs, axis=1), thresholds)]
+
+#: :func:`learn_confidence`'s one-ring smoothing passes (the maps' largest statistics smoothing) and prior weight
+CONFIDENCE_SMOOTHING = 40
+CONFIDENCE_PRIOR = 1.0
+
+
+def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSettings, *, seeds=tuple(range(5)),
+                     local_per_fold: int = 6, smoothing: int = CONFIDENCE_SMOOTHING,
+                     prior: float = CONFIDENCE_PRIOR) -> np.ndarray:
+    """Per vertex, how much of the gated map's change to DT the held-out training pairs support:
+    ``(V,)`` in ``[0, 1]``, from the training pairs only (the folds of :func:`learn_gated_map`).
+
+    On the own inputs of the folds (the held-out pair alone, scaled or a local piece: no in-sample
+    part), with ``d = gated(x) − x`` the map's change (map fitted to the kept pairs) and ``y − x`` the
+    change the target asks for, each input weighted by 1 / its DT error² (as the ratio score): the
+    least-squares weight of the change per vertex, on statistics smoothed over ``smoothing`` one-ring
+    passes and shrunk toward 1 (the map as chosen) by ``prior`` times the mean evidence::
+
+        w_v = clip((Σ ⟨y − x, d⟩ + p) / (Σ ‖d‖² + p), 0, 1),     p = prior · mean_v Σ ‖d‖²
+
+    So ``w = 0`` (DT) where the maps of the other pairs moved the held-out pair away from its fine
+    shape, 1 where they moved it toward it, and 1 where no fold says anything (no held-out pair's
+    motion changed there). Returns NumPy; pass it to :func:`displacement_map`.
+    """
+    rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
+    folds = _folds(rest, rough, fine, seeds, local_per_fold)
+    stats = jnp.zeros((rest.shape[0], 2), rest.dtype)
+    for keep, x, y, dt, own in folds:
+        d = apply_map(rest, x, displacement_map(rest, rough[keep], fine[keep], adjacency, settings)) - x
+        w = jnp.asarray(own, rest.dtype) / dt**2
+        stats = stats + jnp.stack([jnp.einsum("k,kvc,kvc->v", w, y - x, d), jnp.einsum("k,kvc,kvc->v", w, d, d)], -1)
+    stats = _smooth(stats, tuple(jnp.asarray(a) for a in adjacency), int(smoothing))
+    p = prior * jnp.mean(stats[:, 1])
+    p = jnp.where(p > 0, p, 1.0)  # no fold's map changed anything: the map as chosen
+    return np.asarray(jnp.clip((stats[:, 0] + p) / (stats[:, 1] + p), 0.0, 1.0))
