@@ -4,7 +4,8 @@
 Per scenario: mean RMSE over DT's mean over the held-out tests (a test whose ``test_weights`` row
 equals a training pair's is left out, see the scenarios' README) and the number of held-out tests
 more than 5 % worse than DT, for DT, the paper (``method="paper"``), the amplitude, the default
-configuration (``method="ctjax"``: the gated displacement maps of ``ctjax._research.style``), its
+configuration (``method="ctjax"``: the gated displacement maps of ``ctjax._research.style`` with their
+per-vertex confidence), its
 ablations, and with ``--bound`` the per-test upper bounds: the gate's threshold chosen against the
 truth, and per-region blending (coefficients optimised against the truth) on the paper's model and
 on the default's. Also the fit time with learning (``method="ctjax"``), a third character of a style
@@ -82,16 +83,16 @@ def _transfer(model, x, coefficients=None):
     return np.asarray(out)
 
 
-def _mapped(arrays, settings, x):
+def _mapped(arrays, settings, x, confidence=None):
     """``x`` under the displacement map of ``settings`` learned from the scenario's pairs (applied
-    directly, no vertex solve)."""
+    directly, no vertex solve; with a gated map's per-vertex ``confidence`` if given)."""
     import jax.numpy as jnp
 
     from ctjax._research import style as S
 
     rest = jnp.asarray(arrays["rest"], jnp.float64)
     rough, fine = (jnp.asarray(arrays[k], jnp.float64) for k in ("rough_train", "fine_train"))
-    a = S.displacement_map(rest, rough, fine, S.vertex_adjacency(arrays["triangles"], len(rest)), settings)
+    a = S.displacement_map(rest, rough, fine, S.vertex_adjacency(arrays["triangles"], len(rest)), settings, confidence)
     return np.asarray(S.apply_map(rest, jnp.asarray(x, jnp.float64), a))
 
 
@@ -108,20 +109,24 @@ def configurations(bound: bool, estimators: bool = True):
             return _mapped(arrays, settings, x)
         return run
 
-    def default_variant(change):
-        return lambda fit, arrays, x, y: _mapped(arrays, change(fit().map_settings), x)
+    def default_variant(change, confidence=False):
+        return lambda fit, arrays, x, y: _mapped(arrays, change(fit().map_settings), x,
+                                                 fit().map_confidence if confidence else None)
 
     rows = {
         "DT": lambda fit, arrays, x, y: np.asarray(x, np.float64),
         "paper (method='paper')": lambda fit, arrays, x, y: _transfer(fit(method="paper"), x),
         "amplitude alone (paper + gain='learned', coefficients='none')":
             lambda fit, arrays, x, y: _transfer(fit(method="paper", gain="learned"), x, "none"),
-        "**ctjax default** (method='ctjax': gated displacement maps)": lambda fit, arrays, x, y: _transfer(fit(), x),
-        "ablation: the safe map alone (no gate; the previous default)": default_variant(lambda s: s.low),
-        "ablation: the accurate map alone (no gate)": default_variant(lambda s: s.high),
-        "ablation: the gate without smoothing the maps' fields": default_variant(lambda s: s._replace(field_passes=0)),
+        "**ctjax default** (method='ctjax': gated displacement maps, per-vertex confidence)":
+            lambda fit, arrays, x, y: _transfer(fit(), x),
+        "ablation: the default without its per-vertex confidence": default_variant(lambda s: s),
+        "ablation: the safe map alone (no gate, no confidence)": default_variant(lambda s: s.low),
+        "ablation: the accurate map alone (no gate, no confidence)": default_variant(lambda s: s.high),
+        "ablation: the gate without smoothing the maps' fields": default_variant(lambda s: s._replace(field_passes=0),
+                                                                                 True),
         "ablation: the other fallback where the gate is shut (low map <-> DT)":
-            default_variant(lambda s: s._replace(fallback="dt" if s.fallback == "low" else "low")),
+            default_variant(lambda s: s._replace(fallback="dt" if s.fallback == "low" else "low"), True),
         "ablation: default + the paper's mappings on top (coefficients='lsq')":
             lambda fit, arrays, x, y: _transfer(fit(), x, "lsq"),
         "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
@@ -143,7 +148,8 @@ def _gate_bound(fit, arrays, x, y):
     """Per test, the best of the default's gate thresholds (``THRESHOLDS``) against the truth."""
     from ctjax._research import style as S
 
-    outs = np.stack([_mapped(arrays, fit().map_settings._replace(threshold=t), x) for t in S.THRESHOLDS])
+    outs = np.stack([_mapped(arrays, fit().map_settings._replace(threshold=t), x, fit().map_confidence)
+                     for t in S.THRESHOLDS])
     best = np.argmin(np.stack([_rmse(o, y) for o in outs]), axis=0)
     return outs[best, np.arange(len(x))]
 
@@ -194,6 +200,7 @@ def evaluate(arrays, name: str, bound: bool = False, estimators: bool = True, lo
     return {"scenario": name, "n_held_out": int(keep.sum()), "n_tests": int(len(keep)), "dt_mean_cm": float(dt.mean()),
             "fit_seconds_ctjax": fit_seconds.get((), None),
             "map_settings": None if settings is None else repr(settings),
+            "map_confidence_mean": None if fit().map_confidence is None else float(np.mean(fit().map_confidence)),
             "rows": rows}
 
 
@@ -204,7 +211,7 @@ def markdown(results: list[dict]) -> str:
         lines += [f"### {res['scenario']}: {res['n_held_out']} held-out tests of {res['n_tests']}; "
                   f"DT {res['dt_mean_cm']:.4f} cm; "
                   f"fit with learning (`method='ctjax'`) {res['fit_seconds_ctjax']:.0f} s; learned map settings "
-                  f"{res['map_settings']}", "", "| configuration | mean / DT | tests > 5 % worse | worst |",
+                  f"{res['map_settings']}, mean per-vertex confidence {res.get('map_confidence_mean') or 0:.2f}", "", "| configuration | mean / DT | tests > 5 % worse | worst |",
                   "|---|---:|---:|---|"]
         for label, r in res["rows"].items():
             lines.append(f"| {label} | {r['ratio']:.3f} | {r['n_worse']} | {r['worst']} |")
