@@ -10,12 +10,17 @@ from datetime import timedelta
 from pathlib import Path
 
 # Compiling dominates the suite's time (hundreds of small programs, each run once or twice on small
-# meshes): XLA's cheapest CPU optimisation level compiles them about 30 % faster (measured: the
-# gradient tests, 21 vs 31 CPU s for a fixture and its first test). Set before JAX starts, for this
-# process and the subprocesses it starts; each comparison is made under one setting. The fresh
-# processes of test_reference.py (full ICT size) and test_precision.py run with no XLA flags: what a
-# user gets.
-_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+# meshes). XLA's cheapest CPU optimisation level compiles them about 30 % faster (measured: the
+# gradient tests, 21 vs 31 CPU s for a fixture and its first test), and XLA's classic CPU kernel
+# emitters instead of its MLIR fusion emitters halve what is left (measured: test_model_transforms,
+# test_pipeline and test_grad, 472 -> 247 CPU s; one Character Transfer program 10.0 -> 4.7 CPU s).
+# Neither is for users: at the ICT head's size the classic emitters' code ran a warm DT of 53 about
+# 25 % slower (3.4-3.7 vs 2.6-3.0 CPU s) and saved nothing cold. Set before JAX starts, for this
+# process and the subprocesses it starts; each comparison is made under one setting. The full-size
+# fresh process of test_reference.py and the fresh processes of test_precision.py run with no XLA
+# flags: what a user gets.
+_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+                 "--xla_cpu_use_fusion_emitters=false")
 os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_FAST_COMPILE]).strip()
 
 import jax  # noqa: E402
