@@ -211,7 +211,8 @@ def markdown(results: list[dict]) -> str:
         lines += [f"### {res['scenario']}: {res['n_held_out']} held-out tests of {res['n_tests']}; "
                   f"DT {res['dt_mean_cm']:.4f} cm; "
                   f"fit with learning (`method='ctjax'`) {res['fit_seconds_ctjax']:.0f} s; learned map settings "
-                  f"{res['map_settings']}, mean per-vertex confidence {res.get('map_confidence_mean') or 0:.2f}", "", "| configuration | mean / DT | tests > 5 % worse | worst |",
+                  f"{res['map_settings']}, mean per-vertex confidence {res.get('map_confidence_mean') or 0:.2f}", "",
+                  "| configuration | mean / DT | tests > 5 % worse | worst |",
                   "|---|---:|---:|---|"]
         for label, r in res["rows"].items():
             lines.append(f"| {label} | {r['ratio']:.3f} | {r['n_worse']} | {r['worst']} |")

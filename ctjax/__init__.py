@@ -76,6 +76,7 @@ _TIERS: dict[str, dict[str, str]] = {
         "learn_gated_map": "_research.style",
         "coverage": "_research.style",
         "learn_confidence": "_research.style",
+        "learn_default_map": "_research.style",
         "learn_map": "_research.style",
         "displacement_map": "_research.style",
         "apply_map": "_research.style",
@@ -116,7 +117,7 @@ __all__ = [
     "Estimator", "fit_estimator", "least_squares_coefficients", "optimise_coefficients", "held_out_data",
     "held_out_tasks", "mean_rmse", "vertex_rmse", "region_rmse", "task_loss", "learn_shrink", "gain_field",
     "amplify", "MapSettings", "learn_map", "displacement_map", "apply_map", "vertex_adjacency", "GatedSettings",
-    "learn_gated_map", "coverage", "learn_confidence",
+    "learn_gated_map", "coverage", "learn_confidence", "learn_default_map",
     # scale-out
     "sweep", "gather", "global_batch", "vertex_sharded", "transfer_vertex_sharded",
     # the demo data
@@ -181,6 +182,7 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._research.style import coverage as coverage
     from ._research.style import displacement_map as displacement_map
     from ._research.style import learn_confidence as learn_confidence
+    from ._research.style import learn_default_map as learn_default_map
     from ._research.style import learn_gated_map as learn_gated_map
     from ._research.style import learn_map as learn_map
     from ._research.style import vertex_adjacency as vertex_adjacency

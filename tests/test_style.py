@@ -232,6 +232,15 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
         S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="l2")
 
 
+@pytest.mark.slow
+def test_learn_default_map_is_the_gated_choice_then_its_confidence(turn):
+    kw = dict(seeds=(0, 1), local_per_fold=2)
+    settings, confidence = S.learn_default_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
+    assert settings == S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
+    np.testing.assert_array_equal(confidence, S.learn_confidence(turn.rest, turn.rough_train, turn.fine_train,
+                                                                 turn.tris, settings, **kw))
+
+
 def _learned_ratio(rest, tris, rough, fine, inputs, truth):
     """Mean RMSE ratio to DT of the learned gated map on new inputs, and the settings."""
     settings = S.learn_gated_map(rest, rough, fine, tris, seeds=(0, 1, 2, 3), local_per_fold=4)

@@ -141,11 +141,11 @@ class CharacterTransfer(eqx.Module):
         blend alone cannot transfer (``notebooks/03_learned_coefficients.ipynb``).
 
         ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
-        (``ctjax._research.style.learn_gated_map``: two per-vertex 3×3 maps of the rough motion, a safe
+        (``ctjax._research.style.learn_default_map``: two per-vertex 3×3 maps of the rough motion, a safe
         and an accurate one, and a gate that uses the accurate one only where the input moves a vertex
         along the pairs' motion; every setting chosen on held-out training pairs, then a per-vertex
-        confidence, ``learn_confidence``, that falls back to DT where the held-out pairs say the map
-        moves away from the fine shapes), and :meth:`transfer`
+        confidence, ``learn_confidence``, on the same folds, that falls back to DT where the held-out
+        pairs say the map moves away from the fine shapes), and :meth:`transfer`
         then applies it with no mapping by default
         (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of it). ``"paper"`` is
         METHOD.md exactly (with ``gain`` its amplitude variant). With one training pair nothing can be
@@ -431,11 +431,11 @@ def _check_method(method, gain, gain_options, n_pairs: int) -> str:
 def _map_settings(rest, rough, fine, tris):
     """``method="ctjax"``: the displacement map's settings and per-vertex confidence learned from the
     pairs, and the one-ring."""
-    from .._research.style import learn_confidence, learn_gated_map, vertex_adjacency
+    from .._research.style import learn_default_map, vertex_adjacency
 
     senders, receivers, weight = vertex_adjacency(tris, rest.shape[0])
-    settings = learn_gated_map(rest, rough, fine, tris)
-    confidence = jnp.asarray(learn_confidence(rest, rough, fine, tris, settings), rest.dtype)
+    settings, confidence = learn_default_map(rest, rough, fine, tris)
+    confidence = jnp.asarray(confidence, rest.dtype)
     return settings, (jnp.asarray(senders), jnp.asarray(receivers), jnp.asarray(weight, rest.dtype)), confidence
 
 

@@ -41,7 +41,7 @@ from .._linalg.mat3 import inv3
 from .learn import held_out_data, task_loss
 
 __all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_confidence",
-           "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "vertex_adjacency"]
+           "learn_default_map", "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "vertex_adjacency"]
 
 
 class MapSettings(NamedTuple):
@@ -363,6 +363,13 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     """
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
+    settings, scores = _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight,
+                                     gate_loss)
+    return (settings, scores) if return_scores else settings
+
+
+def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight, gate_loss):
+    """:func:`learn_gated_map` on its folds: ``(settings, scores)``."""
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
     dt = jnp.concatenate([f[3] for f in folds])
     own = np.concatenate([f[4] for f in folds])
@@ -377,8 +384,7 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes,
                                lambda e: float(_LOSSES[gate_loss](e[own], dt[own], worse_weight)))
     _, threshold, passes, fallback, low, high = min(scores, key=lambda s: s[0])
-    settings = GatedSettings(low, high, float(threshold), 0.2, passes, fallback)
-    return (settings, scores) if return_scores else settings
+    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback), scores
 
 
 def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, score):
@@ -423,6 +429,22 @@ def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSe
     """
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
+    return _confidence(rest, rough, fine, adjacency, folds, settings, smoothing, prior)
+
+
+def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(range(5)),
+                      local_per_fold: int = 6) -> tuple[GatedSettings, np.ndarray]:
+    """``fit(method="ctjax")``'s map: :func:`learn_gated_map` and then :func:`learn_confidence` of
+    its settings, on the same held-out folds (built once). Returns ``(settings, confidence (V,))``."""
+    rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
+    folds = _folds(rest, rough, fine, seeds, local_per_fold)
+    settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, 30.0, "ratio")
+    return settings, _confidence(rest, rough, fine, adjacency, folds, settings, CONFIDENCE_SMOOTHING,
+                                 CONFIDENCE_PRIOR)
+
+
+def _confidence(rest, rough, fine, adjacency, folds, settings, smoothing, prior) -> np.ndarray:
+    """:func:`learn_confidence` on its folds."""
     stats = jnp.zeros((rest.shape[0], 2), rest.dtype)
     for keep, x, y, dt, own in folds:
         d = apply_map(rest, x, displacement_map(rest, rough[keep], fine[keep], adjacency, settings)) - x
