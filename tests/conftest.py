@@ -19,9 +19,9 @@ from pathlib import Path
 # process and the subprocesses it starts; each comparison is made under one setting. The full-size
 # fresh process of test_reference.py and the fresh processes of test_precision.py run with no XLA
 # flags: what a user gets.
-_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
                  "--xla_cpu_use_fusion_emitters=false")
-os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *_FAST_COMPILE]).strip()
+os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), *FAST_COMPILE]).strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -432,7 +432,7 @@ def test_output_files_follow_the_umask(flow, tmp_path, umask):
         assert run("-q", "segment", d / "rough.npz", "--fine", d / "fine.npz", "-o", tmp_path / "r.png",
                    "--save", tmp_path / "r.npy", "--levels", "1") == 0
         assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", tmp_path / "o.npz",
-                   "--regions", tmp_path / "r.npy") == 0
+                   "--regions", tmp_path / "r.npy", "--method", "paper") == 0  # paper: no map to learn
     finally:
         os.umask(old)
     for name in ("r.png", "r.npy", "o.npz", "o.npz.ctjax.json"):

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import Toy
+from conftest import FAST_COMPILE, Toy
 
 import ctjax
 
@@ -48,7 +48,7 @@ FRESH = textwrap.dedent("""
 
 
 @pytest.mark.slow  # a fresh process each
-@pytest.mark.parametrize("xla_flags", [None, "--xla_cpu_multi_thread_eigen=true"])
+@pytest.mark.parametrize("xla_flags", [None, " ".join(("--xla_cpu_multi_thread_eigen=true", *FAST_COMPILE))])
 def test_import_and_calls_leave_the_process_alone(xla_flags):
     """In a fresh process with x64 off (JAX's default): config and XLA_FLAGS unchanged by ``import
     ctjax`` and by a call; results float64, float32 inside ``ctjax.precision("float32")``."""

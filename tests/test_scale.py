@@ -52,36 +52,37 @@ ref, rinfo = model.transfer(x, solver="cg", return_info=True)        # one devic
 np.save(sys.argv[1], ref)                                            # also the two-process test's reference
 lap("ref")
 
-out, info = model.transfer(x, sharding="auto", return_info=True)     # even: 8 over 4, solver auto
-res["even"] = dict(err=err(out, ref), coef=err(info.coefficients, rinfo.coefficients), devices=ndev(out),
+# even, uneven, one input and the caller's sharding below: one compiled program (4 rows over 4 devices)
+out, info = model.transfer(x[:4], sharding="auto", return_info=True)  # even: 4 over 4, solver auto
+res["even"] = dict(err=err(out, ref[:4]), coef=err(info.coefficients, rinfo.coefficients[:4]), devices=ndev(out),
                    sharded=out.sharding.is_equivalent_to(NamedSharding(out.sharding.mesh, P("batch")), 3),
                    numpy=isinstance(out, np.ndarray), cg_steps=int(np.asarray(info.solve.steps).min()),
                    auto=_shard.resolve_shard_solver("auto", out.sharding.mesh))
 lap("even")
 
-out = model.transfer(x[:5], sharding="auto")                         # uneven: 5 over 4 (padded to 8)
-res["uneven"] = dict(err=err(out, ref[:5]), shape=list(out.shape), devices=ndev(out))
+out = model.transfer(x[:3], sharding="auto")                         # uneven: 3 over 4 (padded to 4)
+res["uneven"] = dict(err=err(out, ref[:3]), shape=list(out.shape), devices=ndev(out))
 lap("uneven")
 
-out = model.transfer(x[3], sharding="auto")                          # one input (V, 3)
+out = model.transfer(x[3], sharding="auto")                          # one input (V, 3), padded to 4
 res["single"] = dict(err=err(out, ref[3]), shape=list(out.shape), devices=ndev(out))
 lap("single")
 
 mesh = Mesh(np.array(jax.devices()), ("batch",))                     # the caller's sharding; a jax.Array in
 shd = NamedSharding(mesh, P("batch"))                                # (the axis name of "auto": compiled once)
-xs = jax.device_put(x, shd)
+xs = jax.device_put(x[:4], shd)
 out = model.transfer(xs, sharding=shd)
-res["given"] = dict(err=err(out, ref), devices=ndev(out), same=out.sharding.is_equivalent_to(shd, 3))
+res["given"] = dict(err=err(out, ref[:4]), devices=ndev(out), same=out.sharding.is_equivalent_to(shd, 3))
 lap("given")
 
 from ctjax._research.learn import Estimator                                   # an estimator (this one ~ the LSQ)
 out = model.transfer(xs, sharding=shd, coefficients=Estimator.least_squares())
-res["estimator"] = dict(err=err(out, ref), devices=ndev(out))
+res["estimator"] = dict(err=err(out, ref[:4]), devices=ndev(out))
 lap("estimator")
 
 # the pure form: jit on sharded inputs (XLA's SPMD partitioner; CG's any(active) is an all-reduce)
 out, _ = jax.jit(lambda a: model.transfer_jax(a, solver="cg"))(xs)
-res["jit"] = dict(err=err(out, ref), devices=ndev(out))
+res["jit"] = dict(err=err(out, ref[:4]), devices=ndev(out))
 lap("jit")
 
 # many rigs: ctjax transfer --manifest (one device; the first rig is exactly `ref`'s computation)
@@ -311,7 +312,7 @@ def test_even_batch_sharded_like_input(four):
 
 @pytest.mark.slow
 def test_uneven_batch_padded_and_trimmed(four):
-    assert four["uneven"]["err"] < TOL and four["uneven"]["shape"][0] == 5 and four["uneven"]["devices"] == 4
+    assert four["uneven"]["err"] < TOL and four["uneven"]["shape"][0] == 3 and four["uneven"]["devices"] == 4
 
 
 @pytest.mark.slow
