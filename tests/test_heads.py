@@ -303,3 +303,76 @@ def test_unmapped_transfer_skips_a_solve_that_returns_its_input(lip_scene):
     np.testing.assert_array_equal(np.asarray(info.anchors), np.asarray(ref_info.anchors))
     assert np.asarray(info.coefficients).shape == (2, model.n_regions, model.n_examples)
     assert not np.asarray(info.coefficients).any() and not np.asarray(info.solve.result).any()
+
+
+# ---------------------------------------------------------------- speed work: the same values
+
+
+def test_wide_rows_gather_sum_equals_the_full_table():
+    """A padded table whose few long rows are summed apart (:class:`Wide`) gives the full table's sums
+    and the same adjoint, for a gather along the first axis and along the last."""
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax._solve.topology import Wide, gather_sum, slot_sum
+
+    rng = np.random.default_rng(4)
+    n_rows, n_slots, n_values = 200, 12, 90
+    counts = np.where(rng.random(n_rows) < 0.01, n_slots, rng.integers(1, 5, n_rows))  # a few long rows
+    counts[[7, 100]] = n_slots
+    used = np.arange(n_slots)[None] < counts[:, None]
+    index = np.where(used, rng.integers(0, n_values, (n_rows, n_slots)), 0)
+    weights = np.where(used, rng.standard_normal((n_rows, n_slots)), 0.0)  # padding: weight 0
+    wide = Wide.of(counts, n_slots)
+    assert wide.width == 4 and np.array_equal(np.asarray(wide.rows), np.flatnonzero(counts > 4))
+    values = jnp.asarray(rng.standard_normal((n_values, 3)))
+    idx, w = jnp.asarray(index, jnp.int32), jnp.asarray(weights)
+    want = np.einsum("vs,vsc->vc", weights, np.asarray(values)[index])
+    np.testing.assert_allclose(gather_sum(values, idx, w, wide=wide), want, rtol=1e-13, atol=1e-13)
+    cot = jnp.asarray(rng.standard_normal((n_rows, 3)))
+    g = jax.grad(lambda v: jnp.sum(cot * gather_sum(v, idx, w, wide=wide)))(values)
+    g_full = jax.grad(lambda v: jnp.sum(cot * gather_sum(v, idx, w)))(values)
+    np.testing.assert_allclose(g, g_full, rtol=1e-12, atol=1e-12)
+    # along the last axis of a batch, unweighted, padding pointing at a zero entry
+    flat = jnp.concatenate([jnp.asarray(rng.standard_normal((2, n_values))), jnp.zeros((2, 1))], axis=1)
+    pad_idx = jnp.asarray(np.where(used, index, n_values), jnp.int32)
+    got = slot_sum(lambda i: flat[..., i], pad_idx, None, wide, 0, axis=1)
+    np.testing.assert_allclose(got, np.asarray(flat)[:, np.asarray(pad_idx)].sum(-1), rtol=1e-13, atol=1e-13)
+    assert Wide.of(np.full(50, 6), 6).width == 6  # no long rows: the whole table
+
+
+def test_placement_through_a_chain_of_floating_parts():
+    """A cap attached to a tooth that is attached to the face (a chain of two levels): the per-component
+    translations of :func:`place_floating` equal the rule applied level by level to every vertex
+    (a NumPy transcription), for free and held components alike."""
+    import jax.numpy as jnp
+
+    from ctjax._solve.parts import place_floating
+
+    tooth, cap = np.array([2.0, 1.0, -0.45]), np.array([2.0, 1.0, -1.2])  # the cap is 0.75 below the tooth
+    verts, tris, part = _head([tooth, cap])
+    topo = Topology.build(tris, len(verts))
+    att = attachment(verts, topo)
+    labels = np.asarray(topo.components)
+    assert len(att.p) == 2  # the cap hangs on the tooth, not the face
+    assert set(labels[np.asarray(att.a[1])]) == {labels[part == 1][0]}
+    rng = np.random.default_rng(5)
+    x, x0 = rng.standard_normal((2, 3, len(verts), 3))
+    free = np.zeros((3, topo.n_components), bool)
+    for k, parts_free in enumerate(([1, 2], [2], [0, 1, 2])):
+        for i in parts_free:
+            free[k, labels[part == i][0]] = True
+    got = np.asarray(place_floating(jnp.asarray(x), jnp.asarray(x0), jnp.asarray(free), topo, att))
+    want = x.copy()
+    for k in range(3):
+        c = att.root
+        if free[k, c]:
+            want[k, labels == c] += (x0[k, labels == c] - x[k, labels == c]).mean(0)
+        for p, a, comp in zip(att.p, att.a, att.comp):
+            p, a, comp = np.asarray(p), np.asarray(a), np.asarray(comp)
+            for c in np.unique(comp):
+                if free[k, c]:
+                    m = comp == c
+                    t = ((want[k, a[m]] - x0[k, a[m]]) - (want[k, p[m]] - x0[k, p[m]])).mean(0)
+                    want[k, labels == c] += t
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)

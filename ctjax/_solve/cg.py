@@ -78,10 +78,10 @@ def block_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], b: Float[Arra
     to_cols = lambda y: jnp.transpose(y, (1, 0, 2)).reshape(n_v, k * 3)  # noqa: E731
     from_cols = lambda y: jnp.transpose(y.reshape(n_v, k, 3), (1, 0, 2))  # noqa: E731
     d = system.diag[:, None] + jnp.repeat(anchor_w.T, 3, axis=1)  # (V, C)
-    nbr, off = system.topology.neighbours, system.offdiag
+    nbr, off, wide = system.topology.neighbours, system.offdiag, system.topology.wide_neighbours
 
     def op(x):  # x (V, C)
-        return d * x + gather_sum(x, nbr, off)
+        return d * x + gather_sum(x, nbr, off, wide=wide)
 
     bc = to_cols(b)
     precond = _two_level(system, anchor_w, d)

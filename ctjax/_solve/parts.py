@@ -121,23 +121,21 @@ def add_gauges(anchor_w: Float[Array, "K V"], rhs: Float[Array, "K V 3"], x0: Fl
 def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bool[Array, "K C"],
                    topology: Topology, attach: Attachment | None) -> Float[Array, "K V 3"]:
     """Translate every floating component of ``x`` (the gauge-anchored solution) into place (module
-    docstring): by its attachment when ``attach`` is given, else (and for the root) by its centroid."""
+    docstring): by its attachment when ``attach`` is given, else (and for the root) by its centroid.
+
+    The translations ``(K, C, 3)`` are found level by level from the attachment pairs alone (a pair's
+    attached-to vertex moved by its own component's translation, found at a lower level), and
+    applied to the vertices once."""
     labels, n_c = topology.components, topology.n_components
     count = jnp.maximum(jax.ops.segment_sum(jnp.ones_like(labels, x.dtype), labels, n_c), 1.0)
-
-    def centroid_shift(xk, x0k):
-        return jax.ops.segment_sum(x0k - xk, labels, n_c) / count[:, None]  # (C, 3)
-
+    t = jax.vmap(lambda d: jax.ops.segment_sum(d, labels, n_c))(x0 - x) / count[:, None]  # (K, C, 3) centroid shifts
     if attach is None:
-        t = jax.vmap(centroid_shift)(x, x0)
         return x + jnp.where(free[:, :, None], t, 0.0)[:, labels]
-    t = jax.vmap(centroid_shift)(x, x0)
-    root = jnp.arange(n_c) == attach.root
-    x = x + jnp.where((free & root)[:, :, None], t, 0.0)[:, labels]
+    shift = jnp.where((free & (jnp.arange(n_c) == attach.root))[:, :, None], t, 0.0)  # (K, C, 3)
     for p, a, comp in zip(attach.p, attach.a, attach.comp):
         n = jnp.maximum(jax.ops.segment_sum(jnp.ones_like(comp, x.dtype), comp, n_c), 1.0)
-        d = (x[:, a] - x0[:, a]) - (x[:, p] - x0[:, p])  # (K, N, 3)
+        d = (x[:, a] - x0[:, a] + shift[:, labels[a]]) - (x[:, p] - x0[:, p])  # (K, N, 3)
         t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(d) / n[:, None]
         here = jnp.zeros(n_c, bool).at[comp].set(True)
-        x = x + jnp.where((free & here)[:, :, None], t, 0.0)[:, labels]
-    return x
+        shift = shift + jnp.where((free & here)[:, :, None], t, 0.0)
+    return x + shift[:, labels]

@@ -37,7 +37,7 @@ from .._geometry.gradients import frames
 from .._linalg import soa
 from .._linalg.mat3 import inv3
 from .parts import Attachment
-from .topology import Topology, gather_sum
+from .topology import Topology, gather_sum, slot_sum
 
 _D = np.array([[-1.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 1.0]])
 
@@ -51,6 +51,23 @@ def local_system(q: Float[Array, "3 3"]) -> tuple[Float[Array, "3 3"], Float[Arr
     k_red = k[:3, :3] - jnp.outer(k_a4, k_a4) / k_44
     w = a.T[:3] - jnp.outer(k_a4, a.T[3]) / k_44
     return k_red, w
+
+
+@jax.jit
+def _assembled(rest, topology, weights):
+    """:meth:`PoissonSystem.assemble`'s arrays, as one compiled program (called eagerly, its few dozen
+    operations would each compile on their own)."""
+    tris = topology.triangles
+    rest_inv = jax.vmap(inv3)(frames(rest, tris))
+    k_red, w = jax.vmap(local_system)(rest_inv)
+    if weights is not None:
+        k_red = weights[:, None, None] * k_red
+        w = weights[:, None, None] * w
+    n_v, d = topology.neighbours.shape
+    diag = topology.vertex_sum(jnp.diagonal(k_red, axis1=1, axis2=2))
+    off = ~np.eye(3, dtype=bool)
+    offdiag = jnp.zeros(n_v * d, rest.dtype).at[topology.slots[:, off].reshape(-1)].add(k_red[:, off].reshape(-1))
+    return rest_inv, w, diag, offdiag.reshape(n_v, d)
 
 
 class PoissonSystem(eqx.Module):
@@ -70,17 +87,8 @@ class PoissonSystem(eqx.Module):
                  weights: Float[Array, " T"] | None = None, attachment: Attachment | None = None) -> "PoissonSystem":
         """The system of ``Σ_t weights_t ‖T_t(x) − T_out,t‖²`` (``weights`` default 1: METHOD.md §6's
         unweighted sum); ``attachment`` from :func:`ctjax._solve.parts.attachment`."""
-        tris = topology.triangles
-        rest_inv = jax.vmap(inv3)(frames(rest, tris))
-        k_red, w = jax.vmap(local_system)(rest_inv)
-        if weights is not None:
-            k_red = weights[:, None, None] * k_red
-            w = weights[:, None, None] * w
-        n_v, d = topology.neighbours.shape
-        diag = topology.vertex_sum(jnp.diagonal(k_red, axis1=1, axis2=2))
-        off = ~np.eye(3, dtype=bool)
-        offdiag = jnp.zeros(n_v * d, rest.dtype).at[topology.slots[:, off].reshape(-1)].add(k_red[:, off].reshape(-1))
-        return PoissonSystem(topology=topology, rest_inv=rest_inv, w=w, diag=diag, offdiag=offdiag.reshape(n_v, d),
+        rest_inv, w, diag, offdiag = _assembled(rest, topology, weights)
+        return PoissonSystem(topology=topology, rest_inv=rest_inv, w=w, diag=diag, offdiag=offdiag,
                              attachment=attachment)
 
     def rhs(self, t_out: Float[Array, "*K T 3 3"]) -> Float[Array, "*K V 3"]:
@@ -109,17 +117,15 @@ class PoissonSystem(eqx.Module):
         for c in range(3):
             corners = [w[p][0] * t_out[c][0] + w[p][1] * t_out[c][1] + w[p][2] * t_out[c][2] for p in range(3)]
             flat = jnp.concatenate(corners + [jnp.zeros_like(corners[0][..., :1])], axis=-1)  # (*K, 3T + 1)
-            acc = None
-            for s in range(inc.shape[1]):
-                g = flat[..., inc[:, s]]
-                acc = g if acc is None else acc + g
-            out.append(acc)
+            out.append(slot_sum(lambda idx: flat[..., idx], inc, None, self.topology.wide_incidence, 0,  # noqa: B023
+                                axis=flat.ndim - 1))
         return jnp.stack(out, -1)
 
     def matvec(self, anchor_w: Float[Array, " V"], x: Float[Array, " V *C"]) -> Float[Array, " V *C"]:
         """``(L + diag(anchor_w)) x`` for one input (``x``: ``(V,)`` or ``(V, 3)``)."""
         d = self.diag + anchor_w
-        return d.reshape(d.shape + (1,) * (x.ndim - 1)) * x + gather_sum(x, self.topology.neighbours, self.offdiag)
+        return d.reshape(d.shape + (1,) * (x.ndim - 1)) * x + gather_sum(x, self.topology.neighbours, self.offdiag,
+                                                                    wide=self.topology.wide_neighbours)
 
 
 # ---------------------------------------------------------------- anchors

@@ -10,6 +10,30 @@ import trimesh
 from jaxtyping import Array, Bool, Float, Int
 
 
+class Wide(eqx.Module):
+    """The rows of a padded ``(V, S)`` table that use more than its first ``width`` slots: ``rows``
+    ``(E,)``. Every other row's slots from ``width`` on are padding, so that :func:`gather_sum` sums
+    the first ``width`` slots of every row and the rest of these rows alone (``width = S``, no rows:
+    the whole table)."""
+
+    rows: Int[Array, " E"]
+    width: int = eqx.field(static=True)
+
+    @staticmethod
+    def of(counts: np.ndarray, n_slots: int) -> "Wide":
+        """From the used slots per row ``(V,)``: the narrowest ``width`` that leaves at most 1/64 of
+        the rows (and no more than 4096) beyond it. A few high-valence vertices (poles, fans) then
+        cost no more than the rest: on the ICT head 78 of 26,719 rows use 9-32 slots, the rest at most 8."""
+        counts = np.asarray(counts)
+        limit = min(len(counts) // 64, 4096)
+        width = n_slots
+        for w in range(1, n_slots):
+            if np.count_nonzero(counts > w) <= limit:
+                width = w
+                break
+        return Wide(rows=jnp.asarray(np.flatnonzero(counts > width), jnp.int32), width=width)
+
+
 class Topology(eqx.Module):
     """Integer structure of a triangle mesh for the solve (all arrays are integer leaves).
 
@@ -20,6 +44,8 @@ class Topology(eqx.Module):
     - ``incidence``: ``(V, I)`` the triangle corners (flat ids ``3·t + p``) at each vertex, padded
       with ``3·T`` (a zero row): per-vertex sums are gathers, which XLA's CPU backend does far faster
       than scatter-adds;
+    - ``wide_neighbours``, ``wide_incidence``: the rows of those two tables that need more slots
+      than most (:class:`Wide`; :func:`gather_sum` takes them);
     - ``aggregates``: ``(V,)`` id of each vertex's aggregate (connected patches of ~50 vertices, by
       two passes of greedy 1-ring aggregation), and ``members`` ``(A, S)`` the vertices of each,
       padded with ``V``: the coarse space of CG's two-level preconditioner;
@@ -33,6 +59,8 @@ class Topology(eqx.Module):
     neighbours: Int[Array, "V D"]
     slots: Int[Array, "T 3 3"]
     incidence: Int[Array, "V I"]
+    wide_neighbours: Wide
+    wide_incidence: Wide
     aggregates: Int[Array, " V"]
     members: Int[Array, "A S"]
     orphans: Bool[Array, " V"]
@@ -88,6 +116,7 @@ class Topology(eqx.Module):
         np.minimum.at(gauges, comp, np.arange(n_vertices))
         return Topology(triangles=jnp.asarray(tris, jnp.int32), neighbours=jnp.asarray(nbr, jnp.int32),
                         slots=jnp.asarray(slots, jnp.int32), incidence=jnp.asarray(inc, jnp.int32),
+                        wide_neighbours=Wide.of(deg, d), wide_incidence=Wide.of(count, inc.shape[1]),
                         aggregates=jnp.asarray(agg, jnp.int32), members=jnp.asarray(members, jnp.int32),
                         orphans=jnp.asarray(count == 0), components=jnp.asarray(comp, jnp.int32),
                         gauges=jnp.asarray(gauges, jnp.int32), n_components=n_comp)
@@ -96,30 +125,49 @@ class Topology(eqx.Module):
         """Sum per-corner values onto vertices: ``out[v] = Σ_{corners at v} corner_values``."""
         flat = corner_values.reshape((-1,) + corner_values.shape[2:])
         flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
-        return gather_sum(flat, self.incidence)
+        return gather_sum(flat, self.incidence, wide=self.wide_incidence)
 
 
 _UNROLL_MAX = 48
 
 
 def gather_sum(values: Float[Array, " N *C"], index: Int[Array, "V S"],
-               weights: Float[Array, "V S"] | None = None) -> Float[Array, " V *C"]:
+               weights: Float[Array, "V S"] | None = None, wide: Wide | None = None) -> Float[Array, " V *C"]:
     """``out[v] = Σ_s weights[v, s] · values[index[v, s]]`` (weights 1 if ``None``).
 
     Written as a sum over the ``S`` slots of one-column gathers, so that XLA fuses the gathers into
     the sum instead of materialising the ``(V, S, *C)`` gathered array (far faster on CPU than
-    ``sum(w * values[index], axis=1)``).
+    ``sum(w * values[index], axis=1)``). With ``wide`` (:class:`Wide`: slots from ``wide.width`` on
+    are padding, of weight 0 or pointing at a zero row, except in ``wide.rows``) only the first
+    ``wide.width`` slots are summed so, and the rest of ``wide.rows`` by one small gather added there.
     Tables wider than ``_UNROLL_MAX`` (very high valence) keep the single gather."""
+    return slot_sum(lambda idx: values[idx], index, weights, wide, values.ndim - 1)
+
+
+def slot_sum(take, index: Int[Array, "V S"], weights: Float[Array, "V S"] | None, wide: Wide | None,
+             n_tail: int, axis: int = 0):
+    """:func:`gather_sum` over a gather ``take(idx)``: the values at ``idx`` (any shape) along
+    ``axis`` of the result, followed by ``n_tail`` trailing axes (``values[idx]``: ``axis`` 0)."""
     n_slots = index.shape[1]
-    tail = (1,) * (values.ndim - 1)
-    if n_slots > _UNROLL_MAX:
-        g = values[index]
-        return jnp.sum(g if weights is None else weights.reshape(weights.shape + tail) * g, axis=1)
+    width = n_slots if wide is None else wide.width
+
+    def scaled(g, w):  # w (V,) or (E, S'): the weights of g's gathered axis (or axes)
+        if w is None:
+            return g
+        shape = (1,) * axis + w.shape + (1,) * n_tail
+        return w.reshape(shape) * g
+
+    if width > _UNROLL_MAX:
+        return jnp.sum(scaled(take(index), weights), axis=axis + 1)
     out = None
-    for j in range(n_slots):
-        g = values[index[:, j]]
-        term = g if weights is None else weights[:, j].reshape(weights.shape[:1] + tail) * g
+    for j in range(width):
+        term = scaled(take(index[:, j]), None if weights is None else weights[:, j])
         out = term if out is None else out + term
+    if width < n_slots and wide.rows.shape[0]:
+        r = wide.rows
+        extra = jnp.sum(scaled(take(index[r, width:]), None if weights is None else weights[r, width:]), axis=axis + 1)
+        pad = (slice(None),) * axis
+        out = out.at[pad + (r,)].add(extra, unique_indices=True, indices_are_sorted=True)
     return out
 
 
