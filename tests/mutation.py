@@ -33,8 +33,9 @@ MUTANTS = {
         "slerp product order reversed (per-triangle kernel)",
         ["tests/test_blend.py", "-k", "scipy_reference or depends_on_the_order"]),
     "slerp_order_batched": (
-        "ctjax/_stages/blend.py", "            aw, ax, ay, az = q\n            bw, bx, by, bz = qm",
-        "            aw, ax, ay, az = qm\n            bw, bx, by, bz = q",
+        "ctjax/_stages/blend.py",
+        "                return _quat_mul_soa(q, _quat_exp_soa(*(w * r[i] for i in range(3)))), None",
+        "                return _quat_mul_soa(_quat_exp_soa(*(w * r[i] for i in range(3))), q), None",
         "slerp product order reversed (batched path)",
         ["tests/test_blend_batch.py", "-k", "equals_per_triangle_kernel and slerp"]),
     "anchor_threshold_x10": (
@@ -58,8 +59,8 @@ MUTANTS = {
         ["tests/test_frames.py", "-k", "matches_method"]),
     "box_ignored": (
         "ctjax/_stages/coefficients.py",
-        "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi), in_axes=(0, 0)), in_axes=(None, 0))",
-        "    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, -9e9, 9e9), in_axes=(0, 0)), in_axes=(None, 0))",
+        "    f = jax.vmap(jax.vmap(lambda hh, gg, pp: box_lsq_one(hh, gg, lo, hi, pp)), in_axes=(None, 0, None))",
+        "    f = jax.vmap(jax.vmap(lambda hh, gg, pp: box_lsq_one(hh, gg, -9e9, 9e9, pp)), in_axes=(None, 0, None))",
         "coefficient box ignored (unbounded least squares)",
         ["tests/test_rules.py", "-k", "region_coefficients_are_the_box"]),
     "two_means_tie": (

@@ -74,22 +74,32 @@ def _wsum(wm, comp):
     return out
 
 
-def _rotation_soa(rot_c, wm, blend) -> soa.Mat3:
+def _quat_mul_soa(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+def _rotation_soa(rot_c, wm, blend, rot_stacked=None) -> soa.Mat3:
     """Rotation of the blended quaternion per triangle; ``rot_c[m][i]`` ``(T,)`` components of the
-    rotation logs, ``wm`` M arrays ``(..., T)``."""
+    rotation logs (``rot_stacked``: the same as one ``(M, 3, T)`` array, when at hand), ``wm`` M
+    arrays ``(..., T)``.
+
+    The slerp product runs as a loop over the examples, not unrolled: unrolled, XLA fused the whole
+    product chain into each of the rotation's 9 entries, computing it 9 times."""
     if blend == "log":
         q = _quat_exp_soa(*(_wsum(wm, [r[i] for r in rot_c]) for i in range(3)))
     else:
-        q = None
-        for m in range(len(wm)):
-            qm = _quat_exp_soa(*(wm[m] * rot_c[m][i] for i in range(3)))
-            if q is None:
-                q = qm
-                continue
-            aw, ax, ay, az = q
-            bw, bx, by, bz = qm
-            q = (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                 aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+        q = _quat_exp_soa(*(wm[0] * rot_c[0][i] for i in range(3)))
+        if len(wm) > 1:
+            rot = jnp.stack([jnp.stack(r) for r in rot_c[1:]]) if rot_stacked is None else rot_stacked[1:]
+
+            def times(q, xs):  # q ← q · q_m^{w_m}
+                w, r = xs
+                return _quat_mul_soa(q, _quat_exp_soa(*(w * r[i] for i in range(3)))), None
+
+            q, _ = jax.lax.scan(times, q, (jnp.stack(wm[1:]), rot))
     qw, qx, qy, qz = q
     inv = 1.0 / (qw * qw + qx * qx + qy * qy + qz * qz)
     return ((1 - 2 * (qy * qy + qz * qz) * inv, 2 * (qx * qy - qw * qz) * inv, 2 * (qx * qz + qw * qy) * inv),
@@ -121,9 +131,12 @@ def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
     b = tuple(c * scale for c in a)
     one, zero = jnp.ones_like(axx), jnp.zeros_like(axx)
     e = (one, one, one, zero, zero, zero)
-    for k in range(10, 0, -1):
-        be = _sym_mul(b, e)
-        e = tuple((1.0 if i < 3 else 0.0) + be[i] / k for i in range(6))
+
+    def horner(e, k):  # a loop, not unrolled: unrolled, XLA fused the whole chain into each of the 6
+        be = _sym_mul(b, e)  # outputs, computing it 6 times (measured: 3x the blend's time)
+        return tuple((1.0 if i < 3 else 0.0) + be[i] / k for i in range(6)), None
+
+    e, _ = jax.lax.scan(horner, e, jnp.arange(10, 0, -1).astype(axx.dtype))
     n = jnp.max(s)
 
     def step(e, i):
@@ -149,6 +162,7 @@ class BasisComponents(NamedTuple):
     rot: tuple
     stretch: tuple
     g: tuple
+    rot_stacked: Array | None = None  # (M, 3, T): ``rot`` as one array, for the slerp's loop
 
 
 def basis_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"],
@@ -156,7 +170,7 @@ def basis_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "
     n_m = rot_log.shape[0]
     return BasisComponents(rot=tuple(tuple(rot_log[m, :, i] for i in range(3)) for m in range(n_m)),
                            stretch=tuple(tuple(stretch_log[m, :, i, j] for i, j in _SYM) for m in range(n_m)),
-                           g=tuple(soa.split(g[m]) for m in range(n_m)))
+                           g=tuple(soa.split(g[m]) for m in range(n_m)), rot_stacked=jnp.swapaxes(rot_log, 1, 2))
 
 
 def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Mat3:
@@ -170,6 +184,6 @@ def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Ma
         return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [basis.g[m][i][j] - (1.0 if i == j else 0.0)
                                                                   for m in range(n_m)])
                            for j in range(3)) for i in range(3))
-    r = _rotation_soa(basis.rot, wm, blend)
+    r = _rotation_soa(basis.rot, wm, blend, basis.rot_stacked)
     a = tuple(_wsum(wm, [basis.stretch[m][k] for m in range(n_m)]) for k in range(6))
     return soa.matmul(r, _sym_exp_soa(a))

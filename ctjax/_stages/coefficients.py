@@ -78,19 +78,46 @@ def _patterns(m: int, lo: float, hi: float) -> np.ndarray:
     return np.array(list(itertools.product(choices, repeat=m)), np.int32).reshape(-1, m)
 
 
-def _masked_solve(h, g, free, c):
-    """Solve ``F(Hw − g) + (1 − F)(w − c) = 0`` directly (for the candidate search)."""
-    a = free[:, None] * h * free[None, :] + jnp.diag(1.0 - free)
-    rhs = free * (g - h @ c) + (1.0 - free) * c
-    return dense.solve(a, rhs)
+def _pattern_lu(h: Float[Array, "M M"], lo: float, hi: float):
+    """LU factors ``(P, M, M)``, ``(P, M)`` of every pattern's masked matrix ``F H F + (1 − F)`` for
+    one (regularised) region: they depend on ``H`` alone, not on the input, so that a batch of inputs
+    factorises them once per region instead of once per input."""
+    free = jnp.asarray(_patterns(h.shape[-1], lo, hi) == 0, h.dtype)
+    a = free[:, :, None] * h[None] * free[:, None, :] + jax.vmap(jnp.diag)(1.0 - free)
+    return jax.vmap(dense.lu_factor)(a)
 
 
-def _active_set_enumerated(h, g, lo: float, hi: float):
+def _lu_solve_small(lu: Float[Array, "P M M"], perm: Int[Array, "P M"], b: Float[Array, "P M"]) -> Float[Array, "P M"]:
+    """:func:`ctjax._linalg.dense.lu_solve` of a batch, the substitutions written out over the small
+    static ``M`` (straight-line batched arithmetic: the loop form, vmapped over the 3^M patterns of
+    every region and input, cost the coefficients most of their time)."""
+    n = lu.shape[-1]
+    rhs = jnp.take_along_axis(b, perm, axis=-1)
+    y = []
+    for i in range(n):  # L y = b[perm], unit diagonal
+        yi = rhs[..., i]
+        for j in range(i):
+            yi = yi - lu[..., i, j] * y[j]
+        y.append(yi)
+    x = [None] * n
+    for i in reversed(range(n)):  # U x = y
+        xi = y[i]
+        for j in range(i + 1, n):
+            xi = xi - lu[..., i, j] * x[j]
+        x[i] = xi / lu[..., i, i]
+    return jnp.stack(x, axis=-1)
+
+
+def _active_set_enumerated(h, g, lo: float, hi: float, lu=None):
+    """Every pattern's masked solve ``F(Hw − g) + (1 − F)(w − c) = 0`` (``lu``: :func:`_pattern_lu`
+    of ``h``, computed here when not given), and the feasible one of least objective."""
     pats = jnp.asarray(_patterns(h.shape[-1], lo, hi))
     free = (pats == 0).astype(h.dtype)
     c = jnp.where(pats == 1, lo if np.isfinite(lo) else 0.0, jnp.where(pats == 2, hi if np.isfinite(hi) else 0.0, 0.0))
     c = c.astype(h.dtype)
-    w = jax.vmap(_masked_solve, in_axes=(None, None, 0, 0))(h, g, free, c)
+    lu, perm = _pattern_lu(h, lo, hi) if lu is None else lu
+    rhs = free * (g[None] - c @ h.T) + (1.0 - free) * c
+    w = _lu_solve_small(lu, perm, rhs)
     tol = 1e-9 * (1.0 + jnp.max(jnp.abs(w), axis=-1, keepdims=True))
     feasible = jnp.all((w >= lo - tol) & (w <= hi + tol), axis=-1)
     f = 0.5 * jnp.einsum("pi,ij,pj->p", w, h, w) - w @ g
@@ -122,15 +149,18 @@ def _kkt(w, args):
     return free * (h @ w - g) + (1.0 - free) * (w - c)
 
 
-def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, " M"], lo: float,
-                hi: float) -> tuple[Float[Array, " M"], Float[Array, " M"], Int[Array, ""]]:
+def box_lsq_one(h: Float[Array, "M M"], g: Float[Array, " M"], lo: float, hi: float,
+                lu=None) -> tuple[Float[Array, " M"], Float[Array, " M"], Int[Array, ""]]:
     """Exact minimiser of ``½ wᵀHw − gᵀw`` over ``lo ≤ w ≤ hi`` for one region, its free mask, and
     the KKT root find's result code (0 = converged; optimistix's ``RESULTS`` otherwise).
 
-    Differentiable in ``h`` and ``g`` (see the module docstring). vmap over regions and inputs."""
+    Differentiable in ``h`` and ``g`` (see the module docstring). vmap over regions and inputs.
+    ``lu``: :func:`pattern_factors`' factors of this region (``M ≤ MAX_ENUMERATED``), when at hand."""
     h = _regularise(h)
-    finder = _active_set_enumerated if h.shape[-1] <= MAX_ENUMERATED else _active_set_descent
-    free, c, w0 = jax.lax.stop_gradient(finder(h, g, lo, hi))
+    if h.shape[-1] <= MAX_ENUMERATED:
+        free, c, w0 = jax.lax.stop_gradient(_active_set_enumerated(h, g, lo, hi, lu))
+    else:
+        free, c, w0 = jax.lax.stop_gradient(_active_set_descent(h, g, lo, hi))
     sol = optx.root_find(_kkt, optx.Newton(rtol=1e-12, atol=1e-14, linear_solver=dense.PlainLU()), w0,
                          args=(h, g, free, c),
                          adjoint=optx.ImplicitAdjoint(), throw=False, max_steps=16)
@@ -159,9 +189,18 @@ def region_coefficients(h: Float[Array, "R M M"], g: Float[Array, "K R M"], boun
     """Box-constrained coefficients of every region for every input: ``(K, R, M)``; with
     ``return_result``, also the root finds' result codes ``(K, R)`` (0 = converged)."""
     lo, hi = bounds
-    f = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi), in_axes=(0, 0)), in_axes=(None, 0))
-    w, _, result = f(h, g)
+    lu = pattern_factors(h, lo, hi)
+    f = jax.vmap(jax.vmap(lambda hh, gg, pp: box_lsq_one(hh, gg, lo, hi, pp)), in_axes=(None, 0, None))
+    w, _, result = f(h, g, lu)
     return (w, result) if return_result else w
+
+
+def pattern_factors(h: Float[Array, "R M M"], lo: float, hi: float):
+    """The active-set search's LU factors of every region (:func:`_pattern_lu`), shared by all the
+    inputs (``None`` when ``M > MAX_ENUMERATED``: no enumeration). No gradient: the search is discrete."""
+    if h.shape[-1] > MAX_ENUMERATED:
+        return None
+    return jax.vmap(lambda hh: _pattern_lu(_regularise(hh), lo, hi))(jax.lax.stop_gradient(h))
 
 
 def check_coefficients(result: Int[Array, "K R"], what: str) -> None:
