@@ -665,24 +665,24 @@ def _mean_gradients(t_src, pair_s, pair_t, pair_w, n_target: int, average: str):
     return jax.vmap(polar)(r_mean)[0] @ s_mean
 
 
-@functools.partial(jax.jit, static_argnames=("n_components", "solver", "average"))
+@functools.partial(jax.jit, static_argnames=("solver", "average"))
 def corresponded_dt_apply(system: PoissonSystem, source_triangles, pair_s, pair_t, pair_w, support, support_w,
-                          components, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight, *,
-                          n_components: int, solver: str, average: str):
+                          source_rest, source_poses, target_rest, fixed_anchors, anchor_weight, *,
+                          solver: str, average: str):
     """DT core through a correspondence (no input checks; jit/vmap/grad friendly).
 
     ``support`` ``(Vt, 3)`` source vertices of each target vertex's point, ``support_w`` ``(Vt, 3)``
-    their barycentric weights; ``components`` ``(Vt,)`` the target's connected-component labels."""
+    their barycentric weights (a component of the target without an anchor is placed by the solve:
+    :mod:`ctjax._solve.parts`)."""
     t_out, a, p, x0 = corresponded_dt_system(system, source_triangles, pair_s, pair_t, pair_w, support, support_w,
-                                             components, source_rest, source_poses, target_rest, fixed_anchors,
-                                             anchor_weight, n_components=n_components, average=average)
+                                             source_rest, source_poses, target_rest, fixed_anchors,
+                                             anchor_weight, average=average)
     return solve(system, a, system.rhs(t_out) + a[..., None] * p, x0, solver)
 
 
-@functools.partial(jax.jit, static_argnames=("n_components", "average"))
+@functools.partial(jax.jit, static_argnames=("average",))
 def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair_t, pair_w, support, support_w,
-                           components, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight, *,
-                           n_components: int, average: str):
+                           source_rest, source_poses, target_rest, fixed_anchors, anchor_weight, *, average: str):
     """What :func:`corresponded_dt_apply` solves: per pose the target gradients ``t_out`` ``(K, Tt, 3, 3)``,
     anchor weights ``(K, Vt)``, anchor positions ``(K, Vt, 3)`` and a start ``x0`` ``(K, Vt, 3)``."""
     n_t = system.topology.triangles.shape[0]
@@ -763,22 +763,21 @@ def deformation_transfer_corresponded(source_rest, source_poses, target_rest, ta
     solver = resolve_solver(solver)
     counts = np.bincount(c.pairs[:, 1], minlength=len(tris))
     pair_w = 1.0 / counts[c.pairs[:, 1]]
-    n_comp, comp = _components(tris.astype(np.int64), n_v)
     topo = Topology.build(tris, n_v)
     system = PoissonSystem.assemble(jnp.asarray(tgt_rest), topo, attachment=attachment(tgt_rest, topo))
     support = c.source_triangles[c.vertex_triangle]
     args = (system, jnp.asarray(c.source_triangles), jnp.asarray(c.pairs[:, 0]), jnp.asarray(c.pairs[:, 1]),
             jnp.asarray(pair_w, dtype), jnp.asarray(support), jnp.asarray(c.vertex_weights, dtype),
-            jnp.asarray(comp, jnp.int32), jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed,
+            jnp.asarray(src_rest), jnp.asarray(poses), jnp.asarray(tgt_rest), fixed,
             jnp.asarray(weight, dtype))
-    x, info = corresponded_dt_apply(*args, n_components=int(n_comp), solver=solver, average=average)
+    x, info = corresponded_dt_apply(*args, solver=solver, average=average)
     check_solve(info, "deformation_transfer_corresponded")
     out = np.asarray(x)
     report = None
     if repair_flips:
         from .flips import finish_repair, turned_over
 
-        t_out, a, p, _ = corresponded_dt_system(*args, n_components=int(n_comp), average=average)
+        t_out, a, p, _ = corresponded_dt_system(*args, average=average)
         src_flipped = turned_over(poses, src_rest, c.source_triangles)  # (K, Ts)
         by_source = np.stack([np.bincount(c.pairs[:, 1], weights=fl[c.pairs[:, 0]], minlength=len(tris)) > 0
                               for fl in src_flipped])
