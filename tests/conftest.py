@@ -132,6 +132,20 @@ def mutated_lines(data, lines: list[str], max_edits: int) -> list[str]:
     return lines
 
 
+def rig_or_one_line_error(path: Path, lines: list[str]):
+    """Write ``lines`` to ``path`` and read it as a rig: the rig, or ``None`` after checking that the
+    reader's ``RigError`` is one line that starts with the file's name (the fuzz tests' contract)."""
+    from ctjax._rigs.io import load_rig
+    from ctjax._rigs.rig import RigError
+
+    path.write_text("\n".join(lines))
+    try:
+        return load_rig(path)
+    except RigError as e:
+        assert str(e).startswith(f"{path}: ") and "\n" not in str(e), str(e)
+        return None
+
+
 class Toy:
     """A small synthetic character: rest, triangles, M training pairs, K inputs (rough) and their
     'truth' (the same style applied), all float64."""

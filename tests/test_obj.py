@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import mutated_lines
+from conftest import mutated_lines, rig_or_one_line_error
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -136,15 +136,9 @@ def test_malformed_grouped_obj(tmp_path, text, problem):
 @given(st.data())
 def test_fuzz_grouped_obj_gives_rig_or_one_line_error(tmp_path, data):
     """Lines deleted, duplicated or cut short in a Blender-style OBJ with objects, UVs and materials."""
-    from ctjax._rigs.rig import RigError
-
     lines = mutated_lines(data, BLENDER.format(head=vlines(HEAD), mouth=vlines(MOUTH)).splitlines(), max_edits=4)
-    path = tmp_path / "fuzz.obj"
-    path.write_text("\n".join(lines))
-    try:
-        rig = load_rig(path)
-    except RigError as e:
-        assert str(e).startswith(f"{path}: ") and "\n" not in str(e), str(e)
+    rig = rig_or_one_line_error(tmp_path / "fuzz.obj", lines)
+    if rig is None:
         return
     out = tmp_path / "out"
     save_rig(rig.with_shapes(["a"], rig.rest[None] + 1.0), out, force=True)

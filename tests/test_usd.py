@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 from _blender import key_offsets, sphere, torus
-from conftest import mutated_lines
+from conftest import mutated_lines, rig_or_one_line_error
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -251,13 +251,8 @@ def usda_seed(tmp_path_factory):
 def test_fuzz_usda_gives_rig_or_one_line_error(tmp_path, usda_seed, data):
     """Lines deleted, duplicated, cut short or swapped in a two-mesh blend-shape .usda: a rig (which
     writes back and reads again) or a one-line RigError naming the file, never another exception."""
-    lines = mutated_lines(data, usda_seed.splitlines(), max_edits=3)
-    path = tmp_path / "fuzz.usda"
-    path.write_text("\n".join(lines))
-    try:
-        rig = load_rig(path)
-    except RigError as e:
-        assert str(e).startswith(f"{path}: ") and "\n" not in str(e), str(e)
+    rig = rig_or_one_line_error(tmp_path / "fuzz.usda", mutated_lines(data, usda_seed.splitlines(), max_edits=3))
+    if rig is None:
         return
     sculpt = rig.rest + 1.5 * rig.deltas
     out = save_rig(rig.with_shapes(rig.names, sculpt), tmp_path / "out.usda", force=True)
