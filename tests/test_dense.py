@@ -16,7 +16,7 @@ from ctjax._linalg import dense as dense
 from ctjax._stages import coefficients as coef
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 5, 8])
+@pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 12])  # up to 8 written out, 12: the loop form
 def test_lu_solve_matches_numpy_and_needs_pivoting(n):
     rng = np.random.default_rng(n)
     a = rng.normal(size=(n, n))
@@ -32,6 +32,21 @@ def test_lu_solve_matches_numpy_and_needs_pivoting(n):
     cond = np.linalg.cond(a)
     assert np.allclose(x, np.linalg.solve(a, b), rtol=0, atol=1e-13 * cond)
     assert np.allclose(xt, np.linalg.solve(a.T, b), rtol=0, atol=1e-13 * cond)
+
+
+@pytest.mark.parametrize("transpose", [False, True])
+def test_lu_solve_takes_a_batch_in_its_written_out_range(transpose):
+    """``(B, N, N)`` factors and ``(B, N)`` right-hand sides in one call equal the per-system solves
+    (``vmap``) bit for bit, and NumPy's solve."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(6, 5, 5))
+    b = rng.normal(size=(6, 5))
+    lu, perm = jax.vmap(dense.lu_factor)(jnp.asarray(a))
+    x = np.asarray(dense.lu_solve(lu, perm, jnp.asarray(b), transpose=transpose))
+    one = jax.vmap(lambda f, p, c: dense.lu_solve(f, p, c, transpose=transpose))(lu, perm, jnp.asarray(b))
+    np.testing.assert_array_equal(x, np.asarray(one))
+    ref = np.linalg.solve(np.swapaxes(a, 1, 2) if transpose else a, b[..., None])[..., 0]
+    np.testing.assert_allclose(x, ref, rtol=0, atol=1e-13 * max(np.linalg.cond(m) for m in a))
 
 
 @pytest.mark.slow

@@ -59,13 +59,44 @@ def lu_factor(a: Float[Array, "N N"]) -> tuple[Float[Array, "N N"], Int[Array, "
     return lax.fori_loop(0, n, step, (a, idx.astype(jnp.int32)))
 
 
+_WRITTEN_OUT = 8  # up to this size the substitutions are straight-line arithmetic, not loops
+
+
+def _substitute(lu: Float[Array, "N N"], rhs: Float[Array, " N"], diag: Float[Array, " N"] | None, *,
+                lower: bool) -> Float[Array, " N"]:
+    """Forward (``lower``: ``lu``'s strict lower part) or backward (strict upper part) substitution,
+    written out over the small static ``N``; ``diag`` ``None``: a unit diagonal."""
+    n = rhs.shape[-1]
+    x = [None] * n
+    for i in (range(n) if lower else reversed(range(n))):
+        xi = rhs[..., i]
+        for j in (range(i) if lower else range(i + 1, n)):
+            xi = xi - lu[..., i, j] * x[j]
+        x[i] = xi if diag is None else xi / diag[..., i]
+    return jnp.stack(x, axis=-1)
+
+
 def lu_solve(lu: Float[Array, "N N"], perm: Int[Array, " N"], b: Float[Array, " N"], *, transpose: bool = False):
-    """Solve ``a x = b`` (or ``aᵀ x = b``) from :func:`lu_factor`'s ``(lu, perm)``. ``b``: ``(N,)``."""
+    """Solve ``a x = b`` (or ``aᵀ x = b``) from :func:`lu_factor`'s ``(lu, perm)``. ``b``: ``(N,)``.
+
+    Up to ``N = 8`` (the region least squares' ``M``) the substitutions are written out: straight-line
+    arithmetic, which batches over many small systems far better than a loop (the box least squares'
+    3^M patterns of every region and input spent most of their time in the loop form). There the
+    arrays may also carry leading batch axes, ``(..., N, N)``, ``(..., N)``, ``(..., N)``: one batched
+    call, as fast as the loop-free code written for the batch (``vmap`` of it gathers ``b[perm]``
+    per system, measured 17 % slower on the coefficients of 53 inputs x 80 regions)."""
     n = lu.shape[-1]
+    diag = jnp.diagonal(lu, axis1=-2, axis2=-1)
+    if n <= _WRITTEN_OUT:
+        if not transpose:  # L U x = b[perm]
+            return _substitute(lu, _substitute(lu, jnp.take_along_axis(b, perm, axis=-1), None, lower=True), diag,
+                               lower=False)
+        lu_t = jnp.swapaxes(lu, -1, -2)  # aᵀ = Uᵀ Lᵀ P:  Uᵀ z = b,  Lᵀ w = z,  x[perm] = w
+        w = _substitute(lu_t, _substitute(lu_t, b, diag, lower=True), None, lower=False)
+        return jnp.put_along_axis(jnp.zeros_like(w), perm, w, axis=-1, inplace=False)
     idx = jnp.arange(n)
     lower = jnp.where(idx[:, None] > idx[None, :], lu, 0.0)
     strict_upper = jnp.where(idx[:, None] < idx[None, :], lu, 0.0)
-    diag = jnp.diagonal(lu)
 
     def forward(mat, rhs, unit):  # lower-triangular mat
         def body(i, y):

@@ -87,27 +87,6 @@ def _pattern_lu(h: Float[Array, "M M"], lo: float, hi: float):
     return jax.vmap(dense.lu_factor)(a)
 
 
-def _lu_solve_small(lu: Float[Array, "P M M"], perm: Int[Array, "P M"], b: Float[Array, "P M"]) -> Float[Array, "P M"]:
-    """:func:`ctjax._linalg.dense.lu_solve` of a batch, the substitutions written out over the small
-    static ``M`` (straight-line batched arithmetic: the loop form, vmapped over the 3^M patterns of
-    every region and input, cost the coefficients most of their time)."""
-    n = lu.shape[-1]
-    rhs = jnp.take_along_axis(b, perm, axis=-1)
-    y = []
-    for i in range(n):  # L y = b[perm], unit diagonal
-        yi = rhs[..., i]
-        for j in range(i):
-            yi = yi - lu[..., i, j] * y[j]
-        y.append(yi)
-    x = [None] * n
-    for i in reversed(range(n)):  # U x = y
-        xi = y[i]
-        for j in range(i + 1, n):
-            xi = xi - lu[..., i, j] * x[j]
-        x[i] = xi / lu[..., i, i]
-    return jnp.stack(x, axis=-1)
-
-
 def _active_set_enumerated(h, g, lo: float, hi: float, lu=None):
     """Every pattern's masked solve ``F(Hw − g) + (1 − F)(w − c) = 0`` (``lu``: :func:`_pattern_lu`
     of ``h``, computed here when not given), and the feasible one of least objective."""
@@ -117,7 +96,7 @@ def _active_set_enumerated(h, g, lo: float, hi: float, lu=None):
     c = c.astype(h.dtype)
     lu, perm = _pattern_lu(h, lo, hi) if lu is None else lu
     rhs = free * (g[None] - c @ h.T) + (1.0 - free) * c
-    w = _lu_solve_small(lu, perm, rhs)
+    w = dense.lu_solve(lu, perm, rhs)  # (P, M): the small path takes a batch
     tol = 1e-9 * (1.0 + jnp.max(jnp.abs(w), axis=-1, keepdims=True))
     feasible = jnp.all((w >= lo - tol) & (w <= hi + tol), axis=-1)
     f = 0.5 * jnp.einsum("pi,ij,pj->p", w, h, w) - w @ g
