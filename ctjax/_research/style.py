@@ -286,10 +286,12 @@ def _scores(settings, err, dt, loss, worse_weight):
 
 
 _LOSSES = {"ratio": lambda err, dt, w: task_loss(err / dt, w), "motion": motion_loss}
+#: the weight of the hinge on doing worse than DT in the learners' scores
+WORSE_WEIGHT = 30.0
 
 
 def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tuple(range(5)), local_per_fold: int = 6,
-              worse_weight: float = 30.0, loss: str = "ratio", return_scores: bool = False):
+              worse_weight: float = WORSE_WEIGHT, loss: str = "ratio", return_scores: bool = False):
     """Choose the :class:`MapSettings` from the training pairs only (never from test shapes).
 
     Every combination of ``grid`` (default :data:`GRID`) is scored on held-out training pairs: pair
@@ -343,7 +345,7 @@ FIELD_PASSES = (0, 10, 20)
 
 
 def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
-                    seeds=tuple(range(5)), local_per_fold: int = 6, worse_weight: float = 30.0,
+                    seeds=tuple(range(5)), local_per_fold: int = 6, worse_weight: float = WORSE_WEIGHT,
                     gate_loss: str = "ratio",
                     return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
@@ -438,7 +440,8 @@ def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(r
     its settings, on the same held-out folds (built once). Returns ``(settings, confidence (V,))``."""
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
-    settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, 30.0, "ratio")
+    settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, WORSE_WEIGHT,
+                                 "ratio")
     return settings, _confidence(rest, rough, fine, adjacency, folds, settings, CONFIDENCE_SMOOTHING,
                                  CONFIDENCE_PRIOR)
 
