@@ -129,6 +129,7 @@ def configurations(bound: bool, estimators: bool = True):
             default_variant(lambda s: s._replace(fallback="dt" if s.fallback == "low" else "low"), True),
         "ablation: default + the paper's mappings on top (coefficients='lsq')":
             lambda fit, arrays, x, y: _transfer(fit(), x, "lsq"),
+        "ablation: the safe map may turn (3×3 safe map, learn_gated_map(safe_map=True), as before)": _turning_safe_map,
         "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
         "ablation: safe map, gain only (no 3x3 map)": learned(grid=dict(map_shrink=(None,))),
     }
@@ -142,6 +143,15 @@ def configurations(bound: bool, estimators: bool = True):
         rows["bound: per-region blending on the paper's model (per-test optimum)"] = _bound("paper")
         rows["bound: per-region blending on the default model (per-test optimum)"] = _bound("ctjax")
     return rows
+
+
+def _turning_safe_map(fit, arrays, x, y):
+    """The default's learning with a safe map that may be 3×3 (any setting of the grid, not a gain only)."""
+    from ctjax._research import style as S
+
+    rest, rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rest", "rough_train", "fine_train"))
+    settings = S.learn_gated_map(rest, rough, fine, arrays["triangles"], safe_map=True)
+    return _mapped(arrays, settings, x, S.learn_confidence(rest, rough, fine, arrays["triangles"], settings))
 
 
 def _gate_bound(fit, arrays, x, y):

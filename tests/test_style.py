@@ -223,9 +223,15 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
     proposals = list(dict.fromkeys((s[4], s[5]) for s in scores))
     assert 1 <= len(proposals) <= 2
     assert len(scores) == len(proposals) * len(S.THRESHOLDS) * len(S.FIELD_PASSES) * 2
-    # the first proposal is learn_map's two choices on every held-out input
-    assert proposals[0] == tuple(S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss=loss, **kw)
-                                 for loss in ("ratio", "motion"))
+    # the first proposal is learn_map's two choices on every held-out input, the safe one among the gains
+    gains = dict(map_shrink=(None,))
+    assert proposals[0] == tuple(S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss=loss,
+                                             grid=grid, **kw) for loss, grid in (("ratio", gains), ("motion", None)))
+    assert proposals[0][0].map_shrink is None
+    # safe_map=True lets the safe map be any setting: learn_map's own choice
+    _, any_scores = S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, return_scores=True,
+                                      safe_map=True, **kw)
+    assert any_scores[0][4] == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
     best = min(scores, key=lambda s: s[0])
     assert (settings.threshold, settings.field_passes, settings.fallback, settings.low, settings.high) == best[1:]
     with pytest.raises(ctjax.InputError, match="loss"):

@@ -141,8 +141,8 @@ class CharacterTransfer(eqx.Module):
         blend alone cannot transfer (``notebooks/03_learned_coefficients.ipynb``).
 
         ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
-        (``ctjax._research.style.learn_default_map``: two per-vertex 3×3 maps of the rough motion, a safe
-        and an accurate one, and a gate that uses the accurate one only where the input moves a vertex
+        (``ctjax._research.style.learn_default_map``: two per-vertex maps of the rough motion, a safe
+        one, a gain, and an accurate one, 3×3, and a gate that uses the accurate one only where the input moves a vertex
         along the pairs' motion; every setting chosen on held-out training pairs, then a per-vertex
         confidence, ``learn_confidence``, on the same folds, that falls back to DT where the held-out
         pairs say the map moves away from the fine shapes), and :meth:`transfer`

@@ -346,8 +346,7 @@ FIELD_PASSES = (0, 10, 20)
 
 def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
                     seeds=tuple(range(5)), local_per_fold: int = 6, worse_weight: float = WORSE_WEIGHT,
-                    gate_loss: str = "ratio",
-                    return_scores: bool = False):
+                    gate_loss: str = "ratio", safe_map: bool = False, return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
 
     The held-out folds of :func:`learn_map` hold two kinds of input: the held-out pair alone (scaled,
@@ -355,7 +354,12 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     in-sample for a map fitted per vertex to those pairs, so mixes reward a tight fit whether or not
     it carries over to a motion the pairs do not show. Hence two proposals of a ``(low, high)`` pair
     of maps, each two :func:`learn_map` choices (``low`` with ``loss="ratio"``: safe; ``high`` with
-    ``loss="motion"``: accurate): one scored on every input, one on the own inputs only. Then the
+    ``loss="motion"``: accurate): one scored on every input, one on the own inputs only. The safe map
+    is a gain (``map_shrink=None``; ``safe_map=True``: any setting, a 3×3 map too): a gain is a
+    property of the skin, which carries over to expressions the pairs do not show, while a turn or a
+    bulge belongs to the expression that shows it. On ``ict_style_v2`` the 3×3 safe map (smoothed over
+    40 rings) carried the pucker's chin bulge onto ``jawForward`` (1.14 × DT; with the gain: 0.94).
+    Then the
     proposal, the gate's threshold (:func:`apply_map`), the fields' smoothing and the fallback (the
     low map or DT) are chosen from ``proposals × thresholds × field_passes × ("low", "dt")`` on the
     own inputs only, with the safe score (``loss="ratio"``, or ``gate_loss``). DT itself (an infinite
@@ -366,21 +370,25 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, scores = _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight,
-                                     gate_loss)
+                                     gate_loss, safe_map)
     return (settings, scores) if return_scores else settings
 
 
-def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight, gate_loss):
+def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight, gate_loss,
+                  safe_map=False):
     """:func:`learn_gated_map` on its folds: ``(settings, scores)``."""
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
     dt = jnp.concatenate([f[3] for f in folds])
     own = np.concatenate([f[4] for f in folds])
+    # the safe map is a gain unless safe_map (a turn or a bulge belongs to the expression that shows it)
+    safe = np.array([i for i, s in enumerate(settings) if safe_map or s.map_shrink is None])
     proposals = []
     for take in (np.ones_like(own), own):
-        pair = tuple(min(_scores(settings, err[:, take], dt[take], loss, worse_weight), key=lambda s: s[0])[2]
-                     for loss in ("ratio", "motion"))
-        if pair not in proposals:
-            proposals.append(pair)
+        low = min(_scores([settings[i] for i in safe], err[safe][:, take], dt[take], "ratio", worse_weight),
+                  key=lambda s: s[0])[2]
+        high = min(_scores(settings, err[:, take], dt[take], "motion", worse_weight), key=lambda s: s[0])[2]
+        if (low, high) not in proposals:
+            proposals.append((low, high))
     scores = []
     for low, high in proposals:
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes,
