@@ -51,7 +51,8 @@ def main() -> None:
     model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
     x_np = np.asarray(d["rough_test"][: args.k], np.float64)
     x = jnp.asarray(x_np)
-    derive = jax.jit(lambda m: _derive(m.rest, m.rough_train, m.fine_train, m.topology, shrink=None))
+    derive = jax.jit(lambda m: _derive(m.rest, m.rough_train, m.fine_train, m.topology, None, shrink=None,
+                                       settings=None))
     traced = eqx.filter_jit(lambda m, a: m.transfer(a))
     cached = jax.jit(lambda a: model.transfer(a))
     rows = [
