@@ -150,8 +150,8 @@ def _turning_safe_map(fit, arrays, x, y):
     from ctjax._research import style as S
 
     rest, rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rest", "rough_train", "fine_train"))
-    settings = S.learn_gated_map(rest, rough, fine, arrays["triangles"], safe_map=True)
-    return _mapped(arrays, settings, x, S.learn_confidence(rest, rough, fine, arrays["triangles"], settings))
+    settings, confidence = S.learn_default_map(rest, rough, fine, arrays["triangles"], safe_map=True)
+    return _mapped(arrays, settings, x, confidence)
 
 
 def _gate_bound(fit, arrays, x, y):

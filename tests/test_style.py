@@ -239,12 +239,13 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
 
 
 @pytest.mark.slow
-def test_learn_default_map_is_the_gated_choice_then_its_confidence(turn):
-    kw = dict(seeds=(0, 1), local_per_fold=2)
+@pytest.mark.parametrize("safe_map", [False, True])
+def test_learn_default_map_is_the_gated_choice_then_its_confidence(turn, safe_map):
+    kw = dict(seeds=(0, 1), local_per_fold=2, safe_map=safe_map)
     settings, confidence = S.learn_default_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
     assert settings == S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
     np.testing.assert_array_equal(confidence, S.learn_confidence(turn.rest, turn.rough_train, turn.fine_train,
-                                                                 turn.tris, settings, **kw))
+                                                                 turn.tris, settings, seeds=(0, 1), local_per_fold=2))
 
 
 def _learned_ratio(rest, tris, rough, fine, inputs, truth):

@@ -359,9 +359,8 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     property of the skin, which carries over to expressions the pairs do not show, while a turn or a
     bulge belongs to the expression that shows it. On ``ict_style_v2`` the 3×3 safe map (smoothed over
     40 rings) carried the pucker's chin bulge onto ``jawForward`` (1.14 × DT; with the gain: 0.94).
-    Then the
-    proposal, the gate's threshold (:func:`apply_map`), the fields' smoothing and the fallback (the
-    low map or DT) are chosen from ``proposals × thresholds × field_passes × ("low", "dt")`` on the
+    Then the proposal, the gate's threshold (:func:`apply_map`), the fields' smoothing and the
+    fallback (the low map or DT) are chosen from ``proposals × thresholds × field_passes × ("low", "dt")`` on the
     own inputs only, with the safe score (``loss="ratio"``, or ``gate_loss``). DT itself (an infinite
     threshold with the DT fallback) is one of the choices, so where the held-out pairs say the maps do
     worse than DT, the model is DT. Returns a :class:`GatedSettings`; with ``return_scores`` also
@@ -375,7 +374,7 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
 
 
 def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight, gate_loss,
-                  safe_map=False):
+                  safe_map):
     """:func:`learn_gated_map` on its folds: ``(settings, scores)``."""
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
     dt = jnp.concatenate([f[3] for f in folds])
@@ -443,13 +442,14 @@ def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSe
 
 
 def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(range(5)),
-                      local_per_fold: int = 6) -> tuple[GatedSettings, np.ndarray]:
-    """``fit(method="ctjax")``'s map: :func:`learn_gated_map` and then :func:`learn_confidence` of
-    its settings, on the same held-out folds (built once). Returns ``(settings, confidence (V,))``."""
+                      local_per_fold: int = 6, safe_map: bool = False) -> tuple[GatedSettings, np.ndarray]:
+    """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map`` as there) and then
+    :func:`learn_confidence` of its settings, on the same held-out folds (built once). Returns
+    ``(settings, confidence (V,))``."""
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, WORSE_WEIGHT,
-                                 "ratio")
+                                 "ratio", safe_map)
     return settings, _confidence(rest, rough, fine, adjacency, folds, settings, CONFIDENCE_SMOOTHING,
                                  CONFIDENCE_PRIOR)
 
