@@ -121,15 +121,18 @@ def configurations(bound: bool, estimators: bool = True):
         "**ctjax default** (method='ctjax': gated displacement maps, per-vertex confidence)":
             lambda fit, arrays, x, y: _transfer(fit(), x),
         "ablation: the default without its per-vertex confidence": default_variant(lambda s: s),
-        "ablation: the safe map alone (no gate, no confidence)": default_variant(lambda s: s.low),
-        "ablation: the accurate map alone (no gate, no confidence)": default_variant(lambda s: s.high),
+        "ablation: the safe map alone (no gate, no dead zone, no confidence)": default_variant(lambda s: s.low),
+        "ablation: the accurate map alone (no gate, no dead zone, no confidence)": default_variant(lambda s: s.high),
         "ablation: the gate without smoothing the maps' fields": default_variant(lambda s: s._replace(field_passes=0),
                                                                                  True),
         "ablation: the other fallback where the gate is shut (low map <-> DT)":
             default_variant(lambda s: s._replace(fallback="dt" if s.fallback == "low" else "low"), True),
         "ablation: default + the paper's mappings on top (coefficients='lsq')":
             lambda fit, arrays, x, y: _transfer(fit(), x, "lsq"),
-        "ablation: the safe map may turn (3×3 safe map, learn_gated_map(safe_map=True), as before)": _turning_safe_map,
+        "ablation: the safe map may turn (3×3 safe map, learn_default_map(safe_map=True))": _relearned(safe_map=True),
+        "ablation: no dead zone (learn_default_map(dead_zones=(0.0,)))": _relearned(dead_zones=(0.0,)),
+        "ablation: the gate chosen by one hinge of 30 from DT on (learn_default_map(gate_loss='ratio'), as before)":
+            _relearned(gate_loss="ratio"),
         "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
         "ablation: safe map, gain only (no 3x3 map)": learned(grid=dict(map_shrink=(None,))),
     }
@@ -145,13 +148,15 @@ def configurations(bound: bool, estimators: bool = True):
     return rows
 
 
-def _turning_safe_map(fit, arrays, x, y):
-    """The default's learning with a safe map that may be 3×3 (any setting of the grid, not a gain only)."""
-    from ctjax._research import style as S
+def _relearned(**kw):
+    """The default's learning with other choices (``learn_default_map(**kw)``), applied as the default's map."""
+    def run(fit, arrays, x, y):
+        from ctjax._research import style as S
 
-    rest, rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rest", "rough_train", "fine_train"))
-    settings, confidence = S.learn_default_map(rest, rough, fine, arrays["triangles"], safe_map=True)
-    return _mapped(arrays, settings, x, confidence)
+        rest, rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rest", "rough_train", "fine_train"))
+        settings, confidence = S.learn_default_map(rest, rough, fine, arrays["triangles"], **kw)
+        return _mapped(arrays, settings, x, confidence)
+    return run
 
 
 def _gate_bound(fit, arrays, x, y):

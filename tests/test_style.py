@@ -210,6 +210,94 @@ def test_gate_falls_back_to_the_safe_map_and_to_dt():
                                                       gm._replace(threshold=jnp.inf))), low(along_x), atol=0)
 
 
+def test_tolerant_loss_reference():
+    d = jnp.ones(3)
+    # the mean ratio 2.52 / 3, and 10 x the excess over DT 0.02 / 3
+    assert float(S.tolerant_loss(jnp.asarray([0.5, 1.02, 1.0]), d)) == pytest.approx((2.52 + 0.2) / 3.0, rel=1e-14)
+    assert float(S.tolerant_loss(jnp.asarray([0.5, 1.02, 1.0]), d, 3.0)) == pytest.approx((2.52 + 0.06) / 3.0,
+                                                                                          rel=1e-14)
+    assert float(S.tolerant_loss(0.5 * d, d)) == pytest.approx(0.5, rel=1e-14)  # better than DT: the mean
+    assert float(S.tolerant_loss(jnp.asarray([1.0499, 0.2, 0.2]), d)) < 1.0
+    assert float(S.tolerant_loss(jnp.asarray([1.0501, 0.2, 0.2]), d)) == np.inf  # one input 5 % worse: out
+
+
+def _numpy_sparse_change(a, delta):
+    out = np.empty_like(a)
+    for v, m in enumerate(a):
+        d = m - np.eye(3)
+        n = np.linalg.norm(d) / np.sqrt(3.0)
+        out[v] = np.eye(3) + (d * max(0.0, 1.0 - delta / n) if n > 0 else 0.0)
+    return out
+
+
+def test_sparse_change_is_the_group_soft_threshold_and_keeps_the_identity():
+    rng = np.random.default_rng(5)
+    a = np.eye(3) + 0.05 * rng.normal(size=(6, 3, 3))
+    a[0] = np.eye(3)  # an identity mapping (no pair moves, or DT's fallback)
+    a[1] = 1.3 * np.eye(3)  # a gain: 1 + (0.3 - δ)
+    a[2] = 0.985 * np.eye(3)  # a gain closer to 1 than δ: DT
+    for delta in (0.0, 0.02, 0.05):
+        got = np.asarray(S.sparse_change(jnp.asarray(a), delta))
+        np.testing.assert_allclose(got, _numpy_sparse_change(a, delta), rtol=0, atol=1e-15)
+    got = np.asarray(S.sparse_change(jnp.asarray(a), 0.02))
+    assert np.array_equal(got[0], np.eye(3)) and np.array_equal(got[2], np.eye(3))
+    np.testing.assert_allclose(got[1], 1.28 * np.eye(3), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(np.asarray(S.sparse_change(jnp.asarray(a), 0.0)), a)
+    # the change keeps its direction and loses δ of its size (or all of it)
+    d_in = (a - np.eye(3)).reshape(6, 9)
+    d_out = (got - np.eye(3)).reshape(6, 9)
+    n_in, n_out = (np.linalg.norm(d, axis=1) / np.sqrt(3.0) for d in (d_in, d_out))
+    np.testing.assert_allclose(n_out, np.maximum(n_in - 0.02, 0.0), rtol=0, atol=1e-15)
+
+
+def test_sparse_change_gradients_are_finite_at_the_identity_and_match_finite_differences():
+    import jax
+
+    rng = np.random.default_rng(6)
+    a = np.eye(3) + 0.05 * rng.normal(size=(4, 3, 3))
+    a[0] = np.eye(3)
+    a[1] = 1.0101 * np.eye(3)  # just outside a dead zone of 0.01
+    w = jnp.asarray(rng.normal(size=(4, 3, 3)))
+
+    def f(x, delta):
+        return jnp.sum(w * S.sparse_change(x, delta))
+
+    for delta in (0.0, 0.01):
+        g = np.asarray(jax.grad(f)(jnp.asarray(a), delta))
+        assert np.all(np.isfinite(g))
+        e = np.zeros_like(a)
+        for v, i, j in [(1, 0, 0), (2, 1, 2), (3, 2, 1)]:
+            e[:] = 0.0
+            e[v, i, j] = 1e-6
+            fd = (float(f(jnp.asarray(a + e), delta)) - float(f(jnp.asarray(a - e), delta))) / 2e-6
+            assert g[v, i, j] == pytest.approx(fd, rel=1e-6, abs=1e-9)  # measured ~1e-10
+    # at the identity with δ > 0 a small change stays in the dead zone: the gradient is zero
+    assert np.all(np.asarray(jax.grad(f)(jnp.asarray(a), 0.01))[0] == 0.0)
+    assert np.all(np.isfinite(np.asarray(jax.grad(lambda d: f(jnp.asarray(a), d))(0.01))))
+
+
+def test_gate_errors_match_the_gated_map_applied(turn):
+    """The scores' expanded squared error (every dead zone and threshold at once) against apply_map."""
+    rest, rough, fine = (jnp.asarray(a, jnp.float64) for a in (turn.rest, turn.rough_train, turn.fine_train))
+    adj = tuple(jnp.asarray(a) for a in S.vertex_adjacency(turn.tris, len(turn.rest)))
+    settings = S.GatedSettings(S.MapSettings(0, 1.0, None), S.MapSettings(2, 0.1, 0.03), 0.0, field_passes=1)
+    raw = S._raw_gated(rest, rough, fine, adj, settings.low, settings.high)
+    gm = S._finish_gated(*raw, adj, passes=1, fallback="low", threshold=jnp.asarray(0.0), width=jnp.asarray(0.2),
+                         dead_zone=jnp.asarray(0.0))
+    x, y = jnp.asarray(turn.inputs), jnp.asarray(turn.truth)
+    ts, dzs = np.asarray(S.THRESHOLDS), np.asarray(S.DEAD_ZONES)
+    got = np.asarray(S._gate_errors(gm, rest, x, y, jnp.asarray(ts), jnp.asarray(dzs)))
+    for i, dz in enumerate(dzs):
+        cut = gm._replace(low=S.sparse_change(gm.low, dz), high=S.sparse_change(gm.high, dz))
+        if i == 2:  # the same as the whole map of those settings
+            full = S.displacement_map(rest, rough, fine, adj, settings._replace(dead_zone=float(dz)))
+            for a, b in zip(full[:2], cut[:2]):
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-15)
+        for j, t in enumerate(ts):
+            want = np.asarray(S._rmse(S.apply_map(rest, x, cut._replace(threshold=jnp.asarray(t))), y))
+            np.testing.assert_allclose(got[i, j], want, rtol=1e-9)  # measured ~1e-14
+
+
 def test_motion_loss_reference():
     e, d = jnp.asarray([0.5, 2.0, 1.0]), jnp.asarray([1.0, 1.0, 2.0])
     assert float(S.motion_loss(e, d, 10.0)) == pytest.approx((3.5 + 10.0 * 1.0) / 4.0, rel=1e-14)
@@ -220,9 +308,9 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
     kw = dict(seeds=(0,), local_per_fold=2)
     settings, scores = S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, return_scores=True,
                                          **kw)
-    proposals = list(dict.fromkeys((s[4], s[5]) for s in scores))
+    proposals = list(dict.fromkeys((s[5], s[6]) for s in scores))
     assert 1 <= len(proposals) <= 2
-    assert len(scores) == len(proposals) * len(S.THRESHOLDS) * len(S.FIELD_PASSES) * 2
+    assert len(scores) == len(proposals) * len(S.THRESHOLDS) * len(S.FIELD_PASSES) * 2 * len(S.DEAD_ZONES)
     # the first proposal is learn_map's two choices on every held-out input, the safe one among the gains
     gains = dict(map_shrink=(None,))
     assert proposals[0] == tuple(S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss=loss,
@@ -231,9 +319,22 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
     # safe_map=True lets the safe map be any setting: learn_map's own choice
     _, any_scores = S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, return_scores=True,
                                       safe_map=True, **kw)
-    assert any_scores[0][4] == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
-    best = min(scores, key=lambda s: s[0])
-    assert (settings.threshold, settings.field_passes, settings.fallback, settings.low, settings.high) == best[1:]
+    assert any_scores[0][5] == S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
+    best = min(scores, key=lambda s: round(s[0], 12))
+    assert (settings.threshold, settings.field_passes, settings.fallback, settings.dead_zone, settings.low,
+            settings.high) == best[1:]
+    # each score is the tolerant loss of the folds' own inputs under that choice, applied directly
+    rest, rough, fine = (jnp.asarray(a, jnp.float64) for a in (turn.rest, turn.rough_train, turn.fine_train))
+    adj = S.vertex_adjacency(turn.tris, len(turn.rest))
+    folds = S._folds(rest, rough, fine, (0,), 2)
+    dt = jnp.concatenate([f[3] for f in folds])
+    own = np.concatenate([f[4] for f in folds])
+    for score, threshold, passes, fallback, dead_zone, low, high in scores[::37]:
+        choice = S.GatedSettings(low, high, threshold, 0.2, passes, fallback, dead_zone)
+        err = jnp.concatenate([S._rmse(S.apply_map(rest, x, S.displacement_map(rest, rough[keep], fine[keep], adj,
+                                                                               choice)), y)
+                               for keep, x, y, *_ in folds])
+        assert score == pytest.approx(float(S.tolerant_loss(err[own], dt[own])), rel=1e-10)
     with pytest.raises(ctjax.InputError, match="loss"):
         S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="l2")
 
@@ -269,7 +370,9 @@ def test_learned_gated_map_is_dt_where_the_pairs_share_no_style_and_the_map_wher
     fine = turn.rough_train + own(len(turn.rough_train))
     truth = turn.inputs + own(len(turn.inputs))
     ratio, settings = _learned_ratio(turn.rest, turn.tris, turn.rough_train, fine, turn.inputs, truth)
-    assert (settings.threshold, settings.fallback) == (np.inf, "dt")  # measured: the held-out pairs score DT best
+    # measured: the folds' best map scores 0.988 (it makes 9 of 48 held-out inputs worse, the best
+    # at 0.9765 makes two 5.7 % worse): less than MIN_GAIN better than DT, which is kept
+    assert (settings.threshold, settings.fallback) == (np.inf, "dt")
     np.testing.assert_allclose(ratio, 1.0, atol=1e-12)
 
 

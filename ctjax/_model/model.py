@@ -142,10 +142,12 @@ class CharacterTransfer(eqx.Module):
 
         ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
         (``ctjax._research.style.learn_default_map``: two per-vertex maps of the rough motion, a safe
-        one, a gain, and an accurate one, 3×3, and a gate that uses the accurate one only where the
-        input moves a vertex along the pairs' motion; every setting chosen on held-out training pairs, then a per-vertex
-        confidence, ``learn_confidence``, on the same folds, that falls back to DT where the held-out
-        pairs say the map moves away from the fine shapes), and :meth:`transfer`
+        one, a gain, and an accurate one, 3×3, a gate that uses the accurate one only where the input
+        moves a vertex along the pairs' motion, and a dead zone that leaves DT where a map changes the
+        motion by a percent or two; every setting chosen on held-out training pairs, with no held-out
+        input more than 5 % worse than DT, then a per-vertex confidence, ``learn_confidence``, on the
+        same folds, that falls back to DT where the held-out pairs say the map moves away from the fine
+        shapes), and :meth:`transfer`
         then applies it with no mapping by default
         (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of it). ``"paper"`` is
         METHOD.md exactly (with ``gain`` its amplitude variant). With one training pair nothing can be

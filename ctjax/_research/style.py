@@ -41,7 +41,8 @@ from .._linalg.mat3 import inv3
 from .learn import held_out_data, task_loss
 
 __all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_confidence",
-           "learn_default_map", "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "vertex_adjacency"]
+           "learn_default_map", "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "sparse_change",
+           "tolerant_loss", "vertex_adjacency"]
 
 
 class MapSettings(NamedTuple):
@@ -124,7 +125,8 @@ class GatedSettings(NamedTuple):
     move it in (coverage above ``threshold``, ramping over ``width``). See :func:`apply_map`. Both
     maps are then smoothed over ``field_passes`` one-ring averages (of the 3×3 fields). ``fallback``:
     ``"low"``, or ``"dt"`` for the identity in place of the low map (DT wherever the gate is shut; with
-    an infinite threshold, DT everywhere)."""
+    an infinite threshold, DT everywhere; with ``-inf``, the high map everywhere). ``dead_zone`` δ ≥ 0:
+    each field's change to the identity is then shrunk by δ (:func:`sparse_change`; 0: as it is)."""
 
     low: MapSettings
     high: MapSettings
@@ -132,6 +134,7 @@ class GatedSettings(NamedTuple):
     width: float = 0.2
     field_passes: int = 0
     fallback: str = "low"
+    dead_zone: float = 0.0
 
 
 class GatedMap(NamedTuple):
@@ -146,6 +149,28 @@ class GatedMap(NamedTuple):
     threshold: Array
     width: Array
     confidence: Array | None = None
+
+
+def _sparse_change_one(a: Float[Array, "3 3"], dead_zone) -> Float[Array, "3 3"]:
+    """:func:`sparse_change` of one vertex's map."""
+    d = a - jnp.eye(3, dtype=a.dtype)
+    sq = jnp.sum(d * d) / 3.0
+    ok = sq > 0  # the identity stays the identity (and its gradient finite: no norm of zero)
+    norm = jnp.sqrt(jnp.where(ok, sq, 1.0))
+    return jnp.eye(3, dtype=a.dtype) + d * jnp.where(ok, jax.nn.relu(1.0 - dead_zone / norm), 0.0)
+
+
+def sparse_change(a: Float[Array, "V 3 3"], dead_zone) -> Float[Array, "V 3 3"]:
+    """Each vertex's map with its change to the identity shrunk by ``dead_zone`` δ ≥ 0:
+    ``I + (A − I) · max(0, 1 − δ / ‖A − I‖)``, ``‖D‖ = ‖D‖_F / √3`` (for a gain ``g I``: ``|g − 1|``, so a
+    gain becomes ``1 + sign(g − 1) max(|g − 1| − δ, 0)``). It is the proximal step of a group lasso on
+    ``A − I`` per vertex: the estimate of a *sparse* style, which changes the rough motion in some
+    areas and leaves it as DT elsewhere. A map that changes the motion by less than δ is DT there: the
+    few-percent changes that smoothing spreads from the styled areas, and that the pairs cannot tell
+    from noise, are cut, while an input whose truth is DT (an expression the style leaves alone)
+    then gets DT. On ``ict_style_v1`` the accurate map alone makes ``eyeSquint_L`` (DT error 0.0015
+    cm) 1.45 × DT with a gain of only 1.05 at its lower lid; with δ = 0.02, 0.98 × DT."""
+    return jax.vmap(_sparse_change_one, in_axes=(0, None))(a, dead_zone)
 
 
 def coverage(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
@@ -171,11 +196,21 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     r = shapes - rest
     low = jnp.einsum("vij,...vj->...vi", a.low, r)
     high = jnp.einsum("vij,...vj->...vi", a.high, r)
-    c = jnp.clip((coverage(rest, shapes, a.rr) - a.threshold) / a.width, 0.0, 1.0)
-    mapped = low + c[..., None] * (high - low)
+    mapped = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width)
     if a.confidence is None:
         return rest + mapped
     return rest + r + a.confidence[:, None] * (mapped - r)
+
+
+def _gated(low: Float[Array, "*K V 3"], high: Float[Array, "*K V 3"], cov: Float[Array, "*K V"], threshold,
+           width) -> Float[Array, "*K V 3"]:
+    """The gated displacement ``low + c (high − low)`` (:func:`_gate`)."""
+    return low + _gate(cov, threshold, width)[..., None] * (high - low)
+
+
+def _gate(cov: Float[Array, "*K V"], threshold, width) -> Float[Array, "*K V"]:
+    """The gate ``c = clip((cov − threshold) / width, 0, 1)`` of :func:`apply_map`."""
+    return jnp.clip((cov - threshold) / width, 0.0, 1.0)
 
 
 def _smoothed_rr(rest, rough, adjacency, passes: int) -> Float[Array, "V 3 3"]:
@@ -204,22 +239,28 @@ def _gated_map(rest, rough, fine, adjacency, settings: GatedSettings) -> GatedMa
     low, high, rr = _raw_gated(rest, rough, fine, adjacency, settings.low, settings.high)
     return _finish_gated(low, high, rr, adjacency, passes=int(settings.field_passes), fallback=settings.fallback,
                          threshold=jnp.asarray(settings.threshold, rest.dtype),
-                         width=jnp.asarray(settings.width, rest.dtype))
+                         width=jnp.asarray(settings.width, rest.dtype),
+                         dead_zone=jnp.asarray(settings.dead_zone, rest.dtype))
 
 
 def _raw_gated(rest, rough, fine, adjacency, low: MapSettings, high: MapSettings):
-    """The two maps before their fields are smoothed, and the coverage statistics ``rr``."""
-    return (displacement_map(rest, rough, fine, adjacency, low), displacement_map(rest, rough, fine, adjacency, high),
-            _smoothed_rr(rest, rough, adjacency, int(high.smoothing)))
+    """The two maps before their fields are smoothed, and the coverage statistics ``rr`` (the
+    smoothed ``Σ r rᵀ`` of the high map's statistics; each smoothing's statistics computed once)."""
+    stats = {p: jnp.sum(map_statistics(rest, rough, fine, adjacency, p), 0)
+             for p in dict.fromkeys((int(low.smoothing), int(high.smoothing)))}
+    s2 = _training_s2(rest, rough)
+    a_low, a_high = (map_from_statistics(stats[int(m.smoothing)], s2, m.gain_shrink, m.map_shrink) for m in (low, high))
+    return a_low, a_high, stats[int(high.smoothing)][:, :9].reshape(-1, 3, 3)
 
 
 @functools.partial(jax.jit, static_argnames=("passes", "fallback"))
-def _finish_gated(low, high, rr, adjacency, passes: int, fallback: str, threshold, width) -> GatedMap:
-    """The :class:`GatedMap` of :func:`_raw_gated`'s arrays: fields smoothed, the fallback applied."""
+def _finish_gated(low, high, rr, adjacency, passes: int, fallback: str, threshold, width, dead_zone) -> GatedMap:
+    """The :class:`GatedMap` of :func:`_raw_gated`'s arrays: fields smoothed, the fallback applied,
+    then the dead zone (:func:`sparse_change`)."""
     low, high = (_smooth(a.reshape(-1, 9), adjacency, passes).reshape(-1, 3, 3) for a in (low, high))
     if fallback == "dt":
         low = jnp.broadcast_to(jnp.eye(3, dtype=low.dtype), low.shape)
-    return GatedMap(low, high, rr, threshold, width)
+    return GatedMap(sparse_change(low, dead_zone), sparse_change(high, dead_zone), rr, threshold, width)
 
 
 @jax.jit
@@ -285,9 +326,34 @@ def _scores(settings, err, dt, loss, worse_weight):
     return [(float(v), float(r), s) for v, r, s in zip(np.asarray(losses), np.asarray(jnp.mean(err / dt, 1)), settings)]
 
 
-_LOSSES = {"ratio": lambda err, dt, w: task_loss(err / dt, w), "motion": motion_loss}
 #: the weight of the hinge on doing worse than DT in the learners' scores
 WORSE_WEIGHT = 30.0
+#: :func:`tolerant_loss`: how much worse than DT an input may be, and the weight of doing worse below that
+WORSE_TOLERANCE = 0.05
+SLIGHT_WEIGHT = 10.0
+#: :func:`learn_gated_map` keeps DT unless a map's score is below ``1 − MIN_GAIN`` (DT scores 1)
+MIN_GAIN = 0.02
+
+
+def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"],
+                  slight_weight: float = SLIGHT_WEIGHT) -> Float[Array, ""]:
+    """``mean(r) + slight_weight · mean(max(r − 1, 0))`` over the ratios ``r = e / d`` to DT, and ``inf``
+    if any ``r > 1 + WORSE_TOLERANCE``: the score of :func:`learn_gated_map`'s choice. The promise
+    that no input is more than 5 % worse than DT is a constraint on the held-out inputs, not a
+    weighted hinge, and below it doing worse costs ``slight_weight`` (10) per unit of ratio. The one
+    hinge of 30 from DT on (the ``"ratio"`` loss) let held-out inputs a percent or two worse than DT
+    outweigh a mean gain of ten times that: on ``ict_style_v1`` it chose a gate that kept the accurate
+    map off most of the mouth (held-out tests 0.515 × DT, where the maps reach 0.36 with none 5 %
+    worse). Where the pairs share no style (each adds its own unrelated field), the maps that the
+    folds score best still make some held-out input 5 % worse, and the constraint leaves DT."""
+    r = err / dt
+    return jnp.where(jnp.any(r > 1.0 + WORSE_TOLERANCE), jnp.inf,
+                     jnp.mean(r) + slight_weight * jnp.mean(jax.nn.relu(r - 1.0)))
+
+
+#: the learners' scores of ``(err, DT's err, worse_weight)`` (the tolerant one has its own weights)
+_LOSSES = {"ratio": lambda err, dt, w: task_loss(err / dt, w), "motion": motion_loss,
+           "tolerant": lambda err, dt, w: tolerant_loss(err, dt)}
 
 
 def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tuple(range(5)), local_per_fold: int = 6,
@@ -333,20 +399,41 @@ def _arrays(rest, rough_train, fine_train, triangles):
 
 
 @jax.jit
-def _gate_errors(gm: GatedMap, rest, x, y, thresholds) -> Float[Array, "N K"]:
-    """RMSE ``(N, K)`` of the inputs ``x`` under the gated map ``gm`` at each of N thresholds."""
-    return jax.lax.map(lambda t: _rmse(apply_map(rest, x, gm._replace(threshold=t)), y), thresholds)
+def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones) -> Float[Array, "D N K"]:
+    """RMSE ``(D, N, K)`` of the inputs ``x`` under the gated map ``gm`` (no confidence) with each of D
+    dead zones (:func:`sparse_change` of both fields) and N thresholds: with ``e = low − y`` and
+    ``h = high − low`` per vertex, the squared error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``,
+    so each threshold costs a few operations per vertex (the coverage computed once)."""
+    r = x - rest
+    cov = coverage(rest, x, gm.rr)
+
+    def one(dead_zone):
+        low, high = (jnp.einsum("vij,kvj->kvi", sparse_change(a, dead_zone), r) for a in (gm.low, gm.high))
+        e, h = rest + low - y, high - low
+        ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
+
+        def at(t):
+            c = _gate(cov, t, gm.width)
+            return jnp.sqrt(jnp.maximum(jnp.mean(ee + c * (2.0 * eh + c * hh), -1), 0.0))
+
+        return jax.vmap(at)(thresholds)
+
+    return jax.lax.map(one, dead_zones)
 
 
-#: the coverage thresholds :func:`learn_gated_map` chooses from (``inf``: the safe map alone)
-THRESHOLDS = (0.0, 0.2, 0.35, 0.5, 0.7, float("inf"))
+#: the coverage thresholds :func:`learn_gated_map` chooses from (``-inf``: the accurate map alone,
+#: ``inf``: the safe map alone)
+THRESHOLDS = (-float("inf"), 0.0, 0.2, 0.35, 0.5, 0.7, float("inf"))
 #: the smoothing passes of the maps' fields it chooses from
 FIELD_PASSES = (0, 10, 20)
+#: the dead zones (:func:`sparse_change`) it chooses from
+DEAD_ZONES = (0.0, 0.01, 0.02, 0.05)
 
 
 def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
-                    seeds=tuple(range(5)), local_per_fold: int = 6, worse_weight: float = WORSE_WEIGHT,
-                    gate_loss: str = "ratio", safe_map: bool = False, return_scores: bool = False):
+                    dead_zones=DEAD_ZONES, seeds=tuple(range(5)), local_per_fold: int = 6,
+                    worse_weight: float = WORSE_WEIGHT, gate_loss: str = "tolerant", safe_map: bool = False,
+                    return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
 
     The held-out folds of :func:`learn_map` hold two kinds of input: the held-out pair alone (scaled,
@@ -359,21 +446,26 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     property of the skin, which carries over to expressions the pairs do not show, while a turn or a
     bulge belongs to the expression that shows it. On ``ict_style_v2`` the 3×3 safe map (smoothed over
     40 rings) carried the pucker's chin bulge onto ``jawForward`` (1.14 × DT; with the gain: 0.94).
-    Then the proposal, the gate's threshold (:func:`apply_map`), the fields' smoothing and the
-    fallback (the low map or DT) are chosen from ``proposals × thresholds × field_passes × ("low", "dt")`` on the
-    own inputs only, with the safe score (``loss="ratio"``, or ``gate_loss``). DT itself (an infinite
-    threshold with the DT fallback) is one of the choices, so where the held-out pairs say the maps do
-    worse than DT, the model is DT. Returns a :class:`GatedSettings`; with ``return_scores`` also
-    ``[(score, threshold, field passes, fallback, low, high)]``.
+    Then the proposal, the gate's threshold (:func:`apply_map`; ``-inf``: the accurate map alone), the
+    fields' smoothing, the fallback (the low map or DT) and the dead zone (:func:`sparse_change`) are
+    chosen from ``proposals × field_passes × ("low", "dt") × dead_zones × thresholds`` on the own inputs
+    only, with ``gate_loss`` (:func:`tolerant_loss`; ties: the first in that order). DT itself (an
+    infinite threshold with the DT fallback; score 1) is one of the choices, and it is kept unless a
+    map scores below ``1 − MIN_GAIN`` (0.98): where the held-out pairs say the maps do worse than DT,
+    or better by less than 2 % (which, out of some 300 choices, selection alone can give on pairs that
+    share no style), the model is DT. Returns a :class:`GatedSettings`; with ``return_scores`` also
+    ``[(score, threshold, field passes, fallback, dead zone, low, high)]``.
     """
+    if gate_loss not in _LOSSES:
+        raise InputError(f"learn_gated_map: gate_loss must be one of {sorted(_LOSSES)}, got {gate_loss!r}")
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
-    settings, scores = _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight,
-                                     gate_loss, safe_map)
+    settings, scores = _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones,
+                                     worse_weight, gate_loss, safe_map)
     return (settings, scores) if return_scores else settings
 
 
-def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, worse_weight, gate_loss,
+def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones, worse_weight, gate_loss,
                   safe_map):
     """:func:`learn_gated_map` on its folds: ``(settings, scores)``."""
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
@@ -388,30 +480,38 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
         high = min(_scores(settings, err[:, take], dt[take], "motion", worse_weight), key=lambda s: s[0])[2]
         if (low, high) not in proposals:
             proposals.append((low, high))
+    def score(e):
+        return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
+
     scores = []
     for low, high in proposals:
-        scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes,
-                               lambda e: float(_LOSSES[gate_loss](e[own], dt[own], worse_weight)))
-    _, threshold, passes, fallback, low, high = min(scores, key=lambda s: s[0])
-    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback), scores
+        scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones,
+                               score)
+    # DT (the gate shut, DT's fallback) unless a map wins by MIN_GAIN; ties (to 12 digits: the same
+    # outputs, e.g. either fallback with the gate open) go to the first
+    fair = [s for s in scores if s[0] <= 1.0 - MIN_GAIN or (s[1] == np.inf and s[3] == "dt")]
+    _, threshold, passes, fallback, dead_zone, low, high = min(fair, key=lambda s: round(s[0], 12))
+    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone)), scores
 
 
-def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, score):
-    """``[(score, threshold, field passes, fallback, low, high)]`` of the gated maps of ``low`` and
-    ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs (each
-    fold's two maps computed once, then smoothed and gated every way)."""
+def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score):
+    """``[(score, threshold, field passes, fallback, dead zone, low, high)]`` of the gated maps of
+    ``low`` and ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs
+    (each fold's two maps computed once, then smoothed, cut and gated every way)."""
     adjacency = tuple(jnp.asarray(a) for a in adjacency)
     ts = jnp.asarray(thresholds, rest.dtype)
+    dzs = jnp.asarray(dead_zones, rest.dtype)
+    zero = jnp.asarray(0.0, rest.dtype)
     err = {}
     for keep, x, y, *_ in folds:
         raw = _raw_gated(rest, rough[keep], fine[keep], adjacency, low, high)
         for passes in field_passes:
             for fallback in ("low", "dt"):
                 gm = _finish_gated(*raw, adjacency, passes=int(passes), fallback=fallback, threshold=ts[0],
-                                   width=jnp.asarray(0.2, rest.dtype))
-                err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts))
-    return [(score(e), t, passes, fallback, low, high) for (passes, fallback), errs in err.items()
-            for e, t in zip(jnp.concatenate(errs, axis=1), thresholds)]
+                                   width=jnp.asarray(0.2, rest.dtype), dead_zone=zero)
+                err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts, dzs))
+    return [(score(e), t, passes, fallback, dz, low, high) for (passes, fallback), errs in err.items()
+            for per_dz, dz in zip(jnp.concatenate(errs, axis=-1), dead_zones) for e, t in zip(per_dz, thresholds)]
 
 #: :func:`learn_confidence`'s one-ring smoothing passes (the maps' largest statistics smoothing) and prior weight
 CONFIDENCE_SMOOTHING = 40
@@ -442,14 +542,17 @@ def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSe
 
 
 def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(range(5)),
-                      local_per_fold: int = 6, safe_map: bool = False) -> tuple[GatedSettings, np.ndarray]:
-    """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map`` as there) and then
-    :func:`learn_confidence` of its settings, on the same held-out folds (built once). Returns
-    ``(settings, confidence (V,))``."""
+                      local_per_fold: int = 6, safe_map: bool = False, dead_zones=DEAD_ZONES,
+                      gate_loss: str = "tolerant") -> tuple[GatedSettings, np.ndarray]:
+    """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map``, ``dead_zones`` and
+    ``gate_loss`` as there) and then :func:`learn_confidence` of its settings, on the same held-out
+    folds (built once). Returns ``(settings, confidence (V,))``."""
+    if gate_loss not in _LOSSES:
+        raise InputError(f"learn_default_map: gate_loss must be one of {sorted(_LOSSES)}, got {gate_loss!r}")
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
-    settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, WORSE_WEIGHT,
-                                 "ratio", safe_map)
+    settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, tuple(dead_zones),
+                                 WORSE_WEIGHT, gate_loss, safe_map)
     return settings, _confidence(rest, rough, fine, adjacency, folds, settings, CONFIDENCE_SMOOTHING,
                                  CONFIDENCE_PRIOR)
 
