@@ -58,6 +58,28 @@ def soft_character(arrays) -> dict:
     return third
 
 
+def stretch_character(arrays) -> dict:
+    """A fifth character, of a style family none of the others has, built on ``ict_style_v2.npz``'s
+    rough (DT) shapes and fixed before it was ever measured (no setting of ``method="ctjax"`` was
+    chosen with it in view): a *stretchy* character whose skin moves anisotropically, the lower face
+    wider (sideways motion × 1.25, vertical × 0.85) and the upper face taller (vertical × 1.3,
+    sideways × 0.9), blended smoothly across the nose; depth unchanged. A per-vertex linear map of
+    the motion, but neither a gain (it is not isotropic), a turn nor a bulge. The fine shapes are that
+    style of the rough ones; the rough shapes, test names and weights are v2's."""
+    rest = np.asarray(arrays["rest"], np.float64)
+    y = rest[:, 1]
+    lower = 1.0 / (1.0 + np.exp((y - np.percentile(y, 40)) / (0.05 * np.ptp(y))))  # 1 below the nose
+    scale = lower[:, None] * np.array([1.25, 0.85, 1.0]) + (1 - lower[:, None]) * np.array([0.9, 1.3, 1.0])
+
+    def style(shapes):
+        return rest + (np.asarray(shapes, np.float64) - rest) * scale
+
+    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights")
+    fifth = {k: arrays[k] for k in keys}
+    fifth["fine_train"], fifth["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
+    return fifth
+
+
 def held_out_mask(arrays) -> np.ndarray:
     """``(K,)`` True for the tests that do not repeat a training pair (all of them without weights)."""
     if "test_weights" not in arrays or "train_weights" not in arrays:

@@ -389,6 +389,13 @@ def held_out_main(a) -> dict:
         with np.load(v1) as z:
             third = _heldout.soft_character({k: z[k] for k in z.files})
         md = run(third, "soft character (spread-out, saturating motion; on v1's rough shapes)", estimators=False)
+    v2 = DEFAULT_SCENARIO.parent / "ict_style_v2.npz"
+    if v2.exists():
+        print("fifth character: stretch (benchmarks/_heldout.py stretch_character, on v2's rough shapes)", flush=True)
+        with np.load(v2) as z:
+            fifth = _heldout.stretch_character({k: z[k] for k in z.files})
+        md = run(fifth, "stretch character (anisotropic motion, never seen in design; on v2's rough shapes)",
+                 estimators=False)
     print("fourth character: ctjax demo face", flush=True)
     md = run(demo_arrays("default", 8), "ctjax demo face (make_demo_scenario, 8 mixes)", estimators=False)
     print(md)

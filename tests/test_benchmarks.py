@@ -98,3 +98,34 @@ def test_benchmarks_write_to_out_unless_save(monkeypatch, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| scenario | direct, cold per shape (ms) | 8.34 | 8.34 | 1.00× |" in printed
     assert _common.output_dir(True) == tmp_path / "results" and (tmp_path / "results").is_dir()
+
+
+def test_third_and_fifth_characters_keep_the_rough_shapes_and_restyle_the_fine(demo):
+    """benchmarks/_heldout.py's own characters: the rough shapes, names and weights are the source
+    scenario's; the fine ones are the stated style of the rough (saturating / anisotropic)."""
+    heldout = _load("_heldout")
+    arrays = dict(demo.arrays())
+    arrays.setdefault("train_weights", np.eye(len(arrays["rough_train"]), 3))
+    arrays.setdefault("test_weights", np.zeros((len(arrays["rough_test"]), 3)))
+    rest = np.asarray(arrays["rest"], np.float64)
+    for make in (heldout.soft_character, heldout.stretch_character):
+        got = make(arrays)
+        for k in ("rest", "triangles", "rough_train", "rough_test", "test_names"):
+            np.testing.assert_array_equal(got[k], arrays[k])
+        assert got["fine_train"].shape == arrays["rough_train"].shape and np.all(np.isfinite(got["fine_test"]))
+    # stretch: per vertex a diagonal scale of the rough motion, sideways 0.9..1.25, vertical 0.85..1.3, depth 1
+    got = heldout.stretch_character(arrays)
+    d_r = np.asarray(arrays["rough_test"], np.float64) - rest
+    d_f = got["fine_test"] - rest
+    moving = np.abs(d_r) > 1e-4  # (rest + d) − rest rounds at ~1e-15 cm: ratios of smaller motions are noise
+    ratio = np.where(moving, d_f / np.where(moving, d_r, 1.0), np.nan)
+    per_vertex = np.nanmean(ratio, axis=0)  # the same scale for every test
+    np.testing.assert_allclose(np.where(moving, ratio, per_vertex), np.broadcast_to(per_vertex, ratio.shape),
+                               rtol=1e-9, equal_nan=True)
+    for axis, (lo, hi) in enumerate([(0.9, 1.25), (0.85, 1.3), (1.0, 1.0)]):
+        s = per_vertex[:, axis][np.isfinite(per_vertex[:, axis])]
+        assert s.min() >= lo - 1e-9 and s.max() <= hi + 1e-9
+    # soft: no vertex moves further than the saturation length a (0.6 x the 99th percentile of training motion)
+    got = heldout.soft_character(arrays)
+    a = 0.6 * np.percentile(np.linalg.norm(np.asarray(arrays["rough_train"]) - rest, axis=-1), 99)
+    assert np.linalg.norm(got["fine_test"] - rest, axis=-1).max() <= a * (1 + 1e-12)

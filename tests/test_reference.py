@@ -1,6 +1,7 @@
-"""Agreement with the reference implementation on ../shared/data/scenarios/ict_style_v1.npz (skipped
-when absent), and the whole pipeline at full ICT size, in a subprocess with a timeout and no XLA flags
-(a deadlock of batched LAPACK kernels on XLA's CPU pool was once seen on 2-core machines)."""
+"""Agreement with the reference implementation on ../shared/data/scenarios/ict_style_v1.npz and
+ict_style_v2.npz (skipped when absent), and the whole pipeline at full ICT size, in a subprocess with
+a timeout and no XLA flags (a deadlock of batched LAPACK kernels on XLA's CPU pool was once seen on
+2-core machines)."""
 
 from __future__ import annotations
 
@@ -151,3 +152,22 @@ def _run_fresh(template: str, timeout: float, out) -> None:
                           capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip().endswith("ok")
+
+
+SCENARIO_V2 = SCENARIO.with_name("ict_style_v2.npz")
+
+
+@pytest.mark.slow
+def test_v2_paper_method_matches_its_reference_arrays():
+    """``method="paper"`` on the second scenario (M = 5, 74 tests): the reference's 16 automatic
+    regions, its coefficients, outputs and per-test RMSE."""
+    if not SCENARIO_V2.exists():
+        pytest.skip(f"scenario data not found at {SCENARIO_V2}")
+    d = dict(np.load(SCENARIO_V2))
+    model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
+    np.testing.assert_array_equal(np.asarray(model.regions), d["reference_regions"])
+    out, info = model.transfer(d["rough_test"], solver="direct", return_info=True)
+    # measured on v2: coefficients 3.0e-7, outputs 4.8e-7 (max abs), per-test RMSE 8.7e-10
+    np.testing.assert_allclose(np.asarray(info.coefficients), d["reference_coefficients"], rtol=0, atol=3e-6)
+    np.testing.assert_allclose(out, d["reference_auto_test"], rtol=0, atol=5e-6)
+    np.testing.assert_allclose(rmse(out, d["fine_test"]), d["reference_rmse_auto"], rtol=0, atol=9e-9)
