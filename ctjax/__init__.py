@@ -77,6 +77,8 @@ _TIERS: dict[str, dict[str, str]] = {
         "coverage": "_research.style",
         "learn_confidence": "_research.style",
         "learn_default_map": "_research.style",
+        "sparse_change": "_research.style",
+        "tolerant_loss": "_research.style",
         "learn_map": "_research.style",
         "displacement_map": "_research.style",
         "apply_map": "_research.style",
@@ -117,7 +119,7 @@ __all__ = [
     "Estimator", "fit_estimator", "least_squares_coefficients", "optimise_coefficients", "held_out_data",
     "held_out_tasks", "mean_rmse", "vertex_rmse", "region_rmse", "task_loss", "learn_shrink", "gain_field",
     "amplify", "MapSettings", "learn_map", "displacement_map", "apply_map", "vertex_adjacency", "GatedSettings",
-    "learn_gated_map", "coverage", "learn_confidence", "learn_default_map",
+    "learn_gated_map", "coverage", "learn_confidence", "learn_default_map", "sparse_change", "tolerant_loss",
     # scale-out
     "sweep", "gather", "global_batch", "vertex_sharded", "transfer_vertex_sharded",
     # the demo data
@@ -185,6 +187,8 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._research.style import learn_default_map as learn_default_map
     from ._research.style import learn_gated_map as learn_gated_map
     from ._research.style import learn_map as learn_map
+    from ._research.style import sparse_change as sparse_change
+    from ._research.style import tolerant_loss as tolerant_loss
     from ._research.style import vertex_adjacency as vertex_adjacency
     from ._rigs.io import load_rig as load_rig
     from ._rigs.io import save_rig as save_rig
