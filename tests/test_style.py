@@ -386,6 +386,13 @@ def test_learners_refuse_bad_training_arrays_naming_them(turn, learner):
         learner(turn.rest, turn.rough_train, turn.fine_train[:, :-1], turn.tris)
 
 
+@pytest.mark.parametrize(("learner", "argument"), [(S.learn_map, "loss"), (S.learn_gated_map, "gate_loss"),
+                                                    (S.learn_default_map, "gate_loss")])
+def test_learners_refuse_an_unknown_loss_naming_the_argument(turn, learner, argument):
+    with pytest.raises(ctjax.InputError, match=rf"{learner.__name__}: {argument} must be one of .*got 'l2'"):
+        learner(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **{argument: "l2"})
+
+
 def _numpy_confidence(t, fine, settings, seeds, local_per_fold, passes, prior):
     """learn_confidence transcribed: per-vertex weighted ⟨y − x, d⟩ and ‖d‖² over the folds' own inputs."""
     rest, rough, fine_ = (jnp.asarray(a) for a in (t.rest, t.rough_train, fine))

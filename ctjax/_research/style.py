@@ -213,11 +213,6 @@ def _gate(cov: Float[Array, "*K V"], threshold, width) -> Float[Array, "*K V"]:
     return jnp.clip((cov - threshold) / width, 0.0, 1.0)
 
 
-def _smoothed_rr(rest, rough, adjacency, passes: int) -> Float[Array, "V 3 3"]:
-    stats = map_statistics(rest, rough, rough, adjacency, passes)
-    return jnp.sum(stats, 0)[:, :9].reshape(-1, 3, 3)
-
-
 def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fine: Float[Array, "M V 3"],
                      adjacency, settings, confidence: Float[Array, " V"] | None = None):
     """The character's displacement map ``(V, 3, 3)`` from M training pairs (``adjacency``:
@@ -356,6 +351,12 @@ _LOSSES = {"ratio": lambda err, dt, w: task_loss(err / dt, w), "motion": motion_
            "tolerant": lambda err, dt, w: tolerant_loss(err, dt)}
 
 
+def _check_loss(where: str, argument: str, loss: str) -> None:
+    """A clear ``InputError`` unless ``loss`` names one of :data:`_LOSSES`."""
+    if loss not in _LOSSES:
+        raise InputError(f"{where}: {argument} must be one of {sorted(_LOSSES)}, got {loss!r}")
+
+
 def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tuple(range(5)), local_per_fold: int = 6,
               worse_weight: float = WORSE_WEIGHT, loss: str = "ratio", return_scores: bool = False):
     """Choose the :class:`MapSettings` from the training pairs only (never from test shapes).
@@ -373,8 +374,7 @@ def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tupl
     Returns the settings, and with ``return_scores`` also a list of ``(score, mean ratio, settings)``
     for every combination, best first.
     """
-    if loss not in _LOSSES:
-        raise InputError(f"learn_map: loss must be one of {sorted(_LOSSES)}, got {loss!r}")
+    _check_loss("learn_map", "loss", loss)
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, err = _errors(rest, rough, fine, adjacency, folds, dict(GRID, **(grid or {})))
@@ -456,8 +456,7 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     share no style), the model is DT. Returns a :class:`GatedSettings`; with ``return_scores`` also
     ``[(score, threshold, field passes, fallback, dead zone, low, high)]``.
     """
-    if gate_loss not in _LOSSES:
-        raise InputError(f"learn_gated_map: gate_loss must be one of {sorted(_LOSSES)}, got {gate_loss!r}")
+    _check_loss("learn_gated_map", "gate_loss", gate_loss)
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, scores = _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones,
@@ -480,6 +479,7 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
         high = min(_scores(settings, err[:, take], dt[take], "motion", worse_weight), key=lambda s: s[0])[2]
         if (low, high) not in proposals:
             proposals.append((low, high))
+
     def score(e):
         return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
 
@@ -547,8 +547,7 @@ def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(r
     """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map``, ``dead_zones`` and
     ``gate_loss`` as there) and then :func:`learn_confidence` of its settings, on the same held-out
     folds (built once). Returns ``(settings, confidence (V,))``."""
-    if gate_loss not in _LOSSES:
-        raise InputError(f"learn_default_map: gate_loss must be one of {sorted(_LOSSES)}, got {gate_loss!r}")
+    _check_loss("learn_default_map", "gate_loss", gate_loss)
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, tuple(dead_zones),
