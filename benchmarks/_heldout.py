@@ -4,7 +4,7 @@
 Per scenario: mean RMSE over DT's mean over the held-out tests (a test whose ``test_weights`` row
 equals a training pair's is left out, see the scenarios' README) and the number of held-out tests
 more than 5 % worse than DT, for DT, the paper (``method="paper"``), the amplitude, the default
-configuration (``method="ctjax"``: the gated displacement maps of ``ctjax._research.style`` with their
+configuration (``method="ctjax"``: the gated displacement maps of ``ctjax._methods.displacement`` with their
 per-vertex confidence), its
 ablations, and with ``--bound`` the per-test upper bounds: the gate's threshold chosen against the
 truth, and per-region blending (coefficients optimised against the truth) on the paper's model and
@@ -31,7 +31,7 @@ def soft_character(arrays) -> dict:
     names and weights are v1's (so the same held-out tests)."""
     from scipy import sparse
 
-    from ctjax._research.style import vertex_adjacency
+    from ctjax._methods.displacement import vertex_adjacency
 
     rest = np.asarray(arrays["rest"], np.float64)
     send, recv, inv = vertex_adjacency(arrays["triangles"], len(rest))
@@ -110,7 +110,7 @@ def _mapped(arrays, settings, x, confidence=None):
     directly, no vertex solve; with a gated map's per-vertex ``confidence`` if given)."""
     import jax.numpy as jnp
 
-    from ctjax._research import style as S
+    from ctjax._methods import displacement as S
 
     rest = jnp.asarray(arrays["rest"], jnp.float64)
     rough, fine = (jnp.asarray(arrays[k], jnp.float64) for k in ("rough_train", "fine_train"))
@@ -122,7 +122,7 @@ def configurations(bound: bool, estimators: bool = True):
     """name -> callable(fit, arrays, x, y) -> (K, V, 3) outputs for the held-out rough inputs ``x``
     (the truth ``y`` is read by the upper bounds only)
     (``fit(**kw)``: a cached ``CharacterTransfer.fit`` of the scenario)."""
-    from ctjax._research import style as S
+    from ctjax._methods import displacement as S
 
     def learned(**kw):
         def run(fit, arrays, x, y):
@@ -173,7 +173,7 @@ def configurations(bound: bool, estimators: bool = True):
 def _relearned(**kw):
     """The default's learning with other choices (``learn_default_map(**kw)``), applied as the default's map."""
     def run(fit, arrays, x, y):
-        from ctjax._research import style as S
+        from ctjax._methods import displacement as S
 
         rest, rough, fine = (np.asarray(arrays[k], np.float64) for k in ("rest", "rough_train", "fine_train"))
         settings, confidence = S.learn_default_map(rest, rough, fine, arrays["triangles"], **kw)
@@ -183,7 +183,7 @@ def _relearned(**kw):
 
 def _gate_bound(fit, arrays, x, y):
     """Per test, the best of the default's gate thresholds (``THRESHOLDS``) against the truth."""
-    from ctjax._research import style as S
+    from ctjax._methods import displacement as S
 
     outs = np.stack([_mapped(arrays, fit().map_settings._replace(threshold=t), x, fit().map_confidence)
                      for t in S.THRESHOLDS])

@@ -64,25 +64,25 @@ _TIERS: dict[str, dict[str, str]] = {
         "fit_estimator": "_research.learn",
         "least_squares_coefficients": "_research.learn",
         "optimise_coefficients": "_research.learn",
-        "held_out_data": "_research.learn",
+        "held_out_data": "_methods.heldout",
         "held_out_tasks": "_research.learn",
         "mean_rmse": "_research.learn",
         "vertex_rmse": "_research.learn",
         "region_rmse": "_research.learn",
-        "task_loss": "_research.learn",
+        "task_loss": "_methods.heldout",
         "learn_shrink": "_research.shrink",
-        "MapSettings": "_research.style",
-        "GatedSettings": "_research.style",
-        "learn_gated_map": "_research.style",
-        "coverage": "_research.style",
-        "learn_confidence": "_research.style",
-        "learn_default_map": "_research.style",
-        "sparse_change": "_research.style",
-        "tolerant_loss": "_research.style",
-        "learn_map": "_research.style",
-        "displacement_map": "_research.style",
-        "apply_map": "_research.style",
-        "vertex_adjacency": "_research.style",
+        "MapSettings": "_methods.displacement",
+        "GatedSettings": "_methods.displacement",
+        "learn_gated_map": "_methods.displacement",
+        "coverage": "_methods.displacement",
+        "learn_confidence": "_methods.displacement",
+        "learn_default_map": "_methods.displacement",
+        "sparse_change": "_methods.displacement",
+        "tolerant_loss": "_methods.displacement",
+        "learn_map": "_methods.displacement",
+        "displacement_map": "_methods.displacement",
+        "apply_map": "_methods.displacement",
+        "vertex_adjacency": "_methods.displacement",
         "gain_field": "_stages.amplitude",
         "amplify": "_stages.amplitude",
     },
@@ -156,6 +156,20 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._demo.facegen import make_demo_scenario as make_demo_scenario
     from ._demo.facegen import make_source_rig as make_source_rig
     from ._linalg.rotation import polar as polar
+    from ._methods.displacement import GatedSettings as GatedSettings
+    from ._methods.displacement import MapSettings as MapSettings
+    from ._methods.displacement import apply_map as apply_map
+    from ._methods.displacement import coverage as coverage
+    from ._methods.displacement import displacement_map as displacement_map
+    from ._methods.displacement import learn_confidence as learn_confidence
+    from ._methods.displacement import learn_default_map as learn_default_map
+    from ._methods.displacement import learn_gated_map as learn_gated_map
+    from ._methods.displacement import learn_map as learn_map
+    from ._methods.displacement import sparse_change as sparse_change
+    from ._methods.displacement import tolerant_loss as tolerant_loss
+    from ._methods.displacement import vertex_adjacency as vertex_adjacency
+    from ._methods.heldout import held_out_data as held_out_data
+    from ._methods.heldout import task_loss as task_loss
     from ._model.model import CharacterTransfer as CharacterTransfer
     from ._pipelines.correspond import Correspondence as Correspondence
     from ._pipelines.correspond import correspond as correspond
@@ -169,27 +183,13 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._research.ebfr import ebfr_blendshapes as ebfr_blendshapes
     from ._research.learn import Estimator as Estimator
     from ._research.learn import fit_estimator as fit_estimator
-    from ._research.learn import held_out_data as held_out_data
     from ._research.learn import held_out_tasks as held_out_tasks
     from ._research.learn import least_squares_coefficients as least_squares_coefficients
     from ._research.learn import mean_rmse as mean_rmse
     from ._research.learn import optimise_coefficients as optimise_coefficients
     from ._research.learn import region_rmse as region_rmse
-    from ._research.learn import task_loss as task_loss
     from ._research.learn import vertex_rmse as vertex_rmse
     from ._research.shrink import learn_shrink as learn_shrink
-    from ._research.style import GatedSettings as GatedSettings
-    from ._research.style import MapSettings as MapSettings
-    from ._research.style import apply_map as apply_map
-    from ._research.style import coverage as coverage
-    from ._research.style import displacement_map as displacement_map
-    from ._research.style import learn_confidence as learn_confidence
-    from ._research.style import learn_default_map as learn_default_map
-    from ._research.style import learn_gated_map as learn_gated_map
-    from ._research.style import learn_map as learn_map
-    from ._research.style import sparse_change as sparse_change
-    from ._research.style import tolerant_loss as tolerant_loss
-    from ._research.style import vertex_adjacency as vertex_adjacency
     from ._rigs.io import load_rig as load_rig
     from ._rigs.io import save_rig as save_rig
     from ._rigs.rig import Rig as Rig

@@ -11,8 +11,8 @@ import pytest
 PKG = Path(__file__).resolve().parents[1] / "ctjax"
 
 # bottom to top; ``ctjax/__init__.py`` and ``__main__.py`` sit above every floor
-FLOORS = ("_base", "_linalg", "_geometry", "_stages", "_solve", "_pipelines", "_research", "_scale", "_model",
-          "_rigs", "_demo", "_cli")
+FLOORS = ("_base", "_linalg", "_geometry", "_stages", "_solve", "_pipelines", "_methods", "_research", "_scale",
+          "_model", "_rigs", "_demo", "_cli")
 TOP = len(FLOORS)
 
 

@@ -1,4 +1,4 @@
-"""ctjax._research.style (the displacement map) and ``CharacterTransfer.fit(method=...)``: the map
+"""ctjax._methods.displacement (the displacement map) and ``CharacterTransfer.fit(method=...)``: the map
 against a NumPy transcription, its limits (identity pairs, the gain alone), recovery of a turning
 style a gain cannot express, and the ``"ctjax"`` / ``"paper"`` switch of ``fit``."""
 
@@ -10,7 +10,7 @@ import pytest
 from conftest import grid_mesh, smooth_field
 
 import ctjax
-from ctjax._research import style as S
+from ctjax._methods import displacement as S
 from ctjax._stages import amplitude as G
 
 

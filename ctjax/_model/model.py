@@ -42,7 +42,7 @@ class CharacterTransfer(eqx.Module):
 
     What derives from them, :attr:`system` (the vertex-solve matrix of ``rest``), :attr:`basis` (the
     decomposed mappings of the pairs), :attr:`gain` ``(V,)`` or ``None`` and :attr:`displacement`
-    (a gated pair of ``(V, 3, 3)`` maps of ``ctjax._research.style``, or ``None``), is recomputed from the
+    (a gated pair of ``(V, 3, 3)`` maps of ``ctjax._methods.displacement``, or ``None``), is recomputed from the
     sources wherever they are traced (``jax.grad``/``jit``/``vmap`` of the model), so gradients with
     respect to every field are true; on concrete arrays it is computed once and cached.
     """
@@ -95,8 +95,8 @@ class CharacterTransfer(eqx.Module):
 
     @property
     def displacement(self):
-        """``method="ctjax"``: the character's displacement map (``ctjax._research.style``: a gated
-        pair of ``(V, 3, 3)`` maps, :class:`~ctjax._research.style.GatedMap`), else ``None`` (derived)."""
+        """``method="ctjax"``: the character's displacement map (``ctjax._methods.displacement``: a gated
+        pair of ``(V, 3, 3)`` maps, :class:`~ctjax._methods.displacement.GatedMap`), else ``None`` (derived)."""
         return self._derived()[3]
 
     def _derived(self) -> tuple[PoissonSystem, MappingBasis, Array | None, Array | None]:
@@ -141,7 +141,7 @@ class CharacterTransfer(eqx.Module):
         blend alone cannot transfer (``notebooks/03_learned_coefficients.ipynb``).
 
         ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
-        (``ctjax._research.style.learn_default_map``: two per-vertex maps of the rough motion, a safe
+        (``ctjax._methods.displacement.learn_default_map``: two per-vertex maps of the rough motion, a safe
         one, a gain, and an accurate one, 3×3, a gate that uses the accurate one only where the input
         moves a vertex along the pairs' motion, and a dead zone that leaves DT where a map changes the
         motion by a percent or two; every setting chosen on held-out training pairs, with no held-out
@@ -397,8 +397,8 @@ def _anchor_mask(anchors, n_v: int):
 @functools.partial(jax.jit, static_argnames=("shrink", "settings"))
 def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, confidence=None, *, shrink, settings):
     """``(system, basis, gain, displacement)`` of a model's sources (as ``_pipelines.ct._ct_core``
-    derives them; the displacement map as ``ctjax._research.style.displacement_map``)."""
-    from .._research.style import displacement_map
+    derives them; the displacement map as ``ctjax._methods.displacement.displacement_map``)."""
+    from .._methods.displacement import displacement_map
 
     system = PoissonSystem.assemble(rest, topology)
     gain = None if shrink is None else gain_field(rest, rough_train, fine_train, shrink)
@@ -413,7 +413,7 @@ def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, confid
 
 def _amplified(rest, shapes, gain=None, dmap=None):
     """Rough shapes as the mappings see them: the displacement map's, the gain's, or unchanged."""
-    from .._research.style import apply_map
+    from .._methods.displacement import apply_map
 
     if dmap is not None:
         return apply_map(rest, shapes, dmap)
@@ -433,7 +433,7 @@ def _check_method(method, gain, gain_options, n_pairs: int) -> str:
 def _map_settings(rest, rough, fine, tris):
     """``method="ctjax"``: the displacement map's settings and per-vertex confidence learned from the
     pairs, and the one-ring."""
-    from .._research.style import learn_default_map, vertex_adjacency
+    from .._methods.displacement import learn_default_map, vertex_adjacency
 
     senders, receivers, weight = vertex_adjacency(tris, rest.shape[0])
     settings, confidence = learn_default_map(rest, rough, fine, tris)

@@ -10,12 +10,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._base.errors import InputError
+from .._methods.heldout import held_out_data, task_loss
 from .._stages.amplitude import gain_field
-from .learn import adam_step, held_out_data, task_loss
+from .learn import adam_step
 
 
 def _held_out_loss(log_shrink, rest, folds, worse_weight):
-    """The held-out loss of :func:`learn_shrink`: :func:`ctjax._research.learn.task_loss` over every held-out
+    """The held-out loss of :func:`learn_shrink`: :func:`ctjax._methods.heldout.task_loss` over every held-out
     input, from per-input sufficient statistics (the amplified input's squared error is a quadratic
     in the gain: ``Σ_v g² ‖dx‖² − 2 g ⟨dx, dy⟩ + ‖dy‖²``), so a step costs two matrix-vector products
     per fold instead of a pass over every input's vertices."""
@@ -36,11 +37,11 @@ def learn_shrink(rest, rough_train, fine_train, *, steps: int = 60, lr: float = 
                  verbose: bool = False, return_history: bool = False):
     """Learn the gain's ``shrink`` from the training pairs only (never from test shapes).
 
-    The loss is the mean over the held-out tasks of :func:`ctjax._research.learn.held_out_data` (for every
+    The loss is the mean over the held-out tasks of :func:`ctjax._methods.heldout.held_out_data` (for every
     seed in ``seeds``: each training pair left out in turn, at random strengths, mixed with the
     others and cut into local pieces; ``covered=False``: only inputs that move the held-out pair,
     since the kept pairs' own motion is in-sample for a per-vertex fit) of
-    :func:`ctjax._research.learn.task_loss`: the RMSE of the amplified input over the input's own (DT's)
+    :func:`ctjax._methods.heldout.task_loss`: the RMSE of the amplified input over the input's own (DT's)
     RMSE, plus ``worse_weight`` times the hinge on doing worse than DT. The held-out pair's gains
     come from the *other* pairs only, which is the situation of a test expression the training set
     does not cover. The tasks of one seed are few (a handful per pair) and their best ``k`` varies

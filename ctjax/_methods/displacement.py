@@ -18,7 +18,7 @@ amplified like the amplitude, or left as DT where no pair moves at all). A blend
 in its weights, so a linear map of displacements is exact for mixes of expressions that share it.
 
 The three settings are chosen from the training pairs only by :func:`learn_map` (held-out training
-pairs, the tasks of :func:`ctjax._research.learn.held_out_data`), never from test shapes.
+pairs, the tasks of :func:`ctjax._methods.heldout.held_out_data`), never from test shapes.
 
 Every function of arrays is pure JAX (jit-able, differentiable in the shapes); the smoothing runs
 over a fixed one-ring adjacency (:func:`vertex_adjacency`, NumPy, from the triangle list).
@@ -38,7 +38,7 @@ from jaxtyping import Array, Float, Int
 from .._base import validate as check
 from .._base.errors import InputError
 from .._linalg.mat3 import inv3
-from .learn import held_out_data, task_loss
+from .heldout import held_out_data, task_loss
 
 __all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_confidence",
            "learn_default_map", "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "sparse_change",
@@ -363,9 +363,9 @@ def learn_map(rest, rough_train, fine_train, triangles, *, grid=None, seeds=tupl
 
     Every combination of ``grid`` (default :data:`GRID`) is scored on held-out training pairs: pair
     ``h`` left out in turn, the map fitted to the others, and applied to the held-out inputs of
-    :func:`ctjax._research.learn.held_out_data` (``covered=False``: pair ``h`` at random strengths,
+    :func:`ctjax._methods.heldout.held_out_data` (``covered=False``: pair ``h`` at random strengths,
     mixed with the others, and cut into ``local_per_fold`` local pieces; one draw per seed in
-    ``seeds``). The score, ``loss="ratio"``: :func:`ctjax._research.learn.task_loss`, the mean ratio
+    ``seeds``). The score, ``loss="ratio"``: :func:`ctjax._methods.heldout.task_loss`, the mean ratio
     of the mapped input's RMSE to the input's own (DT's), plus ``worse_weight`` times the hinge on
     doing worse than DT (every input counts the same: the safe choice); ``loss="motion"``:
     :func:`motion_loss` (large motions count more: the accurate choice). The lowest score wins
