@@ -36,7 +36,6 @@ nav:
 # notebooks/ is a link to the repository's notebooks/ folder: its runner is not a page
 exclude_docs: |
   notebooks/run.py
-  demo_table.md
 
 markdown_extensions:
   - admonition

@@ -1,5 +1,5 @@
 """Held-out accuracy of ``fit(method="ctjax")``, its ablations and the paper on every scenario
-(``python benchmarks/accuracy.py --held-out``; issue #19).
+(``python benchmarks/accuracy.py --held-out``).
 
 Per scenario: mean RMSE over DT's mean over the held-out tests (a test whose ``test_weights`` row
 equals a training pair's is left out, see the scenarios' README) and the number of held-out tests
@@ -153,7 +153,7 @@ def configurations(bound: bool, estimators: bool = True):
             lambda fit, arrays, x, y: _transfer(fit(), x, "lsq"),
         "ablation: the safe map may turn (3×3 safe map, learn_default_map(safe_map=True))": _relearned(safe_map=True),
         "ablation: no dead zone (learn_default_map(dead_zones=(0.0,)))": _relearned(dead_zones=(0.0,)),
-        "ablation: the gate chosen by one hinge of 30 from DT on (learn_default_map(gate_loss='ratio'), as before)":
+        "ablation: the gate chosen by one hinge of 30 from DT on (learn_default_map(gate_loss='ratio'))":
             _relearned(gate_loss="ratio"),
         "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
         "ablation: safe map, gain only (no 3x3 map)": learned(grid=dict(map_shrink=(None,))),

@@ -3,7 +3,7 @@
     python benchmarks/accuracy.py                       # ../shared/data/scenarios/ict_style_v1.npz
     python benchmarks/accuracy.py SCENARIO.npz --out DIR
     python benchmarks/accuracy.py --demo [--resolution coarse] [--mixes 8]   # ctjax's procedural faces
-    python benchmarks/accuracy.py --held-out [--bound] [--save]   # every scenario, held-out tests (issue #19)
+    python benchmarks/accuracy.py --held-out [--bound] [--save]   # every scenario, held-out tests
 
 A scenario is an ``.npz`` with the arrays of ``ict_style_v1.npz`` (see its README): ``rest``,
 ``triangles``, ``rough_train``/``fine_train`` (M, V, 3), ``rough_test``/``fine_test`` (K, V, 3),

@@ -1,4 +1,4 @@
-"""Whole heads (issue #17): DT and CT of the 53 ICT expressions onto a character made from the ICT
+"""Whole heads: DT and CT of the 53 ICT expressions onto a character made from the ICT
 identity model, with teeth, tongue, eyes and lashes; per-part errors, rigidity, speed and memory.
 
 The character is ``neutral + Σ_k w_k identity_deltas[k]`` (modes 0-3, weights ``W_ID``); the

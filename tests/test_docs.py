@@ -15,8 +15,6 @@ DOCS = ROOT / "docs"
 DOCUMENTS = sorted([ROOT / "README.md", *DOCS.glob("*.md")])
 #: a fence's language: "python" blocks run; every other block must say what it is
 FENCE_LANGUAGES = {"python", "bash", "text", "json", "mermaid", "toml", "yaml"}
-#: the documents whose blocks fit a default model (tens of seconds each)
-SLOW_DOCUMENTS = {"README.md", "index.md", "methods.md", "gradients.md"}
 
 _FENCE = re.compile(r"^( *)(```+|~~~+)(.*)$")
 
@@ -50,8 +48,8 @@ def _with_python() -> list:
     params = []
     for p in DOCUMENTS:
         if any(lang == "python" for _, lang in _fences(p.read_text())):
-            marks = [pytest.mark.slow] if p.name in SLOW_DOCUMENTS else []
-            params.append(pytest.param(p, id=_rel(p), marks=marks))
+            # slow: each makes the demo face (a Deformation Transfer) and fits a model, seconds to a minute
+            params.append(pytest.param(p, id=_rel(p), marks=[pytest.mark.slow]))
     return params
 
 
