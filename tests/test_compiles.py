@@ -1,5 +1,5 @@
 """A repeated identical ``CharacterTransfer.fit`` + ``transfer`` compiles nothing the second time, so
-that a long session (a notebook re-running its cells) does not grow: every XLA compilation maps memory
+that a long-running process (a notebook re-running its cells) does not grow: every XLA compilation maps memory
 for its code and JAX keeps it for the life of the process (see ``_release_compiled_code`` in conftest)."""
 
 from __future__ import annotations

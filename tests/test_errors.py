@@ -199,10 +199,10 @@ def _two_grids(n=4):
     ([0, 1], "the anchored system is singular"),
 ])
 def test_unanchored_component_is_placed_and_the_direct_guard_stays(anchors, message, capfd):
-    """Anchors that leave a connected component free no longer fail (#17): the free grid is solved
-    with a gauge and translated into place by its attachment, its shape the same as with an anchor
-    of its own, and the anchored grid exactly as before. The direct solve's own guard still turns a
-    singular matrix (called without the gauges) into one SolverError, nothing logged."""
+    """Anchors that leave a connected component free do not fail: the free grid is solved with a
+    gauge and translated into place by its attachment, its shape the same as with an anchor of its
+    own, and the anchored grid exactly as with the free grid anchored. The direct solve's own guard
+    still turns a singular matrix (called without the gauges) into one SolverError, nothing logged."""
     from ctjax._pipelines.ct import cached_topology
     from ctjax._solve.direct import solve_direct, surfaces_host_errors
     from ctjax._solve.system import PoissonSystem

@@ -1,4 +1,4 @@
-"""Whole heads: meshes made of several connected components, some moving as a whole (issue #17).
+"""Whole heads: meshes made of several connected components, some moving as a whole.
 
 A generated "face" (a bumpy grid) with separate parts (icospheres): a tooth carried rigidly by a
 moving lip, an eyeball that does not move, two identical teeth on two lips. The target is the source

@@ -293,8 +293,9 @@ def four(runs):
 
 @pytest.mark.slow
 def test_two_devices_finish_and_equal_one_device(runs):
-    """2 simulated devices, 16 automatic regions, 32 inputs, both solvers: it finishes (the demo face
-    used to hang every time: see ``_TWO_DEVICES``) and equals one device's result."""
+    """2 simulated devices, 16 automatic regions, 32 inputs, both solvers: it finishes (the
+    configuration in which batched LAPACK kernels or a copying callback deadlock: see
+    ``_TWO_DEVICES``) and equals one device's result."""
     res = _result(runs, "two_devices", "finished_two", "2 devices: no result within 150 s (hung?):")
     assert res["n_devices"] == 2 and res["n_regions"] == 16
     for solver in ("cg", "direct"):
