@@ -6,6 +6,7 @@ Each function returns a clean NumPy array or raises :class:`InputError` naming w
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from .errors import InputError
 
@@ -14,7 +15,7 @@ def _first_bad(mask: np.ndarray) -> tuple[int, ...]:
     return tuple(int(i) for i in np.argwhere(mask)[0])
 
 
-def real(x, name: str, dtype=np.float64) -> np.ndarray:
+def real(x, name: str, dtype: npt.DTypeLike = np.float64) -> np.ndarray:
     """``x`` as a ``dtype`` array; refused unless its values are real numbers (floats or integers: not
     complex, whose imaginary part would be dropped, nor strings, booleans or objects)."""
     try:
@@ -29,7 +30,7 @@ def real(x, name: str, dtype=np.float64) -> np.ndarray:
 
 
 def vertices(x, name: str, *, n_vertices: int | None = None, batched: bool | None = False,
-             dtype=np.float64) -> np.ndarray:
+             dtype: npt.DTypeLike = np.float64) -> np.ndarray:
     """Check an array of positions: shape ``(V, 3)`` (``batched=False``), ``(K, V, 3)`` (``True``) or
     either (``None``); finite; ``V == n_vertices`` when given."""
     a = real(x, name, dtype)
