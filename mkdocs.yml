@@ -68,7 +68,7 @@ plugins:
             show_source: false
             show_root_heading: true
             show_root_full_path: false
-            docstring_style: sphinx
+            docstring_style: google
             members_order: source
             heading_level: 3
 
