@@ -1,9 +1,9 @@
-"""Blending the mappings of one triangle (ctjax/_blend.py, METHOD.md §5), and the decomposition that
+"""Blending the mappings of one triangle (ctjax/_stages/blend.py, docs/method.md §5), and the decomposition that
 feeds it (ctjax/_mapping.decompose_one).
 
 - values against a SciPy reference of eq. 8–10 (rotation vectors composed with scipy's Rotation,
   scipy.linalg.expm for the stretch);
-- the invariants of METHOD.md §5/§7: zero weights → identity, one-hot → G_m, det G > 0 for any weights
+- docs/method.md's invariants (§5 and the last section): zero weights → identity, one-hot → G_m, det G > 0 for any weights
   in the box (hypothesis), "log" order independent, "slerp" not (but equal to "log" on a shared axis),
   and a constructed case where the linear baseline folds a triangle (det ≤ 0);
 - Jacobians w.r.t. w, rot_log and stretch_log, three ways, at identity mappings, zero and one-hot
@@ -173,7 +173,7 @@ def test_one_hot_weights_give_the_mapping():
 @given(m=st.integers(1, MMAX), seed=st.integers(0, 2**31), near_pi=st.booleans(),
        w=st.lists(st.floats(0.0, 1.0), min_size=MMAX, max_size=MMAX))
 def test_det_positive_for_any_weights_in_the_box(m, seed, near_pi, w):
-    """METHOD.md §7.6: det G > 0 in "slerp" and "log" for any weights in [0, 1]^M, M = 1..5, and G is
+    """docs/method.md, invariants: det G > 0 in "slerp" and "log" for any weights in [0, 1]^M, M = 1..5, and G is
     a rotation times exp(Σ w log S) (GᵀG = S²)."""
     g = random_mappings(m, seed, stretch=0.6, near_pi=near_pi)
     rl, sl, gp = basis_of(g)

@@ -1,6 +1,6 @@
 """Deformation gradients (ctjax/_gradients.py) and mappings G = E_F E_R⁻¹ (ctjax/_mapping.py).
 
-The fourth-vertex convention (METHOD.md §1: v4 = v1 + n / sqrt|n|) decides which maps are reproduced
+The fourth-vertex convention (docs/method.md §1: v4 = v1 + n / sqrt|n|) decides which maps are reproduced
 exactly. For x ↦ A x + t the deformed edges are A e1, A e2, but the deformed fourth edge is built from the
 *deformed* normal n' = (A e1) × (A e2) = cof(A) n, cof(A) = det(A) A⁻ᵀ, so
 
@@ -50,7 +50,7 @@ def random_mesh(seed, n=7):
 
 
 def frame_reference(v):
-    """NumPy transcription of METHOD.md §1 for a batch of triangles ``(B, 3, 3)``."""
+    """NumPy transcription of docs/method.md §1 for a batch of triangles ``(B, 3, 3)``."""
     e1, e2 = v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]
     n = np.cross(e1, e2)
     v4 = v[:, 0] + n / np.sqrt(np.linalg.norm(n, axis=1))[:, None]

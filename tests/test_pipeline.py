@@ -1,4 +1,4 @@
-"""METHOD.md §7 invariants on a small generated mesh, and the public API's behaviour."""
+"""The invariants of docs/method.md on a small generated mesh, and the public API's behaviour."""
 
 from __future__ import annotations
 

@@ -71,7 +71,7 @@ def test_dt_reproduces_rough(scenario):
 
 @pytest.mark.slow
 def test_invariants_on_ict_face():
-    """METHOD.md §7 invariants 1-4 on the real ICT face (narrow area), with ICT expressions."""
+    """The first four invariants of docs/method.md on the real ICT face (narrow area), with ICT expressions."""
     if not ICT_NARROW.exists():
         pytest.skip(f"ICT data not found at {ICT_NARROW}")
     d = np.load(ICT_NARROW)

@@ -146,7 +146,7 @@ def test_fit_method_switch(turn):
     paper_on_mapped = ctjax.CharacterTransfer.fit(turn.rest, turn.tris, amplified, turn.fine_train, regions="single",
                                                   method="paper")
     np.testing.assert_allclose(lsq, paper_on_mapped.transfer(want), atol=1e-8)
-    # "paper": METHOD.md, no map
+    # "paper": docs/method.md, no map
     paper = ctjax.CharacterTransfer.fit(*args, regions="single", method="paper")
     assert paper.method == "paper" and paper.displacement is None
     # held-out sub-models refit the map to the kept pairs, same settings and the model's confidence
