@@ -3,8 +3,9 @@ feeds it (ctjax/_mapping.decompose_one).
 
 - values against a SciPy reference of eq. 8–10 (rotation vectors composed with scipy's Rotation,
   scipy.linalg.expm for the stretch);
-- docs/method.md's invariants (§5 and the last section): zero weights → identity, one-hot → G_m, det G > 0 for any weights
-  in the box (hypothesis), "log" order independent, "slerp" not (but equal to "log" on a shared axis),
+- docs/method.md's invariants (§5 and the last section): zero weights → identity, one-hot → G_m,
+  det G > 0 for any weights in the box (hypothesis), "log" order independent, "slerp" not (but equal
+  to "log" on a shared axis),
   and a constructed case where the linear baseline folds a triangle (det ≤ 0);
 - Jacobians w.r.t. w, rot_log and stretch_log, three ways, at identity mappings, zero and one-hot
   weights, repeated eigenvalues, half turns and tiny angles; and a naive blend (sin-ratio slerp,
