@@ -97,7 +97,7 @@ def test_architecture_lists_every_module():
     """Every ``ctjax/_floor/module.py`` is named on the architecture page (as ```_floor/module.py```),
     and every module it names exists."""
     page = (DOCS / "architecture.md").read_text()
-    named = set(re.findall(r"`(_[a-z]+/[a-z_]+\.py)`", page))
+    named = set(re.findall(r"`(_[a-z]+/[a-z_0-9]+\.py)`", page))
     modules = set(_modules())
     assert len(modules) > 40
     missing = sorted(modules - named)
@@ -112,7 +112,7 @@ def test_architecture_shows_both_methods():
         assert needle in page, needle
 
 
-_PATH = re.compile(r"\bctjax/(_[a-z]+(?:/[a-z_]+)?\.py)\b")
+_PATH = re.compile(r"\bctjax/(_[a-z]+(?:/[a-z_0-9]+)?\.py)\b")
 
 
 def test_no_stale_paths():
