@@ -39,6 +39,7 @@ PATTERNS = [
     (r"\bthis (?:pr|commit|branch|round)\b", "a reference to the project's own work"),
 ]
 _COMPILED = [(re.compile(p, re.I), what) for p, what in PATTERNS]
+_HASH_NUMBER = _COMPILED[2][0]
 
 
 def _strip_allowed(text: str) -> str:
@@ -47,44 +48,51 @@ def _strip_allowed(text: str) -> str:
     return text
 
 
-def _hits(text: str) -> list[str]:
+def _hits(text: str, literal: bool = False) -> list[str]:
+    """The pattern hits of ``text``, line by line; in a string literal of code (a message, a label) a
+    ``#N`` may number something of the program's own, so only the other patterns apply there."""
     text = _strip_allowed(text)
     out = []
     for line in text.splitlines():
         for rx, what in _COMPILED:
+            if literal and rx is _HASH_NUMBER:
+                continue
             m = rx.search(line)
             if m:
                 out.append(f"{what}: {m.group(0)!r} in {line.strip()[:140]!r}")
     return out
 
 
-def _python_strings(source: str, docstrings_only: bool) -> list[str]:
-    """The docstrings of a module (module, classes, functions), or also every string literal and
-    comment (what a benchmark prints, what an error says)."""
+def _python_strings(source: str, docstrings_only: bool) -> list[tuple[str, bool]]:
+    """``(text, is a string literal)``: the docstrings of a module (module, classes, functions), or
+    also every other string literal and every comment (what a benchmark prints, what an error says)."""
     tree = ast.parse(source)
-    texts = [ast.get_docstring(n, clean=False) or "" for n in ast.walk(tree)
-             if isinstance(n, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef))]
+    kinds = (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)
+    nodes = [n for n in ast.walk(tree) if isinstance(n, kinds)]
+    texts = [(ast.get_docstring(n, clean=False) or "", False) for n in nodes]
     if not docstrings_only:
-        texts += [n.value for n in ast.walk(tree) if isinstance(n, ast.Constant) and isinstance(n.value, str)]
+        docs = {id(n.body[0].value) for n in nodes if n.body and isinstance(n.body[0], ast.Expr)}
+        texts += [(n.value, True) for n in ast.walk(tree)
+                  if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in docs]
         tokens = tokenize.generate_tokens(io.StringIO(source).readline)
-        texts += [t.string for t in tokens if t.type == tokenize.COMMENT]
+        texts += [(t.string, False) for t in tokens if t.type == tokenize.COMMENT]
     return texts
 
 
-def _notebook_texts(path: Path) -> list[str]:
+def _notebook_texts(path: Path) -> list[tuple[str, bool]]:
     texts = []
     for cell in json.loads(path.read_text())["cells"]:
         source = "".join(cell["source"])
         if cell["cell_type"] == "markdown":
-            texts.append(source)
+            texts.append((source, False))
         elif cell["cell_type"] == "code":
             try:
                 texts += _python_strings(source, docstrings_only=False)
             except SyntaxError:  # a cell with IPython syntax: all of it
-                texts.append(source)
+                texts.append((source, False))
             for output in cell.get("outputs", []):
                 text = output.get("text") or output.get("data", {}).get("text/plain") or ""
-                texts.append("".join(text) if isinstance(text, list) else text)
+                texts.append(("".join(text) if isinstance(text, list) else text, True))
     return texts
 
 
@@ -103,12 +111,12 @@ def _sources() -> list:
 def test_no_project_history(path: Path, kind: str):
     text = path.read_text()
     if kind == "text":
-        texts = [text]
+        texts = [(text, False)]
     elif kind == "notebook":
         texts = _notebook_texts(path)
     else:
         texts = _python_strings(text, docstrings_only=kind == "docstrings")
-    hits = [h for t in texts for h in _hits(t)]
+    hits = [h for t, literal in texts for h in _hits(t, literal)]
     assert not hits, f"{path.relative_to(ROOT)} tells the project's history:\n" + "\n".join(hits)
 
 
@@ -125,3 +133,9 @@ def test_no_project_history(path: Path, kind: str):
 ])
 def test_the_patterns(text: str, caught: bool):
     assert bool(_hits(text)) is caught
+
+
+def test_a_message_may_number_things_but_not_tell_history():
+    assert not _hits("triangle #12 has zero area", literal=True)
+    assert _hits("fixed in session 4", literal=True)
+    assert _hits("the fix of #12", literal=False)
