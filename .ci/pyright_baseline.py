@@ -22,6 +22,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BASELINE = ROOT / ".ci" / "pyright-baseline.json"
+#: optional extras (``ctjax[blender]``, ``ctjax[usd]``): an unresolved import of one is not an error of the code
+OPTIONAL_MODULES = ("bpy", "pxr")
 
 
 def run_pyright() -> list[dict]:
@@ -31,7 +33,11 @@ def run_pyright() -> list[dict]:
         report = json.loads(proc.stdout)
     except json.JSONDecodeError:
         sys.exit(f"pyright did not run (exit {proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return [d for d in report["generalDiagnostics"] if d["severity"] == "error"]
+    return [d for d in report["generalDiagnostics"] if d["severity"] == "error" and not _optional_import(d)]
+
+
+def _optional_import(d: dict) -> bool:
+    return d.get("rule") == "reportMissingImports" and any(f'"{m}' in d["message"] for m in OPTIONAL_MODULES)
 
 
 def counts(errors: list[dict]) -> dict[str, dict[str, int]]:
