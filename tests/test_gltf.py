@@ -525,7 +525,7 @@ def bad_truncated_bin_of_gltf(path):
     path.with_name("bad.bin").write_bytes(blob[:-100])
     out = path.with_name("bad.gltf")
     out.write_text(json.dumps(doc))
-    return out, "exceed buffer 0 .*truncated"
+    return out, r"buffer 0 .*bad\.bin.* shorter than the \d+ declared \(truncated\?\)"
 
 
 def bad_accessor_out_of_range(path):
@@ -758,12 +758,16 @@ def test_separate_gltf_written_elsewhere_keeps_its_bin_and_texture_valid(tmp_pat
     # As .glb into the same folder: the buffer goes into the GLB; the textures there already match.
     save_rig(rig.with_shapes(rig.names, moved), out / "result.glb")
     assert _glb_parts(out / "result.glb")[0]["images"] == doc_in["images"]
-    # A texture outside the input's folder is referenced from the output's folder, not copied.
+    # A texture outside the input's folder is refused by default; allowed, it is referenced from
+    # the output's folder, not copied.
     doc_in["images"][1]["uri"] = "../shared%20tex/eye.png"
     (tmp_path / "shared tex").mkdir()
     (tmp_path / "shared tex" / "eye.png").write_bytes(before["tex/eye white.png"])
     path.write_text(json.dumps(doc_in))
-    save_rig(load_rig(path), out / "other.gltf")
+    with pytest.raises(RigError, match=r"image 1 uri '\.\./shared%20tex/eye\.png' is outside the folder.*"
+                                       r"--allow-external-files"):
+        load_rig(path)
+    save_rig(load_rig(path, allow_external=True), out / "other.gltf")
     assert json.loads((out / "other.gltf").read_text())["images"][1] == {"uri": "../../shared%20tex/eye.png"}
 
 

@@ -8,6 +8,8 @@ from typing import Any
 
 __all__ = ["info_table", "run"]
 
+USES_JAX = False  # reading and counting only: `ctjax info` starts without importing JAX
+
 
 def info_table(rig: Any, path: str) -> dict[str, Any]:
     """What ``ctjax info`` prints: per part its vertices, file vertices (before welding), polygons

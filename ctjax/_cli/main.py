@@ -49,8 +49,11 @@ def _one_line(message: str) -> str:
 
 
 def _command(name: str):
-    """The ``run`` function of the sub-command module ``ctjax._cli.<name>`` (imported now)."""
-    return importlib.import_module(f"{__package__}.{name}").run
+    """The ``run`` function of the sub-command module ``ctjax._cli.<name>`` (imported now), under
+    float64 (:func:`numpy_boundary`) unless the module says it computes nothing with JAX
+    (``USES_JAX = False``: then JAX is not even imported, and the command starts at once)."""
+    module = importlib.import_module(f"{__package__}.{name}")
+    return numpy_boundary(module.run) if getattr(module, "USES_JAX", True) else module.run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -75,6 +78,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         InputError,
         SolverError,
     )
+    from .._rigs.reading import reading
     from .._rigs.rig import RigError
 
     def fail(code: int, message: str) -> int:
@@ -84,7 +88,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return code
 
     try:
-        return int(numpy_boundary(_command(args.command_module))(args) or 0)  # float64, scoped to the command
+        with reading(allow_external=args.allow_external_files, max_bytes=args.max_file_bytes):  # inputs' rules
+            return int(_command(args.command_module)(args) or 0)  # float64, scoped to the command
     except (CLIError, RigError, InputError) as e:
         return fail(2, str(e))
     except BrokenPipeError:  # e.g. `ctjax eval ... | head`: the reader left; say nothing more

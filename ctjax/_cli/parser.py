@@ -31,6 +31,8 @@ workflow (worked example):
 rigs: .glb/.gltf, .npz, OBJ folders (neutral.obj + <name>.obj), a single .obj (a neutral),
 ICT FaceXModel folders; outputs (-o/--out on every command): .glb, .npz or a folder (a path
 without extension).
+inputs from others: files an input names outside its folder are refused unless
+--allow-external-files; an input declaring more than --max-file-bytes (default 4G) is refused.
 exit codes: 0 success, 2 bad usage or input, 1 other errors (--debug shows the traceback)."""
 
 
@@ -63,6 +65,29 @@ def positive_float(text: str) -> float:
     if not math.isfinite(value) or value <= 0:
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return value
+
+
+def size_option(text: str) -> int:
+    """``--max-file-bytes``: bytes, or a size such as ``4G`` or ``512M`` (powers of 1024)."""
+    from .._base.files import parse_size  # no NumPy there
+
+    try:
+        return parse_size(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_reading(p: argparse.ArgumentParser, default: object) -> None:
+    """``--allow-external-files`` and ``--max-file-bytes``: what an input file may make ctjax read
+    (``docs/files-from-others.md``); ``default`` is ``argparse.SUPPRESS`` on the sub-commands, so
+    that the options work before or after the sub-command."""
+    p.add_argument("--allow-external-files", action="store_true", default=default if default is argparse.SUPPRESS
+                   else False, help="also read files an input names outside its own folder (absolute paths, '..', "
+                                    "symlinks leaving it: glTF buffers and images, USD layers); refused by default")
+    p.add_argument("--max-file-bytes", type=size_option, default=default if default is argparse.SUPPRESS else None,
+                   metavar="SIZE", help="refuse an input that declares more than SIZE bytes (its size, the files it "
+                                        "names, the arrays it declares), e.g. 8G (default: $CTJAX_MAX_FILE_BYTES, "
+                                        "else 4G)")
 
 
 def gain_option(text: str):
@@ -104,6 +129,7 @@ def _parents() -> types.SimpleNamespace:
                         help="no progress bars or messages (errors are still shown)")
     common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                         help="show the full traceback of an error")
+    add_reading(common, argparse.SUPPRESS)
     solver = argparse.ArgumentParser(add_help=False)
     solver.add_argument("--solver", choices=("auto", "cg", "direct"), default="auto",
                         help="vertex solve: auto (direct on CPU, CG on accelerators), cg or direct (default: auto)")
@@ -321,6 +347,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     parser.add_argument("-q", "--quiet", action="store_true", help="no progress bars or messages")
     parser.add_argument("--debug", action="store_true", help="show the full traceback of an error")
+    add_reading(parser, None)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     shared = _parents()
     for add in COMMANDS:

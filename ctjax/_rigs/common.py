@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from .._base.files import FileRuleError, max_file_bytes, read_regular
 from .rig import RigError
 
 __all__ = ["fail", "read_bytes", "read_json"]
@@ -17,11 +18,14 @@ def fail(path: Path | str, problem: str) -> RigError:
 
 
 def read_bytes(path: Path) -> bytes:
-    """The file's bytes; a missing or unreadable file is a RigError naming it."""
+    """The file's bytes, a regular file within the cap (:func:`ctjax._base.files.max_file_bytes`);
+    a missing, unreadable or refused file is a RigError naming it."""
     try:
-        return path.read_bytes()
+        return read_regular(path, limit=max_file_bytes())
     except FileNotFoundError:
         raise fail(path, "no such file") from None
+    except FileRuleError as e:
+        raise fail(path, str(e)) from None
     except OSError as e:
         raise fail(path, f"cannot read ({e.strerror or e})") from None
 

@@ -55,9 +55,9 @@ from urllib.parse import quote, unquote
 import numpy as np
 from jaxtyping import Float, Int
 
-from .common import fail, read_bytes
+from .common import fail
+from .reading import Source
 from .rig import STILL_TOLERANCE, Rig, triangulate
-from .weld import WELD_TOLERANCE, overshared_vertices, unweld, weld_map
 
 __all__ = ["GltfLayout", "gltf_files", "load_gltf"]
 
@@ -69,6 +69,8 @@ _QUANTIZED = "KHR_mesh_quantization"
 _COMPRESSED = ("KHR_draco_mesh_compression", "EXT_meshopt_compression")
 _JSON_CHUNK, _BIN_CHUNK = 0x4E4F534A, 0x004E4942
 _ARRAY_BUFFER = 34962
+#: The deepest node hierarchy read (rigs nest tens of levels; a deeper graph is refused, not walked).
+MAX_NODE_DEPTH = 1000
 
 
 # --------------------------------------------------------------------------------------------
@@ -102,22 +104,30 @@ def _container(data: bytes, path: Path) -> tuple[dict, bytes | None]:
         doc = json.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as e:
         raise fail(path, f"not a valid glTF 2.0 file (JSON: {e})") from None
+    except RecursionError:
+        raise fail(path, "not a valid glTF 2.0 file (JSON nested too deeply to read)") from None
     if not isinstance(doc, dict):
         raise fail(path, "not a valid glTF 2.0 file (the JSON is not an object)")
     return doc, blob
 
 
-def _buffers(doc: dict, path: Path, blob: bytes | None) -> list[bytes]:
+def _buffers(doc: dict, src: Source, blob: bytes | None) -> list[bytes]:
+    """Each buffer's bytes, exactly its ``byteLength``: from the GLB binary chunk, a ``data:`` URI
+    (both bounded by the file itself) or a regular file inside the folder (:class:`Source`)."""
+    path = src.path
     raw = doc.get("buffers") or []
     if not isinstance(raw, list):
         raise fail(path, "buffers must be a list")
     out = []
     for i, buf in enumerate(raw):
         uri = buf.get("uri") if isinstance(buf, dict) else None
+        length = buf.get("byteLength") if isinstance(buf, dict) else None
+        if isinstance(length, bool) or not isinstance(length, int) or length < 0:
+            raise fail(path, f"buffer {i}: byteLength is {length!r:.40}, not a non-negative integer (glTF requires it)")
         if uri is None:
             if i != 0 or blob is None:
                 raise fail(path, f"buffer {i} has no uri and there is no GLB binary chunk for it")
-            data = blob
+            data, where = blob, "the GLB binary chunk"
         elif not isinstance(uri, str):
             raise fail(path, f"buffer {i}: uri must be a string")
         elif uri.startswith("data:"):
@@ -125,17 +135,35 @@ def _buffers(doc: dict, path: Path, blob: bytes | None) -> list[bytes]:
                 data = base64.b64decode(uri.split(",", 1)[1], validate=False)
             except (IndexError, ValueError, binascii.Error):
                 raise fail(path, f"buffer {i}: malformed data URI") from None
+            where = "its data: URI"
         else:
-            data = read_bytes(path.parent / unquote(uri))
-        out.append(bytes(data))
+            data = src.read(src.locate(uri, f"buffer {i} uri"), f"buffer {i}", length)
+            where = ""
+        if len(data) < length:
+            raise fail(path, f"buffer {i}: byteLength {length} but {where} holds {len(data)} bytes (truncated?)")
+        out.append(bytes(data[:length]))
     return out
+
+
+def _check_images(doc: dict, src: Source) -> None:
+    """Image files are not read, but they are copied or referenced when the rig is written: a file
+    URI that leaves the folder (absolute, ``..``, a symlink) is refused like a buffer's. Web
+    addresses, ``data:`` URIs and URIs ctjax cannot name a file by are left as they are."""
+    if src.rules.allow_external:
+        return
+    for i, image in enumerate(doc.get("images") or [] if isinstance(doc.get("images"), list) else []):
+        uri = image.get("uri") if isinstance(image, dict) else None
+        if isinstance(uri, str) and uri and not uri.startswith("data:") and "://" not in uri \
+                and "\0" not in unquote(uri):
+            src.locate(uri, f"image {i} uri")
 
 
 class _Doc:
     """Validated access to a parsed glTF document: every index, type and byte range is checked."""
 
-    def __init__(self, doc: dict, buffers: list[bytes], path: Path):
+    def __init__(self, doc: dict, buffers: list[bytes], path: Path, src: Source | None = None):
         self.doc, self.buffers, self.path = doc, buffers, path
+        self.src = src if src is not None else Source(path)
         used = self.items(doc, "extensionsUsed") + self.items(doc, "extensionsRequired")
         self.quantized = _QUANTIZED in used
         for name in _COMPRESSED:
@@ -191,6 +219,7 @@ class _Doc:
             raise self.fail(f"{what}: accessor out of range, needs {end} bytes but its bufferView has {len(data)}")
         if count == 0:
             return np.zeros((0, width), dtype)
+        self.src.charge(count * elem, f"{what}: accessor of {count} elements")
         return np.ndarray((count, width), dtype, buffer=data, offset=offset, strides=(stride, dtype.itemsize)).copy()
 
     def accessor(self, index: Any, what: str, types: tuple[str, ...], ctypes: tuple[int, ...]) -> np.ndarray:
@@ -203,6 +232,7 @@ class _Doc:
         dtype, width = np.dtype(_COMPONENT[ctype]), _WIDTH[type_]
         count = self.integer(acc.get("count"), f"{what}: accessor count", 1 if type_ != "SCALAR" else 0)
         if acc.get("bufferView") is None:
+            self.src.charge(count * width * dtype.itemsize, f"{what}: accessor {index} of {count} elements")
             out = np.zeros((count, width), dtype)
         else:
             data, stride = self.view(acc.get("bufferView"), what)
@@ -291,11 +321,14 @@ def _world_matrices(g: _Doc) -> dict[int, np.ndarray]:
                              "child; glTF nodes form a tree")
             parent[c] = i
     world: dict[int, np.ndarray] = {}
-    stack = [(i, np.eye(4)) for i in range(len(nodes)) if i not in parent]
-    while stack:
-        i, above = stack.pop()
+    stack = [(i, np.eye(4), 1) for i in range(len(nodes)) if i not in parent]
+    while stack:  # iterative: a deep graph never reaches Python's recursion limit
+        i, above, depth = stack.pop()
+        if depth > MAX_NODE_DEPTH:
+            raise g.fail(f"node graph is deeper than {MAX_NODE_DEPTH} levels (at node {i}); ctjax reads node "
+                         f"hierarchies up to {MAX_NODE_DEPTH} levels deep")
         world[i] = above @ _local_matrix(g, nodes[i], i)
-        stack.extend((g.integer(c, f"node {i} child"), world[i]) for c in g.items(nodes[i], "children"))
+        stack.extend((g.integer(c, f"node {i} child"), world[i], depth + 1) for c in g.items(nodes[i], "children"))
     if len(world) < len(nodes):
         stuck = min(set(range(len(nodes))) - set(world))
         raise g.fail(f"node graph has a cycle through node {stuck} ({nodes[stuck].get('name', '')!r})")
@@ -436,6 +469,7 @@ def _read_mesh(g: _Doc, m: int) -> tuple[np.ndarray, np.ndarray, list[_Prim], tu
         tri = _triangles(g, prim, len(pos), pw)
         if tri is None:
             continue
+        g.src.charge(n_targets * pos.size * 8, f"{pw}: {n_targets} morph targets of {len(pos)} positions")
         d = np.zeros((n_targets, *pos.shape))
         for j, t in enumerate(targets):
             if g.obj(t, f"{pw} target {j}").get("POSITION") is not None:
@@ -524,6 +558,8 @@ def _read_part(g: _Doc, m: int, node: int | None, world: np.ndarray, name: str) 
     w_rest = _apply(linear, rest) + world[:3, 3]
     w_deltas = _apply(linear, deltas)
     tris = np.concatenate([p.triangles + p.start for p in prims])
+    from .weld import WELD_TOLERANCE, overshared_vertices, unweld, weld_map  # SciPy: once a mesh was read
+
     exact = extras.get("ctjaxWeld") is False
     used = np.ones(len(rest), bool) if exact else np.bincount(tris.ravel(), minlength=len(rest)) > 0
     to_rig, n_weld = weld_map(w_rest, w_deltas, used, 0.0 if exact else WELD_TOLERANCE)
@@ -574,11 +610,18 @@ def _rig_meshes(g: _Doc) -> list[int]:
     return plain
 
 
-def load_gltf(path: Path) -> Rig:
-    """Read a ``.glb`` / ``.gltf`` scene as a :class:`Rig` with one part per mesh (see the module doc)."""
-    doc, blob = _container(read_bytes(path), path)
-    buffers = _buffers(doc, path, blob)
-    g = _Doc(doc, buffers, path)
+def load_gltf(path: Path, source: Source | None = None) -> Rig:
+    """Read a ``.glb`` / ``.gltf`` scene as a :class:`Rig` with one part per mesh (see the module doc).
+
+    ``source``: the reading rules (:mod:`ctjax._rigs.reading`; default: those in force): buffers
+    and images inside the file's folder, buffers read to their ``byteLength`` from regular files,
+    and a cap on the bytes the file declares."""
+    path = Path(path)
+    src = source if source is not None else Source(path)
+    doc, blob = _container(src.read_self(), path)
+    buffers = _buffers(doc, src, blob)
+    _check_images(doc, src)
+    g = _Doc(doc, buffers, path, src)
     world = _world_matrices(g)
     owner = _mesh_nodes(g)
     read: list[_ReadPart] = []
@@ -586,11 +629,12 @@ def load_gltf(path: Path) -> Rig:
         node = owner.get(m)
         name = _part_name(g, m, node, {r.name for r in read})
         read.append(_read_part(g, m, node, _mesh_world(g, node, world), name))
-    return _assemble(read, doc, buffers, path)
+    return _assemble(read, doc, buffers, path, src)
 
 
-def _assemble(read: list[_ReadPart], doc: dict, buffers: list[bytes], path: Path) -> Rig:
+def _assemble(read: list[_ReadPart], doc: dict, buffers: list[bytes], path: Path, src: Source) -> Rig:
     names = list(dict.fromkeys(n for r in read for n in r.deltas))
+    src.charge(len(names) * sum(r.rest.size for r in read) * 8, f"{len(names)} shapes of {len(read)} parts")
     stored = doc.get("extras", {}).get("ctjaxShapeNames") if isinstance(doc.get("extras"), dict) else None
     if isinstance(stored, list) and sorted(map(str, stored)) == sorted(names) and len(set(stored)) == len(stored):
         names = [str(n) for n in stored]  # the order of the rig that ctjax wrote
@@ -897,6 +941,7 @@ def _images(doc: dict, source: Path, path: Path) -> dict[Path, bytes]:
     input's folder is copied to the same URI beside ``path``; one outside it (``../``) or missing
     stays where it is, its URI rewritten to reach it from ``path``'s folder."""
     src, dst = source.resolve().parent, path.resolve().parent
+    reader = Source(source)
     copies: dict[Path, bytes] = {}
     if src == dst:
         return copies
@@ -905,7 +950,7 @@ def _images(doc: dict, source: Path, path: Path) -> dict[Path, bytes]:
             continue
         target = (src / unquote(image["uri"])).resolve()
         if target.is_relative_to(src) and target.is_file():
-            copies[dst / target.relative_to(src)] = read_bytes(target)
+            copies[dst / target.relative_to(src)] = reader.read(target, "image")
             continue
         try:
             image["uri"] = quote(Path(os.path.relpath(target, dst)).as_posix())
@@ -982,8 +1027,11 @@ def gltf_files(rig: Rig, path: Path) -> dict[Path, bytes]:
     if gltf and any(isinstance(b, dict) and _file_uri(b.get("uri")) for b in buffers):
         files[path.with_suffix(".bin")] = bytes(blob)
         bin_uri = quote(path.with_suffix(".bin").name)
-    inputs = _input_files(layout)
+    inputs, folder = _input_files(layout), path.resolve().parent
     for companion in files:
+        if not companion.resolve().is_relative_to(folder):  # e.g. a symlinked folder in the output's folder
+            raise fail(path, f"its {companion.name} would be written outside its folder {folder} (at "
+                             f"{companion.resolve()}); write to another folder")
         if companion.resolve() in inputs:
             raise fail(path, f"its {companion.name} would overwrite a file of the input {layout.source}; "
                              "write to another name or folder")

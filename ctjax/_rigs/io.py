@@ -68,7 +68,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import fail, read_bytes, read_json
+from .._base.files import FileRuleError, npz_arrays
+from .common import fail
 from .gltf import GltfLayout, gltf_files, load_gltf
 from .obj import (
     NEUTRAL,
@@ -80,6 +81,7 @@ from .obj import (
     parse_shape_obj,
     single_obj_bytes,
 )
+from .reading import CAP_HINT, ReadPolicy, Source, policy
 from .rig import Rig, RigError
 
 __all__ = ["FACE_AREAS", "file_vertex_counts", "load_rig", "save_rig"]
@@ -92,25 +94,26 @@ _ICT_NEUTRAL = "generic_neutral_mesh.obj"
 _ICT_CONFIG = "vertex_indices.json"
 
 
-_fail, _read_bytes, _read_json = fail, read_bytes, read_json
+_fail = fail
 
 
 # --------------------------------------------------------------------------------------------
 # ICT-FaceKit FaceXModel
 
 
-def _load_ict_folder(folder: Path, area: tuple[int, int] | None) -> Rig:
+def _load_ict_folder(folder: Path, area: tuple[int, int] | None, src: Source) -> Rig:
     config_path = folder / _ICT_CONFIG
-    config = _read_json(config_path)
+    config = src.json(config_path)
     names = config.get("expressions") if isinstance(config, dict) else None
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise _fail(config_path, 'needs "expressions": a list of expression names')
     for name in names:
         check_file_name(name, config_path)
     neutral = folder / _ICT_NEUTRAL
-    ict = parse_obj(neutral)
+    ict = parse_obj(neutral, src)
     rest, polygons = ict.verts, ict.polygons
-    shapes = np.asarray([parse_shape_obj(folder / f"{n}.obj", rest, polygons, neutral) for n in names])
+    src.charge(len(names) * rest.size * 8, f"{len(names)} shapes of {len(rest)} vertices")
+    shapes = np.asarray([parse_shape_obj(folder / f"{n}.obj", rest, polygons, neutral, src) for n in names])
     shapes = shapes.reshape(len(names), *rest.shape)
     marks = config.get("idx_to_landmark_verts", [])
     if not isinstance(marks, list) or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0
@@ -132,20 +135,18 @@ def _load_ict_folder(folder: Path, area: tuple[int, int] | None) -> Rig:
 # NPZ
 
 
-def _load_npz(path: Path) -> Rig:
-    try:  # our own file handle: np.load leaks its own when the zip is malformed
-        with open(path, "rb") as f:
-            archive = np.load(f, allow_pickle=False)
-            if not isinstance(archive, np.lib.npyio.NpzFile):
-                raise _fail(path, "holds a single .npy array, not an .npz archive")
-            with archive:
-                arrays = {k: archive[k] for k in archive.files}
-    except RigError:
-        raise
-    except FileNotFoundError:
-        raise _fail(path, "no such file") from None
+def _load_npz(path: Path, src: Source | None = None) -> Rig:
+    """An ``.npz`` rig; each member's ``.npy`` header is checked (plain dtype, shape times item size
+    within the member and the cap) before the member is read, and nothing is unpickled."""
+    src = src if src is not None else Source(path)
+    data = src.read_self()
+    try:
+        arrays = npz_arrays(data, limit=src.rules.max_bytes, spent=src.declared)
+    except FileRuleError as e:
+        raise src.fail(f"{e}{f' ({CAP_HINT})' if 'over the cap' in str(e) else ''}") from None
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error) as e:
         raise _fail(path, f"not a readable .npz archive ({type(e).__name__}: {e})") from None
+    src.charge(sum(a.nbytes for a in arrays.values()), "its arrays")
     if "rest" in arrays:
         rest, names_key, shapes = arrays["rest"], "names", arrays.get("shapes")
         marks, mark_names = arrays.get("landmarks"), arrays.get("landmark_names")
@@ -208,9 +209,10 @@ def _npz_bytes(rig: Rig, path: Path) -> bytes:
 # FBX and .blend through Blender (ctjax._rigs.blender, bpy), USD (ctjax._rigs.usd, usd-core): optional extras
 
 
-def _load_blender(path: Path) -> Rig:
+def _load_blender(path: Path, src: Source) -> Rig:
     from .blender import load_blender_rig
 
+    src.check_self()  # a regular file within the cap (Blender reads it)
     return load_blender_rig(path)
 
 
@@ -220,10 +222,10 @@ def _blender_bytes(rig: Rig, path: Path) -> bytes:
     return blender_rig_bytes(rig, path)
 
 
-def _load_usd(path: Path) -> Rig:
+def _load_usd(path: Path, src: Source) -> Rig:
     from .usd import load_usd
 
-    return load_usd(path)
+    return load_usd(path, src)
 
 
 def _usd_bytes(rig: Rig, path: Path) -> bytes:
@@ -242,41 +244,63 @@ def _face_area(face_area: str) -> tuple[int, int] | None:
     return FACE_AREAS[face_area]
 
 
-def load_rig(path: str | os.PathLike, *, face_area: str = "narrow") -> Rig:
+def load_rig(path: str | os.PathLike, *, face_area: str = "narrow", allow_external: bool | None = None,
+             max_file_bytes: int | None = None) -> Rig:
     """Read a rig from disk; the format comes from the path (see the module docstring).
 
     Args:
         path: an OBJ rig folder (``neutral.obj`` + ``<name>.obj``), an ICT-FaceKit ``FaceXModel``
-            folder, or a ``.glb`` / ``.gltf`` / ``.npz`` / ``.obj`` file.
+            folder, or a ``.glb`` / ``.gltf`` / ``.npz`` / ``.obj`` / ``.fbx`` / ``.blend`` /
+            ``.usd`` / ``.usda`` / ``.usdc`` file.
         face_area: for ICT ``FaceXModel`` folders only: ``"narrow"`` (6706 vertices, 6560
             polygons), ``"full"`` (9409, 9230) or ``"all"``.
+        allow_external: also read files the rig file names outside its own folder (glTF buffers
+            and images at absolute paths, ``..`` or symlinks leaving the folder; USD layers; the
+            files of a rig folder). Default (``None``): the enclosing
+            :func:`ctjax._rigs.reading.reading` block's choice, else ``False``: refused.
+        max_file_bytes: the cap on the bytes one file declares (its size, the files it names, the
+            arrays it declares). Default: the enclosing block's, else ``CTJAX_MAX_FILE_BYTES``,
+            else 4 GiB.
 
     Returns:
         The :class:`~ctjax._rigs.rig.Rig`, with ``source`` set to ``path``.
 
     Raises:
-        RigError: a missing path, an unknown extension or folder layout, or malformed content;
-            the message names the file and the problem.
+        RigError: a missing path, an unknown extension or folder layout, malformed content, a
+            file outside the folder, a device or FIFO, a file shorter than it declares, or over the
+            cap; the message names the file and the rule.
     """
     path = Path(path)
     area = _face_area(face_area)
+    rules = policy(allow_external, max_file_bytes)
+    try:
+        return _load(path, area, rules)
+    except RecursionError:  # a reader outside ctjax (usd-core, numpy) nesting with the file
+        raise _fail(path, "nested too deeply to read") from None
+    except MemoryError:
+        raise _fail(path, f"not enough memory to read it ({rules.max_bytes} bytes is the cap on what one file "
+                          f"may declare: {CAP_HINT.replace('raise', 'lower')})") from None
+
+
+def _load(path: Path, area: tuple[int, int] | None, rules: ReadPolicy) -> Rig:
     if path.is_dir():
+        src = Source(path, rules, folder=True)
         if (path / _ICT_NEUTRAL).is_file() and (path / _ICT_CONFIG).is_file():
-            return _load_ict_folder(path, area)
+            return _load_ict_folder(path, area, src)
         if (path / _NEUTRAL).is_file():
-            return load_obj_folder(path)
+            return load_obj_folder(path, src)
         raise _fail(path, f"folder has neither {_NEUTRAL} (an OBJ rig folder) nor {_ICT_NEUTRAL} and "
                           f"{_ICT_CONFIG} (an ICT-FaceKit FaceXModel folder)")
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
         raise _fail(path, "no such file or folder")
-    readers: dict[str, Callable[[Path], Rig]] = {
+    readers: dict[str, Callable[[Path, Source], Rig]] = {
         ".glb": load_gltf, ".gltf": load_gltf, ".npz": _load_npz, ".obj": load_obj_file,
         ".fbx": _load_blender, ".blend": _load_blender, ".usd": _load_usd, ".usda": _load_usd, ".usdc": _load_usd}
     suffix = path.suffix.lower()
     if suffix not in readers:
         raise _fail(path, f"unknown rig file extension {path.suffix!r}; ctjax reads {sorted(readers)} "
                           "files and OBJ / FaceXModel folders")
-    return readers[suffix](path)
+    return readers[suffix](path, Source(path, rules))
 
 
 def file_vertex_counts(rig: Rig) -> tuple[int, ...] | None:

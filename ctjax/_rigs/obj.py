@@ -24,10 +24,9 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
-from .common import fail, read_bytes, read_json
+from .common import fail
+from .reading import Source
 from .rig import DEFAULT_PART, Rig, RigError
 
 __all__ = ["LANDMARKS", "MANIFEST", "NEUTRAL", "ObjLayout", "check_file_name", "load_obj_file", "load_obj_folder",
@@ -123,13 +122,15 @@ class _Scan:
             self.mtllibs.append(line.split("#", 1)[0].strip()[len("mtllib"):].strip())
 
 
-def parse_obj(path: Path) -> ObjFile:
+def parse_obj(path: Path, source: Source | None = None) -> ObjFile:
     """Read an OBJ file (see :class:`ObjFile`); any malformed line is a RigError naming it.
 
     One pass collects the tokens of ``v`` and ``f`` lines; NumPy converts them in bulk, and only
-    when that fails are the tokens re-read one by one to name the offending line.
+    when that fails are the tokens re-read one by one to name the offending line. ``source``: the
+    reading rules (:mod:`ctjax._rigs.reading`) of the file or the rig folder it belongs to.
     """
-    lines = read_bytes(path).decode("utf-8", errors="replace").splitlines()
+    src = source if source is not None else Source(path)
+    lines = src.read_member(path, "OBJ file").decode("utf-8", errors="replace").splitlines()
     scan = _Scan(path, lines)
     if not scan.f_tok:
         raise fail(path, "no faces (f lines)")
@@ -140,14 +141,14 @@ def parse_obj(path: Path) -> ObjFile:
     bad = ~np.isfinite(verts).all(axis=1)
     if bad.any():
         raise fail(path, f"line {scan.v_at[int(np.argmax(bad))] + 1}: non-finite vertex coordinate")
-    polygons = _polygons(scan, len(verts), path)
+    polygons = _polygons(scan, len(verts), path, src)
     kind = "o" if scan.kinds["o"] else "g"
     return ObjFile(verts, polygons, tuple(lines), np.asarray(scan.v_at, dtype=np.int64), tuple(scan.v_suffix),
                    np.asarray(scan.f_group[kind], dtype=np.int64), np.asarray(scan.v_group[kind], dtype=np.int64),
                    tuple(scan.kinds[kind]), tuple(scan.mtllibs))
 
 
-def _polygons(scan: _Scan, n_verts: int, path: Path) -> np.ndarray:
+def _polygons(scan: _Scan, n_verts: int, path: Path, src: Source) -> np.ndarray:
     f_tok, f_line = scan.f_tok, [a + 1 for a in scan.f_at]
     counts = np.fromiter(map(len, f_tok), dtype=np.int64, count=len(f_tok))
     try:
@@ -165,7 +166,9 @@ def _polygons(scan: _Scan, n_verts: int, path: Path) -> np.ndarray:
         k = int(np.argmax(idx >= n_verts))
         raise fail(path, f"line {f_line[face[k]]}: face indexes vertex {idx[k] + 1} but the file has "
                          f"{n_verts} vertices (truncated?)")
-    polygons = np.full((len(f_tok), max(int(counts.max()), 3)), -1, dtype=np.int64)
+    width = max(int(counts.max()), 3)
+    src.charge(len(f_tok) * width * 8, f"{len(f_tok)} faces padded to the longest, {width} vertices")
+    polygons = np.full((len(f_tok), width), -1, dtype=np.int64)
     polygons[face, np.arange(len(flat)) - np.repeat(np.cumsum(counts) - counts, counts)] = idx
     return polygons
 
@@ -191,6 +194,9 @@ def check_file_name(name: str, where: Path | str) -> None:
 
 def parts_of(obj: ObjFile) -> tuple[tuple[str, ...], np.ndarray]:
     """Part names and ``(F,)`` labels per file vertex (see the module doc)."""
+    from scipy.sparse import coo_matrix  # here: a file refused before this point never imports SciPy
+    from scipy.sparse.csgraph import connected_components
+
     if not obj.groups:
         return (DEFAULT_PART,), np.zeros(len(obj.verts), dtype=np.int64)
     names = list(obj.groups)
@@ -215,21 +221,28 @@ def parts_of(obj: ObjFile) -> tuple[tuple[str, ...], np.ndarray]:
     return tuple("+".join(members[m]) for m in order), label_of[merged[vertex_group]]
 
 
-def _materials(obj: ObjFile, path: Path) -> Mapping[str, bytes]:
+def _materials(obj: ObjFile, path: Path, src: Source) -> Mapping[str, bytes]:
+    """The ``.mtl`` files named by ``mtllib`` by a plain file name (no folder: those stay lines,
+    never read, as writing them beside an output could leave its folder) that are files beside the
+    OBJ: inside its folder (a symlink leaving it is refused like any external file) and regular."""
     out = {}
     for name in obj.mtllibs:
         file = path.parent / name
-        if name and Path(name).name == name and file.is_file():
-            out[name] = read_bytes(file)
+        if name and Path(name).name == name and name not in (".", "..") and (file.exists() or file.is_symlink()):
+            src.locate(name, "mtllib", path, quoted=False)
+            if file.is_file():
+                out[name] = src.read(file, "mtllib")
     return types.MappingProxyType(out)
 
 
-def rig_order(obj: ObjFile, path: Path) -> tuple[np.ndarray, tuple[str, ...], np.ndarray, ObjLayout]:
+def rig_order(obj: ObjFile, path: Path, src: Source | None = None) -> tuple[np.ndarray, tuple[str, ...], np.ndarray,
+                                                                             ObjLayout]:
     """The rig's vertex order (file vertex of each rig vertex), parts, labels and layout."""
     parts, labels = parts_of(obj)
     order = np.argsort(labels, kind="stable")
     order.setflags(write=False)
-    layout = ObjLayout(str(path), obj.lines, obj.v_lines, obj.v_suffix, order, parts, _materials(obj, path))
+    src = src if src is not None else Source(path)
+    layout = ObjLayout(str(path), obj.lines, obj.v_lines, obj.v_suffix, order, parts, _materials(obj, path, src))
     return order, parts, labels[order], layout
 
 
@@ -240,9 +253,10 @@ def _renumber(polygons: np.ndarray, order: np.ndarray) -> np.ndarray:
     return rank[polygons]
 
 
-def parse_shape_obj(path: Path, rest: np.ndarray, polygons: np.ndarray, neutral: Path) -> np.ndarray:
+def parse_shape_obj(path: Path, rest: np.ndarray, polygons: np.ndarray, neutral: Path,
+                    source: Source | None = None) -> np.ndarray:
     """The ``(V, 3)`` vertices (file order) of a shape OBJ that must match ``neutral``'s vertex count and faces."""
-    shape = parse_obj(path)
+    shape = parse_obj(path, source)
     verts, faces = shape.verts, shape.polygons
     if verts.shape != rest.shape:
         raise fail(path, f"has {len(verts)} vertices but {neutral.name} has {len(rest)}")
@@ -256,31 +270,35 @@ def parse_shape_obj(path: Path, rest: np.ndarray, polygons: np.ndarray, neutral:
     return verts
 
 
-def load_obj_file(path: Path) -> Rig:
+def load_obj_file(path: Path, source: Source | None = None) -> Rig:
     """A single ``.obj``: a rest mesh without shapes, one part per group."""
-    obj = parse_obj(path)
-    order, parts, labels, layout = rig_order(obj, path)
+    src = source if source is not None else Source(path)
+    obj = parse_obj(path, src)
+    order, parts, labels, layout = rig_order(obj, path, src)
     return Rig(obj.verts[order], _renumber(obj.polygons, order), source=str(path), parts=parts,
                vertex_part=labels, layout=layout)
 
 
-def load_obj_folder(folder: Path) -> Rig:
-    """An OBJ rig folder: ``neutral.obj``, one OBJ per shape, ``shapes.txt``, ``landmarks.json``."""
+def load_obj_folder(folder: Path, source: Source | None = None) -> Rig:
+    """An OBJ rig folder: ``neutral.obj``, one OBJ per shape, ``shapes.txt``, ``landmarks.json``
+    (every file inside the folder, unless ``source`` allows external files)."""
+    src = source if source is not None else Source(folder, folder=True)
     neutral = folder / NEUTRAL
-    obj = parse_obj(neutral)
+    obj = parse_obj(neutral, src)
     manifest = folder / MANIFEST
     if manifest.exists():
-        lines = read_bytes(manifest).decode("utf-8", errors="replace").splitlines()
+        lines = src.read_member(manifest, MANIFEST).decode("utf-8", errors="replace").splitlines()
         names = [s.strip() for s in lines if s.strip() and not s.strip().startswith("#")]
         for name in names:
             check_file_name(name, manifest)
     else:
         names = sorted(p.stem for p in folder.glob("*.obj") if p.name != NEUTRAL and p.is_file())
-    shapes = np.asarray([parse_shape_obj(folder / f"{n}.obj", obj.verts, obj.polygons, neutral) for n in names])
-    order, parts, labels, layout = rig_order(obj, neutral)
+    src.charge(len(names) * obj.verts.size * 8, f"{len(names)} shapes of {len(obj.verts)} vertices")
+    shapes = np.asarray([parse_shape_obj(folder / f"{n}.obj", obj.verts, obj.polygons, neutral, src) for n in names])
+    order, parts, labels, layout = rig_order(obj, neutral, src)
     landmarks = None
     if (folder / LANDMARKS).exists():
-        landmarks = read_json(folder / LANDMARKS)
+        landmarks = src.json(folder / LANDMARKS)
         if not isinstance(landmarks, dict):
             raise fail(folder / LANDMARKS, "must be a JSON object {name: vertex id}")
         rank = np.argsort(order)

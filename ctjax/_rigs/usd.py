@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from .reading import EXTERNAL_HINT, Source
 from .rig import Rig, RigError
 
 __all__ = ["UsdLayout", "load_usd", "usd_bytes"]
@@ -67,16 +68,89 @@ def _fail(path: Path | str, problem: str) -> RigError:
     return RigError(f"{path}: {problem}")
 
 
-def _open(pxr: dict, path: Path) -> Any:
-    if not path.is_file():
-        raise _fail(path, "no such file")
+def _layer(pxr: dict, name: str, path: Path) -> Any:
+    """The Sdf layer at ``name`` (already checked), opened by usd-core; a RigError naming ``path`` if it cannot."""
     try:
-        stage = pxr["Usd"].Stage.Open(str(path))
+        layer = pxr["Sdf"].Layer.FindOrOpen(name)
+    except Exception as e:  # Tf.ErrorException, multi-line
+        first = next((s.strip() for s in str(e).splitlines() if s.strip()), type(e).__name__)
+        raise _fail(path, f"{name!r:.80} is not a USD layer usd-core can open ({first[:200]})") from None
+    if layer is None:
+        raise _fail(path, f"{name!r:.80} is not a USD layer usd-core can open")
+    return layer
+
+
+def _asset_file(src: Source, asset: str, resolved: str, what: str) -> Path | None:
+    """The file an asset path names, checked by the rules of ``src`` (inside the folder unless
+    external files are allowed, a regular file, counted against the cap); None for a layer usd-core
+    makes in memory (``anon:``)."""
+    if asset.startswith("anon:"):
+        return None
+    if os.path.isabs(asset) and not src.rules.allow_external:
+        raise src.fail(f"{what} @{asset}@ is an absolute path, outside the folder of {src.path.name}; ctjax reads "
+                       f"only files inside it ({EXTERNAL_HINT})")
+    outer = resolved.split("[", 1)[0]  # a file inside a .usdz package: the package
+    if not outer or not os.path.isabs(outer) or not os.path.lexists(outer):
+        raise src.fail(f"{what} @{asset}@ names no file beside it (ctjax reads only files inside the folder of "
+                       f"{src.path.name}, and none from search paths)")
+    file = src.check_inside(Path(outer), f"{what} @{asset}@")
+    src.charge(src.size(file, f"{what} @{asset}@"), f"{what} @{asset}@")
+    return file
+
+
+def _check_layers(pxr: dict, path: Path, src: Source) -> list[Any]:
+    """Every layer the stage at ``path`` composes (sublayers, references and payloads, in every
+    variant, however deep), checked with :func:`_asset_file` before usd-core opens it; the layers,
+    which the caller keeps while it opens the stage (usd-core then reuses them)."""
+    src.check_self()
+    root = _layer(pxr, str(path), path)
+    layers, seen, todo = [root], {root.identifier}, [root]
+    while todo:
+        layer = todo.pop()
+        subs = set(layer.subLayerPaths)
+        for asset in layer.GetCompositionAssetDependencies():
+            if not asset:
+                continue
+            what = f"{'sublayer' if asset in subs else 'reference or payload'} of {Path(layer.realPath).name}"
+            resolved = layer.ComputeAbsolutePath(asset)
+            if resolved in seen:
+                continue
+            if _asset_file(src, asset, resolved, what) is None:
+                continue
+            seen.add(resolved)
+            child = _layer(pxr, resolved, path)
+            layers.append(child)
+            todo.append(child)
+    return layers
+
+
+def _check_clips(pxr: dict, stage: Any, src: Source) -> None:
+    """Value clips (layers usd-core opens when values are read): checked like composed layers."""
+    for prim in stage.Traverse(pxr["Usd"].TraverseInstanceProxies()):
+        if not prim.HasAuthoredMetadata("clips"):
+            continue
+        api = pxr["Usd"].ClipsAPI(prim)
+        for name in api.GetClips():
+            assets = list(api.ComputeClipAssetPaths(name))
+            manifest = api.GetClipManifestAssetPath(name)
+            for asset in assets + ([manifest] if manifest and manifest.path else []):
+                _asset_file(src, asset.path, asset.resolvedPath, f"value clip of {prim.GetPath()}")
+
+
+def _open(pxr: dict, path: Path, src: Source | None = None) -> Any:
+    """The composed stage, every layer and value clip it names checked first (:func:`_check_layers`)."""
+    if not path.exists():
+        raise _fail(path, "no such file")
+    src = src if src is not None else Source(path)
+    layers = _check_layers(pxr, path, src)
+    try:
+        stage = pxr["Usd"].Stage.Open(layers[0])
     except Exception as e:  # pxr raises Tf.ErrorException with a multi-line message for unreadable files
         first = next((s.strip() for s in str(e).splitlines() if s.strip()), type(e).__name__)
         raise _fail(path, f"not a USD file usd-core can open ({first[:200]})") from None
     if stage is None:
         raise _fail(path, "not a USD file usd-core can open")
+    _check_clips(pxr, stage, src)
     return stage
 
 
@@ -115,7 +189,8 @@ def _faces(mesh: Any, n: int, what: str, path: Path) -> list[np.ndarray]:
     return [f[::-1] if left else f for f in faces]
 
 
-def _blend_shapes(pxr: dict, stage: Any, prim: Any, n: int, what: str, path: Path) -> dict[str, np.ndarray]:
+def _blend_shapes(pxr: dict, stage: Any, prim: Any, n: int, what: str, path: Path,
+                  src: Source) -> dict[str, np.ndarray]:
     """The mesh's blend shapes: name → ``(n, 3)`` float64 offsets in its own frame."""
     binding = pxr["UsdSkel"].BindingAPI(prim)
     names = _value(binding.GetBlendShapesAttr())
@@ -132,6 +207,7 @@ def _blend_shapes(pxr: dict, stage: Any, prim: Any, n: int, what: str, path: Pat
             raise _fail(path, f"{where} is not a BlendShape prim")
         offsets = _array(_value(shape.GetOffsetsAttr()), f"{where} offsets", path, 3, np.float64)
         indices = _value(shape.GetPointIndicesAttr())
+        src.charge(n * 24, f"{where}: offsets of {n} points")
         delta = np.zeros((n, 3))
         if indices is None:
             if len(offsets) != n:
@@ -156,8 +232,13 @@ def _world(pxr: dict, prim: Any) -> np.ndarray:
     return np.array(m, dtype=np.float64)
 
 
-def load_usd(path: str | os.PathLike) -> Rig:
+def load_usd(path: str | os.PathLike, source: Source | None = None) -> Rig:
     """Read a UsdSkel blend-shape rig (see the module docstring): one part per ``Mesh`` prim.
+
+    ``source``: the reading rules (:mod:`ctjax._rigs.reading`; default: those in force). Every
+    layer the stage composes (sublayers, references, payloads, value clips) must be a regular file
+    inside the folder of ``path`` (of the file given, for layers nested in subfolders) and is
+    checked before usd-core opens it; search-path assets are not looked up.
 
     Returns:
         A :class:`~ctjax._rigs.rig.Rig` with world-space ``rest`` ``(V, 3)`` and ``shapes``
@@ -168,8 +249,9 @@ def load_usd(path: str | os.PathLike) -> Rig:
             offsets, indices out of range, mismatched counts, non-finite values; naming the file.
     """
     path = Path(path)
+    src = source if source is not None else Source(path)
     pxr = _pxr(path)
-    stage = _open(pxr, path)
+    stage = _open(pxr, path, src)
     Usd = pxr["Usd"]
     meshes = [p for p in stage.Traverse(Usd.TraverseInstanceProxies()) if p.IsA(pxr["UsdGeom"].Mesh)]
     shared = next((p for p in meshes if p.IsInstanceProxy()), None)
@@ -185,11 +267,14 @@ def load_usd(path: str | os.PathLike) -> Rig:
         points = _array(_value(mesh.GetPointsAttr()), f"{what} points", path, 3, np.float64)
         m = _world(pxr, prim)
         rests.append(points @ m[:3, :3] + m[3, :3])
-        shapes.append({k: d @ m[:3, :3] for k, d in _blend_shapes(pxr, stage, prim, len(points), what, path).items()})
+        src.charge(points.nbytes, f"{what}: {len(points)} points")
+        shapes.append({k: d @ m[:3, :3]
+                       for k, d in _blend_shapes(pxr, stage, prim, len(points), what, path, src).items()})
         polygons += [f + offset for f in _faces(mesh, len(points), what, path)]
         offset += len(points)
         parts.append(str(prim.GetPath()) if prim.GetName() in parts else prim.GetName())
     names = list(dict.fromkeys(k for s in sorted(shapes, key=len, reverse=True) for k in s))
+    src.charge(2 * len(names) * sum(r.size for r in rests) * 8, f"{len(names)} shapes of {len(meshes)} meshes")
     rest = np.concatenate(rests)
     deltas = [np.concatenate([s.get(k, np.zeros_like(r)) for s, r in zip(shapes, rests)]) for k in names]
     layout = UsdLayout(str(path), tuple(str(p.GetPath()) for p in meshes), tuple(len(r) for r in rests))
