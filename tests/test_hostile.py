@@ -32,6 +32,7 @@ from ctjax._base.files import (
     DEFAULT_MAX_FILE_BYTES,
     MAX_FILE_BYTES_ENV,
     FileRuleError,
+    npy_array,
     npz_arrays,
     parse_size,
     read_regular,
@@ -454,7 +455,8 @@ def test_npz_headers_are_checked_before_any_member_is_read(tmp_path):
     np.savez(buf, **ok)
     arrays = npz_arrays(buf.getvalue(), limit=1 << 20)
     assert sorted(arrays) == ["a", "b"] and all(np.array_equal(arrays[k], ok[k]) for k in ok)
-    with pytest.raises(FileRuleError, match=r"its arrays take the bytes it declares to \d+ or more, over the cap of 40 b"):
+    with pytest.raises(FileRuleError, match=r"its arrays take the bytes it declares to \d+ or more, over the cap "
+                                            r"of 40 bytes"):
         npz_arrays(buf.getvalue(), limit=40)  # a holds 48 bytes
     with pytest.raises(FileRuleError, match=r"member 'rest\.npy' declares \(1073741824, 1\) float64 \(8589934592 "
                                             r"bytes\) but holds 1024"):
@@ -470,6 +472,20 @@ def test_npz_headers_are_checked_before_any_member_is_read(tmp_path):
         npz_arrays(obj.getvalue(), limit=1 << 20)
     with pytest.raises(FileRuleError, match="holds a single .npy array"):
         npz_arrays(_npy(np.zeros(3)), limit=1 << 20)
+
+
+def test_npy_header_checked_before_the_array_is_read(tmp_path):
+    """A single ``.npy`` (``ctjax transfer --regions``) is read the same way."""
+    np.save(tmp_path / "ok.npy", np.arange(5))
+    assert np.array_equal(npy_array(tmp_path / "ok.npy", limit=1 << 20), np.arange(5))
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<i8", "fortran_order": False, "shape": (1 << 40,)})
+    (tmp_path / "big.npy").write_bytes(header.getvalue() + b"\0" * 64)
+    with pytest.raises(FileRuleError, match=r"the array declares \(1099511627776,\) int64 \(8796093022208 bytes\) "
+                                            r"but holds 64"):
+        npy_array(tmp_path / "big.npy", limit=1 << 20)
+    with pytest.raises(FileRuleError, match="over the cap of 10 bytes"):
+        npy_array(tmp_path / "ok.npy", limit=10)
 
 
 @linux_only

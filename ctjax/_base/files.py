@@ -1,6 +1,6 @@
 """Files in and out: bounded reads of regular files, checked ``.npy`` headers, atomic writes.
 
-Reading (:func:`read_regular`, :func:`npz_arrays`)
+Reading (:func:`read_regular`, :func:`npz_arrays`, :func:`npy_array`)
     Only a regular file is read (never a device, FIFO or socket: checked with ``os.stat`` before it
     is opened, opened with ``O_NONBLOCK`` so that a FIFO swapped in meanwhile cannot block, and
     checked again with ``os.fstat`` after), and never more than a given number of bytes: a file
@@ -27,7 +27,7 @@ from typing import Any, BinaryIO
 from .errors import InputError
 
 __all__ = ["DEFAULT_MAX_FILE_BYTES", "MAX_FILE_BYTES_ENV", "FileRuleError", "file_mode", "max_file_bytes",
-           "npz_arrays", "parse_size", "read_regular", "regular_size", "write_atomic"]
+           "npy_array", "npz_arrays", "parse_size", "read_regular", "regular_size", "write_atomic"]
 
 #: The default cap on the bytes one file may declare (its own size, the files it names, the arrays
 #: its headers declare): 4 GiB.
@@ -138,7 +138,6 @@ def npz_arrays(data: bytes, *, limit: int, spent: int = 0) -> dict[str, Any]:
     archive's own size). A :class:`FileRuleError` otherwise; malformed
     archives raise what :mod:`zipfile` and :mod:`numpy` raise (ValueError, OSError, zipfile.BadZipFile...)."""
     import io
-    import math
     import zipfile
 
     from numpy.lib import format as npy
@@ -150,27 +149,47 @@ def npz_arrays(data: bytes, *, limit: int, spent: int = 0) -> dict[str, Any]:
     arrays, declared = {}, spent
     with zipfile.ZipFile(io.BytesIO(data)) as archive:
         for info in archive.infolist():
-            name = info.filename.removesuffix(".npy")
             with archive.open(info) as f:
-                version = npy.read_magic(f)
-                if version not in ((1, 0), (2, 0)):
-                    raise FileRuleError(f"member {info.filename!r} is .npy format {version}; ctjax reads 1.0 and 2.0")
-                read_header = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
-                shape, _, dtype = read_header(f)
-                header = f.tell()
-            if dtype.hasobject:
-                raise FileRuleError(f"member {info.filename!r} holds Python objects; ctjax does not unpickle")
-            nbytes = math.prod(shape) * dtype.itemsize
-            if nbytes > info.file_size - header:
-                raise FileRuleError(f"member {info.filename!r} declares {shape} {dtype} ({nbytes} bytes) but holds "
-                                    f"{max(info.file_size - header, 0)}")
+                nbytes = _npy_header(f, f"member {info.filename!r}", info.file_size)
             declared += nbytes
             if declared > limit:
                 raise FileRuleError(f"its arrays take the bytes it declares to {declared} or more, over the cap "
                                     f"of {limit} bytes")
             with archive.open(info) as f:
-                arrays[name] = npy.read_array(f, allow_pickle=False)
+                arrays[info.filename.removesuffix(".npy")] = npy.read_array(f, allow_pickle=False)
     return arrays
+
+
+def _npy_header(f: BinaryIO, what: str, holds: int) -> int:
+    """The bytes the ``.npy`` header at ``f`` declares (shape times item size), checked: format
+    1.0 or 2.0, no Python objects, and no more than the ``holds`` bytes of the file or member."""
+    import math
+
+    from numpy.lib import format as npy
+
+    version = npy.read_magic(f)
+    if version not in ((1, 0), (2, 0)):
+        raise FileRuleError(f"{what} is .npy format {version}; ctjax reads 1.0 and 2.0")
+    read_header = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
+    shape, _, dtype = read_header(f)
+    if dtype.hasobject:
+        raise FileRuleError(f"{what} holds Python objects; ctjax does not unpickle")
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > holds - f.tell():
+        raise FileRuleError(f"{what} declares {shape} {dtype} ({nbytes} bytes) but holds {max(holds - f.tell(), 0)}")
+    return nbytes
+
+
+def npy_array(path: str | os.PathLike, *, limit: int) -> Any:
+    """The array of the ``.npy`` file ``path`` (a regular file of at most ``limit`` bytes), read
+    only after its header was checked as an ``.npz`` member's is (:func:`npz_arrays`)."""
+    import io
+
+    from numpy.lib import format as npy
+
+    data = read_regular(path, limit=limit)
+    _npy_header(io.BytesIO(data), "the array", len(data))
+    return npy.read_array(io.BytesIO(data), allow_pickle=False)
 
 
 def file_mode() -> int:

@@ -111,10 +111,14 @@ def _regions_argument(text: str) -> Any:
     p = Path(text)
     if p.suffix.lower() != ".npy":
         raise CLIError(p, "--regions expects 'auto', 'single' or a .npy file of one region id per triangle")
-    try:
-        reg = np.load(p, allow_pickle=False)
+    from .._base.files import FileRuleError, max_file_bytes, npy_array
+
+    try:  # a regular file, its header checked before the array is read (docs/files-from-others.md)
+        reg = npy_array(p, limit=max_file_bytes())
     except FileNotFoundError:
         raise CLIError(p, "no such file") from None
+    except FileRuleError as e:
+        raise CLIError(p, str(e)) from None
     except (OSError, ValueError) as e:
         raise CLIError(p, f"cannot read as a .npy array ({e})") from None
     if reg.ndim != 1 or reg.dtype.kind not in "iu":
