@@ -112,22 +112,16 @@ def read_regular(path: str | os.PathLike, length: int | None = None, *, limit: i
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             raise FileRuleError(f"is {_kind(st.st_mode)}; ctjax reads only regular files")
-        out = bytearray(want)
-        view, got = memoryview(out), 0
-        while got < want:
-            n = os.readv(fd, [view[got:]]) if hasattr(os, "readv") else _read_into(fd, view[got:])
-            if n == 0:
+        chunks, got = [], 0
+        while got < want:  # one read for a file under 1 GiB: its bytes are never copied
+            chunk = os.read(fd, min(want - got, 1 << 30))
+            if not chunk:
                 raise FileRuleError(f"ended after {got} bytes, shorter than the {want} declared (truncated?)")
-            got += n
-        return bytes(out)
+            chunks.append(chunk)
+            got += len(chunk)
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)  # b"" for none
     finally:
         os.close(fd)
-
-
-def _read_into(fd: int, view: memoryview) -> int:
-    data = os.read(fd, len(view))
-    view[:len(data)] = data
-    return len(data)
 
 
 def npz_arrays(data: bytes, *, limit: int, spent: int = 0) -> dict[str, Any]:

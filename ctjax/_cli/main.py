@@ -18,6 +18,11 @@ Every command reads and writes any rig format of :mod:`ctjax._rigs.io` (``.glb``
 single ``.obj`` neutrals, ICT FaceXModel folders), picked by extension or folder content. The output
 option is ``-o/--out`` on every command; output files get the usual mode (``0666 & ~umask``).
 
+Inputs from others (``docs/files-from-others.md``): a file an input names outside its own folder
+is refused unless ``--allow-external-files``; an input declaring more than ``--max-file-bytes``
+(default ``$CTJAX_MAX_FILE_BYTES``, else 4 GiB) is refused; both options go before or after the
+sub-command and hold for every input of the run (:func:`ctjax._rigs.reading.reading`).
+
 Layout: :mod:`~ctjax._cli.parser` builds the parser (no NumPy, no JAX: ``--help`` and usage errors
 answer at once); each sub-command's ``run(args)`` lives in its own module (``dt``, ``transfer``,
 ``segment``, ``evaluate``, ``demo``), imported only when that command runs.

@@ -141,7 +141,7 @@ def _buffers(doc: dict, src: Source, blob: bytes | None) -> list[bytes]:
             where = ""
         if len(data) < length:
             raise fail(path, f"buffer {i}: byteLength {length} but {where} holds {len(data)} bytes (truncated?)")
-        out.append(bytes(data[:length]))
+        out.append(data if len(data) == length else data[:length])
     return out
 
 

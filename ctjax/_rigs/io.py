@@ -48,6 +48,12 @@ ICT-FaceKit ``FaceXModel`` folder (read only)
     to a face area: ``"narrow"`` (vertices [0:6705], polygons [0:6559]), ``"full"`` ([0:9408],
     [0:9229]) or ``"all"`` (the whole model, no crop). ``face_area`` applies to this format only.
 
+Reading files from others (:mod:`ctjax._rigs.reading`, ``docs/files-from-others.md``): a file that
+an input names (a glTF buffer or image, an ``.mtl``, a USD layer, the files of a rig folder) must
+be inside the input's folder unless ``allow_external=True``; only regular files are read, each
+to its declared length; and what one file declares (its size, the files it names, the arrays it
+declares) is capped, 4 GiB by default (``max_file_bytes``, ``CTJAX_MAX_FILE_BYTES``).
+
 Writing is atomic: the output is written to a hidden temporary sibling and renamed into place
 (for a folder that replaces another, the old one is moved aside first and deleted after). An
 existing output is replaced only with ``force=True``, and a folder only if it is an OBJ rig folder

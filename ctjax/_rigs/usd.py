@@ -25,6 +25,14 @@ Writing a rig from another format
     are the part and shape names made valid identifiers; the shape names themselves are kept in
     ``skel:blendShapes``.
 
+Files from others
+    Before usd-core composes the stage, every layer it would open (sublayers, references and
+    payloads, in every variant, however deep) is checked, and value clips before any value is read:
+    a regular file inside the folder of the file given (unless external files are allowed), no
+    search-path lookups, its size counted against the cap (:mod:`ctjax._rigs.reading`). A
+    ``.usdc`` crate can hold compressed arrays that usd-core expands before ctjax sees them; ctjax
+    counts the points and offsets it builds from them.
+
 Offsets and points are float32 in USD, so a round trip is exact to float32 rounding. Every problem
 with a file raises :class:`~ctjax._rigs.rig.RigError` naming the file.
 """
