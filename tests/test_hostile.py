@@ -202,6 +202,12 @@ def case_fifo_rig_file(tmp):
     return tmp / "rig.glb", r"is a FIFO \(named pipe\); ctjax reads only regular files"
 
 
+def case_fbx_symlink_to_dev_zero(tmp):
+    """Refused before Blender is started: Blender would read it without end."""
+    (tmp / "rig.fbx").symlink_to("/dev/zero")
+    return tmp / "rig.fbx", r"is a character device; ctjax reads only regular files"
+
+
 def case_symlink_leaving_the_folder(tmp):
     path = gltf(tmp / "a", "link.bin")
     (tmp / "a" / "link.bin").symlink_to(outside_bin(tmp))
@@ -346,6 +352,8 @@ def run_cli(*args: str, env: dict | None = None, timeout: float = 60) -> tuple[s
 @linux_only
 @pytest.mark.parametrize("case", CASES, ids=[c.__name__[5:] for c in CASES])
 def test_hostile_file_exits_2_with_one_line_naming_file_and_rule(tmp_path, case):
+    if "usda" in case.__name__ and not _has_pxr():
+        pytest.skip("usd-core is not installed")
     path, rule = case(tmp_path)
     done, seconds = run_cli("info", str(path))
     lines = done.stderr.splitlines()
@@ -555,6 +563,30 @@ def test_load_rig_keywords(tmp_path):
     with pytest.raises(RigError, match="over the cap"):
         load_rig(path, allow_external=True, max_file_bytes=size + 84)
     assert load_rig(path, allow_external=True, max_file_bytes=size + 84 + 4096).n_vertices == 3
+
+
+@linux_only
+def test_allowing_external_files_keeps_the_other_rules(tmp_path):
+    """With external files allowed, devices and FIFOs are still refused, and nothing blocks."""
+    os.mkfifo(tmp_path / "pipe")
+    start = time.perf_counter()
+    for target in ("/dev/zero", str(tmp_path / "pipe")):
+        with pytest.raises(RigError, match=r"buffer 0 '.*' is a (character device|FIFO).*; ctjax reads only regular"):
+            load_rig(gltf(tmp_path / "g", target), allow_external=True)
+    if _has_pxr():
+        (tmp_path / "u").mkdir()
+        (tmp_path / "u" / "rig.usda").write_text(USDA_MESH.format(ref="/dev/zero"))
+        with pytest.raises(RigError, match=r"@/dev/zero@ '/dev/zero' is a character device; ctjax reads only regular"):
+            load_rig(tmp_path / "u" / "rig.usda", allow_external=True)
+    assert time.perf_counter() - start < 5
+
+
+def _has_pxr() -> bool:
+    try:
+        import pxr  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 @linux_only
