@@ -76,15 +76,24 @@ def _fail(path: Path | str, problem: str) -> RigError:
     return RigError(f"{path}: {problem}")
 
 
+def _tf_message(e: Exception) -> str:
+    """usd-core's own words in a Tf error (``Error in 'fn' at line N in file F : 'message'``), one line."""
+    text = " ".join(s.strip() for s in str(e).splitlines() if s.strip()) or type(e).__name__
+    _, _, said = text.partition(" : '")
+    return (said.rstrip("'") if said else text)[:200]
+
+
 def _layer(pxr: dict, name: str, path: Path) -> Any:
     """The Sdf layer at ``name`` (already checked), opened by usd-core; a RigError naming ``path`` if it cannot."""
     try:
         layer = pxr["Sdf"].Layer.FindOrOpen(name)
     except Exception as e:  # Tf.ErrorException, multi-line
-        first = next((s.strip() for s in str(e).splitlines() if s.strip()), type(e).__name__)
-        raise _fail(path, f"{name!r:.80} is not a USD layer usd-core can open ({first[:200]})") from None
+        layer, said = None, f" ({_tf_message(e)})"
+    else:
+        said = ""
     if layer is None:
-        raise _fail(path, f"{name!r:.80} is not a USD layer usd-core can open")
+        which = "not a USD file" if name == str(path) else f"{name!r:.200} is not a USD layer"
+        raise _fail(path, f"{which} usd-core can open{said}")
     return layer
 
 
@@ -154,8 +163,7 @@ def _open(pxr: dict, path: Path, src: Source | None = None) -> Any:
     try:
         stage = pxr["Usd"].Stage.Open(layers[0])
     except Exception as e:  # pxr raises Tf.ErrorException with a multi-line message for unreadable files
-        first = next((s.strip() for s in str(e).splitlines() if s.strip()), type(e).__name__)
-        raise _fail(path, f"not a USD file usd-core can open ({first[:200]})") from None
+        raise _fail(path, f"not a USD file usd-core can open ({_tf_message(e)})") from None
     if stage is None:
         raise _fail(path, "not a USD file usd-core can open")
     _check_clips(pxr, stage, src)
