@@ -670,6 +670,18 @@ def test_obj_folder_names_from_the_input_stay_file_names(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["evil.mtl", "in", "o2"]
 
 
+def test_obj_text_counts_for_what_parsing_holds(tmp_path):
+    """Parsing an OBJ holds Python tokens, about 21 times its text (measured): the cap counts 24
+    times the text while it is parsed, so that a file under the cap cannot take 20 times the cap."""
+    text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+    (tmp_path / "m.obj").write_text(text)
+    n = len(text)
+    assert load_rig(tmp_path / "m.obj", max_file_bytes=25 * n + 1000).n_vertices == 3
+    with pytest.raises(RigError, match=rf"parsing its {n} bytes of text would take about {25 * n} bytes .* over the "
+                                       rf"cap of {25 * n - 1} bytes"):
+        load_rig(tmp_path / "m.obj", max_file_bytes=25 * n - 1)
+
+
 @linux_only
 def test_obj_mtllib_symlink_leaving_the_folder_refused(tmp_path):
     (tmp_path / "in").mkdir()

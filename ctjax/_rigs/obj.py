@@ -35,6 +35,7 @@ __all__ = ["LANDMARKS", "MANIFEST", "NEUTRAL", "ObjLayout", "check_file_name", "
 MANIFEST = "shapes.txt"
 LANDMARKS = "landmarks.json"
 NEUTRAL = "neutral.obj"
+_PARSE_COST = 24  # bytes held per byte of OBJ text while it is parsed (measured: 21, a 15 MB file peaks at 325 MB)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -130,7 +131,10 @@ def parse_obj(path: Path, source: Source | None = None) -> ObjFile:
     reading rules (:mod:`ctjax._rigs.reading`) of the file or the rig folder it belongs to.
     """
     src = source if source is not None else Source(path)
-    lines = src.read_member(path, "OBJ file").decode("utf-8", errors="replace").splitlines()
+    data = src.read_member(path, "OBJ file")
+    src.check_transient(_PARSE_COST * len(data), f"parsing its {len(data)} bytes of text")
+    lines = data.decode("utf-8", errors="replace").splitlines()
+    del data
     scan = _Scan(path, lines)
     if not scan.f_tok:
         raise fail(path, "no faces (f lines)")

@@ -123,6 +123,13 @@ class Source:
             raise self.fail(f"{what} takes the bytes it declares to {self.declared}, over the cap of "
                             f"{self.rules.max_bytes} bytes for one file ({CAP_HINT})")
 
+    def check_transient(self, nbytes: int, what: str) -> None:
+        """Refuse if ``nbytes`` held for a moment (e.g. the tokens of a text file while it is parsed)
+        would pass the cap on top of what is declared; not counted afterwards."""
+        if self.declared + nbytes > self.rules.max_bytes:
+            raise self.fail(f"{what} would take about {self.declared + nbytes} bytes with what it declares, over "
+                            f"the cap of {self.rules.max_bytes} bytes for one file ({CAP_HINT})")
+
     def locate(self, uri: str, what: str, named_by: Path | None = None, *, quoted: bool = True) -> Path:
         """The file a relative reference ``uri`` in ``named_by`` (default: this file) names, checked
         to be inside the folder (unless external files are allowed); ``quoted``: %-escapes decoded
