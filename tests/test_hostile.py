@@ -17,7 +17,6 @@ import io
 import json
 import os
 import re
-import resource
 import struct
 import subprocess
 import sys
@@ -335,17 +334,26 @@ def case_usda_sublayer_symlink_to_dev_zero(tmp):
 CASES = [v for k, v in sorted(globals().items()) if k.startswith("case_")]
 
 
-def limited() -> None:
-    resource.setrlimit(resource.RLIMIT_AS, (LIMIT_AS, LIMIT_AS))
+def limited(code: str) -> list[str]:
+    """``python -c`` that limits its own address space, then runs ``code``.
+
+    Not ``preexec_fn``: that forks through Python's fork hooks, which JAX, once started in this
+    process, warns about."""
+    return [sys.executable, "-c", f"import resource; resource.setrlimit(resource.RLIMIT_AS, ({LIMIT_AS}, {LIMIT_AS}))"
+                                  f"\n{code}"]
 
 
-def run_cli(*args: str, env: dict | None = None, timeout: float = 60) -> tuple[subprocess.CompletedProcess, float]:
+#: ``python -m ctjax ARGS``, under the limit.
+CTJAX = "import runpy, sys; sys.argv[0] = 'ctjax'; runpy.run_module('ctjax', run_name='__main__', alter_sys=True)"
+
+
+def run_cli(*args: str, timeout: float = 60) -> tuple[subprocess.CompletedProcess, float]:
     """``python -m ctjax ARGS`` from this checkout, under the address-space limit; (result, seconds)."""
-    full = {**os.environ, "PYTHONPATH": str(REPO), **(env or {})}
-    full.pop(MAX_FILE_BYTES_ENV, None) if env is None or MAX_FILE_BYTES_ENV not in env else None
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop(MAX_FILE_BYTES_ENV, None)
     start = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "ctjax", *args], capture_output=True, text=True, env=full,
-                          timeout=timeout, preexec_fn=limited, stdin=subprocess.DEVNULL)
+    done = subprocess.run([*limited(CTJAX), *args], capture_output=True, text=True, env=env, timeout=timeout,
+                          stdin=subprocess.DEVNULL)
     return done, time.perf_counter() - start
 
 
@@ -370,8 +378,7 @@ def test_hostile_file_exits_2_with_one_line_naming_file_and_rule(tmp_path, case)
 def test_jax_starts_and_compiles_under_the_address_space_limit():
     """The limit the corpus runs under leaves room for JAX itself (1 GiB does not)."""
     code = "import jax, jax.numpy as jnp; print(float(jax.jit(lambda x: (x @ x.T).sum())(jnp.ones((64, 64)))))"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                          preexec_fn=limited)
+    done = subprocess.run(limited(code), capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and float(done.stdout) == 64.0 ** 3, done.stderr[-1000:]
 
 

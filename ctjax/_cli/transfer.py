@@ -111,10 +111,11 @@ def _regions_argument(text: str) -> Any:
     p = Path(text)
     if p.suffix.lower() != ".npy":
         raise CLIError(p, "--regions expects 'auto', 'single' or a .npy file of one region id per triangle")
-    from .._base.files import FileRuleError, max_file_bytes, npy_array
+    from .._base.files import FileRuleError, npy_array
+    from .._rigs.reading import policy
 
     try:  # a regular file, its header checked before the array is read (docs/files-from-others.md)
-        reg = npy_array(p, limit=max_file_bytes())
+        reg = npy_array(p, limit=policy().max_bytes)
     except FileNotFoundError:
         raise CLIError(p, "no such file") from None
     except FileRuleError as e:
