@@ -82,6 +82,10 @@ def _kind(mode: int) -> str:
 def regular_size(path: str | os.PathLike) -> int:
     """The size of ``path`` (symlinks followed) if it is a regular file; else a :class:`FileRuleError`
     saying what it is (FileNotFoundError if there is nothing there)."""
+    return _regular_stat(path).st_size
+
+
+def _regular_stat(path: str | os.PathLike) -> os.stat_result:
     try:
         st = os.stat(path)
     except FileNotFoundError:
@@ -90,7 +94,7 @@ def regular_size(path: str | os.PathLike) -> int:
         raise FileRuleError("a path with a NUL byte") from None
     if not stat.S_ISREG(st.st_mode):
         raise FileRuleError(f"is {_kind(st.st_mode)}; ctjax reads only regular files")
-    return st.st_size
+    return st
 
 
 def read_regular(path: str | os.PathLike, length: int | None = None, *, limit: int | None = None) -> bytes:
@@ -101,7 +105,8 @@ def read_regular(path: str | os.PathLike, length: int | None = None, *, limit: i
     open never blocks, and checked again on the open file), a file shorter than ``length``, and
     more than ``limit`` bytes. FileNotFoundError and other OSErrors pass through.
     """
-    size = regular_size(path)
+    before = _regular_stat(path)
+    size = before.st_size
     want = size if length is None else length
     if limit is not None and want > limit:
         raise FileRuleError(f"{want} bytes, over the cap of {limit} bytes")
@@ -112,6 +117,8 @@ def read_regular(path: str | os.PathLike, length: int | None = None, *, limit: i
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
             raise FileRuleError(f"is {_kind(st.st_mode)}; ctjax reads only regular files")
+        if (st.st_dev, st.st_ino) != (before.st_dev, before.st_ino):
+            raise FileRuleError("was replaced while it was being opened; read it again")
         chunks, got = [], 0
         while got < want:  # one read for a file under 1 GiB: its bytes are never copied
             chunk = os.read(fd, min(want - got, 1 << 30))
