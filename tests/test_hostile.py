@@ -294,11 +294,10 @@ def case_obj_billion_vertex_index(tmp):
 
 
 def case_obj_padding_bomb(tmp):
-    """One face of 200,000 corners among 200,000 triangles: the padded polygon array would be 320 GB."""
-    n = 200_000
-    text = "v 0 0 0\nv 1 0 0\nv 0 1 0\n" + "f " + " ".join(["1", "2", "3"] * (n // 3)) + "\n" + "f 1 2 3\n" * n
+    """One face of 90,000 corners among 7,000 triangles: the padded polygon array would be 5 GB."""
+    text = "v 0 0 0\nv 1 0 0\nv 0 1 0\n" + "f " + " ".join(["1", "2", "3"] * 30_000) + "\n" + "f 1 2 3\n" * 7000
     (tmp / "mesh.obj").write_text(text)
-    return tmp / "mesh.obj", r"200001 faces padded to the longest, 199998 vertices takes the bytes .* over the cap"
+    return tmp / "mesh.obj", r"7001 faces padded to the longest, 90000 vertices takes the bytes .* over the cap"
 
 
 def case_obj_folder_shape_symlink_leaving(tmp):
