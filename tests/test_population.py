@@ -208,3 +208,20 @@ def test_a_frozen_character_regenerates_without_the_cache(tmp_path, monkeypatch)
     assert arrays["rough_test"].shape == arrays["fine_test"].shape == (72, v, 3)
     assert arrays["rough_train"].shape == (stored["M"], v, 3)
     assert list(arrays["train_names"]) == stored["train_poses"]
+
+
+def test_worse_means_five_percent_and_the_scaled_floor_above_dt():
+    """population_eval's rule: worse = more than 5 % and more than 1e-3 cm x (eye distance / 3.07) above DT."""
+    spec = importlib.util.spec_from_file_location("bench_population_eval", BENCH / "population_eval.py")
+    ev = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ev)
+    dt = np.array([1e-6, 1e-2, 1e-2, 1e-1, 1e-1, 0.0])
+    err = np.array([5e-6, 1.08e-2, 1.2e-2, 1.04e-1, 1.1e-1, 2e-3])
+    # ratios 5, 1.08, 1.2, 1.04, 1.1, inf; excesses 4e-6, 8e-4, 2e-3, 4e-3, 1e-2, 2e-3 cm
+    f = ev.character_figures(dt, err, 3.07)
+    assert f["n_worse_ratio_only"] == 5 and f["n_worse"] == 3 and f["worse_indices"] == [2, 4, 5]
+    f = ev.character_figures(dt, err, 3.07 * 2.5)  # a rig 2.5x as large: floor 2.5e-3 cm
+    assert f["worse_indices"] == [4] and f["floor_cm"] == pytest.approx(2.5e-3)
+    f = ev.character_figures(dt[1:5], err[1:5], 3.07)
+    assert f["mean_over_dt"] == pytest.approx(err[1:5].mean() / dt[1:5].mean())
+    assert f["worst_ratio"] == pytest.approx(1.2)
