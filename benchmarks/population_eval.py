@@ -10,8 +10,10 @@ then ``transfer`` of every held-out test (a test equal to a training pair is lef
 truth. Reported per character: its family mix, M, each method's mean RMSE over DT's mean RMSE, the
 number of tests worse than DT (worse: more than 5 % **and** more than a floor above DT's RMSE; the
 floor is 1e-3 cm on a face whose inner eye corners are 3.07 cm apart, scaled with the character's
-own eye-corner distance), the count by the ratio alone (> 5 %), the worst ratio and the largest
-excess over DT (cm). Per set: the median and the worst of each figure, and the totals.
+own eye-corner distance), the count by the ratio alone (> 5 %), the worst ratio to DT (DT's RMSE
+floored at the floor, so that a test DT gets exactly right counts by how many floors the method
+moves away from it; the unfloored worst ratio is in the JSON) and the largest excess over DT (cm).
+Per set: the median and the worst of each figure, and the totals.
 
 Writes ``population_<set>.json``, ``population_<set>.md`` and ``population_<set>.png`` (every held-out
 test: its ratio to DT against DT's own RMSE, both log, the boundary of "worse" drawn, one colour per
@@ -135,11 +137,14 @@ def character_figures(dt, err, eye_cm: float) -> dict:
     """Figures of one method on one character from per-test RMSE ``err`` and DT's ``dt`` (cm)."""
     dt, err = np.asarray(dt, np.float64), np.asarray(err, np.float64)
     floor = FLOOR_CM * eye_cm / FLOOR_EYE_CM
-    ratio = err / np.maximum(dt, 1e-300)
-    worse = (err > RATIO * dt) & (err - dt > floor)
+    ratio = err / np.maximum(dt, floor)  # DT's error floored at the floor: a test DT gets exactly right counts by
+    worse = (err > RATIO * dt) & (err - dt > floor)  # how far the method moves away, in floors
     i = int(np.argmax(ratio))
+    exact = dt > 0
+    raw = float((err[exact] / dt[exact]).max()) if exact.any() else None
     return {"mean_over_dt": float(err.mean() / dt.mean()), "n_worse": int(worse.sum()),
             "n_worse_ratio_only": int((err > RATIO * dt).sum()), "worst_ratio": float(ratio[i]), "worst_index": i,
+            "worst_ratio_raw": raw, "n_dt_exact": int((~exact).sum()),
             "max_excess_cm": float((err - dt).max()), "floor_cm": floor,
             "worse_indices": np.flatnonzero(worse).tolist()}
 
@@ -181,6 +186,8 @@ def table(results: dict[int, dict[str, dict]], set_name: str) -> dict:
             "total_n_worse_ratio_only": sum(f["n_worse_ratio_only"] for f in fs),
             "median_worst_ratio": statistics.median(f["worst_ratio"] for f in fs),
             "worst_ratio": max(f["worst_ratio"] for f in fs),
+            "worst_ratio_raw": max((f["worst_ratio_raw"] for f in fs if f["worst_ratio_raw"] is not None),
+                                   default=None),
             "worst_excess_cm": max(f["max_excess_cm"] for f in fs),
             "median_fit_seconds": statistics.median(f["seconds_fit"] for f in fs),
         }
@@ -195,7 +202,8 @@ def markdown(tab: dict) -> str:
         f"Population `{tab['set']}` set: {n} generated characters (`benchmarks/population.py`), held-out tests "
         "(a test equal to a training pair is left out). Mean / DT: mean RMSE over DT's mean RMSE. Worse: more "
         "than 5 % and more than 1e-3 cm (at a 3.07 cm inner-eye-corner distance, scaled with the character's) "
-        "above DT; by ratio: more than 5 % above DT, however small.", "",
+        "above DT; by ratio: more than 5 % above DT, however small. Worst ratio: the largest RMSE / DT's RMSE, DT's "
+        "floored at that floor (a test DT gets exactly right counts by how far the method moves from it).", "",
         "| seed | families | M | DT (cm) | paper mean / DT | paper worse (by ratio) | paper worst ratio "
         "| default mean / DT | default worse (by ratio) | default worst ratio | default worst test |",
         "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -221,6 +229,9 @@ def markdown(tab: dict) -> str:
                      f"{f['characters_with_a_worse_test']} of {f['characters']} | {f['total_n_worse_ratio_only']} | "
                      f"{f['median_worst_ratio']:.2f} | {f['worst_ratio']:.2f} | {f['worst_excess_cm']:.1e} | "
                      f"{f['median_fit_seconds']:.0f} |")
+    if tab.get("ctjax_source"):
+        lines += ["", f"Measured on ctjax's source `{tab['ctjax_source']}` (sha256 of `ctjax/**/*.py`, 16 digits)"
+                  + (f", commit `{tab['commit'][:12]}`." if tab.get("commit") else ".")]
     frozen = [row["same_as_frozen"] for row in tab["characters"]]
     if all(x is True for x in frozen):
         lines += ["", "Every character regenerated the same as in `population_sets.json` (fingerprints checked)."]
@@ -342,6 +353,8 @@ def main(argv=None) -> int:
         print("nothing measured yet")
         return 1
     tab = table(results, a.set)
+    tab["ctjax_source"] = src
+    tab["commit"] = _git_head()
     out = output_dir(a)
     _write(out / f"population_{a.set}.json", json.dumps(tab, indent=1) + "\n")
     md = markdown(tab)
@@ -351,6 +364,16 @@ def main(argv=None) -> int:
     print(md)
     print(f"wrote {out / f'population_{a.set}'}.{{json,md,png}}")
     return 0
+
+
+def _git_head() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def _log(res: dict, t0: float) -> None:
