@@ -307,6 +307,8 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--jobs", type=int, default=1, help="characters evaluated at once, in separate processes")
     p.add_argument("--plot-only", action="store_true", help="tables and plot from the cached results only")
+    p.add_argument("--source", help="with --plot-only: the cached results of this ctjax source hash (default: "
+                   "the current sources')")
     add_save_option(p)
     a = p.parse_args(argv)
     if a.set == "validation" and not a.final:
@@ -321,7 +323,9 @@ def main(argv=None) -> int:
         if unknown:
             p.error(f"not in the {a.set} set: {unknown}")
         seeds = [s for s in seeds if s in a.seeds]
-    src = source_hash()
+    if a.source and not a.plot_only:
+        p.error("--source reads cached results: use it with --plot-only")
+    src = a.source or source_hash()
     jobs, results = [], {}
     for seed in seeds:
         for method in a.methods:
@@ -354,7 +358,7 @@ def main(argv=None) -> int:
         return 1
     tab = table(results, a.set)
     tab["ctjax_source"] = src
-    tab["commit"] = _git_head()
+    tab["commit"] = _git_head() if src == source_hash() else None  # the checkout measured, when it is this one
     out = output_dir(a)
     _write(out / f"population_{a.set}.json", json.dumps(tab, indent=1) + "\n")
     md = markdown(tab)
