@@ -253,7 +253,7 @@ def plot(results: dict[int, dict[str, dict]], path: Path, title: str) -> None:
     lo = 1e-7  # tests where DT is exact (RMSE 0) are drawn at this DT error
     y_all = []
     for method in ("paper", "ctjax"):
-        xs, ys = [], []
+        xs, ys, ws = [], [], []
         for r in results.values():
             if method not in r:
                 continue
@@ -262,13 +262,18 @@ def plot(results: dict[int, dict[str, dict]], path: Path, title: str) -> None:
             dt, err = np.asarray(res["dt"]), np.asarray(res["rmse"])
             xs.append(np.maximum(dt * scale, lo))
             ys.append(np.maximum(err, 1e-300) / np.maximum(dt, 1e-300))
+            ws.append((err > RATIO * dt) & ((err - dt) * scale > FLOOR_CM))
         if xs:
-            x, y = np.concatenate(xs), np.clip(np.concatenate(ys), 1e-3, 1e3)
-            worse = (y > RATIO) & (x * (y - 1) > FLOOR_CM)  # in the scaled units the floor is FLOOR_CM
+            x, y, worse = np.concatenate(xs), np.clip(np.concatenate(ys), 1e-3, 1e3), np.concatenate(ws)
             y_all.append(y)
-            ax.scatter(x, y, s=6, alpha=0.5, color=colours[method], edgecolors="none",
+            edge = x <= lo  # DT (nearly) exact: off the scale, drawn as triangles at the left edge
+            ax.scatter(x[~edge], y[~edge], s=6, alpha=0.5, color=colours[method], edgecolors="none",
                        label=f"{LABELS[method]}: {len(x)} tests, {int(worse.sum())} worse")
-            ax.scatter(x[worse], y[worse], s=22, facecolors="none", edgecolors=colours[method], linewidths=0.8)
+            ax.scatter(x[edge], y[edge], s=18, marker="<", alpha=0.6, color=colours[method], edgecolors="none",
+                       label=f"  of them DT exact (RMSE < 1e-7 cm): {int(edge.sum())}, {int((edge & worse).sum())} "
+                       "worse (off the scale)")
+            inside = worse & ~edge
+            ax.scatter(x[inside], y[inside], s=22, facecolors="none", edgecolors=colours[method], linewidths=0.8)
     grid = np.logspace(-7, 1, 400)
     ax.plot(grid, np.maximum(RATIO, 1 + FLOOR_CM / grid), color="k", lw=1,
             label="worse than DT above this line (> 5 % and > 1e-3 cm)")
@@ -278,10 +283,10 @@ def plot(results: dict[int, dict[str, dict]], path: Path, title: str) -> None:
     ax.set_xlim(lo * 0.8, 10)
     y = np.concatenate(y_all) if y_all else np.ones(1)
     ax.set_ylim(min(0.05, y.min()) * 0.8, max(20.0, y.max()) * 1.25)
-    ax.set_xlabel("DT's RMSE against the truth (cm, at a 3.07 cm inner-eye-corner distance)")
-    ax.set_ylabel("method's RMSE / DT's RMSE (circled: worse)")
+    ax.set_xlabel("DT's RMSE against the truth (cm, at a 3.07 cm inner-eye-corner distance)", fontsize=9)
+    ax.set_ylabel("method's RMSE / DT's RMSE (clipped to 1e-3..1e3; circled: worse)", fontsize=8)
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp)
