@@ -13,7 +13,7 @@ floor is 1e-3 cm on a face whose inner eye corners are 3.07 cm apart, scaled wit
 own eye-corner distance), the count by the ratio alone (> 5 %), the worst ratio to DT (DT's RMSE
 floored at the floor, so that a test DT gets exactly right counts by how many floors the method
 moves away from it; the unfloored worst ratio is in the JSON) and the largest excess over DT (cm).
-Per set: the median and the worst of each figure, and the totals.
+Per set: the median and the worst of each figure, the totals, and per style family.
 
 Writes ``population_<set>.json``, ``population_<set>.md`` and ``population_<set>.png`` (every held-out
 test: its ratio to DT against DT's own RMSE, both log, the boundary of "worse" drawn, one colour per
@@ -191,8 +191,18 @@ def table(results: dict[int, dict[str, dict]], set_name: str) -> dict:
             "worst_excess_cm": max(f["max_excess_cm"] for f in fs),
             "median_fit_seconds": statistics.median(f["seconds_fit"] for f in fs),
         }
+    by_family = {}
+    for fam in sorted({f for row in rows for f in row["families"]}):
+        mine = [row for row in rows if fam in row["families"]]
+        by_family[fam] = {"characters": len(mine)}
+        for method in METHODS:
+            fs = [row["methods"][method] for row in mine if method in row["methods"]]
+            if fs:
+                by_family[fam][method] = {"median_mean_over_dt": statistics.median(f["mean_over_dt"] for f in fs),
+                                          "n_worse": sum(f["n_worse"] for f in fs),
+                                          "worst_ratio": max(f["worst_ratio"] for f in fs)}
     return {"set": set_name, "rule": {"ratio": RATIO, "floor_cm": FLOOR_CM, "floor_eye_distance_cm": FLOOR_EYE_CM},
-            "characters": rows, "summary": summary}
+            "characters": rows, "summary": summary, "by_family": by_family}
 
 
 def markdown(tab: dict) -> str:
@@ -229,6 +239,19 @@ def markdown(tab: dict) -> str:
                      f"{f['characters_with_a_worse_test']} of {f['characters']} | {f['total_n_worse_ratio_only']} | "
                      f"{f['median_worst_ratio']:.2f} | {f['worst_ratio']:.2f} | {f['worst_excess_cm']:.1e} | "
                      f"{f['median_fit_seconds']:.0f} |")
+    fams = tab.get("by_family", {})
+    if fams:
+        lines += ["", "By family (the characters whose mix has it):", "",
+                  "| family | characters | paper median mean / DT | paper worse | paper worst ratio "
+                  "| default median mean / DT | default worse | default worst ratio |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for fam, f in fams.items():
+            cells = []
+            for method in ("paper", "ctjax"):
+                m = f.get(method)
+                cells += (["—"] * 3 if m is None else
+                          [f"{m['median_mean_over_dt']:.3f}", str(m["n_worse"]), f"{m['worst_ratio']:.2f}"])
+            lines.append(f"| {fam} | {f['characters']} | " + " | ".join(cells) + " |")
     if tab.get("ctjax_source"):
         lines += ["", f"Measured on ctjax's source `{tab['ctjax_source']}` (sha256 of `ctjax/**/*.py`, 16 digits)"
                   + (f", commit `{tab['commit'][:12]}`." if tab.get("commit") else ".")]
