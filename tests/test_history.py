@@ -28,7 +28,7 @@ PATTERNS = [
     (r"\bissues?\s*#?\s*\d+", "an issue number"),
     (r"(?<![\w&/#])#\d{1,4}\b(?![0-9a-f])", "an issue or pull-request number"),
     (r"\b20\d\d-\d\d-\d\d\b", "a date (a dated measurement)"),
-    (r"\b(?:re-?measured|re-?run for|measured (?:again|anew))\b", "a re-measurement"),
+    (r"\b(?:re-?measured|re-?run for)\b", "a re-measurement"),
     (r"\bbefore (?:this|these|the) (?:change|changes|fix|fixes)\b", "a before/after narrative"),
     (r"\bafter (?:this|these|the) (?:change|changes|fix|fixes)\b", "a before/after narrative"),
     (r"\b(?:these|the) (?:figures|numbers|results|tables?) (?:changed|have changed)\b", "a change narrative"),
