@@ -22,7 +22,7 @@ import stat
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import IO, Any, BinaryIO
 
 from .errors import InputError
 
@@ -161,7 +161,7 @@ def npz_arrays(data: bytes, *, limit: int, spent: int = 0) -> dict[str, Any]:
     return arrays
 
 
-def _npy_header(f: BinaryIO, what: str, holds: int) -> int:
+def _npy_header(f: IO[bytes], what: str, holds: int) -> int:
     """The bytes the ``.npy`` header at ``f`` declares (shape times item size), checked: format
     1.0 or 2.0, no Python objects, and no more than the ``holds`` bytes of the file or member."""
     import math

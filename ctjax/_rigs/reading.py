@@ -67,9 +67,10 @@ def reading(*, allow_external: bool | None = None, max_bytes: int | None = None)
     """Within the block, :func:`~ctjax._rigs.io.load_rig` follows this policy where its call does
     not say otherwise (a context variable: per thread and per asyncio task). ``None`` keeps the
     enclosing choice (else: no external files, the cap of ``CTJAX_MAX_FILE_BYTES`` or 4 GiB)."""
-    token = _POLICY.set(policy(allow_external, max_bytes))
+    chosen = policy(allow_external, max_bytes)
+    token = _POLICY.set(chosen)
     try:
-        yield _POLICY.get()
+        yield chosen
     finally:
         _POLICY.reset(token)
 
