@@ -235,12 +235,17 @@ def test_folding_markers_are_refused(grid):
 
 def test_meshes(grid):
     rest, tris = grid
-    # two copies side by side: a source component with no marker is refused, by name
+    # two copies side by side, markers on the first only: the second finds its counterpart by itself
+    # (carried, matched, registered): the identity again, on a target stretched by 10 % within 5e-4
     two = np.concatenate([rest, rest + [3.0, 0, 0]])
     two_t = np.concatenate([tris, tris + len(rest)])
-    with pytest.raises(ctjax.InputError, match="component 1 .*has no marker"):
-        correspond(two, two_t, two, two_t, grid_markers(10))
-    # with markers on both, fine; the disconnected target is anchored per component
+    c0 = correspond(two, two_t, two, two_t, grid_markers(10))
+    assert np.array_equal(c0.pairs[:, 0], c0.pairs[:, 1]) and np.abs(c0.deformed_source - two).max() < 1e-9
+    assert [p["how"] for p in c0.stats["parts"]] == ["markers", "overlap"] and c0.stats["dropped"] == []
+    c0 = correspond(two, two_t, two * [1.1, 1, 1], two_t, grid_markers(10))
+    assert np.array_equal(c0.pairs[:, 0], c0.pairs[:, 1])
+    assert np.abs(c0.deformed_source - two * [1.1, 1, 1]).max() < 5e-4  # seen 3.3e-4
+    # with markers on both, each copy is pulled onto the target copy its markers are on
     m = np.concatenate([grid_markers(10), grid_markers(10) + len(rest)])
     c = correspond(two, two_t, two, two_t, m)
     assert np.array_equal(c.pairs[:, 0], c.pairs[:, 1]) and len(c.pairs) == len(two_t)

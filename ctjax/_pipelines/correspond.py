@@ -75,7 +75,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 from scipy.spatial import cKDTree
 
@@ -83,15 +82,27 @@ from .._base import validate as check
 from .._base.errors import InputError
 from .._base.files import write_atomic
 from .._base.precision import default_dtype, numpy_boundary
+from .._geometry.closest import closest_point_on_triangles, closest_valid_points  # noqa: F401  (re-exported)
+from .._geometry.closest import components as _components
+from .._geometry.closest import vertex_normals as _vertex_normals
 from .._geometry.gradients import deformation_gradients, rest_inverse
 from .._linalg.rotation import polar
 from .._solve.parts import attachment
 from .._solve.solve import solve
 from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
+from .counterparts import (
+    MAX_COST,
+    attachment_levels,
+    carry,
+    component_names,
+    match_level,
+    register_affine,
+    split_components,
+)
 from .flips import _face_normals
 
-__all__ = ["Correspondence", "Coverage", "correspond", "deformation_transfer_corresponded"]
+__all__ = ["Correspondence", "Coverage", "correspond", "deformation_transfer_corresponded", "parts_summary"]
 
 MIN_MARKERS = 3
 W_CLOSEST = tuple(float(w) for w in np.geomspace(1.0, 5000.0, 4))
@@ -103,83 +114,9 @@ _BARY_TOL = 1e-6  # barycentric weights below this are zero (a point on an edge 
 # ---------------------------------------------------------------- small geometry (NumPy, vectorised)
 
 
-def _vertex_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) (zero for an unused vertex)."""
-    p = verts[tris]
-    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])  # |n| = 2 area
-    out = np.zeros_like(verts)
-    for c in range(3):
-        out[:, c] = np.bincount(tris.reshape(-1), weights=np.repeat(n[:, c], 3), minlength=len(verts))
-    norm = np.linalg.norm(out, axis=1, keepdims=True)
-    return out / np.where(norm > 0, norm, 1.0)
-
-
 def _mean_edge(verts: np.ndarray, tris: np.ndarray) -> float:
     p = verts[tris]
     return float(np.mean(np.linalg.norm(p - p[:, [1, 2, 0]], axis=2)))
-
-
-def closest_point_on_triangles(p: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closest point of triangle ``tri`` ``(..., 3, 3)`` (rows = corners) to ``p`` ``(..., 3)``.
-
-    Returns ``(q (..., 3), barycentric (..., 3))``. Ericson's region tests (Real-Time Collision
-    Detection §5.1.5), vectorised: the first region that holds wins (A, B, AB, C, AC, BC, inside), so
-    the assignments below go in reverse order. Triangles are non-degenerate (checked by the callers)."""
-    a, b, c = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
-    ab, ac = b - a, c - a
-    dot = lambda u, v: np.einsum("...i,...i->...", u, v)  # noqa: E731
-    ap, bp, cp = p - a, p - b, p - c
-    d1, d2, d3, d4, d5, d6 = dot(ab, ap), dot(ac, ap), dot(ab, bp), dot(ac, bp), dot(ab, cp), dot(ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-
-    def safe(num, den):
-        return num / np.where(den != 0, den, 1.0)
-
-    den = va + vb + vc
-    v, w = safe(vb, den), safe(vc, den)
-    bary = np.stack([1.0 - v - w, v, w], -1)
-    regions = []
-    t = safe(d4 - d3, (d4 - d3) + (d5 - d6))  # BC
-    regions.append(((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), np.stack([0 * t, 1 - t, t], -1)))
-    t = safe(d2, d2 - d6)  # AC
-    regions.append(((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - t, 0 * t, t], -1)))
-    one, zero = np.ones_like(d1), np.zeros_like(d1)
-    regions.append(((d6 >= 0) & (d5 <= d6), np.stack([zero, zero, one], -1)))  # C
-    t = safe(d1, d1 - d3)  # AB
-    regions.append(((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - t, t, 0 * t], -1)))
-    regions.append(((d3 >= 0) & (d4 <= d3), np.stack([zero, one, zero], -1)))  # B
-    regions.append(((d1 <= 0) & (d2 <= 0), np.stack([one, zero, zero], -1)))  # A
-    for mask, value in regions:
-        bary = np.where(mask[..., None], value, bary)
-    q = np.einsum("...k,...kc->...c", bary, tri)
-    return q, bary
-
-
-def closest_valid_points(points: np.ndarray, normals: np.ndarray, verts: np.ndarray, tris: np.ndarray,
-                         face_normals: np.ndarray, tree: cKDTree, k: int):
-    """For each point, the nearest point of the surface ``(verts, tris)`` on a triangle whose normal is
-    within 90° of the point's normal, among the ``k`` triangles with the nearest centroids (``tree``).
-
-    Returns ``(q (N, 3), triangle (N,), barycentric (N, 3), valid (N,) bool)``; where no candidate is
-    valid, ``q`` is the nearest candidate's point and ``valid`` is False."""
-    k = int(min(k, len(tris)))
-    _, cand = tree.query(points, k=k)
-    cand = np.asarray(cand).reshape(len(points), k)
-    q, bary = closest_point_on_triangles(points[:, None, :], verts[tris[cand]])
-    dist2 = np.sum((q - points[:, None, :]) ** 2, axis=-1)
-    ok = np.einsum("nkc,nc->nk", face_normals[cand], normals) > 0.0
-    score = np.where(ok, dist2, np.inf)
-    valid = ok.any(axis=1)
-    j = np.where(valid, np.argmin(score, axis=1), np.argmin(dist2, axis=1))
-    rows = np.arange(len(points))
-    return q[rows, j], cand[rows, j], bary[rows, j], valid
-
-
-def _components(tris: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
-    """Connected components of the vertices through triangle edges: ``(count, labels (V,))``."""
-    e = tris[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    g = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices))
-    return csgraph.connected_components(g, directed=False)
 
 
 def _edge_neighbours(tris: np.ndarray) -> np.ndarray:
@@ -411,9 +348,11 @@ def _splu(a: sp.spmatrix) -> spla.SuperLU:
 def correspond(source_rest, source_triangles, target_rest, target_triangles, markers, *, w_smooth: float = 1.0,
                w_identity: float = 0.001, w_closest: Sequence[float] = W_CLOSEST, iterations: int = 1,
                normalise: bool = True, radius: float = 0.25, k_candidates: int = 8,
-               max_flipped: int = 0) -> Correspondence:
+               max_flipped: int = 0, source_parts=None, target_parts=None,
+               max_part_cost: float = MAX_COST) -> Correspondence:
     """Triangle correspondence between two meshes of any topology, from marker pairs (Sumner & Popović
-    2004 §5; see the module docstring for the method).
+    2004 §5; see the module docstring for the method). Whole heads need markers on the main surface
+    only: every other source component finds its target counterpart by itself (docs/heads.md).
 
     Args:
         source_rest: ``(Vs, 3)``; source_triangles: ``(Ts, 3)``; target_rest: ``(Vt, 3)``;
@@ -428,54 +367,246 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
         radius: centroid distance for a direct pair, relative to the target triangle's smallest height.
         k_candidates: triangles (nearest centroids) searched for each closest valid point.
         max_flipped: stage-1 triangles allowed to fold (``det T_i ≤ 0``) before the markers are refused.
+        source_parts, target_parts: optional ``(Vs,)`` / ``(Vt,)`` part name (or label) of each vertex
+            (a rig's object names): a source component whose names occur in the target is matched
+            only to target components sharing one.
+        max_part_cost: the largest overlap cost (RMS distance / size) of a matched pair of parts.
+
+    Where the source has several connected components, the ones with a marker are corresponded
+    from the markers, each onto the target components its markers are on; the others are carried,
+    matched and registered (:mod:`ctjax._pipelines.counterparts`). ``stats["parts"]`` lists every
+    source component and its counterpart, ``stats["dropped"]`` the source components with none (left
+    out of the correspondence), ``stats["target_unmatched"]`` the target components with no source
+    counterpart (each target vertex there takes the source point of its nearest matched target
+    vertex, so the transfer moves it with its attachment); :func:`parts_summary` writes them out.
 
     Raises:
-        InputError: bad meshes; markers out of range, repeated, fewer than 3, collinear, missing from a
-            connected component of the source, or folding the deformation (the message names the
-            markers nearest to the folded triangles); meshes whose normals never agree.
+        InputError: bad meshes; markers out of range, repeated, fewer than 3, collinear, or folding
+            the deformation (the message names the markers nearest to the folded triangles); meshes
+            whose normals never agree; part labels of the wrong length.
     """
     t_start = time.perf_counter()
     src, s_tris, tgt, t_tris, m, labels = _checked_meshes(source_rest, source_triangles, target_rest,
                                                           target_triangles, markers)
+    s_labels = _part_labels(source_parts, len(src), "source_parts")
+    t_labels = _part_labels(target_parts, len(tgt), "target_parts")
     params = {"w_smooth": check.positive(w_smooth, "w_smooth"), "w_identity": check.positive(w_identity, "w_identity"),
               "w_closest": [check.positive(w, "w_closest") for w in w_closest], "iterations": int(iterations),
               "normalise": bool(normalise), "unit": float(_mean_edge(tgt, t_tris) if normalise else 1.0),
               "radius": float(check.positive(radius, "radius")), "k_candidates": int(k_candidates),
-              "max_flipped": int(max_flipped)}
+              "max_flipped": int(max_flipped), "max_part_cost": float(check.positive(max_part_cost, "max_part_cost"))}
     if params["iterations"] < 1 or params["k_candidates"] < 1 or params["max_flipped"] < 0:
         raise InputError("iterations and k_candidates must be ≥ 1, max_flipped ≥ 0")
-    used = _check_components(s_tris, len(src), m)
-    unit = params["unit"]
-    ls = _StagedSystem.build(src / unit, s_tris, m[:, 0], tgt[m[:, 1]] / unit, used, params["w_smooth"],
+    unit, k_c = params["unit"], params["k_candidates"]
+    n_sc, s_comp = _components(s_tris, len(src))
+    n_tc, t_comp = _components(t_tris, len(tgt))
+    s_parts, t_parts = split_components(s_tris, s_comp, n_sc, s_labels), split_components(t_tris, t_comp, n_tc,
+                                                                                          t_labels)
+    s_names, t_names = component_names(s_parts, s_labels), component_names(t_parts, t_labels)
+    marked = [int(c) for c in np.unique(s_comp[m[:, 0]]) if s_parts[c].triangles.size]
+    if not marked:
+        raise InputError("markers: no marker is on a vertex that a source triangle uses")
+    on = {c: [int(j) for j in np.unique(t_comp[m[s_comp[m[:, 0]] == c, 1]]) if t_parts[j].triangles.size]
+          for c in marked}
+
+    # 1. the marked components (the skin), from the markers, each onto the target components its markers are on
+    main_t = np.concatenate([s_parts[c].triangles for c in marked])
+    used = np.zeros(len(src), bool)
+    used[s_tris[main_t].reshape(-1)] = True
+    ls = _StagedSystem.build(src / unit, s_tris[main_t], m[:, 0], tgt[m[:, 1]] / unit, used, params["w_smooth"],
                              params["w_identity"])
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     x = ls.solve(0.0, None, None)
     timings["stage1_s"] = time.perf_counter() - t0
-    flipped = _check_folds(ls.folded(x), src, s_tris, m, labels, params["max_flipped"])
+    flipped = _check_folds(main_t[ls.folded(x)], src, s_tris, m, labels, params["max_flipped"])
     t0 = time.perf_counter()
-    x, history = _closest_point_stages(ls, x, s_tris, tgt / unit, t_tris, used, params)
+    groups = [(s_parts[c].vertices, t_tris[np.concatenate([t_parts[j].triangles for j in on[c]])]) for c in marked]
+    x, history = _closest_point_stages(ls, x, s_tris[main_t], tgt / unit, groups, used, params)
     timings["stage2_s"] = time.perf_counter() - t0
-
     deformed = x[:len(src)] * unit
+    flipped_final = int(ls.folded(x).size)
+
+    # 2. every other source component: carried, matched, registered
     t0 = time.perf_counter()
-    s_fn, s_tree = _face_normals(deformed, s_tris), cKDTree(deformed[s_tris].mean(1))
-    pairs, direct, n_fallback, n_incompatible = _triangle_pairs(s_fn, s_tree, tgt, t_tris, params["radius"],
-                                                               params["k_candidates"])
-    v_tri, v_w, v_valid = _vertex_points(tgt, t_tris, deformed, s_tris, s_fn, s_tree, params["k_candidates"])
+    real = np.array([p.triangles.size > 0 for p in s_parts])
+    claimed = np.array([not p.triangles.size for p in t_parts])
+    for c in marked:
+        claimed[on[c]] = True
+    placed = np.zeros(n_sc, bool)
+    placed[marked] = True
+    placed_v = np.zeros(len(src), bool)
+    placed_v[np.concatenate([s_parts[c].vertices for c in marked])] = True
+    counterpart: dict[int, int] = {}
+    report = [{"source": s_names[c], "target": ", ".join(t_names[j] for j in on[c]), "how": "markers"}
+              for c in marked]
+    ids = np.flatnonzero(real)
+    t_all = frozenset(np.unique(t_labels).tolist()) if t_labels is not None else frozenset()
+    for level in attachment_levels(src, [s_parts[c] for c in ids], placed[ids]):
+        level = [int(ids[i]) for i in level]
+        at = np.flatnonzero(placed_v)
+        carried = {c: carry(src, s_parts[c], at, deformed[at]) for c in level}
+        found = match_level(carried, s_parts, tgt, t_parts, ~claimed, t_all, params["max_part_cost"])
+        for c in level:
+            pts = carried[c]
+            if c in found:
+                j, cost = found[c]
+                claimed[j] = True
+                counterpart[c] = j
+                pts, steps = register_affine(pts, tgt, t_tris[t_parts[j].triangles])
+                pts, frac = _pull_part(pts, s_parts[c], s_tris, tgt, t_tris[t_parts[j].triangles], params)
+                report.append({"source": s_names[c], "target": t_names[j], "how": "overlap", "cost": cost,
+                               "icp_steps": steps, "valid_fraction": frac})
+            else:
+                report.append({"source": s_names[c], "target": None, "how": "dropped"})
+            deformed[s_parts[c].vertices] = pts
+            placed_v[s_parts[c].vertices] = True
+    timings["parts_s"] = time.perf_counter() - t0
+
+    # 3. pairs and vertex points, group by group; leftover target components
+    t0 = time.perf_counter()
+    s_fn = _face_normals(deformed, s_tris)
+    t_vn = _vertex_normals(tgt, t_tris)
+    main_tree = cKDTree(deformed[s_tris[main_t]].mean(1))
+    on_main, unmatched = _leftover_targets(tgt, t_vn, t_parts, claimed, deformed, s_tris[main_t], s_fn[main_t],
+                                           main_tree, unit, k_c)
+    groups_t = [(main_t, [j for c in marked for j in on[c]] + on_main)]
+    groups_t += [(s_parts[c].triangles, [j]) for c, j in counterpart.items()]
+    pairs, direct, v_tri, v_w, v_valid, n_fallback, n_incompatible = _group_pairs(
+        groups_t, deformed, s_tris, s_fn, tgt, t_tris, t_vn, t_parts, params["radius"], k_c)
     timings["pairs_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
 
     counts = np.bincount(pairs[:, 1], minlength=len(t_tris))
+    dropped = [s_names[c] for c in np.flatnonzero(real) if c not in marked and c not in counterpart]
     stats = {**timings, "markers": int(len(m)), "flipped_stage1": int(flipped.size),
-             "flipped_final": int(ls.folded(x).size), "closest_steps": history, "coverage": float(direct.mean()),
+             "flipped_final": flipped_final, "closest_steps": history, "coverage": float(direct.mean()),
              "fallback": n_fallback, "fallback_incompatible": n_incompatible,
              "pairs": int(len(pairs)), "pairs_per_target_mean": float(counts.mean()),
              "pairs_per_target_max": int(counts.max()), "vertex_points_invalid": int((~v_valid).sum()),
-             "marker_residual": float(np.abs(deformed[m[:, 0]] - tgt[m[:, 1]]).max())}
+             "marker_residual": float(np.abs(deformed[m[:, 0]] - tgt[m[:, 1]]).max()),
+             "source_components": int(real.sum()), "target_components": int(sum(p.triangles.size > 0 for p in t_parts)),
+             "parts": report, "dropped": dropped, "target_unmatched": [t_names[j] for j in unmatched],
+             "target_on_main": [t_names[j] for j in on_main]}
     return Correspondence(pairs=pairs, direct=direct, deformed_source=deformed, source_triangles=s_tris,
                           target_rest=tgt, target_triangles=t_tris, vertex_triangle=v_tri, vertex_weights=v_w,
                           markers=m, params=params, stats=stats)
+
+
+def _part_labels(parts, n: int, name: str) -> np.ndarray | None:
+    """Per-vertex part names as a ``(n,)`` str array (``None`` stays ``None``)."""
+    if parts is None:
+        return None
+    a = np.asarray(parts)
+    if a.shape != (n,):
+        raise InputError(f"{name}: expected one part name (or label) per vertex, shape ({n},), got {a.shape}")
+    return a.astype(str)
+
+
+def _pull_part(points, part, s_tris, tgt, t_tris_part, params):
+    """The closest-valid-point stages on one registered part (no markers): its vertices ``(n, 3)``
+    pulled onto the target component ``t_tris_part``, and the fraction of them that found a valid
+    point at the first step (below one half the registration is kept: the part's normals disagree
+    with its counterpart's)."""
+    unit = params["unit"]
+    local = np.full(len(s_tris) and int(s_tris.max()) + 1, -1)
+    local[part.vertices] = np.arange(len(part.vertices))
+    tris = local[s_tris[part.triangles]]
+    n = len(part.vertices)
+    if not params["w_closest"]:
+        return points, 1.0
+    try:
+        check.rest_mesh(points, tris, "registered part")
+    except InputError:
+        return points, 0.0
+    ls = _StagedSystem.build(points / unit, tris, np.zeros(0, np.int64), np.zeros((0, 3)), np.ones(n, bool),
+                             params["w_smooth"], params["w_identity"])
+    x = np.zeros((n + len(tris), 3))
+    x[:n] = points / unit
+    x, history = _closest_point_stages(ls, x, tris, tgt / unit, [(np.arange(n), t_tris_part)], np.ones(n, bool),
+                                       params, strict=False)
+    frac = history[0]["valid_fraction"] if history else 1.0
+    return (points, frac) if x is None else (x[:n] * unit, frac)
+
+
+def _leftover_targets(tgt, t_vn, t_parts, claimed, deformed, s_tris_main, s_fn_main, main_tree, unit, k):
+    """The unclaimed target components that lie on the deformed main surface (their vertices all
+    find a valid point there, RMS distance below a mean target edge): ``on_main``; the others:
+    ``unmatched``."""
+    on_main, unmatched = [], []
+    for j in np.flatnonzero(~claimed):
+        v = t_parts[j].vertices
+        q, _, _, ok = closest_valid_points(tgt[v], t_vn[v], deformed, s_tris_main, s_fn_main, main_tree, k)
+        rms = float(np.sqrt(np.mean(np.sum((q - tgt[v]) ** 2, 1))))
+        (on_main if ok.mean() >= 0.9 and rms < unit else unmatched).append(int(j))
+    return on_main, unmatched
+
+
+def _group_pairs(groups, deformed, s_tris, s_fn, tgt, t_tris, t_vn, t_parts, radius, k):
+    """Triangle pairs and vertex points within each group ``(source triangles, target components)``;
+    target vertices and triangles in no group take those of their nearest grouped target vertex."""
+    n_t, n_v = len(t_tris), len(tgt)
+    direct = np.zeros(n_t, bool)
+    v_tri, v_w, v_valid = np.full(n_v, -1), np.zeros((n_v, 3)), np.zeros(n_v, bool)
+    all_pairs = []
+    n_fallback = n_incompatible = 0
+    cent = deformed[s_tris].mean(1)
+    for sid, comps in groups:
+        if not comps or not sid.size:
+            continue
+        tid = np.concatenate([t_parts[j].triangles for j in comps])
+        vid = np.concatenate([t_parts[j].vertices for j in comps])
+        tree = cKDTree(cent[sid])
+        pr, d, nf, ni = _triangle_pairs(s_fn[sid], tree, tgt, t_tris[tid], radius, k)
+        all_pairs.append(np.stack([sid[pr[:, 0]], tid[pr[:, 1]]], 1))
+        direct[tid] = d
+        n_fallback, n_incompatible = n_fallback + nf, n_incompatible + ni
+        vt, vw, vv = _vertex_points(tgt[vid], t_vn[vid], deformed, s_tris[sid], s_fn[sid], tree, k)
+        v_tri[vid], v_w[vid], v_valid[vid] = sid[vt], vw, vv
+    rest = np.flatnonzero(v_tri < 0)
+    if rest.size:  # target parts with no counterpart (and unused vertices): the point of the nearest grouped vertex
+        have = np.flatnonzero(v_tri >= 0)
+        near = have[cKDTree(tgt[have]).query(tgt[rest])[1]]
+        v_tri[rest], v_w[rest] = v_tri[near], v_w[near]
+    paired = np.zeros(n_t, bool)
+    for p in all_pairs:
+        paired[p[:, 1]] = True
+    lone = np.flatnonzero(~paired)
+    if lone.size:
+        ps = v_tri[t_tris[lone]].reshape(-1)
+        all_pairs.append(np.unique(np.stack([ps, np.repeat(lone, 3)], 1), axis=0))
+    pairs = np.concatenate(all_pairs)
+    pairs = pairs[np.lexsort((pairs[:, 0], pairs[:, 1]))]
+    return pairs, direct, v_tri, v_w, v_valid, n_fallback, n_incompatible
+
+
+def parts_summary(c: "Correspondence") -> list[str]:
+    """Lines naming what the correspondence matched: each source part and its counterpart, the
+    source parts dropped, the target parts placed by their attachment (empty for one component)."""
+    st = c.stats
+    if not st.get("parts") or st.get("source_components", 1) + st.get("target_components", 1) <= 2:
+        return []
+    lines = []
+    for r in st["parts"]:
+        if r["how"] == "markers":
+            lines.append(f"{r['source']} -> {r['target']} (markers)")
+        elif r["target"] is not None:
+            lines.append(f"{r['source']} -> {r['target']} (overlap {r['cost']:.3f})")
+    if st.get("dropped"):
+        lines.append(f"dropped (no counterpart in the target): {_grouped(st['dropped'])}")
+    if st.get("target_unmatched"):
+        lines.append(f"target parts with no source counterpart (moved with their attachment): "
+                     f"{_grouped(st['target_unmatched'])}")
+    return lines
+
+
+def _grouped(names) -> str:
+    """``teeth #1, teeth #2, eyeball_left`` → ``teeth (2 components), eyeball_left``."""
+    base: dict[str, int] = {}
+    for n in names:
+        b = n.split(" #")[0]
+        base[b] = base.get(b, 0) + 1
+    return ", ".join(b if k == 1 else f"{b} ({k} components)" for b, k in base.items())
 
 
 def _checked_meshes(source_rest, source_triangles, target_rest, target_triangles, markers):
@@ -490,23 +621,6 @@ def _checked_meshes(source_rest, source_triangles, target_rest, target_triangles
     _check_spread(src[m[:, 0]], "source")
     _check_spread(tgt[m[:, 1]], "target")
     return src, s_tris, tgt, t_tris, m, labels
-
-
-def _check_components(s_tris: np.ndarray, n_s: int, m: np.ndarray) -> np.ndarray:
-    """The source vertices a triangle uses ``(Vs,)`` bool, after checking that every connected
-    component of the source has a marker (else its position is undetermined)."""
-    used = np.zeros(n_s, bool)
-    used[s_tris.reshape(-1)] = True
-    n_comp, comp = _components(s_tris, n_s)
-    has_marker = np.zeros(n_comp, bool)
-    has_marker[comp[m[:, 0]]] = True
-    lonely = np.flatnonzero(~has_marker[comp] & used)
-    if lonely.size:
-        c = comp[lonely[0]]
-        raise InputError(f"markers: the source mesh has {n_comp} connected components and component {c} "
-                         f"({int((comp == c).sum())} vertices, vertex {lonely[0]} among them) has no marker; its "
-                         "position is undetermined (give it a marker or remove it)")
-    return used
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -586,21 +700,28 @@ def _check_folds(flipped: np.ndarray, src, s_tris, m, labels, max_flipped: int) 
     return flipped
 
 
-def _closest_point_stages(ls: _StagedSystem, x, s_tris, tgt_n, t_tris, used, params):
+def _closest_point_stages(ls: _StagedSystem, x, s_tris, tgt_n, groups, used, params, strict: bool = True):
     """Stage 2: for each rising ``w_closest``, pull the source vertices to their closest valid points
-    on the target (``iterations`` updates each). Returns the last solution and one record per step."""
+    on the target (``iterations`` updates each); ``groups``: ``(source vertex ids, target triangles)``,
+    each group's vertices looking on its own triangles only. Returns the last solution and one record
+    per step; with ``strict=False`` a first step where fewer than half the vertices find a valid
+    point returns ``(None, history)`` instead of raising."""
     n_s = ls.n_s
-    t_fn = _face_normals(tgt_n, t_tris)
-    t_tree = cKDTree(tgt_n[t_tris].mean(1))
+    prepared = [(ids, tt, _face_normals(tgt_n, tt), cKDTree(tgt_n[tt].mean(1))) for ids, tt in groups]
     history = []
     for w_c in params["w_closest"]:
         for _ in range(params["iterations"]):
             verts = x[:n_s]
-            q, _, _, valid = closest_valid_points(verts, _vertex_normals(verts, s_tris), tgt_n, t_tris, t_fn, t_tree,
-                                                  params["k_candidates"])
+            normals = _vertex_normals(verts, s_tris)
+            q, valid = verts.copy(), np.zeros(n_s, bool)
+            for ids, tt, fn, tree in prepared:
+                q[ids], _, _, valid[ids] = closest_valid_points(verts[ids], normals[ids], tgt_n, tt, fn, tree,
+                                                                params["k_candidates"])
             valid &= used
             frac = float(valid.sum() / max(used.sum(), 1))
             if not history and frac < 0.5:
+                if not strict:
+                    return None, [{"w_closest": w_c, "valid_fraction": frac, "mean_distance": float("nan")}]
                 raise InputError(f"correspondence: only {100 * frac:.1f} % of the source vertices find a target point "
                                  "whose normal is within 90° of theirs after stage 1; the two meshes' windings may "
                                  "disagree (both must be counter-clockwise seen from outside), or the markers are "
@@ -641,11 +762,11 @@ def _triangle_pairs(s_fn, s_tree, tgt, t_tris, radius: float, k_candidates: int)
     return np.stack([ps[order], pt[order]], axis=1), direct, int(missing.size), n_incompatible
 
 
-def _vertex_points(tgt, t_tris, deformed, s_tris, s_fn, s_tree, k_candidates: int):
-    """Each target vertex's closest valid point on the deformed source: its triangle ``(Vt,)``,
-    barycentric weights ``(Vt, 3)`` (tiny ones zeroed, renormalised) and whether it was valid."""
-    t_vn = _vertex_normals(tgt, t_tris)
-    _, v_tri, v_w, v_valid = closest_valid_points(tgt, t_vn, deformed, s_tris, s_fn, s_tree, k_candidates)
+def _vertex_points(points, normals, deformed, s_tris, s_fn, s_tree, k_candidates: int):
+    """Each target vertex's (``points`` ``(N, 3)``, ``normals``) closest valid point on the deformed
+    source: its triangle ``(N,)`` (a row of ``s_tris``), barycentric weights ``(N, 3)`` (tiny ones
+    zeroed, renormalised) and whether it was valid."""
+    _, v_tri, v_w, v_valid = closest_valid_points(points, normals, deformed, s_tris, s_fn, s_tree, k_candidates)
     v_w = np.where(v_w < _BARY_TOL, 0.0, v_w)
     v_w /= v_w.sum(1, keepdims=True)
     return v_tri, v_w, v_valid
