@@ -19,6 +19,7 @@ timings, and writes the same to ``benchmarks/out/correspondence.md`` (``benchmar
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -47,9 +48,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--radius", type=float, default=0.25)
     ap.add_argument("--average", choices=("mean", "polar"), default="mean")
-    ap.add_argument("--png", help="also write the correspondence picture here")
+    ap.add_argument("--png", help="also write the correspondence picture here (with --heads: the heads' picture)")
+    ap.add_argument("--heads", action="store_true", help="whole heads across topologies instead of the face")
     add_save_option(ap)
     args = ap.parse_args()
+    if args.heads:
+        with tee_to(output_dir(args) / "correspondence_heads.md"):
+            run_heads(args)
+        return
     with tee_to(output_dir(args) / "correspondence.md"):
         run(args)
 
@@ -130,6 +136,262 @@ def run(args) -> None:
           f"{rmse_fixed.mean():.4f} cm = {100 * rmse_fixed.mean() / eye:.2f} %, max {rmse_fixed.max():.4f}")
     if args.png:
         c.render(args.png)
+
+
+
+# ---------------------------------------------------------------- whole heads across topologies
+
+HEAD_EXPRESSIONS = None  # all 53
+
+
+def head_character():
+    """The ICT head reshaped to another identity (``benchmarks/heads.py``'s character): source rest,
+    triangles, character rest, expression deltas and names, per-vertex part names, landmarks."""
+    from heads import DATA, load
+
+    h = load()
+    d = np.load(DATA)
+    names = np.array(h["parts"])
+    return dict(src=h["neutral"], tris=h["tris"].astype(np.int64), char=h["char"], deltas=h["deltas"],
+                expressions=h["names"], labels=names[h["vertex_part"]], landmarks=d["landmarks"])
+
+
+def _components(tris, n):
+    from ctjax._geometry.closest import components
+
+    return components(np.asarray(tris, np.int64), n)
+
+
+def _compact(v, f, labels):
+    used = np.zeros(len(v), bool)
+    used[f.ravel()] = True
+    new = np.cumsum(used) - 1
+    return v[used], new[f].astype(np.int64), labels[used]
+
+
+def decimated_head(char, tris, labels, reduction=0.5):
+    """Quadric decimation of the whole head to ``1 - reduction`` of its triangles (fast-simplification);
+    each new component keeps the part name most of its vertices are nearest to."""
+    import fast_simplification
+
+    v, f = fast_simplification.simplify(char, tris, reduction)
+    v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
+    near = labels[cKDTree(char).query(v)[1]]
+    n, comp = _components(f, len(v))
+    lab = np.empty(len(v), dtype=labels.dtype)
+    for k in range(n):
+        u, cnt = np.unique(near[comp == k], return_counts=True)
+        lab[comp == k] = u[np.argmax(cnt)]
+    return _compact(v, f, lab)
+
+
+def _uv_sphere_on(points, tris, count=(24, 48)):
+    """A UV sphere (trimesh) centred in the part's bounding box, each vertex moved along its ray from
+    the centre onto the farthest point where the ray meets the part's surface."""
+    import trimesh
+
+    centre = 0.5 * (points.min(0) + points.max(0))
+    s = trimesh.creation.uv_sphere(radius=1.0, count=list(count))
+    dirs = np.asarray(s.vertices, np.float64)
+    mesh = trimesh.Trimesh(points, tris, process=False)
+    loc, ray, _ = mesh.ray.intersects_location(np.repeat(centre[None], len(dirs), 0), dirs, multiple_hits=True)
+    dist = np.zeros(len(dirs))
+    np.maximum.at(dist, ray, np.linalg.norm(loc - centre, axis=1))
+    if (dist == 0).any():
+        raise RuntimeError("a ray from the eyeball's centre missed its surface")
+    return centre + dirs * dist[:, None], np.asarray(s.faces, np.int64)
+
+
+def replaced_parts_head(char, tris, labels, teeth_keep=0.3):
+    """The decimated head with another topology for two parts: every eyeball component replaced by a
+    UV sphere on its surface, every tooth decimated on its own to ``teeth_keep`` of its triangles."""
+    import fast_simplification
+
+    v, f, lab = decimated_head(char, tris, labels)
+    n, comp = _components(f, len(v))
+    n0, comp0 = _components(tris, len(char))
+    verts, faces, labs = [], [], []
+    off = 0
+    for k in range(n):
+        name = lab[comp == k][0]
+        keep = comp == k
+        fk = f[keep[f[:, 0]]]
+        idx = np.full(len(v), -1)
+        idx[np.flatnonzero(keep)] = np.arange(keep.sum())
+        pv, pf = v[keep], idx[fk]
+        if str(name).startswith("eyeball"):
+            # the original shell this component came from, sampled as a UV sphere
+            k0 = np.bincount(comp0[cKDTree(char).query(pv)[1]]).argmax()
+            m0 = comp0 == k0
+            i0 = np.full(len(char), -1)
+            i0[np.flatnonzero(m0)] = np.arange(m0.sum())
+            pv, pf = _uv_sphere_on(char[m0], i0[tris[m0[tris[:, 0]]]])
+        elif name == "teeth":
+            k0 = np.bincount(comp0[cKDTree(char).query(pv)[1]]).argmax()
+            m0 = comp0 == k0
+            i0 = np.full(len(char), -1)
+            i0[np.flatnonzero(m0)] = np.arange(m0.sum())
+            pv, pf = fast_simplification.simplify(char[m0], i0[tris[m0[tris[:, 0]]]], 1 - teeth_keep)
+            pv, pf = np.asarray(pv, np.float64), np.asarray(pf, np.int64)
+        verts.append(pv)
+        faces.append(pf + off)
+        labs.append(np.full(len(pv), name, dtype=lab.dtype))
+        off += len(pv)
+    return np.concatenate(verts), np.concatenate(faces), np.concatenate(labs)
+
+
+def missing_part_head(char, tris, labels, part="teeth"):
+    """The decimated head without one part (by default the teeth)."""
+    v, f, lab = decimated_head(char, tris, labels)
+    keep = lab[f[:, 0]] != part
+    return _compact(v, f[keep], lab)
+
+
+def _surface_distance(points, verts, tris, k=16):
+    """Distance of each point ``(N, 3)`` to the surface ``(verts, tris)``."""
+    from ctjax._geometry.closest import closest_point_on_triangles
+
+    tree = cKDTree(verts[tris].mean(1))
+    kk = min(k, len(tris))
+    _, cand = tree.query(points, k=kk)
+    q, _ = closest_point_on_triangles(points[:, None], verts[tris[np.asarray(cand).reshape(len(points), kk)]])
+    return np.sqrt(np.min(np.sum((q - points[:, None]) ** 2, -1), 1))
+
+
+def head_metrics(out, v, lab, ref, char, tris, labels, eye):
+    """Per part of the target: the rest floor, the RMS distance to the reference's deformed surface of
+    that part and the RMS displacement difference at the nearest character vertex of that part, all
+    in % of ``eye``; over all poses."""
+    rows = {}
+    for name in np.unique(lab):
+        tv = np.flatnonzero(lab == name)
+        rv = np.flatnonzero(labels == name)
+        if not rv.size:
+            continue
+        rt = tris[np.isin(tris[:, 0], rv)]
+        near = rv[cKDTree(char[rv]).query(v[tv])[1]]
+        floor = np.sqrt(np.mean(_surface_distance(v[tv], char, rt) ** 2))
+        dist = np.sqrt(np.mean([np.mean(_surface_distance(o[tv], r, rt) ** 2) for o, r in zip(out, ref)]))
+        disp = np.sqrt(np.mean(np.sum(((out[:, tv] - v[tv]) - (ref[:, near] - char[near])) ** 2, -1)))
+        motion = np.sqrt(np.mean(np.sum((ref[:, near] - char[near]) ** 2, -1)))
+        rows[str(name)] = {"vertices": int(tv.size), "floor": 100 * floor / eye, "distance": 100 * dist / eye,
+                           "displacement": 100 * disp / eye, "motion": 100 * motion / eye}
+    return rows
+
+
+def procrustes_residuals(rest, poses, tris, labels, part="teeth"):
+    """Per component of ``part`` and pose: the Procrustes RMS residual over the component's size ``(K, n)``."""
+    n, comp = _components(tris, len(rest))
+    comps = [k for k in range(n) if (comp == k).any() and labels[comp == k][0] == part]
+
+    def resid(a, b):
+        ac, bc = a - a.mean(0), b - b.mean(0)
+        u, _, vt = np.linalg.svd(ac.T @ bc)
+        r = (u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt).T
+        return np.sqrt(((ac @ r.T - bc) ** 2).sum(1).mean()) / np.linalg.norm(np.ptp(a, 0))
+
+    return np.array([[resid(rest[comp == c], p[comp == c]) for c in comps] for p in poses]).reshape(len(poses), -1)
+
+
+def run_heads(args) -> None:
+    from ctjax._pipelines.correspond import parts_summary
+
+    h = head_character()
+    src, tris, char, labels = h["src"], h["tris"], h["char"], h["labels"]
+    lm = h["landmarks"]
+    eye = float(np.linalg.norm(char[lm[39]] - char[lm[42]]))
+    poses = src[None] + h["deltas"]
+    heads = [("decimated to half", decimated_head), ("eyeballs as UV spheres, teeth at 30 %", replaced_parts_head),
+             ("decimated, without teeth", missing_part_head)]
+    results, ref = [], None
+    for title, make in heads:
+        v, f, lab = make(char, tris, labels)
+        skin = np.flatnonzero(lab == "face")
+        near = skin[cKDTree(v[skin]).query(char[lm])[1]]
+        _, first = np.unique(near, return_index=True)
+        first = np.sort(first)
+        markers = np.stack([lm[first], near[first]], 1)
+        t0 = time.perf_counter()
+        c = correspond(src, tris, v, f, markers, source_parts=labels, target_parts=lab)
+        t_corr = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out, _, rep = deformation_transfer_corresponded(src, poses, v, f, c, repair_flips=True, return_info=True)
+        t_dt = time.perf_counter() - t0
+        if ref is None:
+            t0 = time.perf_counter()
+            ref = ctjax.deformation_transfer(src, poses, char, tris)
+            t_ref = time.perf_counter() - t0
+        flips = introduced_flips(out, v, f, poses, src, tris, c.pairs)
+        eyes = np.isin(lab, ["eyeball_left", "eyeball_right"])
+        still = float(np.abs(out[:, eyes] - v[eyes]).max()) if eyes.any() else float("nan")
+        rig_src = procrustes_residuals(src, poses, tris, labels)
+        rig_tgt = procrustes_residuals(v, out, f, lab)
+        rows = head_metrics(out, v, lab, ref, char, tris, labels, eye)
+        results.append(dict(title=title, v=len(v), f=len(f), markers=len(markers), t_corr=t_corr, t_dt=t_dt,
+                            stats=c.stats, lines=parts_summary(c), flips=int(flips.sum()),
+                            flips_before=int(rep.before.sum()), still=still, rows=rows,
+                            rig=(float(rig_src.max()), float(rig_tgt.max()) if rig_tgt.size else float("nan"))))
+        if args.png and make is decimated_head:
+            head_picture(src, tris, labels, poses[h["expressions"].index("jawOpen")], v, f, lab,
+                         out[h["expressions"].index("jawOpen")], args.png)
+    print(f"# Whole heads across topologies\n\nsource: the ICT head ({len(src)} vertices, {len(tris)} triangles, "
+          f"56 components); character: the ICT head reshaped to another identity, then remeshed; markers: the "
+          f"68 face landmarks at their nearest target face vertex; {len(poses)} expressions; reference: the "
+          f"same-topology DT onto the unremeshed character ({t_ref:.1f} s); lengths in % of the character's "
+          f"inner eye-corner distance ({eye:.2f} cm); machine shared (2 cores, load {os.getloadavg()[0]:.1f})\n")
+    for r in results:
+        s = r["stats"]
+        print(f"## {r['title']}: {r['v']} vertices, {r['f']} triangles, {s['target_components']} components\n")
+        print(f"correspondence {r['t_corr']:.1f} s (skin stages {s['stage1_s'] + s['stage2_s']:.1f}, parts "
+              f"{s['parts_s']:.1f}, pairs {s['pairs_s']:.1f}) + DT of {len(poses)} expressions with the flip repair "
+              f"{r['t_dt']:.1f} s = **{r['t_corr'] + r['t_dt']:.1f} s**; eyeballs move at most {r['still']:.1e} cm; "
+              f"teeth Procrustes residual / size, worst: source {r['rig'][0]:.1e}, target {r['rig'][1]:.1e}; "
+              f"triangles turned over where no source triangle is: {r['flips_before']} before the repair, "
+              f"{r['flips']} after\n")
+        print("parts: " + "; ".join(r["lines"]) + "\n")
+        print("| part | vertices | rest floor % | distance to reference surface % | displacement difference % | "
+              "reference motion RMS % |")
+        print("|---|---:|---:|---:|---:|---:|")
+        for name, row in r["rows"].items():
+            print(f"| {name} | {row['vertices']} | {row['floor']:.3f} | {row['distance']:.3f} | "
+                  f"{row['displacement']:.3f} | {row['motion']:.2f} |")
+        print()
+
+
+def head_picture(src, tris, labels, src_pose, v, f, lab, out_pose, path):
+    """The source head and the remeshed character head side by side in one pose, parts coloured; below,
+    the same without the skin (face, head and neck, sockets), so that the inner parts show."""
+    from matplotlib.figure import Figure
+
+    from ctjax._base.render import _draw_mesh, _limits, _save
+
+    palette = {"face": (0.85, 0.75, 0.68), "head_and_neck": (0.80, 0.70, 0.63), "mouth_socket": (0.75, 0.45, 0.45),
+               "eye_socket_left": (0.7, 0.55, 0.5), "eye_socket_right": (0.7, 0.55, 0.5),
+               "gums_and_tongue": (0.85, 0.35, 0.40), "teeth": (0.97, 0.95, 0.85), "eyeball_left": (0.35, 0.55, 0.9),
+               "eyeball_right": (0.35, 0.75, 0.55), "eyelashes_left": (0.15, 0.15, 0.15),
+               "eyelashes_right": (0.15, 0.15, 0.15)}
+    skin = ("face", "head_and_neck", "eye_socket_left", "eye_socket_right")
+    tilt = np.radians(10.0)
+    rot = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+    panels = [("source (ICT head)", src_pose, tris, labels), (f"character, {len(v)} vertices (DT)", out_pose, f, lab)]
+    fig = Figure(figsize=(8, 8.4), dpi=110)
+    fig.patch.set_facecolor("white")
+    lim = _limits([p[1] @ rot.T for p in panels])
+    inner = [p[1][~np.isin(p[3], skin)] @ rot.T for p in panels]
+    lim_in = _limits(inner)
+    for i, (title, x, t, lb) in enumerate(panels):
+        xr = x @ rot.T
+        tl = lb[t[:, 0]]
+        rgb = np.array([palette.get(str(n), (0.6, 0.6, 0.75)) for n in tl])
+        ax = fig.add_subplot(2, 2, 1 + i)
+        _draw_mesh(ax, xr, t, rgb, lim)
+        ax.set_title(f"{title}, jawOpen", fontsize=9)
+        keep = ~np.isin(tl, skin + ("mouth_socket",))
+        ax = fig.add_subplot(2, 2, 3 + i)
+        _draw_mesh(ax, xr, t[keep], rgb[keep], lim_in)
+        ax.set_title("without the skin", fontsize=9)
+    fig.subplots_adjust(left=0.01, right=0.99, top=0.95, bottom=0.01, wspace=0.02, hspace=0.08)
+    return _save(fig, path)
 
 
 if __name__ == "__main__":

@@ -453,7 +453,8 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
                 j, cost = found[c]
                 claimed[j] = True
                 counterpart[c] = j
-                pts, steps = register_affine(pts, tgt, t_tris[t_parts[j].triangles])
+                pts, steps = register_affine(pts, _local_triangles(s_parts[c], s_tris), tgt,
+                                             t_tris[t_parts[j].triangles])
                 pts, frac = _pull_part(pts, s_parts[c], s_tris, tgt, t_tris[t_parts[j].triangles], params)
                 report.append({"source": s_names[c], "target": t_names[j], "how": "overlap", "cost": cost,
                                "icp_steps": steps, "valid_fraction": frac})
@@ -503,15 +504,20 @@ def _part_labels(parts, n: int, name: str) -> np.ndarray | None:
     return a.astype(str)
 
 
+def _local_triangles(part, s_tris) -> np.ndarray:
+    """The part's triangles numbered over its own vertices."""
+    local = np.full(int(s_tris.max()) + 1, -1)
+    local[part.vertices] = np.arange(len(part.vertices))
+    return local[s_tris[part.triangles]]
+
+
 def _pull_part(points, part, s_tris, tgt, t_tris_part, params):
     """The closest-valid-point stages on one registered part (no markers): its vertices ``(n, 3)``
     pulled onto the target component ``t_tris_part``, and the fraction of them that found a valid
     point at the first step (below one half the registration is kept: the part's normals disagree
     with its counterpart's)."""
     unit = params["unit"]
-    local = np.full(len(s_tris) and int(s_tris.max()) + 1, -1)
-    local[part.vertices] = np.arange(len(part.vertices))
-    tris = local[s_tris[part.triangles]]
+    tris = _local_triangles(part, s_tris)
     n = len(part.vertices)
     if not params["w_closest"]:
         return points, 1.0

@@ -178,29 +178,37 @@ def match_level(carried: dict[int, np.ndarray], source_parts: list[Part], target
     return {int(src_ids[r]): (int(cand[c]), float(cost[r, c])) for r, c in zip(rows, cols) if cost[r, c] <= max_cost}
 
 
-def register_affine(points: np.ndarray, target: np.ndarray, target_tris: np.ndarray, *, iterations: int = 30,
-                    k: int = 8, tol: float = 1e-7, reg: float = 1e-3) -> tuple[np.ndarray, int]:
-    """Affine ICP of ``points`` ``(n, 3)`` onto the surface ``(target, target_tris)`` (module
-    docstring). Returns the registered points and the steps taken."""
+def _closest_on(points: np.ndarray, tri_pts: np.ndarray, tree: cKDTree, k: int):
+    """Closest points of ``points`` on the triangles ``tri_pts`` ``(T, 3, 3)`` (``tree``: their
+    centroids; ``k`` candidates): the triangle ids ``(N,)`` and barycentric weights ``(N, 3)``."""
+    kk = int(min(k, len(tri_pts)))
+    _, cand = tree.query(points, k=kk)
+    cand = np.asarray(cand).reshape(len(points), kk)
+    q, bary = closest_point_on_triangles(points[:, None, :], tri_pts[cand])
+    best = np.argmin(np.sum((q - points[:, None]) ** 2, -1), axis=1)
+    rows = np.arange(len(points))
+    return cand[rows, best], bary[rows, best]
+
+
+def register_affine(points: np.ndarray, tris: np.ndarray, target: np.ndarray, target_tris: np.ndarray, *,
+                    iterations: int = 30, k: int = 8, tol: float = 1e-7, reg: float = 1e-3) -> tuple[np.ndarray, int]:
+    """Affine ICP of the part ``(points (n, 3), tris)`` onto the surface ``(target, target_tris)``
+    (module docstring): both ways closest points on the surfaces (a point of the part as barycentric
+    weights on its triangles, so that the affine map moves it). Returns the registered points and the
+    steps taken."""
     tri_pts = target[target_tris]
     tree = cKDTree(tri_pts.mean(1))
-    used = np.unique(target_tris)
-    t_pts = target[used]
+    t_pts = target[np.unique(target_tris)]
     size = max(_size(t_pts), 1e-12)
-    kk = int(min(k, len(target_tris)))
     x = points.copy()
+    w = np.concatenate([np.full(len(points), 1.0 / len(points)), np.full(len(t_pts), 1.0 / len(t_pts))])
     steps = 0
     for steps in range(1, iterations + 1):
-        _, cand = tree.query(x, k=kk)
-        cand = np.asarray(cand).reshape(len(x), kk)
-        q, _ = closest_point_on_triangles(x[:, None, :], tri_pts[cand])
-        best = np.argmin(np.sum((q - x[:, None]) ** 2, -1), axis=1)
-        q = q[np.arange(len(x)), best]
-        back = cKDTree(x).query(t_pts)[1]
-        src = np.concatenate([points, points[back]])
-        dst = np.concatenate([q, t_pts])
-        w = np.concatenate([np.full(len(points), 1.0 / len(points)), np.full(len(t_pts), 1.0 / len(t_pts))])
-        a, b = fit_affine(src, dst, w, toward="identity", reg=reg)
+        fi, fb = _closest_on(x, tri_pts, tree, k)
+        q = np.einsum("nk,nkc->nc", fb, tri_pts[fi])
+        bi, bb = _closest_on(t_pts, x[tris], cKDTree(x[tris].mean(1)), k)
+        back = np.einsum("nk,nkc->nc", bb, points[tris[bi]])
+        a, b = fit_affine(np.concatenate([points, back]), np.concatenate([q, t_pts]), w, toward="identity", reg=reg)
         new = points @ a.T + b
         moved = float(np.abs(new - x).max())
         x = new
