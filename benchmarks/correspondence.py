@@ -169,37 +169,63 @@ def _compact(v, f, labels):
     return v[used], new[f].astype(np.int64), labels[used]
 
 
+def _labels_from(v, f, char, tris, labels):
+    """Per-vertex part names of a remeshed head: each new component comes from the original component
+    most of its vertices are nearest to, and each vertex takes the name of its nearest vertex there."""
+    n0, comp0 = _components(tris, len(char))
+    n, comp = _components(f, len(v))
+    from_comp = comp0[cKDTree(char).query(v)[1]]
+    lab = np.empty(len(v), dtype=labels.dtype)
+    for k in range(n):
+        mine = np.flatnonzero(comp == k)
+        k0 = np.bincount(from_comp[mine]).argmax()
+        orig = np.flatnonzero(comp0 == k0)
+        lab[mine] = labels[orig[cKDTree(char[orig]).query(v[mine])[1]]]
+    return lab
+
+
 def decimated_head(char, tris, labels, reduction=0.5):
-    """Quadric decimation of the whole head to ``1 - reduction`` of its triangles (fast-simplification);
-    each new component keeps the part name most of its vertices are nearest to."""
+    """Quadric decimation of the whole head to ``1 - reduction`` of its triangles (fast-simplification),
+    with per-vertex part names (:func:`_labels_from`)."""
     import fast_simplification
 
     v, f = fast_simplification.simplify(char, tris, reduction)
     v, f = np.asarray(v, np.float64), np.asarray(f, np.int64)
-    near = labels[cKDTree(char).query(v)[1]]
-    n, comp = _components(f, len(v))
-    lab = np.empty(len(v), dtype=labels.dtype)
-    for k in range(n):
-        u, cnt = np.unique(near[comp == k], return_counts=True)
-        lab[comp == k] = u[np.argmax(cnt)]
+    lab = _labels_from(v, f, char, tris, labels)
     return _compact(v, f, lab)
 
 
-def _uv_sphere_on(points, tris, count=(24, 48)):
+def _ray_distances(origin, dirs, tri_pts):
+    """Per ray from ``origin`` along ``dirs`` ``(R, 3)``: the farthest distance at which it meets a
+    triangle of ``tri_pts`` ``(T, 3, 3)`` (Möller–Trumbore, every ray against every triangle; 0: none)."""
+    e1, e2 = tri_pts[:, 1] - tri_pts[:, 0], tri_pts[:, 2] - tri_pts[:, 0]
+    p = np.cross(dirs[:, None], e2[None])
+    det = np.einsum("rtc,tc->rt", p, e1)
+    ok = np.abs(det) > 1e-14
+    inv = 1.0 / np.where(ok, det, 1.0)
+    s = origin - tri_pts[:, 0]
+    u = np.einsum("rtc,tc->rt", p, s) * inv
+    q = np.cross(s, e1)
+    v = np.einsum("rc,tc->rt", dirs, q) * inv
+    t = np.einsum("tc,tc->t", e2, q)[None] * inv
+    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    return np.where(hit, t, 0.0).max(1)
+
+
+def _uv_sphere_on(points, tris, count=(16, 32)):
     """A UV sphere (trimesh) centred in the part's bounding box, each vertex moved along its ray from
-    the centre onto the farthest point where the ray meets the part's surface."""
+    the centre onto the farthest point where the ray meets the part's surface (the sphere's
+    triangles with a corner whose ray misses it are left out)."""
     import trimesh
 
     centre = 0.5 * (points.min(0) + points.max(0))
     s = trimesh.creation.uv_sphere(radius=1.0, count=list(count))
     dirs = np.asarray(s.vertices, np.float64)
-    mesh = trimesh.Trimesh(points, tris, process=False)
-    loc, ray, _ = mesh.ray.intersects_location(np.repeat(centre[None], len(dirs), 0), dirs, multiple_hits=True)
-    dist = np.zeros(len(dirs))
-    np.maximum.at(dist, ray, np.linalg.norm(loc - centre, axis=1))
-    if (dist == 0).any():
-        raise RuntimeError("a ray from the eyeball's centre missed its surface")
-    return centre + dirs * dist[:, None], np.asarray(s.faces, np.int64)
+    dist = _ray_distances(centre, dirs, points[tris])
+    faces = np.asarray(s.faces, np.int64)
+    faces = faces[(dist[faces] > 0).all(1)]  # an open shell: the sphere's triangles over it only
+    v, f, _ = _compact(centre + dirs * dist[:, None], faces, np.zeros(len(dirs)))
+    return v, f
 
 
 def replaced_parts_head(char, tris, labels, teeth_keep=0.3):
@@ -213,8 +239,9 @@ def replaced_parts_head(char, tris, labels, teeth_keep=0.3):
     verts, faces, labs = [], [], []
     off = 0
     for k in range(n):
-        name = lab[comp == k][0]
         keep = comp == k
+        names, cnt = np.unique(lab[keep], return_counts=True)
+        name = names[np.argmax(cnt)]
         fk = f[keep[f[:, 0]]]
         idx = np.full(len(v), -1)
         idx[np.flatnonzero(keep)] = np.arange(keep.sum())
@@ -235,7 +262,8 @@ def replaced_parts_head(char, tris, labels, teeth_keep=0.3):
             pv, pf = np.asarray(pv, np.float64), np.asarray(pf, np.int64)
         verts.append(pv)
         faces.append(pf + off)
-        labs.append(np.full(len(pv), name, dtype=lab.dtype))
+        labs.append(lab[keep] if pv is v or len(pv) == keep.sum() and np.array_equal(pv, v[keep])
+                    else np.full(len(pv), name, dtype=lab.dtype))
         off += len(pv)
     return np.concatenate(verts), np.concatenate(faces), np.concatenate(labs)
 
@@ -327,35 +355,41 @@ def run_heads(args) -> None:
         rig_src = procrustes_residuals(src, poses, tris, labels)
         rig_tgt = procrustes_residuals(v, out, f, lab)
         rows = head_metrics(out, v, lab, ref, char, tris, labels, eye)
-        results.append(dict(title=title, v=len(v), f=len(f), markers=len(markers), t_corr=t_corr, t_dt=t_dt,
+        res = dict(title=title, v=len(v), f=len(f), markers=len(markers), t_corr=t_corr, t_dt=t_dt,
                             stats=c.stats, lines=parts_summary(c), flips=int(flips.sum()),
                             flips_before=int(rep.before.sum()), still=still, rows=rows,
-                            rig=(float(rig_src.max()), float(rig_tgt.max()) if rig_tgt.size else float("nan"))))
+                   rig=(float(rig_src.max()), float(rig_tgt.max()) if rig_tgt.size else float("nan")))
+        if not results:
+            print(f"# Whole heads across topologies\n\nsource: the ICT head ({len(src)} vertices, {len(tris)} "
+                  f"triangles, 56 components); character: the ICT head reshaped to another identity, then "
+                  f"remeshed; markers: the 68 face landmarks at their nearest target face vertex; {len(poses)} "
+                  f"expressions; reference: the same-topology DT onto the unremeshed character ({t_ref:.1f} s); "
+                  f"lengths in % of the character's inner eye-corner distance ({eye:.2f} cm); machine shared "
+                  f"(2 cores, load {os.getloadavg()[0]:.1f} at the start)\n")
+        results.append(res)
+        print_head(res, len(poses))
         if args.png and make is decimated_head:
             head_picture(src, tris, labels, poses[h["expressions"].index("jawOpen")], v, f, lab,
                          out[h["expressions"].index("jawOpen")], args.png)
-    print(f"# Whole heads across topologies\n\nsource: the ICT head ({len(src)} vertices, {len(tris)} triangles, "
-          f"56 components); character: the ICT head reshaped to another identity, then remeshed; markers: the "
-          f"68 face landmarks at their nearest target face vertex; {len(poses)} expressions; reference: the "
-          f"same-topology DT onto the unremeshed character ({t_ref:.1f} s); lengths in % of the character's "
-          f"inner eye-corner distance ({eye:.2f} cm); machine shared (2 cores, load {os.getloadavg()[0]:.1f})\n")
-    for r in results:
-        s = r["stats"]
-        print(f"## {r['title']}: {r['v']} vertices, {r['f']} triangles, {s['target_components']} components\n")
-        print(f"correspondence {r['t_corr']:.1f} s (skin stages {s['stage1_s'] + s['stage2_s']:.1f}, parts "
-              f"{s['parts_s']:.1f}, pairs {s['pairs_s']:.1f}) + DT of {len(poses)} expressions with the flip repair "
-              f"{r['t_dt']:.1f} s = **{r['t_corr'] + r['t_dt']:.1f} s**; eyeballs move at most {r['still']:.1e} cm; "
-              f"teeth Procrustes residual / size, worst: source {r['rig'][0]:.1e}, target {r['rig'][1]:.1e}; "
-              f"triangles turned over where no source triangle is: {r['flips_before']} before the repair, "
-              f"{r['flips']} after\n")
-        print("parts: " + "; ".join(r["lines"]) + "\n")
-        print("| part | vertices | rest floor % | distance to reference surface % | displacement difference % | "
-              "reference motion RMS % |")
-        print("|---|---:|---:|---:|---:|---:|")
-        for name, row in r["rows"].items():
-            print(f"| {name} | {row['vertices']} | {row['floor']:.3f} | {row['distance']:.3f} | "
-                  f"{row['displacement']:.3f} | {row['motion']:.2f} |")
-        print()
+
+
+def print_head(r, n_poses) -> None:
+    s = r["stats"]
+    print(f"## {r['title']}: {r['v']} vertices, {r['f']} triangles, {s['target_components']} components\n")
+    print(f"correspondence {r['t_corr']:.1f} s (skin stages {s['stage1_s'] + s['stage2_s']:.1f}, parts "
+          f"{s['parts_s']:.1f}, pairs {s['pairs_s']:.1f}) + DT of {n_poses} expressions with the flip repair "
+          f"{r['t_dt']:.1f} s = **{r['t_corr'] + r['t_dt']:.1f} s**; eyeballs move at most {r['still']:.1e} cm; "
+          f"teeth Procrustes residual / size, worst: source {r['rig'][0]:.1e}, target {r['rig'][1]:.1e}; "
+          f"triangles turned over where no source triangle is: {r['flips_before']} before the repair, "
+          f"{r['flips']} after\n")
+    print("parts: " + "; ".join(r["lines"]) + "\n")
+    print("| part | vertices | rest floor % | distance to reference surface % | displacement difference % | "
+          "reference motion RMS % |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, row in r["rows"].items():
+        print(f"| {name} | {row['vertices']} | {row['floor']:.3f} | {row['distance']:.3f} | "
+              f"{row['displacement']:.3f} | {row['motion']:.2f} |")
+    print(flush=True)
 
 
 def head_picture(src, tris, labels, src_pose, v, f, lab, out_pose, path):

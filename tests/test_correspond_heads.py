@@ -258,3 +258,47 @@ def test_bad_part_labels(heads):
     src, s_tris, s_names, tgt, t_tris, t_names = heads
     with pytest.raises(ctjax.InputError, match=r"source_parts: expected one part name .*shape \(%d,\)" % len(src)):
         correspond(src, s_tris, tgt, t_tris, skin_markers(), source_parts=s_names[:-1])
+
+
+def test_cli_dt_with_face_landmarks_and_info(tmp_path, capsys):
+    """``ctjax dt head.glb character.glb --markers landmarks``: the character's objects have their own
+    topology and lack the tooth; the landmarks are on the skin only. The tooth is named as dropped,
+    the eyes stay still, and ``ctjax info`` on the saved correspondence lists the matched parts."""
+    from ctjax._cli import main as cli
+    from ctjax._rigs.io import load_rig, save_rig
+    from ctjax._rigs.rig import Rig
+
+    src, s_tris, s_names = source_head()
+    tgt, t_tris, t_names = character_head(parts=("eye_right", "eye_left"))
+    marks = skin_markers()
+    pose = src.copy()
+    skin = s_names == "skin"
+    pose[skin] += smooth_field(src[skin], np.random.default_rng(1), 0.05)
+    sv, _ = part(src, s_tris, s_names, "eye_left")
+    pose[sv] = (src[sv] - src[sv].mean(0)) @ rotation([0, 1, 0], 8).T + src[sv].mean(0)
+    parts_of = lambda names: (tuple(dict.fromkeys(names)), [list(dict.fromkeys(names)).index(n) for n in names])  # noqa: E731
+    sp, svp = parts_of(s_names)
+    tp, tvp = parts_of(t_names)
+    save_rig(Rig(src, s_tris, ("look",), pose[None], landmarks={f"m{i}": int(a) for i, (a, _) in enumerate(marks)},
+                 parts=sp, vertex_part=svp), tmp_path / "head.glb")
+    save_rig(Rig(tgt, t_tris, landmarks={f"m{i}": int(b) for i, (_, b) in enumerate(marks)}, parts=tp,
+                 vertex_part=tvp), tmp_path / "character.glb")
+    capsys.readouterr()
+    assert cli.main(["dt", str(tmp_path / "head.glb"), str(tmp_path / "character.glb"), "--markers", "landmarks",
+                     "-o", str(tmp_path / "rough.glb"), "--save-correspondence", str(tmp_path / "c.npz")]) == 0
+    err = capsys.readouterr().err
+    assert "ctjax: dropped (no counterpart in the target): tooth" in err
+    assert "3 source parts matched" in err
+    rough = load_rig(tmp_path / "rough.glb")
+    back = np.asarray(rough.parts)[rough.vertex_part]
+    out = rough.shapes[0]
+    right = back == "eye_right"
+    assert right.sum() == (t_names == "eye_right").sum() and np.abs(out[right] - rough.rest[right]).max() <= 1e-6
+    left = back == "eye_left"
+    r, residual = procrustes(rough.rest[left], out[left])
+    assert residual < 1e-5 and abs(angle(r) - np.radians(8)) < 1e-4  # glTF stores float32
+    assert cli.main(["info", str(tmp_path / "c.npz")]) == 0
+    text = capsys.readouterr().out
+    for line in ("skin -> skin (markers)", "eye_left -> eye_left (overlap", "eye_right -> eye_right (overlap",
+                 "dropped (no counterpart in the target): tooth"):
+        assert line in text, text

@@ -103,10 +103,11 @@ def _correspondence(args: argparse.Namespace, src, tgt, corr_out: Path | None):
         return corr
     markers = _markers(args, src, tgt)
     with blame(args.markers if args.markers != "landmarks" else args.target, source=args.source, target=args.target):
-        corr = correspond(src.rest, src.triangles, tgt.rest, tgt.triangles, markers)
+        corr = correspond(src.rest, src.triangles, tgt.rest, tgt.triangles, markers, **_part_names(src, tgt))
     say(args, f"correspondence from {len(corr.markers)} markers in {corr.stats['total_s']:.1f} s: "
               f"{len(corr.pairs)} triangle pairs, {100 * corr.coverage().fraction:.1f} % of the target's triangles "
               "matched directly")
+    _say_parts(args, corr)
     if corr_out is not None:
         try:
             corr.save(corr_out, force=args.force)  # the output check refused an existing file without --force
@@ -114,6 +115,28 @@ def _correspondence(args: argparse.Namespace, src, tgt, corr_out: Path | None):
             raise CLIError(corr_out, f"cannot write ({e.strerror or e})") from None
         say(args, f"wrote {corr_out} (load it with ctjax.Correspondence.load, or reuse it with --correspondence)")
     return corr
+
+
+def _part_names(src, tgt) -> dict:
+    """Each vertex's part (object) name on both rigs, for the correspondence's part matching."""
+    return {"source_parts": np.asarray(src.parts)[src.vertex_part],
+            "target_parts": np.asarray(tgt.parts)[tgt.vertex_part]}
+
+
+def _say_parts(args: argparse.Namespace, corr) -> None:
+    """The correspondence's part matching: how many parts found their counterpart, and a line each for
+    the source parts dropped and the target parts left to their attachment."""
+    from .._pipelines.correspond import parts_summary
+
+    lines = parts_summary(corr)
+    if not lines:
+        return
+    matched = [ln for ln in lines if " -> " in ln]
+    say(args, f"parts: {len(matched)} source parts matched to their counterparts (ctjax info on a file written by "
+              "--save-correspondence lists them)")
+    for ln in lines:
+        if " -> " not in ln:
+            say(args, ln)
 
 
 def _markers(args: argparse.Namespace, src, tgt):

@@ -43,8 +43,50 @@ def _print_info(info: dict[str, Any]) -> None:
     print(f"shapes: {', '.join(info['shapes']) if info['shapes'] else '(none)'}")
 
 
+def correspondence_parts(path: str) -> dict[str, Any] | None:
+    """For a correspondence written by ``ctjax dt --save-correspondence`` (an ``.npz`` holding
+    ``pairs`` and ``meta``): its meshes and which source part was matched to which target part;
+    ``None`` for any other file."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.suffix.lower() != ".npz" or not p.is_file():
+        return None
+    import numpy as np
+
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if not {"pairs", "meta", "markers"} <= set(z.files):
+                return None
+    except (OSError, ValueError):
+        return None
+    from .._pipelines.correspond import Correspondence, parts_summary
+
+    c = Correspondence.load(p)
+    st = dict(c.stats)
+    return {"file": path, "correspondence": True, "source_vertices": c.n_source_vertices,
+            "target_vertices": len(c.target_rest), "pairs": len(c.pairs), "markers": len(c.markers),
+            "parts": list(st.get("parts", [])), "dropped": list(st.get("dropped", [])),
+            "target_unmatched": list(st.get("target_unmatched", [])), "lines": parts_summary(c)}
+
+
+def _print_correspondence(info: dict[str, Any]) -> None:
+    print(f"{info['file']}: a correspondence from {info['markers']} markers, {info['source_vertices']} source "
+          f"vertices onto {info['target_vertices']} target vertices, {info['pairs']} triangle pairs")
+    for line in info["lines"] or ["one part on each side"]:
+        print(f"  {line}")
+
+
 def run(args: argparse.Namespace) -> int:
     from .._rigs.io import load_rig
+
+    corr = correspondence_parts(args.file)
+    if corr is not None:
+        if args.json:
+            print(json.dumps(corr, indent=1))
+        else:
+            _print_correspondence(corr)
+        return 0
 
     info = info_table(load_rig(args.file), args.file)
     if args.json:

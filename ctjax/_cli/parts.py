@@ -14,14 +14,17 @@ __all__ = ["expand_dt", "expand_transfer", "restrict_pair"]
 def restrict_pair(args: argparse.Namespace, a: Any, a_path: str, b: Any, b_path: str):
     """The two rigs restricted to the parts to work on, and which vertices of ``b`` they are.
 
-    The parts: ``--parts``; else, when the rigs' parts differ but share names, the shared ones in
-    ``a``'s order; else all (``index`` is then ``None``).
+    The parts: ``--parts``; else all with ``--markers`` (the correspondence finds each part's
+    counterpart); else, when the rigs' parts differ but share names, the shared ones in ``a``'s
+    order; else all (``index`` is then ``None``).
 
     Returns:
         ``(a', b', index)``: ``index`` ``(V',)`` ids of ``b'``'s vertices in ``b``, or ``None``.
     """
     names = getattr(args, "parts", None)
     if names is None:
+        if getattr(args, "markers", None) is not None:  # a correspondence matches the parts itself
+            return a, b, None
         if a.parts == b.parts:
             return a, b, None
         names = [p for p in a.parts if p in b.parts]
