@@ -339,12 +339,12 @@ def run_heads(args) -> None:
         _, first = np.unique(near, return_index=True)
         first = np.sort(first)
         markers = np.stack([lm[first], near[first]], 1)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         c = correspond(src, tris, v, f, markers, source_parts=labels, target_parts=lab)
-        t_corr = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t_corr, c_corr = time.perf_counter() - t0, time.process_time() - c0
+        t0, c0 = time.perf_counter(), time.process_time()
         out, _, rep = deformation_transfer_corresponded(src, poses, v, f, c, repair_flips=True, return_info=True)
-        t_dt = time.perf_counter() - t0
+        t_dt, c_dt = time.perf_counter() - t0, time.process_time() - c0
         if ref is None:
             t0 = time.perf_counter()
             ref = ctjax.deformation_transfer(src, poses, char, tris)
@@ -356,6 +356,7 @@ def run_heads(args) -> None:
         rig_tgt = procrustes_residuals(v, out, f, lab)
         rows = head_metrics(out, v, lab, ref, char, tris, labels, eye)
         res = dict(title=title, v=len(v), f=len(f), markers=len(markers), t_corr=t_corr, t_dt=t_dt,
+                   cpu=c_corr + c_dt, cold=not results,
                             stats=c.stats, lines=parts_summary(c), flips=int(flips.sum()),
                             flips_before=int(rep.before.sum()), still=still, rows=rows,
                    rig=(float(rig_src.max()), float(rig_tgt.max()) if rig_tgt.size else float("nan")))
@@ -375,10 +376,12 @@ def run_heads(args) -> None:
 
 def print_head(r, n_poses) -> None:
     s = r["stats"]
+    cold = " (cold: the first in the process)" if r["cold"] else ""
     print(f"## {r['title']}: {r['v']} vertices, {r['f']} triangles, {s['target_components']} components\n")
     print(f"correspondence {r['t_corr']:.1f} s (skin stages {s['stage1_s'] + s['stage2_s']:.1f}, parts "
           f"{s['parts_s']:.1f}, pairs {s['pairs_s']:.1f}) + DT of {n_poses} expressions with the flip repair "
-          f"{r['t_dt']:.1f} s = **{r['t_corr'] + r['t_dt']:.1f} s**; eyeballs move at most {r['still']:.1e} cm; "
+          f"{r['t_dt']:.1f} s = **{r['t_corr'] + r['t_dt']:.1f} s** wall{cold}, "
+          f"{r['cpu']:.1f} s CPU; eyeballs move at most {r['still']:.1e} cm; "
           f"teeth Procrustes residual / size, worst: source {r['rig'][0]:.1e}, target {r['rig'][1]:.1e}; "
           f"triangles turned over where no source triangle is: {r['flips_before']} before the repair, "
           f"{r['flips']} after\n")

@@ -204,6 +204,10 @@ class Correspondence:
     def n_source_vertices(self) -> int:
         return len(self.deformed_source)
 
+    def parts_summary(self) -> list[str]:
+        """Lines naming what was matched (:func:`parts_summary`)."""
+        return parts_summary(self)
+
     def coverage(self) -> Coverage:
         counts = np.bincount(self.pairs[:, 1], minlength=len(self.target_triangles))
         return Coverage(float(self.direct.mean()), counts, self.direct.copy())
