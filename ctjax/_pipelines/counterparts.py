@@ -19,8 +19,8 @@ markers pin the main surface; every other source component is found in the targe
    sharing one are candidates.
 3. **Register** (:func:`register_affine`): an affine ICP from the carried position: each step fits
    the affine map taking the carried vertices to their closest points on the target component and,
-   the other way, the target's vertices to their nearest carried vertex (both directions, so a
-   part cannot shrink onto a piece of its counterpart), lightly pulled towards the identity. The
+   the other way, the target's vertices to the carried part (both directions, so a part cannot
+   shrink onto a piece of its counterpart), lightly pulled towards the identity. The
    correspondence then pulls the registered part onto the target with the closest valid points, as
    the skin is pulled (:mod:`ctjax._pipelines.correspond`).
 
@@ -178,6 +178,11 @@ def match_level(carried: dict[int, np.ndarray], source_parts: list[Part], target
     return {int(src_ids[r]): (int(cand[c]), float(cost[r, c])) for r, c in zip(rows, cols) if cost[r, c] <= max_cost}
 
 
+def _mean_edge(verts: np.ndarray, tris: np.ndarray) -> float:
+    p = verts[tris]
+    return float(np.mean(np.linalg.norm(p - p[:, [1, 2, 0]], axis=2)))
+
+
 def _closest_on(points: np.ndarray, tri_pts: np.ndarray, tree: cKDTree, k: int):
     """Closest points of ``points`` on the triangles ``tri_pts`` ``(T, 3, 3)`` (``tree``: their
     centroids; ``k`` candidates): the triangle ids ``(N,)`` and barycentric weights ``(N, 3)``."""
@@ -193,21 +198,27 @@ def _closest_on(points: np.ndarray, tri_pts: np.ndarray, tree: cKDTree, k: int):
 def register_affine(points: np.ndarray, tris: np.ndarray, target: np.ndarray, target_tris: np.ndarray, *,
                     iterations: int = 30, k: int = 8, tol: float = 1e-7, reg: float = 1e-3) -> tuple[np.ndarray, int]:
     """Affine ICP of the part ``(points (n, 3), tris)`` onto the surface ``(target, target_tris)``
-    (module docstring): both ways closest points on the surfaces (a point of the part as barycentric
-    weights on its triangles, so that the affine map moves it). Returns the registered points and the
-    steps taken."""
+    (module docstring): each step, the part's vertices to their closest points on the target, and the
+    target's vertices back to the part: to its nearest vertex where the part is at least as fine as
+    the target (which also pulls along the surface, where the two overlap), else to the closest point
+    on its surface (as barycentric weights on its triangles, so that the affine map moves it).
+    Returns the registered points and the steps taken."""
     tri_pts = target[target_tris]
     tree = cKDTree(tri_pts.mean(1))
     t_pts = target[np.unique(target_tris)]
     size = max(_size(t_pts), 1e-12)
+    by_vertex = _mean_edge(points, tris) <= _mean_edge(target, target_tris)
     x = points.copy()
     w = np.concatenate([np.full(len(points), 1.0 / len(points)), np.full(len(t_pts), 1.0 / len(t_pts))])
     steps = 0
     for steps in range(1, iterations + 1):
         fi, fb = _closest_on(x, tri_pts, tree, k)
         q = np.einsum("nk,nkc->nc", fb, tri_pts[fi])
-        bi, bb = _closest_on(t_pts, x[tris], cKDTree(x[tris].mean(1)), k)
-        back = np.einsum("nk,nkc->nc", bb, points[tris[bi]])
+        if by_vertex:
+            back = points[cKDTree(x).query(t_pts)[1]]
+        else:
+            bi, bb = _closest_on(t_pts, x[tris], cKDTree(x[tris].mean(1)), k)
+            back = np.einsum("nk,nkc->nc", bb, points[tris[bi]])
         a, b = fit_affine(np.concatenate([points, back]), np.concatenate([q, t_pts]), w, toward="identity", reg=reg)
         new = points @ a.T + b
         moved = float(np.abs(new - x).max())
