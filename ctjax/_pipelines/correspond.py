@@ -53,10 +53,16 @@ Turned-over triangles: ``repair_flips=True`` re-solves the poses where the trans
 triangle over (normal > 90° from rest) while none of its matched source triangles turns over in the
 pose (:mod:`ctjax._pipelines.flips`); counts on a remeshed ICT face are in docs/notes.md.
 
-Meshes: disconnected sources are accepted when every connected component has a marker (otherwise its
-position is undetermined: an error names the component); disconnected targets are fine (closest points
-do not care) and the transfer places each component as above. Non-manifold edges are accepted: the
-triangles around such an edge are chained in index order as neighbours for the smoothness term.
+Meshes of several connected components (whole heads: docs/heads.md, "Parts across topologies"): the
+source components with a marker are corresponded from the markers, each pulled onto the target
+components its markers are on; every other source component is carried by its neighbourhood, matched
+to the target component it overlaps (by part names too, where given) and registered without markers
+(:mod:`ctjax._pipelines.counterparts`), and triangle pairs and vertex points are then looked for within
+each matched pair. A source component with no counterpart is left out (``stats["dropped"]``); a target
+component with none takes the source points of its nearest matched target vertices
+(``stats["target_unmatched"]``), and the transfer places it by its attachment. Non-manifold edges are
+accepted: the triangles around such an edge are chained in index order as neighbours for the
+smoothness term.
 """
 
 from __future__ import annotations
