@@ -302,3 +302,13 @@ def test_cli_dt_with_face_landmarks_and_info(tmp_path, capsys):
     for line in ("skin -> skin (markers)", "eye_left -> eye_left (overlap", "eye_right -> eye_right (overlap",
                  "dropped (no counterpart in the target): tooth"):
         assert line in text, text
+
+
+def test_markers_on_unused_target_vertices(heads):
+    """Markers whose target vertices no triangle uses cannot place their component: a clear error."""
+    src, s_tris, s_names, tgt, t_tris, t_names = heads
+    tgt2 = np.concatenate([tgt, tgt[:9] + [0.0, 0.0, 5.0]])  # nine loose vertices, in no triangle
+    marks = skin_markers().copy()
+    marks[:, 1] = len(tgt) + np.arange(9)
+    with pytest.raises(ctjax.InputError, match="no target triangle uses"):
+        correspond(src, s_tris, tgt2, t_tris, marks)

@@ -418,6 +418,11 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
         raise InputError("markers: no marker is on a vertex that a source triangle uses")
     on = {c: [int(j) for j in np.unique(t_comp[m[s_comp[m[:, 0]] == c, 1]]) if t_parts[j].triangles.size]
           for c in marked}
+    for c in marked:
+        if not on[c]:
+            first = int(m[s_comp[m[:, 0]] == c, 0][0])
+            raise InputError(f"markers: the markers on source {s_names[c]} (vertex {first} among them) all pin it "
+                             "to target vertices that no target triangle uses")
 
     # 1. the marked components (the skin), from the markers, each onto the target components its markers are on
     main_t = np.concatenate([s_parts[c].triangles for c in marked])
