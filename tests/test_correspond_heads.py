@@ -312,3 +312,43 @@ def test_markers_on_unused_target_vertices(heads):
     marks[:, 1] = len(tgt) + np.arange(9)
     with pytest.raises(ctjax.InputError, match="no target triangle uses"):
         correspond(src, s_tris, tgt2, t_tris, marks)
+
+
+def test_teeth_as_one_mesh():
+    """Two teeth in the source, one mesh spanning both in the character (same part name): one matches
+    it, the other joins it, each registered onto it one way only (so that neither is stretched over
+    both), its triangles take theirs, and when the source turns the two together the character's mesh
+    turns rigidly with them. Without names nothing joins (one matches, the other is dropped)."""
+    skin, skin_t = grid_mesh(13)
+    box = trimesh.creation.box(extents=(0.16, 0.08, 0.08))
+    base = eye_centre(TOOTH) + [0, 0, 0.06]
+    src, s_tris, s_names = assemble([("skin", skin, skin_t),
+                                     ("teeth", np.asarray(box.vertices) + base - [0.085, 0, 0], box.faces),
+                                     ("teeth", np.asarray(box.vertices) + base + [0.085, 0, 0], box.faces)])
+    long = trimesh.creation.box(extents=(0.33, 0.08, 0.08))
+    v, f = trimesh.remesh.subdivide(long.vertices, long.faces)
+    t_skin, t_skin_t = grid_mesh(7)
+    tgt, t_tris, t_names = assemble([("skin", warp(t_skin), t_skin_t), ("teeth", warp(np.asarray(v) + base), f)])
+    c = correspond(src, s_tris, tgt, t_tris, skin_markers(), source_parts=s_names, target_parts=t_names)
+    assert sorted(p["how"] for p in c.stats["parts"]) == ["joined", "markers", "overlap"]
+    assert c.stats["dropped"] == []
+    for k in (1, 2):  # each tooth lands on its own end of the long one
+        sv = np.flatnonzero(s_names == "teeth")[(k - 1) * 8:k * 8]
+        # seen 0.012 and 0.014, where the carry put them (0.017): a piece may slide along its counterpart
+        assert np.abs(c.deformed_source[sv] - warp(src[sv])).max() < 0.02, k
+    tooth_t = np.flatnonzero(t_names[t_tris[:, 0]] == "teeth")
+    paired = c.pairs[np.isin(c.pairs[:, 1], tooth_t), 0]
+    assert set(s_names[s_tris[paired, 0]]) == {"teeth"}
+    n_s, s_comp = ctjax._pipelines.correspond._components(s_tris, len(src))
+    assert set(s_comp[s_tris[paired, 0]]) == {1, 2}  # both source teeth feed the one mesh
+    sv = np.flatnonzero(s_names == "teeth")
+    pose = src.copy()
+    rot, centre = rotation([1, 0, 0.2], 12), src[sv].mean(0)
+    pose[sv] = (src[sv] - centre) @ rot.T + centre + [0.0, -0.04, 0.0]
+    out = deformation_transfer_corresponded(src, pose, tgt, t_tris, c)
+    tv = np.flatnonzero(t_names == "teeth")
+    r, residual = procrustes(tgt[tv], out[tv])
+    assert residual < 1e-9 and angle(r @ rot.T) < 1e-6
+    bare = correspond(src, s_tris, tgt, t_tris, skin_markers())
+    assert sorted(p["how"] for p in bare.stats["parts"]) in (["dropped", "markers", "overlap"],
+                                                              ["dropped", "dropped", "markers"])

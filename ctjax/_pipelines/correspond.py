@@ -99,9 +99,11 @@ from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
 from .counterparts import (
     MAX_COST,
+    _size,
     attachment_levels,
     carry,
     component_names,
+    join_level,
     match_level,
     register_affine,
     split_components,
@@ -448,6 +450,7 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
     claimed = np.array([not p.triangles.size for p in t_parts])
     for c in marked:
         claimed[on[c]] = True
+    by_markers = claimed.copy()
     placed = np.zeros(n_sc, bool)
     placed[marked] = True
     placed_v = np.zeros(len(src), bool)
@@ -462,17 +465,23 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
         at = np.flatnonzero(placed_v)
         carried = {c: carry(src, s_parts[c], at, deformed[at]) for c in level}
         found = match_level(carried, s_parts, tgt, t_parts, ~claimed, t_all, params["max_part_cost"])
+        joined = join_level({c: carried[c] for c in level if c not in found}, s_parts, tgt, t_tris, t_parts,
+                            ~by_markers & np.array([p.triangles.size > 0 for p in t_parts]), params["max_part_cost"])
+        shared = {j for j, _ in joined.values()}  # target parts that take several source parts
         for c in level:
             pts = carried[c]
-            if c in found:
-                j, cost = found[c]
+            if c in found or c in joined:
+                j, cost = found[c] if c in found else joined[c]
                 claimed[j] = True
                 counterpart[c] = j
+                # both ways where the two are alike in size; one way onto a target part much larger than
+                # this one (a piece of it: sixteen teeth as one mesh)
+                alike = _size(tgt[t_parts[j].vertices]) <= 1.25 * _size(pts)
                 pts, steps = register_affine(pts, _local_triangles(s_parts[c], s_tris), tgt,
-                                             t_tris[t_parts[j].triangles])
+                                             t_tris[t_parts[j].triangles], both_ways=alike and j not in shared)
                 pts, frac = _pull_part(pts, s_parts[c], s_tris, tgt, t_tris[t_parts[j].triangles], params)
-                report.append({"source": s_names[c], "target": t_names[j], "how": "overlap", "cost": cost,
-                               "icp_steps": steps, "valid_fraction": frac})
+                report.append({"source": s_names[c], "target": t_names[j], "how": "overlap" if c in found else "joined",
+                               "cost": cost, "icp_steps": steps, "valid_fraction": frac})
             else:
                 report.append({"source": s_names[c], "target": None, "how": "dropped"})
             deformed[s_parts[c].vertices] = pts
@@ -487,7 +496,8 @@ def correspond(source_rest, source_triangles, target_rest, target_triangles, mar
     on_main, unmatched = _leftover_targets(tgt, t_vn, t_parts, claimed, deformed, s_tris[main_t], s_fn[main_t],
                                            main_tree, unit, k_c)
     groups_t = [(main_t, [j for c in marked for j in on[c]] + on_main)]
-    groups_t += [(s_parts[c].triangles, [j]) for c, j in counterpart.items()]
+    for j in dict.fromkeys(counterpart.values()):  # a target part and all the source parts matched to it
+        groups_t.append((np.concatenate([s_parts[c].triangles for c, jj in counterpart.items() if jj == j]), [j]))
     pairs, direct, v_tri, v_w, v_valid, n_fallback, n_incompatible = _group_pairs(
         groups_t, deformed, s_tris, s_fn, tgt, t_tris, t_vn, t_parts, params["radius"], k_c)
     timings["pairs_s"] = time.perf_counter() - t0
@@ -611,6 +621,8 @@ def parts_summary(c: "Correspondence") -> list[str]:
     for r in st["parts"]:
         if r["how"] == "markers":
             lines.append(f"{r['source']} -> {r['target']} (markers)")
+        elif r["how"] == "joined":
+            lines.append(f"{r['source']} -> {r['target']} (a piece of it, distance {r['cost']:.3f})")
         elif r["target"] is not None:
             lines.append(f"{r['source']} -> {r['target']} (overlap {r['cost']:.3f})")
     if st.get("dropped"):

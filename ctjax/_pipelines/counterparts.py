@@ -16,7 +16,9 @@ markers pin the main surface; every other source component is found in the targe
    overlap: the cost is the larger of the two RMS nearest-vertex distances (carried source to target
    and target to carried source) over the target component's size; a pair above ``max_cost`` is no
    match. Where a component's part names occur in the target's names, only target components
-   sharing one are candidates.
+   sharing one are candidates. A component left over that lies on a target component of its own
+   part name (one of sixteen teeth that the character has as one mesh) joins it
+   (:func:`join_level`).
 3. **Register** (:func:`register_affine`): an affine ICP from the carried position: each step fits
    the affine map taking the carried vertices to their closest points on the target component and,
    the other way, the target's vertices to the carried part (both directions, so a part cannot
@@ -37,7 +39,7 @@ from scipy.spatial import cKDTree
 
 from .._geometry.closest import closest_point_on_triangles
 
-__all__ = ["Part", "attachment_levels", "carry", "component_names", "match_level", "register_affine"]
+__all__ = ["Part", "attachment_levels", "carry", "component_names", "join_level", "match_level", "register_affine"]
 
 MAX_COST = 0.3  # RMS distance / target component size above which two components are not counterparts
 K_CARRY = 16
@@ -178,6 +180,33 @@ def match_level(carried: dict[int, np.ndarray], source_parts: list[Part], target
     return {int(src_ids[r]): (int(cand[c]), float(cost[r, c])) for r, c in zip(rows, cols) if cost[r, c] <= max_cost}
 
 
+def join_level(carried: dict[int, np.ndarray], source_parts: list[Part], target: np.ndarray, target_tris: np.ndarray,
+               target_parts: list[Part], allowed: np.ndarray,
+               max_cost: float = MAX_COST) -> dict[int, tuple[int, float]]:
+    """Source components left unmatched by :func:`match_level` that are one piece of a target
+    component sharing one of their part names (sixteen teeth that the character has as one mesh):
+    ``{source component: (target component, cost)}``, the cost the RMS distance of the carried
+    vertices to that component's surface over their own size, at most ``max_cost`` (``allowed``
+    ``(Ct,)``: the target components that may take them). Without names nothing is joined."""
+    out = {}
+    for s, pts in carried.items():
+        if not source_parts[s].names:
+            continue
+        size = max(_size(pts), 1e-12)
+        best = None
+        for t in np.flatnonzero(allowed):
+            if not (source_parts[s].names & target_parts[int(t)].names):
+                continue
+            tri_pts = target[target_tris[target_parts[int(t)].triangles]]
+            fi, fb = _closest_on(pts, tri_pts, cKDTree(tri_pts.mean(1)), 8)
+            d = np.sqrt(np.mean(np.sum((np.einsum("nk,nkc->nc", fb, tri_pts[fi]) - pts) ** 2, 1))) / size
+            if d <= max_cost and (best is None or d < best[1]):
+                best = (int(t), float(d))
+        if best is not None:
+            out[int(s)] = best
+    return out
+
+
 def _mean_edge(verts: np.ndarray, tris: np.ndarray) -> float:
     p = verts[tris]
     return float(np.mean(np.linalg.norm(p - p[:, [1, 2, 0]], axis=2)))
@@ -196,13 +225,15 @@ def _closest_on(points: np.ndarray, tri_pts: np.ndarray, tree: cKDTree, k: int):
 
 
 def register_affine(points: np.ndarray, tris: np.ndarray, target: np.ndarray, target_tris: np.ndarray, *,
-                    iterations: int = 30, k: int = 8, tol: float = 1e-7, reg: float = 1e-3) -> tuple[np.ndarray, int]:
+                    iterations: int = 30, k: int = 8, tol: float = 1e-7, reg: float = 1e-3,
+                    both_ways: bool = True) -> tuple[np.ndarray, int]:
     """Affine ICP of the part ``(points (n, 3), tris)`` onto the surface ``(target, target_tris)``
     (module docstring): each step, the part's vertices to their closest points on the target, and the
     target's vertices back to the part: to its nearest vertex where the part is at least as fine as
     the target (which also pulls along the surface, where the two overlap), else to the closest point
     on its surface (as barycentric weights on its triangles, so that the affine map moves it).
-    Returns the registered points and the steps taken."""
+    ``both_ways=False``: the part's vertices to the target only (a part that is one piece of its
+    counterpart, :func:`join_level`). Returns the registered points and the steps taken."""
     tri_pts = target[target_tris]
     tree = cKDTree(tri_pts.mean(1))
     t_pts = target[np.unique(target_tris)]
@@ -214,12 +245,16 @@ def register_affine(points: np.ndarray, tris: np.ndarray, target: np.ndarray, ta
     for steps in range(1, iterations + 1):
         fi, fb = _closest_on(x, tri_pts, tree, k)
         q = np.einsum("nk,nkc->nc", fb, tri_pts[fi])
-        if by_vertex:
-            back = points[cKDTree(x).query(t_pts)[1]]
+        if not both_ways:  # a piece of its counterpart may slide along it: kept near its carried shape
+            a, b = fit_affine(points, q, None, toward="identity", reg=max(reg, 1.0))
         else:
-            bi, bb = _closest_on(t_pts, x[tris], cKDTree(x[tris].mean(1)), k)
-            back = np.einsum("nk,nkc->nc", bb, points[tris[bi]])
-        a, b = fit_affine(np.concatenate([points, back]), np.concatenate([q, t_pts]), w, toward="identity", reg=reg)
+            if by_vertex:
+                back = points[cKDTree(x).query(t_pts)[1]]
+            else:
+                bi, bb = _closest_on(t_pts, x[tris], cKDTree(x[tris].mean(1)), k)
+                back = np.einsum("nk,nkc->nc", bb, points[tris[bi]])
+            a, b = fit_affine(np.concatenate([points, back]), np.concatenate([q, t_pts]), w, toward="identity",
+                              reg=reg)
         new = points @ a.T + b
         moved = float(np.abs(new - x).max())
         x = new
