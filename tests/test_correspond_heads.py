@@ -288,7 +288,7 @@ def test_cli_dt_with_face_landmarks_and_info(tmp_path, capsys):
                      "-o", str(tmp_path / "rough.glb"), "--save-correspondence", str(tmp_path / "c.npz")]) == 0
     err = capsys.readouterr().err
     assert "ctjax: dropped (no counterpart in the target): tooth" in err
-    assert "3 source parts matched" in err
+    assert "3 source parts matched to their counterparts, 1 by the markers" in err
     rough = load_rig(tmp_path / "rough.glb")
     back = np.asarray(rough.parts)[rough.vertex_part]
     out = rough.shapes[0]

@@ -132,8 +132,9 @@ def _say_parts(args: argparse.Namespace, corr) -> None:
     if not lines:
         return
     matched = [ln for ln in lines if " -> " in ln]
-    say(args, f"parts: {len(matched)} source parts matched to their counterparts (ctjax info on a file written by "
-              "--save-correspondence lists them)")
+    marked = [ln for ln in matched if ln.endswith("(markers)")]
+    say(args, f"parts: {len(matched)} source parts matched to their counterparts, {len(marked)} by the markers "
+              "(ctjax info on a file written by --save-correspondence lists them)")
     for ln in lines:
         if " -> " not in ln:
             say(args, ln)
