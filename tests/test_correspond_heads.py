@@ -352,3 +352,17 @@ def test_teeth_as_one_mesh():
     bare = correspond(src, s_tris, tgt, t_tris, skin_markers())
     assert sorted(p["how"] for p in bare.stats["parts"]) in (["dropped", "markers", "overlap"],
                                                               ["dropped", "dropped", "markers"])
+
+
+def test_names_against_positions_never_swap(heads):
+    """A character naming its eyes the other way round: the names forbid the right match and the
+    overlap forbids the swapped one, so both eyes are dropped and named (and left to their
+    attachment on the target), never swapped."""
+    src, s_tris, s_names, tgt, t_tris, t_names = heads
+    swapped = t_names.copy()
+    swapped[t_names == "eye_left"], swapped[t_names == "eye_right"] = "eye_right", "eye_left"
+    c = correspond(src, s_tris, tgt, t_tris, skin_markers(), source_parts=s_names, target_parts=swapped)
+    assert sorted(c.stats["dropped"]) == ["eye_left", "eye_right"]
+    assert sorted(c.stats["target_unmatched"]) == ["eye_left", "eye_right"]
+    eye_tris = np.flatnonzero(np.isin(s_names[s_tris[:, 0]], list(EYES)))
+    assert not np.isin(c.pairs[:, 0], eye_tris).any()
