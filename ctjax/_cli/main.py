@@ -18,6 +18,11 @@ Every command reads and writes any rig format of :mod:`ctjax._rigs.io` (``.glb``
 single ``.obj`` neutrals, ICT FaceXModel folders), picked by extension or folder content. The output
 option is ``-o/--out`` on every command; output files get the usual mode (``0666 & ~umask``).
 
+Inputs from others (``docs/files-from-others.md``): a file an input names outside its own folder
+is refused unless ``--allow-external-files``; an input declaring more than ``--max-file-bytes``
+(default ``$CTJAX_MAX_FILE_BYTES``, else 4 GiB) is refused; both options go before or after the
+sub-command and hold for every input of the run (:func:`ctjax._rigs.reading.reading`).
+
 Layout: :mod:`~ctjax._cli.parser` builds the parser (no NumPy, no JAX: ``--help`` and usage errors
 answer at once); each sub-command's ``run(args)`` lives in its own module (``dt``, ``transfer``,
 ``segment``, ``evaluate``, ``demo``), imported only when that command runs.
@@ -49,8 +54,11 @@ def _one_line(message: str) -> str:
 
 
 def _command(name: str):
-    """The ``run`` function of the sub-command module ``ctjax._cli.<name>`` (imported now)."""
-    return importlib.import_module(f"{__package__}.{name}").run
+    """The ``run`` function of the sub-command module ``ctjax._cli.<name>`` (imported now), under
+    float64 (:func:`numpy_boundary`) unless the module says it computes nothing with JAX
+    (``USES_JAX = False``: then JAX is not even imported, and the command starts at once)."""
+    module = importlib.import_module(f"{__package__}.{name}")
+    return numpy_boundary(module.run) if getattr(module, "USES_JAX", True) else module.run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -75,6 +83,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         InputError,
         SolverError,
     )
+    from .._rigs.reading import reading
     from .._rigs.rig import RigError
 
     def fail(code: int, message: str) -> int:
@@ -84,7 +93,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return code
 
     try:
-        return int(numpy_boundary(_command(args.command_module))(args) or 0)  # float64, scoped to the command
+        with reading(allow_external=args.allow_external_files, max_bytes=args.max_file_bytes):  # inputs' rules
+            return int(_command(args.command_module)(args) or 0)  # float64, scoped to the command
     except (CLIError, RigError, InputError) as e:
         return fail(2, str(e))
     except BrokenPipeError:  # e.g. `ctjax eval ... | head`: the reader left; say nothing more
