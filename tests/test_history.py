@@ -26,7 +26,9 @@ ALLOWED_URLS = (
 PATTERNS = [
     (r"\bsessions?\b", "a work session"),
     (r"\bissues?\s*#?\s*\d+", "an issue number"),
-    (r"(?<![\w&/#])#\d{1,4}\b(?![0-9a-f])", "an issue or pull-request number"),
+    # "#N" where it cites work ("in #12", "(#17)", "#19's"), not where it numbers a part ("teeth #2")
+    (r"\b(?:issues?|prs?|pull requests?|fix(?:es|ed)?|close[sd]?|resolve[sd]?|see|after|since|in|per|for|from|of)"
+     r"\s+#\d+\b|\(#\d+\)|#\d+'s\b", "an issue or pull-request number"),
     (r"\b20\d\d-\d\d-\d\d\b", "a date (a dated measurement)"),
     (r"\b(?:re-?measured|re-?run for)\b", "a re-measurement"),
     (r"\bbefore (?:this|these|the) (?:change|changes|fix|fixes)\b", "a before/after narrative"),
@@ -128,6 +130,9 @@ def test_no_project_history(path: Path, kind: str):
     ("These figures changed: the earlier table counted", True),
     ("as before", True),
     ("a 3x3 map per vertex; colour #ff0000; see notebook 02", False),
+    ("after #19's per-vertex confidence was merged", True),
+    ("components free no longer fail (#17)", True),
+    ("teeth #1, teeth #2 -> teeth (2 components); eyeball_left #1", False),
     ("lineax's bug report (https://github.com/patrick-kidger/lineax/issues/185)", False),
     ("mix:4 (0.2837); single:jawOpen", False),
 ])
@@ -139,3 +144,4 @@ def test_a_message_may_number_things_but_not_tell_history():
     assert not _hits("triangle #12 has zero area", literal=True)
     assert _hits("fixed in session 4", literal=True)
     assert _hits("the fix of #12", literal=False)
+    assert not _hits("the fix of #12", literal=True)  # a message may say "part of #12"

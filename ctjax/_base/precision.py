@@ -16,7 +16,7 @@ give them float64 arrays, turn x64 on yourself (``jax.config.update("jax_enable_
 Float32 is not recommended for the vertex solve: on the ICT face (6.7K vertices) a float32 transfer
 lands about 0.02 cm from the float64 result with the direct solver and 0.3 cm with CG (whose
 convergence check can then only ask for a relative residual of ~1e-4), against 1e-6 cm between the
-two solvers in float64. The 1e-6-relative static-anchor rule (METHOD.md §6) also sits near float32's
+two solvers in float64. The 1e-6-relative static-anchor rule (docs/method.md §6) also sits near float32's
 rounding.
 """
 

@@ -228,7 +228,7 @@ def _add_transfer(sub, shared) -> None:
     p.add_argument("--save-regions", metavar="FILE.npy", help="also write the regions used, as a .npy")
     p.add_argument("--method", choices=("ctjax", "paper"), default="ctjax",
                    help="ctjax (default, the library's fit default): a displacement map learned from held-out "
-                        "training shapes; paper: the paper's method exactly (METHOD.md)")
+                        "training shapes; paper: the paper's method exactly (docs/method.md)")
     p.add_argument("--gain", type=gain_option, default=None, metavar="none|learned|K",
                    help="with --method paper: first estimate the character's amplitude, a per-vertex gain on the "
                         "rough motion fitted to "

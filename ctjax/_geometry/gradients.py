@@ -1,4 +1,4 @@
-"""Deformation gradients (Sumner & Popović 2004): METHOD.md §1.
+"""Deformation gradients (Sumner & Popović 2004): docs/method.md §1.
 
 Kernels are written for one triangle and vmapped over triangles (and, by callers, over shapes).
 """

@@ -1,13 +1,12 @@
 """Dense linear solves that never let jaxlib split a batch over XLA's CPU thread pool.
 
-Why this module exists (seen with jaxlib 0.10.2; the trace is in docs/notes.md): jaxlib's batched LAPACK kernels on CPU
+Why this module exists (jaxlib 0.10; docs/scale.md and docs/notes.md): jaxlib's batched LAPACK kernels on CPU
 (``getrf`` behind ``jnp.linalg.solve``/``inv`` and lineax's ``LU``, ``syevd`` behind ``eigh``) cut a
 large batch into chunks, schedule them on XLA's intra-op thread pool and *block the calling pool
 thread* until they finish (``jax::ParallelBatchMap``). When as many such kernels run at once as the
 pool has threads, every thread waits for chunks that no thread is left to run: a silent deadlock.
-With 2 simulated CPU devices on a 2-core machine the two devices' programs each reached the coarse
-``inv`` of the CG preconditioner (or the ``getrf`` of the box least squares) together and hung. On a
-machine with N cores, N devices (or N independent kernels of one program) can do the same.
+On a machine with N cores, N devices (or N independent kernels of one program) can reach such
+kernels together: the coarse ``inv`` of the CG preconditioner, the ``getrf`` of the box least squares.
 
 Two remedies, one per size:
 
@@ -84,7 +83,7 @@ def lu_solve(lu: Float[Array, "N N"], perm: Int[Array, " N"], b: Float[Array, " 
     3^M patterns of every region and input spent most of their time in the loop form). There the
     arrays may also carry leading batch axes, ``(..., N, N)``, ``(..., N)``, ``(..., N)``: one batched
     call, as fast as the loop-free code written for the batch (``vmap`` of it gathers ``b[perm]``
-    per system, measured 17 % slower on the coefficients of 53 inputs x 80 regions)."""
+    per system, which is slower: docs/notes.md)."""
     n = lu.shape[-1]
     diag = jnp.diagonal(lu, axis1=-2, axis2=-1)
     if n <= _WRITTEN_OUT:

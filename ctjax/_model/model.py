@@ -150,7 +150,7 @@ class CharacterTransfer(eqx.Module):
         shapes), and :meth:`transfer`
         then applies it with no mapping by default
         (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of it). ``"paper"`` is
-        METHOD.md exactly (with ``gain`` its amplitude variant). With one training pair nothing can be
+        docs/method.md §1-§6 exactly (with ``gain`` its amplitude variant). With one training pair nothing can be
         held out, and ``"ctjax"`` is the paper's method. ``gain`` goes with ``method="paper"`` only.
         """
         dtype = default_dtype()

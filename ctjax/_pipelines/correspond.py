@@ -2,7 +2,7 @@
 
 The user gives marker pairs ``(source vertex, target vertex)``. The source rest mesh is deformed
 towards the target in stages, each a sparse linear least squares in the source vertices and one
-Sumner fourth vertex per triangle (METHOD.md §1), with the markers as hard constraints (their source
+Sumner fourth vertex per triangle (docs/method.md §1), with the markers as hard constraints (their source
 vertices are eliminated as known values, so they land exactly on their target vertices):
 
 1. ``w_smooth · E_S + w_identity · E_I``: ``E_S = Σ_{i~j} ‖T_i − T_j‖²_F`` over triangles sharing an

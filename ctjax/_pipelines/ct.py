@@ -1,4 +1,4 @@
-"""Character Transfer as pure functions over arrays (METHOD.md): the fitted basis, the blended
+"""Character Transfer as pure functions over arrays (docs/method.md): the fitted basis, the blended
 right-hand side, the jit/vmap/grad core and the checked public function."""
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ class CTInfo(eqx.Module):
 def blended_rhs(system: PoissonSystem, basis: MappingBasis, regions: Int[Array, " T"],
                 coefficients: Float[Array, "K R M"], inputs: Float[Array, "K V 3"],
                 blend: str) -> Float[Array, "K V 3"]:
-    """The solve's right-hand side ``Σ W (G_blend T_in)ᵀ`` of every input (METHOD.md §5-6).
+    """The solve's right-hand side ``Σ W (G_blend T_in)ᵀ`` of every input (docs/method.md §5-6).
 
     On component arrays (``ctjax._linalg.soa``), one input at a time (``lax.map``): one input's
     per-triangle temporaries stay in cache, where a whole batch's would not. The body is

@@ -28,7 +28,7 @@ def dt_apply(system: PoissonSystem, source_rest, source_poses, target_rest, fixe
     """DT core (same topology): target gradients = the source's, solved on the target.
 
     The gradients and the right-hand side are formed on component arrays (``ctjax._linalg.soa``):
-    batched 3×3 products cost XLA's CPU backend scalar loops (on the ICT head, 53 poses: 12 s)."""
+    batched 3×3 products cost XLA's CPU backend scalar loops (docs/notes.md)."""
     tris = system.topology.triangles
     rest_inv, w, inc = soa.split(rest_inverse(source_rest, tris)), soa.split(system.w), system.corner_incidence()
 

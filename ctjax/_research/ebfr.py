@@ -4,7 +4,7 @@ Given a generic template rig (neutral ``A0`` and shapes ``A0 + A_i``, i = 1..n),
 ``B0`` and m example poses ``S_j`` of the target (with initial weights ``α*_j``), find the target's
 blendshapes ``B_i`` and the examples' weights ``α_ij``. All meshes share one triangle list.
 
-Local frames (METHOD.md §1): ``M = [v2 − v1, v3 − v1, n / sqrt(|n|)]``, ``n = (v2 − v1) × (v3 − v1)``,
+Local frames (docs/method.md §1): ``M = [v2 − v1, v3 − v1, n / sqrt(|n|)]``, ``n = (v2 − v1) × (v3 − v1)``,
 i.e. Sumner's fourth vertex, the same frames the core's vertex solve uses. Every column is a length
 (the normal scaled by ``|n|^(-1/2)``), so all frames scale by λ when the mesh does. (The public port
 uses the raw cross product, a length², which makes its result depend on the mesh's scale.) The frame
@@ -34,7 +34,7 @@ Alternation, annealing β down over the iterations:
    term is divided by the example's own squared displacement, so γ is dimensionless (the paper's
    and the port's γ are in the mesh's squared units).
 3. **Vertices** of each blendshape from its gradients ``T_i = (M_B0 + X_i) M_B0⁻¹``: the core's
-   anchored Poisson solve (METHOD.md §6), anchors = the template blendshape's static vertices
+   anchored Poisson solve (docs/method.md §6), anchors = the template blendshape's static vertices
    (``static_anchors`` of ``A_i``, held at ``B0``; orphan vertices too), like DT.
 
 **Scale invariance.** Everything is computed on ``B0 / h`` (``h``: the RMS edge length of ``B0``;

@@ -1,6 +1,6 @@
 """Learning region coefficients: losses, the per-test upper bound, and a learned estimator.
 
-The paper's estimator (METHOD.md §4) fits each region's input displacement with the rough training
+The paper's estimator (docs/method.md §4) fits each region's input displacement with the rough training
 displacements. That is exact for inputs the training pairs span, but for an expression they do not
 cover it returns whatever projection least squares finds, which can be worse than doing nothing.
 This module gives the tools to measure and close that gap, all differentiable through the whole
@@ -277,9 +277,8 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
     training pair in turn left out, mixed with the others and cut into local pieces), of the
     pipeline's RMSE divided by the rough input's (DT's) RMSE: ratios, so that small expressions count
     as much as large ones; plus ``worse_weight`` times the hinge ``max(ratio − 1, 0)``, because doing
-    worse than the DT the user already has is what makes an estimator unusable. (On ``ict_style_v1``,
-    ``worse_weight=0`` gave 0.797 × DT with 27 of 72 tests more than 5 % worse than DT, 30 gave
-    0.803 × DT with none; see ``notebooks/03_learned_coefficients.ipynb``.) Hand-written Adam on the
+    worse than the DT the user already has is what makes an estimator unusable (without the hinge
+    many held-out tests come out worse than DT: ``notebooks/03_learned_coefficients.ipynb``). Hand-written Adam on the
     estimator's four scalar parameters, gradients through the whole pipeline (vertex solve, blend, and
     the box least squares' implicit adjoint).
 

@@ -17,7 +17,7 @@ one object per part, at the origin. Blender stores float32, so positions round-t
 rounding.
 
 Blender runs in process and keeps one scene: every read or write replaces the ``bpy`` module's
-current scene (do not call these from inside an interactive Blender session with unsaved work).
+current scene (do not call these from inside an interactive Blender instance with unsaved work).
 """
 
 from __future__ import annotations

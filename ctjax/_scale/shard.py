@@ -183,7 +183,8 @@ def _check_coefficients(model, coefficients, lead: tuple[int, ...], dtype):
 # devices, see there), not under ``shard_map``: there lineax 0.1.1
 # fails its own structure check (``pytree does not match out_structure``: a shape with a manual-mesh
 # sharding against one without; with ``check_vma=True`` a tangent/primal varying-axes mismatch in
-# the Newton linearisation; lineax issue #185). (2) Blend, right-hand side and vertex solve, with the
+# the Newton linearisation; https://github.com/patrick-kidger/lineax/issues/185). (2) Blend,
+# right-hand side and vertex solve, with the
 # coefficients given, run under ``shard_map``: each shard on its own, the direct solve's host callback
 # per shard.
 

@@ -1,4 +1,4 @@
-"""The vertex solve (METHOD.md §6, eq. 11–12): anchored Poisson-style least squares on gradients.
+"""The vertex solve (docs/method.md §6, eq. 11–12): anchored Poisson-style least squares on gradients.
 
 Sumner's formulation has the V vertices and one free fourth vertex per triangle as unknowns. The
 fourth vertex of triangle ``i`` appears only in triangle ``i``'s term, so it is eliminated exactly
@@ -85,7 +85,7 @@ class PoissonSystem(eqx.Module):
     @staticmethod
     def assemble(rest: Float[Array, "V 3"], topology: Topology,
                  weights: Float[Array, " T"] | None = None, attachment: Attachment | None = None) -> "PoissonSystem":
-        """The system of ``Σ_t weights_t ‖T_t(x) − T_out,t‖²`` (``weights`` default 1: METHOD.md §6's
+        """The system of ``Σ_t weights_t ‖T_t(x) − T_out,t‖²`` (``weights`` default 1: docs/method.md §6's
         unweighted sum); ``attachment`` from :func:`ctjax._solve.parts.attachment`."""
         rest_inv, w, diag, offdiag = _assembled(rest, topology, weights)
         return PoissonSystem(topology=topology, rest_inv=rest_inv, w=w, diag=diag, offdiag=offdiag,

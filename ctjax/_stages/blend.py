@@ -1,4 +1,4 @@
-"""Blending the mappings of one triangle with one weight per training example (METHOD.md §5).
+"""Blending the mappings of one triangle with one weight per training example (docs/method.md §5).
 
 ``blend="slerp"`` (the paper, after Kaji et al. 2012)::
 

@@ -1,4 +1,4 @@
-"""Per-region blending coefficients (METHOD.md §4, eq. 6–7), box-constrained, differentiable.
+"""Per-region blending coefficients (docs/method.md §4, eq. 6–7), box-constrained, differentiable.
 
 For region ``r`` with vertex set ``V_r`` and input ``k``::
 

@@ -1,4 +1,4 @@
-"""Individual-expression mappings ``G = T_fine · T_rough⁻¹`` (METHOD.md §2) and their polar parts."""
+"""Individual-expression mappings ``G = T_fine · T_rough⁻¹`` (docs/method.md §2) and their polar parts."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Automatic hierarchical region segmentation (METHOD.md §3): recursive deterministic 2-means.
+"""Automatic hierarchical region segmentation (docs/method.md §3): recursive deterministic 2-means.
 
 Pure NumPy and float64: the tree is discrete (no gradient flows through it), and determinism is
 part of the contract: same input, same regions, every run.
