@@ -145,3 +145,13 @@ def test_readme_is_short_and_keeps_ci_test_command():
     assert command in ci.splitlines()[-1] or any(line.strip() == command for line in ci.splitlines())
     assert re.search(r"^" + re.escape(command) + r"(\s|$)", readme, re.M), "README's test command differs from CI's"
     assert re.search(r'^pip install "\.\[test\]" && ctjax demo\b', readme, re.M)
+
+
+def test_no_citation_of_a_file_outside_the_repository():
+    """The method's formulas are in docs/method.md; ``METHOD.md`` lies outside the repository, where a
+    reader of the code or of the notebooks cannot follow the citation."""
+    files = [ROOT / "README.md", *DOCS.glob("*.md"), *(ROOT / "ctjax").rglob("*.py"), *(ROOT / "notebooks").glob("*"),
+             *(ROOT / "benchmarks").glob("*.py")]
+    files += [p for p in (ROOT / "tests").glob("*") if p.name != Path(__file__).name]
+    bad = [_rel(p) for p in files if p.is_file() and "METHOD.md" in p.read_text(errors="replace")]
+    assert not bad, f"cite docs/method.md (same section numbers, §1-§6) instead of METHOD.md in: {bad}"
