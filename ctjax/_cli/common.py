@@ -174,13 +174,49 @@ def chunked(fn: Callable[[np.ndarray], Any], data: np.ndarray, chunk: int, progr
     return results
 
 
-def load_pair(args: argparse.Namespace):
-    """ROUGH_RIG and FINE_RIG, checked against each other; training names in FINE's order."""
+def match_pair(args: argparse.Namespace, first, first_path: str, second, second_path: str, hint: str = ""):
+    """Two rigs of one mesh matched (:mod:`ctjax._rigs.match`): welded jointly as whole rigs,
+    restricted to the parts to work on (:func:`~ctjax._cli.parts.restrict_pair`), and ``second``
+    put on ``first``'s topology (objects reordered, vertices renumbered, quads split as in
+    ``first``). One line says how, where it was more than the same mesh.
+
+    Returns:
+        ``(whole_first, whole_second, first_part, second_part, index)``: the whole rigs (rebuilt on
+        the joint weld: the output is written on the first; the second ``None`` where its vertices
+        were renumbered or its objects reordered), the two restricted rigs with the same
+        triangles, and ``index``, ``first_part``'s vertices in ``whole_first`` (``None``: all of them).
+
+    Raises:
+        CLIError: the rigs are not one mesh; the message names the objects that differ and their counts.
+    """
+    import dataclasses
+
+    from .._rigs.match import joint_weld, match_rigs, mismatch_message
     from .parts import restrict_pair
 
+    welded = joint_weld(first, second)
+    gained = (0, 0)
+    if welded is not None:
+        gained = (welded[0].n_vertices - first.n_vertices, welded[1].n_vertices - second.n_vertices)
+        first, second = welded
+    second_part, first_part, index = restrict_pair(args, second, second_path, first, first_path)
+    match = match_rigs(first_part, second_part)
+    if match is None:
+        raise CLIError(second_path, mismatch_message(first_part, first_path, second_part, second_path) + hint)
+    if welded is not None:
+        match = dataclasses.replace(match, welded=gained)
+    if match.how != "same" or welded is not None:
+        say(args, match.describe(first_path, second_path))
+    whole_second = second if match.order is None and match.how != "reordered" else None
+    return first if index is not None else match.first, whole_second, match.first, match.second, index
+
+
+def load_pair(args: argparse.Namespace):
+    """ROUGH_RIG and FINE_RIG, checked against each other; training names in FINE's order."""
     whole_rough, whole_fine = load(args.rough), load(args.fine)
-    fine, rough, index = restrict_pair(args, whole_fine, args.fine, whole_rough, args.rough)
+    whole_rough, whole_fine, rough, fine, index = match_pair(args, whole_rough, args.rough, whole_fine, args.fine)
     args.whole = (whole_rough, whole_fine, index)  # what the output is written on (--parts)
+    args.fine_names = set(fine.names)
     check_topology(rough, args.rough, fine, args.fine)
     diff = np.abs(fine.rest - rough.rest).max(axis=1)
     if diff.max() > REST_TOLERANCE:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import bar as progress_bar
-from .common import blame, check_output, check_topology, chunked, load, say
+from .common import blame, check_output, check_topology, chunked, load, match_pair, say
 from .errors import CLIError
 
 
@@ -24,7 +24,14 @@ def run(args: argparse.Namespace) -> int:
     from .parts import expand_dt, restrict_pair
 
     src, whole = load(args.source), load(args.target)
-    src, tgt, index = restrict_pair(args, src, args.source, whole, args.target)
+    if args.markers is None and args.correspondence is None:  # one mesh: matched, welded jointly
+        common = [n for n in src.landmarks if n in whole.landmarks]
+        hint = (f" (both rigs carry {len(common)} named landmarks in common: pass --markers landmarks to use them as "
+                "markers and transfer between the two topologies)" if len(common) >= 3 else
+                " (or pass --markers to transfer between different topologies)")
+        whole, _, tgt, src, index = match_pair(args, whole, args.target, src, args.source, hint=hint)
+    else:
+        src, tgt, index = restrict_pair(args, src, args.source, whole, args.target)
     if index is not None and (args.correspondence is not None or args.markers not in (None, "landmarks")):
         raise CLIError(args.correspondence or args.markers, "marker and correspondence files number the whole rigs' "
                                                             "vertices; they cannot be used on some parts only "
@@ -77,11 +84,7 @@ def _transfer_function(args: argparse.Namespace, src, tgt, solver: str, corr_out
     from .._pipelines.dt import deformation_transfer
 
     if args.markers is None and args.correspondence is None:
-        common = [n for n in src.landmarks if n in tgt.landmarks]
-        hint = (f" (both rigs carry {len(common)} named landmarks in common: pass --markers landmarks to use them as "
-                "markers and transfer between the two topologies)" if len(common) >= 3 else
-                " (or pass --markers to transfer between different topologies)")
-        check_topology(src, args.source, tgt, args.target, hint=hint)
+        check_topology(src, args.source, tgt, args.target)  # match_pair put the source on the target's topology
         return lambda poses, **kw: deformation_transfer(src.rest, poses, tgt.rest, tgt.triangles, solver=solver, **kw)
 
     from .._pipelines.correspond import deformation_transfer_corresponded

@@ -1,4 +1,5 @@
-"""``ctjax info``: a rig file's parts (objects), shapes, and vertex counts before and after welding."""
+"""``ctjax info``: a rig file's parts (objects), shapes, and vertex counts before and after welding; with two
+files, also whether they hold one mesh and how they were matched."""
 
 from __future__ import annotations
 
@@ -43,10 +44,37 @@ def _print_info(info: dict[str, Any]) -> None:
     print(f"shapes: {', '.join(info['shapes']) if info['shapes'] else '(none)'}")
 
 
+def match_table(first: Any, first_path: str, second: Any, second_path: str) -> dict[str, Any]:
+    """Whether ``second`` is the same mesh as ``first`` (:func:`ctjax._rigs.match.match_rigs`: the same
+    triangles, after a joint weld, objects reordered, quads split otherwise, or vertices renumbered),
+    and how, as ``ctjax dt`` and ``ctjax transfer`` would match them; else why not, object by object."""
+    from .._rigs.match import match_rigs, mismatch_message
+
+    match = match_rigs(first, second)
+    if match is None:
+        return {"matches": False, "how": None, "vertices": None,
+                "line": f"{second_path} {mismatch_message(first, first_path, second, second_path)}"}
+    return {"matches": True, "how": match.how, "vertices": match.first.n_vertices,
+            "welded": list(match.welded), "retriangulated": match.retriangulated,
+            "renumbered": match.order is not None, "line": match.describe(first_path, second_path)}
+
+
 def run(args: argparse.Namespace) -> int:
     from .._rigs.io import load_rig
 
-    info = info_table(load_rig(args.file), args.file)
+    rig = load_rig(args.file)
+    info = info_table(rig, args.file)
+    if getattr(args, "other", None) is not None:
+        other = load_rig(args.other)
+        infos = [info, info_table(other, args.other)]
+        match = match_table(rig, args.file, other, args.other)
+        if args.json:
+            print(json.dumps({"files": infos, "match": match}, indent=1))
+        else:
+            for i in infos:
+                _print_info(i)
+            print(match["line"])
+        return 0
     if args.json:
         print(json.dumps(info, indent=1))
     else:

@@ -297,11 +297,16 @@ def _add_info(sub, shared) -> None:
                        description="Read a rig (any format ctjax reads) and print its parts (objects), with their "
                                    "vertices (after welding the vertices an exporter split at seams and hard edges, "
                                    "and before: 'in file'), polygons and how many shapes move each; then the shape "
-                                   "names.",
+                                   "names. With a second rig: both, and whether the two hold one mesh as ctjax dt and "
+                                   "ctjax transfer match them (the same triangles; welded jointly; objects in another "
+                                   "order; vertices renumbered), or which objects differ.",
                        epilog=example("""
                            ctjax info head.glb
+                           ctjax info head.glb character.glb
                            ctjax info character/ --json"""))
     p.add_argument("file", metavar="RIG", help="the rig file or folder")
+    p.add_argument("other", metavar="OTHER", nargs="?", default=None,
+                   help="a second rig: say whether it is the same mesh as RIG, and how they match")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(command_module="info")
 

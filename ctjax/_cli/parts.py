@@ -45,12 +45,13 @@ def expand_dt(target: Any, index: np.ndarray | None, names: list[str], shapes: n
 def expand_transfer(rough: Any, fine: Any, index: np.ndarray | None, names: list[str], shapes: np.ndarray,
                     train: list[str]):
     """The output of transfer on the whole rough rig: the sculpted shapes on ``index``; elsewhere the
-    rough shapes, or the fine ones for training shapes when the fine rig has the same parts."""
+    rough shapes, or the fine ones for training shapes when the fine rig has the same parts in the same
+    numbering (``fine`` ``None``: it has not)."""
     if index is None:
         return rough.with_shapes(names, shapes)
     full = np.stack([rough[n] for n in names])
     full[:, index] = shapes
-    if fine.parts == rough.parts and fine.n_vertices == rough.n_vertices:
+    if fine is not None and fine.parts == rough.parts and fine.n_vertices == rough.n_vertices:
         for i, n in enumerate(names):
             if n in train:
                 full[i] = fine[n]

@@ -170,7 +170,7 @@ def _write_rig(args: argparse.Namespace, rough, shapes: dict, model, out: Path, 
 
     stacked = np.stack([shapes[n] for n in rough.names])
     whole_rough, whole_fine, index = args.whole  # load_pair: the whole rigs, and where --parts puts the result
-    train = [n for n in rough.names if n in whole_fine]
+    train = [n for n in rough.names if n in args.fine_names]
     save_rig(expand_transfer(whole_rough, whole_fine, index, list(rough.names), stacked, train), out, force=args.force)
     reg = np.asarray(model.regions, np.int32)
     if save_regions is not None:
