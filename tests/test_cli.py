@@ -532,12 +532,16 @@ def test_dt_markers_across_topologies(flow, permuted, markers):
 
 def test_dt_markers_errors(flow, permuted, capsys):
     d = flow.dir
-    line = assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "shuffled.npz", "-o", d / "x.npz"),
-                                 d / "shuffled.npz", "--markers")
-    assert "different faces" in line
+    shuffled = load_rig(d / "shuffled.npz")  # one triangle less: another mesh, not a renumbering
+    save_rig(Rig(shuffled.rest, shuffled.triangles[1:], landmarks=shuffled.landmarks), d / "other.npz", force=True)
+    line = assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "other.npz", "-o", d / "x.npz"),
+                                 d / "other.npz", "--markers")
+    n, t = len(shuffled.rest), len(shuffled.triangles)
+    assert f"is not the same mesh as {d / 'other.npz'}" in line and f"object 'mesh' has {n:,} vertices and {t:,} " \
+        f"triangles in {d / 'source_marked.npz'}, {n:,} and {t - 1:,} in {d / 'other.npz'}" in line
     assert "12 named landmarks in common: pass --markers landmarks" in line  # both carry the same names
-    line = assert_one_line_error(capsys, run("dt", d / "source.npz", d / "shuffled.npz", "-o", d / "x.npz"),
-                                 d / "shuffled.npz", "or pass --markers")
+    line = assert_one_line_error(capsys, run("dt", d / "source.npz", d / "other.npz", "-o", d / "x.npz"),
+                                 d / "other.npz", "or pass --markers")
     assert "landmarks in common" not in line  # source.npz has none
     (d / "bad_markers.json").write_text(json.dumps([[0, 1], [2]]))
     assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "shuffled.npz", "-o", d / "x.npz",

@@ -13,7 +13,8 @@ the correspondence, exactly and combinatorially (never by nearest positions):
    file is the same corner of the other. Two corners are one vertex where *both* rigs welded them,
    and a file vertex is never split. The rigs are rebuilt on that weld, and then hold the same
    triangles. Refused (the rigs kept) when a file vertex of one file would have to be split, or
-   when the welds disagree at more than :data:`JOINT_WELD_LIMIT` of the vertices (not one mesh).
+   when the joint weld has more than :data:`JOINT_WELD_LIMIT` more vertices than the finer of the
+   two welds (two different meshes, each a triangle soup, would pass the first test).
 3. **A renumbering**: the triangle lists agree up to a permutation of the vertices (any triangle
    order, corner rotation or winding, object order). Found by colour refinement (1-dimensional
    Weisfeiler-Lehman on the vertex graph), then grown from a seed triangle over the triangle
@@ -39,9 +40,9 @@ from .rig import Rig
 
 __all__ = ["JOINT_WELD_LIMIT", "Match", "joint_weld", "match_rigs", "mismatch_message", "renumbering"]
 
-#: A joint weld is taken only where the two rigs' own welds disagree at no more than this fraction
-#: of either rig's vertices (the ICT head exported with and without keys: 2 of 26,700; flat-shaded,
-#: another identity: 86 of 26,903).
+#: A joint weld is taken only where it has at most this fraction more vertices than the finer of the
+#: two rigs' own welds (the ICT head exported with keys and as another identity without: 2 more than
+#: 26,700, also flat-shaded).
 JOINT_WELD_LIMIT = 0.01
 
 #: Seed candidates tried per component where a mesh's symmetries leave several exact matches.
@@ -123,10 +124,10 @@ def match_rigs(a: Rig, b: Rig) -> Match | None:
 
 
 def retriangulated(a: Rig, b: Rig) -> int | None:
-    """The number of triangles ``b`` splits otherwise than ``a`` on the same vertices (quads split
-    along their other diagonal: the triangles that differ cover the same vertices with the same
-    boundary), or ``None`` where the triangle lists differ otherwise or in more than
-    :data:`JOINT_WELD_LIMIT` of the triangles."""
+    """The number of triangles ``b`` splits otherwise than ``a`` on the same vertices, or ``None``.
+
+    Accepted only where the triangles that differ pair up, in each rig, into quads (two triangles
+    sharing an edge) and both rigs have the same quads: a quad split along its other diagonal."""
     if a.n_vertices != b.n_vertices or len(a.triangles) != len(b.triangles) or a.parts != b.parts \
             or not np.array_equal(a.vertex_part, b.vertex_part):
         return None
@@ -135,18 +136,36 @@ def retriangulated(a: Rig, b: Rig) -> int | None:
     ka = (sa[:, 0].astype(np.int64) * n + sa[:, 1]) * n + sa[:, 2]
     kb = (sb[:, 0].astype(np.int64) * n + sb[:, 1]) * n + sb[:, 2]
     only_a, only_b = sa[~np.isin(ka, kb)], sb[~np.isin(kb, ka)]
-    if len(only_a) != len(only_b) or len(only_a) > JOINT_WELD_LIMIT * len(sa):
+    if len(only_a) != len(only_b) or len(only_a) % 2:
         return None
-
-    def boundary(t: np.ndarray) -> np.ndarray:
-        e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [0, 2]]]), axis=1).astype(np.int64)
-        key, count = np.unique(e[:, 0] * n + e[:, 1], return_counts=True)
-        return key[count == 1]
-
-    if not np.array_equal(np.unique(only_a), np.unique(only_b)) or \
-            not np.array_equal(boundary(only_a), boundary(only_b)):
+    qa, qb = _quads(only_a), _quads(only_b)
+    if qa is None or qb is None or qa != qb:
         return None
     return len(only_a)
+
+
+def _quads(tris: np.ndarray) -> list[tuple[int, ...]] | None:
+    """The triangles paired into quads (each sharing an edge with exactly one other of them): the
+    sorted list of the quads' sorted vertex sets, or ``None`` where they do not pair so."""
+    by_edge: dict[tuple[int, int], list[int]] = {}
+    for t, (x, y, z) in enumerate(tris.tolist()):
+        for e in ((x, y), (y, z), (x, z)):
+            by_edge.setdefault(e, []).append(t)
+    partner: dict[int, set[int]] = {t: set() for t in range(len(tris))}
+    for ts in by_edge.values():
+        if len(ts) == 2:
+            partner[ts[0]].add(ts[1])
+            partner[ts[1]].add(ts[0])
+    quads = []
+    for t, ps in partner.items():
+        if len(ps) != 1:
+            return None
+        (u,) = ps
+        if partner[u] != {t}:
+            return None
+        if t < u:
+            quads.append(tuple(sorted(set(tris[t].tolist()) | set(tris[u].tolist()))))
+    return sorted(quads)
 
 
 def on_topology(b: Rig, a: Rig) -> Rig:
@@ -203,9 +222,9 @@ def joint_weld(a: Rig, b: Rig) -> tuple[Rig, Rig] | None:
     if all(m is None for m in maps_a):
         return None
     a2, b2 = _rewelded(a, maps_a), _rewelded(b, maps_b)
-    for before, after in ((a, a2), (b, b2)):
-        if after.n_vertices - before.n_vertices > JOINT_WELD_LIMIT * before.n_vertices:
-            return None
+    finer = max(a.n_vertices, b.n_vertices)
+    if max(a2.n_vertices, b2.n_vertices) - finer > JOINT_WELD_LIMIT * finer:
+        return None  # the joint weld splits far more than either file: not one mesh (two triangle soups)
     if a2.n_vertices == a.n_vertices and b2.n_vertices == b.n_vertices and same_topology(a, a2) \
             and same_topology(b, b2):
         return None
@@ -224,9 +243,10 @@ def _joint_part(ta: Int[np.ndarray, "T 3"], ra: Int[np.ndarray, " F"], tb: Int[n
     numbered by their first file vertex in ``a``. ``None`` where a file vertex would fall on two
     joint vertices, or a joint vertex has no file vertex in one file.
     """
-    pa, pb = ra[ta.ravel()], rb[tb.ravel()]  # each corner's rig vertex
-    if (pa < 0).any() or (pb < 0).any():
+    if (ra[ta] < 0).any() or (rb[tb] < 0).any():
         return None
+    tb = _uncrossed(ra[ta], ta, rb[tb], tb)
+    pa, pb = ra[ta.ravel()], rb[tb.ravel()]  # each corner's rig vertex
     pairs, pid, count = np.unique(np.stack([pa, pb], axis=1), axis=0, return_inverse=True, return_counts=True)
     pid = pid.ravel()
     best_a = np.zeros(pa.max() + 1, dtype=np.int64)
@@ -256,6 +276,52 @@ def _joint_part(ta: Int[np.ndarray, "T 3"], ra: Int[np.ndarray, " F"], tb: Int[n
     rank = np.full(len(pairs), -1, dtype=np.int64)
     rank[used_a[np.argsort(first[used_a], kind="stable")]] = np.arange(len(used_a))
     return tuple(np.where(m >= 0, rank[np.maximum(m, 0)], -1) for m in out)  # type: ignore[return-value]
+
+
+def _quad(t0: list[int], t1: list[int]) -> list[int] | None:
+    """The boundary cycle ``(u, s1, w, s2)`` of two triangles sharing an edge ``{s1, s2}`` (``u``,
+    ``w`` their other corners), in the first one's winding; ``None`` unless they share one edge."""
+    shared = [v for v in t0 if v in t1]
+    if len(shared) != 2 or len(set(t0) | set(t1)) != 4:
+        return None
+    k = next(i for i, v in enumerate(t0) if v not in shared)
+    u, s1, s2 = t0[k], t0[(k + 1) % 3], t0[(k + 2) % 3]
+    return [u, s1, next(v for v in t1 if v not in shared), s2]
+
+
+def _uncrossed(ca: Int[np.ndarray, "T 3"], ta: Int[np.ndarray, "T 3"], cb: Int[np.ndarray, "T 3"],
+               tb: Int[np.ndarray, "T 3"]) -> Int[np.ndarray, "T 3"]:
+    """``tb`` with the corners of each quad that file ``b`` split along the other diagonal put in
+    line with file ``a``'s: consecutive triangles ``t, t + 1`` that form a quad in both files, but
+    whose shared edge sits at other corners, are taken as one quad and its four vertices paired by
+    the rotation of ``b``'s boundary cycle onto ``a``'s that keeps most corners (at least 4 of 6).
+    ``ca``, ``cb``: the corners' rig vertices; ``ta``, ``tb``: their file vertices."""
+    if len(ca) < 2:
+        return tb
+    share_a = ca[:-1, :, None] == ca[1:, None, :]  # (T-1, 3, 3)
+    share_b = cb[:-1, :, None] == cb[1:, None, :]
+    two = (share_a.sum(axis=(1, 2)) == 2) & (share_b.sum(axis=(1, 2)) == 2)
+    crossed = np.flatnonzero(two & (share_a != share_b).any(axis=(1, 2)))
+    if not len(crossed):
+        return tb
+    tb = tb.copy()
+    done = set()
+    for t in crossed.tolist():
+        if t in done or t - 1 in done:
+            continue
+        qa = _quad(ca[t].tolist(), ca[t + 1].tolist())
+        qb = _quad(cb[t].tolist(), cb[t + 1].tolist())
+        if qa is None or qb is None:
+            continue
+        corners_a, corners_b = ca[t:t + 2].ravel().tolist(), cb[t:t + 2].ravel().tolist()
+        scores = [sum(qb[(qa.index(x) + r) % 4] == y for x, y in zip(corners_a, corners_b)) for r in range(4)]
+        r = int(np.argmax(scores))
+        if scores[r] < 4:
+            continue
+        file_b = dict(zip(corners_b, tb[t:t + 2].ravel().tolist()))  # b's rig vertex -> its file vertex here
+        tb[t:t + 2] = np.array([file_b[qb[(qa.index(x) + r) % 4]] for x in corners_a]).reshape(2, 3)
+        done.add(t)
+    return tb
 
 
 def _rewelded(rig: Rig, maps: list[np.ndarray | None]) -> Rig:

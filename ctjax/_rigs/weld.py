@@ -62,14 +62,24 @@ def weld_map(rest: Float[np.ndarray, "F 3"], shapes: Float[np.ndarray, "N F 3"],
 
 
 def _candidate_pairs(rest: np.ndarray, radius: float) -> np.ndarray:
-    """Vertex pairs whose rest positions are within ``radius``: every exact copy paired with the first
-    vertex at its position, and the first vertices of near (not equal) positions paired by a KD-tree."""
+    """Vertex pairs whose rest positions are within ``radius``: the exact copies of one position
+    paired with each other (every pair in a group of up to :data:`_ALL_PAIRS` copies, so that
+    copies of a vertex on a spot that another vertex shares, the lids on an eye, still pair when
+    that vertex moves apart in a shape; in larger groups each copy with the next _ALL_PAIRS - 1),
+    and the first vertices of near (not equal) positions paired by a KD-tree."""
     _, first, group = np.unique(rest, axis=0, return_index=True, return_inverse=True)
     group = group.ravel()
-    copies = np.flatnonzero(first[group] != np.arange(len(rest)))
-    exact = np.stack([first[group[copies]], copies], axis=1)
+    order = np.argsort(group, kind="stable")
+    sorted_group = group[order]
+    exact = [np.stack([order[:-k], order[k:]], axis=1)[sorted_group[:-k] == sorted_group[k:]]
+             for k in range(1, min(_ALL_PAIRS, len(rest)))]
     near = cKDTree(rest[first]).query_pairs(radius, output_type="ndarray")
-    return np.concatenate([exact, first[near].reshape(-1, 2)]).astype(np.int64)
+    return np.concatenate([*exact, first[near].reshape(-1, 2)]).astype(np.int64)
+
+
+#: Exact copies of one position are paired all with all in groups up to this size (a flat-shaded
+#: vertex has one copy per face around it, about 6).
+_ALL_PAIRS = 16
 
 
 def overshared_vertices(polygons: Int[np.ndarray, "P K"]) -> Int[np.ndarray, " M"]:
