@@ -8,7 +8,13 @@ Transfer's default anchors (the static vertices) hold every piece.
 
 Variants (keywords of :func:`build_head`): ``flat`` (flat shading: the exporters split every
 vertex per face), ``uvs`` (a UV map with a seam, and one material per object), ``parented``
-(``eyes`` a child of ``head``, which has a non-identity location, rotation and non-uniform scale).
+(``eyes`` a child of ``head``, which has a non-identity location, rotation and non-uniform scale),
+``lids`` (the ``eyes`` object also holds an upper and a lower lid around each eye whose rims lie
+exactly on each other as separate vertices: coincident but not shared, as in the ICT head; ``blink``
+lowers the upper lids, so that the rims move apart there), ``triangles`` (every face split into
+triangles by a fan from its first vertex before Blender sees it, so that the mesh's own triangles
+are those Blender exports), ``stretch`` (the positions scaled per axis: a character of another
+shape, built without keys with ``keys=False``). :func:`head_arrays` gives the arrays of any variant.
 """
 
 from __future__ import annotations
@@ -72,19 +78,62 @@ def key_offsets(name: str, part: str, co: np.ndarray) -> np.ndarray | None:
     raise KeyError(name)
 
 
-def _parts():
-    eye_l, f_l = sphere(3, 6, 0.15, (0.35, -0.75, 0.3))
-    eye_r, f_r = sphere(3, 6, 0.15, (-0.35, -0.75, 0.3))
-    eyes = (np.concatenate([eye_l, eye_r]), f_l + [[v + len(eye_l) for v in f] for f in f_r])
-    return {"head": sphere(), "mouth": torus(), "eyes": eyes, "lashes": strip()}
+def lids(center, radius: float = 0.15, rings: int = 3, segments: int = 6):
+    """Two lids around an eye ``sphere(rings, segments, radius, center)``: a sphere 15 % larger cut at
+    its second ring into an upper and a lower cap, each with its own copy of that ring (their rims:
+    coincident, not shared). Returns ``(verts, faces, upper)``: the upper lid's vertex ids."""
+    verts, faces = sphere(rings, segments, 1.15 * radius, center)
+    rim = 1 + segments + np.arange(segments)  # the second ring
+    upper_n = 1 + 2 * segments
+    lower = np.concatenate([rim, np.arange(upper_n, len(verts))])  # the lower cap's own vertices
+    new_id = {int(v): upper_n + i for i, v in enumerate(lower)}
+    up = [f for f in faces if max(f) < upper_n]
+    down = [[new_id[v] for v in f] for f in faces if min(f) >= rim[0]]
+    return np.concatenate([verts[:upper_n], verts[lower]]), up + down, np.arange(upper_n)
 
 
-def build_head(bpy, *, flat: bool = False, uvs: bool = False, parented: bool = False) -> None:
+def _parts(with_lids: bool = False):
+    eyes_v, eyes_f, upper = [], [], []
+    for x in (0.35, -0.35):
+        pieces = [(*sphere(3, 6, 0.15, (x, -0.75, 0.3)), np.zeros(0, np.int64))]
+        if with_lids:
+            pieces.append(lids((x, -0.75, 0.3)))
+        for v, f, up in pieces:
+            start = sum(len(p) for p in eyes_v)
+            eyes_f += [[i + start for i in face] for face in f]
+            upper += (up + start).tolist()
+            eyes_v.append(v)
+    return ({"head": sphere(), "mouth": torus(), "eyes": (np.concatenate(eyes_v), eyes_f), "lashes": strip()},
+            np.asarray(upper, dtype=np.int64))
+
+
+def head_arrays(*, lids: bool = False, triangles: bool = False, stretch=(1.0, 1.0, 1.0)) -> dict:
+    """Per object of the head as :func:`build_head` makes it (no parenting): ``(verts (V, 3) world,
+    faces (list of vertex-id lists), keys {name: (V, 3) offsets})``."""
+    parts, lid_ids = _parts(with_lids=lids)
+    out = {}
+    for name, (verts, faces) in parts.items():
+        if triangles:
+            faces = [[f[0], f[k], f[k + 1]] for f in faces for k in range(1, len(f) - 1)]
+        keys = {}
+        for key in KEYS:
+            d = key_offsets(key, name, verts)
+            if d is not None:
+                if key == "blink" and name == "eyes" and len(lid_ids):
+                    d = d.copy()
+                    d[lid_ids, 2] -= 0.04  # the upper lids close: their rims leave the lower lids'
+                keys[key] = d
+        out[name] = (verts * np.asarray(stretch), faces, keys)
+    return out
+
+
+def build_head(bpy, *, flat: bool = False, uvs: bool = False, parented: bool = False, lids: bool = False,
+               triangles: bool = False, stretch=(1.0, 1.0, 1.0), keys: bool = True) -> None:
     """Replace Blender's scene by the four-object head (see the module docstring)."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     objects = {}
-    for name, (verts, faces) in _parts().items():
+    for name, (verts, faces, offsets) in head_arrays(lids=lids, triangles=triangles, stretch=stretch).items():
         mesh = bpy.data.meshes.new(name)
         mesh.from_pydata(verts.tolist(), [], faces)
         (mesh.shade_flat if flat else mesh.shade_smooth)()
@@ -95,10 +144,9 @@ def build_head(bpy, *, flat: bool = False, uvs: bool = False, parented: bool = F
             mesh.materials.append(mat)
         obj = bpy.data.objects.new(name, mesh)
         scene.collection.objects.link(obj)
-        obj.shape_key_add(name="Basis", from_mix=False)
-        for key in KEYS:
-            d = key_offsets(key, name, verts)
-            if d is not None:
+        if keys:
+            obj.shape_key_add(name="Basis", from_mix=False)
+            for key, d in offsets.items():
                 kb = obj.shape_key_add(name=key, from_mix=False)
                 kb.data.foreach_set("co", (verts + d).astype(np.float32).ravel())
         objects[name] = obj
@@ -129,7 +177,8 @@ def _add_uvs(mesh, verts: np.ndarray) -> None:
 
 def scene_state(bpy) -> dict[str, dict]:
     """Per mesh object: its world matrix, parent name, materials, UV layer names and their per-loop
-    values (name → ``(L, 2)``), world rest and world key positions (name → ``(V, 3)`` float64)."""
+    values (name → ``(L, 2)``), world rest and world key positions (name → ``(V, 3)`` float64), and
+    its faces (vertex-id tuples, in order)."""
     out = {}
     for obj in bpy.context.scene.objects:
         if obj.type != "MESH":
@@ -154,7 +203,8 @@ def scene_state(bpy) -> dict[str, dict]:
             flat = np.empty(2 * len(mesh.loops), np.float32)
             layer.data.foreach_get("uv", flat)
             uv_values[layer.name] = flat.reshape(-1, 2)
-        out[obj.name] = dict(matrix=m, parent=obj.parent.name if obj.parent else None,
+        faces = [tuple(p.vertices) for p in mesh.polygons]
+        out[obj.name] = dict(matrix=m, parent=obj.parent.name if obj.parent else None, faces=faces,
                              materials=[s.material.name for s in obj.material_slots if s.material],
                              uvs=[layer.name for layer in mesh.uv_layers], uv_values=uv_values, rest=rest, keys=keys,
                              smooth=bool(np.all([p.use_smooth for p in mesh.polygons])))

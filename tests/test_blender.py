@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 import pytest
-from _blender import KEYS, build_head, scene_state
+from _blender import KEYS, build_head, head_arrays, scene_state
 
 from ctjax import RigError, deformation_transfer, load_rig, save_rig
 
@@ -310,3 +310,161 @@ def test_cli_dt_from_fbx_onto_a_blend_character(tmp_path, capfd):
         assert (obj["parent"], obj["materials"]) == (before[name]["parent"], before[name]["materials"])
     out = load_rig(tmp_path / "out.blend")
     assert np.abs(out.deltas).max() > 0.05  # the keys moved the character
+
+
+# ------------------------------------------------------------------------------------------
+# One mesh exported twice: the source with keys, the character reshaped without keys
+
+
+#: The character: the head scaled per axis (another shape; the same mesh).
+STRETCH = (1.2, 0.95, 1.1)
+
+
+def _arrays(stretch=(1.0, 1.0, 1.0)):
+    """The head with lids as built (:func:`_blender.head_arrays`), all objects in one mesh, glTF's
+    Y-up: rest ``(V, 3)``, keys ``{name: (V, 3)}`` (zero on objects without the key), triangles, and
+    each object's first vertex."""
+    parts = head_arrays(lids=True, triangles=True, stretch=stretch)
+    starts, rest, tris = {}, [], []
+    for name, (verts, faces, _) in parts.items():
+        starts[name] = sum(len(r) for r in rest)
+        tris.append(np.asarray(faces) + starts[name])
+        rest.append(verts)
+    rest = np.concatenate(rest)
+    keys = {k: np.concatenate([p[2].get(k, np.zeros_like(p[0])) for p in parts.values()]) for k in KEYS}
+    poses = {k: (rest + d) @ Z_UP_TO_Y_UP.T for k, d in keys.items()}
+    return rest @ Z_UP_TO_Y_UP.T, poses, np.concatenate(tris), starts
+
+
+def _corner_keys(state, starts, names):
+    """A re-imported scene's keys per triangle corner, in the arrays' vertex ids: ``{key: (V, 3)}``
+    filled at every vertex some corner uses (Blender's faces are the file's triangles, in order)."""
+    parts = head_arrays(lids=True, triangles=True)
+    n = sum(len(p[0]) for p in parts.values())
+    out = {k: np.full((n, 3), np.nan) for k in ("rest", *names)}
+    for name, (_, faces, _) in parts.items():
+        obj = state[name]
+        assert len(obj["faces"]) == len(faces), name
+        blender = np.asarray(obj["faces"])  # (T, 3) Blender vertex ids
+        ours = np.asarray(faces) + starts[name]
+        for k in out:
+            x = obj["rest"] if k == "rest" else obj["keys"].get(k, obj["rest"])
+            out[k][ours.ravel()] = (x @ Z_UP_TO_Y_UP.T)[blender.ravel()]
+    return out
+
+
+def _export_pair(tmp_path, **variant):
+    """``src.glb`` (the head with lids, keys) and ``char.glb`` (reshaped, no keys), Blender's exporter."""
+    build_head(bpy, lids=True, triangles=True, **variant)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "src.glb"), export_format="GLB", export_morph=True)
+    build_head(bpy, lids=True, triangles=True, stretch=STRETCH, keys=False, **variant)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "char.glb"), export_format="GLB")
+    return tmp_path / "src.glb", tmp_path / "char.glb"
+
+
+@needs_bpy
+@pytest.mark.parametrize("variant", ["smooth", "flat_uvs"])
+def test_one_mesh_exported_twice_matches_itself(tmp_path, variant, capsys):
+    """Alone, each file welds the lids' rims otherwise (the source's blink opens them, the character
+    has no keys); matched, both are the mesh Blender was given, and ``ctjax info`` says so."""
+    from ctjax._rigs.match import match_rigs
+
+    src_path, char_path = _export_pair(tmp_path, **VARIANTS[variant])
+    src, char = load_rig(src_path), load_rig(char_path)
+    built = {name: len(p[0]) for name, p in head_arrays(lids=True).items()}
+    assert {p: len(src.part_vertices(p)) for p in src.parts} == built
+    assert len(char.part_vertices("eyes")) == built["eyes"] - 2 * 6  # alone it welds the rims to the eyes
+    match = match_rigs(char, src)
+    assert match is not None and match.welded == (12, 0)
+    assert {p: len(match.first.part_vertices(p)) for p in match.first.parts} == built
+    np.testing.assert_array_equal(match.first.triangles, match.second.triangles)
+    from ctjax._cli.main import main
+
+    capsys.readouterr()
+    assert main(["info", str(char_path), str(src_path)]) == 0
+    assert f"{src_path} matches {char_path}: one mesh, welded jointly" in capsys.readouterr().out
+
+
+@needs_bpy
+@pytest.mark.slow  # two CLI runs (a DT and a fit: their JAX compiles), three Blender round trips
+@pytest.mark.parametrize("variant", ["smooth", "flat_uvs"])
+def test_dt_and_transfer_of_one_mesh_exported_twice_equal_the_api_on_the_arrays(tmp_path, variant):
+    """``ctjax dt src.glb char.glb``, re-imported into Blender, is the library's DT of the arrays
+    Blender was given; then ``ctjax transfer`` with sculpts re-exported from Blender is the
+    library's Character Transfer of those arrays."""
+    from ctjax import CharacterTransfer
+    from ctjax._cli.main import main
+
+    src_path, char_path = _export_pair(tmp_path, **VARIANTS[variant])
+    rest, poses, tris, starts = _arrays()
+    char_rest = _arrays(STRETCH)[0]
+    want = np.asarray(deformation_transfer(rest, np.stack([poses[k] for k in KEYS]), char_rest, tris))
+    assert main(["-q", "dt", str(src_path), str(char_path), "-o", str(tmp_path / "rough.glb")]) == 0
+    rough = _corner_keys(_import_gltf(tmp_path / "rough.glb"), starts, KEYS)
+    np.testing.assert_allclose(rough["rest"], char_rest, atol=F32)  # the corners are the arrays' vertices
+    for j, key in enumerate(KEYS):
+        np.testing.assert_allclose(rough[key], want[j], atol=F32, err_msg=key)  # float32 files: measured 1.3e-7
+
+    # sculpts: jawOpen and smile made 1.3x stronger in Blender, exported alone without blink
+    for obj in bpy.context.scene.objects:
+        if obj.type != "MESH" or obj.data.shape_keys is None:
+            continue
+        blocks = obj.data.shape_keys.key_blocks
+        base = np.array([v.co[:] for v in obj.data.shape_keys.reference_key.data])
+        for kb in list(blocks):
+            if kb.name == "blink":
+                obj.shape_key_remove(kb)
+            elif kb.name in ("jawOpen", "smile"):
+                co = np.array([v.co[:] for v in kb.data])
+                kb.data.foreach_set("co", (base + 1.3 * (co - base)).astype(np.float32).ravel())
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "sculpts.glb"), export_format="GLB", export_morph=True)
+    assert main(["-q", "transfer", str(tmp_path / "rough.glb"), "--fine", str(tmp_path / "sculpts.glb"),
+                 "-o", str(tmp_path / "rig.glb"), "--method", "paper", "--regions", "single"]) == 0
+    train = ["jawOpen", "smile"]
+    fine = np.stack([char_rest + 1.3 * (want[KEYS.index(k)] - char_rest) for k in train])
+    model = CharacterTransfer.fit(char_rest, tris, want[[KEYS.index(k) for k in train]], fine, regions="single",
+                                  method="paper")
+    blink = np.asarray(model.transfer(want[KEYS.index("blink")][None]))[0]
+    rig = _corner_keys(_import_gltf(tmp_path / "rig.glb"), starts, KEYS)
+    np.testing.assert_allclose(rig["blink"], blink, atol=F32)
+    for j, key in enumerate(train):
+        np.testing.assert_allclose(rig[key], fine[j], atol=F32, err_msg=key)  # the artist's sculpts kept
+
+
+@needs_bpy
+@pytest.mark.slow  # a DT through the CLI (its JAX compile)
+def test_dt_onto_a_renumbered_obj_export_equals_the_api(tmp_path, capfd):
+    """The character's vertices and faces put in a random order in Blender and written as OBJ (another
+    exporter, another order): ``ctjax dt`` says it renumbered, and gives the library's DT of the arrays."""
+    from scipy.spatial import cKDTree
+
+    from ctjax._cli.main import main
+
+    build_head(bpy, triangles=True)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "src.glb"), export_format="GLB", export_morph=True)
+    build_head(bpy, triangles=True, stretch=STRETCH, keys=False)
+    for obj in bpy.context.scene.objects:
+        bpy.context.view_layer.objects.active = obj
+        obj.select_set(True)
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT", "FACE"}, seed=3)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        obj.select_set(False)
+    bpy.ops.wm.obj_export(filepath=str(tmp_path / "char.obj"), export_materials=False, export_uv=False,
+                          export_normals=False)
+    capfd.readouterr()
+    assert main(["dt", str(tmp_path / "src.glb"), str(tmp_path / "char.obj"), "-o", str(tmp_path / "rough.npz")]) == 0
+    assert "renumbered" in capfd.readouterr().err
+    out = load_rig(tmp_path / "rough.npz")
+    parts = head_arrays(triangles=True)
+    rest = np.concatenate([p[0] for p in parts.values()])
+    tris = np.concatenate([np.asarray(p[1]) + sum(len(q[0]) for q in list(parts.values())[:i])
+                           for i, p in enumerate(parts.values())])
+    keys = np.stack([rest + np.concatenate([p[2].get(k, np.zeros_like(p[0])) for p in parts.values()]) for k in KEYS])
+    char = rest * np.asarray(STRETCH)
+    want = np.asarray(deformation_transfer(rest @ Z_UP_TO_Y_UP.T, keys @ Z_UP_TO_Y_UP.T, char @ Z_UP_TO_Y_UP.T, tris))
+    dist, near = cKDTree(out.rest).query(char @ Z_UP_TO_Y_UP.T)  # the test's oracle: positions are distinct here
+    assert dist.max() < F32 and len(set(near.tolist())) == len(rest)
+    for j, key in enumerate(KEYS):
+        np.testing.assert_allclose(out[key][near], want[j], atol=5e-6, err_msg=key)  # OBJ's 6 decimals: 5.9e-7
