@@ -16,9 +16,16 @@ grows towards the jaw; a component's gain is its centroid's, so parts stay nearl
 training pairs, fitted on the DT outputs and transferring all 53, with ``method="paper"`` (and the
 warm time of each of its stages) and with the default method.
 
-    python benchmarks/heads.py [--out DIR] [--save] [--picture] [--cg] [--no-ct]
+Identities (``--identities``): the same DT onto several characters made from the ICT identity modes
+(``IDENTITIES``: the benchmark's, the 8-mode mix scaled 1.08, ±2 σ on modes 0-5, and 2 × N(0, 1) on
+20 modes, fixed before measuring), per part the ratio over all 53 expressions divided by the face's,
+with the floating parts placed by their attachment's mean correction (``mean``, the rule before the
+motion map) and by the attachment's motion map (``map``, the rule: ``ctjax/_solve/parts.py``).
 
-Writes ``heads.md`` and ``heads.json`` to ``benchmarks/out/`` (``--save``: ``benchmarks/results/``).
+    python benchmarks/heads.py [--out DIR] [--save] [--picture] [--cg] [--no-ct] [--identities]
+
+Writes ``heads.md`` and ``heads.json`` (``--identities``: ``heads_identities.md`` / ``.json``) to
+``benchmarks/out/`` (``--save``: ``benchmarks/results/``).
 """
 
 from __future__ import annotations
@@ -297,6 +304,98 @@ def table(res) -> str:
     return "\n".join(lines) + "\n"
 
 
+#: Characters for ``--identities``: name -> (identity mode weights, scale).
+IDENTITIES = {
+    "benchmark (4 modes)": ({0: 1.5, 1: -1.0, 2: 0.8, 3: 0.5}, 1.0),
+    "8 modes, x1.08": ({0: 1.5, 1: -1.0, 2: 0.8, 3: 0.5, 4: 1.0, 5: -2.0, 6: 0.5, 7: 1.0}, 1.08),
+    "+2 sigma, modes 0-5": ({k: 2.0 * (-1) ** k for k in range(6)}, 1.0),
+    "-2 sigma, modes 0-5": ({k: -2.0 * (-1) ** k for k in range(6)}, 1.0),
+    "2 N(0,1), 20 modes": (dict(enumerate(2.0 * np.random.default_rng(0).normal(size=20))), 1.0),
+}
+
+
+def identities(args):
+    """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`) divided by the
+    face's, with the attachment's mean correction (``mean``) and its motion map (``map``)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import ctjax
+    import ctjax._pipelines.dt as dt_module
+    from ctjax._solve.parts import Attachment, attachment
+
+    def mean_rule(rest, topo):  # the attachment without its rest positions: its mean correction
+        a = attachment(rest, topo)
+        return Attachment(p=a.p, a=a.a, comp=a.comp, root=a.root)
+
+    h = load()
+    d = np.load(DATA)
+    n_parts, vp = len(h["parts"]), h["vertex_part"]
+    res = {"parts": h["parts"], "identities": {}}
+    for name, (weights, scale) in IDENTITIES.items():
+        char = (h["neutral"] + sum(w * d["identity_deltas"][k].astype(np.float64) for k, w in weights.items())) * scale
+        poses, ref = h["neutral"] + h["deltas"], char + h["deltas"]
+        row = {}
+        for rule, fn in (("mean", mean_rule), ("map", attachment)):
+            dt_module.attachment = fn
+            try:
+                out = ctjax.deformation_transfer(h["neutral"], poses, char, h["tris"], solver="direct")
+            finally:
+                dt_module.attachment = attachment
+            row[rule] = aggregate(out, ref, h["deltas"], vp, n_parts).tolist()
+        row["attachment_error"] = attachment_error(h, char, out, ref).tolist()
+        res["identities"][name] = {"weights": {str(k): float(w) for k, w in weights.items()}, "scale": scale, **row}
+        print(f"{name}: done", file=sys.stderr, flush=True)
+    return res
+
+
+def attachment_error(h, char, out, ref):
+    """``(P,)`` per floating part: the RMSE over all 53 expressions of the vertices it is attached to
+    (the lid, for the eye meshes) divided by the part's own RMS motion over all 53. A part that keeps
+    to that surface as in the source (its motion relative to the attachment copied) has exactly this
+    error: the bound for every such rule. NaN for parts that are not attached (the face)."""
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._solve.parts import attachment
+
+    topo = cached_topology(h["tris"], len(char))
+    att, labels = attachment(char, topo), np.asarray(topo.components)
+    vp, n_parts = h["vertex_part"], len(h["parts"])
+    out_b = np.full(n_parts, np.nan)
+    for k in range(n_parts):
+        comps = np.unique(labels[vp == k])
+        a = np.concatenate([np.asarray(a_l)[np.isin(np.asarray(c_l), comps)] for a_l, c_l in zip(att.a, att.comp)])
+        if not len(a):
+            continue
+        err = np.sqrt(((out[:, a] - ref[:, a]) ** 2).sum(-1).mean())
+        motion = np.sqrt((h["deltas"][:, vp == k] ** 2).sum(-1).mean())
+        out_b[k] = err / motion if motion > 0 else np.nan
+    return out_b
+
+
+def identities_table(res) -> str:
+    parts, ids = res["parts"], res["identities"]
+    face = parts.index("face")
+    lines = ["DT of the 53 expressions onto characters of several ICT identities: per part, the RMSE over all "
+             "53 / the RMS source motion over all 53, divided by the face's (2 or less: within 2x of the face). "
+             "Each cell: floating parts placed by the attachment's mean correction -> by its motion map.", "",
+             "| part | " + " | ".join(ids) + " |", "|---|" + "---:|" * len(ids),
+             "| face (the ratio itself) | " + " | ".join(f"{v['mean'][face]:.4f} -> {v['map'][face]:.4f}"
+                                                     for v in ids.values()) + " |"]
+    for p, name in enumerate(parts):
+        if p == face or not np.isfinite(ids[next(iter(ids))]["mean"][p]):
+            continue
+        lines.append(f"| {name} | " + " | ".join(f"{v['mean'][p] / v['mean'][face]:.2f} -> "
+                                                 f"{v['map'][p] / v['map'][face]:.2f}" for v in ids.values()) + " |")
+    lines += ["", "The error of the surface each eye mesh is attached to, relative to the mesh's own motion (the "
+              "same scale, / the face's ratio): a mesh that keeps to that surface as in the source has exactly "
+              "this error, whatever the rule.", "", "| part | " + " | ".join(ids) + " |", "|---|" + "---:|" * len(ids)]
+    for name in ("eye_blend_left", "eye_blend_right", "eye_occlusion_left", "eye_occlusion_right"):
+        p = parts.index(name)
+        lines.append(f"| {name} | " + " | ".join(f"{v['attachment_error'][p] / v['map'][face]:.2f}"
+                                                 for v in ids.values()) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=None, help="output folder (default benchmarks/out, --save: benchmarks/results)")
@@ -304,11 +403,19 @@ def main(argv=None):
     ap.add_argument("--picture", action="store_true", help="also render heads_mouth_open.png")
     ap.add_argument("--no-ct", action="store_true", help="DT only")
     ap.add_argument("--cg", action="store_true", help="also DT with solver='cg' on the pictured poses")
+    ap.add_argument("--identities", action="store_true", help="only the per-part table over several identities")
     args = ap.parse_args(argv)
     if not DATA.exists():
         sys.exit(f"{DATA} not found")
     args.out = Path(args.out or HERE / ("results" if args.save else "out"))
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.identities:
+        res = identities(args)
+        text = identities_table(res)
+        print(text)
+        (args.out / "heads_identities.md").write_text(text)
+        (args.out / "heads_identities.json").write_text(json.dumps(res))
+        return
     res = run(args)
     text = table(res)
     print(text)

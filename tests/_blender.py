@@ -209,3 +209,38 @@ def scene_state(bpy) -> dict[str, dict]:
                              uvs=[layer.name for layer in mesh.uv_layers], uv_values=uv_values, rest=rest, keys=keys,
                              smooth=bool(np.all([p.use_smooth for p in mesh.polygons])))
     return out
+
+
+#: The ICT head (``shared/data/ict_facekit/ict_head.npz``) as four Blender objects, by its parts.
+ICT_OBJECTS = {"head": ("face", "head_and_neck", "eye_socket_left", "eye_socket_right"),
+               "mouth": ("mouth_socket", "gums_and_tongue", "teeth"),
+               "eyes": ("eyeball_left", "eyeball_right", "lacrimal_fluid_left", "lacrimal_fluid_right",
+                        "eye_blend_left", "eye_blend_right", "eye_occlusion_left", "eye_occlusion_right"),
+               "lashes": ("eyelashes_left", "eyelashes_right")}
+
+
+def build_ict_head(bpy, data, rest: np.ndarray, keys: dict, *, flat: bool = False) -> None:
+    """Replace Blender's scene by the ICT head ``data`` (its npz arrays) with vertex positions
+    ``rest`` ``(V, 3)`` as four objects (:data:`ICT_OBJECTS`), each under a transform, with shape
+    keys ``{name: (V, 3) offsets}`` (none when empty)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    names = [str(n) for n in data["part_names"]]
+    vertex_part, polygons = data["vertex_part"], data["polygons"]
+    for obj_name, parts in ICT_OBJECTS.items():
+        ids = [names.index(p) for p in parts]
+        vs = np.flatnonzero(np.isin(vertex_part, ids))
+        new = np.full(len(rest), -1)
+        new[vs] = np.arange(len(vs))
+        faces = [[int(new[v]) for v in p if v >= 0] for p in polygons[np.isin(vertex_part[polygons[:, 0]], ids)]]
+        mesh = bpy.data.meshes.new(obj_name)
+        mesh.from_pydata(rest[vs].tolist(), [], faces)
+        (mesh.shade_flat if flat else mesh.shade_smooth)()
+        obj = bpy.data.objects.new(obj_name, mesh)
+        bpy.context.scene.collection.objects.link(obj)
+        obj.location = (0.0, 1.0, 2.0)
+        if keys:
+            obj.shape_key_add(name="Basis", from_mix=False)
+            for key, delta in keys.items():
+                kb = obj.shape_key_add(name=key, from_mix=False)
+                kb.data.foreach_set("co", (rest[vs] + delta[vs]).astype(np.float32).ravel())
+    bpy.context.view_layer.update()

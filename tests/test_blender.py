@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -468,3 +469,50 @@ def test_dt_onto_a_renumbered_obj_export_equals_the_api(tmp_path, capfd):
     assert dist.max() < F32 and len(set(near.tolist())) == len(rest)
     for j, key in enumerate(KEYS):
         np.testing.assert_allclose(out[key][near], want[j], atol=5e-6, err_msg=key)  # OBJ's 6 decimals: 5.9e-7
+
+
+ICT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "ict_facekit" / "ict_head.npz"
+
+
+@needs_bpy
+@pytest.mark.slow  # the ICT head (26,719 vertices) built and exported three times, and a DT of it through the CLI
+@pytest.mark.skipif(not ICT.exists(), reason="needs ../shared/data/ict_facekit/ict_head.npz")
+def test_ict_head_exported_twice_matches_and_dt_runs(tmp_path, capfd):
+    """The ICT head built in Blender as four objects and exported with keys, without keys, and as
+    another identity without keys: each pair is one mesh (alone they weld 26,700, 26,698 and 26,673
+    vertices), and ``ctjax dt`` onto the other identity gives ICT's own expression there (its
+    expressions do not depend on identity) within DT's error."""
+    from _blender import build_ict_head
+
+    from ctjax._cli.main import main
+
+    d = np.load(ICT)
+    names = [str(n) for n in d["expression_names"]]
+    neutral = d["neutral"].astype(np.float64)
+    keys = {k: d["expression_deltas"][names.index(k)].astype(np.float64) for k in ("jawOpen", "mouthSmile_L")}
+    identity = {0: 1.5, 1: -1.0, 2: 0.8, 3: 0.5, 4: 1.0, 5: -2.0, 6: 0.5, 7: 1.0}
+    char = (neutral + sum(w * d["identity_deltas"][k].astype(np.float64) for k, w in identity.items())) * 1.08
+    for name, rest, with_keys in (("src", neutral, keys), ("nokeys", neutral, {}), ("char", char, {})):
+        build_ict_head(bpy, d, rest, with_keys)
+        bpy.ops.export_scene.gltf(filepath=str(tmp_path / f"{name}.glb"), export_format="GLB",
+                                  export_morph=bool(with_keys))
+    counts = [load_rig(tmp_path / f"{n}.glb").n_vertices for n in ("src", "nokeys", "char")]
+    assert counts[0] != counts[1] != counts[2]  # alone, each file welds otherwise
+    capfd.readouterr()
+    for other in ("nokeys", "char"):
+        assert main(["info", str(tmp_path / "src.glb"), str(tmp_path / f"{other}.glb")]) == 0
+        assert "matches" in capfd.readouterr().out.splitlines()[-1]
+    assert main(["-q", "dt", str(tmp_path / "src.glb"), str(tmp_path / "char.glb"),
+                 "-o", str(tmp_path / "out.glb")]) == 0
+    out = load_rig(tmp_path / "out.glb")
+    from scipy.spatial import cKDTree
+
+    world = (char + [0.0, 1.0, 2.0]) @ Z_UP_TO_Y_UP.T
+    dist, near = cKDTree(out.rest).query(world)
+    assert dist.max() < 1e-4  # cm: float32 on a 40 cm head
+    face = d["vertex_part"] == [str(p) for p in d["part_names"]].index("face")
+    for key, delta in keys.items():
+        got = out[key][near] - out.rest[near]
+        err = np.sqrt(((got - delta @ Z_UP_TO_Y_UP.T)[face] ** 2).sum(1).mean())
+        motion = np.sqrt((delta[face] ** 2).sum(1).mean())
+        assert err < 0.1 * motion, key  # DT's own error on another identity (measured below 0.05)

@@ -6,10 +6,15 @@ gradients up to a translation: it is solved with one gauge anchor (its :attr:`To
 vertex, held at the start ``x0``), and its translation is then set by :func:`place_floating`:
 
 - with an :class:`Attachment` (built from the rest mesh by :func:`attachment`): component ``c`` is
-  attached to the nearest vertices ``a`` of a component placed before it, and is translated so that
-  its attachment vertices ``p`` move away from the start ``x0`` as those do,
-  ``t_c = mean (x_a − x0_a) − mean (x_p − x0_p)``, component after component in the order of the
-  attachment tree (the root, the largest component, by its centroid as below);
+  attached to the nearest vertices ``a`` of a component placed before it, and takes the correction
+  the solve made there (``x_a − x0_a``: how the attachment moves away from the start) in proportion
+  to its own motion. The source motions ``d = x0 − rest`` and the corrections at the pairs give the
+  3×3 map ``G`` with ``x_a − x0_a ≈ G d_a`` (ridge least squares), and
+  ``t_c = G mean (d_p) − mean (x_p − x0_p)``: a part that moves with its attachment takes its
+  correction (``G d_p ≈ G d_a``), a part that barely moves while its attachment moves much (an
+  eye-blend mesh in a squint) takes a correction as small as its motion, a part of a still
+  attachment keeps its start. Component after component in the order of the attachment tree (the
+  root, the largest component, by its centroid as below);
 - without one: so that its centroid is the start's, ``t_c = mean_c x0 − mean_c x``.
 
 Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linear in ``x`` and ``x0``.
@@ -40,6 +45,8 @@ class Attachment(eqx.Module):
     a: tuple[Int[Array, " N"], ...]
     comp: tuple[Int[Array, " N"], ...]
     root: int = eqx.field(static=True)
+    rest_p: tuple[Float[Array, "N 3"], ...] = ()  # the rest positions of p and a: the start's
+    rest_a: tuple[Float[Array, "N 3"], ...] = ()  # displacement x0 - rest is the source's motion there
 
 
 _CACHE: OrderedDict[bytes, Attachment | None] = OrderedDict()
@@ -95,8 +102,16 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16) ->
         pairs.setdefault(int(level[u]), []).append((members[u][near], members[j][idx[near]], np.full(len(near), u)))
     levels = sorted(pairs)
     cat = lambda lvl, i: jnp.asarray(np.concatenate([t[i] for t in pairs[lvl]]), jnp.int32)  # noqa: E731
-    return Attachment(p=tuple(cat(lv, 0) for lv in levels), a=tuple(cat(lv, 1) for lv in levels),
-                      comp=tuple(cat(lv, 2) for lv in levels), root=root)
+    p = tuple(cat(lv, 0) for lv in levels)
+    a = tuple(cat(lv, 1) for lv in levels)
+    return Attachment(p=p, a=a, comp=tuple(cat(lv, 2) for lv in levels), root=root,
+                      rest_p=tuple(jnp.asarray(rest[np.asarray(i)]) for i in p),
+                      rest_a=tuple(jnp.asarray(rest[np.asarray(i)]) for i in a))
+
+
+#: The ridge of the attachment's motion map, relative to the mean squared source motion of the
+#: attachment vertices (:func:`place_floating`).
+MAP_RIDGE = 1e-3
 
 
 def floating(anchor_w: Float[Array, "K V"], topology: Topology) -> Bool[Array, "K C"]:
@@ -132,10 +147,29 @@ def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bo
     if attach is None:
         return x + jnp.where(free[:, :, None], t, 0.0)[:, labels]
     shift = jnp.where((free & (jnp.arange(n_c) == attach.root))[:, :, None], t, 0.0)  # (K, C, 3)
-    for p, a, comp in zip(attach.p, attach.a, attach.comp):
+    for level, (p, a, comp) in enumerate(zip(attach.p, attach.a, attach.comp)):
         n = jnp.maximum(jax.ops.segment_sum(jnp.ones_like(comp, x.dtype), comp, n_c), 1.0)
-        d = (x[:, a] - x0[:, a] + shift[:, labels[a]]) - (x[:, p] - x0[:, p])  # (K, N, 3)
-        t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(d) / n[:, None]
+        corr = x[:, a] - x0[:, a] + shift[:, labels[a]]  # (K, N, 3) the solve's correction at the attachment
+        if attach.rest_a:  # in proportion to the part's own motion (module docstring)
+            t = _mapped(corr, x0[:, a] - attach.rest_a[level], x0[:, p] - attach.rest_p[level], comp, n_c, n)
+        else:
+            t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(corr) / n[:, None]
+        t = t - jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(x[:, p] - x0[:, p]) / n[:, None]
         here = jnp.zeros(n_c, bool).at[comp].set(True)
         shift = shift + jnp.where((free & here)[:, :, None], t, 0.0)
     return x + shift[:, labels]
+
+
+def _mapped(corr: Float[Array, "K N 3"], d_a: Float[Array, "K N 3"], d_p: Float[Array, "K N 3"],
+            comp: Int[Array, " N"], n_c: int, n: Float[Array, " C"]) -> Float[Array, "K C 3"]:
+    """Per component, the attachment's correction carried to the part in proportion to the part's own
+    source motion: the 3x3 map ``G`` with ``corr_a ≈ G d_a`` over the component's pairs (ridge
+    least squares), applied to the mean source motion of its vertices ``p``: ``G mean(d_p)``."""
+    seg = jax.vmap(lambda v: jax.ops.segment_sum(v, comp, n_c))
+    dd = seg(d_a[..., :, None] * d_a[..., None, :])  # (K, C, 3, 3)
+    cd = seg(corr[..., :, None] * d_a[..., None, :])
+    scale = jnp.trace(dd, axis1=-2, axis2=-1)[..., None, None] / 3.0
+    ridge = jnp.where(scale > 0, MAP_RIDGE * scale, 1.0) * jnp.eye(3, dtype=dd.dtype)
+    g = jnp.swapaxes(jnp.linalg.solve(dd + ridge, jnp.swapaxes(cd, -1, -2)), -1, -2)  # cd (dd + ridge)^-1
+    mean_dp = seg(d_p) / n[:, None]
+    return jnp.einsum("kcij,kcj->kci", g, mean_dp)
