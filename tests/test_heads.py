@@ -259,8 +259,8 @@ def test_example_based_rigging_on_a_head(lip_scene):
 
 @pytest.mark.slow  # compiles the DT core and its derivative: minutes on the shared 2-core box
 def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
-    """The placement is linear in the solution and the start: the derivative of a loss on the carried
-    tooth with respect to the source pose matches central differences."""
+    """The placement is linear in the solution and smooth in the start: the derivative of a loss on the
+    carried tooth with respect to the source pose matches central differences."""
     import jax
     import jax.numpy as jnp
 
@@ -281,9 +281,14 @@ def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
     moving = np.abs(pose - verts).max(1) > 1e-3  # perturb only what moves: the static set stays the same
     direction = jnp.asarray(np.random.default_rng(2).standard_normal(pose.shape) * moving[:, None])
     g = float(jnp.sum(jax.grad(loss)(p0) * direction))
-    h = 1e-5
-    fd = (float(loss(p0 + h * direction)) - float(loss(p0 - h * direction))) / (2 * h)
-    assert abs(g - fd) <= 1e-10 * max(abs(fd), 1.0)  # measured 6e-12 relative
+
+    def central(h):
+        return (float(loss(p0 + h * direction)) - float(loss(p0 - h * direction))) / (2 * h)
+
+    # the motion map makes the placement smooth, not linear, in the pose: central differences carry an
+    # h^2 term (measured 3e-7 relative at h = 1e-4), which Richardson's extrapolation removes
+    fd = (4 * central(5e-5) - central(1e-4)) / 3
+    assert abs(g - fd) <= 1e-9 * max(abs(fd), 1.0)  # measured 7e-11 relative
 
 
 @pytest.mark.slow  # compiles a fit and a CT solve: ~20 s on the shared 2-core box

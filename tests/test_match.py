@@ -257,3 +257,19 @@ def test_cli_dt_and_transfer_on_renumbered_files(tmp_path):
     out = load_rig(tmp_path / "out.npz")
     np.testing.assert_allclose(out["jawOpen"], fine["jawOpen"], atol=1e-12)  # the sculpt, on rough's vertices
     assert np.abs(out["blink"] - rough["blink"]).max() > 0  # sculpted from the rough shape
+
+
+def test_flat_exports_whose_corners_do_not_line_up_are_not_welded_jointly(tmp_path):
+    """Two flat-shaded exports with the triangles in another order: corner by corner they pair
+    unrelated vertices (a joint weld would be a triangle soup, 3x the vertices: refused), and the
+    welded meshes are matched by renumbering instead."""
+    from ctjax._rigs.match import joint_weld
+
+    verts, tris, _, _ = lid_and_eye()
+    keys = {"blink": blink(verts)}
+    a = load_rig(export(tmp_path / "a.glb", verts, tris, keys, flat=True))
+    b = load_rig(export(tmp_path / "b.glb", verts * 1.1, np.roll(tris, 5, axis=0), keys, flat=True))
+    assert joint_weld(a, b) is None
+    match = match_rigs(a, b)
+    assert match is not None and match.how == "renumbered"
+    np.testing.assert_allclose(match.second.rest, a.rest * 1.1, atol=1e-6)

@@ -17,7 +17,7 @@ vertex, held at the start ``x0``), and its translation is then set by :func:`pla
   root, the largest component, by its centroid as below);
 - without one: so that its centroid is the start's, ``t_c = mean_c x0 − mean_c x``.
 
-Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linear in ``x`` and ``x0``.
+Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linear in ``x`` (and smooth in ``x0``).
 """
 
 from __future__ import annotations
