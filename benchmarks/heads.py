@@ -86,21 +86,32 @@ def rigidity(src_rest, src_poses, tgt_rest, out, labels, teeth):
 
 def true_attachment(h, out, ref, labels):
     """DT's output with every floating component (no static vertex in the source's expression)
-    translated by the mean error of its attachment vertices: the part as the attachment rule would
-    place it on a face without DT's error there (an upper bound for the rule)."""
+    placed by the attachment rule (its motion map, ``ctjax._solve.parts``) read on the reference's
+    motion at its attachment vertices instead of DT's: the part as the rule would place it on a face
+    without DT's error there (an upper bound for the rule)."""
     from ctjax._pipelines.ct import cached_topology
-    from ctjax._solve.parts import attachment
+    from ctjax._solve.parts import MAP_RIDGE, attachment
 
-    att = attachment(h["char"], cached_topology(h["tris"], len(h["char"])))
+    char = h["char"]
+    att = attachment(char, cached_topology(h["tris"], len(char)))
     n = np.linalg.norm(h["deltas"], axis=-1)
     static = n < 1e-6 * n.max(1, keepdims=True)  # as ctjax._solve.system.static_anchors
+    x0 = char + h["deltas"]  # DT's start: the target's rest plus the source's motion
+
+    def carried(x, a, p, k):  # G mean(d_p): the attachment's correction in x, in proportion to the part's motion
+        d_a, d_p = x0[k, a] - char[a], x0[k, p] - char[p]
+        dd = d_a.T @ d_a
+        ridge = MAP_RIDGE * np.trace(dd) / 3 if np.trace(dd) > 0 else 1.0
+        g = (x[k, a] - x0[k, a]).T @ d_a @ np.linalg.inv(dd + ridge * np.eye(3))
+        return g @ d_p.mean(0)
+
     up = out.copy()
-    for a, comp in zip(att.a, att.comp):
-        a, comp = np.asarray(a), np.asarray(comp)
+    for p, a, comp in zip(att.p, att.a, att.comp):
+        p, a, comp = np.asarray(p), np.asarray(a), np.asarray(comp)
         for c in np.unique(comp):
-            m = labels == c
-            free = ~static[:, m].any(1)
-            up[np.ix_(free, m)] += (ref[free][:, a[comp == c]] - out[free][:, a[comp == c]]).mean(1)[:, None]
+            m, pairs = labels == c, comp == c
+            for k in np.flatnonzero(~static[:, m].any(1)):
+                up[k, m] += carried(ref, a[pairs], p[pairs], k) - carried(out, a[pairs], p[pairs], k)
     return up
 
 

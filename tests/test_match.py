@@ -232,6 +232,17 @@ def test_info_says_whether_two_files_match(tmp_path, capsys):
     assert "is not the same mesh" in last and "object 'face' has 25 vertices and 31 triangles" in last
 
 
+def test_info_says_two_exports_weld_jointly(tmp_path, capsys):
+    verts, tris, _, _ = lid_and_eye()
+    src = export(tmp_path / "src.glb", verts, tris, {"blink": blink(verts)})
+    char = export(tmp_path / "char.glb", verts * 1.1, tris, flat=True)
+    assert cli(["info", str(char), str(src), "--json"]) == 0
+    match = json.loads(capsys.readouterr().out)["match"]
+    assert match["matches"] and match["how"] == "welded" and match["welded"] == [4, 0] and match["vertices"] == 32
+    assert match["line"] == (f"{src} matches {char}: one mesh, welded jointly (a vertex pair is welded only where both "
+                             f"files weld it: 4 vertices more in {char}, 0 in {src}); 32 vertices")
+
+
 @pytest.mark.slow  # two JAX compilations of the DT and of the fit
 def test_cli_dt_and_transfer_on_renumbered_files(tmp_path):
     """``ctjax dt`` from a renumbered source gives the DT of the arrays; ``ctjax transfer`` with a
