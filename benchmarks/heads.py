@@ -19,8 +19,9 @@ warm time of each of its stages) and with the default method.
 Identities (``--identities``): the same DT onto several characters made from the ICT identity modes
 (``IDENTITIES``: the benchmark's, the 8-mode mix scaled 1.08, ±2 σ on modes 0-5, and 2 × N(0, 1) on
 20 modes, fixed before measuring), per part the ratio over all 53 expressions divided by the face's,
-with the floating parts placed by their attachment's mean correction (``mean``, the rule before the
-motion map) and by the attachment's motion map (``map``, the rule: ``ctjax/_solve/parts.py``).
+with the floating parts placed by their attachment's mean correction (``mean``) and by that
+correction scaled by the part's motion relative to its attachment's (``map``, the rule:
+``ctjax/_solve/parts.py``).
 
     python benchmarks/heads.py [--out DIR] [--save] [--picture] [--cg] [--no-ct] [--identities]
 
@@ -86,11 +87,11 @@ def rigidity(src_rest, src_poses, tgt_rest, out, labels, teeth):
 
 def true_attachment(h, out, ref, labels):
     """DT's output with every floating component (no static vertex in the source's expression)
-    placed by the attachment rule (its motion map, ``ctjax._solve.parts``) read on the reference's
+    placed by the attachment rule (``ctjax._solve.parts``) read on the reference's
     motion at its attachment vertices instead of DT's: the part as the rule would place it on a face
     without DT's error there (an upper bound for the rule)."""
     from ctjax._pipelines.ct import cached_topology
-    from ctjax._solve.parts import MAP_RIDGE, attachment
+    from ctjax._solve.parts import attachment
 
     char = h["char"]
     att = attachment(char, cached_topology(h["tris"], len(char)))
@@ -98,12 +99,10 @@ def true_attachment(h, out, ref, labels):
     static = n < 1e-6 * n.max(1, keepdims=True)  # as ctjax._solve.system.static_anchors
     x0 = char + h["deltas"]  # DT's start: the target's rest plus the source's motion
 
-    def carried(x, a, p, k):  # G mean(d_p): the attachment's correction in x, in proportion to the part's motion
-        d_a, d_p = x0[k, a] - char[a], x0[k, p] - char[p]
-        dd = d_a.T @ d_a
-        ridge = MAP_RIDGE * np.trace(dd) / 3 if np.trace(dd) > 0 else 1.0
-        g = (x[k, a] - x0[k, a]).T @ d_a @ np.linalg.inv(dd + ridge * np.eye(3))
-        return g @ d_p.mean(0)
+    def carried(x, a, p, k):  # the attachment's mean correction in x, scaled by the part's motion (at most 1)
+        d_a, d_p = (x0[k, a] - char[a]).mean(0), (x0[k, p] - char[p]).mean(0)
+        scale = min(1.0, np.linalg.norm(d_p) / np.linalg.norm(d_a)) if np.linalg.norm(d_a) > 0 else 0.0
+        return scale * (x[k, a] - x0[k, a]).mean(0)
 
     up = out.copy()
     for p, a, comp in zip(att.p, att.a, att.comp):
@@ -327,7 +326,8 @@ IDENTITIES = {
 
 def identities(args):
     """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`) divided by the
-    face's, with the attachment's mean correction (``mean``) and its motion map (``map``)."""
+    face's, with the attachment's mean correction (``mean``) and that correction scaled by the
+    part's relative motion (``map``, the rule)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -388,7 +388,8 @@ def identities_table(res) -> str:
     face = parts.index("face")
     lines = ["DT of the 53 expressions onto characters of several ICT identities: per part, the RMSE over all "
              "53 / the RMS source motion over all 53, divided by the face's (2 or less: within 2x of the face). "
-             "Each cell: floating parts placed by the attachment's mean correction -> by its motion map.", "",
+             "Each cell: floating parts placed by the attachment's mean correction -> by that correction "
+             "scaled by the part's motion relative to its attachment's (the rule).", "",
              "| part | " + " | ".join(ids) + " |", "|---|" + "---:|" * len(ids),
              "| face (the ratio itself) | " + " | ".join(f"{v['mean'][face]:.4f} -> {v['map'][face]:.4f}"
                                                      for v in ids.values()) + " |"]

@@ -96,14 +96,13 @@ def test_rigid_tooth_follows_the_lip_and_eyeball_stays(lip_scene, solver):
     # the tooth: rotated by exactly the source's rotation, and rigid (measured 1e-13 / 1e-9)
     r, res = _procrustes(S * verts[tooth], out[tooth])
     assert np.abs(r - rot).max() < 1e-7 and res < 1e-7
-    # placed by its attachment's motion map: on a scaled target the map is (S - 1) I, so the tooth's
-    # translation is exact but for the map's ridge and the tooth's rotation about its centre, far below
-    # the error of copying the source's displacements (the start x0)
+    # placed by its attachment: the rule's error is (S - 1) × the difference between the lip's motion
+    # at the pairs and the tooth's own (its rotation about its centre), far below the error of copying
+    # the source's displacements (the start x0)
     err = np.abs(out[tooth] - exact[tooth]).max()
     naive = np.abs(S * verts[tooth] + (pose - verts)[tooth] - exact[tooth]).max()
-    # measured: 0.0096 |D| (the attachment's mean correction instead of its motion map: 0.062 |D|), the
-    # displacement copy 0.23 |D|
-    assert err < 0.02 * np.linalg.norm(d) and err < 0.1 * naive
+    # measured: 0.062 |D| (both solvers), the displacement copy 0.23 |D|
+    assert err < 0.1 * np.linalg.norm(d) and err < 0.5 * naive
 
 
 def test_part_with_no_motion_with_fixed_anchors_elsewhere(lip_scene):
@@ -285,8 +284,9 @@ def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
     def central(h):
         return (float(loss(p0 + h * direction)) - float(loss(p0 - h * direction))) / (2 * h)
 
-    # the motion map makes the placement smooth, not linear, in the pose: central differences carry an
-    # h^2 term (measured 3e-7 relative at h = 1e-4), which Richardson's extrapolation removes
+    # the scale of the attachment's correction (the part's motion relative to its attachment's) makes
+    # the placement smooth, not linear, in the pose: central differences carry an h^2 term, which
+    # Richardson's extrapolation removes
     fd = (4 * central(5e-5) - central(1e-4)) / 3
     assert abs(g - fd) <= 1e-9 * max(abs(fd), 1.0)  # measured 7e-11 relative
 
@@ -353,7 +353,7 @@ def test_placement_through_a_chain_of_floating_parts():
     (a NumPy transcription), for free and held components alike."""
     import jax.numpy as jnp
 
-    from ctjax._solve.parts import MAP_RIDGE, place_floating
+    from ctjax._solve.parts import place_floating
 
     tooth, cap = np.array([2.0, 1.0, -0.45]), np.array([2.0, 1.0, -1.2])  # the cap is 0.75 below the tooth
     verts, tris, part = _head([tooth, cap])
@@ -379,10 +379,9 @@ def test_placement_through_a_chain_of_floating_parts():
             for c in np.unique(comp):
                 if free[k, c]:
                     m = comp == c
-                    d_a = x0[k, a[m]] - verts[a[m]]  # the source's motion at the attachment (x0 - rest)
-                    dd = d_a.T @ d_a
-                    g = (want[k, a[m]] - x0[k, a[m]]).T @ d_a @ np.linalg.inv(dd + MAP_RIDGE * np.trace(dd) / 3 *
-                                                                              np.eye(3))
-                    t = g @ (x0[k, p[m]] - verts[p[m]]).mean(0) - (want[k, p[m]] - x0[k, p[m]]).mean(0)
+                    d_a = (x0[k, a[m]] - verts[a[m]]).mean(0)  # the source's motion (x0 - rest), mean
+                    d_p = (x0[k, p[m]] - verts[p[m]]).mean(0)
+                    scale = min(1.0, np.linalg.norm(d_p) / np.linalg.norm(d_a))
+                    t = scale * (want[k, a[m]] - x0[k, a[m]]).mean(0) - (want[k, p[m]] - x0[k, p[m]]).mean(0)
                     want[k, labels == c] += t
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)

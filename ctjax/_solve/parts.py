@@ -7,17 +7,16 @@ vertex, held at the start ``x0``), and its translation is then set by :func:`pla
 
 - with an :class:`Attachment` (built from the rest mesh by :func:`attachment`): component ``c`` is
   attached to the nearest vertices ``a`` of a component placed before it, and takes the correction
-  the solve made there (``x_a − x0_a``: how the attachment moves away from the start) in proportion
-  to its own motion. The source motions ``d = x0 − rest`` and the corrections at the pairs give the
-  3×3 map ``G`` with ``x_a − x0_a ≈ G d_a`` (ridge least squares), and
-  ``t_c = G mean (d_p) − mean (x_p − x0_p)``: a part that moves with its attachment takes its
-  correction (``G d_p ≈ G d_a``), a part that barely moves while its attachment moves much (an
-  eye-blend mesh in a squint) takes a correction as small as its motion, a part of a still
-  attachment keeps its start. Component after component in the order of the attachment tree (the
-  root, the largest component, by its centroid as below);
+  the solve made there (``x_a − x0_a``: how the attachment moves away from the start), scaled down
+  where the part moves less than its attachment: with ``d = x0 − rest`` the source's motion,
+  ``t_c = s mean (x_a − x0_a) − mean (x_p − x0_p)``, ``s = min(1, |mean d_p| / |mean d_a|)``. A part
+  that moves as much as its attachment (a tooth with its gum) takes its correction; a part that
+  barely moves while its attachment moves much (an eye-blend mesh in a squint) takes a correction as
+  small as its motion; a part on a still attachment keeps its start. Component after component in
+  the order of the attachment tree (the root, the largest component, by its centroid as below);
 - without one: so that its centroid is the start's, ``t_c = mean_c x0 − mean_c x``.
 
-Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linear in ``x`` (and smooth in ``x0``).
+Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linear in ``x``.
 """
 
 from __future__ import annotations
@@ -109,9 +108,7 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16) ->
                       rest_a=tuple(jnp.asarray(rest[np.asarray(i)]) for i in a))
 
 
-#: The ridge of the attachment's motion map, relative to the mean squared source motion of the
-#: attachment vertices (:func:`place_floating`).
-MAP_RIDGE = 1e-3
+
 
 
 def floating(anchor_w: Float[Array, "K V"], topology: Topology) -> Bool[Array, "K C"]:
@@ -162,14 +159,14 @@ def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bo
 
 def _mapped(corr: Float[Array, "K N 3"], d_a: Float[Array, "K N 3"], d_p: Float[Array, "K N 3"],
             comp: Int[Array, " N"], n_c: int, n: Float[Array, " C"]) -> Float[Array, "K C 3"]:
-    """Per component, the attachment's correction carried to the part in proportion to the part's own
-    source motion: the 3x3 map ``G`` with ``corr_a ≈ G d_a`` over the component's pairs (ridge
-    least squares), applied to the mean source motion of its vertices ``p``: ``G mean(d_p)``."""
+    """Per component, the attachment's mean correction scaled by the part's own source motion relative
+    to its attachment's, at most 1: ``min(1, |mean d_p| / |mean d_a|) mean(corr_a)`` (0 where the
+    attachment does not move; norms with a safe gradient at zero motion)."""
     seg = jax.vmap(lambda v: jax.ops.segment_sum(v, comp, n_c))
-    dd = seg(d_a[..., :, None] * d_a[..., None, :])  # (K, C, 3, 3)
-    cd = seg(corr[..., :, None] * d_a[..., None, :])
-    scale = jnp.trace(dd, axis1=-2, axis2=-1)[..., None, None] / 3.0
-    ridge = jnp.where(scale > 0, MAP_RIDGE * scale, 1.0) * jnp.eye(3, dtype=dd.dtype)
-    g = jnp.swapaxes(jnp.linalg.solve(dd + ridge, jnp.swapaxes(cd, -1, -2)), -1, -2)  # cd (dd + ridge)^-1
-    mean_dp = seg(d_p) / n[:, None]
-    return jnp.einsum("kcij,kcj->kci", g, mean_dp)
+    mean_c, mean_a, mean_p = (seg(v) / n[:, None] for v in (corr, d_a, d_p))
+    sq_a, sq_p = (jnp.sum(v * v, axis=-1) for v in (mean_a, mean_p))  # (K, C)
+    moving = sq_a > 0
+    r2 = jnp.where(moving, sq_p / jnp.where(moving, sq_a, 1.0), 0.0)  # the squared ratio of the motions
+    inside = (r2 > 0) & (r2 < 1)  # sqrt only there: its gradient is infinite at 0
+    scale = jnp.where(r2 >= 1, 1.0, jnp.where(inside, jnp.sqrt(jnp.where(inside, r2, 1.0)), 0.0))
+    return scale[..., None] * mean_c
