@@ -385,3 +385,31 @@ def test_placement_through_a_chain_of_floating_parts():
                     t = scale * (want[k, a[m]] - x0[k, a[m]]).mean(0) - (want[k, p[m]] - x0[k, p[m]]).mean(0)
                     want[k, labels == c] += t
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+
+
+def test_part_on_a_still_attachment_keeps_its_start(lip_scene):
+    """A tooth moved under a lip that stays still: the lip has no correction to give and no motion
+    to scale it by, so the tooth lands at its start, the target's rest plus the source's motion
+    (exactly); the derivative there, where the scale's motions are zero, is finite."""
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._pipelines.dt import dt_apply
+    from ctjax._solve.system import PoissonSystem
+
+    verts, tris, part, _, _, d = lip_scene
+    tooth = part == 1
+    pose = _carry(verts, part, 1, np.eye(3), d, verts[tooth].mean(0))  # only the tooth moves
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris)
+    np.testing.assert_allclose(out[tooth], S * verts[tooth] + d, atol=1e-9)
+    np.testing.assert_allclose(out[~tooth], S * verts[~tooth], atol=1e-9)
+    topo = cached_topology(tris, len(verts))
+    system = PoissonSystem.assemble(jnp.asarray(S * verts), topo, attachment=attachment(S * verts, topo))
+
+    def loss(p):
+        x, _ = dt_apply(system, jnp.asarray(verts), p[None], jnp.asarray(S * verts), None, jnp.asarray(1.0), "direct")
+        return jnp.sum(x[0, tooth] ** 2)
+
+    grad = np.asarray(jax.grad(loss)(jnp.asarray(pose)))
+    assert np.isfinite(grad).all() and np.abs(grad[tooth]).max() > 0
