@@ -19,9 +19,8 @@ warm time of each of its stages) and with the default method.
 Identities (``--identities``): the same DT onto several characters made from the ICT identity modes
 (``IDENTITIES``: the benchmark's, the 8-mode mix scaled 1.08, ±2 σ on modes 0-5, and 2 × N(0, 1) on
 20 modes, fixed before measuring), per part the ratio over all 53 expressions divided by the face's,
-with the floating parts placed by their attachment's mean correction (``mean``) and by that
-correction scaled by the part's motion relative to its attachment's (``map``, the rule:
-``ctjax/_solve/parts.py``).
+and the error of the lid at each eye mesh's attachment relative to the mesh's own motion (what a
+mesh bound to the lid would have).
 
     python benchmarks/heads.py [--out DIR] [--save] [--picture] [--cg] [--no-ct] [--identities]
 
@@ -87,30 +86,21 @@ def rigidity(src_rest, src_poses, tgt_rest, out, labels, teeth):
 
 def true_attachment(h, out, ref, labels):
     """DT's output with every floating component (no static vertex in the source's expression)
-    placed by the attachment rule (``ctjax._solve.parts``) read on the reference's
-    motion at its attachment vertices instead of DT's: the part as the rule would place it on a face
-    without DT's error there (an upper bound for the rule)."""
+    translated by the mean error of its attachment vertices: the part as the attachment rule would
+    place it on a face without DT's error there (an upper bound for the rule)."""
     from ctjax._pipelines.ct import cached_topology
     from ctjax._solve.parts import attachment
 
-    char = h["char"]
-    att = attachment(char, cached_topology(h["tris"], len(char)))
+    att = attachment(h["char"], cached_topology(h["tris"], len(h["char"])))
     n = np.linalg.norm(h["deltas"], axis=-1)
     static = n < 1e-6 * n.max(1, keepdims=True)  # as ctjax._solve.system.static_anchors
-    x0 = char + h["deltas"]  # DT's start: the target's rest plus the source's motion
-
-    def carried(x, a, p, k):  # the attachment's mean correction in x, scaled by the part's motion (at most 1)
-        d_a, d_p = (x0[k, a] - char[a]).mean(0), (x0[k, p] - char[p]).mean(0)
-        scale = min(1.0, np.linalg.norm(d_p) / np.linalg.norm(d_a)) if np.linalg.norm(d_a) > 0 else 0.0
-        return scale * (x[k, a] - x0[k, a]).mean(0)
-
     up = out.copy()
-    for p, a, comp in zip(att.p, att.a, att.comp):
-        p, a, comp = np.asarray(p), np.asarray(a), np.asarray(comp)
+    for a, comp in zip(att.a, att.comp):
+        a, comp = np.asarray(a), np.asarray(comp)
         for c in np.unique(comp):
-            m, pairs = labels == c, comp == c
-            for k in np.flatnonzero(~static[:, m].any(1)):
-                up[k, m] += carried(ref, a[pairs], p[pairs], k) - carried(out, a[pairs], p[pairs], k)
+            m = labels == c
+            free = ~static[:, m].any(1)
+            up[np.ix_(free, m)] += (ref[free][:, a[comp == c]] - out[free][:, a[comp == c]]).mean(1)[:, None]
     return up
 
 
@@ -325,19 +315,12 @@ IDENTITIES = {
 
 
 def identities(args):
-    """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`) divided by the
-    face's, with the attachment's mean correction (``mean``) and that correction scaled by the
-    part's relative motion (``map``, the rule)."""
+    """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`), and the error of
+    the surface each floating part is attached to (:func:`attachment_error`)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import ctjax
-    import ctjax._pipelines.dt as dt_module
-    from ctjax._solve.parts import Attachment, attachment
-
-    def mean_rule(rest, topo):  # the attachment without its rest positions: its mean correction
-        a = attachment(rest, topo)
-        return Attachment(p=a.p, a=a.a, comp=a.comp, root=a.root)
 
     h = load()
     d = np.load(DATA)
@@ -346,15 +329,9 @@ def identities(args):
     for name, (weights, scale) in IDENTITIES.items():
         char = (h["neutral"] + sum(w * d["identity_deltas"][k].astype(np.float64) for k, w in weights.items())) * scale
         poses, ref = h["neutral"] + h["deltas"], char + h["deltas"]
-        row = {}
-        for rule, fn in (("mean", mean_rule), ("map", attachment)):
-            dt_module.attachment = fn
-            try:
-                out = ctjax.deformation_transfer(h["neutral"], poses, char, h["tris"], solver="direct")
-            finally:
-                dt_module.attachment = attachment
-            row[rule] = aggregate(out, ref, h["deltas"], vp, n_parts).tolist()
-        row["attachment_error"] = attachment_error(h, char, out, ref).tolist()
+        out = ctjax.deformation_transfer(h["neutral"], poses, char, h["tris"], solver="direct")
+        row = {"ratio": aggregate(out, ref, h["deltas"], vp, n_parts).tolist(),
+               "attachment_error": attachment_error(h, char, out, ref).tolist()}
         res["identities"][name] = {"weights": {str(k): float(w) for k, w in weights.items()}, "scale": scale, **row}
         print(f"{name}: done", file=sys.stderr, flush=True)
     return res
@@ -387,23 +364,21 @@ def identities_table(res) -> str:
     parts, ids = res["parts"], res["identities"]
     face = parts.index("face")
     lines = ["DT of the 53 expressions onto characters of several ICT identities: per part, the RMSE over all "
-             "53 / the RMS source motion over all 53, divided by the face's (2 or less: within 2x of the face). "
-             "Each cell: floating parts placed by the attachment's mean correction -> by that correction "
-             "scaled by the part's motion relative to its attachment's (the rule).", "",
+             "53 / the RMS source motion over all 53, divided by the face's (2 or less: within 2x of the face).", "",
              "| part | " + " | ".join(ids) + " |", "|---|" + "---:|" * len(ids),
-             "| face (the ratio itself) | " + " | ".join(f"{v['mean'][face]:.4f} -> {v['map'][face]:.4f}"
-                                                     for v in ids.values()) + " |"]
+             "| face (the ratio itself) | " + " | ".join(f"{v['ratio'][face]:.4f}" for v in ids.values()) + " |"]
     for p, name in enumerate(parts):
-        if p == face or not np.isfinite(ids[next(iter(ids))]["mean"][p]):
+        if p == face or not np.isfinite(ids[next(iter(ids))]["ratio"][p]):
             continue
-        lines.append(f"| {name} | " + " | ".join(f"{v['mean'][p] / v['mean'][face]:.2f} -> "
-                                                 f"{v['map'][p] / v['map'][face]:.2f}" for v in ids.values()) + " |")
+        lines.append(f"| {name} | " + " | ".join(f"{v['ratio'][p] / v['ratio'][face]:.2f}" for v in ids.values())
+                     + " |")
     lines += ["", "The error of the surface each eye mesh is attached to, relative to the mesh's own motion (the "
-              "same scale, / the face's ratio): a mesh that keeps to that surface as in the source has exactly "
-              "this error, whatever the rule.", "", "| part | " + " | ".join(ids) + " |", "|---|" + "---:|" * len(ids)]
+              "same scale, / the face's ratio): a mesh that keeps to that surface as in the source (bound to the "
+              "lid) has exactly this error, whatever the rule.", "", "| part | " + " | ".join(ids) + " |",
+              "|---|" + "---:|" * len(ids)]
     for name in ("eye_blend_left", "eye_blend_right", "eye_occlusion_left", "eye_occlusion_right"):
         p = parts.index(name)
-        lines.append(f"| {name} | " + " | ".join(f"{v['attachment_error'][p] / v['map'][face]:.2f}"
+        lines.append(f"| {name} | " + " | ".join(f"{v['attachment_error'][p] / v['ratio'][face]:.2f}"
                                                  for v in ids.values()) + " |")
     return "\n".join(lines) + "\n"
 

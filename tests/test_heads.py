@@ -258,8 +258,8 @@ def test_example_based_rigging_on_a_head(lip_scene):
 
 @pytest.mark.slow  # compiles the DT core and its derivative: minutes on the shared 2-core box
 def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
-    """The placement is linear in the solution and smooth in the start: the derivative of a loss on the
-    carried tooth with respect to the source pose matches central differences."""
+    """The placement is linear in the solution and the start: the derivative of a loss on the carried
+    tooth with respect to the source pose matches central differences."""
     import jax
     import jax.numpy as jnp
 
@@ -280,15 +280,9 @@ def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
     moving = np.abs(pose - verts).max(1) > 1e-3  # perturb only what moves: the static set stays the same
     direction = jnp.asarray(np.random.default_rng(2).standard_normal(pose.shape) * moving[:, None])
     g = float(jnp.sum(jax.grad(loss)(p0) * direction))
-
-    def central(h):
-        return (float(loss(p0 + h * direction)) - float(loss(p0 - h * direction))) / (2 * h)
-
-    # the scale of the attachment's correction (the part's motion relative to its attachment's) makes
-    # the placement smooth, not linear, in the pose: central differences carry an h^2 term, which
-    # Richardson's extrapolation removes
-    fd = (4 * central(5e-5) - central(1e-4)) / 3
-    assert abs(g - fd) <= 1e-9 * max(abs(fd), 1.0)  # measured 7e-11 relative
+    h = 1e-5
+    fd = (float(loss(p0 + h * direction)) - float(loss(p0 - h * direction))) / (2 * h)
+    assert abs(g - fd) <= 1e-10 * max(abs(fd), 1.0)  # measured 6e-12 relative
 
 
 @pytest.mark.slow  # compiles a fit and a CT solve: ~20 s on the shared 2-core box
@@ -379,37 +373,6 @@ def test_placement_through_a_chain_of_floating_parts():
             for c in np.unique(comp):
                 if free[k, c]:
                     m = comp == c
-                    d_a = (x0[k, a[m]] - verts[a[m]]).mean(0)  # the source's motion (x0 - rest), mean
-                    d_p = (x0[k, p[m]] - verts[p[m]]).mean(0)
-                    scale = min(1.0, np.linalg.norm(d_p) / np.linalg.norm(d_a))
-                    t = scale * (want[k, a[m]] - x0[k, a[m]]).mean(0) - (want[k, p[m]] - x0[k, p[m]]).mean(0)
+                    t = ((want[k, a[m]] - x0[k, a[m]]) - (want[k, p[m]] - x0[k, p[m]])).mean(0)
                     want[k, labels == c] += t
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
-
-
-def test_part_on_a_still_attachment_keeps_its_start(lip_scene):
-    """A tooth moved under a lip that stays still: the lip has no correction to give and no motion
-    to scale it by, so the tooth lands at its start, the target's rest plus the source's motion
-    (exactly); the derivative there, where the scale's motions are zero, is finite."""
-    import jax
-    import jax.numpy as jnp
-
-    from ctjax._pipelines.ct import cached_topology
-    from ctjax._pipelines.dt import dt_apply
-    from ctjax._solve.system import PoissonSystem
-
-    verts, tris, part, _, _, d = lip_scene
-    tooth = part == 1
-    pose = _carry(verts, part, 1, np.eye(3), d, verts[tooth].mean(0))  # only the tooth moves
-    out = ctjax.deformation_transfer(verts, pose, S * verts, tris)
-    np.testing.assert_allclose(out[tooth], S * verts[tooth] + d, atol=1e-9)
-    np.testing.assert_allclose(out[~tooth], S * verts[~tooth], atol=1e-9)
-    topo = cached_topology(tris, len(verts))
-    system = PoissonSystem.assemble(jnp.asarray(S * verts), topo, attachment=attachment(S * verts, topo))
-
-    def loss(p):
-        x, _ = dt_apply(system, jnp.asarray(verts), p[None], jnp.asarray(S * verts), None, jnp.asarray(1.0), "direct")
-        return jnp.sum(x[0, tooth] ** 2)
-
-    grad = np.asarray(jax.grad(loss)(jnp.asarray(pose)))
-    assert np.isfinite(grad).all() and np.abs(grad[tooth]).max() > 0

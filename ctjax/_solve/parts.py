@@ -6,17 +6,13 @@ gradients up to a translation: it is solved with one gauge anchor (its :attr:`To
 vertex, held at the start ``x0``), and its translation is then set by :func:`place_floating`:
 
 - with an :class:`Attachment` (built from the rest mesh by :func:`attachment`): component ``c`` is
-  attached to the nearest vertices ``a`` of a component placed before it, and takes the correction
-  the solve made there (``x_a − x0_a``: how the attachment moves away from the start), scaled down
-  where the part moves less than its attachment: with ``d = x0 − rest`` the source's motion,
-  ``t_c = s mean (x_a − x0_a) − mean (x_p − x0_p)``, ``s = min(1, |mean d_p| / |mean d_a|)``. A part
-  that moves as much as its attachment (a tooth with its gum) takes its correction; a part that
-  barely moves while its attachment moves much (an eye-blend mesh in a squint) takes a correction as
-  small as its motion; a part on a still attachment keeps its start. Component after component in
-  the order of the attachment tree (the root, the largest component, by its centroid as below);
+  attached to the nearest vertices ``a`` of a component placed before it, and is translated so that
+  its attachment vertices ``p`` move away from the start ``x0`` as those do,
+  ``t_c = mean (x_a − x0_a) − mean (x_p − x0_p)``, component after component in the order of the
+  attachment tree (the root, the largest component, by its centroid as below);
 - without one: so that its centroid is the start's, ``t_c = mean_c x0 − mean_c x``.
 
-Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linear in ``x``.
+Only a translation is added, so a rigidly moved part stays rigid; ``t`` is linear in ``x`` and ``x0``.
 """
 
 from __future__ import annotations
@@ -44,8 +40,6 @@ class Attachment(eqx.Module):
     a: tuple[Int[Array, " N"], ...]
     comp: tuple[Int[Array, " N"], ...]
     root: int = eqx.field(static=True)
-    rest_p: tuple[Float[Array, "N 3"], ...] = ()  # the rest positions of p and a: the start's
-    rest_a: tuple[Float[Array, "N 3"], ...] = ()  # displacement x0 - rest is the source's motion there
 
 
 _CACHE: OrderedDict[bytes, Attachment | None] = OrderedDict()
@@ -101,14 +95,8 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16) ->
         pairs.setdefault(int(level[u]), []).append((members[u][near], members[j][idx[near]], np.full(len(near), u)))
     levels = sorted(pairs)
     cat = lambda lvl, i: jnp.asarray(np.concatenate([t[i] for t in pairs[lvl]]), jnp.int32)  # noqa: E731
-    p = tuple(cat(lv, 0) for lv in levels)
-    a = tuple(cat(lv, 1) for lv in levels)
-    return Attachment(p=p, a=a, comp=tuple(cat(lv, 2) for lv in levels), root=root,
-                      rest_p=tuple(jnp.asarray(rest[np.asarray(i)]) for i in p),
-                      rest_a=tuple(jnp.asarray(rest[np.asarray(i)]) for i in a))
-
-
-
+    return Attachment(p=tuple(cat(lv, 0) for lv in levels), a=tuple(cat(lv, 1) for lv in levels),
+                      comp=tuple(cat(lv, 2) for lv in levels), root=root)
 
 
 def floating(anchor_w: Float[Array, "K V"], topology: Topology) -> Bool[Array, "K C"]:
@@ -144,29 +132,10 @@ def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bo
     if attach is None:
         return x + jnp.where(free[:, :, None], t, 0.0)[:, labels]
     shift = jnp.where((free & (jnp.arange(n_c) == attach.root))[:, :, None], t, 0.0)  # (K, C, 3)
-    for level, (p, a, comp) in enumerate(zip(attach.p, attach.a, attach.comp)):
+    for p, a, comp in zip(attach.p, attach.a, attach.comp):
         n = jnp.maximum(jax.ops.segment_sum(jnp.ones_like(comp, x.dtype), comp, n_c), 1.0)
-        corr = x[:, a] - x0[:, a] + shift[:, labels[a]]  # (K, N, 3) the solve's correction at the attachment
-        if attach.rest_a:  # in proportion to the part's own motion (module docstring)
-            t = _mapped(corr, x0[:, a] - attach.rest_a[level], x0[:, p] - attach.rest_p[level], comp, n_c, n)
-        else:
-            t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(corr) / n[:, None]
-        t = t - jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(x[:, p] - x0[:, p]) / n[:, None]
+        d = (x[:, a] - x0[:, a] + shift[:, labels[a]]) - (x[:, p] - x0[:, p])  # (K, N, 3)
+        t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(d) / n[:, None]
         here = jnp.zeros(n_c, bool).at[comp].set(True)
         shift = shift + jnp.where((free & here)[:, :, None], t, 0.0)
     return x + shift[:, labels]
-
-
-def _mapped(corr: Float[Array, "K N 3"], d_a: Float[Array, "K N 3"], d_p: Float[Array, "K N 3"],
-            comp: Int[Array, " N"], n_c: int, n: Float[Array, " C"]) -> Float[Array, "K C 3"]:
-    """Per component, the attachment's mean correction scaled by the part's own source motion relative
-    to its attachment's, at most 1: ``min(1, |mean d_p| / |mean d_a|) mean(corr_a)`` (0 where the
-    attachment does not move; norms with a safe gradient at zero motion)."""
-    seg = jax.vmap(lambda v: jax.ops.segment_sum(v, comp, n_c))
-    mean_c, mean_a, mean_p = (seg(v) / n[:, None] for v in (corr, d_a, d_p))
-    sq_a, sq_p = (jnp.sum(v * v, axis=-1) for v in (mean_a, mean_p))  # (K, C)
-    moving = sq_a > 0
-    r2 = jnp.where(moving, sq_p / jnp.where(moving, sq_a, 1.0), 0.0)  # the squared ratio of the motions
-    inside = (r2 > 0) & (r2 < 1)  # sqrt only there: its gradient is infinite at 0
-    scale = jnp.where(r2 >= 1, 1.0, jnp.where(inside, jnp.sqrt(jnp.where(inside, r2, 1.0)), 0.0))
-    return scale[..., None] * mean_c
