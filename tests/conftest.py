@@ -32,6 +32,11 @@ from hypothesis import strategies as st  # noqa: E402
 # The suite tests in float64 throughout, pure JAX functions included (as optimistix's suite does);
 # ctjax itself changes nothing at import (tests/test_precision.py checks that in a fresh process).
 jax.config.update("jax_enable_x64", True)
+# Strict rank and dtype promotion, as optimistix's suite has: an implicit broadcast of a (V, 3) array
+# against a (K, V, 3) one, or an int array meeting a float one, is an error in the suite, so that the
+# library states every broadcast and every cast it relies on.
+jax.config.update("jax_numpy_rank_promotion", "raise")
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 # CI must give the same verdict on the same commit: property tests draw a fixed sequence of examples by
 # default. `HYPOTHESIS_PROFILE=explore pytest ...` searches fresh random examples (and more of them).

@@ -137,14 +137,14 @@ def spd_log(s: Float[Array, "3 3"]) -> Float[Array, "3 3"]:
     differences ``L`` written stably at repeated eigenvalues. Differentiating ``eigh`` itself gives
     ``1/(λi − λj)`` terms, NaN at the identity, which is the most common mapping in a face."""
     lam, u = eigh3(s)
-    return (u * jnp.log(lam)) @ u.T
+    return (u * jnp.log(lam)[None, :]) @ u.T
 
 
 @spd_log.defjvp
 def _spd_log_jvp(primals, tangents):
     (s,), (ds,) = primals, tangents
     lam, u = eigh3(s)
-    out = (u * jnp.log(lam)) @ u.T
+    out = (u * jnp.log(lam)[None, :]) @ u.T
     ds = 0.5 * (ds + ds.T)
     inner = u.T @ ds @ u
     return out, u @ (_divided_log(lam) * inner) @ u.T

@@ -10,6 +10,7 @@ whole fused producer per entry (timings in docs/notes.md). Tests check the two p
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -27,7 +28,9 @@ def join(m: Mat3) -> Float[Array, "*B 3 3"]:
 
 
 def matmul(a: Mat3, b: Mat3) -> Mat3:
-    """``a @ b`` entry by entry (the entries broadcast against each other)."""
-    return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3))
-                 for i in range(3))
+    """``a @ b`` entry by entry (the entries broadcast against each other, by design: a ``(T,)``
+    entry meets a ``(K, T)`` one)."""
+    with jax.numpy_rank_promotion("allow"):
+        return tuple(tuple(a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3))
+                     for i in range(3))
 

@@ -88,8 +88,8 @@ def map_statistics(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fine
     """Per pair and vertex, smoothed over ``passes`` one-ring averages: ``r rᵀ`` (9), ``f rᵀ`` (9),
     ``‖r‖²`` and ``⟨r, f⟩`` (displacements from ``rest``). Sums over pairs of these give the map; a
     held-out fold subtracts its pair's. ``adjacency``: :func:`vertex_adjacency` (as arrays)."""
-    r = rough - rest
-    f = fine - rest
+    r = rough - rest[None]
+    f = fine - rest[None]
     m, n_v = r.shape[:2]
     rr = jnp.einsum("mvi,mvj->mvij", r, r).reshape(m, n_v, 9)
     fr = jnp.einsum("mvi,mvj->mvij", f, r).reshape(m, n_v, 9)
@@ -104,15 +104,15 @@ def map_from_statistics(stats: Float[Array, "V 20"], s2, gain_shrink, map_shrink
     gain = (stats[:, 19] + gain_shrink * s2) / (stats[:, 18] + gain_shrink * s2)
     eye = jnp.eye(3, dtype=stats.dtype)
     if map_shrink is None:
-        return gain[:, None, None] * eye
+        return gain[:, None, None] * eye[None]
     lam = map_shrink * s2
-    rr = stats[:, :9].reshape(-1, 3, 3) + lam * eye
-    fr = stats[:, 9:18].reshape(-1, 3, 3) + (lam * gain)[:, None, None] * eye
+    rr = stats[:, :9].reshape(-1, 3, 3) + lam * eye[None]
+    fr = stats[:, 9:18].reshape(-1, 3, 3) + (lam * gain)[:, None, None] * eye[None]
     return fr @ jax.vmap(inv3)(rr)  # RR + μ s² I is symmetric positive definite
 
 
 def _training_s2(rest, rough) -> Float[Array, ""]:
-    return jnp.mean(jnp.sum((rough - rest) ** 2, axis=(0, -1)))
+    return jnp.mean(jnp.sum((rough - rest[None]) ** 2, axis=(0, -1)))
 
 
 def _rmse(pred, truth):
@@ -178,9 +178,9 @@ def coverage(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
     """Per vertex, how much of the input's displacement ``r`` lies where the training pairs move it:
     ``rᵀ RR r / (‖r‖² tr RR)`` in ``[0, 1]`` (1: along the only direction the pairs move the vertex
     in; 0: a vertex no pair moves, or a motion orthogonal to theirs; 0 where ``r = 0``)."""
-    r = shapes - rest
+    r = shapes - jnp.broadcast_to(rest, shapes.shape)
     num = jnp.einsum("...vi,vij,...vj->...v", r, rr, r)
-    den = jnp.sum(r * r, -1) * jnp.trace(rr, axis1=-2, axis2=-1)
+    den = jnp.sum(r * r, -1) * jnp.trace(rr, axis1=-2, axis2=-1)[(None,) * (r.ndim - 2)]
     ok = den > 0
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
@@ -191,6 +191,7 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     per vertex and input (:func:`coverage`): where the pairs say nothing about the input's motion,
     the safe map (which is the gain there, and the identity, DT, where no pair moves). With a
     ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``."""
+    rest = jnp.broadcast_to(rest, shapes.shape)
     if not isinstance(a, GatedMap):
         return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
     r = shapes - rest
@@ -199,7 +200,7 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     mapped = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width)
     if a.confidence is None:
         return rest + mapped
-    return rest + r + a.confidence[:, None] * (mapped - r)
+    return rest + r + jnp.broadcast_to(a.confidence[:, None], r.shape) * (mapped - r)
 
 
 def _gated(low: Float[Array, "*K V 3"], high: Float[Array, "*K V 3"], cov: Float[Array, "*K V"], threshold,
@@ -291,7 +292,7 @@ def _folds(rest, rough, fine, seeds, local_per_fold):
         y = jnp.asarray(np.concatenate([f[h][2] for f in per_seed]))
         own = np.concatenate([np.arange(len(f[h][1])) != 1 for f in per_seed])  # input 1 of a draw: the mix
         dt = _rmse(x, y)
-        ok = np.asarray(dt > 1e-12 * max(float(jnp.max(jnp.abs(x - rest))), 1e-300))
+        ok = np.asarray(dt > 1e-12 * max(float(jnp.max(jnp.abs(x - rest[None]))), 1e-300))
         if ok.any():
             folds.append((keep, x[ok], y[ok], dt[ok], own[ok]))
     if not folds:
@@ -318,7 +319,8 @@ def _errors(rest, rough, fine, adjacency, folds, grid):
 def _scores(settings, err, dt, loss, worse_weight):
     """``[(score, mean ratio to DT, MapSettings)]`` per combination (grid order)."""
     losses = jax.vmap(_LOSSES[loss], in_axes=(0, None, None))(err, dt, worse_weight)
-    return [(float(v), float(r), s) for v, r, s in zip(np.asarray(losses), np.asarray(jnp.mean(err / dt, 1)), settings)]
+    ratios = np.asarray(jnp.mean(err / dt[None], 1))
+    return [(float(v), float(r), s) for v, r, s in zip(np.asarray(losses), ratios, settings)]
 
 
 #: the weight of the hinge on doing worse than DT in the learners' scores
@@ -404,12 +406,12 @@ def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones) -> Float[Arra
     dead zones (:func:`sparse_change` of both fields) and N thresholds: with ``e = low − y`` and
     ``h = high − low`` per vertex, the squared error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``,
     so each threshold costs a few operations per vertex (the coverage computed once)."""
-    r = x - rest
+    r = x - rest[None]
     cov = coverage(rest, x, gm.rr)
 
     def one(dead_zone):
         low, high = (jnp.einsum("vij,kvj->kvi", sparse_change(a, dead_zone), r) for a in (gm.low, gm.high))
-        e, h = rest + low - y, high - low
+        e, h = rest[None] + low - y, high - low
         ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
 
         def at(t):

@@ -349,7 +349,7 @@ class CharacterTransfer(eqx.Module):
             raise InputError(f"rough_inputs: expected shape (K, {n_v}, 3) or ({n_v}, 3), got {rough_inputs.shape}")
         single = rough_inputs.ndim == 2
         x = rough_inputs[None] if single else rough_inputs
-        x = x.astype(jnp.result_type(x, self.rest))
+        x = x.astype(np.promote_types(x.dtype, self.rest.dtype))
         coef = self._resolve_coefficients(coefficients, x)
         if coef is not None:
             coef = self._coefficient_batch(jnp.asarray(coef, x.dtype), x.shape[0], jnp)

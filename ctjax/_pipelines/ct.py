@@ -83,7 +83,7 @@ def ct_apply(system: PoissonSystem, basis: MappingBasis, rest, rough_train, memb
     else:
         result = jnp.zeros(coefficients.shape[:-1], jnp.int32)
     rhs = blended_rhs(system, basis, regions, coefficients, inputs, blend)
-    a = anchor_weights(inputs - rest, fixed_anchors, system.topology.orphans, anchor_weight)
+    a = anchor_weights(inputs - rest[None], fixed_anchors, system.topology.orphans, anchor_weight)
     x, sinfo = solve(system, a, rhs + a[..., None] * inputs, inputs, solver)
     return x, CTInfo(coefficients=coefficients, anchors=a > 0, solve=sinfo, coefficients_result=result)
 
@@ -98,7 +98,7 @@ def unmapped_apply(system: PoissonSystem, inputs: Float[Array, "K V 3"], fixed_a
     solve reports: zero coefficients, the anchors, converged with a zero residual. ``n_regions``
     and ``n_examples`` are static (the coefficients' shape)."""
     k = inputs.shape[0]
-    a = anchor_weights(inputs - rest, fixed_anchors, system.topology.orphans, anchor_weight)
+    a = anchor_weights(inputs - rest[None], fixed_anchors, system.topology.orphans, anchor_weight)
     zeros3 = jnp.zeros((k, 3), jnp.int32)
     info = CTInfo(coefficients=jnp.zeros((k, n_regions, n_examples), inputs.dtype), anchors=a > 0,
                   solve=SolveInfo(result=zeros3, steps=zeros3, residual=jnp.zeros((k, 3), inputs.dtype)),

@@ -49,9 +49,9 @@ def dt_system(system: PoissonSystem, source_rest, source_poses, target_rest, fix
 
 
 def _anchors_and_start(system, source_rest, source_poses, target_rest, fixed_anchors, anchor_weight):
-    a = anchor_weights(source_poses - source_rest, fixed_anchors, system.topology.orphans, anchor_weight)
+    a = anchor_weights(source_poses - source_rest[None], fixed_anchors, system.topology.orphans, anchor_weight)
     p = jnp.broadcast_to(target_rest, source_poses.shape)
-    x0 = target_rest + (source_poses - source_rest)
+    x0 = target_rest[None] + (source_poses - source_rest[None])
     return a, p, x0
 
 

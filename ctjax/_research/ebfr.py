@@ -116,7 +116,7 @@ def prior_terms(template_rest: Float[Array, "V 3"], template_shapes: Float[Array
                 tris: Int[Array, "T 3"], kappa, theta) -> tuple[Float[Array, "n T 3 3"], Float[Array, "n T"]]:
     """The prior ``P_i = M*_Ai − M_B0 = (M_(A0+Ai) M_A0⁻¹ − I) M_B0`` and its weights ``w_i`` ``(n, T)``."""
     a0_inv = jax.vmap(inv3)(frames(template_rest, tris))
-    dev = frames(template_shapes, tris) @ a0_inv - jnp.eye(3, dtype=m_b0.dtype)  # (n, T, 3, 3)
+    dev = frames(template_shapes, tris) @ a0_inv - jnp.eye(3, dtype=m_b0.dtype)[None, None]  # (n, T, 3, 3)
     x = _safe_norm(dev)
     w = ((1.0 + x) / (kappa + x)) ** theta
     return dev @ m_b0, w
@@ -136,7 +136,7 @@ def blendshape_step(d: Float[Array, "m T 3 3"], p: Float[Array, "n T 3 3"], w: F
     lam = beta * w  # (n, T)
     rhs = jnp.einsum("mn,mtij->ntij", alpha, d) + lam[..., None, None] * p
     y = rhs / lam[..., None, None]  # Λ⁻¹ r
-    k = jnp.einsum("mn,nt,kn->tmk", alpha, 1.0 / lam, alpha) + jnp.eye(m, dtype=d.dtype)  # (T, m, m)
+    k = jnp.einsum("mn,nt,kn->tmk", alpha, 1.0 / lam, alpha) + jnp.eye(m, dtype=d.dtype)[None]  # (T, m, m)
     z = jnp.einsum("mn,ntij->tmij", alpha, y).reshape(k.shape[0], m, 9)
     s = jax.vmap(_solve_columns)(k, z)
     corr = jnp.einsum("mn,tmi->nti", alpha, s).reshape(y.shape) / lam[..., None, None]
@@ -172,13 +172,13 @@ def ebfr_apply(topology: Topology, template_rest, template_shapes, target_rest, 
     system = PoissonSystem.assemble(b0, topology)
     m_b0 = frames(b0, tris)
     p, w = prior_terms(a0, a, m_b0, tris, kappa, theta)
-    d = frames(s, tris) - m_b0
+    d = frames(s, tris) - m_b0[None]
     x = blendshape_step(d, p, w, weights, beta)
-    t_out = jnp.eye(3, dtype=x.dtype) + x @ system.rest_inv  # (M_B0 + X) M_B0⁻¹
-    mask = jax.vmap(static_anchors)(a - a0) | topology.orphans
+    t_out = jnp.eye(3, dtype=x.dtype)[None, None] + x @ system.rest_inv  # (M_B0 + X) M_B0⁻¹
+    mask = jax.vmap(static_anchors)(a - a0[None]) | topology.orphans[None]
     aw = anchor_weight * mask.astype(b0.dtype)
-    rhs = system.rhs(t_out) + aw[..., None] * b0
-    x0 = b0 + (a - a0)
+    rhs = system.rhs(t_out) + aw[..., None] * b0[None]
+    x0 = b0[None] + (a - a0[None])
     out, sinfo = solve(system, aw, rhs, x0, solver)
     return out * h_b, EBFRInfo(anchors=mask, solve=sinfo)
 

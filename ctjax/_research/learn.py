@@ -65,7 +65,7 @@ def region_rmse(membership: Float[Array, "R V"], pred: Float[Array, "*K V 3"],
     """Per-region RMSE ``(*K, R)``: the RMS vertex error over each region's vertex set
     (``membership`` is ``model.membership``; regions overlap at their borders)."""
     sq = jnp.sum((pred - truth) ** 2, axis=-1)  # (*K, V)
-    msq = jnp.einsum("...v,rv->...r", sq, membership) / jnp.sum(membership, axis=-1)
+    msq = jnp.einsum("...v,rv->...r", sq, membership) / jnp.sum(membership, axis=-1)[(None,) * (sq.ndim - 1)]
     safe = jnp.where(msq > 0, msq, 1.0)
     return jnp.where(msq > 0, jnp.sqrt(safe), 0.0)
 
@@ -163,7 +163,7 @@ def region_adjacency(membership: Float[Array, "R V"]) -> Float[Array, "R R"]:
     shared = membership @ membership.T
     shared = shared * (1.0 - jnp.eye(shared.shape[0], dtype=shared.dtype))
     total = jnp.sum(shared, axis=-1, keepdims=True)
-    isolated = jnp.eye(shared.shape[0], dtype=shared.dtype) * (total <= 0)
+    isolated = jnp.eye(shared.shape[0], dtype=shared.dtype) * (total <= 0).astype(shared.dtype)
     return shared / jnp.where(total > 0, total, 1.0) + isolated
 
 
@@ -229,15 +229,15 @@ class Estimator(eqx.Module):
         rough_inputs = model.amplify(rough_inputs)
         h, g = normal_equations(model.membership, model.rest, rough_train, rough_inputs)
         n_r = jnp.sum(model.membership, axis=-1)
-        s2 = jnp.mean(jnp.sum((rough_train - model.rest) ** 2, axis=-1))
+        s2 = jnp.mean(jnp.sum((rough_train - model.rest[None]) ** 2, axis=-1))
         lam = self.ridge * n_r * s2  # (R,)
         m = h.shape[-1]
-        h_reg = h + lam[:, None, None] * jnp.eye(m, dtype=h.dtype)
+        h_reg = h + lam[:, None, None] * jnp.eye(m, dtype=h.dtype)[None]
         g_reg = g + (lam * self.prior(model.bounds))[None, :, None]
         solve = jax.vmap(jax.vmap(lambda hh, gg: box_lsq_one(hh, gg, lo, hi)[0]), in_axes=(None, 0))
         u = solve(h_reg, g_reg)  # (K, R, M)
         # explained fraction of the region's input motion, 1 − ‖d − B u‖² / ‖d‖², in [0, 1]
-        d = rough_inputs - model.rest
+        d = rough_inputs - model.rest[None]
         dd = jnp.einsum("rv,kvc,kvc->kr", model.membership, d, d)
         resid = dd - 2.0 * jnp.einsum("krm,krm->kr", g, u) + jnp.einsum("krm,rmn,krn->kr", u, h, u)
         tiny = jnp.finfo(dd.dtype).tiny

@@ -107,17 +107,17 @@ def block_cg(system: PoissonSystem, anchor_w: Float[Array, "K V"], b: Float[Arra
         ap = op(p)
         pap = jnp.sum(p * ap, axis=0)
         alpha = jnp.where(active & (pap > 0), rz / jnp.where(pap > 0, pap, 1.0), 0.0)
-        x = x + alpha * p
+        x = x + alpha[None] * p
         it = it + 1
-        r = jax.lax.cond(it % restart_every == 0, lambda: bc - op(x), lambda: r - alpha * ap)
+        r = jax.lax.cond(it % restart_every == 0, lambda: bc - op(x), lambda: r - alpha[None] * ap)
         z = precond(r)
         rz_new = jnp.sum(r * z, axis=0)
         beta = jnp.where(active & (rz > 0), rz_new / jnp.where(rz > 0, rz, 1.0), 0.0)
-        p = z + beta * p
+        p = z + beta[None] * p
         steps = steps + active.astype(jnp.int32)
         res = jnp.max(jnp.abs(r), axis=0)
         better = active & (res < best_res)
-        best_x = jnp.where(better, x, best_x)
+        best_x = jnp.where(better[None], x, best_x)
         best_res = jnp.where(better, res, best_res)
         since = jnp.where(better, 0, since + 1)
         active = active & (res > tol) & (since < patience)

@@ -32,7 +32,7 @@ def anchor_weights(displacement: Float[Array, "K V 3"], fixed: Bool[Array, " V"]
         mask = jax.vmap(static_anchors)(displacement)
     else:
         mask = jnp.broadcast_to(fixed, displacement.shape[:2])
-    mask = mask | orphans
+    mask = mask | orphans[None]
     return weight * mask.astype(displacement.dtype)
 
 

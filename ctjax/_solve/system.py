@@ -115,7 +115,8 @@ class PoissonSystem(eqx.Module):
         inc = self.corner_incidence() if inc is None else inc
         out = []
         for c in range(3):
-            corners = [w[p][0] * t_out[c][0] + w[p][1] * t_out[c][1] + w[p][2] * t_out[c][2] for p in range(3)]
+            with jax.numpy_rank_promotion("allow"):  # w[p][i] (T,) meets t_out[c][i] (*K, T), by design
+                corners = [w[p][0] * t_out[c][0] + w[p][1] * t_out[c][1] + w[p][2] * t_out[c][2] for p in range(3)]
             flat = jnp.concatenate(corners + [jnp.zeros_like(corners[0][..., :1])], axis=-1)  # (*K, 3T + 1)
             out.append(slot_sum(lambda idx: flat[..., idx], inc, None, self.topology.wide_incidence, 0,  # noqa: B023
                                 axis=flat.ndim - 1))

@@ -39,8 +39,8 @@ def gain_field(rest: Float[Array, "V 3"], rough_train: Float[Array, "M V 3"], fi
                shrink) -> Float[Array, " V"]:
     """The per-vertex gain ``(V,)`` of the rough training displacements toward the fine ones, shrunk
     toward 1 by ``shrink`` (``k > 0``; see the module text). No pair moves at all: ``g = 1``."""
-    r = rough_train - rest
-    f = fine_train - rest
+    r = rough_train - rest[None]
+    f = fine_train - rest[None]
     num = jnp.einsum("mvc,mvc->v", r, f)
     den = jnp.einsum("mvc,mvc->v", r, r)
     s2 = jnp.mean(den)
@@ -52,4 +52,5 @@ def gain_field(rest: Float[Array, "V 3"], rough_train: Float[Array, "M V 3"], fi
 def amplify(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
             gain: Float[Array, " V"]) -> Float[Array, "*K V 3"]:
     """``rest + gain ⊙ (shapes − rest)``: each vertex's displacement scaled by its gain."""
-    return rest + gain[:, None] * (shapes - rest)
+    rest = jnp.broadcast_to(rest, shapes.shape)
+    return rest + jnp.broadcast_to(gain[:, None], shapes.shape) * (shapes - rest)

@@ -31,7 +31,7 @@ def blend_one(rot_log: Float[Array, "M 3"], stretch_log: Float[Array, "M 3 3"], 
         raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
     if blend == "linear":
         eye = jnp.eye(3, dtype=g.dtype)
-        return eye + jnp.einsum("m,mij->ij", w, g - eye)
+        return eye + jnp.einsum("m,mij->ij", w, g - eye[None])
     return _rotation_one(rot_log, w, blend) @ sym_exp(jnp.einsum("m,mij->ij", w, stretch_log))
 
 
@@ -145,7 +145,7 @@ def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
             return tuple(jnp.where(i < s, x2, x) for x2, x in zip(e2, e))
         return jax.lax.cond(i < n, sq, lambda e: e, e), None
 
-    e, _ = jax.lax.scan(step, e, jnp.arange(max_squarings))
+    e, _ = jax.lax.scan(step, e, jnp.arange(max_squarings).astype(s.dtype))
     xx, yy, zz, xy, xz, yz = e
     return ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
 
@@ -176,9 +176,15 @@ def basis_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "
 def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Mat3:
     """The blended mapping of every triangle as component arrays: ``wm`` is a sequence of M weight
     arrays ``(..., T)`` (``wm[m][..., i]``: example m's weight at triangle i); returns ``G[i][j]``,
-    each ``(..., T)``. Same values as :func:`blend_one` per triangle."""
+    each ``(..., T)``. Same values as :func:`blend_one` per triangle. The component arrays broadcast
+    against each other by design (a ``(T,)`` basis entry meets ``(..., T)`` weights)."""
     if blend not in BLENDS:
         raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+    with jax.numpy_rank_promotion("allow"):
+        return _blend_components(basis, wm, blend)
+
+
+def _blend_components(basis: BasisComponents, wm, blend: str) -> soa.Mat3:
     n_m = len(wm)
     if blend == "linear":
         return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [basis.g[m][i][j] - (1.0 if i == j else 0.0)

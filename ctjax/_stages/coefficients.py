@@ -58,8 +58,8 @@ def region_membership(regions: np.ndarray, tris: np.ndarray, n_vertices: int, n_
 def normal_equations(membership: Float[Array, "R V"], rest: Float[Array, "V 3"], rough_train: Float[Array, "M V 3"],
                      inputs: Float[Array, "K V 3"]) -> tuple[Float[Array, "R M M"], Float[Array, "K R M"]]:
     """``H_r = B_rᵀ B_r`` and ``g_kr = B_rᵀ d_kr`` for every region and input (displacements from rest)."""
-    b = rough_train - rest
-    d = inputs - rest
+    b = rough_train - rest[None]
+    d = inputs - rest[None]
     h = jnp.einsum("rv,mvc,nvc->rmn", membership, b, b)
     g = jnp.einsum("rv,mvc,kvc->krm", membership, b, d)
     return h, g
