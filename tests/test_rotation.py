@@ -543,7 +543,7 @@ def naive_polar_svd(g):
 
 def naive_log_eigh(s):
     lam, u = jnp.linalg.eigh(s)  # JAX's own eigh derivative: 1/(λi − λj) terms
-    return (u * jnp.log(lam)) @ u.T
+    return (u * jnp.log(lam)[None, :]) @ u.T
 
 
 def naive_slerp_from_identity(q, t):

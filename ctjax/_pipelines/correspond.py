@@ -843,11 +843,11 @@ def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair
     n_v = target_rest.shape[0]
     t_src = deformation_gradients(rest_inverse(source_rest, source_triangles), source_poses, source_triangles)
     t_out = jax.vmap(lambda t: _mean_gradients(t, pair_s, pair_t, pair_w, n_t, average))(t_src)
-    disp = source_poses - source_rest  # (K, Vs, 3)
-    x0 = target_rest + jnp.einsum("vk,nvkc->nvc", support_w, disp[:, support])
+    disp = source_poses - source_rest[None]  # (K, Vs, 3)
+    x0 = target_rest[None] + jnp.einsum("vk,nvkc->nvc", support_w, disp[:, support])
     if fixed_anchors is None:
         norm = jnp.sqrt(jnp.sum(jax.lax.stop_gradient(disp) ** 2, axis=-1))  # (K, Vs)
-        moving = jnp.max(jnp.where(support_w > 0, norm[:, support], 0.0), axis=-1)  # (K, Vt)
+        moving = jnp.max(jnp.where(support_w[None] > 0, norm[:, support], 0.0), axis=-1)  # (K, Vt)
         static = moving < 1e-6 * jnp.max(norm, axis=1, keepdims=True)
         ids = jnp.arange(n_v)
 
@@ -858,7 +858,7 @@ def corresponded_dt_system(system: PoissonSystem, source_triangles, pair_s, pair
         mask = jax.vmap(fallback)(static, moving)
     else:
         mask = jnp.broadcast_to(fixed_anchors, source_poses.shape[:1] + (n_v,))
-    mask = mask | system.topology.orphans
+    mask = mask | system.topology.orphans[None]
     a = anchor_weight * mask.astype(target_rest.dtype)
     p = jnp.broadcast_to(target_rest, x0.shape)
     return t_out, a, p, x0

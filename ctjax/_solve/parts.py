@@ -128,14 +128,14 @@ def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bo
     applied to the vertices once."""
     labels, n_c = topology.components, topology.n_components
     count = jnp.maximum(jax.ops.segment_sum(jnp.ones_like(labels, x.dtype), labels, n_c), 1.0)
-    t = jax.vmap(lambda d: jax.ops.segment_sum(d, labels, n_c))(x0 - x) / count[:, None]  # (K, C, 3) centroid shifts
+    t = jax.vmap(lambda d: jax.ops.segment_sum(d, labels, n_c))(x0 - x) / count[None, :, None]  # (K, C, 3) centroid shifts
     if attach is None:
         return x + jnp.where(free[:, :, None], t, 0.0)[:, labels]
-    shift = jnp.where((free & (jnp.arange(n_c) == attach.root))[:, :, None], t, 0.0)  # (K, C, 3)
+    shift = jnp.where((free & (jnp.arange(n_c) == attach.root)[None])[:, :, None], t, 0.0)  # (K, C, 3)
     for p, a, comp in zip(attach.p, attach.a, attach.comp):
         n = jnp.maximum(jax.ops.segment_sum(jnp.ones_like(comp, x.dtype), comp, n_c), 1.0)
         d = (x[:, a] - x0[:, a] + shift[:, labels[a]]) - (x[:, p] - x0[:, p])  # (K, N, 3)
-        t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(d) / n[:, None]
+        t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(d) / n[None, :, None]
         here = jnp.zeros(n_c, bool).at[comp].set(True)
-        shift = shift + jnp.where((free & here)[:, :, None], t, 0.0)
+        shift = shift + jnp.where((free & here[None])[:, :, None], t, 0.0)
     return x + shift[:, labels]
