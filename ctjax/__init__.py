@@ -3,13 +3,19 @@ individual expressions, learned from a few (rough, fine) training pairs. Differe
 
 Public API, in tiers (everything else lives in private modules and may change)::
 
-    # the method
-    model = ctjax.CharacterTransfer.fit(rest, triangles, rough_train, fine_train, *, regions=None, ...)
+    # the model: the default method (method="ctjax") or the paper's (method="paper")
+    model = ctjax.CharacterTransfer.fit(rest, triangles, rough_train, fine_train, *, method="ctjax", ...)
     out = model.transfer(rough_inputs)                                 # -> (K, V, 3)
+    # the methods as objects, each with its own fit and a pure transfer on JAX arrays
+    method = ctjax.DisplacementMethod.fit(rest, triangles, rough_train, fine_train)   # the default
+    method = ctjax.PaperMethod.fit(rest, triangles, rough_train, fine_train)          # METHOD.md
+    out, info = method.transfer(jnp_inputs)                            # = model.transfer_method.transfer
     ctjax.deformation_transfer(source_rest, source_poses, target_rest, triangles, *, anchors=None,
                                anchor_weight=1.0)                     # -> (K, V, 3)
-    # the pure functions
-    out, info = ctjax.character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions)
+    # the pure functions, one per method
+    out, info = ctjax.character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions)  # paper
+    out, info = ctjax.displacement_transfer(rest, triangles, rough_train, fine_train, rough_inputs,
+                                            model.map_settings, model.map_confidence)                # default
     # scale-out (docs/scale.md)
     out = model.transfer(rough_inputs, sharding="auto")                # batch over devices
     outs = ctjax.sweep(model, rough_inputs, coefficient_sets)          # (S, K, V, 3), S over devices
@@ -21,8 +27,8 @@ Public API, in tiers (everything else lives in private modules and may change)::
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING
+import importlib as _importlib
+import typing as _typing
 
 from ._base.version import __version__ as __version__
 
@@ -30,6 +36,11 @@ from ._base.version import __version__ as __version__
 _TIERS: dict[str, dict[str, str]] = {
     "the method": {
         "CharacterTransfer": "_model.model",
+        "AbstractTransferMethod": "_methods.base",
+        "AbstractEstimator": "_methods.base",
+        "CoefficientOption": "_methods.base",
+        "PaperMethod": "_methods.paper",
+        "DisplacementMethod": "_methods.default",
         "deformation_transfer": "_pipelines.dt",
         "correspond": "_pipelines.correspond",
         "Correspondence": "_pipelines.correspond",
@@ -46,6 +57,8 @@ _TIERS: dict[str, dict[str, str]] = {
     "the pure functions": {
         "character_transfer": "_pipelines.ct",
         "CTInfo": "_pipelines.ct",
+        "displacement_transfer": "_methods.default",
+        "DisplacementInfo": "_methods.default",
         "ebfr_blendshapes": "_research.ebfr",
         "segment": "_stages.segment",
         "blend_one": "_stages.blend",
@@ -108,11 +121,12 @@ _WHERE = {name: module for tier in _TIERS.values() for name, module in tier.item
 __all__ = [
     "__version__",
     # the method
-    "CharacterTransfer", "deformation_transfer", "correspond", "Correspondence", "ExampleBasedRigging",
+    "CharacterTransfer", "AbstractTransferMethod", "AbstractEstimator", "CoefficientOption", "PaperMethod",
+    "DisplacementMethod", "deformation_transfer", "correspond", "Correspondence", "ExampleBasedRigging",
     "turned_over", "repair_flips", "FlipReport", "InputError", "SolverError", "default_dtype",
     "precision", "Float32SolveWarning",
     # the pure functions
-    "character_transfer", "CTInfo", "ebfr_blendshapes", "segment", "blend_one", "polar", "SolveInfo",
+    "character_transfer", "CTInfo", "displacement_transfer", "DisplacementInfo", "ebfr_blendshapes", "segment", "blend_one", "polar", "SolveInfo",
     # rigs and I/O
     "Rig", "load_rig", "save_rig", "triangulate", "RigError",
     # research: estimators, the per-test upper bound, held-out tasks, losses, the amplitude
@@ -133,16 +147,17 @@ def __getattr__(name: str):
     module = _WHERE.get(name)
     if module is None:
         raise AttributeError(f"module 'ctjax' has no attribute {name!r}")
-    value = getattr(importlib.import_module("." + module, __name__), name)
+    value = getattr(_importlib.import_module("." + module, __name__), name)
     globals()[name] = value
     return value
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    """The public names (``__all__``): no module internals."""
+    return sorted(__all__)
 
 
-if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
+if _typing.TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._base.errors import InputError as InputError
     from ._base.errors import SolverError as SolverError
     from ._base.precision import Float32SolveWarning as Float32SolveWarning
@@ -156,6 +171,12 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._demo.facegen import make_demo_scenario as make_demo_scenario
     from ._demo.facegen import make_source_rig as make_source_rig
     from ._linalg.rotation import polar as polar
+    from ._methods.base import AbstractEstimator as AbstractEstimator
+    from ._methods.base import AbstractTransferMethod as AbstractTransferMethod
+    from ._methods.base import CoefficientOption as CoefficientOption
+    from ._methods.default import DisplacementInfo as DisplacementInfo
+    from ._methods.default import DisplacementMethod as DisplacementMethod
+    from ._methods.default import displacement_transfer as displacement_transfer
     from ._methods.displacement import GatedSettings as GatedSettings
     from ._methods.displacement import MapSettings as MapSettings
     from ._methods.displacement import apply_map as apply_map
@@ -170,6 +191,7 @@ if TYPE_CHECKING:  # the real imports, for type checkers and IDEs
     from ._methods.displacement import vertex_adjacency as vertex_adjacency
     from ._methods.heldout import held_out_data as held_out_data
     from ._methods.heldout import task_loss as task_loss
+    from ._methods.paper import PaperMethod as PaperMethod
     from ._model.model import CharacterTransfer as CharacterTransfer
     from ._pipelines.correspond import Correspondence as Correspondence
     from ._pipelines.correspond import correspond as correspond

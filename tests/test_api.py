@@ -30,13 +30,16 @@ def test_every_public_name_resolves_to_its_module_object():
 def test_static_imports_match_all():
     """The ``TYPE_CHECKING`` block imports exactly the lazy names, each from the module it is loaded from."""
     tree = ast.parse(INIT.read_text())
-    block = next(n for n in tree.body if isinstance(n, ast.If) and getattr(n.test, "id", "") == "TYPE_CHECKING")
+    block = next(n for n in tree.body if isinstance(n, ast.If)
+                 and "TYPE_CHECKING" in (getattr(n.test, "id", ""), getattr(n.test, "attr", "")))
     static = {a.asname or a.name: node.module for node in block.body for a in node.names}
     assert static == ctjax._WHERE
 
 
 def test_dir_and_unknown_names():
+    """``dir(ctjax)`` is the public API: every public name, and none of the module's own machinery."""
     assert set(ctjax.__all__) <= set(dir(ctjax))
+    assert not {"TYPE_CHECKING", "annotations", "importlib", "_importlib", "_typing"} & set(dir(ctjax))
     with pytest.raises(AttributeError, match="no attribute 'transfer'"):
         ctjax.transfer
 

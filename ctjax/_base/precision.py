@@ -32,7 +32,8 @@ _NAMES = ("float32", "float64")
 
 
 class Float32SolveWarning(UserWarning):
-    """A vertex solve was traced in a dtype narrower than float64 without ``ctjax.precision("float32")``."""
+    """A vertex solve (or a method's transfer) was traced in a dtype narrower than float64 without
+    ``ctjax.precision("float32")``."""
 
 
 @contextlib.contextmanager
@@ -78,16 +79,18 @@ def numpy_boundary(fn):
     return wrapper
 
 
-def warn_if_narrow(dtype, what: str) -> None:
-    """At trace time: warn that ``what`` (a vertex solve) runs in ``dtype`` when that is narrower than
-    float64 and float32 was not asked for with :func:`precision`."""
+def warn_if_narrow(dtype, what: str, *, solve: bool = True) -> None:
+    """At trace time: warn that ``what`` (a vertex solve; ``solve=False``: a computation without one)
+    runs in ``dtype`` when that is narrower than float64 and float32 was not asked for with :func:`precision`."""
     import numpy as np
 
     dtype = np.dtype(dtype)
     if dtype.itemsize >= 8 or _PRECISION.get() == "float32":
         return
+    expect = ("expect results about 1e-3 to 1e-2 of the mesh size off the float64 answer (0.02 cm direct, "
+              "0.3 cm CG on a 15 cm face)" if solve else "expect results about 1e-7 of the mesh size off "
+              "the float64 answer (float32 rounding, no solve)")
     warnings.warn(
-        f"{what} in {dtype.name}: expect results about 1e-3 to 1e-2 of the mesh size off the float64 "
-        "answer (0.02 cm direct, 0.3 cm CG on a 15 cm face). For float64, pass float64 arrays with x64 "
+        f"{what} in {dtype.name}: {expect}. For float64, pass float64 arrays with x64 "
         "on (jax.config.update('jax_enable_x64', True) or `with jax.enable_x64(True):`); to accept "
         "float32, run inside ctjax.precision('float32')", Float32SolveWarning, stacklevel=3)

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
-from collections import OrderedDict
+from typing import Literal, get_args
 
 import equinox as eqx
 import jax
@@ -14,17 +13,25 @@ from jaxtyping import Array, Float, Int
 
 from .._base import validate as check
 from .._base.errors import InputError
-from .._base.precision import default_dtype, numpy_boundary
-from .._pipelines.ct import cached_topology, ct_apply, fit_basis, unmapped_apply
+from .._base.precision import numpy_boundary
+from .._methods.base import (
+    AbstractTransferMethod,
+    CoefficientOption,
+    coefficient_option,
+    is_jax,
+    is_traced,
+    widest_float,
+)
+from .._methods.default import DisplacementMethod, checked_pairs
+from .._methods.paper import PaperMethod, fit_paper
+from .._pipelines.ct import unmapped_apply
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
-from .._stages.amplitude import amplify, gain_field
 from .._stages.blend import BLENDS
-from .._stages.coefficients import check_coefficients, region_membership
+from .._stages.coefficients import check_coefficients
 from .._stages.mapping import MappingBasis, check_mappings
-from .._stages.segment import segment
 
 
 class CharacterTransfer(eqx.Module):
@@ -63,7 +70,7 @@ class CharacterTransfer(eqx.Module):
     map_settings: object = eqx.field(static=True, default=None)  # method="ctjax": the map's GatedSettings, else None
     adjacency: tuple | None = None  # method="ctjax": the one-ring (senders, receivers, 1 / size), from the triangles
     map_confidence: Array | None = None  # method="ctjax": the map's per-vertex confidence (V,), learn_confidence
-    method: str = eqx.field(static=True, default="paper")  # "paper" or "ctjax" (see fit)
+    method: MethodName = eqx.field(static=True, default="paper")  # "paper" or "ctjax" (see fit)
 
     @property
     def triangles(self) -> np.ndarray:
@@ -79,44 +86,47 @@ class CharacterTransfer(eqx.Module):
         return int(self.rough_train.shape[0])
 
     @property
+    def region_method(self) -> PaperMethod:
+        """The region-coefficient method the model's ``coefficients=`` act on: the paper's method
+        (:class:`ctjax.PaperMethod`; for ``method="ctjax"`` on top of its displacement map, ``premap``),
+        sharing the model's arrays."""
+        premap = self._displacement_method() if self.method == "ctjax" else None
+        return PaperMethod(rest=self.rest, rough_train=self.rough_train, fine_train=self.fine_train,
+                           regions=self.regions, membership=self.membership, topology=self.topology,
+                           bounds=self.bounds, blend=self.blend, gain_shrink=self.gain_shrink, premap=premap)
+
+    @property
+    def transfer_method(self) -> AbstractTransferMethod:
+        """The method object of the model's own transfer (``coefficients=None``), sharing its arrays:
+        :class:`ctjax.DisplacementMethod` for ``method="ctjax"``, :class:`ctjax.PaperMethod` for
+        ``"paper"``. Its ``transfer`` is the pure form of :meth:`transfer`."""
+        return self._displacement_method() if self.method == "ctjax" else self.region_method
+
+    def _displacement_method(self) -> DisplacementMethod:
+        return DisplacementMethod(rest=self.rest, rough_train=self.rough_train, fine_train=self.fine_train,
+                                  adjacency=self.adjacency, confidence=self.map_confidence,
+                                  settings=self.map_settings)
+
+    @property
     def system(self) -> PoissonSystem:
         """The vertex-solve system of ``rest`` (derived; see the class docstring)."""
-        return self._derived()[0]
+        return self.region_method.system
 
     @property
     def basis(self) -> MappingBasis:
         """The polar-decomposed mappings ``fine ∘ amplified-rough⁻¹`` of every pair and triangle (derived)."""
-        return self._derived()[1]
+        return self.region_method.basis
 
     @property
     def gain(self) -> Float[Array, " V"] | None:
-        """The character's amplitude (``ctjax._stages.amplitude``), or ``None`` without ``gain_shrink`` (derived)."""
-        return self._derived()[2]
+        """The character's amplitude (``ctjax.gain_field``), or ``None`` without ``gain_shrink`` (derived)."""
+        return self.region_method.gain
 
     @property
     def displacement(self):
-        """``method="ctjax"``: the character's displacement map (``ctjax._methods.displacement``: a gated
-        pair of ``(V, 3, 3)`` maps, :class:`~ctjax._methods.displacement.GatedMap`), else ``None`` (derived)."""
-        return self._derived()[3]
-
-    def _derived(self) -> tuple[PoissonSystem, MappingBasis, Array | None, Array | None]:
-        """``(system, basis, gain, displacement)`` from the sources: in the trace when any source is
-        traced, else cached."""
-        sources = (self.rest, self.rough_train, self.fine_train, self.topology, self.adjacency, self.map_confidence)
-        leaves = jax.tree.leaves(sources)
-        statics = dict(shrink=self.gain_shrink, settings=self.map_settings)
-        if any(isinstance(a, jax.core.Tracer) for a in leaves):
-            return _derive(*sources, **statics)
-        key = tuple(id(a) for a in leaves) + (self.gain_shrink, self.map_settings)
-        hit = _DERIVED_CACHE.get(key)
-        if hit is not None and all(a is b for a, b in zip(hit[0], leaves)):
-            _DERIVED_CACHE.move_to_end(key)
-            return hit[1]
-        derived = _derive(*sources, **statics)
-        _DERIVED_CACHE[key] = (leaves, derived)
-        if len(_DERIVED_CACHE) > _DERIVED_CACHE_SIZE:
-            _DERIVED_CACHE.popitem(last=False)
-        return derived
+        """``method="ctjax"``: the character's displacement map (a gated pair of ``(V, 3, 3)`` maps,
+        ``DisplacementMethod.map``), else ``None`` (derived)."""
+        return self._displacement_method().map if self.method == "ctjax" else None
 
     @classmethod
     @numpy_boundary
@@ -131,92 +141,54 @@ class CharacterTransfer(eqx.Module):
         coefficient box. ``blend``: ``"slerp"`` (the paper), ``"log"`` or ``"linear"`` (baselines).
         ``drop_degenerate``: drop zero-area rest triangles instead of refusing them.
 
-        ``gain``: ``None`` (the paper's method), ``"learned"`` or a number ``k > 0``: first estimate
-        the character's amplitude, a per-vertex gain on the rough displacement fitted to the pairs
-        (``ctjax._stages.amplitude``: ridge toward 1 with shrink ``k``; ``"learned"`` picks ``k`` on held-out
-        training pairs by :func:`ctjax._stages.amplitude.learn_shrink`, with ``gain_options`` as its keyword
-        arguments), then fit the mappings to the amplified rough shapes: they carry only the style
-        the gain misses, and every input is amplified the same way before it is transferred. The
-        amplitude is what the pairs say about expressions they do not cover, which the per-region
-        blend alone cannot transfer (``notebooks/03_learned_coefficients.ipynb``).
+        ``method``: ``"ctjax"`` (the default; :class:`ctjax.DisplacementMethod`) learns the
+        character's displacement map from the pairs (``ctjax.learn_default_map``: two per-vertex maps
+        of the rough motion, a safe one, a gain, and an accurate one, 3×3, a gate that uses the
+        accurate one only where the input moves a vertex along the pairs' motion, a dead zone that
+        leaves DT where a map changes the motion by a percent or two, and a per-vertex confidence that
+        falls back to DT where the held-out pairs say the map moves away from the fine shapes; every
+        setting chosen on held-out training pairs), and :meth:`transfer` then applies it with no
+        mapping by default (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of
+        it). ``"paper"`` (:class:`ctjax.PaperMethod`) is METHOD.md exactly. With one training pair
+        nothing can be held out, and ``"ctjax"`` is the paper's method. The regions are segmented for
+        both (the coefficients of ``"lsq"`` are per region).
 
-        ``method``: ``"ctjax"`` (the default) learns the character's displacement map from the pairs
-        (``ctjax._methods.displacement.learn_default_map``: two per-vertex maps of the rough motion, a safe
-        one, a gain, and an accurate one, 3×3, a gate that uses the accurate one only where the input
-        moves a vertex along the pairs' motion, and a dead zone that leaves DT where a map changes the
-        motion by a percent or two; every setting chosen on held-out training pairs, with no held-out
-        input more than 5 % worse than DT, then a per-vertex confidence, ``learn_confidence``, on the
-        same folds, that falls back to DT where the held-out pairs say the map moves away from the fine
-        shapes), and :meth:`transfer`
-        then applies it with no mapping by default
-        (``coefficients="none"``; ``"lsq"`` adds the paper's mappings on top of it). ``"paper"`` is
-        METHOD.md exactly (with ``gain`` its amplitude variant). With one training pair nothing can be
-        held out, and ``"ctjax"`` is the paper's method. ``gain`` goes with ``method="paper"`` only.
+        ``gain`` (``method="paper"`` only): ``None`` (the paper's method), ``"learned"`` or a number
+        ``k > 0``: first estimate the character's amplitude, a per-vertex gain on the rough
+        displacement fitted to the pairs (``ctjax.gain_field``: ridge toward 1 with shrink ``k``;
+        ``"learned"`` picks ``k`` on held-out training pairs by ``ctjax.learn_shrink``, with
+        ``gain_options`` as its keyword arguments), then fit the mappings to the amplified rough
+        shapes: they carry only the style the gain misses, and every input is amplified the same way
+        before it is transferred (``notebooks/03_learned_coefficients.ipynb``).
         """
-        dtype = default_dtype()
-        rest = check.vertices(rest, "rest", dtype=dtype)
-        n_v = rest.shape[0]
-        tris_in = check.triangles(triangles, n_v)
-        for name, arr in (("rough_train", rough_train), ("fine_train", fine_train)):
-            if np.ndim(arr) == 3 and np.shape(arr)[0] == 0:
-                raise InputError(f"{name}: at least one training pair is needed (M = 0)")
-        rough = check.vertices(rough_train, "rough_train", n_vertices=n_v, batched=True, dtype=dtype)
-        fine = check.vertices(fine_train, "fine_train", n_vertices=n_v, batched=True, dtype=dtype)
-        if fine.shape[0] != rough.shape[0]:
-            raise InputError(f"fine_train has {fine.shape[0]} shapes but rough_train has {rough.shape[0]}: "
-                             "they must be pairs")
-        bounds = check.bounds(bounds)
-        if blend not in BLENDS:
-            raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
-        if segment_on not in ("fine", "rough"):
-            raise InputError(f"segment_on must be 'fine' or 'rough', got {segment_on!r}")
-        if names is not None and len(names) != rough.shape[0]:
-            raise InputError(f"names: {len(names)} names for {rough.shape[0]} training pairs")
-        tris, kept = check.rest_mesh(rest, tris_in, "rest", drop_degenerate=drop_degenerate)
-        check_mappings(rest, rough, fine, tris, names)
+        rest_c, _, tris, _, rough, fine = checked_pairs(rest, triangles, rough_train, fine_train,
+                                                        drop_degenerate=drop_degenerate, names=names)
         method = _check_method(method, gain, gain_options, rough.shape[0])
-        shrink = _gain_shrink(gain, gain_options, rest, rough, fine)
-        settings, adjacency, confidence = _map_settings(rest, rough, fine, tris) if method == "ctjax" else (None,) * 3
-        if shrink is not None or settings is not None:  # amplified rough shapes must stay invertible
-            _, _, g, dmap = _derive(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
-                                    cached_topology(tris, n_v), adjacency, confidence, shrink=shrink, settings=settings)
-            amplified = _amplified(jnp.asarray(rest), jnp.asarray(rough), g, dmap)
-            check_mappings(rest, np.asarray(amplified), fine, tris, names)
-
-        per_level: list[np.ndarray] = []
-        if regions is None:
-            if int(levels) != levels or levels < 0:
-                raise InputError(f"levels: expected a non-negative integer, got {levels!r}")
-            if len(lambdas) < levels:
-                raise InputError(f"lambdas: {len(lambdas)} values for {levels} levels (one per level needed)")
-            disp = (fine if segment_on == "fine" else rough) - rest
-            reg, per_level = segment(rest, tris, disp, levels=int(levels), lambdas=tuple(lambdas))
-        elif isinstance(regions, str):
-            if regions != "single":
-                raise InputError(f"regions: expected None, 'single' or a (T,) array, got {regions!r}")
-            reg = np.zeros(len(tris), np.int32)
-        else:
-            reg = np.asarray(regions)
-            if reg.ndim == 1 and len(kept) < len(tris_in) and reg.shape[0] == len(tris_in):
-                reg = reg[kept]  # given for the input triangle list
-        reg, n_reg = check.regions(reg, len(tris))
-
-        levels_arr = np.stack(per_level) if per_level else np.zeros((0, len(tris)), np.int32)
-        model = cls(rest=jnp.asarray(rest), rough_train=jnp.asarray(rough), fine_train=jnp.asarray(fine),
-                    regions=jnp.asarray(reg), region_levels=jnp.asarray(levels_arr),
-                    membership=jnp.asarray(region_membership(reg, tris, n_v, n_reg), dtype),
-                    topology=cached_topology(tris, n_v), kept_triangles=jnp.asarray(kept, jnp.int32), bounds=bounds,
-                    blend=blend, names=None if names is None else tuple(str(n) for n in names), gain_shrink=shrink,
-                    map_settings=settings, adjacency=adjacency, map_confidence=confidence, method=method)
-        model._derived()  # computed once here, cached for the transfers
+        shrink = _gain_shrink(gain, gain_options, rest_c, rough, fine)
+        premap = None
+        if method == "ctjax":
+            check_mappings(rest_c, rough, fine, tris, names)  # the paper's mappings, as for "paper", first
+            premap = DisplacementMethod.fit(rest_c, tris, rough, fine)
+        fitted = fit_paper(rest, triangles, rough, fine, regions=regions, levels=levels, lambdas=lambdas,
+                           segment_on=segment_on, bounds=bounds, blend=blend, drop_degenerate=drop_degenerate,
+                           gain_shrink=shrink, premap=premap, names=names)
+        p, kept = fitted.method, fitted.kept
+        model = cls(rest=p.rest, rough_train=p.rough_train, fine_train=p.fine_train, regions=p.regions,
+                    region_levels=jnp.asarray(fitted.levels), membership=p.membership, topology=p.topology,
+                    kept_triangles=jnp.asarray(kept, jnp.int32), bounds=p.bounds, blend=p.blend,
+                    names=None if names is None else tuple(str(n) for n in names), gain_shrink=shrink,
+                    map_settings=None if premap is None else premap.settings,
+                    adjacency=None if premap is None else premap.adjacency,
+                    map_confidence=None if premap is None else premap.confidence, method=method)
+        if method == "paper":
+            p.basis  # computed once here, cached for the transfers
         return model
 
     def amplify(self, shapes: Float[Array, "*K V 3"]) -> Float[Array, "*K V 3"]:
         """Rough shapes as the mappings see them: ``rest + gain ⊙ (shapes − rest)``, or unchanged
         without a gain; with a displacement map (``method="ctjax"``), ``rest + A_v (shapes − rest)``.
         jit-able and differentiable."""
-        _, _, gain, dmap = self._derived()
-        return _amplified(self.rest, shapes, gain, dmap)
+        return self.region_method.amplify(shapes)
 
     def restricted(self, keep) -> "CharacterTransfer":
         """The model on the training pairs ``keep`` only (same regions, same vertex system): the
@@ -228,36 +200,24 @@ class CharacterTransfer(eqx.Module):
 
     @numpy_boundary
     def learn_estimator(self, **kw) -> "CharacterTransfer":
-        """A copy of the model with a learned coefficient estimator (``ctjax._research.learn.fit_estimator``:
-        trained on held-out training pairs only, never on test shapes); then
+        """A copy of the model with a learned coefficient estimator (``ctjax.fit_estimator``: trained
+        on held-out training pairs only, never on test shapes); then
         ``transfer(..., coefficients="learned")`` uses it. Keyword arguments go to ``fit_estimator``."""
         from .._research.learn import fit_estimator
 
-        return dataclasses.replace(self, estimator=fit_estimator(self, **kw))
+        return dataclasses.replace(self, estimator=fit_estimator(self.region_method, **kw))
 
-    def _resolve_coefficients(self, coefficients, rough_inputs):
-        """``None``/``"lsq"``: the paper's least squares (``None`` to ct_apply); ``"learned"``: the
-        model's estimator; ``"none"``: zeros (no mapping); an Estimator object: that one; else the
-        array given."""
-        from .._research.learn import Estimator
-
-        if isinstance(coefficients, str):
-            if coefficients == "lsq":
-                return None
-            if coefficients == "none":
-                k = rough_inputs.shape[0] if rough_inputs.ndim == 3 else 1
-                return jnp.zeros((k, self.n_regions, self.n_examples), self.rest.dtype)
-            if coefficients == "learned":
-                if self.estimator is None:
-                    raise InputError("coefficients='learned': this model has no estimator; "
-                                     "use model = model.learn_estimator() first")
-                coefficients = self.estimator
-            else:
-                raise InputError(f"coefficients: expected None, 'lsq', 'learned', 'none', an Estimator or an array, "
-                                 f"got {coefficients!r}")
-        if isinstance(coefficients, Estimator):
-            return coefficients.coefficients(self, rough_inputs)
-        return coefficients
+    def coefficient_option(self, coefficients) -> CoefficientOption:
+        """``coefficients=`` as the model reads it (a :class:`CoefficientOption`): ``None`` is the model's
+        default (``"none"`` for ``method="ctjax"``, else ``"lsq"``); ``"learned"`` is the model's
+        estimator (a clear error without one)."""
+        option = coefficient_option(coefficients, default="none" if self.method == "ctjax" else "lsq")
+        if option.kind == "learned":
+            if self.estimator is None:
+                raise InputError("coefficients='learned': this model has no estimator; "
+                                 "use model = model.learn_estimator() first")
+            option = CoefficientOption("estimator", self.estimator)
+        return option
 
     @surfaces_host_errors
     def transfer(self, rough_inputs, *, coefficients=None, anchors=None, anchor_weight=1.0, solver="auto", blend=None,
@@ -265,19 +225,23 @@ class CharacterTransfer(eqx.Module):
         """Sculpt rough inputs ``(K, V, 3)`` (or one ``(V, 3)``) in the character's style.
 
         NumPy in, NumPy out: the inputs are checked and the call computes in float64 (scoped; see
-        ``ctjax.precision``). JAX arrays in (or tracers: under ``jax.jit``, ``jax.grad``, ``jax.vmap``,
-        also of the model itself), JAX arrays out, in the dtype given, with the checks that shapes allow.
+        ``ctjax.precision``). JAX in, JAX out: when any array argument (the inputs, the coefficients,
+        the anchors) is a JAX array or a tracer, or the model itself is traced (``jax.jit``,
+        ``jax.grad``, ``jax.vmap`` of the model), the call is the method's pure transfer
+        (:attr:`transfer_method`, :attr:`region_method`), with the checks that shapes allow, and
+        returns JAX arrays in the widest float dtype given (as JAX canonicalises it: float32 with x64
+        off, with a ``ctjax.Float32SolveWarning``).
 
         ``coefficients``: ``None`` (the model's default: ``"none"`` for ``method="ctjax"``, else
         ``"lsq"``), ``"lsq"`` (the paper's per-region box least squares),
         ``"learned"`` (the estimator of :meth:`learn_estimator`), ``"none"`` (no mapping: the input
-        as it is, amplified by the model's gain if it has one), an Estimator, or by hand,
-        ``(R, M)`` for every input or ``(K, R, M)``. ``anchors``: ``None`` (each input's static vertices, held at the
-        input's positions), or a fixed set (vertex indices or a ``(V,)`` mask) for every input.
-        ``solver``: ``"auto"`` (direct on CPU, CG on accelerators), ``"cg"`` or ``"direct"``.
-        Returns ``(K, V, 3)`` (``(V, 3)`` for one input), and with ``return_info=True`` also a
-        :class:`CTInfo` (``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)``, the solve's report).
-        With a gain (:meth:`fit`), every rough shape is amplified first (:meth:`amplify`).
+        as it is, amplified by the model's gain or displacement map if it has one), an Estimator, or
+        by hand, ``(R, M)`` for every input or ``(K, R, M)``. ``anchors``: ``None`` (each input's
+        static vertices, held at the input's positions), or a fixed set (vertex indices or a ``(V,)``
+        mask) for every input. ``solver``: ``"auto"`` (direct on CPU, CG on accelerators), ``"cg"``
+        or ``"direct"``. Returns ``(K, V, 3)`` (``(V, 3)`` for one input), and with
+        ``return_info=True`` also a :class:`CTInfo` (``coefficients`` ``(K, R, M)``, ``anchors``
+        ``(K, V)``, the solve's report; zero coefficients and no solve for ``"none"``).
 
         ``sharding``: ``None`` (one device), ``"auto"`` (the batch axis over all of ``jax.devices()``,
         every process's) or a ``jax.sharding.NamedSharding`` of the batch axis. Then the result is a
@@ -285,16 +249,19 @@ class CharacterTransfer(eqx.Module):
         trimmed), ``solver="auto"`` picks CG on several devices and ``"direct"`` runs per shard;
         ``rough_inputs`` may be a global ``jax.Array`` spanning processes. See ``ctjax._scale.shard``.
         """
-        coefficients = self.default_coefficients(coefficients)
+        option = self.coefficient_option(coefficients)
         if sharding is not None:
             from .._scale.shard import transfer_sharded
 
-            return transfer_sharded(self, rough_inputs, sharding=sharding, coefficients=coefficients, anchors=anchors,
-                                    anchor_weight=anchor_weight, solver=solver, blend=blend, return_info=return_info)
-        if isinstance(rough_inputs, (jax.Array, jax.core.Tracer)):
-            out, info = self._transfer_traced(rough_inputs, coefficients, anchors, anchor_weight, solver, blend)
+            return transfer_sharded(self.region_method, rough_inputs, sharding=sharding, coefficients=option,
+                                    anchors=anchors, anchor_weight=anchor_weight, solver=solver, blend=blend,
+                                    return_info=return_info)
+        traced_estimator = option.kind == "estimator" and is_traced(option.value)
+        if is_jax(rough_inputs, option.value if option.kind == "array" else None, anchors) or is_traced(self) \
+                or traced_estimator:
+            out, info = self._transfer_traced(rough_inputs, option, anchors, anchor_weight, solver, blend)
         else:
-            out, info = self._transfer_numpy(rough_inputs, coefficients, anchors, anchor_weight, solver, blend)
+            out, info = self._transfer_numpy(rough_inputs, option, anchors, anchor_weight, solver, blend)
         return (out, info) if return_info else out
 
     def default_coefficients(self, coefficients):
@@ -311,25 +278,21 @@ class CharacterTransfer(eqx.Module):
         return self.transfer(jnp.asarray(rough_inputs), coefficients=coefficients, anchors=anchors,
                              anchor_weight=anchor_weight, solver=solver, blend=blend, return_info=True)
 
-    def _apply(self, x, coef, fixed, weight, solver, blend, unmapped=False):
-        """The core on a ``(K, V, 3)`` batch: the derived arrays from the sources (traced or cached).
-        ``unmapped``: the coefficients are ``"none"`` (zero), so the solve would return its input:
-        it is skipped (``ctjax._pipelines.ct.unmapped_apply``)."""
-        system, basis, gain, dmap = self._derived()
-        amp = functools.partial(_amplified, self.rest, gain=gain, dmap=dmap)
-        if unmapped:
-            return unmapped_apply(system, amp(x), fixed, jnp.asarray(weight, x.dtype), self.rest,
-                                  n_regions=self.n_regions, n_examples=self.n_examples)
-        membership = jax.lax.stop_gradient(self.membership)  # from the integer regions: not differentiable
-        return ct_apply(system, basis, self.rest, amp(self.rough_train), membership, self.regions, amp(x), coef, fixed,
-                        jnp.asarray(weight, x.dtype), bounds=self.bounds, solver=resolve_solver(solver), blend=blend)
-
-    def _options(self, solver, blend):
+    def _apply(self, x, option: CoefficientOption, coef, fixed, weight, solver, blend):
+        """The methods on a ``(K, V, 3)`` JAX batch: ``(outputs, CTInfo)``."""
         resolve_solver(solver)
         blend = self.blend if blend is None else blend
         if blend not in BLENDS:
             raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
-        return blend
+        paper = self.region_method
+        if option.kind == "none":
+            if self.method == "ctjax":  # the default method itself; the info of a solve with zero coefficients
+                out, _ = self._displacement_method().transfer(x)
+                return _unmapped_info(paper, out, fixed, weight)
+            return paper.unmapped(x, anchors=fixed, anchor_weight=weight)
+        if option.kind == "estimator":
+            coef = option.value.coefficients(paper, x)
+        return paper.transfer(x, coef, anchors=fixed, anchor_weight=weight, solver=solver, blend=blend)
 
     def _coefficient_batch(self, coef, k: int, xp):
         """Coefficients as ``(K, R, M)``: one ``(R, M)`` set broadcast over the ``k`` inputs, or
@@ -341,46 +304,62 @@ class CharacterTransfer(eqx.Module):
             raise InputError(f"coefficients: expected shape ({r}, {m}) or ({k}, {r}, {m}), got {coef.shape}")
         return coef
 
-    def _transfer_traced(self, rough_inputs, coefficients, anchors, anchor_weight, solver, blend):
-        """JAX arrays or tracers in: shape checks only; the dtype is the inputs' and the model's widest."""
-        blend = self._options(solver, blend)
+    def _transfer_traced(self, rough_inputs, option, anchors, anchor_weight, solver, blend):
+        """JAX arrays or tracers in (NumPy arrays beside them are checked): shape checks only; the dtype is
+        the widest of the inputs, the coefficients and the model's (as JAX canonicalises it)."""
         n_v = self.rest.shape[0]
+        if not is_jax(rough_inputs):
+            rough_inputs = jnp.asarray(check.vertices(rough_inputs, "rough_inputs", n_vertices=n_v, batched=None,
+                                                      dtype=np.asarray(rough_inputs).dtype if np.asarray(
+                                                          rough_inputs).dtype.kind == "f" else np.float64))
         if rough_inputs.ndim not in (2, 3) or rough_inputs.shape[-2:] != (n_v, 3):
             raise InputError(f"rough_inputs: expected shape (K, {n_v}, 3) or ({n_v}, 3), got {rough_inputs.shape}")
         single = rough_inputs.ndim == 2
         x = rough_inputs[None] if single else rough_inputs
-        x = x.astype(jnp.result_type(x, self.rest))
-        coef = self._resolve_coefficients(coefficients, x)
-        if coef is not None:
-            coef = self._coefficient_batch(jnp.asarray(coef, x.dtype), x.shape[0], jnp)
+        dtype = widest_float(x, self.rest, option.value if option.kind == "array" else None)
+        x = x.astype(dtype)
+        coef = None
+        if option.kind == "array":
+            value = option.value
+            if not is_jax(value):
+                value = check.real(value, "coefficients", np.asarray(value).dtype if np.asarray(value).dtype.kind
+                                   == "f" else np.float64)
+                if not np.all(np.isfinite(value)):
+                    raise InputError("coefficients: non-finite value")
+            coef = self._coefficient_batch(jnp.asarray(value).astype(dtype), x.shape[0], jnp)
         fixed = None if anchors is None else _anchor_mask(anchors, n_v)
-        out, info = self._apply(x, coef, fixed, anchor_weight, solver, blend,
-                                unmapped=isinstance(coefficients, str) and coefficients == "none")
+        weight = anchor_weight if is_jax(anchor_weight) else check.positive(anchor_weight, "anchor_weight")
+        out, info = self._apply(x, option, coef, fixed, jnp.asarray(weight).astype(dtype), solver, blend)
         return (out[0] if single else out), info
 
     @numpy_boundary
-    def _transfer_numpy(self, rough_inputs, coefficients, anchors, anchor_weight, solver, blend):
+    def _transfer_numpy(self, rough_inputs, option, anchors, anchor_weight, solver, blend):
         """NumPy in: every input checked, NumPy out, the solve's convergence checked."""
-        blend = self._options(solver, blend)
         dtype = self.rest.dtype
         n_v = self.rest.shape[0]
         x = check.vertices(rough_inputs, "rough_inputs", n_vertices=n_v, batched=None, dtype=dtype)
         single = x.ndim == 2
         x = x[None] if single else x
-        coef = self._resolve_coefficients(coefficients, jnp.asarray(x))
-        if coef is not None:
-            coef = self._coefficient_batch(check.real(coef, "coefficients", dtype), x.shape[0], np)
+        coef = None
+        if option.kind == "array":
+            coef = self._coefficient_batch(check.real(option.value, "coefficients", dtype), x.shape[0], np)
             if not np.all(np.isfinite(coef)):
                 raise InputError("coefficients: non-finite value")
             coef = jnp.asarray(coef)
         fixed = None if anchors is None else jnp.asarray(check.anchors(anchors, n_v))
         weight = check.positive(anchor_weight, "anchor_weight")
-        out, info = self._apply(jnp.asarray(x), coef, fixed, weight, solver, blend,
-                                unmapped=isinstance(coefficients, str) and coefficients == "none")
+        out, info = self._apply(jnp.asarray(x), option, coef, fixed, jnp.asarray(weight, dtype), solver, blend)
         check_coefficients(info.coefficients_result, "transfer")
         check_solve(info.solve, "transfer")
         out = np.asarray(out)
         return (out[0] if single else out), info
+
+
+def _unmapped_info(paper: PaperMethod, out, fixed, weight):
+    """``(out, CTInfo)`` of a transfer with no mapping whose output ``out`` is already known (the
+    default method's): the info the zero-coefficient solve reports (``unmapped_apply`` of ``out``)."""
+    return unmapped_apply(paper.system, out, fixed, weight, paper.rest, n_regions=paper.n_regions,
+                          n_examples=paper.n_examples)
 
 
 def _anchor_mask(anchors, n_v: int):
@@ -394,55 +373,19 @@ def _anchor_mask(anchors, n_v: int):
     return jnp.zeros(n_v, bool).at[anchors.reshape(-1)].set(True)
 
 
-@functools.partial(jax.jit, static_argnames=("shrink", "settings"))
-def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, confidence=None, *, shrink, settings):
-    """``(system, basis, gain, displacement)`` of a model's sources (as ``_pipelines.ct._ct_core``
-    derives them; the displacement map as ``ctjax._methods.displacement.displacement_map``)."""
-    from .._methods.displacement import displacement_map
-
-    system = PoissonSystem.assemble(rest, topology)
-    gain = None if shrink is None else gain_field(rest, rough_train, fine_train, shrink)
-    dmap = None
-    if settings is not None:
-        senders, receivers, weight = adjacency
-        dmap = displacement_map(rest, rough_train, fine_train, (senders, receivers, jax.lax.stop_gradient(weight)),
-                                settings, confidence)
-    rough = _amplified(rest, rough_train, gain, dmap)
-    return system, fit_basis(rest, rough, fine_train, topology.triangles), gain, dmap
+#: ``fit``'s ``method``: the default (:class:`ctjax.DisplacementMethod`) or the paper's (:class:`ctjax.PaperMethod`)
+MethodName = Literal["ctjax", "paper"]
 
 
-def _amplified(rest, shapes, gain=None, dmap=None):
-    """Rough shapes as the mappings see them: the displacement map's, the gain's, or unchanged."""
-    from .._methods.displacement import apply_map
-
-    if dmap is not None:
-        return apply_map(rest, shapes, dmap)
-    return shapes if gain is None else amplify(rest, shapes, gain)
-
-
-def _check_method(method, gain, gain_options, n_pairs: int) -> str:
-    """``fit``'s ``method``, checked; ``"ctjax"`` with one pair is the paper's (nothing to hold out)."""
-    if method not in ("ctjax", "paper"):
+def _check_method(method, gain, gain_options, n_pairs: int) -> MethodName:
+    """``fit``'s ``method``, checked (the one place); ``"ctjax"`` with one pair is the paper's (nothing
+    to hold out)."""
+    if method not in get_args(MethodName):
         raise InputError(f"method: expected 'ctjax' or 'paper', got {method!r}")
     if method == "ctjax" and (gain is not None or gain_options):
         raise InputError("gain / gain_options go with method='paper' "
                          "(method='ctjax' learns its own displacement map)")
     return "paper" if n_pairs < 2 else method
-
-
-def _map_settings(rest, rough, fine, tris):
-    """``method="ctjax"``: the displacement map's settings and per-vertex confidence learned from the
-    pairs, and the one-ring."""
-    from .._methods.displacement import learn_default_map, vertex_adjacency
-
-    senders, receivers, weight = vertex_adjacency(tris, rest.shape[0])
-    settings, confidence = learn_default_map(rest, rough, fine, tris)
-    confidence = jnp.asarray(confidence, rest.dtype)
-    return settings, (jnp.asarray(senders), jnp.asarray(receivers), jnp.asarray(weight, rest.dtype)), confidence
-
-
-_DERIVED_CACHE: OrderedDict = OrderedDict()  # source leaves' ids -> (the leaves, (system, basis, gain))
-_DERIVED_CACHE_SIZE = 8
 
 
 def _gain_shrink(gain, options, rest, rough, fine) -> float | None:

@@ -28,7 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._methods.base import AbstractEstimator
 from .._methods.heldout import held_out_data, task_loss
+from .._methods.paper import as_region_method
 
 __all__ = [
     "Estimator",
@@ -89,9 +91,9 @@ def adam_step(grads, mu, nu, t: int, lr: float, b1: float = 0.9, b2: float = 0.9
 
 
 @eqx.filter_jit
-def _rmse_and_grad(model, inputs, targets, coefficients, anchors, solver):
+def _rmse_and_grad(method, inputs, targets, coefficients, anchors, solver):
     def total(c):
-        out = model.transfer(inputs, coefficients=c, anchors=anchors, solver=solver)
+        out, _ = method.transfer(inputs, c, anchors=anchors, solver=solver)
         e = vertex_rmse(out, targets)
         return jnp.sum(e), e
 
@@ -101,11 +103,9 @@ def _rmse_and_grad(model, inputs, targets, coefficients, anchors, solver):
 
 @eqx.filter_jit
 def least_squares_coefficients(model, inputs: Float[Array, "K V 3"]) -> Float[Array, "K R M"]:
-    """The paper's estimator (per-region box least squares), ``(K, R, M)``, as the pipeline computes it."""
-    from .._stages.coefficients import normal_equations, region_coefficients
-
-    h, g = normal_equations(model.membership, model.rest, model.amplify(model.rough_train), model.amplify(inputs))
-    return region_coefficients(h, g, model.bounds)
+    """The paper's estimator (per-region box least squares), ``(K, R, M)``, as the pipeline computes it
+    (``model``: a ``ctjax.PaperMethod`` or a fitted ``ctjax.CharacterTransfer``: its ``region_method``)."""
+    return as_region_method(model).coefficients(inputs)
 
 
 def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: float = 0.05, init=None,
@@ -118,7 +118,7 @@ def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: 
     best iterate of each input is returned (projected Adam does not decrease monotonically).
 
     Args:
-        model: a fitted :class:`ctjax.CharacterTransfer`.
+        model: a fitted :class:`ctjax.CharacterTransfer` (its ``region_method``) or a ``ctjax.PaperMethod``.
         rough_inputs, targets: ``(K, V, 3)``.
         steps: Adam steps (each one forward and one backward pass of the pipeline).
         lr: step size in coefficient units (the box is ``[0, 1]`` by default).
@@ -130,16 +130,17 @@ def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: 
     Returns:
         ``coefficients`` ``(K, R, M)`` (JAX), and with ``return_history`` the history (NumPy).
     """
-    lo, hi = model.bounds
-    x = jnp.asarray(rough_inputs, model.rest.dtype)
-    y = jnp.asarray(targets, model.rest.dtype)
+    method = as_region_method(model)
+    lo, hi = method.bounds
+    x = jnp.asarray(rough_inputs, method.rest.dtype)
+    y = jnp.asarray(targets, method.rest.dtype)
     fixed = None if anchors is None else jnp.asarray(anchors, bool)
-    c = least_squares_coefficients(model, x) if init is None else jnp.asarray(init, model.rest.dtype)
+    c = method.coefficients(x) if init is None else jnp.asarray(init, method.rest.dtype)
     c = jnp.clip(c, lo, hi)
     mu, nu = jnp.zeros_like(c), jnp.zeros_like(c)
     best_c, best_e, history = c, None, []
     for t in range(steps + 1):
-        e, g = _rmse_and_grad(model, x, y, c, fixed, solver)
+        e, g = _rmse_and_grad(method, x, y, c, fixed, solver)
         history.append(np.asarray(e))
         if best_e is None:
             best_e = e
@@ -167,7 +168,7 @@ def region_adjacency(membership: Float[Array, "R V"]) -> Float[Array, "R R"]:
     return shared / jnp.where(total > 0, total, 1.0) + isolated
 
 
-class Estimator(eqx.Module):
+class Estimator(AbstractEstimator):
     """A regularised, region-smoothed least squares for the region coefficients (learned by
     :func:`fit_estimator`; the defaults below reproduce the paper's estimator up to 1e-15).
 
@@ -219,11 +220,13 @@ class Estimator(eqx.Module):
         return lo + (hi - lo) * jax.nn.sigmoid(self.prior_logit)
 
     def coefficients(self, model, rough_inputs: Float[Array, "K V 3"]) -> Float[Array, "K R M"]:
-        """Coefficients ``(K, R, M)`` for ``model`` (a :class:`ctjax.CharacterTransfer`) and rough inputs
-        ``(K, V, 3)``; pass them to ``model.transfer(rough_inputs, coefficients=...)``. jit-able,
-        differentiable in the estimator's parameters, the model's arrays and the inputs."""
+        """Coefficients ``(K, R, M)`` for ``model`` (a ``ctjax.PaperMethod``, or a fitted
+        :class:`ctjax.CharacterTransfer`: its ``region_method``) and rough inputs ``(K, V, 3)``; pass
+        them to ``model.transfer(rough_inputs, coefficients=...)``. jit-able, differentiable in the
+        estimator's parameters, the method's arrays and the inputs."""
         from .._stages.coefficients import box_lsq_one, normal_equations
 
+        model = as_region_method(model)
         lo, hi = model.bounds
         rough_train = model.amplify(model.rough_train)  # a model with a gain works on amplified shapes
         rough_inputs = model.amplify(rough_inputs)
@@ -249,9 +252,10 @@ class Estimator(eqx.Module):
 
 
 def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, seed: int = 0, low: float = 0.05):
-    """:func:`held_out_data` of ``model``'s training pairs, each fold with its model
-    (:meth:`ctjax.CharacterTransfer.restricted` to the kept pairs: same regions; with a gain, the
-    gain of the kept pairs only). Returns a list of ``(sub_model, inputs, targets)``."""
+    """:func:`held_out_data` of ``model``'s training pairs, each fold with its method (the
+    ``ctjax.PaperMethod`` of ``model``, ``restricted`` to the kept pairs: same regions; with a gain or
+    a displacement map, refitted to the kept pairs only). Returns a list of ``(sub_method, inputs, targets)``."""
+    model = as_region_method(model)
     folds = held_out_data(np.asarray(model.rest), np.asarray(model.rough_train), np.asarray(model.fine_train),
                           mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=seed, low=low)
     return [(model.restricted(keep), jnp.asarray(x), jnp.asarray(y)) for keep, x, y in folds]
@@ -261,7 +265,7 @@ def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, s
 def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight):
     def loss(est):
         c = est.coefficients(model, inputs)
-        out = model.transfer(inputs, coefficients=c, solver=solver)
+        out, _ = model.transfer(inputs, c, solver=solver)
         ratio = vertex_rmse(out, targets) / vertex_rmse(inputs, targets)
         return task_loss(ratio, worse_weight), ratio
 
@@ -293,6 +297,7 @@ def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | 
     confidence power)`` per step). ``init``: the starting estimator (default: ridge 1e-3, prior 0.02,
     smoothing 0.1, confidence power 1).
     """
+    model = as_region_method(model)
     tasks = [t for s in ((seed,) if seeds is None else tuple(seeds))
              for t in held_out_tasks(model, mixes_per_fold=mixes_per_fold, local_per_fold=local_per_fold, seed=s)]
     weight = jnp.asarray(worse_weight, model.rest.dtype)  # an array: one compiled step for any weight

@@ -27,8 +27,8 @@ coefficient sets shards the same way (:func:`sweep` does it with ``shard_map``).
 from __future__ import annotations
 
 import functools
-import weakref
 from collections import OrderedDict
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +39,8 @@ from jax.sharding import PartitionSpec as P
 from .._base import validate as check
 from .._base.errors import InputError
 from .._base.precision import numpy_boundary
+from .._methods.base import AbstractTransferMethod, CoefficientOption, coefficient_option
+from .._methods.paper import PaperMethod, as_region_method
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._stages.blend import BLENDS
@@ -148,17 +150,17 @@ def _options(fixed, weight, dtype, mesh: Mesh):
     return jax.make_array_from_callback(f.shape, rep, lambda idx: f[idx]), w
 
 
-def _check_options(model, anchors, anchor_weight, blend):
-    fixed = None if anchors is None else check.anchors(anchors, model.rest.shape[0])
+def _check_options(method, anchors, anchor_weight, blend):
+    fixed = None if anchors is None else check.anchors(anchors, method.rest.shape[0])
     weight = check.positive(anchor_weight, "anchor_weight")
-    blend = model.blend if blend is None else blend
+    blend = method.blend if blend is None else blend
     if blend not in BLENDS:
         raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
     return fixed, weight, blend
 
 
-def _check_coefficients(model, coefficients, lead: tuple[int, ...], dtype):
-    r, m = model.n_regions, model.n_examples
+def _check_coefficients(method, coefficients, lead: tuple[int, ...], dtype):
+    r, m = method.n_regions, method.n_examples
     if isinstance(coefficients, jax.Array):
         if coefficients.shape[-2:] != (r, m) or coefficients.shape[:-2] not in ((), lead):
             raise InputError(f"coefficients: expected shape ({r}, {m}) or {lead + (r, m)}, got {coefficients.shape}")
@@ -188,16 +190,18 @@ def _check_coefficients(model, coefficients, lead: tuple[int, ...], dtype):
 # per shard.
 
 
-_REPLICATED_MODELS: OrderedDict = OrderedDict()
+_REPLICATED: OrderedDict = OrderedDict()
 
 
-def _replicate(model, mesh: Mesh):
-    """The model's arrays replicated on every device of the mesh (cached per model and mesh, so that
-    repeated calls do not copy them again; across processes each process places its own copies)."""
-    key = (id(model), mesh)
-    hit = _REPLICATED_MODELS.get(key)
-    if hit is not None and hit[0]() is model:
-        _REPLICATED_MODELS.move_to_end(key)
+def _replicate(tree, mesh: Mesh):
+    """A method's (or an estimator's) arrays replicated on every device of the mesh (cached per set of
+    arrays and mesh, so that repeated calls do not copy them again; across processes each process
+    places its own copies)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    key = (tuple(id(a) for a in leaves), treedef, mesh)
+    hit = _REPLICATED.get(key)
+    if hit is not None and all(a is b for a, b in zip(hit[0], leaves)):
+        _REPLICATED.move_to_end(key)
         return hit[1]
     rep = _replicated(mesh)
 
@@ -207,25 +211,21 @@ def _replicate(model, mesh: Mesh):
         host = np.asarray(a)
         return jax.make_array_from_callback(host.shape, rep, lambda idx: host[idx])
 
-    out = jax.tree.map(place, model)
-    _REPLICATED_MODELS[key] = (weakref.ref(model), out)
-    while len(_REPLICATED_MODELS) > 4:
-        _REPLICATED_MODELS.popitem(last=False)
+    out = jax.tree.map(place, tree)
+    _REPLICATED[key] = (leaves, out)
+    while len(_REPLICATED) > 4:
+        _REPLICATED.popitem(last=False)
     return out
 
 
 @jax.jit
-def _lsq(model, x):
-    from .._research.learn import (
-        least_squares_coefficients,  # the model's own estimator (amplified shapes and all)
-    )
-
-    return least_squares_coefficients(model, x)
+def _lsq(method: PaperMethod, x):
+    return method.coefficients(x)  # the paper's estimator (amplified shapes and all)
 
 
 @jax.jit
-def _estimated(model, estimator, x):
-    return estimator.coefficients(model, x)
+def _estimated(method: PaperMethod, estimator, x):
+    return estimator.coefficients(method, x)
 
 
 def _on_device(tree, device):
@@ -253,23 +253,15 @@ def _per_device(fn, trees, x: jax.Array, sharding: NamedSharding, out_tail: tupl
     return jax.make_array_from_single_device_arrays((x.shape[0],) + out_tail, sharding, outs)
 
 
-def _coefficient_kind(model, coefficients):
-    """``("lsq", None)``, ``("estimator", Estimator)`` or ``("array", coefficients)``, as
-    ``model.transfer`` reads its ``coefficients`` option (``None``/``"lsq"``, ``"learned"``,
-    ``"none"``, an Estimator, or an array)."""
-    from .._research.learn import Estimator
-
-    if coefficients is None or (isinstance(coefficients, str) and coefficients == "lsq"):
-        return "lsq", None
-    if isinstance(coefficients, str) and coefficients == "none":
-        return "array", np.zeros((model.n_regions, model.n_examples))
-    if isinstance(coefficients, str):
-        if coefficients != "learned" or model.estimator is None:
-            model._resolve_coefficients(coefficients, None)  # raises the InputError transfer raises
-        return "estimator", model.estimator
-    if isinstance(coefficients, Estimator):
-        return "estimator", coefficients
-    return "array", coefficients
+def _coefficient_kind(method: PaperMethod, option: CoefficientOption):
+    """``("lsq", None)``, ``("estimator", estimator)`` or ``("array", coefficients)`` of a read
+    ``coefficients=`` option (``"none"``: zero coefficients; ``"learned"`` must have been resolved to
+    the model's estimator by the caller)."""
+    if option.kind == "none":
+        return "array", np.zeros((method.n_regions, method.n_examples))
+    if option.kind == "learned":
+        raise InputError("coefficients='learned': pass the model's estimator (model.transfer resolves it)")
+    return option.kind, option.value
 
 
 @functools.lru_cache(maxsize=64)
@@ -277,9 +269,8 @@ def _program(mesh: Mesh, axis, solver: str, blend: str, has_fixed: bool, sweep: 
     """One jitted ``shard_map`` per (mesh, axis, options); XLA's cache handles the shapes."""
     spec = P(axis)
 
-    def one(model, x, coef, fixed, weight):
-        return model.transfer(x, coefficients=coef, anchors=fixed, anchor_weight=weight, solver=solver, blend=blend,
-                              return_info=True)
+    def one(method, x, coef, fixed, weight):
+        return method.transfer(x, coef, anchors=fixed, anchor_weight=weight, solver=solver, blend=blend)
 
     def local(model, x, coef, fixed, weight):
         if sweep:
@@ -323,54 +314,71 @@ def _finish(out, info, n: int, n_padded: int, mesh: Mesh, what: str):
     return out, info
 
 
-def _prepare(model, rough_inputs, sharding, anchors, anchor_weight, solver, blend):
-    """What :func:`transfer_sharded` and :func:`sweep` both check first: the mesh, the inputs as a
-    ``(K, V, 3)`` batch (``single``: one ``(V, 3)`` input was given), the anchor options and the solver.
-    Returns ``(dtype, mesh, axis, n_shards, x, single, fixed, weight, solver, blend)``."""
-    dtype = model.rest.dtype
+class Prepared(NamedTuple):
+    """What :func:`transfer_sharded` and :func:`sweep` both check first (:func:`_prepare`): the inputs'
+    ``dtype``, the ``mesh``, its batch ``axis`` and ``n_shards``, the inputs ``x`` as a ``(K, V, 3)``
+    batch (``single``: one ``(V, 3)`` input was given), the anchor mask ``fixed`` and ``weight``, the
+    ``solver`` and the ``blend``."""
+
+    dtype: object
+    mesh: Mesh
+    axis: object
+    n_shards: int
+    x: object
+    single: bool
+    fixed: np.ndarray | None
+    weight: float
+    solver: str
+    blend: str
+
+
+def _prepare(method: PaperMethod, rough_inputs, sharding, anchors, anchor_weight, solver, blend) -> Prepared:
+    """The checks :func:`transfer_sharded` and :func:`sweep` share (a :class:`Prepared`)."""
+    dtype = method.rest.dtype
     mesh, axis, n_shards = batch_sharding(sharding)
-    x = _check_positions(rough_inputs, "rough_inputs", model.rest.shape[0], dtype, batched=None)
+    x = _check_positions(rough_inputs, "rough_inputs", method.rest.shape[0], dtype, batched=None)
     single = x.ndim == 2
     x = x[None] if single else x
-    fixed, weight, blend = _check_options(model, anchors, anchor_weight, blend)
-    return dtype, mesh, axis, n_shards, x, single, fixed, weight, resolve_shard_solver(solver, mesh), blend
+    fixed, weight, blend = _check_options(method, anchors, anchor_weight, blend)
+    return Prepared(dtype, mesh, axis, n_shards, x, single, fixed, weight, resolve_shard_solver(solver, mesh), blend)
 
 
 @numpy_boundary
 @surfaces_host_errors
-def transfer_sharded(model, rough_inputs, *, sharding="auto", coefficients=None, anchors=None, anchor_weight=1.0,
+def transfer_sharded(method, rough_inputs, *, sharding="auto", coefficients=None, anchors=None, anchor_weight=1.0,
                      solver="auto", blend=None, return_info=False):
-    """:meth:`CharacterTransfer.transfer` with the batch axis sharded (``model.transfer(...,
-    sharding=...)`` calls this). Returns ``jax.Array`` outputs, ``(K, V, 3)`` (``(V, 3)`` for one
-    input), sharded like the input when the mesh's shard count divides K; otherwise the batch is
-    padded with copies of its last input, transferred, and trimmed (the trimmed array is replicated
-    over the mesh). ``np.asarray(out)`` (one process) or :func:`gather` (several) brings it home.
+    """A region method's transfer (``ctjax.PaperMethod``, or a fitted ``ctjax.CharacterTransfer``'s
+    ``region_method``) with the batch axis sharded (``model.transfer(..., sharding=...)`` calls this).
+    Returns ``jax.Array`` outputs, ``(K, V, 3)`` (``(V, 3)`` for one input), sharded like the input
+    when the mesh's shard count divides K; otherwise the batch is padded with copies of its last
+    input, transferred, and trimmed (the trimmed array is replicated over the mesh).
+    ``np.asarray(out)`` (one process) or :func:`gather` (several) brings it home.
 
     ``rough_inputs``: NumPy (every process passes the whole batch: each places only its own rows), or
     a global ``jax.Array`` (e.g. from :func:`global_batch`: each process holds its own rows only).
-    ``coefficients``: as in ``model.transfer`` (``None``/``"lsq"``, ``"learned"``, an Estimator,
-    ``(R, M)`` or ``(K, R, M)``; a ``jax.Array`` may span processes). ``solver``: ``"auto"`` = CG on
-    a multi-device mesh; ``"direct"`` runs the host LDLᵀ per shard."""
-    dtype, mesh, axis, n_shards, x, single, fixed, weight, solver, blend = _prepare(
-        model, rough_inputs, sharding, anchors, anchor_weight, solver, blend)
-    k = x.shape[0]
-    kind, coefficients = _coefficient_kind(model, coefficients)
-    coef = _check_coefficients(model, coefficients, (k,), dtype) if kind == "array" else None
-    kp = -(-k // n_shards) * n_shards
-    shard = NamedSharding(mesh, P(axis))
-    xs = _place(x, kp, shard)
-    rmodel = _replicate(model, mesh)
-    tail = (model.n_regions, model.n_examples)
+    ``coefficients``: a ``CoefficientOption``, or as ``coefficient_option`` reads it (``None``/``"lsq"``,
+    ``"none"``, an Estimator, ``(R, M)`` or ``(K, R, M)``; a ``jax.Array`` may span processes).
+    ``solver``: ``"auto"`` = CG on a multi-device mesh; ``"direct"`` runs the host LDLᵀ per shard."""
+    method = as_region_method(method)
+    p = _prepare(method, rough_inputs, sharding, anchors, anchor_weight, solver, blend)
+    k = p.x.shape[0]
+    kind, coefficients = _coefficient_kind(method, coefficient_option(coefficients))
+    coef = _check_coefficients(method, coefficients, (k,), p.dtype) if kind == "array" else None
+    kp = -(-k // p.n_shards) * p.n_shards
+    shard = NamedSharding(p.mesh, P(p.axis))
+    xs = _place(p.x, kp, shard)
+    rmethod = _replicate(method, p.mesh)
+    tail = (method.n_regions, method.n_examples)
     if kind == "lsq":
-        cs = _per_device(_lsq, (rmodel,), xs, shard, tail)
+        cs = _per_device(_lsq, (rmethod,), xs, shard, tail)
     elif kind == "estimator":
-        cs = _per_device(_estimated, (rmodel, _replicate(coefficients, mesh)), xs, shard, tail)
+        cs = _per_device(_estimated, (rmethod, _replicate(coefficients, p.mesh)), xs, shard, tail)
     else:
         cs = _place(coef, kp, shard)
-    fn = _program(mesh, axis, solver, blend, fixed is not None, False)
-    out, info = fn(rmodel, xs, cs, *_options(fixed, weight, dtype, mesh))
-    out, info = _finish(out, info, k, kp, mesh, "transfer")
-    out = out[0] if single else out
+    fn = _program(p.mesh, p.axis, p.solver, p.blend, p.fixed is not None, False)
+    out, info = fn(rmethod, xs, cs, *_options(p.fixed, p.weight, p.dtype, p.mesh))
+    out, info = _finish(out, info, k, kp, p.mesh, "transfer")
+    out = out[0] if p.single else out
     return (out, info) if return_info else out
 
 
@@ -380,13 +388,14 @@ def sweep(model, rough_inputs, coefficient_sets, *, sharding="auto", anchors=Non
           blend=None, return_info=False):
     """Transfer the same rough inputs ``(K, V, 3)`` (or ``(V, 3)``) with S coefficient sets
     ``(S, K, R, M)`` (or ``(S, R, M)``: one per set for every input), the sweep axis S sharded:
-    ``jax.vmap(model.transfer)`` over the sets inside ``shard_map``. Returns ``(S, K, V, 3)``
-    (``(S, V, 3)`` for one input) as a ``jax.Array`` sharded over S (padded and trimmed as in
-    :func:`transfer_sharded` when the shard count does not divide S)."""
-    dtype, mesh, axis, n_shards, x, single, fixed, weight, solver, blend = _prepare(
-        model, rough_inputs, sharding, anchors, anchor_weight, solver, blend)
-    k = x.shape[0]
-    r, m = model.n_regions, model.n_examples
+    ``jax.vmap`` of the region method's transfer (``model``: a ``ctjax.PaperMethod`` or a fitted
+    ``ctjax.CharacterTransfer``, its ``region_method``) over the sets inside ``shard_map``. Returns
+    ``(S, K, V, 3)`` (``(S, V, 3)`` for one input) as a ``jax.Array`` sharded over S (padded and
+    trimmed as in :func:`transfer_sharded` when the shard count does not divide S)."""
+    method = as_region_method(model)
+    p = _prepare(method, rough_inputs, sharding, anchors, anchor_weight, solver, blend)
+    k = p.x.shape[0]
+    r, m = method.n_regions, method.n_examples
     shape = tuple(getattr(coefficient_sets, "shape", np.shape(coefficient_sets)))
     if len(shape) == 3 and shape[1:] == (r, m):
         coefficient_sets = (coefficient_sets[:, None] if isinstance(coefficient_sets, jax.Array)
@@ -395,20 +404,21 @@ def sweep(model, rough_inputs, coefficient_sets, *, sharding="auto", anchors=Non
     if len(shape) != 4 or shape[0] == 0:
         raise InputError(f"coefficient_sets: expected shape (S, {k}, {r}, {m}) or (S, {r}, {m}), got {shape}")
     s = shape[0]
-    coef = _check_coefficients(model, coefficient_sets, (s, shape[1]), dtype)
+    coef = _check_coefficients(method, coefficient_sets, (s, shape[1]), p.dtype)
     if shape[1] != k:
         if shape[1] != 1:
             raise InputError(f"coefficient_sets: {shape[1]} coefficient rows per set for {k} inputs")
         coef = (jnp if isinstance(coef, jax.Array) else np).broadcast_to(coef, (s, k, r, m))
-    sp = -(-s // n_shards) * n_shards
-    cs = _place(coef if isinstance(coef, jax.Array) else np.ascontiguousarray(coef), sp, NamedSharding(mesh, P(axis)))
-    xr = _place(x, k, _replicated(mesh))
-    fn = _program(mesh, axis, solver, blend, fixed is not None, True)
-    out, info = fn(_replicate(model, mesh), xr, cs, *_options(fixed, weight, dtype, mesh))
-    check_solve(jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), _report(info.solve, mesh)), "sweep")
+    sp = -(-s // p.n_shards) * p.n_shards
+    cs = _place(coef if isinstance(coef, jax.Array) else np.ascontiguousarray(coef), sp,
+                NamedSharding(p.mesh, P(p.axis)))
+    xr = _place(p.x, k, _replicated(p.mesh))
+    fn = _program(p.mesh, p.axis, p.solver, p.blend, p.fixed is not None, True)
+    out, info = fn(_replicate(method, p.mesh), xr, cs, *_options(p.fixed, p.weight, p.dtype, p.mesh))
+    check_solve(jax.tree.map(lambda a: a.reshape((-1,) + a.shape[2:]), _report(info.solve, p.mesh)), "sweep")
     if sp != s:
-        out, info = _trimmed((out, info), s, mesh)
-    out = out[:, 0] if single else out
+        out, info = _trimmed((out, info), s, p.mesh)
+    out = out[:, 0] if p.single else out
     return (out, info) if return_info else out
 
 
@@ -476,10 +486,13 @@ def vertex_sharded(model, mesh: Mesh | None = None, axis: str = VERTEX_AXIS):
 
 
 @functools.lru_cache(maxsize=16)
-def _vertex_program(mesh: Mesh, axis: str, n_v: int, n_t: int, blend: str | None):
-    def run(m, x, c):
-        m, x = _constrain((m, x), mesh, n_v, n_t, axis)
-        out, info = m.transfer(x, coefficients=c, solver="cg", blend=blend, return_info=True)
+def _vertex_program(mesh: Mesh, axis: str, n_v: int, n_t: int, blend: str | None, mapped: bool):
+    def run(method, x, c):
+        method, x = _constrain((method, x), mesh, n_v, n_t, axis)
+        if mapped:
+            out, info = method.transfer(x, c, solver="cg", blend=blend)
+        else:
+            out, info = method.transfer(x)
         return _constrain(out, mesh, n_v, n_t, axis), info
     return jax.jit(run)
 
@@ -489,26 +502,36 @@ def _vertex_program(mesh: Mesh, axis: str, n_v: int, n_t: int, blend: str | None
 def transfer_vertex_sharded(sharded_model, rough_inputs, coefficients=None, *, axis: str = VERTEX_AXIS,
                             blend=None, return_info=False):
     """Transfer ``(K, V, 3)`` inputs with one mesh's vertices (and triangles) split over devices: the
-    pure pipeline (CG solve) under ``jax.jit`` on the arrays of :func:`vertex_sharded`, every
+    method's pure transfer (CG solve) under ``jax.jit`` on the arrays of :func:`vertex_sharded`, every
     per-vertex and per-triangle array (inputs, CG state, right-hand sides) constrained to the split;
     XLA's SPMD partitioner inserts the communication (the matvec's neighbour gathers, CG's dot
     products). For meshes whose CG state does not fit one device comfortably;
     ``benchmarks/scale.py --vertex MESH`` measures whether it pays off (docs/scale.md). Returns
-    ``(K, V, 3)`` as a ``jax.Array`` (split along V when the device count divides V)."""
+    ``(K, V, 3)`` as a ``jax.Array`` (split along V when the device count divides V).
+
+    ``sharded_model``: :func:`vertex_sharded` of a method object or a fitted model (then its own
+    method, ``transfer_method``, or with ``coefficients`` its ``region_method``)."""
     m = sharded_model
     sharding = getattr(m.rest, "sharding", None)
     if not isinstance(sharding, NamedSharding) or axis not in sharding.mesh.shape:
         raise InputError("transfer_vertex_sharded: pass a model from ctjax.vertex_sharded(model)")
+    if coefficients is not None or isinstance(m, PaperMethod):
+        method = as_region_method(m)
+    else:
+        method = m if isinstance(m, AbstractTransferMethod) else m.transfer_method
+    mapped = isinstance(method, PaperMethod)
     mesh = sharding.mesh
     dtype = m.rest.dtype
-    n_v, n_t = m.rest.shape[0], m.topology.triangles.shape[0]
+    n_v = m.rest.shape[0]
+    n_t = m.topology.triangles.shape[0] if hasattr(m, "topology") else -1
     x = _check_positions(rough_inputs, "rough_inputs", n_v, dtype, batched=True)
     k = x.shape[0]
     xs = _vertex_place(x, mesh, n_v, n_t, axis)
     c = None
     if coefficients is not None:
-        c = jax.device_put(_check_coefficients(m, coefficients, (k,), dtype), _replicated(mesh))
-    out, info = _vertex_program(mesh, axis, n_v, n_t, blend)(m, xs, c)
-    check_coefficients(info.coefficients_result, "transfer")
-    check_solve(jax.tree.map(np.asarray, info.solve), "transfer")
+        c = jax.device_put(_check_coefficients(method, coefficients, (k,), dtype), _replicated(mesh))
+    out, info = _vertex_program(mesh, axis, n_v, n_t, blend, mapped)(method, xs, c)
+    if mapped:
+        check_coefficients(info.coefficients_result, "transfer")
+        check_solve(jax.tree.map(np.asarray, info.solve), "transfer")
     return (out, info) if return_info else out
