@@ -126,7 +126,8 @@ __all__ = [
     "turned_over", "repair_flips", "FlipReport", "InputError", "SolverError", "default_dtype",
     "precision", "Float32SolveWarning",
     # the pure functions
-    "character_transfer", "CTInfo", "displacement_transfer", "DisplacementInfo", "ebfr_blendshapes", "segment", "blend_one", "polar", "SolveInfo",
+    "character_transfer", "CTInfo", "displacement_transfer", "DisplacementInfo", "ebfr_blendshapes", "segment",
+    "blend_one", "polar", "SolveInfo",
     # rigs and I/O
     "Rig", "load_rig", "save_rig", "triangulate", "RigError",
     # research: estimators, the per-test upper bound, held-out tasks, losses, the amplitude

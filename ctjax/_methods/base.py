@@ -110,7 +110,8 @@ _CACHE_SIZE = 16
 def cached(tag: str, fn, sources, statics: tuple = ()):
     """``fn(*sources)``: computed in the trace when any source is traced (so gradients with respect to
     the sources are true), else computed once per set of source arrays (by identity) and kept (the
-    few most recent). ``statics``: hashable settings that ``fn`` also depends on."""
+    few most recent; a value first computed inside an outer trace is not kept). ``statics``: hashable
+    settings that ``fn`` also depends on."""
     leaves = jax.tree.leaves(sources)
     if any(isinstance(a, jax.core.Tracer) for a in leaves):
         return fn(*sources)
@@ -120,6 +121,8 @@ def cached(tag: str, fn, sources, statics: tuple = ()):
         _CACHE.move_to_end(key)
         return hit[1]
     value = fn(*sources)
+    if is_traced(value):  # computed inside an outer trace (jit of a closure over the method): not kept
+        return value
     _CACHE[key] = (leaves, value)
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
@@ -127,12 +130,9 @@ def cached(tag: str, fn, sources, statics: tuple = ()):
 
 
 def widest_float(*arrays):
-    """The widest float dtype among ``arrays`` (NumPy or JAX), as JAX canonicalises it (float32 with
-    x64 off); a float dtype even when every array is an integer array."""
-    import jax.numpy as jnp
-
-    dtypes = [np.asarray(a).dtype if not hasattr(a, "dtype") else a.dtype for a in arrays if a is not None]
-    dtype = jnp.result_type(*dtypes) if dtypes else jnp.result_type(float)
-    if not jnp.issubdtype(dtype, jnp.floating):
-        dtype = jnp.result_type(float)
+    """The widest float dtype among ``arrays`` (NumPy or JAX; integer arrays and ``None`` do not count),
+    as JAX canonicalises it (float32 with x64 off, without JAX's truncation warning)."""
+    dtypes = [np.dtype(a.dtype if hasattr(a, "dtype") else np.asarray(a).dtype) for a in arrays if a is not None]
+    floats = [d for d in dtypes if np.issubdtype(d, np.floating)]
+    dtype = np.result_type(*floats) if floats else np.dtype(np.float64)
     return jax.dtypes.canonicalize_dtype(dtype)

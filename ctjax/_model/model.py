@@ -22,7 +22,7 @@ from .._methods.base import (
     is_traced,
     widest_float,
 )
-from .._methods.default import DisplacementMethod, checked_pairs
+from .._methods.default import DisplacementMethod, cast_floats, checked_pairs
 from .._methods.paper import PaperMethod, fit_paper
 from .._pipelines.ct import unmapped_apply
 from .._solve.direct import surfaces_host_errors
@@ -180,8 +180,11 @@ class CharacterTransfer(eqx.Module):
                     map_settings=None if premap is None else premap.settings,
                     adjacency=None if premap is None else premap.adjacency,
                     map_confidence=None if premap is None else premap.confidence, method=method)
+        p.system  # computed once here, cached for the transfers
         if method == "paper":
-            p.basis  # computed once here, cached for the transfers
+            p.basis
+        else:
+            premap.map
         return model
 
     def amplify(self, shapes: Float[Array, "*K V 3"]) -> Float[Array, "*K V 3"]:
@@ -358,6 +361,8 @@ class CharacterTransfer(eqx.Module):
 def _unmapped_info(paper: PaperMethod, out, fixed, weight):
     """``(out, CTInfo)`` of a transfer with no mapping whose output ``out`` is already known (the
     default method's): the info the zero-coefficient solve reports (``unmapped_apply`` of ``out``)."""
+    if paper.rest.dtype != out.dtype:
+        paper = cast_floats(paper, out.dtype)
     return unmapped_apply(paper.system, out, fixed, weight, paper.rest, n_regions=paper.n_regions,
                           n_examples=paper.n_examples)
 

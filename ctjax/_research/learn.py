@@ -92,6 +92,8 @@ def adam_step(grads, mu, nu, t: int, lr: float, b1: float = 0.9, b2: float = 0.9
 
 @eqx.filter_jit
 def _rmse_and_grad(method, inputs, targets, coefficients, anchors, solver):
+    method = as_region_method(method)
+
     def total(c):
         out, _ = method.transfer(inputs, c, anchors=anchors, solver=solver)
         e = vertex_rmse(out, targets)
@@ -263,6 +265,8 @@ def held_out_tasks(model, *, mixes_per_fold: int = 1, local_per_fold: int = 2, s
 
 @eqx.filter_jit
 def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight):
+    model = as_region_method(model)
+
     def loss(est):
         c = est.coefficients(model, inputs)
         out, _ = model.transfer(inputs, c, solver=solver)
