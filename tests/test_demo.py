@@ -93,8 +93,15 @@ def test_report_json_table_and_ct_beats_dt(demo):
     assert table["ct_auto"]["all"] < 0.85 * table["dt"]["all"]
     assert table["ct_auto"]["mixes"] < table["dt"]["mixes"]
     assert rep["ct_better_than_dt"] is True
+    # the default method, beside the paper's: better than DT and than the paper's on the held-out tests
+    # (measured: 0.605 and 0.793 x DT)
+    assert table["default"]["all"] < table["ct_auto"]["all"] < table["dt"]["all"]
+    assert rep["default_better_than_dt"] is True
+    # the report's sentence: a training example is reproduced exactly by the paper's method, any regions
+    for key in ("ct_auto", "ct_one", "ct_subjective"):
+        assert rep["per_expression"]["single:jawOpen"][key]["rmse_cm"] < 1e-4, key
     assert rep["regions"] == {"levels": 4, "automatic": 16, "one": 1, "subjective": 10}
-    assert rep["timings"]["total_s"] > 0 and len(rep["timings"]["steps"]) == 8
+    assert rep["timings"]["total_s"] > 0 and len(rep["timings"]["steps"]) == 10
     # the learned amplitude (beyond the paper): a positive shrink, training examples reproduced as well
     # as CT does (6e-6 cm for jawOpen, against its DT error 0.83: the anchors, not the mappings), and
     # better than CT alone on this character (0.0346 -> 0.0232 cm when measured)
@@ -124,20 +131,22 @@ def test_report_md_has_the_table_and_every_expression(demo):
 
 
 @pytest.mark.slow
-def test_error_maps_show_held_out_shapes_and_one_where_ct_is_worse(demo):
-    """The figure's rows: no training example, and the test where CT is most worse than DT when there
-    is one; one colour scale per row (the row's 99th percentile of vertex error)."""
+def test_error_maps_show_held_out_shapes_and_one_where_the_default_is_worse(demo):
+    """The figure's rows (DT, the default method, the paper's with automatic regions): no training
+    example, and the test where the default is most worse than DT when there is one; one colour scale
+    per row (the row's 99th percentile of vertex error)."""
     _, rep, _ = demo
     maps, per = rep["error_maps"], rep["per_expression"]
-    assert maps["method"] == "ct_auto" and len(maps["vmax_cm"]) == len(maps["shapes"]) >= 4
+    assert maps["method"] == "default" and maps["paper"] == "ct_auto"
+    assert len(maps["vmax_cm"]) == len(maps["shapes"]) >= 4
     assert not any(per[n]["training_example"] for n in maps["shapes"])
-    worse = [n for n, r in per.items() if not r["training_example"] and r["ct_auto"]["rmse_cm"] > r["dt"]["rmse_cm"]]
+    worse = [n for n, r in per.items() if not r["training_example"] and r["default"]["rmse_cm"] > r["dt"]["rmse_cm"]]
     if worse:
-        most = max(worse, key=lambda n: per[n]["ct_auto"]["rmse_cm"] / per[n]["dt"]["rmse_cm"])
+        most = max(worse, key=lambda n: per[n]["default"]["rmse_cm"] / per[n]["dt"]["rmse_cm"])
         assert most in maps["shapes"]
-        assert any(t.endswith("(CT worse)") for t in maps["titles"])
+        assert any(t.endswith("(worse than DT)") for t in maps["titles"])
     for name, top in zip(maps["shapes"], maps["vmax_cm"]):
-        assert 0 < top <= max(per[name]["dt"]["max_cm"], per[name]["ct_auto"]["max_cm"])
+        assert 0 < top <= max(per[name][k]["max_cm"] for k in ("dt", "default", "ct_auto"))
 
 
 @pytest.mark.parametrize("folder", ["sculpted", "rough"])
@@ -155,7 +164,7 @@ def test_obj_folders_load_back(demo, folder):
     np.testing.assert_allclose(rig.rest, character.rest, atol=1e-12)
     truth = character.mix(fg._demo_weights(fg.EXPRESSION_NAMES, 0, 8)[1])
     rmse = np.sqrt(np.mean(np.sum((rig.shapes - truth) ** 2, axis=-1), axis=-1))
-    key = "ct_auto" if folder == "sculpted" else "dt"
+    key = "default" if folder == "sculpted" else "dt"
     np.testing.assert_allclose(rmse, [summary["per_expression"][n][key]["rmse_cm"] for n in names], rtol=1e-9)
 
 

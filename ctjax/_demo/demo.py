@@ -2,18 +2,20 @@
 
 :func:`run_demo` generates the demo scenario (:func:`ctjax.make_demo_scenario`: a human-like source
 rig, a stylised character, 4 training pairs, every single expression and random mixes as tests; the
-rough shapes are Deformation Transfer of the source poses), fits Character Transfer three ways
-(automatic regions, one region, the hand-made "subjective" regions), sculpts every test shape with
-each, and writes to the output folder:
+rough shapes are Deformation Transfer of the source poses), fits the default method
+(``method="ctjax"``, :class:`ctjax.DisplacementMethod`) and, beside it, the paper's method three ways
+(automatic regions, one region, the hand-made "subjective" regions) and with its learned amplitude,
+sculpts every test shape with each, and writes to the output folder:
 
 - ``report.md`` / ``report.json``: the paper's Table 1 (RMSE in cm against the character's own
   shapes, mean over singles, mixes, all), per-expression errors of every method, timings, versions;
-- ``error_maps.png``: the paper's Figure 5 (DT, CT and the truth for four test shapes);
+- ``error_maps.png``: the paper's Figure 5 (DT, the default method, the paper's method with automatic
+  regions and the truth for held-out test shapes);
 - ``regions.png``: the paper's Figure 3 (the regions after each level of the segmentation tree);
-- ``sculpted/`` and ``rough/``: OBJ rig folders (``neutral.obj`` + ``<expression>.obj``) of the CT
-  (automatic regions) and DT shapes.
+- ``sculpted/`` and ``rough/``: OBJ rig folders (``neutral.obj`` + ``<expression>.obj``) of the
+  default method's and the DT shapes.
 
-The three models share one compiled transfer: their region memberships are padded with empty
+The paper's three models share one compiled transfer: their region memberships are padded with empty
 regions to the same count (an empty region gets coefficient 0 and no triangle uses it), so JAX
 compiles once instead of three times.
 
@@ -64,8 +66,9 @@ METHODS = {
     "ct_subjective": "CT, hand-made regions",
     "ct_auto": "CT, automatic regions",
     "ct_amplitude": "CT + learned amplitude",
+    "default": "ctjax default (displacement map)",
 }
-_STEPS = 8
+_STEPS = 10
 
 
 def file_name(test_name: str) -> str:
@@ -203,13 +206,18 @@ def _report_md(rep: dict[str, Any]) -> str:
         "(`rmse_cm_with_training`).", "",
         f"Automatic regions: {rep['regions']['levels']} levels, {rep['regions']['automatic']} regions; hand-made: "
         f"{rep['regions']['subjective']} regions.", "",
-        "CT + learned amplitude (beyond the paper, `ctjax._stages.amplitude`): every rough shape is first "
+        "ctjax default: the library's default method (`CharacterTransfer.fit(...)`, `method=\"ctjax\"`; "
+        "`ctjax.DisplacementMethod`): a per-vertex displacement map of the rough motion learned from the training "
+        "pairs, every setting chosen on held-out training pairs. The CT rows are the paper's method "
+        "(`method=\"paper\"`; `ctjax.PaperMethod`).", "",
+        "CT + learned amplitude (beyond the paper, `ctjax.gain_field`): every rough shape is first "
         "amplified by a "
         "per-vertex gain fitted to the training pairs (ridge toward 1 = DT, shrink "
         f"{rep['amplitude_shrink']:.3g} learned on held-out pairs), then sculpted by CT with the automatic regions "
-        "(`CharacterTransfer.fit(..., gain=\"learned\")`).", "",
+        "(`CharacterTransfer.fit(..., method=\"paper\", gain=\"learned\")`).", "",
         "## Pictures", "",
-        f"Error maps (Figure 5): `{_ERROR_PNG}`: DT and {METHODS[rep['error_maps']['method']]} on held-out shapes "
+        f"Error maps (Figure 5): `{_ERROR_PNG}`: DT, {METHODS[rep['error_maps']['method']]} and "
+        f"{METHODS[_PAPER_MAP]} on held-out shapes "
         f"({', '.join(rep['error_maps']['titles'])}); one colour scale per row, clipped at the row's "
         f"{rep['error_maps']['percentile']:g}th percentile of vertex error.", "", f"![error maps]({_ERROR_PNG})", "",
         f"Regions at each level of the segmentation tree (Figure 3): `{_REGIONS_PNG}`", "",
@@ -225,7 +233,8 @@ def _report_md(rep: dict[str, Any]) -> str:
         label = f"{name} (training example, not in the means)" if row["training_example"] else name
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     lines += ["", "Bold: the smallest error of the row (at the precision shown). A training example is "
-              "reproduced exactly by CT with any regions, by construction."]
+              "reproduced exactly by the paper's method (the CT rows, any regions), by construction; the "
+              f"row of {METHODS['default']} shows its own error there."]
     lines += ["", "## Timings (s)", "", "| step | seconds |", "|---|---:|"]
     lines += [f"| {s['step']} | {s['seconds']:.2f} |" for s in rep["timings"]["steps"]]
     lines.append(f"| **total (run_demo)** | **{rep['timings']['total_s']:.2f}** |")
@@ -333,7 +342,12 @@ def _fit_models(prog: _Progress, sc) -> tuple[dict[str, Any], int]:
                 "ct_subjective": fit(*args, regions=sc.subjective_regions)}
 
     models = prog.run("fitting CT: automatic regions (4-level tree), one region, hand-made", fit_all)
-    return models, max(m.n_regions for m in models.values())
+    n_reg = max(m.n_regions for m in models.values())
+    models["default"] = prog.run(
+        "fitting the default method (its displacement map, learned on held-out training pairs)",
+        lambda: CharacterTransfer.fit(sc.rest, sc.triangles, sc.rough_train, sc.fine_train,
+                                      regions=np.asarray(models["ct_auto"].regions), method="ctjax"))
+    return models, n_reg
 
 
 def _sculpt_all(prog: _Progress, sc, models: dict[str, Any], n_reg: int) -> tuple[dict[str, Any], float]:
@@ -353,31 +367,36 @@ def _sculpt_all(prog: _Progress, sc, models: dict[str, Any], n_reg: int) -> tupl
 
     shrink, preds["ct_amplitude"] = prog.run(
         "learning the character's amplitude on held-out training pairs, and sculpting with it", amplitude)
+    preds["default"] = prog.run(f"sculpting the {len(sc.test_names)} shapes with the default method",
+                                lambda: models["default"].transfer(sc.rough_test))
     return {k: preds[k] for k in METHODS}, float(shrink)
 
 
-_MAP_METHOD = "ct_auto"
+_MAP_METHOD = "default"
+_PAPER_MAP = "ct_auto"
 _MAP_PERCENTILE = 99.0
 
 
 def _draw_error_maps(path: Path, sc, preds: dict[str, Any], scores: dict[str, Any]) -> dict[str, Any]:
-    """The error maps of DT and CT (automatic regions) on held-out tests, one colour scale per row
+    """The error maps of DT, the default method and the paper's (automatic regions) on held-out tests,
+    one colour scale per row
     (clipped at the row's 99th percentile of vertex error, so one shape cannot wash out another)."""
     from .._base.render import render_error_maps
 
     errs = scores["errs"]
     rows = _pick_rows(sc.test_names, errs["dt"], errs[_MAP_METHOD], scores["trained"])
     truth = sc.fine_test[rows]
-    shown = {"DT": np.asarray(preds["dt"])[rows], "CT, auto regions": np.asarray(preds[_MAP_METHOD])[rows]}
-    err = np.stack([np.linalg.norm(p - truth, axis=-1) for p in shown.values()], axis=1)  # (rows, 2, V)
+    shown = {"DT": np.asarray(preds["dt"])[rows], "ctjax default": np.asarray(preds[_MAP_METHOD])[rows],
+             "paper, auto regions": np.asarray(preds[_PAPER_MAP])[rows]}
+    err = np.stack([np.linalg.norm(p - truth, axis=-1) for p in shown.values()], axis=1)  # (rows, 3, V)
     tops = [float(np.percentile(e, _MAP_PERCENTILE)) for e in err]
-    titles = [file_name(sc.test_names[i]) + (" (CT worse)" if errs[_MAP_METHOD][i] > errs["dt"][i] else "")
+    titles = [file_name(sc.test_names[i]) + (" (worse than DT)" if errs[_MAP_METHOD][i] > errs["dt"][i] else "")
               for i in rows]
     render_error_maps(path, sc.triangles, truth, shown, row_titles=titles, vmax=tops,
-                      title=f"held-out test shapes: DT and {METHODS[_MAP_METHOD]} (the paper's method) against "
-                            "the truth; one colour scale per row",
+                      title=f"held-out test shapes: DT, {METHODS[_MAP_METHOD]} and {METHODS[_PAPER_MAP]} (the "
+                            "paper's method) against the truth; one colour scale per row",
                       bar_label=f"vertex error (cm), clipped at the row's {_MAP_PERCENTILE:g}th pct.")
-    return {"shapes": [sc.test_names[i] for i in rows], "method": _MAP_METHOD, "titles": titles,
+    return {"shapes": [sc.test_names[i] for i in rows], "method": _MAP_METHOD, "paper": _PAPER_MAP, "titles": titles,
             "vmax_cm": tops, "percentile": _MAP_PERCENTILE}
 
 
@@ -404,11 +423,11 @@ def _files(maps: dict[str, Any]) -> dict[str, str]:
     shapes = ", ".join(maps["titles"])
     return {
         _REPORT_MD: "this report, readable", _REPORT_JSON: "the same numbers, for machines",
-        _ERROR_PNG: f"error maps (Figure 5) of held-out shapes: DT, {METHODS[maps['method']]} and the truth for "
-                    f"{shapes}",
+        _ERROR_PNG: f"error maps (Figure 5) of held-out shapes: DT, {METHODS[maps['method']]}, "
+                    f"{METHODS[maps['paper']]} and the truth for {shapes}",
         _REGIONS_PNG: "regions after each level of the segmentation tree (Figure 3), and the hand-made ones",
-        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by CT "
-                         "(automatic regions)",
+        f"{_SCULPTED}/": "OBJ rig folder: neutral.obj + one <expression>.obj per test shape, sculpted by the "
+                         "default method",
         f"{_ROUGH}/": "OBJ rig folder: the same shapes as Deformation Transfer made them (CT's input)",
     }  # fmt: skip
 
@@ -431,6 +450,7 @@ def _report(out: Path, seed: int, resolution, n_mixes: int, sc, models, n_levels
         "counts": scores["counts"],
         "rmse_cm_with_training": scores["table_with_training"],
         "ct_better_than_dt": bool(table["ct_auto"]["all"] < table["dt"]["all"]),
+        "default_better_than_dt": bool(table["default"]["all"] < table["dt"]["all"]),
         "regions": {"levels": n_levels, "automatic": models["ct_auto"].n_regions, "one": models["ct_one"].n_regions,
                     "subjective": models["ct_subjective"].n_regions},
         "amplitude_shrink": shrink,
@@ -450,8 +470,8 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
     """Run the whole method on the procedural demo faces and write a report, pictures and OBJ files.
 
     Every mean reported is over the held-out tests: a test whose expression weights equal a training
-    pair's (``single:jawOpen`` here) is a training example, reproduced exactly by CT by construction,
-    and left out of the means (``report.json`` also has the means with it, ``rmse_cm_with_training``).
+    pair's (``single:jawOpen`` here) is a training example (reproduced exactly by the paper's method,
+    by construction) and left out of the means (``report.json`` also has the means with it, ``rmse_cm_with_training``).
 
     Args:
         out: the output folder (created if missing). A non-empty existing folder is refused unless
@@ -485,12 +505,12 @@ def run_demo(out: str | os.PathLike = "ctjax-demo", *, force: bool = False, quie
     models, n_reg = _fit_models(prog, sc)
     preds, shrink = _sculpt_all(prog, sc, models, n_reg)
     scores = _scores(sc, preds)
-    maps = prog.run("drawing error maps (DT, CT and the truth for held-out shapes)",
+    maps = prog.run("drawing error maps (DT, the default, the paper's and the truth for held-out shapes)",
                     lambda: _draw_error_maps(out / _ERROR_PNG, sc, preds, scores))
     n_levels = prog.run("drawing regions (the tree levels + hand-made)",
                         lambda: _draw_regions(out / _REGIONS_PNG, sc, models["ct_auto"]))
     prog.run(f"writing {2 * (len(sc.test_names) + 1)} OBJ files (sculpted/, rough/)",
-             lambda: _write_objs(out, sc, preds["ct_auto"]))
+             lambda: _write_objs(out, sc, preds["default"]))
     report = _report(out, seed, _resolution, _n_mixes, sc, models, n_levels, shrink, scores, maps, prog,
                      time.perf_counter() - t_start)
     write_atomic(out / _REPORT_JSON, (json.dumps(report, indent=1) + "\n").encode("utf-8"))
