@@ -13,6 +13,7 @@ import os
 import stat
 import subprocess
 import sys
+import time
 import types
 from pathlib import Path
 
@@ -581,3 +582,34 @@ def test_dt_saves_and_reuses_the_correspondence(flow, permuted, capsys):
     assert_one_line_error(capsys, run("dt", src, shuffled, "-o", d / "x.npz", "--markers", d / "markers.json",
                                       "--save-correspondence", src, "--force"), src, "is also an input")
     assert corr.read_bytes() == before and not (d / "x.npz").exists()
+
+
+def test_transfer_with_a_sculpt_for_every_shape_says_nothing_is_left_to_sculpt(flow, capsys):
+    """``--fine`` covering every shape of ROUGH_RIG: one clear error at once (no fit), nothing written."""
+    d = flow.dir
+    rough = ctjax.load_rig(d / "rough.npz")
+    all_sculpted = Rig(rough.rest, rough.triangles, rough.names, flow.truth.shapes)
+    save_rig(all_sculpted, d / "fine_all.npz")
+    t = time.perf_counter()
+    code = run("transfer", d / "rough.npz", "--fine", d / "fine_all.npz", "-o", d / "out_all.npz")
+    assert time.perf_counter() - t < 5.0  # loads two coarse rigs; a fit of the default takes far longer
+    assert_one_line_error(capsys, code, "fine_all.npz", "nothing is left to sculpt", f"{len(rough.names)} shape(s)")
+    assert not (d / "out_all.npz").exists() and not (d / "out_all.npz.ctjax.json").exists()
+
+
+def test_transfer_shows_progress_of_its_long_steps(flow, capsys, monkeypatch):
+    """Without ``--quiet``, the load, the fit and the write each show a line with the time they took
+    once they run longer than ``PROGRESS_DELAY`` (0 here; and the transfer its bar); with ``--quiet``,
+    nothing."""
+    from ctjax._cli import common
+
+    monkeypatch.setattr(common, "PROGRESS_DELAY", 0.0)
+    d = flow.dir
+    assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out_progress.npz",
+               "--method", "paper", "--regions", "single") == 0
+    err = capsys.readouterr().err
+    for line in ("loading the rigs: 00:", "fitting the paper's method: 00:", "writing ", "transfer: 100%"):
+        assert line in err, (line, err)
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out_quiet.npz",
+               "--method", "paper", "--regions", "single") == 0
+    assert capsys.readouterr().err == ""

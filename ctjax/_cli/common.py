@@ -11,6 +11,7 @@ import io
 import json
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -40,6 +41,47 @@ def bar(args: argparse.Namespace, total: int, desc: str, unit: str = "shape"):
 
     return tqdm(total=total, desc=desc, unit=unit, disable=args.quiet, file=sys.stderr, dynamic_ncols=True,
                 leave=True)
+
+
+#: seconds a step of unknown length runs before :func:`working` shows it
+PROGRESS_DELAY = 2.0
+
+
+@contextmanager
+def working(args: argparse.Namespace, desc: str, every: float = 1.0) -> Iterator[None]:
+    """A step whose length is unknown beforehand (a fit, a file load): once it has run
+    :data:`PROGRESS_DELAY` seconds, a tqdm line on stderr that shows the elapsed time, refreshed every
+    ``every`` seconds from a thread while the step runs, and closed with the time taken (a shorter step
+    prints nothing; ``--quiet``: nothing)."""
+    import threading
+
+    from tqdm import tqdm
+
+    # tqdm never prints this line by itself (an infinite delay): the thread shows it once the step has
+    # run PROGRESS_DELAY seconds, and the step's end closes it with its time and a newline
+    line = tqdm(total=None, desc=desc, bar_format="{desc}: {elapsed}", disable=args.quiet, file=sys.stderr,
+                dynamic_ncols=True, leave=True, delay=float("inf"))
+    done, shown = threading.Event(), threading.Event()
+    delay, start = PROGRESS_DELAY, time.perf_counter()
+
+    def tick():
+        while not done.wait(0.0 if delay <= 0 and not shown.is_set() else every):
+            if not args.quiet and time.perf_counter() - start >= delay:
+                line.refresh()
+                shown.set()
+
+    thread = threading.Thread(target=tick, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+        if shown.is_set() or (not args.quiet and time.perf_counter() - start >= delay):
+            line.refresh()
+            line.fp.write("\n")
+            line.fp.flush()
+        line.close()
 
 
 @contextmanager

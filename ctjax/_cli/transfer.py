@@ -41,6 +41,7 @@ from .common import (
     npy_bytes,
     say,
     sidecar_path,
+    working,
     write_file,
 )
 from .errors import PROG, CLIError
@@ -69,8 +70,12 @@ def transfer_one(args: argparse.Namespace) -> int:
     from .._solve.solve import resolve_solver
 
     solver = resolve_solver(args.solver)
-    rough, fine, train = load_pair(args)
+    with working(args, "loading the rigs"):
+        rough, fine, train = load_pair(args)
     sculpt = [n for n in rough.names if n not in fine]
+    if not sculpt:
+        raise CLIError(args.fine, f"has a sculpt for every one of the {len(rough.names)} shape(s) of {args.rough}: "
+                                  "nothing is left to sculpt (the rig you want is this one)")
     if isinstance(regions, np.ndarray) and regions.shape != (len(rough.triangles),):
         raise CLIError(args.regions, f"regions: {regions.shape[0]} region ids, but {args.rough} has "
                                      f"{len(rough.triangles)} triangles (one id per triangle needed)")
@@ -81,7 +86,8 @@ def transfer_one(args: argparse.Namespace) -> int:
     shapes, coefficients = _sculpt(args, model, rough, sculpt, solver)
     shapes.update({n: np.asarray(fine[n]) for n in train})
     t["transfer"] = time.perf_counter()
-    regions_entry = _write_rig(args, rough, shapes, model, out, save_regions, regions)
+    with working(args, f"writing {out}"):
+        regions_entry = _write_rig(args, rough, shapes, model, out, save_regions, regions)
     t["write"] = time.perf_counter()
     meta = _sidecar(args, out, rough, model, train, sculpt, regions, regions_entry, coefficients, solver, t)
     write_file(sidecar, _sidecar_json(meta).encode("utf-8"))
@@ -132,13 +138,15 @@ def _fit_model(args: argparse.Namespace, rough, fine, train: list[str], regions:
         raise CLIError("transfer", "--gain goes with --method paper (--method ctjax, the default, learns its own "
                                    "displacement map)")
     say(args, f"fitting on {len(train)} training shape(s) from {args.fine}: {', '.join(train)}")
-    model = fit(args, rough, fine, train, regions)
+    what = ("learning the default method's displacement map on held-out training shapes"
+            if args.method == "ctjax" and len(train) > 1 else "fitting the paper's method")
+    with working(args, what):
+        model = fit(args, rough, fine, train, regions)
     if model.gain is not None:
         say(args, f"amplitude: gain {float(np.min(model.gain)):.3f} to {float(np.max(model.gain)):.3f} "
                   f"(shrink {model.gain_shrink:.3g}{', learned' if args.gain == 'learned' else ''})")
     if args.coefficients == "learned":
-        say(args, "learning the coefficient estimator on held-out training shapes")
-        with blame(args.fine):
+        with working(args, "learning the coefficient estimator on held-out training shapes"), blame(args.fine):
             model = model.learn_estimator()
     return model
 
@@ -150,8 +158,7 @@ def _sculpt(args: argparse.Namespace, model, rough, sculpt: list[str], solver: s
 
     def one(rough_inputs):
         with blame(args.rough):
-            out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=model.default_coefficients(
-                                         args.coefficients),
+            out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=args.coefficients,
                                          return_info=True)
         return np.asarray(out_k), np.asarray(info.coefficients)
 
