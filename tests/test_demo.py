@@ -197,8 +197,8 @@ def test_force_replaces_only_the_demo_files(demo, capsys):
     assert (out / "sculpted" / "jawOpen.obj").read_text() != "stale"
     # progress: one timed line per step, the table, and where everything went
     steps = [line for line in printed.splitlines() if line.startswith("[")]
-    assert len(steps) == 8 and all(line.rstrip().endswith(" s") for line in steps), printed
-    assert steps[0].startswith("[ 1/8] generating demo data") and steps[-1].startswith("[ 8/8]")
+    assert len(steps) == 10 and all(line.rstrip().endswith(" s") for line in steps), printed
+    assert steps[0].startswith("[ 1/10] generating demo data") and steps[-1].startswith("[10/10]")
     assert "CT, automatic regions" in printed and str(out) in printed and "report.md" in printed
     (out / "mine.txt").unlink()
     with pytest.raises(FileExistsError):  # now non-empty with the demo's own files: still needs force

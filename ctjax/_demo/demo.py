@@ -66,7 +66,7 @@ METHODS = {
     "ct_subjective": "CT, hand-made regions",
     "ct_auto": "CT, automatic regions",
     "ct_amplitude": "CT + learned amplitude",
-    "default": "ctjax default (displacement map)",
+    "default": "ctjax default method",
 }
 _STEPS = 10
 
