@@ -32,6 +32,8 @@ assert model.n_regions == 16 and model_one.n_regions == 1
 assert info.coefficients.shape == (len(rough), 16, model.n_examples)
 assert list(names[trained]) == ["single:jawOpen"] and held.sum() == len(names) - 1
 assert rows["CT, 16 automatic regions"][held].mean() < rows["DT (rough input)"][held].mean()
+assert rows["ctjax default"][held].mean() < rows["DT (rough input)"][held].mean()
+assert max(gaps) < 1e-9  # each model equals its method's pure form
 assert not set(shown) & set(np.flatnonzero(trained))  # the error maps show held-out tests only
 assert png.exists() and png.stat().st_size > 5000
 """

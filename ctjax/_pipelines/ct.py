@@ -109,7 +109,9 @@ def unmapped_apply(system: PoissonSystem, inputs: Float[Array, "K V 3"], fixed_a
 def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, regions, *, coefficients=None,
                        bounds=(0.0, 1.0), anchors=None, anchor_weight=1.0, solver="auto", blend="slerp",
                        gain_shrink=None):
-    """Character Transfer as one pure, differentiable function of arrays.
+    """The paper's method (METHOD.md; ``CharacterTransfer.fit(method="paper")``, ``ctjax.PaperMethod``)
+    as one pure, differentiable function of arrays. The default method's pure form is
+    ``ctjax.displacement_transfer``.
 
     ``rest`` ``(V, 3)``; ``triangles`` ``(T, 3)`` ints (structure: must be concrete); ``rough_train``,
     ``fine_train`` ``(M, V, 3)``; ``rough_inputs`` ``(K, V, 3)``; ``regions`` ``(T,)`` concrete ints

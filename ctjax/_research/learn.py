@@ -112,8 +112,10 @@ def least_squares_coefficients(model, inputs: Float[Array, "K V 3"]) -> Float[Ar
 
 def optimise_coefficients(model, rough_inputs, targets, *, steps: int = 30, lr: float = 0.05, init=None,
                           solver: str = "auto", anchors=None, return_history: bool = False):
-    """Per-input coefficients ``(K, R, M)`` in the model's box that minimise each input's RMSE against
-    its target, by projected Adam through the whole pipeline: the upper bound of per-region blending.
+    """Per-input coefficients ``(K, R, M)`` of the paper's method (``method="paper"``; on a default
+    model, its ``region_method``: the paper's mappings on top of the displacement map) in the box that
+    minimise each input's RMSE against its target, by projected Adam through the whole pipeline: the
+    upper bound of per-region blending.
 
     Each input's RMSE depends only on its own coefficients, so the sum over inputs is minimised
     shape by shape. Adam (β = 0.9, 0.999), then a projection onto the box after every step; the
@@ -279,7 +281,8 @@ def _task_loss_and_grad(estimator, model, inputs, targets, solver, worse_weight)
 def fit_estimator(model, *, steps: int = 20, lr: float = 0.3, init: Estimator | None = None,
                   mixes_per_fold: int = 1, local_per_fold: int = 6, worse_weight: float = 30.0, seed: int = 0,
                   seeds=None, solver: str = "auto", verbose: bool = False, return_history: bool = False):
-    """Learn an :class:`Estimator` for ``model`` from its training pairs only (never from test shapes).
+    """Learn an :class:`Estimator` of the paper's region coefficients (``method="paper"``, or a default
+    model's ``region_method``) for ``model`` from its training pairs only (never from test shapes).
 
     The loss (:func:`task_loss`) is the mean, over the held-out tasks of :func:`held_out_tasks` (each
     training pair in turn left out, mixed with the others and cut into local pieces), of the
