@@ -180,11 +180,12 @@ class CharacterTransfer(eqx.Module):
                     map_settings=None if premap is None else premap.settings,
                     adjacency=None if premap is None else premap.adjacency,
                     map_confidence=None if premap is None else premap.confidence, method=method)
-        p.system  # computed once here, cached for the transfers
+        # what the transfers derive, computed once here on the model's own arrays (cached by identity)
+        model.region_method.system
         if method == "paper":
-            p.basis
+            model.region_method.basis
         else:
-            premap.map
+            model.displacement
         return model
 
     def amplify(self, shapes: Float[Array, "*K V 3"]) -> Float[Array, "*K V 3"]:
