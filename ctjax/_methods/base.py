@@ -8,7 +8,8 @@ vmap-able and differentiable, on JAX arrays only (no NumPy, no host checks: the 
 and ``ctjax.DisplacementMethod`` (the default); each has its own ``fit``.
 
 Options that choose behaviour are checked here, once: :func:`coefficient_option` reads the
-``coefficients=`` argument of a transfer into a :class:`CoefficientOption`.
+``coefficients=`` argument of a transfer into a :class:`CoefficientOption`, :func:`blend_option` the
+``blend=`` argument (a :data:`Blend`).
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ from jaxtyping import Array, Float
 
 from .._base.errors import InputError
 
-__all__ = ["AbstractEstimator", "AbstractTransferMethod", "CoefficientOption", "cached", "coefficient_option",
-           "is_jax"]
+__all__ = ["AbstractEstimator", "AbstractTransferMethod", "Blend", "CoefficientOption", "blend_option", "cached",
+           "coefficient_option", "is_jax", "is_traced", "widest_float"]
 
 
 class AbstractTransferMethod(eqx.Module):
@@ -91,6 +92,20 @@ def coefficient_option(coefficients, default: Literal["lsq", "none"] = "lsq") ->
     if isinstance(coefficients, AbstractEstimator):
         return CoefficientOption("estimator", coefficients)
     return CoefficientOption("array", coefficients)
+
+
+#: the blends of the mappings (``ctjax._stages.blend``): ``"slerp"`` (the paper), ``"log"``, ``"linear"``
+Blend = Literal["slerp", "log", "linear"]
+
+
+def blend_option(blend, default: Blend = "slerp") -> Blend:
+    """``blend=`` checked (``None``: ``default``), or a clear ``InputError``."""
+    from .._stages.blend import BLENDS
+
+    blend = default if blend is None else blend
+    if blend not in BLENDS:
+        raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+    return blend
 
 
 def is_jax(*trees) -> bool:

@@ -29,11 +29,10 @@ from .._solve.solve import resolve_solver
 from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
 from .._stages.amplitude import amplify, gain_field
-from .._stages.blend import BLENDS
 from .._stages.coefficients import normal_equations, region_coefficients, region_membership
 from .._stages.mapping import MappingBasis, check_mappings
 from .._stages.segment import segment
-from .base import AbstractTransferMethod, cached, widest_float
+from .base import AbstractTransferMethod, Blend, blend_option, cached, widest_float
 from .default import DisplacementMethod, cast_floats, checked_pairs
 
 __all__ = ["PaperMethod", "as_region_method"]
@@ -59,7 +58,7 @@ class PaperMethod(AbstractTransferMethod):
     membership: Float[Array, "R V"]
     topology: Topology
     bounds: tuple[float, float] = eqx.field(static=True, default=(0.0, 1.0))
-    blend: str = eqx.field(static=True, default="slerp")
+    blend: Blend = eqx.field(static=True, default="slerp")
     gain_shrink: float | None = eqx.field(static=True, default=None)
     premap: DisplacementMethod | None = None
 
@@ -135,9 +134,7 @@ class PaperMethod(AbstractTransferMethod):
         method, x, coef = _common_dtype(self, rough_inputs, coefficients)
         if coef is not None and coef.ndim == 2:
             coef = jnp.broadcast_to(coef, (x.shape[0],) + coef.shape)
-        blend = method.blend if blend is None else blend
-        if blend not in BLENDS:
-            raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+        blend = blend_option(blend, method.blend)
         membership = jax.lax.stop_gradient(method.membership)  # from the integer regions: not differentiable
         return ct_apply(method.system, method.basis, method.rest, method.amplify(method.rough_train), membership,
                         method.regions, method.amplify(x), coef, anchors, jnp.asarray(anchor_weight, x.dtype),
@@ -208,8 +205,7 @@ def fit_paper(rest, triangles, rough_train, fine_train, *, regions=None, levels=
     dtype = rest.dtype
     n_v = rest.shape[0]
     bounds = check.bounds(bounds)
-    if blend not in BLENDS:
-        raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+    blend = blend_option(blend)
     if segment_on not in ("fine", "rough"):
         raise InputError(f"segment_on must be 'fine' or 'rough', got {segment_on!r}")
     if gain_shrink is not None:

@@ -17,6 +17,7 @@ from .._base.precision import numpy_boundary
 from .._methods.base import (
     AbstractTransferMethod,
     CoefficientOption,
+    blend_option,
     coefficient_option,
     is_jax,
     is_traced,
@@ -29,7 +30,6 @@ from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._solve.system import PoissonSystem
 from .._solve.topology import Topology
-from .._stages.blend import BLENDS
 from .._stages.coefficients import check_coefficients
 from .._stages.mapping import MappingBasis, check_mappings
 
@@ -285,9 +285,7 @@ class CharacterTransfer(eqx.Module):
     def _apply(self, x, option: CoefficientOption, coef, fixed, weight, solver, blend):
         """The methods on a ``(K, V, 3)`` JAX batch: ``(outputs, CTInfo)``."""
         resolve_solver(solver)
-        blend = self.blend if blend is None else blend
-        if blend not in BLENDS:
-            raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+        blend = blend_option(blend, self.blend)
         paper = self.region_method
         if option.kind == "none":
             if self.method == "ctjax":  # the default method itself; the info of a solve with zero coefficients

@@ -39,11 +39,10 @@ from jax.sharding import PartitionSpec as P
 from .._base import validate as check
 from .._base.errors import InputError
 from .._base.precision import numpy_boundary
-from .._methods.base import AbstractTransferMethod, CoefficientOption, coefficient_option
+from .._methods.base import AbstractTransferMethod, CoefficientOption, blend_option, coefficient_option
 from .._methods.paper import PaperMethod, as_region_method
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
-from .._stages.blend import BLENDS
 from .._stages.coefficients import check_coefficients
 
 __all__ = ["batch_sharding", "gather", "global_batch", "resolve_shard_solver", "sweep", "transfer_sharded",
@@ -153,9 +152,7 @@ def _options(fixed, weight, dtype, mesh: Mesh):
 def _check_options(method, anchors, anchor_weight, blend):
     fixed = None if anchors is None else check.anchors(anchors, method.rest.shape[0])
     weight = check.positive(anchor_weight, "anchor_weight")
-    blend = method.blend if blend is None else blend
-    if blend not in BLENDS:
-        raise InputError(f"blend must be one of {BLENDS}, got {blend!r}")
+    blend = blend_option(blend, method.blend)
     return fixed, weight, blend
 
 
