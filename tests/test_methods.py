@@ -292,3 +292,21 @@ def test_x64_off_float32_jax_inputs_compute_in_float32_with_one_warning():
     proc = subprocess.run([sys.executable, "-c", FRESH], env=env, capture_output=True, text=True, timeout=900,
                           check=False)
     assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr[-3000:]
+
+
+def test_floors_below_the_model_use_the_method_interface_only():
+    """``_scale``, ``_research`` and ``_methods`` never reach into a model's or method's private
+    attributes (``model._x``): they are written against the method objects' public interface."""
+    import ast
+
+    pkg = Path(ctjax.__file__).parent
+    files = [*sorted((pkg / "_scale").glob("*.py")), *sorted((pkg / "_research").glob("*.py")),
+             *sorted((pkg / "_methods").glob("*.py"))]
+    holders = {"model", "method", "m", "sub", "sharded_model", "paper", "premap", "obj"}
+    found = []
+    for path in files:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")
+                    and isinstance(node.value, ast.Name) and node.value.id in holders):
+                found.append(f"{path.name}:{node.lineno} {node.value.id}.{node.attr}")
+    assert not found, found
