@@ -212,6 +212,7 @@ def test_numpy_inputs_with_traced_coefficients_take_the_jax_path(paper, case):
     np.testing.assert_allclose(float(g[0, 1]), float(fd), rtol=1e-5)
 
 
+@pytest.mark.slow  # two gradients through the whole pipeline, each compiled
 def test_traced_model_fields_take_the_jax_path(paper, displacement, case):
     """A gradient with respect to a model field (``fine_train``) with NumPy inputs, through the model
     and through the default method object, equals central differences."""
