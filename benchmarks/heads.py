@@ -115,7 +115,7 @@ def stages(model, inputs):
     from ctjax._solve.solve import anchor_weights, solve
     from ctjax._stages.coefficients import normal_equations, region_coefficients
 
-    system, basis, _, _ = model._derived()
+    system, basis = model.system, model.basis
     x = jax.numpy.asarray(inputs)
 
     def coef(x, membership, rest, rough_train):  # the model's arrays as arguments: not folded as constants

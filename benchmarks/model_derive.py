@@ -21,7 +21,6 @@ import jax.numpy as jnp
 import numpy as np
 
 import ctjax
-from ctjax._model.model import _derive
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT.parent / "shared" / "data" / "scenarios" / "ict_style_v1.npz"
@@ -51,8 +50,8 @@ def main() -> None:
     model = ctjax.CharacterTransfer.fit(d["rest"], d["triangles"], d["rough_train"], d["fine_train"], method="paper")
     x_np = np.asarray(d["rough_test"][: args.k], np.float64)
     x = jnp.asarray(x_np)
-    derive = jax.jit(lambda m: _derive(m.rest, m.rough_train, m.fine_train, m.topology, None, shrink=None,
-                                       settings=None))
+    # the method object of the traced model recomputes what derives from its sources
+    derive = jax.jit(lambda m: (m.transfer_method.system, m.transfer_method.basis))
     traced = eqx.filter_jit(lambda m, a: m.transfer(a))
     cached = jax.jit(lambda a: model.transfer(a))
     rows = [
