@@ -270,7 +270,7 @@ def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
     verts, tris, part, pose, _, _ = lip_scene
     topo = cached_topology(tris, len(verts))
     system = PoissonSystem.assemble(jnp.asarray(S * verts), topo, attachment=attachment(S * verts, topo))
-    weight = jnp.sin(jnp.arange(len(verts) * 3.0)).reshape(-1, 3) * (part == 1)[:, None]
+    weight = jnp.sin(jnp.arange(len(verts) * 3.0)).reshape(-1, 3) * (part == 1)[:, None].astype(np.float64)
 
     def loss(p):
         x, _ = dt_apply(system, jnp.asarray(verts), p[None], jnp.asarray(S * verts), None, jnp.asarray(1.0), "direct")
