@@ -7,6 +7,8 @@ Conventions: quaternions are ``wxyz``, shape ``(4,)``, unit, on the short arc (`
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -22,10 +24,18 @@ def polar(g: Float[Array, "3 3"], iterations: int = 12) -> tuple[Float[Array, "3
     definite, by Higham's scaled Newton iteration ``X ← (γX + (γX)^{-T}) / 2``, ``γ = |det X|^{-1/3}``.
 
     Unlike an SVD, the iteration has finite, exact derivatives at repeated singular values (the
-    identity is a fixed point). A fixed number of iterations keeps it jit/vmap/grad friendly;
-    12 reach machine precision for condition numbers far beyond any face mapping.
-    """
+    identity is a fixed point). A fixed number of iterations keeps it jit/vmap friendly; 12 reach
+    machine precision for condition numbers far beyond any face mapping.
 
+    The derivative is the polar decomposition's own, in closed form (not the iterations'): with
+    ``M = Rᵀ dG``, ``dR = R [ω]×`` and ``dS = M − [ω]× S``, where ``(tr(S) I − S) ω = axial(M − Mᵀ)``
+    (``S [ω]× + [ω]× S = [(tr(S) I − S) ω]×``; ``tr(S) I − S`` has the eigenvalues ``σ_i + σ_j > 0``).
+    The reverse pass then stores nothing of the iterations and runs one 3×3 solve.
+    """
+    return _polar(g, iterations)
+
+
+def _polar_iterations(g, iterations):
     def step(_, x):
         gamma = jnp.abs(det3(x)) ** (-1.0 / 3.0)
         y = gamma * x
@@ -34,6 +44,25 @@ def polar(g: Float[Array, "3 3"], iterations: int = 12) -> tuple[Float[Array, "3
     r = jax.lax.fori_loop(0, iterations, step, g)
     s = r.T @ g
     return r, 0.5 * (s + s.T)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _polar(g, iterations):
+    return _polar_iterations(g, iterations)
+
+
+@_polar.defjvp
+def _polar_jvp(iterations, primals, tangents):
+    (g,), (dg,) = primals, tangents
+    r, s = _polar_iterations(g, iterations)
+    m = r.T @ dg
+    k = m - m.T
+    omega = inv3(jnp.trace(s) * jnp.eye(3, dtype=s.dtype) - s) @ jnp.stack([k[2, 1], k[0, 2], k[1, 0]])
+    zero = jnp.zeros_like(omega[0])
+    cross = jnp.stack([jnp.stack([zero, -omega[2], omega[1]]), jnp.stack([omega[2], zero, -omega[0]]),
+                       jnp.stack([-omega[1], omega[0], zero])])
+    ds = m - cross @ s
+    return (r, s), (r @ cross, 0.5 * (ds + ds.T))
 
 
 # ---------------------------------------------------------------- quaternions

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -81,25 +82,66 @@ def _quat_mul_soa(a, b):
             aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
 
 
-def _rotation_soa(rot_c, wm, blend, rot_stacked=None) -> soa.Mat3:
-    """Rotation of the blended quaternion per triangle; ``rot_c[m][i]`` ``(T,)`` components of the
-    rotation logs (``rot_stacked``: the same as one ``(M, 3, T)`` array, when at hand), ``wm`` M
-    arrays ``(..., T)``.
+# cos t and sin(t)/t as polynomials in u = t² (their Taylor series, 16 terms: truncation below 1e-17
+# for u ≤ π², i.e. |t| ≤ π). XLA's CPU backend computes float64 cos and sin element by element through
+# library calls; these polynomials are a few vectorised multiply-adds and need no square root of u.
+_TRIG_TERMS = 16
+_COS = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(_TRIG_TERMS))
+_SINC = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(_TRIG_TERMS))
+_TRIG_MAX_U = math.pi**2
 
-    The slerp product runs as a loop over the examples, not unrolled: unrolled, XLA fused the whole
-    product chain into each of the rotation's 9 entries, computing it 9 times."""
+
+def _horner(u, coeffs):
+    out = coeffs[-1] * jnp.ones_like(u)
+    for ck in coeffs[-2::-1]:
+        out = out * u + ck
+    return out
+
+
+def _quat_pow_soa(w, r, r2):
+    """``q^w = quat_exp(w r)`` for the unit quaternion of half-angle axis vector ``r`` (components
+    ``(..., T)``, ``r2 = |r|²``): ``(cos t, sin(t)/t · w r)``, ``t = |w r|``, by the polynomials in
+    ``u = w² |r|²`` (valid for ``u ≤ π²``)."""
+    u = (w * w) * r2
+    k = w * _horner(u, _SINC)
+    return _horner(u, _COS), k * r[0], k * r[1], k * r[2]
+
+
+def _rotation_soa(rot_c, wm, blend, rot_stacked=None, rot_sq=None) -> soa.Mat3:
+    """Rotation of the blended quaternion per triangle; ``rot_c[m][i]`` ``(T,)`` components of the
+    rotation logs (``rot_stacked``: the same as one ``(M, 3, T)`` array, when at hand; ``rot_sq``:
+    their squared norms ``|r_m|²``, M arrays ``(T,)``), ``wm`` M arrays ``(..., T)``.
+
+    Slerp: when every ``|w_m r_m| ≤ π`` (always with weights in ``[-2, 2]``: a rotation log's
+    half angle is at most π/2), each ``q_m^{w_m}`` comes from the polynomials of :func:`_quat_pow_soa`
+    and the product is written out, with its partial products materialised (an
+    ``optimization_barrier``: XLA would otherwise fuse the chain into each of the rotation's 9
+    entries and compute it 9 times). Otherwise ``cos``/``sin`` themselves, and the product as a loop
+    over the examples (not unrolled, for the same reason)."""
     if blend == "log":
         q = _quat_exp_soa(*(_wsum(wm, [r[i] for r in rot_c]) for i in range(3)))
     else:
-        q = _quat_exp_soa(*(wm[0] * rot_c[0][i] for i in range(3)))
-        if len(wm) > 1:
-            rot = jnp.stack([jnp.stack(r) for r in rot_c[1:]]) if rot_stacked is None else rot_stacked[1:]
+        def exact():
+            q = _quat_exp_soa(*(wm[0] * rot_c[0][i] for i in range(3)))
+            if len(wm) > 1:
+                rot = jnp.stack([jnp.stack(r) for r in rot_c[1:]]) if rot_stacked is None else rot_stacked[1:]
 
-            def times(q, xs):  # q ← q · q_m^{w_m}
-                w, r = xs
-                return _quat_mul_soa(q, _quat_exp_soa(*(w * r[i] for i in range(3)))), None
+                def times(q, xs):  # q ← q · q_m^{w_m}
+                    w, r = xs
+                    return _quat_mul_soa(q, _quat_exp_soa(*(w * r[i] for i in range(3)))), None
 
-            q, _ = jax.lax.scan(times, q, (jnp.stack(wm[1:]), rot))
+                q, _ = jax.lax.scan(times, q, (jnp.stack(wm[1:]), rot))
+            return q
+
+        def polynomial():
+            q = jax.lax.optimization_barrier(_quat_pow_soa(wm[0], rot_c[0], r2[0]))
+            for m in range(1, len(wm)):  # q ← q · q_m^{w_m}
+                q = jax.lax.optimization_barrier(_quat_mul_soa(q, _quat_pow_soa(wm[m], rot_c[m], r2[m])))
+            return q
+
+        r2 = [r[0] * r[0] + r[1] * r[1] + r[2] * r[2] for r in rot_c] if rot_sq is None else rot_sq
+        u_max = jnp.max(jnp.stack([jnp.max((w * w) * s) for w, s in zip(wm, r2)]))
+        q = jax.lax.cond(jax.lax.stop_gradient(u_max) <= _TRIG_MAX_U, polynomial, exact)
     qw, qx, qy, qz = q
     inv = 1.0 / (qw * qw + qx * qx + qy * qy + qz * qz)
     return ((1 - 2 * (qy * qy + qz * qz) * inv, 2 * (qx * qy - qw * qz) * inv, 2 * (qx * qz + qw * qy) * inv),
@@ -117,26 +159,43 @@ def _sym_mul(a, b):
             axx * bxy + axy * byy + axz * byz, axx * bxz + axy * byz + axz * bzz, axy * bxz + ayy * byz + ayz * bzz)
 
 
+def _sym_inv(a):
+    """Inverse of symmetric matrices as 6-tuples, by the adjugate."""
+    xx, yy, zz, xy, xz, yz = a
+    cxx, cyy, czz = yy * zz - yz * yz, xx * zz - xz * xz, xx * yy - xy * xy
+    cxy, cxz, cyz = xz * yz - xy * zz, xy * yz - xz * yy, xy * xz - xx * yz
+    inv = 1.0 / (xx * cxx + xy * cxy + xz * cxz)
+    return cxx * inv, cyy * inv, czz * inv, cxy * inv, cxz * inv, cyz * inv
+
+
+# the [5/5] Padé approximant of exp: p(b) / p(−b), p(x) = Σ_k _PADE[k] x^k
+_PADE = (30240.0, 15120.0, 3360.0, 420.0, 30.0, 1.0)
+
+
 def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
     """``exp`` of symmetric matrices given as 6-tuples of ``(..., T)`` arrays, in structure-of-arrays
-    form: :func:`~ctjax._linalg.rotation.sym_exp`'s scaling and squaring, with each matrix scaled by
-    its own ``2^-s`` to ``‖b‖_F ≤ 1/4``, a degree-10 Taylor polynomial (truncation < 1e-14), and the
-    number of squarings shared by the batch: the loop runs only to the batch's largest ``s`` (a
-    ``cond`` on an unbatched count skips the rest; under a caller's ``vmap`` it becomes a select,
-    still correct)."""
+    form, by scaling and squaring: each matrix scaled by its own ``2^-s`` to ``‖b‖_F ≤ 1/4`` (as
+    :func:`~ctjax._linalg.rotation.sym_exp`), the [5/5] Padé approximant ``(V − U)⁻¹ (V + U)`` (``U``,
+    ``V`` the odd and even parts of its numerator; for a symmetric ``b`` its error is the scalar
+    approximant's on each eigenvalue, below 1e-16 for ``|λ| ≤ 1/4``): four products instead of a
+    Taylor polynomial's ten, and the number of squarings shared by the batch: the loop runs only to
+    the batch's largest ``s`` (a ``cond`` on an unbatched count skips the rest; under a caller's
+    ``vmap`` it becomes a select, still correct). Every intermediate is materialised
+    (``optimization_barrier``): XLA would otherwise fuse each one into its several consumers and
+    compute it again in each."""
     axx, ayy, azz, axy, axz, ayz = a
     nrm = jax.lax.stop_gradient(jnp.sqrt(axx**2 + ayy**2 + azz**2 + 2 * (axy**2 + axz**2 + ayz**2)))
     s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(nrm, 1e-300) / 0.25)), 0, max_squarings)
     scale = 2.0 ** (-s)
-    b = tuple(c * scale for c in a)
-    one, zero = jnp.ones_like(axx), jnp.zeros_like(axx)
-    e = (one, one, one, zero, zero, zero)
-
-    def horner(e, k):  # a loop, not unrolled: unrolled, XLA fused the whole chain into each of the 6
-        be = _sym_mul(b, e)  # outputs, computing it 6 times (measured: 3x the blend's time)
-        return tuple((1.0 if i < 3 else 0.0) + be[i] / k for i in range(6)), None
-
-    e, _ = jax.lax.scan(horner, e, jnp.arange(10, 0, -1).astype(axx.dtype))
+    bar = jax.lax.optimization_barrier
+    b = bar(tuple(c * scale for c in a))
+    b2 = bar(_sym_mul(b, b))
+    b4 = bar(_sym_mul(b2, b2))
+    eye = (1.0, 1.0, 1.0, 0.0, 0.0, 0.0)
+    u = bar(_sym_mul(b, tuple(_PADE[1] * e + _PADE[3] * y + _PADE[5] * z for e, y, z in zip(eye, b2, b4))))
+    v = tuple(_PADE[0] * e + _PADE[2] * y + _PADE[4] * z for e, y, z in zip(eye, b2, b4))
+    den = bar(_sym_inv(tuple(x - y for x, y in zip(v, u))))
+    e = bar(_sym_mul(den, tuple(x + y for x, y in zip(v, u))))
     n = jnp.max(s)
 
     def step(e, i):
@@ -163,6 +222,7 @@ class BasisComponents(NamedTuple):
     stretch: tuple
     g: tuple
     rot_stacked: Array | None = None  # (M, 3, T): ``rot`` as one array, for the slerp's loop
+    rot_sq: tuple | None = None  # ``|rot[m]|²`` (T,) each: the slerp's polynomials take them
 
 
 def basis_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "M T 3 3"],
@@ -170,7 +230,8 @@ def basis_components(rot_log: Float[Array, "M T 3"], stretch_log: Float[Array, "
     n_m = rot_log.shape[0]
     return BasisComponents(rot=tuple(tuple(rot_log[m, :, i] for i in range(3)) for m in range(n_m)),
                            stretch=tuple(tuple(stretch_log[m, :, i, j] for i, j in _SYM) for m in range(n_m)),
-                           g=tuple(soa.split(g[m]) for m in range(n_m)), rot_stacked=jnp.swapaxes(rot_log, 1, 2))
+                           g=tuple(soa.split(g[m]) for m in range(n_m)), rot_stacked=jnp.swapaxes(rot_log, 1, 2),
+                           rot_sq=tuple(jnp.sum(rot_log[m] * rot_log[m], axis=-1) for m in range(n_m)))
 
 
 def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Mat3:
@@ -184,6 +245,6 @@ def blend_components(basis: BasisComponents, wm, blend: str = "slerp") -> soa.Ma
         return tuple(tuple((1.0 if i == j else 0.0) + _wsum(wm, [basis.g[m][i][j] - (1.0 if i == j else 0.0)
                                                                   for m in range(n_m)])
                            for j in range(3)) for i in range(3))
-    r = _rotation_soa(basis.rot, wm, blend, basis.rot_stacked)
+    r = _rotation_soa(basis.rot, wm, blend, basis.rot_stacked, basis.rot_sq)
     a = tuple(_wsum(wm, [basis.stretch[m][k] for m in range(n_m)]) for k in range(6))
     return soa.matmul(r, _sym_exp_soa(a))
