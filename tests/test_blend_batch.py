@@ -43,6 +43,23 @@ def test_batched_blend_equals_per_triangle_kernel(blend):
     np.testing.assert_allclose(np.asarray(got[1, 2]), np.asarray(basis.g[1]), atol=1e-10)
 
 
+def test_batched_slerp_beyond_the_polynomials_range():
+    """Weights so large that some ``|w r|`` exceed π (hand-set coefficients; the polynomials of the
+    slerp hold to π) take the cos/sin path, and agree with the kernel there too; at weights up to 2
+    (every ``|w r| ≤ π``) the polynomials agree to rounding."""
+    rng = np.random.default_rng(4)
+    m, t = 3, 6
+    basis = decompose(random_mappings(rng, m, t))
+    big = float(np.max(np.linalg.norm(np.asarray(basis.rot_log), axis=-1)))
+    assert big > 0.5  # so that weights of 7 push |w r| past π
+    one = jax.vmap(lambda r, s, g, ww: blend_one(r, s, g, ww), in_axes=(1, 1, 1, 0))
+    for scale in (2.0, 7.0):
+        w = jnp.asarray(rng.uniform(-scale, scale, size=(1, t, m)))
+        got = jax.jit(blend_every, static_argnums=4)(basis.rot_log, basis.stretch_log, basis.g, w, "slerp")
+        want = jax.jit(jax.vmap(lambda ww: one(basis.rot_log, basis.stretch_log, basis.g, ww)))(w)
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-11)
+
+
 @pytest.mark.slow
 def test_batched_blend_gradient_matches_kernel():
     rng = np.random.default_rng(1)

@@ -98,13 +98,36 @@ def _horner(u, coeffs):
     return out
 
 
+_DSINC = tuple(k * c for k, c in enumerate(_SINC))[1:]  # d/du of the sin(t)/t series
+
+
 def _quat_pow_soa(w, r, r2):
     """``q^w = quat_exp(w r)`` for the unit quaternion of half-angle axis vector ``r`` (components
     ``(..., T)``, ``r2 = |r|²``): ``(cos t, sin(t)/t · w r)``, ``t = |w r|``, by the polynomials in
     ``u = w² |r|²`` (valid for ``u ≤ π²``)."""
+    return _quat_pow_poly(w, r[0], r[1], r[2], r2)
+
+
+@jax.custom_jvp
+def _quat_pow_poly(w, rx, ry, rz, r2):
     u = (w * w) * r2
     k = w * _horner(u, _SINC)
-    return _horner(u, _COS), k * r[0], k * r[1], k * r[2]
+    return _horner(u, _COS), k * rx, k * ry, k * rz
+
+
+@_quat_pow_poly.defjvp
+def _quat_pow_poly_jvp(primals, tangents):
+    """Written out: ``d cos(√u)/du = −sinc/2`` and the series of ``d sinc/du``, so that the reverse pass
+    keeps a few arrays instead of every Horner step."""
+    w, rx, ry, rz, r2 = primals
+    dw, drx, dry, drz, dr2 = tangents
+    u = (w * w) * r2
+    sinc = _horner(u, _SINC)
+    k = w * sinc
+    du = 2.0 * w * r2 * dw + (w * w) * dr2
+    dk = sinc * dw + w * _horner(u, _DSINC) * du
+    out = (_horner(u, _COS), k * rx, k * ry, k * rz)
+    return out, (-0.5 * sinc * du, dk * rx + k * drx, dk * ry + k * dry, dk * rz + k * drz)
 
 
 def _rotation_soa(rot_c, wm, blend, rot_stacked=None, rot_sq=None) -> soa.Mat3:
