@@ -137,7 +137,29 @@ def stages(model, inputs):
         jax.block_until_ready(fn(*args[name]))  # compiled
         _, wall, cpu = timed(lambda: jax.block_until_ready(fn(*args[name])))  # noqa: B023
         out[name] = {"warm_s": wall, "warm_cpu_s": cpu}
+    from ctjax._solve.parts import add_gauges
+
+    a = anchor_weights(x - model.rest, None, system.topology.orphans, 1.0)
+    a, b, _ = add_gauges(a, r + a[..., None] * x, x, system.topology)  # a floating part: one gauge anchor, as ctjax
+    a, b = np.asarray(a), np.asarray(b)
+    _, wall, cpu = timed(lambda: scipy_solves(system, a, b))
+    out["solve, SciPy splu (beside it)"] = {"warm_s": wall, "warm_cpu_s": cpu}
     return out
+
+
+def scipy_solves(system, anchor_w, rhs):
+    """The same anchored systems ``(L + diag(a_k)) x_k = rhs_k`` solved by plain SciPy: ``splu`` of each
+    input's matrix (default options), three columns each: the baseline timed beside the solve."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    nbr, off = np.asarray(system.topology.neighbours), np.asarray(system.offdiag)
+    n_v, d = off.shape
+    rows = np.repeat(np.arange(n_v), d)
+    keep = nbr.reshape(-1) != rows
+    lap = sp.csc_matrix((off.reshape(-1)[keep], (rows[keep], nbr.reshape(-1)[keep])), shape=(n_v, n_v))
+    diag = np.asarray(system.diag)
+    return np.stack([spla.splu((lap + sp.diags(diag + a)).tocsc()).solve(b) for a, b in zip(anchor_w, rhs)])
 
 
 def styled(h):

@@ -557,6 +557,9 @@ def markdown(results, meta) -> str:
                 f"{c['max_abs_diff_vs_direct_cm']:.1e} |"]
 
     L += _rows(results, cg_row)
+    if meta.get("backend") == "cpu":
+        L += ["", "CG ran on this machine's CPU, like everything here: no accelerator was in this run, so there is "
+                  "no GPU figure (`solver=\"auto\"` picks CG on a GPU)."]
     L += ["", "Gradient of `Σ (out − target)²` w.r.t. the coefficients and the fine training shapes "
           "(`jax.value_and_grad` of `ctjax.character_transfer`, jitted; mappings recomputed from the fine shapes):",
           "",
