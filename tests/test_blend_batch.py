@@ -106,14 +106,14 @@ def test_blended_rhs_equals_the_matrix_path(blend):
     rest, tris = jnp.asarray(face.rest), np.asarray(face.triangles)
     n_v, n_t, m, r = rest.shape[0], tris.shape[0], 3, 5
     system = PoissonSystem.assemble(rest, cached_topology(tris, n_v))
-    rough = rest + 0.05 * jnp.asarray(rng.normal(size=(m, n_v, 3)))
+    rough = rest[None] + 0.05 * jnp.asarray(rng.normal(size=(m, n_v, 3)))
     fine = rough + 0.05 * jnp.asarray(rng.normal(size=(m, n_v, 3)))
     from ctjax._stages.mapping import decompose, mappings
     basis = decompose(mappings(rough, fine, jnp.asarray(tris)))
     regions = jnp.asarray(rng.integers(0, r, n_t))
     coef = rng.uniform(0, 1, (4, r, m))
     coef[1] = 0.0
-    inputs = np.array(rest + 0.05 * jnp.asarray(rng.normal(size=(4, n_v, 3))))
+    inputs = np.array(rest[None] + 0.05 * jnp.asarray(rng.normal(size=(4, n_v, 3))))
     inputs[2, tris[0]] = inputs[2, tris[0, 0]]  # triangle 0 collapsed to a point in input 2
     inputs, coef = jnp.asarray(inputs), jnp.asarray(coef)
     got = blended_rhs(system, basis, regions, coef, inputs, blend)

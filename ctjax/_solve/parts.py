@@ -128,7 +128,8 @@ def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bo
     applied to the vertices once."""
     labels, n_c = topology.components, topology.n_components
     count = jnp.maximum(jax.ops.segment_sum(jnp.ones_like(labels, x.dtype), labels, n_c), 1.0)
-    t = jax.vmap(lambda d: jax.ops.segment_sum(d, labels, n_c))(x0 - x) / count[None, :, None]  # (K, C, 3) centroid shifts
+    # (K, C, 3) centroid shifts
+    t = jax.vmap(lambda d: jax.ops.segment_sum(d, labels, n_c))(x0 - x) / count[None, :, None]
     if attach is None:
         return x + jnp.where(free[:, :, None], t, 0.0)[:, labels]
     shift = jnp.where((free & (jnp.arange(n_c) == attach.root)[None])[:, :, None], t, 0.0)  # (K, C, 3)
