@@ -119,6 +119,11 @@ def _quat_pow_poly(w, rx, ry, rz, r2):
 def _quat_pow_poly_jvp(primals, tangents):
     """Written out: ``d cos(√u)/du = −sinc/2`` and the series of ``d sinc/du``, so that the reverse pass
     keeps a few arrays instead of every Horner step."""
+    with jax.numpy_rank_promotion("allow"):  # (T,) basis entries meet (..., T) weights (blend_components)
+        return _quat_pow_poly_tangents(primals, tangents)
+
+
+def _quat_pow_poly_tangents(primals, tangents):
     w, rx, ry, rz, r2 = primals
     dw, drx, dry, drz, dr2 = tangents
     u = (w * w) * r2
