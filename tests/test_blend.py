@@ -357,7 +357,7 @@ def naive_slerp_from_identity(q, t):
 
 def naive_eigh_fn(a, fn):
     lam, u = jnp.linalg.eigh(a)
-    return (u * fn(lam)) @ u.T
+    return (u * fn(lam)[None, :]) @ u.T
 
 
 def naive_blend(w, q, s):
