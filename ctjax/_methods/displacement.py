@@ -126,7 +126,11 @@ class GatedSettings(NamedTuple):
     maps are then smoothed over ``field_passes`` one-ring averages (of the 3×3 fields). ``fallback``:
     ``"low"``, or ``"dt"`` for the identity in place of the low map (DT wherever the gate is shut; with
     an infinite threshold, DT everywhere; with ``-inf``, the high map everywhere). ``dead_zone`` δ ≥ 0:
-    each field's change to the identity is then shrunk by δ (:func:`sparse_change`; 0: as it is)."""
+    each field's change to the identity is then shrunk by δ (:func:`sparse_change`; 0: as it is).
+    ``evidence``: the maps change only the part of the input's motion that the pairs' own motion at
+    each vertex explains (:func:`explained`), the rest is DT; ``own_sculpts``: an input the pairs
+    explain gets their residuals back (:func:`own_sculpts`), so a training pair's rough shape gives its
+    fine shape. :func:`learn_default_map` turns both on; ``False``: the plain gated map."""
 
     low: MapSettings
     high: MapSettings
@@ -135,13 +139,18 @@ class GatedSettings(NamedTuple):
     field_passes: int = 0
     fallback: str = "low"
     dead_zone: float = 0.0
+    evidence: bool = False
+    own_sculpts: bool = False
 
 
 class GatedMap(NamedTuple):
     """The arrays of a :class:`GatedSettings` map: ``low``, ``high`` ``(V, 3, 3)``, ``rr`` ``(V, 3, 3)``,
     the smoothed ``Σ_m r_m r_mᵀ`` of the training pairs that measures coverage, and ``confidence``
     ``(V,)`` in ``[0, 1]`` (:func:`learn_confidence`; ``None``: 1 everywhere), how much of the map's
-    change to DT each vertex keeps."""
+    change to DT each vertex keeps. With the evidence rule, ``pairs`` ``(M, V, 3)``: the training pairs'
+    rough displacements (:func:`explained`); with the own sculpts, ``residual``: the pairs' rough
+    displacements and their residuals ``(M, V, 3)`` each (a pair's fine displacement less the map's
+    output for its rough one), and the one-ring ``adjacency`` (:func:`own_sculpts`)."""
 
     low: Array
     high: Array
@@ -149,6 +158,9 @@ class GatedMap(NamedTuple):
     threshold: Array
     width: Array
     confidence: Array | None = None
+    pairs: Array | None = None
+    residual: tuple | None = None
+    adjacency: tuple | None = None
 
 
 def _sparse_change_one(a: Float[Array, "3 3"], dead_zone) -> Float[Array, "3 3"]:
@@ -190,16 +202,138 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     ``rest + A_low r + c (A_high − A_low) r``, the gate ``c = clip((coverage − threshold) / width, 0, 1)``
     per vertex and input (:func:`coverage`): where the pairs say nothing about the input's motion,
     the safe map (which is the gain there, and the identity, DT, where no pair moves). With a
-    ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``."""
+    ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``.
+
+    With the evidence rule (``pairs``), the maps act on ``p``, the part of ``r`` that the pairs' own
+    motion at the vertex gives evidence for (:func:`evidenced`), and the rest ``r − p`` is DT:
+    ``x + w_v (gated(p) − p)``. With ``residual``, :func:`own_sculpts` is added."""
     if not isinstance(a, GatedMap):
         return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
     r = shapes - rest
-    low = jnp.einsum("vij,...vj->...vi", a.low, r)
-    high = jnp.einsum("vij,...vj->...vi", a.high, r)
-    mapped = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width)
-    if a.confidence is None:
-        return rest + mapped
-    return rest + r + a.confidence[:, None] * (mapped - r)
+    p = r if a.pairs is None else evidenced(r, a.pairs)
+    low = jnp.einsum("vij,...vj->...vi", a.low, p)
+    high = jnp.einsum("vij,...vj->...vi", a.high, p)
+    change = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width) - p
+    if a.confidence is not None:
+        change = a.confidence[:, None] * change
+    out = shapes + change
+    if a.residual is not None:
+        out = out + own_sculpts(r, *a.residual, a.adjacency)
+    return out
+
+
+#: the evidence rule (:func:`explained`): a pair's weight at a vertex lies in ``[0, EXPLAIN_MAX]``, found by
+#: ``EXPLAIN_SWEEPS`` sweeps of coordinate descent; :func:`evidenced`: the share of the pairs' motion
+#: at a vertex (relative to the input's) from which an unexplained motion there is DT
+EXPLAIN_MAX = 3.0
+EXPLAIN_SWEEPS = 40
+EVIDENCE_SCALE = 0.5
+
+
+def _explained_one(r: Float[Array, " 3"], pairs: Float[Array, "M 3"]) -> Float[Array, " 3"]:
+    """:func:`explained` at one vertex: ``Pᵀβ`` for ``β ≈ argmin ‖r − Pᵀβ‖²`` over ``0 ≤ β ≤ EXPLAIN_MAX``,
+    by ``EXPLAIN_SWEEPS`` sweeps of projected coordinate descent from β = 0 (exact in one sweep for
+    pairs moving the vertex in orthogonal directions; a pair that does not move it keeps β = 0)."""
+    gram = pairs @ pairs.T
+    d = jnp.diagonal(gram)
+    ok = d > 0
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, d, 1.0), 0.0)
+    b = pairs @ r
+
+    def sweep(_, beta):
+        def update(i, beta):
+            return beta.at[i].set(jnp.clip(beta[i] - (gram[i] @ beta - b[i]) * inv[i], 0.0, EXPLAIN_MAX))
+
+        return jax.lax.fori_loop(0, b.shape[0], update, beta)
+
+    return pairs.T @ jax.lax.fori_loop(0, EXPLAIN_SWEEPS, sweep, jnp.zeros_like(b))
+
+
+def explained(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
+    """Per vertex, the part of each input displacement ``r`` that the training pairs' own rough
+    displacements ``pairs`` at that vertex explain as a blendshape mix: the nearest ``Σ_m β_m r_m(v)``
+    with every weight in ``[0, EXPLAIN_MAX]`` (a mix of the pairs' motions). A motion across the
+    pairs' own at the vertex, or opposite to it, is left out; a motion the pairs show is kept whole.
+    Pure; vmapped over vertices, mapped over inputs."""
+    p = jnp.moveaxis(pairs, 0, 1)  # (V, M, 3)
+    per_vertex = jax.vmap(_explained_one)
+    flat = r.reshape(-1, *r.shape[-2:])
+    return jax.lax.map(lambda x: per_vertex(x, p), flat).reshape(r.shape)
+
+
+def evidenced(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
+    """The motion the maps act on under the evidence rule (:func:`apply_map`): per vertex, the part
+    ``p`` the pairs explain there (:func:`explained`) and of the rest ``q = r − p`` the share
+    ``u = clip(1 − a / (EVIDENCE_SCALE ‖r‖), 0, 1)``, ``a`` the largest pair motion at the vertex:
+    ``p + u q``. Where the pairs move a vertex as far as the input (or half as far), a motion they do
+    not show there is DT (the map has seen that vertex move, in other directions only); where they
+    hardly move it, the map (its value there comes from the neighbours' motion, which the held-out
+    pairs' folds test) changes the whole motion. Pure."""
+    p = explained(r, pairs)
+    a = jnp.max(jnp.sqrt(jnp.sum(pairs * pairs, -1)), 0)  # (V,)
+    n2 = jnp.sum(r * r, -1)
+    ok = n2 > 0
+    norm = jnp.sqrt(jnp.where(ok, n2, 1.0))
+    u = jnp.where(ok, jnp.clip(1.0 - a / (EVIDENCE_SCALE * norm), 0.0, 1.0), 0.0)
+    return p + u[..., None] * (r - p)
+
+
+#: :func:`own_sculpts`: the ridge of the pairs' weights (relative), the exponent of the explanation
+#: and the one-ring passes that smooth the local fit
+OWN_RIDGE = 1e-10
+OWN_POWER = 4.0
+OWN_PASSES = 2
+
+
+def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residual: Float[Array, "M V 3"],
+                adjacency) -> Float[Array, "*K V 3"]:
+    """The training pairs' residuals ``ρ_m = f_m − D(r_m)`` (what the map ``D`` misses of each fine
+    sculpt) added back where an input is the pairs' own motion: with ``α`` the least-squares weights
+    of the input displacement ``r`` on the pairs' rough displacements (over the whole mesh), ``Q`` the
+    fraction of ``‖r‖²`` they explain and ``τ_v`` the fraction they explain around vertex ``v``
+    (``OWN_PASSES`` one-ring averages of the squared misfit and of ``‖r‖²``; 1 where neither moves),
+    ``(Q τ_v)^OWN_POWER Σ_m α_m ρ_m(v)``. An input equal to a training pair's rough shape (or a mix of
+    them) has ``Q = τ = 1`` and gets its fine shape back; an input the pairs do not explain gets
+    nothing. Pure."""
+    k_shape = r.shape[:-2]
+    x = r.reshape(-1, *r.shape[-2:])
+    gram = jnp.einsum("mvc,nvc->mn", pairs, pairs)
+    n_m = gram.shape[0]
+    eye = jnp.eye(n_m, dtype=r.dtype)
+    ridge = OWN_RIDGE * jnp.trace(gram) / n_m
+    alpha = jnp.linalg.solve(gram + jnp.where(ridge > 0, ridge, 1.0) * eye, jnp.einsum("mvc,kvc->mk", pairs, x)).T
+    misfit = x - jnp.einsum("km,mvc->kvc", alpha, pairs)
+    e2, n2 = jnp.sum(misfit * misfit, -1), jnp.sum(x * x, -1)  # (K, V)
+    total = jnp.sum(n2, -1)
+    ok = total > 0
+    q = jnp.clip(1.0 - jnp.sum(e2, -1) / jnp.where(ok, total, 1.0), 0.0, 1.0) * ok
+    sm = _smooth(jnp.concatenate([e2, n2]).T, tuple(jnp.asarray(a) for a in adjacency), OWN_PASSES).T
+    e2s, n2s = sm[: x.shape[0]], sm[x.shape[0]:]
+    has = n2s > 0
+    tau = jnp.where(has, jnp.clip(1.0 - e2s / jnp.where(has, n2s, 1.0), 0.0, 1.0), jnp.where(e2s > 0, 0.0, 1.0))
+    weight = (q[:, None] * tau) ** OWN_POWER
+    out = weight[..., None] * jnp.einsum("km,mvc->kvc", alpha, residual)
+    return out.reshape(*k_shape, *r.shape[-2:])
+
+
+def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[Array, " *K"]:
+    """Per input, how far it leaves what the training pairs cover: the fraction of its motion
+    ``Σ_v ‖r_v − p_v‖² / Σ_v ‖r_v‖²`` in ``[0, 1]`` that the pairs' own motion does not explain
+    (:func:`explained`; 0 for an input that does not move). With a :class:`GatedMap` without pairs,
+    or a plain map: the share of the motion outside the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²``
+    (:func:`coverage`). The shapes an artist should look at first are those of highest risk."""
+    r = shapes - rest
+    n2 = jnp.sum(r * r, -1)
+    if isinstance(a, GatedMap) and a.pairs is not None:
+        q = r - explained(r, a.pairs)
+        miss = jnp.sum(q * q, -1)
+    elif isinstance(a, GatedMap):
+        miss = (1.0 - coverage(rest, shapes, a.rr)) * n2
+    else:
+        miss = jnp.zeros_like(n2)
+    total = jnp.sum(n2, -1)
+    ok = total > 0
+    return jnp.where(ok, jnp.sum(miss, -1) / jnp.where(ok, total, 1.0), 0.0)
 
 
 def _gated(low: Float[Array, "*K V 3"], high: Float[Array, "*K V 3"], cov: Float[Array, "*K V"], threshold,
@@ -217,13 +351,22 @@ def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fi
                      adjacency, settings, confidence: Float[Array, " V"] | None = None):
     """The character's displacement map ``(V, 3, 3)`` from M training pairs (``adjacency``:
     :func:`vertex_adjacency`); a :class:`GatedMap` for :class:`GatedSettings` (with ``confidence``
-    ``(V,)``, :func:`learn_confidence`, if given). Pairs whose fine shape equals the rough one give
-    the identity."""
+    ``(V,)``, :func:`learn_confidence`, if given; with the pairs' rough displacements for the evidence
+    rule and their residuals for the own sculpts, as the settings say). Pairs whose fine shape equals
+    the rough one give the identity."""
     if isinstance(settings, GatedSettings):
         if settings.fallback not in ("low", "dt"):
             raise InputError(f"GatedSettings.fallback: expected 'low' or 'dt', got {settings.fallback!r}")
-        gm = _gated_map(rest, rough, fine, tuple(jnp.asarray(a) for a in adjacency), settings)
-        return gm if confidence is None else gm._replace(confidence=jnp.asarray(confidence, rest.dtype))
+        adjacency = tuple(jnp.asarray(a) for a in adjacency)
+        gm = _gated_map(rest, rough, fine, adjacency, settings)
+        if confidence is not None:
+            gm = gm._replace(confidence=jnp.asarray(confidence, rest.dtype))
+        if settings.evidence:
+            gm = gm._replace(pairs=rough - rest)
+        if settings.own_sculpts:  # each pair's residual under the map as it is (apply_map of its rough shape)
+            gm = gm._replace(adjacency=adjacency)
+            gm = gm._replace(residual=(rough - rest, fine - apply_map(rest, rough, gm)))
+        return gm
     stats = map_statistics(rest, rough, fine, adjacency, int(settings.smoothing))
     return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
 
@@ -328,10 +471,20 @@ WORSE_TOLERANCE = 0.05
 SLIGHT_WEIGHT = 10.0
 #: :func:`learn_gated_map` keeps DT unless a map's score is below ``1 − MIN_GAIN`` (DT scores 1)
 MIN_GAIN = 0.02
+#: :func:`worse_floor`: an input counts as worse than DT only by more than this fraction of the rig's
+#: bounding-box diagonal too (1e-3 cm on the ICT face, whose diagonal is 25.47 cm)
+WORSE_FLOOR = 1e-3 / 25.47
 
 
-def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"],
-                  slight_weight: float = SLIGHT_WEIGHT) -> Float[Array, ""]:
+def worse_floor(rest) -> float:
+    """The error above DT's below which no input counts as worse, for a rig of ``rest``'s size:
+    ``WORSE_FLOOR`` times the diagonal of its bounding box (1e-3 cm on the ICT face)."""
+    rest = np.asarray(rest)
+    return float(WORSE_FLOOR * np.linalg.norm(rest.max(0) - rest.min(0))) if rest.size else 0.0
+
+
+def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"], slight_weight: float = SLIGHT_WEIGHT,
+                  floor=0.0) -> Float[Array, ""]:
     """``mean(r) + slight_weight · mean(max(r − 1, 0))`` over the ratios ``r = e / d`` to DT, and ``inf``
     if any ``r > 1 + WORSE_TOLERANCE``: the score of :func:`learn_gated_map`'s choice. The promise
     that no input is more than 5 % worse than DT is a constraint on the held-out inputs, not a
@@ -342,7 +495,8 @@ def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"],
     worse). Where the pairs share no style (each adds its own unrelated field), the maps that the
     folds score best still make some held-out input 5 % worse, and the constraint leaves DT."""
     r = err / dt
-    return jnp.where(jnp.any(r > 1.0 + WORSE_TOLERANCE), jnp.inf,
+    worse = (r > 1.0 + WORSE_TOLERANCE) & (err - dt > floor)
+    return jnp.where(jnp.any(worse), jnp.inf,
                      jnp.mean(r) + slight_weight * jnp.mean(jax.nn.relu(r - 1.0)))
 
 
@@ -400,16 +554,18 @@ def _arrays(rest, rough_train, fine_train, triangles):
 
 @jax.jit
 def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones) -> Float[Array, "D N K"]:
-    """RMSE ``(D, N, K)`` of the inputs ``x`` under the gated map ``gm`` (no confidence) with each of D
-    dead zones (:func:`sparse_change` of both fields) and N thresholds: with ``e = low − y`` and
-    ``h = high − low`` per vertex, the squared error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``,
-    so each threshold costs a few operations per vertex (the coverage computed once)."""
+    """RMSE ``(D, N, K)`` of the inputs ``x`` under the gated map ``gm`` (no confidence, no own sculpts;
+    the evidence rule if ``gm.pairs``) with each of D dead zones (:func:`sparse_change` of both fields)
+    and N thresholds: with ``e = x + low(p) − p − y`` and ``h = high(p) − low(p)`` per vertex (``p``:
+    :func:`explained`, or ``r``), the squared error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``, so
+    each threshold costs a few operations per vertex (the coverage computed once)."""
     r = x - rest
+    p = r if gm.pairs is None else evidenced(r, gm.pairs)
     cov = coverage(rest, x, gm.rr)
 
     def one(dead_zone):
-        low, high = (jnp.einsum("vij,kvj->kvi", sparse_change(a, dead_zone), r) for a in (gm.low, gm.high))
-        e, h = rest + low - y, high - low
+        low, high = (jnp.einsum("vij,kvj->kvi", sparse_change(a, dead_zone), p) for a in (gm.low, gm.high))
+        e, h = x + low - p - y, high - low
         ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
 
         def at(t):
@@ -433,7 +589,7 @@ DEAD_ZONES = (0.0, 0.01, 0.02, 0.05)
 def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
                     dead_zones=DEAD_ZONES, seeds=tuple(range(5)), local_per_fold: int = 6,
                     worse_weight: float = WORSE_WEIGHT, gate_loss: str = "tolerant", safe_map: bool = False,
-                    return_scores: bool = False):
+                    evidence: bool = False, return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
 
     The held-out folds of :func:`learn_map` hold two kinds of input: the held-out pair alone (scaled,
@@ -460,12 +616,12 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, scores = _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones,
-                                     worse_weight, gate_loss, safe_map)
+                                     worse_weight, gate_loss, safe_map, evidence)
     return (settings, scores) if return_scores else settings
 
 
 def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones, worse_weight, gate_loss,
-                  safe_map):
+                  safe_map, evidence=False):
     """:func:`learn_gated_map` on its folds: ``(settings, scores)``."""
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
     dt = jnp.concatenate([f[3] for f in folds])
@@ -480,21 +636,27 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
         if (low, high) not in proposals:
             proposals.append((low, high))
 
+    floor = worse_floor(rest)
+
     def score(e):
+        if gate_loss == "tolerant":
+            return float(tolerant_loss(e[own], dt[own], floor=floor))
         return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
 
     scores = []
     for low, high in proposals:
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones,
-                               score)
+                               score, evidence)
     # DT (the gate shut, DT's fallback) unless a map wins by MIN_GAIN; ties (to 12 digits: the same
     # outputs, e.g. either fallback with the gate open) go to the first
     fair = [s for s in scores if s[0] <= 1.0 - MIN_GAIN or (s[1] == np.inf and s[3] == "dt")]
     _, threshold, passes, fallback, dead_zone, low, high = min(fair, key=lambda s: round(s[0], 12))
-    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone)), scores
+    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone), evidence=evidence,
+                         own_sculpts=evidence), scores
 
 
-def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score):
+def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score,
+                 evidence=False):
     """``[(score, threshold, field passes, fallback, dead zone, low, high)]`` of the gated maps of
     ``low`` and ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs
     (each fold's two maps computed once, then smoothed, cut and gated every way)."""
@@ -509,6 +671,8 @@ def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, fie
             for fallback in ("low", "dt"):
                 gm = _finish_gated(*raw, adjacency, passes=int(passes), fallback=fallback, threshold=ts[0],
                                    width=jnp.asarray(0.2, rest.dtype), dead_zone=zero)
+                if evidence:
+                    gm = gm._replace(pairs=rough[keep] - rest)
                 err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts, dzs))
     return [(score(e), t, passes, fallback, dz, low, high) for (passes, fallback), errs in err.items()
             for per_dz, dz in zip(jnp.concatenate(errs, axis=-1), dead_zones) for e, t in zip(per_dz, thresholds)]
@@ -543,7 +707,7 @@ def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSe
 
 def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(range(5)),
                       local_per_fold: int = 6, safe_map: bool = False, dead_zones=DEAD_ZONES,
-                      gate_loss: str = "tolerant") -> tuple[GatedSettings, np.ndarray]:
+                      gate_loss: str = "tolerant", evidence: bool = True) -> tuple[GatedSettings, np.ndarray]:
     """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map``, ``dead_zones`` and
     ``gate_loss`` as there) and then :func:`learn_confidence` of its settings, on the same held-out
     folds (built once). Returns ``(settings, confidence (V,))``."""
@@ -551,7 +715,7 @@ def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(r
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, tuple(dead_zones),
-                                 WORSE_WEIGHT, gate_loss, safe_map)
+                                 WORSE_WEIGHT, gate_loss, safe_map, evidence)
     return settings, _confidence(rest, rough, fine, adjacency, folds, settings, CONFIDENCE_SMOOTHING,
                                  CONFIDENCE_PRIOR)
 

@@ -1,0 +1,184 @@
+"""The default method's evidence rule and own sculpts (``ctjax._methods.displacement``): per vertex the
+maps change only the part of an input's motion that the training pairs' own motion there explains
+(the rest is DT), an input equal to a training pair gets that pair's fine sculpt back, the risk
+score, and the tolerant loss's floor. Small generated meshes."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import grid_mesh, smooth_field
+from scipy.optimize import lsq_linear
+
+from ctjax._methods import displacement as S
+
+
+def _numpy_explained(r, pairs, sweeps=S.EXPLAIN_SWEEPS):
+    """Per vertex, projected coordinate descent on ``min ‖r − Pᵀβ‖², 0 ≤ β ≤ EXPLAIN_MAX`` from β = 0."""
+    out = np.zeros_like(r)
+    for v in range(r.shape[0]):
+        p = pairs[:, v, :]
+        beta = np.zeros(len(p))
+        for _ in range(sweeps):
+            for i in range(len(p)):
+                if p[i] @ p[i] > 0:
+                    beta[i] = np.clip(beta[i] + p[i] @ (r[v] - p.T @ beta) / (p[i] @ p[i]), 0.0, S.EXPLAIN_MAX)
+        out[v] = p.T @ beta
+    return out
+
+
+def test_explained_is_the_box_bounded_mix_of_the_pairs_motion_at_each_vertex():
+    rng = np.random.default_rng(0)
+    pairs = rng.normal(size=(3, 40, 3))
+    pairs[:, 5] = 0.0  # a vertex no pair moves
+    pairs[1:, 6] = 0.0  # a vertex one pair moves
+    r = rng.normal(size=(2, 40, 3))
+    got = np.asarray(S.explained(jnp.asarray(r), jnp.asarray(pairs)))
+    for k in range(2):
+        np.testing.assert_allclose(got[k], _numpy_explained(r[k], pairs), rtol=0, atol=1e-12)
+        # the box-bounded least squares itself (SciPy's BVLS) where the pairs' motions are far from
+        # parallel (Gram condition < 10; near-parallel pairs slow coordinate descent down)
+        well = [v for v in range(40) if np.any(pairs[:, v]) and np.linalg.cond(pairs[:, v] @ pairs[:, v].T) < 10]
+        assert len(well) >= 4
+        want = np.stack([pairs[:, v].T @ lsq_linear(pairs[:, v].T, r[k, v], bounds=(0.0, S.EXPLAIN_MAX),
+                                                    method="bvls").x for v in well])
+        np.testing.assert_allclose(got[k][well], want, rtol=0, atol=1e-9)
+    assert np.all(got[:, 5] == 0.0)
+    # along the one pair: kept up to EXPLAIN_MAX times its size; opposite to it: nothing
+    one = pairs[0, 6]
+    x = np.stack([0.7 * one, -0.7 * one, 4.0 * one])[:, None, :]
+    got = np.asarray(S.explained(jnp.asarray(x), jnp.asarray(pairs[:, 6:7])))
+    np.testing.assert_allclose(got[0, 0], 0.7 * one, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[1, 0], 0.0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got[2, 0], S.EXPLAIN_MAX * one, rtol=0, atol=1e-12)
+    # two pairs at right angles: a mix of them with weights in the box is kept whole, in one sweep
+    two = np.array([[[0.1, 0.0, 0.0]], [[0.0, 0.0, 0.05]]])
+    mix = np.array([[[0.02, 0.0, 0.1]]])
+    np.testing.assert_allclose(np.asarray(S.explained(jnp.asarray(mix), jnp.asarray(two))), mix, rtol=0, atol=1e-15)
+
+
+def test_evidenced_motion_is_dt_across_where_the_pairs_move_and_whole_where_they_do_not():
+    pairs = np.array([[[0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]])  # vertex 0 moved, 1 not, 2 a little
+    r = np.array([[[0.03, 0.04, 0.0], [0.0, 0.05, 0.0], [0.0, 0.05, 0.0]]])
+    got = np.asarray(S.evidenced(jnp.asarray(r), jnp.asarray(pairs)))
+    np.testing.assert_allclose(got[0, 0], [0.03, 0.0, 0.0], rtol=0, atol=1e-15)  # its sideways part: DT
+    np.testing.assert_allclose(got[0, 1], r[0, 1], rtol=0, atol=1e-15)  # no pair moves it: the map's, whole
+    u = 1.0 - 0.01 / (S.EVIDENCE_SCALE * 0.05)  # moved a fifth as far as the input: a share of the rest
+    np.testing.assert_allclose(got[0, 2], u * r[0, 2], rtol=0, atol=1e-15)
+    assert np.all(np.asarray(S.evidenced(jnp.zeros((1, 3, 3)), jnp.asarray(pairs))) == 0.0)
+
+
+class Left:
+    """A patch whose two training pairs move only its left half, along x (strengths 1 and 0.6), in a
+    style that amplifies the motion 1.5x and lifts it along z."""
+
+    def __init__(self):
+        self.rest, self.tris = grid_mesh(7)
+        self.left = (self.rest[:, 0] < -0.05)[:, None]
+        strength = np.array([1.0, 0.6])[:, None, None]
+        self.rough = self.rest + self.left * np.array([[0.1, 0.0, 0.0]]) * strength
+        self.fine = self.rest + 1.5 * (self.rough - self.rest) + self.left * np.array([[0.0, 0.0, 0.02]]) * strength
+        self.adj = S.vertex_adjacency(self.tris, len(self.rest))
+
+    def gated(self, settings, confidence=None):
+        return S.displacement_map(*(jnp.asarray(a) for a in (self.rest, self.rough, self.fine)), self.adj, settings,
+                                  confidence)
+
+    def apply(self, gm, x):
+        return np.asarray(S.apply_map(jnp.asarray(self.rest), jnp.asarray(x), gm))
+
+
+SETTINGS = S.GatedSettings(S.MapSettings(0, 1.0, None), S.MapSettings(0, 0.1, 0.03), threshold=-np.inf)
+
+
+def test_evidence_rule_gives_dt_where_no_pair_moves_a_vertex_that_way_and_the_map_where_they_do():
+    case = Left()
+    plain = case.gated(SETTINGS)
+    ruled = case.gated(SETTINGS._replace(evidence=True))
+    across = case.rest + case.left * np.array([0.0, 0.04, 0.0])  # sideways at the left: no pair moves it so
+    opposite = case.rest - case.left * np.array([0.05, 0.0, 0.0])  # the pairs' motion reversed
+    along = case.rest + case.left * np.array([0.07, 0.0, 0.0])  # along the pairs' motion
+    assert np.abs(case.apply(plain, across) - across).max() > 1e-3  # the plain map changes what no pair shows
+    np.testing.assert_allclose(case.apply(ruled, across), across, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(case.apply(ruled, opposite), opposite, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(case.apply(ruled, along), case.apply(plain, along), rtol=0, atol=1e-12)
+    assert np.abs(case.apply(ruled, along) - along).max() > 1e-2  # ... and there it is the map, not DT
+    right = case.rest + (case.rest[:, 0] > 0.05)[:, None] * np.array([0.05, 0.03, 0.0])  # where no pair moves
+    np.testing.assert_allclose(case.apply(ruled, right), case.apply(plain, right), rtol=0, atol=1e-15)
+    # a motion partly along the pairs': the map changes that part only, DT the rest
+    both = case.rest + case.left * np.array([0.07, 0.04, 0.0])
+    np.testing.assert_allclose(case.apply(ruled, both), case.apply(plain, along) + (across - case.rest), rtol=0,
+                               atol=1e-12)
+
+
+def test_own_sculpts_return_each_training_pair_and_nothing_the_pairs_do_not_explain():
+    rng = np.random.default_rng(1)
+    rest, tris = grid_mesh(8)
+    rough = rest + np.stack([smooth_field(rest, rng, 0.1) for _ in range(3)])
+    fine = rest + 1.3 * (rough - rest) + np.stack([smooth_field(rest, rng, 0.02) for _ in range(3)])  # + correctives
+    adj = S.vertex_adjacency(tris, len(rest))
+    confidence = rng.uniform(0.3, 1.0, len(rest))
+    settings = SETTINGS._replace(evidence=True, own_sculpts=True, dead_zone=0.01)
+    gm = S.displacement_map(*(jnp.asarray(a) for a in (rest, rough, fine)), adj, settings, confidence)
+    out = np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(rough), gm))
+    np.testing.assert_allclose(out, fine, rtol=0, atol=1e-9)  # measured ~1e-15; the map alone misses
+    without = np.asarray(S.apply_map(jnp.asarray(rest), jnp.asarray(rough), gm._replace(residual=None)))
+    assert np.abs(without - fine).max() > 1e-2
+    # an input the pairs do not explain at all gets no residual
+    new = rest + smooth_field(rest, rng, 0.1)
+    r = new - rest
+    mat = (rough - rest).reshape(3, -1).T
+    orth = r.reshape(-1) - mat @ np.linalg.lstsq(mat, r.reshape(-1), rcond=None)[0]
+    x = rest + orth.reshape(r.shape)
+    np.testing.assert_allclose(np.asarray(S.own_sculpts(jnp.asarray(x - rest), *gm.residual, gm.adjacency)), 0.0,
+                               atol=1e-12)
+
+
+def test_evidence_and_own_sculpts_are_differentiable_and_match_finite_differences():
+    rng = np.random.default_rng(2)
+    rest, tris = grid_mesh(5)
+    rough = rest + np.stack([smooth_field(rest, rng, 0.1) for _ in range(2)])
+    fine = rest + 1.2 * (rough - rest) + np.stack([smooth_field(rest, rng, 0.02) for _ in range(2)])
+    adj = S.vertex_adjacency(tris, len(rest))
+    settings = SETTINGS._replace(evidence=True, own_sculpts=True)
+    x0 = rest + 0.5 * (rough[0] - rest) + smooth_field(rest, rng, 0.03)
+    w = jnp.asarray(rng.normal(size=x0.shape))
+
+    @jax.jit
+    def f(x, fine_train):
+        gm = S.displacement_map(jnp.asarray(rest), jnp.asarray(rough), fine_train, adj, settings)
+        return jnp.sum(w * S.apply_map(jnp.asarray(rest), x, gm))
+
+    gx, gf = jax.grad(f, argnums=(0, 1))(jnp.asarray(x0), jnp.asarray(fine))
+    assert np.all(np.isfinite(np.asarray(gx))) and np.all(np.isfinite(np.asarray(gf)))
+    for which, g, base in ((0, gx, x0), (1, gf, fine)):
+        for idx in [(7, 0), (12, 2)] if which == 0 else [(0, 7, 1), (1, 12, 0)]:
+            e = np.zeros_like(base)
+            e[idx] = 1e-6
+            args = [jnp.asarray(x0), jnp.asarray(fine)]
+            hi, lo = list(args), list(args)
+            hi[which], lo[which] = jnp.asarray(base + e), jnp.asarray(base - e)
+            fd = (float(f(*hi)) - float(f(*lo))) / 2e-6
+            assert float(np.asarray(g)[idx]) == pytest.approx(fd, rel=1e-5, abs=1e-8)
+
+
+def test_risk_is_the_share_of_the_motion_the_pairs_do_not_explain():
+    case = Left()
+    gm = case.gated(SETTINGS._replace(evidence=True))
+    along = case.rest + case.left * np.array([0.07, 0.0, 0.0])
+    across = case.rest + case.left * np.array([0.0, 0.04, 0.0])
+    both = case.rest + case.left * np.array([0.03, 0.04, 0.0])
+    still = case.rest
+    got = np.asarray(S.risk(jnp.asarray(case.rest), jnp.asarray(np.stack([along, across, both, still])), gm))
+    np.testing.assert_allclose(got, [0.0, 1.0, 0.04**2 / (0.03**2 + 0.04**2), 0.0], rtol=0, atol=1e-12)
+
+
+def test_tolerant_loss_counts_worse_only_above_the_floor():
+    dt = jnp.asarray([1e-7, 0.02, 0.03])
+    err = jnp.asarray([5e-7, 0.01, 0.03])  # 5 x DT on an input DT already gets right
+    assert float(S.tolerant_loss(err, dt)) == np.inf
+    assert np.isfinite(float(S.tolerant_loss(err, dt, floor=1e-3)))
+    assert float(S.tolerant_loss(jnp.asarray([5e-7, 0.0212, 0.03]), dt, floor=1e-3)) == np.inf  # 6 %, 1.2e-3 up
+    assert np.isfinite(float(S.tolerant_loss(jnp.asarray([5e-7, 0.0209, 0.03]), dt, floor=1e-3)))  # 0.9e-3 up
+    rest = np.array([[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]])
+    assert S.worse_floor(rest) == pytest.approx(5.0 * 1e-3 / 25.47, rel=1e-14)
