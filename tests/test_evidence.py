@@ -182,3 +182,47 @@ def test_tolerant_loss_counts_worse_only_above_the_floor():
     assert np.isfinite(float(S.tolerant_loss(jnp.asarray([5e-7, 0.0209, 0.03]), dt, floor=1e-3)))  # 0.9e-3 up
     rest = np.array([[0.0, 0.0, 0.0], [3.0, 4.0, 0.0]])
     assert S.worse_floor(rest) == pytest.approx(5.0 * 1e-3 / 25.47, rel=1e-14)
+
+
+def test_extension_is_the_gain_every_seen_direction_shows_and_dt_otherwise():
+    rr = np.zeros((5, 3, 3))
+    rr[0] = np.diag([1.0, 0.5, 0.0])  # two directions seen
+    rr[1] = np.diag([1.0, 0.5, 0.0])
+    rr[2] = np.diag([1.0, 0.0, 0.0])  # one direction seen
+    rr[3] = np.diag([1.0, 0.1, 0.0])  # a second direction seen a little: its gain counts in part
+    a = np.stack([np.diag([1.3, 1.2, 1.0]), np.diag([1.25, 0.85, 1.0]), np.diag([1.3, 1.3, 1.3]),
+                  np.diag([1.3, 1.3, 1.0]), np.eye(3)])  # vertex 4: nothing moves
+    got = np.asarray(S.extension(jnp.asarray(a), jnp.asarray(rr)))
+    w = 0.1 / (S.EXTEND_RATIO * 1.0)
+    np.testing.assert_allclose(got, [0.2, 0.0, 0.0, 0.3 * w, 0.0], rtol=0, atol=1e-12)
+    # the evidenced rest of a motion gets that gain under the map: across the two seen directions
+    case = Left()
+    rough2 = np.concatenate([case.rough, case.rest[None] + case.left * np.array([[0.0, 0.08, 0.0]])])
+    fine2 = case.rest + 1.5 * (rough2 - case.rest)  # a pure gain of 1.5 in x and y at the left
+    gm = S.displacement_map(*(jnp.asarray(v) for v in (case.rest, rough2, fine2)), case.adj,
+                            S.GatedSettings(S.MapSettings(0, 1.0, None), S.MapSettings(0, 1e-6, 1e-6),
+                                            threshold=-np.inf, evidence=True))
+    along_z = case.rest + case.left * np.array([0.0, 0.0, 0.05])  # a motion no pair shows
+    out = case.apply(gm, along_z)
+    np.testing.assert_allclose(out[case.left[:, 0]] - case.rest[case.left[:, 0]], 1.5 * (along_z - case.rest)[
+        case.left[:, 0]], rtol=0, atol=1e-4)
+
+
+@pytest.mark.slow
+def test_the_default_model_returns_each_training_pairs_own_sculpt():
+    """``fit(method="ctjax")`` then ``transfer(rough_train)``: each training pair's fine shape, to 1e-6
+    (the own sculpts of the default), with a risk of about 0 for each; an input the pairs do not show
+    gets a higher risk."""
+    import ctjax
+
+    rng = np.random.default_rng(4)
+    rest, tris = grid_mesh(9)
+    rough = rest + np.stack([smooth_field(rest, rng, 0.1) for _ in range(3)])
+    fine = rest + 1.3 * (rough - rest) + np.stack([smooth_field(rest, rng, 0.02) for _ in range(3)])
+    model = ctjax.CharacterTransfer.fit(rest, tris, rough, fine, regions="single")
+    assert model.method == "ctjax" and model.map_settings.own_sculpts
+    out, info = model.transfer(rough, return_info=True)
+    np.testing.assert_allclose(out, fine, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(info.risk, 0.0, atol=2e-3)  # measured 7e-4 at most (the explained part's descent)
+    new = rest + smooth_field(rest, rng, 0.1)
+    assert float(model.transfer(new[None], return_info=True)[1].risk[0]) > 0.01

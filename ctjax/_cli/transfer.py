@@ -153,13 +153,33 @@ def _sculpt(args: argparse.Namespace, model, rough, sculpt: list[str], solver: s
             out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=model.default_coefficients(
                                          args.coefficients),
                                          return_info=True)
-        return np.asarray(out_k), np.asarray(info.coefficients)
+        risk = getattr(info, "risk", None)
+        return np.asarray(out_k), np.asarray(info.coefficients), None if risk is None else np.asarray(risk)
 
     with bar(args, len(sculpt), "transfer") as progress:
         parts = chunked(one, np.stack([rough[n] for n in sculpt]), args.chunk, progress)
     made = np.concatenate([p[0] for p in parts])
     coef = np.concatenate([p[1] for p in parts])
+    if parts and parts[0][2] is not None:
+        _say_risk(args, sculpt, np.concatenate([np.reshape(p[2], -1) for p in parts]))
     return {n: made[i] for i, n in enumerate(sculpt)}, {n: coef[i].tolist() for i, n in enumerate(sculpt)}
+
+
+#: ``ctjax transfer`` names the riskiest tenth of the sculpted shapes (at least one), among those whose
+#: motion the training pairs leave at least this share of unexplained
+RISK_SHOWN = 0.1
+RISK_MIN = 0.05
+
+
+def _say_risk(args: argparse.Namespace, names: list[str], risk: np.ndarray) -> None:
+    """The shapes an artist should check first: the riskiest tenth, each with the share of its motion
+    the training pairs do not show (where the default method keeps the rough shape's motion)."""
+    order = [i for i in np.argsort(-risk, kind="stable") if risk[i] >= RISK_MIN]
+    top = order[:max(1, int(np.ceil(RISK_SHOWN * len(names))))]
+    if top:
+        listed = ", ".join(f"{names[i]} ({risk[i]:.0%})" for i in top)
+        say(args, f"check first ({len(top)} of {len(names)}; share of the motion the training shapes do not show, "
+                  f"kept as in the rough shape): {listed}")
 
 
 def _write_rig(args: argparse.Namespace, rough, shapes: dict, model, out: Path, save_regions: Path | None,

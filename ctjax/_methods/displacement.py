@@ -20,6 +20,20 @@ in its weights, so a linear map of displacements is exact for mixes of expressio
 The three settings are chosen from the training pairs only by :func:`learn_map` (held-out training
 pairs, the tasks of :func:`ctjax._methods.heldout.held_out_data`), never from test shapes.
 
+**The evidence rule** (:func:`learn_default_map`, ``GatedSettings(evidence=True)``). A map fitted to
+the pairs says what the character does with the motions the pairs show; applied to another motion at
+the same vertex (a sideways glance where the pairs only blink, a frown where they only raise the
+brows) it extrapolates, and the held-out folds cannot catch that, since no fold shows such an input.
+So per vertex and input the maps change only the motion the pairs give evidence for
+(:func:`evidenced`): the part the pairs' own motion at that vertex explains as a blendshape mix
+(:func:`explained`, non-negative weights), and, where the pairs hardly move the vertex, the whole
+motion (the map's value there comes from the neighbours, which the folds do test). The rest of the
+motion is DT, except for a gain that every direction the pairs move the vertex in shows
+(:func:`extension`: a gain is a property of the skin). **Own sculpts**: an input that is the pairs'
+own motion gets back what the map misses of their fine sculpts (:func:`own_sculpts`), so a training
+pair's rough shape gives its fine shape. :func:`risk` says per input how much of its motion the pairs
+do not explain: the shapes an artist should check first.
+
 Every function of arrays is pure JAX (jit-able, differentiable in the shapes); the smoothing runs
 over a fixed one-ring adjacency (:func:`vertex_adjacency`, NumPy, from the triangle list).
 """
@@ -40,9 +54,10 @@ from .._base.errors import InputError
 from .._linalg.mat3 import inv3
 from .heldout import held_out_data, task_loss
 
-__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_confidence",
-           "learn_default_map", "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "sparse_change",
-           "tolerant_loss", "vertex_adjacency"]
+__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "evidenced",
+           "explained", "extension", "learn_confidence", "learn_default_map", "learn_gated_map", "learn_map",
+           "map_statistics", "motion_loss", "own_sculpts", "risk", "sparse_change", "tolerant_loss", "vertex_adjacency",
+           "worse_floor"]
 
 
 class MapSettings(NamedTuple):
@@ -213,6 +228,8 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     p = r if a.pairs is None else evidenced(r, a.pairs)
     low = jnp.einsum("vij,...vj->...vi", a.low, p)
     high = jnp.einsum("vij,...vj->...vi", a.high, p)
+    if a.pairs is not None:  # the rest of the motion: the gain the pairs show in every direction they move it in
+        high = high + extension(a.high, a.rr)[:, None] * (r - p)
     change = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width) - p
     if a.confidence is not None:
         change = a.confidence[:, None] * change
@@ -222,43 +239,57 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     return out
 
 
-#: the evidence rule (:func:`explained`): a pair's weight at a vertex lies in ``[0, EXPLAIN_MAX]``, found by
-#: ``EXPLAIN_SWEEPS`` sweeps of coordinate descent; :func:`evidenced`: the share of the pairs' motion
-#: at a vertex (relative to the input's) from which an unexplained motion there is DT
-EXPLAIN_MAX = 3.0
-EXPLAIN_SWEEPS = 40
+#: the evidence rule (:func:`explained`): the ridge, relative to the pairs' motion at a vertex, below
+#: which a direction counts as not shown; :func:`evidenced`: the share of the pairs' motion at a vertex
+#: (relative to the input's) from which an unexplained motion there is DT
+EXPLAIN_RIDGE = 0.02
 EVIDENCE_SCALE = 0.5
 
 
-def _explained_one(r: Float[Array, " 3"], pairs: Float[Array, "M 3"]) -> Float[Array, " 3"]:
-    """:func:`explained` at one vertex: ``Pᵀβ`` for ``β ≈ argmin ‖r − Pᵀβ‖²`` over ``0 ≤ β ≤ EXPLAIN_MAX``,
-    by ``EXPLAIN_SWEEPS`` sweeps of projected coordinate descent from β = 0 (exact in one sweep for
-    pairs moving the vertex in orthogonal directions; a pair that does not move it keeps β = 0)."""
-    gram = pairs @ pairs.T
-    d = jnp.diagonal(gram)
-    ok = d > 0
-    inv = jnp.where(ok, 1.0 / jnp.where(ok, d, 1.0), 0.0)
-    b = pairs @ r
-
-    def sweep(_, beta):
-        def update(i, beta):
-            return beta.at[i].set(jnp.clip(beta[i] - (gram[i] @ beta - b[i]) * inv[i], 0.0, EXPLAIN_MAX))
-
-        return jax.lax.fori_loop(0, b.shape[0], update, beta)
-
-    return pairs.T @ jax.lax.fori_loop(0, EXPLAIN_SWEEPS, sweep, jnp.zeros_like(b))
-
-
 def explained(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
-    """Per vertex, the part of each input displacement ``r`` that the training pairs' own rough
-    displacements ``pairs`` at that vertex explain as a blendshape mix: the nearest ``Σ_m β_m r_m(v)``
-    with every weight in ``[0, EXPLAIN_MAX]`` (a mix of the pairs' motions). A motion across the
-    pairs' own at the vertex, or opposite to it, is left out; a motion the pairs show is kept whole.
-    Pure; vmapped over vertices, mapped over inputs."""
-    p = jnp.moveaxis(pairs, 0, 1)  # (V, M, 3)
-    per_vertex = jax.vmap(_explained_one)
-    flat = r.reshape(-1, *r.shape[-2:])
-    return jax.lax.map(lambda x: per_vertex(x, p), flat).reshape(r.shape)
+    """Per vertex, the part of each input displacement ``r`` in the span of the training pairs' own
+    rough displacements ``pairs`` at that vertex: ``RR (RR + ε tr(RR) I)⁻¹ r`` with ``RR = Σ_m r_m r_mᵀ``
+    (unsmoothed: this vertex's own motion) and ``ε = EXPLAIN_RIDGE`` (a direction the pairs move the
+    vertex in with a share ``λ / tr`` of their motion is kept by ``λ / (λ + ε tr)``: whole for the main
+    ones, nothing across them; 0 where no pair moves the vertex). Pure."""
+    rr = jnp.einsum("mvi,mvj->vij", pairs, pairs)
+    tr = jnp.trace(rr, axis1=-2, axis2=-1)
+    ok = tr > 0
+    eye = jnp.eye(3, dtype=r.dtype)
+    reg = rr + (EXPLAIN_RIDGE * jnp.where(ok, tr, 1.0))[:, None, None] * eye
+    proj = jnp.where(ok[:, None, None], rr @ jax.vmap(inv3)(reg), 0.0)  # symmetric: RR and its resolvent commute
+    return jnp.einsum("vij,...vj->...vi", proj, r)
+
+
+#: :func:`extension`: the share of the main direction's motion a second direction needs to count whole
+EXTEND_RATIO = 0.25
+
+
+def _extension_one(a: Float[Array, "3 3"], rr: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """:func:`extension` at one vertex."""
+    lam, vec = jnp.linalg.eigh(jax.lax.stop_gradient(rr))  # ascending; directions only (no gradient)
+    e1, e2 = vec[:, 2], vec[:, 1]
+    g1 = e1 @ a @ e1 - 1.0
+    ok = lam[2] > 0
+    w2 = jnp.where(ok, jnp.clip(lam[1] / (EXTEND_RATIO * jnp.where(ok, lam[2], 1.0)), 0.0, 1.0), 0.0)
+    g2 = w2 * (e2 @ a @ e2 - 1.0)
+    same = (g1 * g2 > 0) & ok
+    return jnp.where(same, jnp.sign(g1) * jnp.minimum(jnp.abs(g1), jnp.abs(g2)), 0.0)
+
+
+def extension(a: Float[Array, "V 3 3"], rr: Float[Array, "V 3 3"]) -> Float[Array, " V"]:
+    """Per vertex, the gain change ``g − 1`` that the map carries to a motion the pairs do not show
+    there (:func:`evidenced`'s rest): the map's gain along the two main directions of the pairs'
+    motion ``rr`` (eigenvectors of ``Σ r rᵀ``), the second shrunk toward 1 unless it holds at least
+    ``EXTEND_RATIO`` of the first's motion, and of the two the one closer to 1, or 1 (no change: DT)
+    if they differ in sign. A skin that moves 1.3× in every direction the pairs show moves so in the
+    others (a gain is a property of the skin); a vertex the pairs move in one direction only, or
+    stretched one way and shrunk the other, keeps DT across. Pure."""
+    return jax.vmap(_extension_one)(a, rr)
+
+
+def _evidenced_jit(r, pairs):
+    return _EVIDENCED_JIT(r, pairs)
 
 
 def evidenced(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
@@ -276,6 +307,9 @@ def evidenced(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[
     norm = jnp.sqrt(jnp.where(ok, n2, 1.0))
     u = jnp.where(ok, jnp.clip(1.0 - a / (EVIDENCE_SCALE * norm), 0.0, 1.0), 0.0)
     return p + u[..., None] * (r - p)
+
+
+_EVIDENCED_JIT = jax.jit(evidenced)
 
 
 #: :func:`own_sculpts`: the ridge of the pairs' weights (relative), the exponent of the explanation
@@ -486,7 +520,9 @@ def worse_floor(rest) -> float:
 def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"], slight_weight: float = SLIGHT_WEIGHT,
                   floor=0.0) -> Float[Array, ""]:
     """``mean(r) + slight_weight · mean(max(r − 1, 0))`` over the ratios ``r = e / d`` to DT, and ``inf``
-    if any ``r > 1 + WORSE_TOLERANCE``: the score of :func:`learn_gated_map`'s choice. The promise
+    if any input is worse than DT by more than ``WORSE_TOLERANCE`` (5 %) **and** by more than ``floor``
+    (:func:`worse_floor`: 1e-3 cm on the ICT face; an input whose DT error is nil is not "worse" at 5 x a
+    nil error): the score of :func:`learn_gated_map`'s choice. The promise
     that no input is more than 5 % worse than DT is a constraint on the held-out inputs, not a
     weighted hinge, and below it doing worse costs ``slight_weight`` (10) per unit of ratio. The one
     hinge of 30 from DT on (the ``"ratio"`` loss) let held-out inputs a percent or two worse than DT
@@ -553,18 +589,24 @@ def _arrays(rest, rough_train, fine_train, triangles):
 
 
 @jax.jit
-def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones) -> Float[Array, "D N K"]:
+def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones, p=None) -> Float[Array, "D N K"]:
     """RMSE ``(D, N, K)`` of the inputs ``x`` under the gated map ``gm`` (no confidence, no own sculpts;
     the evidence rule if ``gm.pairs``) with each of D dead zones (:func:`sparse_change` of both fields)
     and N thresholds: with ``e = x + low(p) − p − y`` and ``h = high(p) − low(p)`` per vertex (``p``:
-    :func:`explained`, or ``r``), the squared error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``, so
-    each threshold costs a few operations per vertex (the coverage computed once)."""
+    :func:`evidenced`, or ``r``; given as ``p``, computed once for many maps), the squared error at
+    gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``, so each threshold costs a few operations per vertex
+    (the coverage computed once)."""
     r = x - rest
-    p = r if gm.pairs is None else evidenced(r, gm.pairs)
+    evidence = p is not None or gm.pairs is not None
+    if p is None:
+        p = r if gm.pairs is None else evidenced(r, gm.pairs)
     cov = coverage(rest, x, gm.rr)
 
     def one(dead_zone):
-        low, high = (jnp.einsum("vij,kvj->kvi", sparse_change(a, dead_zone), p) for a in (gm.low, gm.high))
+        a_low, a_high = sparse_change(gm.low, dead_zone), sparse_change(gm.high, dead_zone)
+        low, high = (jnp.einsum("vij,kvj->kvi", a, p) for a in (a_low, a_high))
+        if evidence:
+            high = high + extension(a_high, gm.rr)[:, None] * (r - p)
         e, h = x + low - p - y, high - low
         ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
 
@@ -643,10 +685,12 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
             return float(tolerant_loss(e[own], dt[own], floor=floor))
         return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
 
+    # the evidence rule: each fold's inputs' evidenced motion (kept pairs), once for every map scored
+    evidenced_inputs = [_evidenced_jit(x - rest, rough[keep] - rest) for keep, x, *_ in folds] if evidence else None
     scores = []
     for low, high in proposals:
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones,
-                               score, evidence)
+                               score, evidenced_inputs)
     # DT (the gate shut, DT's fallback) unless a map wins by MIN_GAIN; ties (to 12 digits: the same
     # outputs, e.g. either fallback with the gate open) go to the first
     fair = [s for s in scores if s[0] <= 1.0 - MIN_GAIN or (s[1] == np.inf and s[3] == "dt")]
@@ -656,7 +700,7 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
 
 
 def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score,
-                 evidence=False):
+                 evidence=None):
     """``[(score, threshold, field passes, fallback, dead zone, low, high)]`` of the gated maps of
     ``low`` and ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs
     (each fold's two maps computed once, then smoothed, cut and gated every way)."""
@@ -665,15 +709,14 @@ def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, fie
     dzs = jnp.asarray(dead_zones, rest.dtype)
     zero = jnp.asarray(0.0, rest.dtype)
     err = {}
-    for keep, x, y, *_ in folds:
+    for i, (keep, x, y, *_) in enumerate(folds):
+        p = None if evidence is None else evidence[i]
         raw = _raw_gated(rest, rough[keep], fine[keep], adjacency, low, high)
         for passes in field_passes:
             for fallback in ("low", "dt"):
                 gm = _finish_gated(*raw, adjacency, passes=int(passes), fallback=fallback, threshold=ts[0],
                                    width=jnp.asarray(0.2, rest.dtype), dead_zone=zero)
-                if evidence:
-                    gm = gm._replace(pairs=rough[keep] - rest)
-                err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts, dzs))
+                err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts, dzs, p))
     return [(score(e), t, passes, fallback, dz, low, high) for (passes, fallback), errs in err.items()
             for per_dz, dz in zip(jnp.concatenate(errs, axis=-1), dead_zones) for e, t in zip(per_dz, thresholds)]
 

@@ -15,7 +15,7 @@ from jaxtyping import Array, Float, Int
 from .._base import validate as check
 from .._base.errors import InputError
 from .._base.precision import default_dtype, numpy_boundary
-from .._pipelines.ct import cached_topology, ct_apply, fit_basis, unmapped_apply
+from .._pipelines.ct import CTInfo, cached_topology, ct_apply, fit_basis, unmapped_apply
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._solve.system import PoissonSystem
@@ -276,7 +276,9 @@ class CharacterTransfer(eqx.Module):
         input's positions), or a fixed set (vertex indices or a ``(V,)`` mask) for every input.
         ``solver``: ``"auto"`` (direct on CPU, CG on accelerators), ``"cg"`` or ``"direct"``.
         Returns ``(K, V, 3)`` (``(V, 3)`` for one input), and with ``return_info=True`` also a
-        :class:`CTInfo` (``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)``, the solve's report).
+        :class:`CTInfo` (``coefficients`` ``(K, R, M)``, ``anchors`` ``(K, V)``, the solve's report; for
+        ``method="ctjax"`` a :class:`DefaultInfo`, with each input's ``risk``: the share of its motion the
+        training pairs do not explain, the shapes an artist should check first).
         With a gain (:meth:`fit`), every rough shape is amplified first (:meth:`amplify`).
 
         ``sharding``: ``None`` (one device), ``"auto"`` (the batch axis over all of ``jax.devices()``,
@@ -295,6 +297,8 @@ class CharacterTransfer(eqx.Module):
             out, info = self._transfer_traced(rough_inputs, coefficients, anchors, anchor_weight, solver, blend)
         else:
             out, info = self._transfer_numpy(rough_inputs, coefficients, anchors, anchor_weight, solver, blend)
+        if return_info and self.method == "ctjax":
+            info = _with_risk(self, rough_inputs, info)
         return (out, info) if return_info else out
 
     def default_coefficients(self, coefficients):
@@ -383,6 +387,25 @@ class CharacterTransfer(eqx.Module):
         return (out[0] if single else out), info
 
 
+class DefaultInfo(CTInfo):
+    """:class:`CTInfo` of ``method="ctjax"`` with ``risk`` ``(K,)``: per input, the share of its motion
+    that the training pairs' own motion does not explain (``ctjax._methods.displacement.risk``; 0:
+    every vertex moves as the pairs show, 1: none does). The shapes to check first are the riskiest."""
+
+    risk: Float[Array, " K"] = None
+
+
+def _with_risk(model, rough_inputs, info) -> DefaultInfo:
+    """``info`` with the inputs' risk (:class:`DefaultInfo`)."""
+    from .._methods.displacement import risk
+
+    x = jnp.asarray(rough_inputs, model.rest.dtype)
+    value = risk(model.rest, x, model.displacement)
+    fields = {f.name: getattr(info, f.name) for f in dataclasses.fields(info)}
+    return DefaultInfo(**fields, risk=value if isinstance(rough_inputs, (jax.Array, jax.core.Tracer))
+                       else np.asarray(value))
+
+
 def _anchor_mask(anchors, n_v: int):
     """A ``(V,)`` bool mask from anchors given to the traced path: a mask, or vertex indices."""
     if not isinstance(anchors, (jax.Array, jax.core.Tracer)):
@@ -407,7 +430,10 @@ def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, confid
         senders, receivers, weight = adjacency
         dmap = displacement_map(rest, rough_train, fine_train, (senders, receivers, jax.lax.stop_gradient(weight)),
                                 settings, confidence)
-    rough = _amplified(rest, rough_train, gain, dmap)
+    # the mappings of coefficients="lsq" on top see the map's output without the pairs' own residuals
+    # (with them, each amplified training shape would be its fine shape, and every mapping the identity)
+    plain = dmap._replace(residual=None) if getattr(dmap, "residual", None) is not None else dmap
+    rough = _amplified(rest, rough_train, gain, plain)
     return system, fit_basis(rest, rough, fine_train, topology.triangles), gain, dmap
 
 
