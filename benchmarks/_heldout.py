@@ -52,7 +52,7 @@ def soft_character(arrays) -> dict:
             out.append(rest + d * np.where(n > 0, a * np.tanh(n / a) / np.where(n > 0, n, 1.0), 1.0))
         return np.stack(out)
 
-    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights")
+    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights", "landmarks")
     third = {k: arrays[k] for k in keys}
     third["fine_train"], third["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
     return third
@@ -74,10 +74,21 @@ def stretch_character(arrays) -> dict:
     def style(shapes):
         return rest + (np.asarray(shapes, np.float64) - rest) * scale
 
-    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights")
+    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights", "landmarks")
     fifth = {k: arrays[k] for k in keys}
     fifth["fine_train"], fifth["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
     return fifth
+
+
+def worse_floor_cm(arrays) -> float:
+    """How far above DT's RMSE a test must be, besides 5 %, to count as worse: 1e-3 cm on a face whose
+    inner eye corners (landmarks 39, 42) are 3.07 cm apart, scaled with the character's own distance
+    (1e-3 cm without landmarks)."""
+    lm = arrays["landmarks"] if "landmarks" in arrays else None
+    if lm is None or len(lm) != 68:
+        return 1e-3
+    rest = np.asarray(arrays["rest"], np.float64)
+    return 1e-3 * float(np.linalg.norm(rest[lm[39]] - rest[lm[42]])) / 3.07
 
 
 def held_out_mask(arrays) -> np.ndarray:
@@ -142,6 +153,10 @@ def configurations(bound: bool, estimators: bool = True):
             lambda fit, arrays, x, y: _transfer(fit(method="paper", gain="learned"), x, "none"),
         "**ctjax default** (method='ctjax': gated displacement maps, per-vertex confidence)":
             lambda fit, arrays, x, y: _transfer(fit(), x),
+        "ablation: the default without the evidence rule (same settings, the maps change every motion)":
+            default_variant(lambda s: s._replace(evidence=False), True),
+        "ablation: the default without its own sculpts (same settings, no residuals added back)":
+            default_variant(lambda s: s._replace(own_sculpts=False), True),
         "ablation: the default without its per-vertex confidence": default_variant(lambda s: s),
         "ablation: the safe map alone (no gate, no dead zone, no confidence)": default_variant(lambda s: s.low),
         "ablation: the accurate map alone (no gate, no dead zone, no confidence)": default_variant(lambda s: s.high),
@@ -224,12 +239,15 @@ def evaluate(arrays, name: str, bound: bool = False, estimators: bool = True, lo
         return cache[key]
 
     dt = _rmse(x, y)
+    floor = worse_floor_cm(arrays)
     rows = {}
     for label, run in configurations(bound, estimators).items():
         t0 = time.perf_counter()
         e = _rmse(run(fit, arrays, x, y), y)  # y: only the bounds read it
         r = e / dt
-        rows[label] = {"ratio": float(e.mean() / dt.mean()), "n_worse": int(np.sum(r > 1.05)),
+        worse = (r > 1.05) & (e - dt > floor)
+        rows[label] = {"ratio": float(e.mean() / dt.mean()), "n_worse": int(np.sum(worse)),
+                       "n_worse_ratio_alone": int(np.sum(r > 1.05)),
                        "worst": f"{names[int(np.argmax(r))]} ({float(r.max()):.2f})",
                        "seconds": time.perf_counter() - t0}
         log(f"  {label}: {rows[label]['ratio']:.3f} ({rows[label]['n_worse']}), {rows[label]['seconds']:.0f} s")
@@ -242,16 +260,19 @@ def evaluate(arrays, name: str, bound: bool = False, estimators: bool = True, lo
 
 
 def markdown(results: list[dict]) -> str:
-    lines = ["Held-out tests (a test equal to a training pair is left out): mean RMSE / DT's mean RMSE, and "
-             "the number of tests more than 5 % worse than DT (worst test's ratio to DT).", ""]
+    lines = ["Held-out tests (a test equal to a training pair is left out): mean RMSE / DT's mean RMSE, the "
+             "number of tests worse than DT (more than 5 % and more than 1e-3 cm above DT's RMSE, the floor scaled "
+             "with the character's inner eye-corner distance over 3.07 cm; in brackets by the ratio alone) and the "
+             "worst test's ratio to DT.", ""]
     for res in results:
         lines += [f"### {res['scenario']}: {res['n_held_out']} held-out tests of {res['n_tests']}; "
                   f"DT {res['dt_mean_cm']:.4f} cm; "
                   f"fit with learning (`method='ctjax'`) {res['fit_seconds_ctjax']:.0f} s; learned map settings "
                   f"{res['map_settings']}, mean per-vertex confidence {res.get('map_confidence_mean') or 0:.2f}", "",
-                  "| configuration | mean / DT | tests > 5 % worse | worst |",
+                  "| configuration | mean / DT | tests worse (> 5 % and > floor) | worst |",
                   "|---|---:|---:|---|"]
         for label, r in res["rows"].items():
-            lines.append(f"| {label} | {r['ratio']:.3f} | {r['n_worse']} | {r['worst']} |")
+            lines.append(f"| {label} | {r['ratio']:.3f} | {r['n_worse']} ({r.get('n_worse_ratio_alone', '-')}) | "
+                         f"{r['worst']} |")
         lines.append("")
     return "\n".join(lines)

@@ -102,6 +102,10 @@ def evaluate_character(seed: int, method: str, frozen: dict | None = None) -> di
     t_transfer = time.perf_counter() - t0
     fp = population.fingerprint(arrays)
     rest = np.asarray(arrays["rest"], np.float64)
+    risk = None
+    if getattr(model, "displacement", None) is not None:  # the default's per-shape risk (its transfer info)
+        _, info = model.transfer(x, return_info=True)
+        risk = np.asarray(getattr(info, "risk", np.full(len(x), np.nan)), np.float64).tolist()
     return {"seed": int(seed), "method": method, "families": arrays["spec"]["families"], "M": arrays["spec"]["M"],
             "train_poses": arrays["spec"]["train_poses"],
             "eye_distance_cm": population.eye_distance(rest, arrays["landmarks"]),
@@ -109,7 +113,7 @@ def evaluate_character(seed: int, method: str, frozen: dict | None = None) -> di
             "names": [str(n) for n in np.asarray(arrays["test_names"])[keep]],
             "repeats_left_out": [str(n) for n in np.asarray(arrays["test_names"])[~keep]],
             "dt": rmse(x, y).tolist(), "rmse": rmse(out, y).tolist(), "finite": bool(np.all(np.isfinite(out))),
-            "how": how, "seconds": {"generate": t_gen, "fit": t_fit, "transfer": t_transfer},
+            "how": how, "seconds": {"generate": t_gen, "fit": t_fit, "transfer": t_transfer}, "risk": risk,
             "source": source_hash()}
 
 

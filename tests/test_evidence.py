@@ -8,53 +8,46 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import grid_mesh, smooth_field
-from scipy.optimize import lsq_linear
 
 from ctjax._methods import displacement as S
 
 
-def _numpy_explained(r, pairs, sweeps=S.EXPLAIN_SWEEPS):
-    """Per vertex, projected coordinate descent on ``min ‖r − Pᵀβ‖², 0 ≤ β ≤ EXPLAIN_MAX`` from β = 0."""
+def _numpy_explained(r, pairs):
+    """Per vertex, ``(1 + ε) RR (RR + ε tr RR I)⁻¹ r`` with ``RR = Σ r_m r_mᵀ`` (NumPy, by eigenvectors)."""
+    eps = S.EXPLAIN_RIDGE
     out = np.zeros_like(r)
-    for v in range(r.shape[0]):
-        p = pairs[:, v, :]
-        beta = np.zeros(len(p))
-        for _ in range(sweeps):
-            for i in range(len(p)):
-                if p[i] @ p[i] > 0:
-                    beta[i] = np.clip(beta[i] + p[i] @ (r[v] - p.T @ beta) / (p[i] @ p[i]), 0.0, S.EXPLAIN_MAX)
-        out[v] = p.T @ beta
+    for v in range(r.shape[-2]):
+        rr = pairs[:, v].T @ pairs[:, v]
+        if np.trace(rr) == 0:
+            continue
+        lam, vec = np.linalg.eigh(rr)
+        w = (1 + eps) * lam / (lam + eps * np.trace(rr))
+        out[..., v, :] = r[..., v, :] @ (vec * w) @ vec.T
     return out
 
 
-def test_explained_is_the_box_bounded_mix_of_the_pairs_motion_at_each_vertex():
+def test_explained_is_the_span_of_the_pairs_motion_at_each_vertex():
     rng = np.random.default_rng(0)
     pairs = rng.normal(size=(3, 40, 3))
     pairs[:, 5] = 0.0  # a vertex no pair moves
     pairs[1:, 6] = 0.0  # a vertex one pair moves
+    pairs[2, 7] = pairs[0, 7] + pairs[1, 7]  # a vertex the pairs move in a plane
     r = rng.normal(size=(2, 40, 3))
     got = np.asarray(S.explained(jnp.asarray(r), jnp.asarray(pairs)))
-    for k in range(2):
-        np.testing.assert_allclose(got[k], _numpy_explained(r[k], pairs), rtol=0, atol=1e-12)
-        # the box-bounded least squares itself (SciPy's BVLS) where the pairs' motions are far from
-        # parallel (Gram condition < 10; near-parallel pairs slow coordinate descent down)
-        well = [v for v in range(40) if np.any(pairs[:, v]) and np.linalg.cond(pairs[:, v] @ pairs[:, v].T) < 10]
-        assert len(well) >= 4
-        want = np.stack([pairs[:, v].T @ lsq_linear(pairs[:, v].T, r[k, v], bounds=(0.0, S.EXPLAIN_MAX),
-                                                    method="bvls").x for v in well])
-        np.testing.assert_allclose(got[k][well], want, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(got, _numpy_explained(r, pairs), rtol=0, atol=1e-12)
     assert np.all(got[:, 5] == 0.0)
-    # along the one pair: kept up to EXPLAIN_MAX times its size; opposite to it: nothing
+    # along the one pair, or against it: kept whole; across it: nothing
     one = pairs[0, 6]
-    x = np.stack([0.7 * one, -0.7 * one, 4.0 * one])[:, None, :]
+    side = np.cross(one, rng.normal(size=3))
+    x = np.stack([0.7 * one, -0.7 * one, side, side + one])[:, None, :]
     got = np.asarray(S.explained(jnp.asarray(x), jnp.asarray(pairs[:, 6:7])))
-    np.testing.assert_allclose(got[0, 0], 0.7 * one, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(got[1, 0], 0.0, rtol=0, atol=1e-12)
-    np.testing.assert_allclose(got[2, 0], S.EXPLAIN_MAX * one, rtol=0, atol=1e-12)
-    # two pairs at right angles: a mix of them with weights in the box is kept whole, in one sweep
-    two = np.array([[[0.1, 0.0, 0.0]], [[0.0, 0.0, 0.05]]])
-    mix = np.array([[[0.02, 0.0, 0.1]]])
-    np.testing.assert_allclose(np.asarray(S.explained(jnp.asarray(mix), jnp.asarray(two))), mix, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(got[:, 0], [0.7 * one, -0.7 * one, 0 * one, one], rtol=0, atol=1e-12)
+    # in the plane of the pairs: kept by (1 + ε) / (1 + 2ε) at least; across the plane: nothing
+    normal = np.cross(pairs[0, 7], pairs[1, 7])
+    got = np.asarray(S.explained(jnp.asarray(np.stack([pairs[0, 7], normal])[:, None]), jnp.asarray(pairs[:, 7:8])))
+    assert np.linalg.norm(got[0, 0]) >= (1 + S.EXPLAIN_RIDGE) / (1 + 2 * S.EXPLAIN_RIDGE) * np.linalg.norm(
+        pairs[0, 7]) - 1e-12
+    np.testing.assert_allclose(got[1, 0], 0.0, atol=1e-12)
 
 
 def test_evidenced_motion_is_dt_across_where_the_pairs_move_and_whole_where_they_do_not():
@@ -96,11 +89,11 @@ def test_evidence_rule_gives_dt_where_no_pair_moves_a_vertex_that_way_and_the_ma
     plain = case.gated(SETTINGS)
     ruled = case.gated(SETTINGS._replace(evidence=True))
     across = case.rest + case.left * np.array([0.0, 0.04, 0.0])  # sideways at the left: no pair moves it so
-    opposite = case.rest - case.left * np.array([0.05, 0.0, 0.0])  # the pairs' motion reversed
+    opposite = case.rest - case.left * np.array([0.05, 0.0, 0.0])  # the pairs' motion reversed: in their span
     along = case.rest + case.left * np.array([0.07, 0.0, 0.0])  # along the pairs' motion
     assert np.abs(case.apply(plain, across) - across).max() > 1e-3  # the plain map changes what no pair shows
     np.testing.assert_allclose(case.apply(ruled, across), across, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(case.apply(ruled, opposite), opposite, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(case.apply(ruled, opposite), case.apply(plain, opposite), rtol=0, atol=1e-12)
     np.testing.assert_allclose(case.apply(ruled, along), case.apply(plain, along), rtol=0, atol=1e-12)
     assert np.abs(case.apply(ruled, along) - along).max() > 1e-2  # ... and there it is the map, not DT
     right = case.rest + (case.rest[:, 0] > 0.05)[:, None] * np.array([0.05, 0.03, 0.0])  # where no pair moves

@@ -54,7 +54,7 @@ from .._base.errors import InputError
 from .._linalg.mat3 import inv3
 from .heldout import held_out_data, task_loss
 
-__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "evidenced",
+__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "evidence",
            "explained", "extension", "learn_confidence", "learn_default_map", "learn_gated_map", "learn_map",
            "map_statistics", "motion_loss", "own_sculpts", "risk", "sparse_change", "tolerant_loss", "vertex_adjacency",
            "worse_floor"]
@@ -219,18 +219,17 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     the safe map (which is the gain there, and the identity, DT, where no pair moves). With a
     ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``.
 
-    With the evidence rule (``pairs``), the maps act on ``p``, the part of ``r`` that the pairs' own
-    motion at the vertex gives evidence for (:func:`evidenced`), and the rest ``r − p`` is DT:
-    ``x + w_v (gated(p) − p)``. With ``residual``, :func:`own_sculpts` is added."""
+    With the evidence rule (``pairs``), each map's change is weighted per vertex and input by the
+    evidence the pairs' own motion gives for it (:func:`evidence`): ``r + w (A r − r)``, and the high
+    map's plus ``(1 − w)`` times the gain every direction the pairs show carries (:func:`extension`). With ``residual``, :func:`own_sculpts` is added."""
     if not isinstance(a, GatedMap):
         return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
     r = shapes - rest
-    p = r if a.pairs is None else evidenced(r, a.pairs)
-    low = jnp.einsum("vij,...vj->...vi", a.low, p)
-    high = jnp.einsum("vij,...vj->...vi", a.high, p)
-    if a.pairs is not None:  # the rest of the motion: the gain the pairs show in every direction they move it in
-        high = high + extension(a.high, a.rr)[:, None] * (r - p)
-    change = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width) - p
+    low = jnp.einsum("vij,...vj->...vi", a.low, r)
+    high = jnp.einsum("vij,...vj->...vi", a.high, r)
+    if a.pairs is not None:
+        low, high = _evidenced(r, low, high, evidence(r, a.pairs), extension(a.high, a.rr))
+    change = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width) - r
     if a.confidence is not None:
         change = a.confidence[:, None] * change
     out = shapes + change
@@ -248,16 +247,19 @@ EVIDENCE_SCALE = 0.5
 
 def explained(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
     """Per vertex, the part of each input displacement ``r`` in the span of the training pairs' own
-    rough displacements ``pairs`` at that vertex: ``RR (RR + ε tr(RR) I)⁻¹ r`` with ``RR = Σ_m r_m r_mᵀ``
-    (unsmoothed: this vertex's own motion) and ``ε = EXPLAIN_RIDGE`` (a direction the pairs move the
-    vertex in with a share ``λ / tr`` of their motion is kept by ``λ / (λ + ε tr)``: whole for the main
-    ones, nothing across them; 0 where no pair moves the vertex). Pure."""
+    rough displacements ``pairs`` at that vertex: ``(1 + ε) RR (RR + ε tr(RR) I)⁻¹ r`` with
+    ``RR = Σ_m r_m r_mᵀ`` (unsmoothed: this vertex's own motion) and ``ε = EXPLAIN_RIDGE``: a direction
+    the pairs move the vertex in with eigenvalue ``λ`` is kept by ``(1 + ε) λ / (λ + ε tr)`` (whole for
+    a vertex moved along one line, 0.98 for two equal directions, nothing across them; 0 where no pair
+    moves the vertex). Sign-blind: a linear map of the motion holds for its reverse too. Pure."""
     rr = jnp.einsum("mvi,mvj->vij", pairs, pairs)
     tr = jnp.trace(rr, axis1=-2, axis2=-1)
     ok = tr > 0
     eye = jnp.eye(3, dtype=r.dtype)
     reg = rr + (EXPLAIN_RIDGE * jnp.where(ok, tr, 1.0))[:, None, None] * eye
-    proj = jnp.where(ok[:, None, None], rr @ jax.vmap(inv3)(reg), 0.0)  # symmetric: RR and its resolvent commute
+    # symmetric (RR and its resolvent commute); times 1 + ε, so that a vertex the pairs move along one line
+    # keeps that motion whole (eigen-weights (1 + ε) λ / (λ + ε tr) lie in [0, 1])
+    proj = jnp.where(ok[:, None, None], (1.0 + EXPLAIN_RIDGE) * rr @ jax.vmap(inv3)(reg), 0.0)
     return jnp.einsum("vij,...vj->...vi", proj, r)
 
 
@@ -288,28 +290,28 @@ def extension(a: Float[Array, "V 3 3"], rr: Float[Array, "V 3 3"]) -> Float[Arra
     return jax.vmap(_extension_one)(a, rr)
 
 
-def _evidenced_jit(r, pairs):
-    return _EVIDENCED_JIT(r, pairs)
-
-
-def evidenced(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
-    """The motion the maps act on under the evidence rule (:func:`apply_map`): per vertex, the part
-    ``p`` the pairs explain there (:func:`explained`) and of the rest ``q = r − p`` the share
-    ``u = clip(1 − a / (EVIDENCE_SCALE ‖r‖), 0, 1)``, ``a`` the largest pair motion at the vertex:
-    ``p + u q``. Where the pairs move a vertex as far as the input (or half as far), a motion they do
-    not show there is DT (the map has seen that vertex move, in other directions only); where they
-    hardly move it, the map (its value there comes from the neighbours' motion, which the held-out
-    pairs' folds test) changes the whole motion. Pure."""
-    p = explained(r, pairs)
-    a = jnp.max(jnp.sqrt(jnp.sum(pairs * pairs, -1)), 0)  # (V,)
+def evidence(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V"]:
+    """Per input and vertex, the share ``w`` in ``[0, 1]`` of the map's change that the pairs' own
+    motion gives evidence for (:func:`apply_map`: ``x + w (map(x) − x)``, DT where ``w = 0``):
+    ``w = s + u (1 − s)``, with ``s = rᵀ P r / ‖r‖²`` the share of the input's motion in the span of the
+    pairs' motion at that vertex (:func:`explained`'s ``P``) and ``u = clip(1 − a / (EVIDENCE_SCALE ‖r‖),
+    0, 1)``, ``a`` the largest pair motion at the vertex. Where the pairs move a vertex half as far as
+    the input or more, a motion across theirs there is DT (the map has seen that vertex move, in other
+    directions only, and would extrapolate); where they hardly move it, the map's value comes from the
+    neighbours' motion, which the held-out folds test, and it applies. A share of the change, not a
+    split of the motion: per vertex the output lies between DT and the map's, so its error is at most
+    the larger of theirs (a map applied to part of the motion only is neither, and can be worse than
+    both where the map is anisotropic). 0 where ``r = 0``. Pure."""
     n2 = jnp.sum(r * r, -1)
     ok = n2 > 0
-    norm = jnp.sqrt(jnp.where(ok, n2, 1.0))
-    u = jnp.where(ok, jnp.clip(1.0 - a / (EVIDENCE_SCALE * norm), 0.0, 1.0), 0.0)
-    return p + u[..., None] * (r - p)
+    safe = jnp.where(ok, n2, 1.0)
+    share = jnp.clip(jnp.sum(r * explained(r, pairs), -1) / safe, 0.0, 1.0)
+    a = jnp.max(jnp.sqrt(jnp.sum(pairs * pairs, -1)), 0)  # (V,)
+    u = jnp.clip(1.0 - a / (EVIDENCE_SCALE * jnp.sqrt(safe)), 0.0, 1.0)
+    return jnp.where(ok, share + u * (1.0 - share), 0.0)
 
 
-_EVIDENCED_JIT = jax.jit(evidenced)
+_EVIDENCE_JIT = jax.jit(evidence)
 
 
 #: :func:`own_sculpts`: the ridge of the pairs' weights (relative), the exponent of the explanation
@@ -352,15 +354,14 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
 
 def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[Array, " *K"]:
     """Per input, how far it leaves what the training pairs cover: the fraction of its motion
-    ``Σ_v ‖r_v − p_v‖² / Σ_v ‖r_v‖²`` in ``[0, 1]`` that the pairs' own motion does not explain
-    (:func:`explained`; 0 for an input that does not move). With a :class:`GatedMap` without pairs,
+    ``Σ_v (‖r_v‖² − r_vᵀ P_v r_v) / Σ_v ‖r_v‖²`` in ``[0, 1]`` outside the span of the pairs' own motion
+    at each vertex (:func:`explained`; 0 for an input that does not move). With a :class:`GatedMap` without pairs,
     or a plain map: the share of the motion outside the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²``
     (:func:`coverage`). The shapes an artist should look at first are those of highest risk."""
     r = shapes - rest
     n2 = jnp.sum(r * r, -1)
     if isinstance(a, GatedMap) and a.pairs is not None:
-        q = r - explained(r, a.pairs)
-        miss = jnp.sum(q * q, -1)
+        miss = n2 - jnp.sum(r * explained(r, a.pairs), -1)
     elif isinstance(a, GatedMap):
         miss = (1.0 - coverage(rest, shapes, a.rr)) * n2
     else:
@@ -368,6 +369,13 @@ def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[
     total = jnp.sum(n2, -1)
     ok = total > 0
     return jnp.where(ok, jnp.sum(miss, -1) / jnp.where(ok, total, 1.0), 0.0)
+
+
+def _evidenced(r, low, high, w, ext):
+    """The two maps' displacements under the evidence rule: ``r + w (A r − r)``, and the high map's also
+    ``(1 − w) ext r`` (:func:`extension`: the gain every direction the pairs move the vertex in shows)."""
+    w = w[..., None]
+    return r + w * (low - r), r + w * (high - r) + (1.0 - w) * ext[:, None] * r
 
 
 def _gated(low: Float[Array, "*K V 3"], high: Float[Array, "*K V 3"], cov: Float[Array, "*K V"], threshold,
@@ -589,25 +597,24 @@ def _arrays(rest, rough_train, fine_train, triangles):
 
 
 @jax.jit
-def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones, p=None) -> Float[Array, "D N K"]:
+def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones, w=None) -> Float[Array, "D N K"]:
     """RMSE ``(D, N, K)`` of the inputs ``x`` under the gated map ``gm`` (no confidence, no own sculpts;
-    the evidence rule if ``gm.pairs``) with each of D dead zones (:func:`sparse_change` of both fields)
-    and N thresholds: with ``e = x + low(p) − p − y`` and ``h = high(p) − low(p)`` per vertex (``p``:
-    :func:`evidenced`, or ``r``; given as ``p``, computed once for many maps), the squared error at
-    gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``, so each threshold costs a few operations per vertex
-    (the coverage computed once)."""
+    the evidence rule if ``gm.pairs`` or its weights ``w``, :func:`evidence`, given, computed once for
+    many maps) with each of D dead zones (:func:`sparse_change` of both fields) and N thresholds: with
+    ``e = rest + low − y`` and ``h = high − low`` per vertex (the two maps' displacements), the squared
+    error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``, so each threshold costs a few operations per
+    vertex (the coverage computed once)."""
     r = x - rest
-    evidence = p is not None or gm.pairs is not None
-    if p is None:
-        p = r if gm.pairs is None else evidenced(r, gm.pairs)
+    if w is None and gm.pairs is not None:
+        w = evidence(r, gm.pairs)
     cov = coverage(rest, x, gm.rr)
 
     def one(dead_zone):
         a_low, a_high = sparse_change(gm.low, dead_zone), sparse_change(gm.high, dead_zone)
-        low, high = (jnp.einsum("vij,kvj->kvi", a, p) for a in (a_low, a_high))
-        if evidence:
-            high = high + extension(a_high, gm.rr)[:, None] * (r - p)
-        e, h = x + low - p - y, high - low
+        low, high = (jnp.einsum("vij,kvj->kvi", a, r) for a in (a_low, a_high))
+        if w is not None:
+            low, high = _evidenced(r, low, high, w, extension(a_high, gm.rr))
+        e, h = rest + low - y, high - low
         ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
 
         def at(t):
@@ -686,7 +693,7 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
         return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
 
     # the evidence rule: each fold's inputs' evidenced motion (kept pairs), once for every map scored
-    evidenced_inputs = [_evidenced_jit(x - rest, rough[keep] - rest) for keep, x, *_ in folds] if evidence else None
+    evidenced_inputs = [_EVIDENCE_JIT(x - rest, rough[keep] - rest) for keep, x, *_ in folds] if evidence else None
     scores = []
     for low, high in proposals:
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones,
