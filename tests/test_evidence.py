@@ -50,15 +50,14 @@ def test_explained_is_the_span_of_the_pairs_motion_at_each_vertex():
     np.testing.assert_allclose(got[1, 0], 0.0, atol=1e-12)
 
 
-def test_evidenced_motion_is_dt_across_where_the_pairs_move_and_whole_where_they_do_not():
+def test_evidence_is_dt_across_where_the_pairs_move_and_the_map_where_they_do_not():
     pairs = np.array([[[0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]])  # vertex 0 moved, 1 not, 2 a little
     r = np.array([[[0.03, 0.04, 0.0], [0.0, 0.05, 0.0], [0.0, 0.05, 0.0]]])
-    got = np.asarray(S.evidenced(jnp.asarray(r), jnp.asarray(pairs)))
-    np.testing.assert_allclose(got[0, 0], [0.03, 0.0, 0.0], rtol=0, atol=1e-15)  # its sideways part: DT
-    np.testing.assert_allclose(got[0, 1], r[0, 1], rtol=0, atol=1e-15)  # no pair moves it: the map's, whole
-    u = 1.0 - 0.01 / (S.EVIDENCE_SCALE * 0.05)  # moved a fifth as far as the input: a share of the rest
-    np.testing.assert_allclose(got[0, 2], u * r[0, 2], rtol=0, atol=1e-15)
-    assert np.all(np.asarray(S.evidenced(jnp.zeros((1, 3, 3)), jnp.asarray(pairs))) == 0.0)
+    got = np.asarray(S.evidence(jnp.asarray(r), jnp.asarray(pairs)))
+    share = 0.03**2 / 0.05**2  # the share of the motion along the pairs' (0.36): the rest is DT there
+    u = 1.0 - 0.01 / (S.EVIDENCE_SCALE * 0.05)  # moved a fifth as far as the input: that much of the map
+    np.testing.assert_allclose(got[0], [share, 1.0, u], rtol=0, atol=1e-14)
+    assert np.all(np.asarray(S.evidence(jnp.zeros((1, 3, 3)), jnp.asarray(pairs))) == 0.0)
 
 
 class Left:
@@ -98,9 +97,10 @@ def test_evidence_rule_gives_dt_where_no_pair_moves_a_vertex_that_way_and_the_ma
     assert np.abs(case.apply(ruled, along) - along).max() > 1e-2  # ... and there it is the map, not DT
     right = case.rest + (case.rest[:, 0] > 0.05)[:, None] * np.array([0.05, 0.03, 0.0])  # where no pair moves
     np.testing.assert_allclose(case.apply(ruled, right), case.apply(plain, right), rtol=0, atol=1e-15)
-    # a motion partly along the pairs': the map changes that part only, DT the rest
+    # a motion partly along the pairs': that share of the map's change (per vertex between DT and the map)
     both = case.rest + case.left * np.array([0.07, 0.04, 0.0])
-    np.testing.assert_allclose(case.apply(ruled, both), case.apply(plain, along) + (across - case.rest), rtol=0,
+    share = 0.07**2 / (0.07**2 + 0.04**2)
+    np.testing.assert_allclose(case.apply(ruled, both), both + share * (case.apply(plain, both) - both), rtol=0,
                                atol=1e-12)
 
 
@@ -216,6 +216,9 @@ def test_the_default_model_returns_each_training_pairs_own_sculpt():
     assert model.method == "ctjax" and model.map_settings.own_sculpts
     out, info = model.transfer(rough, return_info=True)
     np.testing.assert_allclose(out, fine, rtol=0, atol=1e-6)
-    np.testing.assert_allclose(info.risk, 0.0, atol=2e-3)  # measured 7e-4 at most (the explained part's descent)
-    new = rest + smooth_field(rest, rng, 0.1)
-    assert float(model.transfer(new[None], return_info=True)[1].risk[0]) > 0.01
+    # a training pair lies in the pairs' span wherever it moves (up to the span's ridge: measured 0.05 here)
+    assert np.all(info.risk < 0.1)
+    mat = (rough - rest).reshape(3, -1).T
+    r = smooth_field(rest, rng, 0.1).reshape(-1)
+    across = rest + (r - mat @ np.linalg.lstsq(mat, r, rcond=None)[0]).reshape(rest.shape)
+    assert float(model.transfer(across[None], return_info=True)[1].risk[0]) > 2 * float(np.max(info.risk))

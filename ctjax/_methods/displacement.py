@@ -703,7 +703,7 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
     fair = [s for s in scores if s[0] <= 1.0 - MIN_GAIN or (s[1] == np.inf and s[3] == "dt")]
     _, threshold, passes, fallback, dead_zone, low, high = min(fair, key=lambda s: round(s[0], 12))
     return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone), evidence=evidence,
-                         own_sculpts=evidence), scores
+                         own_sculpts=True), scores
 
 
 def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score,
@@ -757,10 +757,13 @@ def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSe
 
 def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(range(5)),
                       local_per_fold: int = 6, safe_map: bool = False, dead_zones=DEAD_ZONES,
-                      gate_loss: str = "tolerant", evidence: bool = True) -> tuple[GatedSettings, np.ndarray]:
+                      gate_loss: str = "tolerant", evidence: bool = False) -> tuple[GatedSettings, np.ndarray]:
     """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map``, ``dead_zones`` and
     ``gate_loss`` as there) and then :func:`learn_confidence` of its settings, on the same held-out
-    folds (built once). Returns ``(settings, confidence (V,))``."""
+    folds (built once), with the pairs' own sculpts (:func:`own_sculpts`). ``evidence``: the evidence
+    rule (:func:`evidence`), in the folds' scores too; off by default: on generated characters it gave
+    up most of the gain where a gain carries over to motions the pairs do not show (see
+    ``docs/default-method-results.md``). Returns ``(settings, confidence (V,))``."""
     _check_loss("learn_default_map", "gate_loss", gate_loss)
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
