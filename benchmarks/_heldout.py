@@ -52,7 +52,8 @@ def soft_character(arrays) -> dict:
             out.append(rest + d * np.where(n > 0, a * np.tanh(n / a) / np.where(n > 0, n, 1.0), 1.0))
         return np.stack(out)
 
-    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights", "landmarks")
+    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights",
+            "landmarks")
     third = {k: arrays[k] for k in keys}
     third["fine_train"], third["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
     return third
@@ -74,7 +75,8 @@ def stretch_character(arrays) -> dict:
     def style(shapes):
         return rest + (np.asarray(shapes, np.float64) - rest) * scale
 
-    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights", "landmarks")
+    keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights",
+            "landmarks")
     fifth = {k: arrays[k] for k in keys}
     fifth["fine_train"], fifth["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
     return fifth

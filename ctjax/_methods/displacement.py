@@ -20,7 +20,8 @@ in its weights, so a linear map of displacements is exact for mixes of expressio
 The three settings are chosen from the training pairs only by :func:`learn_map` (held-out training
 pairs, the tasks of :func:`ctjax._methods.heldout.held_out_data`), never from test shapes.
 
-**The evidence rule** (:func:`learn_default_map`, ``GatedSettings(evidence=True)``). A map fitted to
+**The evidence rule** (``GatedSettings(evidence=True)``, ``learn_default_map(evidence=True)``; off by
+default, see :func:`learn_default_map`). A map fitted to
 the pairs says what the character does with the motions the pairs show; applied to another motion at
 the same vertex (a sideways glance where the pairs only blink, a frown where they only raise the
 brows) it extrapolates, and the held-out folds cannot catch that, since no fold shows such an input.
@@ -29,9 +30,9 @@ So per vertex and input the maps change only the motion the pairs give evidence 
 (:func:`explained`, non-negative weights), and, where the pairs hardly move the vertex, the whole
 motion (the map's value there comes from the neighbours, which the folds do test). The rest of the
 motion is DT, except for a gain that every direction the pairs move the vertex in shows
-(:func:`extension`: a gain is a property of the skin). **Own sculpts**: an input that is the pairs'
-own motion gets back what the map misses of their fine sculpts (:func:`own_sculpts`), so a training
-pair's rough shape gives its fine shape. :func:`risk` says per input how much of its motion the pairs
+(:func:`extension`: a gain is a property of the skin). **Own sculpts** (on in the default): an input
+that is the pairs' own motion gets back what the map misses of their fine sculpts
+(:func:`own_sculpts`), so a training pair's rough shape gives its fine shape. :func:`risk` says per input how much of its motion the pairs
 do not explain: the shapes an artist should check first.
 
 Every function of arrays is pure JAX (jit-able, differentiable in the shapes); the smoothing runs
@@ -221,7 +222,8 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
 
     With the evidence rule (``pairs``), each map's change is weighted per vertex and input by the
     evidence the pairs' own motion gives for it (:func:`evidence`): ``r + w (A r − r)``, and the high
-    map's plus ``(1 − w)`` times the gain every direction the pairs show carries (:func:`extension`). With ``residual``, :func:`own_sculpts` is added."""
+    map's plus ``(1 − w)`` times the gain every direction the pairs show carries (:func:`extension`).
+    With ``residual``, :func:`own_sculpts` is added."""
     if not isinstance(a, GatedMap):
         return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
     r = shapes - rest
@@ -355,13 +357,17 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
 def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[Array, " *K"]:
     """Per input, how far it leaves what the training pairs cover: the fraction of its motion
     ``Σ_v (‖r_v‖² − r_vᵀ P_v r_v) / Σ_v ‖r_v‖²`` in ``[0, 1]`` outside the span of the pairs' own motion
-    at each vertex (:func:`explained`; 0 for an input that does not move). With a :class:`GatedMap` without pairs,
-    or a plain map: the share of the motion outside the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²``
-    (:func:`coverage`). The shapes an artist should look at first are those of highest risk."""
+    at each vertex (:func:`explained`; 0 for an input that does not move; the pairs' motion as the
+    evidence rule or the own sculpts hold it). A :class:`GatedMap` without either: the share outside
+    the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²`` (:func:`coverage`); a plain map: 0. The shapes
+    an artist should look at first are those of highest risk."""
     r = shapes - rest
     n2 = jnp.sum(r * r, -1)
-    if isinstance(a, GatedMap) and a.pairs is not None:
-        miss = n2 - jnp.sum(r * explained(r, a.pairs), -1)
+    pairs = None
+    if isinstance(a, GatedMap):  # the pairs' rough motion: the evidence rule's, or the own sculpts'
+        pairs = a.pairs if a.pairs is not None else None if a.residual is None else a.residual[0]
+    if pairs is not None:
+        miss = n2 - jnp.sum(r * explained(r, pairs), -1)
     elif isinstance(a, GatedMap):
         miss = (1.0 - coverage(rest, shapes, a.rr)) * n2
     else:
