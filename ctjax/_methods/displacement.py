@@ -32,8 +32,8 @@ motion (the map's value there comes from the neighbours, which the folds do test
 motion is DT, except for a gain that every direction the pairs move the vertex in shows
 (:func:`extension`: a gain is a property of the skin). **Own sculpts** (on in the default): an input
 that is the pairs' own motion gets back what the map misses of their fine sculpts
-(:func:`own_sculpts`), so a training pair's rough shape gives its fine shape. :func:`risk` says per input how much of its motion the pairs
-do not explain: the shapes an artist should check first.
+(:func:`own_sculpts`), so a training pair's rough shape gives its fine shape. :func:`risk` says per
+input how much of its motion the pairs do not explain: the shapes an artist should check first.
 
 Every function of arrays is pure JAX (jit-able, differentiable in the shapes); the smoothing runs
 over a fixed one-ring adjacency (:func:`vertex_adjacency`, NumPy, from the triangle list).
