@@ -4,6 +4,7 @@ style a gain cannot express, and the ``"ctjax"`` / ``"paper"`` switch of ``fit``
 
 import types
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -141,11 +142,15 @@ def test_fit_method_switch(turn):
     # measured 0.42 x DT (the grid's least map shrink, 0.03, is chosen)
     assert np.mean(_rmse(model.transfer(turn.inputs), turn.truth)) < 0.6 * np.mean(_rmse(turn.inputs, turn.truth))
     # "lsq": the paper's mappings on top of the map (fitted to the mapped rough shapes)
+    # "lsq": the paper's mappings on top of the map without the own sculpts (fitted to the mapped rough
+    # shapes; with the sculpts every mapped training shape would be its fine one)
     lsq = model.transfer(turn.inputs, coefficients="lsq")
     amplified = np.asarray(model.amplify(jnp.asarray(turn.rough_train)))
     paper_on_mapped = ctjax.CharacterTransfer.fit(turn.rest, turn.tris, amplified, turn.fine_train, regions="single",
                                                   method="paper")
-    np.testing.assert_allclose(lsq, paper_on_mapped.transfer(want), atol=1e-8)
+    plain = np.asarray(S.apply_map(jnp.asarray(turn.rest), jnp.asarray(turn.inputs),
+                                   model.displacement._replace(residual=None)))
+    np.testing.assert_allclose(lsq, paper_on_mapped.transfer(plain), atol=1e-8)
     # "paper": METHOD.md, no map
     paper = ctjax.CharacterTransfer.fit(*args, regions="single", method="paper")
     assert paper.method == "paper" and paper.displacement is None
@@ -153,8 +158,10 @@ def test_fit_method_switch(turn):
     sub = model.restricted([0, 2])
     conf = np.asarray(model.map_confidence)
     assert conf.shape == (len(turn.rest),) and np.all((conf >= 0) & (conf <= 1))
-    want = _map_fields(_kept(turn, [0, 2]), model.map_settings)._replace(confidence=model.map_confidence)
-    for got, want in zip(sub.displacement, want):
+    kept = _kept(turn, [0, 2])  # (the own sculpts' residuals are the map's with the confidence)
+    want = S.displacement_map(*(jnp.asarray(a) for a in (kept.rest, kept.rough_train, kept.fine_train)),
+                              S.vertex_adjacency(kept.tris, len(kept.rest)), model.map_settings, model.map_confidence)
+    for got, want in zip(jax.tree.leaves(sub.displacement), jax.tree.leaves(want)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-12)
     # one pair: nothing to hold out, the paper's method
     assert ctjax.CharacterTransfer.fit(turn.rest, turn.tris, turn.rough_train[:1], turn.fine_train[:1],
@@ -334,7 +341,8 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
         err = jnp.concatenate([S._rmse(S.apply_map(rest, x, S.displacement_map(rest, rough[keep], fine[keep], adj,
                                                                                choice)), y)
                                for keep, x, y, *_ in folds])
-        assert score == pytest.approx(float(S.tolerant_loss(err[own], dt[own])), rel=1e-10)
+        assert score == pytest.approx(float(S.tolerant_loss(err[own], dt[own], floor=S.worse_floor(turn.rest))),
+                                      rel=1e-10)
     with pytest.raises(ctjax.InputError, match="loss"):
         S.learn_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, loss="l2")
 
@@ -347,6 +355,10 @@ def test_learn_default_map_is_the_gated_choice_then_its_confidence(turn, safe_ma
     assert settings == S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
     np.testing.assert_array_equal(confidence, S.learn_confidence(turn.rest, turn.rough_train, turn.fine_train,
                                                                  turn.tris, settings, seeds=(0, 1), local_per_fold=2))
+
+
+#: how far from DT the own sculpts may take the null test's inputs (not mixes of the pairs)
+OWN_NULL_TOLERANCE = 1e-2
 
 
 def _learned_ratio(rest, tris, rough, fine, inputs, truth):
@@ -373,7 +385,13 @@ def test_learned_gated_map_is_dt_where_the_pairs_share_no_style_and_the_map_wher
     # measured: the folds' best map scores 0.988 (it makes 9 of 48 held-out inputs worse, the best
     # at 0.9765 makes two 5.7 % worse): less than MIN_GAIN better than DT, which is kept
     assert (settings.threshold, settings.fallback) == (np.inf, "dt")
-    np.testing.assert_allclose(ratio, 1.0, atol=1e-12)
+    gm = S.displacement_map(jnp.asarray(turn.rest), jnp.asarray(turn.rough_train), jnp.asarray(fine),
+                            S.vertex_adjacency(turn.tris, len(turn.rest)), settings._replace(own_sculpts=False))
+    np.testing.assert_allclose(_rmse(np.asarray(S.apply_map(jnp.asarray(turn.rest), jnp.asarray(turn.inputs), gm)),
+                                     truth) / _rmse(turn.inputs, truth), 1.0, atol=1e-12)
+    # the pairs' own sculpts add their residuals only where an input is their own motion: these inputs
+    # are not mixes of the pairs (each has a field of its own), so they change them by a hair
+    np.testing.assert_allclose(ratio, 1.0, atol=OWN_NULL_TOLERANCE)
 
 
 @pytest.mark.parametrize("learner", [S.learn_map, S.learn_gated_map])

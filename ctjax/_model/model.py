@@ -180,7 +180,7 @@ class CharacterTransfer(eqx.Module):
         if shrink is not None or settings is not None:  # amplified rough shapes must stay invertible
             _, _, g, dmap = _derive(jnp.asarray(rest), jnp.asarray(rough), jnp.asarray(fine),
                                     cached_topology(tris, n_v), adjacency, confidence, shrink=shrink, settings=settings)
-            amplified = _amplified(jnp.asarray(rest), jnp.asarray(rough), g, dmap)
+            amplified = _amplified(jnp.asarray(rest), jnp.asarray(rough), g, _plain(dmap))
             check_mappings(rest, np.asarray(amplified), fine, tris, names)
 
         per_level: list[np.ndarray] = []
@@ -216,7 +216,7 @@ class CharacterTransfer(eqx.Module):
         without a gain; with a displacement map (``method="ctjax"``), ``rest + A_v (shapes − rest)``.
         jit-able and differentiable."""
         _, _, gain, dmap = self._derived()
-        return _amplified(self.rest, shapes, gain, dmap)
+        return _amplified(self.rest, shapes, gain, _plain(dmap))
 
     def restricted(self, keep) -> "CharacterTransfer":
         """The model on the training pairs ``keep`` only (same regions, same vertex system): the
@@ -320,10 +320,11 @@ class CharacterTransfer(eqx.Module):
         ``unmapped``: the coefficients are ``"none"`` (zero), so the solve would return its input:
         it is skipped (``ctjax._pipelines.ct.unmapped_apply``)."""
         system, basis, gain, dmap = self._derived()
-        amp = functools.partial(_amplified, self.rest, gain=gain, dmap=dmap)
-        if unmapped:
-            return unmapped_apply(system, amp(x), fixed, jnp.asarray(weight, x.dtype), self.rest,
-                                  n_regions=self.n_regions, n_examples=self.n_examples)
+        if unmapped:  # the map with the pairs' own sculpts
+            return unmapped_apply(system, _amplified(self.rest, x, gain, dmap), fixed, jnp.asarray(weight, x.dtype),
+                                  self.rest, n_regions=self.n_regions, n_examples=self.n_examples)
+        # the mappings on top see the map without the own sculpts (their blending returns the pairs' sculpts)
+        amp = functools.partial(_amplified, self.rest, gain=gain, dmap=_plain(dmap))
         membership = jax.lax.stop_gradient(self.membership)  # from the integer regions: not differentiable
         return ct_apply(system, basis, self.rest, amp(self.rough_train), membership, self.regions, amp(x), coef, fixed,
                         jnp.asarray(weight, x.dtype), bounds=self.bounds, solver=resolve_solver(solver), blend=blend)
@@ -396,14 +397,22 @@ class DefaultInfo(CTInfo):
 
 
 def _with_risk(model, rough_inputs, info) -> DefaultInfo:
-    """``info`` with the inputs' risk (:class:`DefaultInfo`)."""
+    """``info`` with the inputs' risk (:class:`DefaultInfo`): JAX in, JAX out; NumPy in, NumPy (float64)."""
     from .._methods.displacement import risk
 
-    x = jnp.asarray(rough_inputs, model.rest.dtype)
-    value = risk(model.rest, x, model.displacement)
+    if isinstance(rough_inputs, (jax.Array, jax.core.Tracer)):
+        value = risk(model.rest, rough_inputs.astype(jnp.result_type(rough_inputs, model.rest)), model.displacement)
+    else:
+        value = _numpy_risk(model, rough_inputs)
     fields = {f.name: getattr(info, f.name) for f in dataclasses.fields(info)}
-    return DefaultInfo(**fields, risk=value if isinstance(rough_inputs, (jax.Array, jax.core.Tracer))
-                       else np.asarray(value))
+    return DefaultInfo(**fields, risk=value)
+
+
+@numpy_boundary
+def _numpy_risk(model, rough_inputs) -> np.ndarray:
+    from .._methods.displacement import risk
+
+    return np.asarray(risk(model.rest, jnp.asarray(np.asarray(rough_inputs, np.float64)), model.displacement))
 
 
 def _anchor_mask(anchors, n_v: int):
@@ -430,11 +439,14 @@ def _derive(rest, rough_train, fine_train, topology: Topology, adjacency, confid
         senders, receivers, weight = adjacency
         dmap = displacement_map(rest, rough_train, fine_train, (senders, receivers, jax.lax.stop_gradient(weight)),
                                 settings, confidence)
-    # the mappings of coefficients="lsq" on top see the map's output without the pairs' own residuals
-    # (with them, each amplified training shape would be its fine shape, and every mapping the identity)
-    plain = dmap._replace(residual=None) if getattr(dmap, "residual", None) is not None else dmap
-    rough = _amplified(rest, rough_train, gain, plain)
+    rough = _amplified(rest, rough_train, gain, _plain(dmap))
     return system, fit_basis(rest, rough, fine_train, topology.triangles), gain, dmap
+
+
+def _plain(dmap):
+    """The displacement map without the pairs' own sculpts (what the paper's mappings on top are fitted
+    to: with them, each amplified training shape would be its fine shape, and every mapping the identity)."""
+    return dmap._replace(residual=None) if getattr(dmap, "residual", None) is not None else dmap
 
 
 def _amplified(rest, shapes, gain=None, dmap=None):
