@@ -327,7 +327,8 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
                 adjacency) -> Float[Array, "*K V 3"]:
     """The training pairs' residuals ``ρ_m = f_m − D(r_m)`` (what the map ``D`` misses of each fine
     sculpt) added back where an input is the pairs' own motion: with ``α`` the least-squares weights
-    of the input displacement ``r`` on the pairs' rough displacements (over the whole mesh), ``Q`` the
+    of the input displacement ``r`` on the pairs' rough displacements (over the whole mesh; a negative
+    one set to 0, as a blendshape mix weighs its shapes), ``Q`` the
     fraction of ``‖r‖²`` they explain and ``τ_v`` the fraction they explain around vertex ``v``
     (``OWN_PASSES`` one-ring averages of the squared misfit and of ``‖r‖²``; 1 where neither moves),
     ``(Q τ_v)^OWN_POWER Σ_m α_m ρ_m(v)``. An input equal to a training pair's rough shape (or a mix of
@@ -340,6 +341,9 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
     eye = jnp.eye(n_m, dtype=r.dtype)
     ridge = OWN_RIDGE * jnp.trace(gram) / n_m
     alpha = jnp.linalg.solve(gram + jnp.where(ridge > 0, ridge, 1.0) * eye, jnp.einsum("mvc,kvc->mk", pairs, x)).T
+    # a blendshape mix weighs its shapes non-negatively: a motion against a pair's (jawLeft for a trained
+    # jawRight) is not that pair's, and must not get its sculpt subtracted
+    alpha = jnp.maximum(alpha, 0.0)
     misfit = x - jnp.einsum("km,mvc->kvc", alpha, pairs)
     e2, n2 = jnp.sum(misfit * misfit, -1), jnp.sum(x * x, -1)  # (K, V)
     total = jnp.sum(n2, -1)
