@@ -10,8 +10,10 @@ then ``transfer`` of every held-out test (a test equal to a training pair is lef
 truth. Reported per character: its family mix, M, each method's mean RMSE over DT's mean RMSE, the
 number of tests worse than DT (worse: more than 5 % **and** more than a floor above DT's RMSE; the
 floor is 1e-3 cm on a face whose inner eye corners are 3.07 cm apart, scaled with the character's
-own eye-corner distance), the count by the ratio alone (> 5 %), the worst ratio and the largest
-excess over DT (cm). Per set: the median and the worst of each figure, and the totals.
+own eye-corner distance), the count by the ratio alone (> 5 %), the worst ratio to DT (DT's RMSE
+floored at the floor, so that a test DT gets exactly right counts by how many floors the method
+moves away from it; the unfloored worst ratio is in the JSON) and the largest excess over DT (cm).
+Per set: the median and the worst of each figure, the totals, and per style family.
 
 Writes ``population_<set>.json``, ``population_<set>.md`` and ``population_<set>.png`` (every held-out
 test: its ratio to DT against DT's own RMSE, both log, the boundary of "worse" drawn, one colour per
@@ -139,11 +141,14 @@ def character_figures(dt, err, eye_cm: float) -> dict:
     """Figures of one method on one character from per-test RMSE ``err`` and DT's ``dt`` (cm)."""
     dt, err = np.asarray(dt, np.float64), np.asarray(err, np.float64)
     floor = FLOOR_CM * eye_cm / FLOOR_EYE_CM
-    ratio = err / np.maximum(dt, 1e-300)
-    worse = (err > RATIO * dt) & (err - dt > floor)
+    ratio = err / np.maximum(dt, floor)  # DT's error floored at the floor: a test DT gets exactly right counts by
+    worse = (err > RATIO * dt) & (err - dt > floor)  # how far the method moves away, in floors
     i = int(np.argmax(ratio))
+    exact = dt > 0
+    raw = float((err[exact] / dt[exact]).max()) if exact.any() else None
     return {"mean_over_dt": float(err.mean() / dt.mean()), "n_worse": int(worse.sum()),
             "n_worse_ratio_only": int((err > RATIO * dt).sum()), "worst_ratio": float(ratio[i]), "worst_index": i,
+            "worst_ratio_raw": raw, "n_dt_exact": int((~exact).sum()),
             "max_excess_cm": float((err - dt).max()), "floor_cm": floor,
             "worse_indices": np.flatnonzero(worse).tolist()}
 
@@ -185,11 +190,23 @@ def table(results: dict[int, dict[str, dict]], set_name: str) -> dict:
             "total_n_worse_ratio_only": sum(f["n_worse_ratio_only"] for f in fs),
             "median_worst_ratio": statistics.median(f["worst_ratio"] for f in fs),
             "worst_ratio": max(f["worst_ratio"] for f in fs),
+            "worst_ratio_raw": max((f["worst_ratio_raw"] for f in fs if f["worst_ratio_raw"] is not None),
+                                   default=None),
             "worst_excess_cm": max(f["max_excess_cm"] for f in fs),
             "median_fit_seconds": statistics.median(f["seconds_fit"] for f in fs),
         }
+    by_family = {}
+    for fam in sorted({f for row in rows for f in row["families"]}):
+        mine = [row for row in rows if fam in row["families"]]
+        by_family[fam] = {"characters": len(mine)}
+        for method in METHODS:
+            fs = [row["methods"][method] for row in mine if method in row["methods"]]
+            if fs:
+                by_family[fam][method] = {"median_mean_over_dt": statistics.median(f["mean_over_dt"] for f in fs),
+                                          "n_worse": sum(f["n_worse"] for f in fs),
+                                          "worst_ratio": max(f["worst_ratio"] for f in fs)}
     return {"set": set_name, "rule": {"ratio": RATIO, "floor_cm": FLOOR_CM, "floor_eye_distance_cm": FLOOR_EYE_CM},
-            "characters": rows, "summary": summary}
+            "characters": rows, "summary": summary, "by_family": by_family}
 
 
 def markdown(tab: dict) -> str:
@@ -199,7 +216,8 @@ def markdown(tab: dict) -> str:
         f"Population `{tab['set']}` set: {n} generated characters (`benchmarks/population.py`), held-out tests "
         "(a test equal to a training pair is left out). Mean / DT: mean RMSE over DT's mean RMSE. Worse: more "
         "than 5 % and more than 1e-3 cm (at a 3.07 cm inner-eye-corner distance, scaled with the character's) "
-        "above DT; by ratio: more than 5 % above DT, however small.", "",
+        "above DT; by ratio: more than 5 % above DT, however small. Worst ratio: the largest RMSE / DT's RMSE, DT's "
+        "floored at that floor (a test DT gets exactly right counts by how far the method moves from it).", "",
         "| seed | families | M | DT (cm) | paper mean / DT | paper worse (by ratio) | paper worst ratio "
         "| default mean / DT | default worse (by ratio) | default worst ratio | default worst test |",
         "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
@@ -225,6 +243,22 @@ def markdown(tab: dict) -> str:
                      f"{f['characters_with_a_worse_test']} of {f['characters']} | {f['total_n_worse_ratio_only']} | "
                      f"{f['median_worst_ratio']:.2f} | {f['worst_ratio']:.2f} | {f['worst_excess_cm']:.1e} | "
                      f"{f['median_fit_seconds']:.0f} |")
+    fams = tab.get("by_family", {})
+    if fams:
+        lines += ["", "By family (the characters whose mix has it):", "",
+                  "| family | characters | paper median mean / DT | paper worse | paper worst ratio "
+                  "| default median mean / DT | default worse | default worst ratio |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for fam, f in fams.items():
+            cells = []
+            for method in ("paper", "ctjax"):
+                m = f.get(method)
+                cells += (["—"] * 3 if m is None else
+                          [f"{m['median_mean_over_dt']:.3f}", str(m["n_worse"]), f"{m['worst_ratio']:.2f}"])
+            lines.append(f"| {fam} | {f['characters']} | " + " | ".join(cells) + " |")
+    if tab.get("ctjax_source"):
+        lines += ["", f"Measured on ctjax's source `{tab['ctjax_source']}` (sha256 of `ctjax/**/*.py`, 16 digits)"
+                  + (f", commit `{tab['commit'][:12]}`." if tab.get("commit") else ".")]
     frozen = [row["same_as_frozen"] for row in tab["characters"]]
     if all(x is True for x in frozen):
         lines += ["", "Every character regenerated the same as in `population_sets.json` (fingerprints checked)."]
@@ -246,7 +280,7 @@ def plot(results: dict[int, dict[str, dict]], path: Path, title: str) -> None:
     lo = 1e-7  # tests where DT is exact (RMSE 0) are drawn at this DT error
     y_all = []
     for method in ("paper", "ctjax"):
-        xs, ys = [], []
+        xs, ys, ws = [], [], []
         for r in results.values():
             if method not in r:
                 continue
@@ -255,13 +289,18 @@ def plot(results: dict[int, dict[str, dict]], path: Path, title: str) -> None:
             dt, err = np.asarray(res["dt"]), np.asarray(res["rmse"])
             xs.append(np.maximum(dt * scale, lo))
             ys.append(np.maximum(err, 1e-300) / np.maximum(dt, 1e-300))
+            ws.append((err > RATIO * dt) & ((err - dt) * scale > FLOOR_CM))
         if xs:
-            x, y = np.concatenate(xs), np.clip(np.concatenate(ys), 1e-3, 1e3)
-            worse = (y > RATIO) & (x * (y - 1) > FLOOR_CM)  # in the scaled units the floor is FLOOR_CM
+            x, y, worse = np.concatenate(xs), np.clip(np.concatenate(ys), 1e-3, 1e3), np.concatenate(ws)
             y_all.append(y)
-            ax.scatter(x, y, s=6, alpha=0.5, color=colours[method], edgecolors="none",
+            edge = x <= lo  # DT (nearly) exact: off the scale, drawn as triangles at the left edge
+            ax.scatter(x[~edge], y[~edge], s=6, alpha=0.5, color=colours[method], edgecolors="none",
                        label=f"{LABELS[method]}: {len(x)} tests, {int(worse.sum())} worse")
-            ax.scatter(x[worse], y[worse], s=22, facecolors="none", edgecolors=colours[method], linewidths=0.8)
+            ax.scatter(x[edge], y[edge], s=18, marker="<", alpha=0.6, color=colours[method], edgecolors="none",
+                       label=f"  of them DT exact (RMSE < 1e-7 cm): {int(edge.sum())}, {int((edge & worse).sum())} "
+                       "worse (off the scale)")
+            inside = worse & ~edge
+            ax.scatter(x[inside], y[inside], s=22, facecolors="none", edgecolors=colours[method], linewidths=0.8)
     grid = np.logspace(-7, 1, 400)
     ax.plot(grid, np.maximum(RATIO, 1 + FLOOR_CM / grid), color="k", lw=1,
             label="worse than DT above this line (> 5 % and > 1e-3 cm)")
@@ -271,10 +310,10 @@ def plot(results: dict[int, dict[str, dict]], path: Path, title: str) -> None:
     ax.set_xlim(lo * 0.8, 10)
     y = np.concatenate(y_all) if y_all else np.ones(1)
     ax.set_ylim(min(0.05, y.min()) * 0.8, max(20.0, y.max()) * 1.25)
-    ax.set_xlabel("DT's RMSE against the truth (cm, at a 3.07 cm inner-eye-corner distance)")
-    ax.set_ylabel("method's RMSE / DT's RMSE (circled: worse)")
+    ax.set_xlabel("DT's RMSE against the truth (cm, at a 3.07 cm inner-eye-corner distance)", fontsize=9)
+    ax.set_ylabel("method's RMSE / DT's RMSE (clipped to 1e-3..1e3; circled: worse)", fontsize=8)
     ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     tmp = path.with_name(path.stem + ".tmp.png")
     fig.savefig(tmp)
@@ -300,6 +339,8 @@ def main(argv=None) -> int:
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--jobs", type=int, default=1, help="characters evaluated at once, in separate processes")
     p.add_argument("--plot-only", action="store_true", help="tables and plot from the cached results only")
+    p.add_argument("--source", help="with --plot-only: the cached results of this ctjax source hash (default: "
+                   "the current sources')")
     add_save_option(p)
     a = p.parse_args(argv)
     if a.set == "validation" and not a.final:
@@ -314,7 +355,9 @@ def main(argv=None) -> int:
         if unknown:
             p.error(f"not in the {a.set} set: {unknown}")
         seeds = [s for s in seeds if s in a.seeds]
-    src = source_hash()
+    if a.source and not a.plot_only:
+        p.error("--source reads cached results: use it with --plot-only")
+    src = a.source or source_hash()
     jobs, results = [], {}
     for seed in seeds:
         for method in a.methods:
@@ -346,6 +389,8 @@ def main(argv=None) -> int:
         print("nothing measured yet")
         return 1
     tab = table(results, a.set)
+    tab["ctjax_source"] = src
+    tab["commit"] = _git_head() if src == source_hash() else None  # the checkout measured, when it is this one
     out = output_dir(a)
     _write(out / f"population_{a.set}.json", json.dumps(tab, indent=1) + "\n")
     md = markdown(tab)
@@ -355,6 +400,16 @@ def main(argv=None) -> int:
     print(md)
     print(f"wrote {out / f'population_{a.set}'}.{{json,md,png}}")
     return 0
+
+
+def _git_head() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=10).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
 
 
 def _log(res: dict, t0: float) -> None:

@@ -13,6 +13,7 @@ import os
 import stat
 import subprocess
 import sys
+import time
 import types
 from pathlib import Path
 
@@ -274,7 +275,8 @@ def test_bad_input_exits_2_with_one_line(flow, bad, capsys, case):
         "out_extension": (["dt", d / "source.npz", d / "neutral.obj", "-o", d / "r.xyz"], [d / "r.xyz", "extension"]),
         "missing": (["transfer", d / "nope.glb", "--fine", d / "fine.npz", "-o", d / "o.npz"], [d / "nope.glb"]),
         "topology": (["dt", d / "source.npz", d / "other.obj", "-o", d / "o.npz"],
-                     [d / "other.obj", d / "source.npz", "1581 vertices", f"{len(load_rig(d / 'other.obj').rest)} "]),
+                     [d / "other.obj", d / "source.npz", "1,581 vertices",
+                      f"{len(load_rig(d / 'other.obj').rest):,} "]),
         "unknown_names": (["transfer", d / "rough.npz", "--fine", d / "fine_unknown.npz", "-o", d / "o.npz"],
                           [d / "fine_unknown.npz", "notAShape"]),
         "exists": (["dt", d / "source.npz", d / "neutral.obj", "-o", d / "rough.npz"], [d / "rough.npz", "--force"]),
@@ -532,12 +534,16 @@ def test_dt_markers_across_topologies(flow, permuted, markers):
 
 def test_dt_markers_errors(flow, permuted, capsys):
     d = flow.dir
-    line = assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "shuffled.npz", "-o", d / "x.npz"),
-                                 d / "shuffled.npz", "--markers")
-    assert "different faces" in line
+    shuffled = load_rig(d / "shuffled.npz")  # one triangle less: another mesh, not a renumbering
+    save_rig(Rig(shuffled.rest, shuffled.triangles[1:], landmarks=shuffled.landmarks), d / "other.npz", force=True)
+    line = assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "other.npz", "-o", d / "x.npz"),
+                                 d / "other.npz", "--markers")
+    n, t = len(shuffled.rest), len(shuffled.triangles)
+    assert f"is not the same mesh as {d / 'other.npz'}" in line and f"object 'mesh' has {n:,} vertices and {t:,} " \
+        f"triangles in {d / 'source_marked.npz'}, {n:,} and {t - 1:,} in {d / 'other.npz'}" in line
     assert "12 named landmarks in common: pass --markers landmarks" in line  # both carry the same names
-    line = assert_one_line_error(capsys, run("dt", d / "source.npz", d / "shuffled.npz", "-o", d / "x.npz"),
-                                 d / "shuffled.npz", "or pass --markers")
+    line = assert_one_line_error(capsys, run("dt", d / "source.npz", d / "other.npz", "-o", d / "x.npz"),
+                                 d / "other.npz", "or pass --markers")
     assert "landmarks in common" not in line  # source.npz has none
     (d / "bad_markers.json").write_text(json.dumps([[0, 1], [2]]))
     assert_one_line_error(capsys, run("dt", d / "source_marked.npz", d / "shuffled.npz", "-o", d / "x.npz",
@@ -581,3 +587,34 @@ def test_dt_saves_and_reuses_the_correspondence(flow, permuted, capsys):
     assert_one_line_error(capsys, run("dt", src, shuffled, "-o", d / "x.npz", "--markers", d / "markers.json",
                                       "--save-correspondence", src, "--force"), src, "is also an input")
     assert corr.read_bytes() == before and not (d / "x.npz").exists()
+
+
+def test_transfer_with_a_sculpt_for_every_shape_says_nothing_is_left_to_sculpt(flow, capsys):
+    """``--fine`` covering every shape of ROUGH_RIG: one clear error at once (no fit), nothing written."""
+    d = flow.dir
+    rough = ctjax.load_rig(d / "rough.npz")
+    all_sculpted = Rig(rough.rest, rough.triangles, rough.names, flow.truth.shapes)
+    save_rig(all_sculpted, d / "fine_all.npz")
+    t = time.perf_counter()
+    code = run("transfer", d / "rough.npz", "--fine", d / "fine_all.npz", "-o", d / "out_all.npz")
+    assert time.perf_counter() - t < 5.0  # loads two coarse rigs; a fit of the default takes far longer
+    assert_one_line_error(capsys, code, "fine_all.npz", "nothing is left to sculpt", f"{len(rough.names)} shape(s)")
+    assert not (d / "out_all.npz").exists() and not (d / "out_all.npz.ctjax.json").exists()
+
+
+def test_transfer_shows_progress_of_its_long_steps(flow, capsys, monkeypatch):
+    """Without ``--quiet``, the load, the fit and the write each show a line with the time they took
+    once they run longer than ``PROGRESS_DELAY`` (0 here; and the transfer its bar); with ``--quiet``,
+    nothing."""
+    from ctjax._cli import common
+
+    monkeypatch.setattr(common, "PROGRESS_DELAY", 0.0)
+    d = flow.dir
+    assert run("transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out_progress.npz",
+               "--method", "paper", "--regions", "single") == 0
+    err = capsys.readouterr().err
+    for line in ("loading the rigs: 00:", "fitting the paper's method: 00:", "writing ", "transfer: 100%"):
+        assert line in err, (line, err)
+    assert run("-q", "transfer", d / "rough.npz", "--fine", d / "fine.npz", "-o", d / "out_quiet.npz",
+               "--method", "paper", "--regions", "single") == 0
+    assert capsys.readouterr().err == ""

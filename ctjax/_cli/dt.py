@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import bar as progress_bar
-from .common import blame, check_output, check_topology, chunked, load, say
+from .common import blame, check_output, check_topology, chunked, load, match_pair, say
 from .errors import CLIError
 
 
@@ -24,7 +24,14 @@ def run(args: argparse.Namespace) -> int:
     from .parts import expand_dt, restrict_pair
 
     src, whole = load(args.source), load(args.target)
-    src, tgt, index = restrict_pair(args, src, args.source, whole, args.target)
+    if args.markers is None and args.correspondence is None:  # one mesh: matched, welded jointly
+        common = [n for n in src.landmarks if n in whole.landmarks]
+        hint = (f" (both rigs carry {len(common)} named landmarks in common: pass --markers landmarks to use them as "
+                "markers and transfer between the two topologies)" if len(common) >= 3 else
+                " (or pass --markers to transfer between different topologies)")
+        whole, _, tgt, src, index = match_pair(args, whole, args.target, src, args.source, hint=hint)
+    else:
+        src, tgt, index = restrict_pair(args, src, args.source, whole, args.target)
     if index is not None and (args.correspondence is not None or args.markers not in (None, "landmarks")):
         raise CLIError(args.correspondence or args.markers, "marker and correspondence files number the whole rigs' "
                                                             "vertices; they cannot be used on some parts only "
@@ -77,11 +84,7 @@ def _transfer_function(args: argparse.Namespace, src, tgt, solver: str, corr_out
     from .._pipelines.dt import deformation_transfer
 
     if args.markers is None and args.correspondence is None:
-        common = [n for n in src.landmarks if n in tgt.landmarks]
-        hint = (f" (both rigs carry {len(common)} named landmarks in common: pass --markers landmarks to use them as "
-                "markers and transfer between the two topologies)" if len(common) >= 3 else
-                " (or pass --markers to transfer between different topologies)")
-        check_topology(src, args.source, tgt, args.target, hint=hint)
+        check_topology(src, args.source, tgt, args.target)  # match_pair put the source on the target's topology
         return lambda poses, **kw: deformation_transfer(src.rest, poses, tgt.rest, tgt.triangles, solver=solver, **kw)
 
     from .._pipelines.correspond import deformation_transfer_corresponded
@@ -103,10 +106,11 @@ def _correspondence(args: argparse.Namespace, src, tgt, corr_out: Path | None):
         return corr
     markers = _markers(args, src, tgt)
     with blame(args.markers if args.markers != "landmarks" else args.target, source=args.source, target=args.target):
-        corr = correspond(src.rest, src.triangles, tgt.rest, tgt.triangles, markers)
+        corr = correspond(src.rest, src.triangles, tgt.rest, tgt.triangles, markers, **_part_names(src, tgt))
     say(args, f"correspondence from {len(corr.markers)} markers in {corr.stats['total_s']:.1f} s: "
               f"{len(corr.pairs)} triangle pairs, {100 * corr.coverage().fraction:.1f} % of the target's triangles "
               "matched directly")
+    _say_parts(args, corr)
     if corr_out is not None:
         try:
             corr.save(corr_out, force=args.force)  # the output check refused an existing file without --force
@@ -114,6 +118,29 @@ def _correspondence(args: argparse.Namespace, src, tgt, corr_out: Path | None):
             raise CLIError(corr_out, f"cannot write ({e.strerror or e})") from None
         say(args, f"wrote {corr_out} (load it with ctjax.Correspondence.load, or reuse it with --correspondence)")
     return corr
+
+
+def _part_names(src, tgt) -> dict:
+    """Each vertex's part (object) name on both rigs, for the correspondence's part matching."""
+    return {"source_parts": np.asarray(src.parts)[src.vertex_part],
+            "target_parts": np.asarray(tgt.parts)[tgt.vertex_part]}
+
+
+def _say_parts(args: argparse.Namespace, corr) -> None:
+    """The correspondence's part matching: how many parts found their counterpart, and a line each for
+    the source parts dropped and the target parts left to their attachment."""
+    from .._pipelines.correspond import parts_summary
+
+    lines = parts_summary(corr)
+    if not lines:
+        return
+    matched = [ln for ln in lines if " -> " in ln]
+    marked = [ln for ln in matched if ln.endswith("(markers)")]
+    say(args, f"parts: {len(matched)} source parts matched to their counterparts, {len(marked)} by the markers "
+              "(ctjax info on a file written by --save-correspondence lists them)")
+    for ln in lines:
+        if " -> " not in ln:
+            say(args, ln)
 
 
 def _markers(args: argparse.Namespace, src, tgt):

@@ -1,4 +1,5 @@
-"""``ctjax info``: a rig file's parts (objects), shapes, and vertex counts before and after welding."""
+"""``ctjax info``: a rig file's parts (objects), shapes, and vertex counts before and after welding; with two
+files, also whether they hold one mesh and how they were matched."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import json
 from typing import Any
 
 __all__ = ["info_table", "run"]
+
+USES_JAX = False  # reading and counting only: `ctjax info` starts without importing JAX
 
 
 def info_table(rig: Any, path: str) -> dict[str, Any]:
@@ -43,10 +46,79 @@ def _print_info(info: dict[str, Any]) -> None:
     print(f"shapes: {', '.join(info['shapes']) if info['shapes'] else '(none)'}")
 
 
+def match_table(first: Any, first_path: str, second: Any, second_path: str) -> dict[str, Any]:
+    """Whether ``second`` is the same mesh as ``first`` (:func:`ctjax._rigs.match.match_rigs`: the same
+    triangles, after a joint weld, objects reordered, quads split otherwise, or vertices renumbered),
+    and how, as ``ctjax dt`` and ``ctjax transfer`` would match them; else why not, object by object."""
+    from .._rigs.match import match_rigs, mismatch_message
+
+    match = match_rigs(first, second)
+    if match is None:
+        return {"matches": False, "how": None, "vertices": None,
+                "line": f"{second_path} {mismatch_message(first, first_path, second, second_path)}"}
+    return {"matches": True, "how": match.how, "vertices": match.first.n_vertices,
+            "welded": list(match.welded), "retriangulated": match.retriangulated,
+            "renumbered": match.order is not None, "line": match.describe(first_path, second_path)}
+
+
+def correspondence_parts(path: str) -> dict[str, Any] | None:
+    """For a correspondence written by ``ctjax dt --save-correspondence`` (an ``.npz`` holding
+    ``pairs`` and ``meta``): its meshes and which source part was matched to which target part;
+    ``None`` for any other file."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.suffix.lower() != ".npz" or not p.is_file():
+        return None
+    import numpy as np
+
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            if not {"pairs", "meta", "markers"} <= set(z.files):
+                return None
+    except (OSError, ValueError):
+        return None
+    from .._pipelines.correspond import Correspondence, parts_summary
+
+    c = Correspondence.load(p)
+    st = dict(c.stats)
+    return {"file": path, "correspondence": True, "source_vertices": c.n_source_vertices,
+            "target_vertices": len(c.target_rest), "pairs": len(c.pairs), "markers": len(c.markers),
+            "parts": list(st.get("parts", [])), "dropped": list(st.get("dropped", [])),
+            "target_unmatched": list(st.get("target_unmatched", [])), "lines": parts_summary(c)}
+
+
+def _print_correspondence(info: dict[str, Any]) -> None:
+    print(f"{info['file']}: a correspondence from {info['markers']} markers, {info['source_vertices']} source "
+          f"vertices onto {info['target_vertices']} target vertices, {info['pairs']} triangle pairs")
+    for line in info["lines"] or ["one part on each side"]:
+        print(f"  {line}")
+
+
 def run(args: argparse.Namespace) -> int:
     from .._rigs.io import load_rig
 
-    info = info_table(load_rig(args.file), args.file)
+    corr = correspondence_parts(args.file)
+    if corr is not None:
+        if args.json:
+            print(json.dumps(corr, indent=1))
+        else:
+            _print_correspondence(corr)
+        return 0
+
+    rig = load_rig(args.file)
+    info = info_table(rig, args.file)
+    if getattr(args, "other", None) is not None:
+        other = load_rig(args.other)
+        infos = [info, info_table(other, args.other)]
+        match = match_table(rig, args.file, other, args.other)
+        if args.json:
+            print(json.dumps({"files": infos, "match": match}, indent=1))
+        else:
+            for i in infos:
+                _print_info(i)
+            print(match["line"])
+        return 0
     if args.json:
         print(json.dumps(info, indent=1))
     else:

@@ -14,14 +14,17 @@ __all__ = ["expand_dt", "expand_transfer", "restrict_pair"]
 def restrict_pair(args: argparse.Namespace, a: Any, a_path: str, b: Any, b_path: str):
     """The two rigs restricted to the parts to work on, and which vertices of ``b`` they are.
 
-    The parts: ``--parts``; else, when the rigs' parts differ but share names, the shared ones in
-    ``a``'s order; else all (``index`` is then ``None``).
+    The parts: ``--parts``; else all with ``--markers`` (the correspondence finds each part's
+    counterpart); else, when the rigs' parts differ but share names, the shared ones in ``a``'s
+    order; else all (``index`` is then ``None``).
 
     Returns:
         ``(a', b', index)``: ``index`` ``(V',)`` ids of ``b'``'s vertices in ``b``, or ``None``.
     """
     names = getattr(args, "parts", None)
     if names is None:
+        if getattr(args, "markers", None) is not None:  # a correspondence matches the parts itself
+            return a, b, None
         if a.parts == b.parts:
             return a, b, None
         names = [p for p in a.parts if p in b.parts]
@@ -45,12 +48,13 @@ def expand_dt(target: Any, index: np.ndarray | None, names: list[str], shapes: n
 def expand_transfer(rough: Any, fine: Any, index: np.ndarray | None, names: list[str], shapes: np.ndarray,
                     train: list[str]):
     """The output of transfer on the whole rough rig: the sculpted shapes on ``index``; elsewhere the
-    rough shapes, or the fine ones for training shapes when the fine rig has the same parts."""
+    rough shapes, or the fine ones for training shapes when the fine rig has the same parts in the same
+    numbering (``fine`` ``None``: it has not)."""
     if index is None:
         return rough.with_shapes(names, shapes)
     full = np.stack([rough[n] for n in names])
     full[:, index] = shapes
-    if fine.parts == rough.parts and fine.n_vertices == rough.n_vertices:
+    if fine is not None and fine.parts == rough.parts and fine.n_vertices == rough.n_vertices:
         for i, n in enumerate(names):
             if n in train:
                 full[i] = fine[n]

@@ -41,6 +41,7 @@ from .common import (
     npy_bytes,
     say,
     sidecar_path,
+    working,
     write_file,
 )
 from .errors import PROG, CLIError
@@ -69,8 +70,12 @@ def transfer_one(args: argparse.Namespace) -> int:
     from .._solve.solve import resolve_solver
 
     solver = resolve_solver(args.solver)
-    rough, fine, train = load_pair(args)
+    with working(args, "loading the rigs"):
+        rough, fine, train = load_pair(args)
     sculpt = [n for n in rough.names if n not in fine]
+    if not sculpt:
+        raise CLIError(args.fine, f"has a sculpt for every one of the {len(rough.names)} shape(s) of {args.rough}: "
+                                  "nothing is left to sculpt (the rig you want is this one)")
     if isinstance(regions, np.ndarray) and regions.shape != (len(rough.triangles),):
         raise CLIError(args.regions, f"regions: {regions.shape[0]} region ids, but {args.rough} has "
                                      f"{len(rough.triangles)} triangles (one id per triangle needed)")
@@ -81,7 +86,8 @@ def transfer_one(args: argparse.Namespace) -> int:
     shapes, coefficients = _sculpt(args, model, rough, sculpt, solver)
     shapes.update({n: np.asarray(fine[n]) for n in train})
     t["transfer"] = time.perf_counter()
-    regions_entry = _write_rig(args, rough, shapes, model, out, save_regions, regions)
+    with working(args, f"writing {out}"):
+        regions_entry = _write_rig(args, rough, shapes, model, out, save_regions, regions)
     t["write"] = time.perf_counter()
     meta = _sidecar(args, out, rough, model, train, sculpt, regions, regions_entry, coefficients, solver, t)
     write_file(sidecar, _sidecar_json(meta).encode("utf-8"))
@@ -111,10 +117,15 @@ def _regions_argument(text: str) -> Any:
     p = Path(text)
     if p.suffix.lower() != ".npy":
         raise CLIError(p, "--regions expects 'auto', 'single' or a .npy file of one region id per triangle")
-    try:
-        reg = np.load(p, allow_pickle=False)
+    from .._base.files import FileRuleError, npy_array
+    from .._rigs.reading import policy
+
+    try:  # a regular file, its header checked before the array is read (docs/files-from-others.md)
+        reg = npy_array(p, limit=policy().max_bytes)
     except FileNotFoundError:
         raise CLIError(p, "no such file") from None
+    except FileRuleError as e:
+        raise CLIError(p, str(e)) from None
     except (OSError, ValueError) as e:
         raise CLIError(p, f"cannot read as a .npy array ({e})") from None
     if reg.ndim != 1 or reg.dtype.kind not in "iu":
@@ -132,13 +143,15 @@ def _fit_model(args: argparse.Namespace, rough, fine, train: list[str], regions:
         raise CLIError("transfer", "--gain goes with --method paper (--method ctjax, the default, learns its own "
                                    "displacement map)")
     say(args, f"fitting on {len(train)} training shape(s) from {args.fine}: {', '.join(train)}")
-    model = fit(args, rough, fine, train, regions)
+    what = ("learning the default method's displacement map on held-out training shapes"
+            if args.method == "ctjax" and len(train) > 1 else "fitting the paper's method")
+    with working(args, what):
+        model = fit(args, rough, fine, train, regions)
     if model.gain is not None:
         say(args, f"amplitude: gain {float(np.min(model.gain)):.3f} to {float(np.max(model.gain)):.3f} "
                   f"(shrink {model.gain_shrink:.3g}{', learned' if args.gain == 'learned' else ''})")
     if args.coefficients == "learned":
-        say(args, "learning the coefficient estimator on held-out training shapes")
-        with blame(args.fine):
+        with working(args, "learning the coefficient estimator on held-out training shapes"), blame(args.fine):
             model = model.learn_estimator()
     return model
 
@@ -150,8 +163,7 @@ def _sculpt(args: argparse.Namespace, model, rough, sculpt: list[str], solver: s
 
     def one(rough_inputs):
         with blame(args.rough):
-            out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=model.default_coefficients(
-                                         args.coefficients),
+            out_k, info = model.transfer(rough_inputs, solver=solver, coefficients=args.coefficients,
                                          return_info=True)
         risk = getattr(info, "risk", None)
         return np.asarray(out_k), np.asarray(info.coefficients), None if risk is None else np.asarray(risk)
@@ -190,7 +202,7 @@ def _write_rig(args: argparse.Namespace, rough, shapes: dict, model, out: Path, 
 
     stacked = np.stack([shapes[n] for n in rough.names])
     whole_rough, whole_fine, index = args.whole  # load_pair: the whole rigs, and where --parts puts the result
-    train = [n for n in rough.names if n in whole_fine]
+    train = [n for n in rough.names if n in args.fine_names]
     save_rig(expand_transfer(whole_rough, whole_fine, index, list(rough.names), stacked, train), out, force=args.force)
     reg = np.asarray(model.regions, np.int32)
     if save_regions is not None:

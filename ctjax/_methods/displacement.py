@@ -104,8 +104,8 @@ def map_statistics(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fine
     """Per pair and vertex, smoothed over ``passes`` one-ring averages: ``r rᵀ`` (9), ``f rᵀ`` (9),
     ``‖r‖²`` and ``⟨r, f⟩`` (displacements from ``rest``). Sums over pairs of these give the map; a
     held-out fold subtracts its pair's. ``adjacency``: :func:`vertex_adjacency` (as arrays)."""
-    r = rough - rest
-    f = fine - rest
+    r = rough - rest[None]
+    f = fine - rest[None]
     m, n_v = r.shape[:2]
     rr = jnp.einsum("mvi,mvj->mvij", r, r).reshape(m, n_v, 9)
     fr = jnp.einsum("mvi,mvj->mvij", f, r).reshape(m, n_v, 9)
@@ -120,15 +120,15 @@ def map_from_statistics(stats: Float[Array, "V 20"], s2, gain_shrink, map_shrink
     gain = (stats[:, 19] + gain_shrink * s2) / (stats[:, 18] + gain_shrink * s2)
     eye = jnp.eye(3, dtype=stats.dtype)
     if map_shrink is None:
-        return gain[:, None, None] * eye
+        return gain[:, None, None] * eye[None]
     lam = map_shrink * s2
-    rr = stats[:, :9].reshape(-1, 3, 3) + lam * eye
-    fr = stats[:, 9:18].reshape(-1, 3, 3) + (lam * gain)[:, None, None] * eye
+    rr = stats[:, :9].reshape(-1, 3, 3) + lam * eye[None]
+    fr = stats[:, 9:18].reshape(-1, 3, 3) + (lam * gain)[:, None, None] * eye[None]
     return fr @ jax.vmap(inv3)(rr)  # RR + μ s² I is symmetric positive definite
 
 
 def _training_s2(rest, rough) -> Float[Array, ""]:
-    return jnp.mean(jnp.sum((rough - rest) ** 2, axis=(0, -1)))
+    return jnp.mean(jnp.sum((rough - rest[None]) ** 2, axis=(0, -1)))
 
 
 def _rmse(pred, truth):
@@ -206,9 +206,9 @@ def coverage(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"],
     """Per vertex, how much of the input's displacement ``r`` lies where the training pairs move it:
     ``rᵀ RR r / (‖r‖² tr RR)`` in ``[0, 1]`` (1: along the only direction the pairs move the vertex
     in; 0: a vertex no pair moves, or a motion orthogonal to theirs; 0 where ``r = 0``)."""
-    r = shapes - rest
+    r = shapes - jnp.broadcast_to(rest, shapes.shape)
     num = jnp.einsum("...vi,vij,...vj->...v", r, rr, r)
-    den = jnp.sum(r * r, -1) * jnp.trace(rr, axis1=-2, axis2=-1)
+    den = jnp.sum(r * r, -1) * jnp.trace(rr, axis1=-2, axis2=-1)[(None,) * (r.ndim - 2)]
     ok = den > 0
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
@@ -224,6 +224,7 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     evidence the pairs' own motion gives for it (:func:`evidence`): ``r + w (A r − r)``, and the high
     map's plus ``(1 − w)`` times the gain every direction the pairs show carries (:func:`extension`).
     With ``residual``, :func:`own_sculpts` is added."""
+    rest = jnp.broadcast_to(rest, shapes.shape)
     if not isinstance(a, GatedMap):
         return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
     r = shapes - rest
@@ -233,7 +234,7 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
         low, high = _evidenced(r, low, high, evidence(r, a.pairs), extension(a.high, a.rr))
     change = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width) - r
     if a.confidence is not None:
-        change = a.confidence[:, None] * change
+        change = jnp.broadcast_to(a.confidence[:, None], change.shape) * change
     out = shapes + change
     if a.residual is not None:
         out = out + own_sculpts(r, *a.residual, a.adjacency)
@@ -258,7 +259,7 @@ def explained(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[
     tr = jnp.trace(rr, axis1=-2, axis2=-1)
     ok = tr > 0
     eye = jnp.eye(3, dtype=r.dtype)
-    reg = rr + (EXPLAIN_RIDGE * jnp.where(ok, tr, 1.0))[:, None, None] * eye
+    reg = rr + (EXPLAIN_RIDGE * jnp.where(ok, tr, 1.0))[:, None, None] * eye[None]
     # symmetric (RR and its resolvent commute); times 1 + ε, so that a vertex the pairs move along one line
     # keeps that motion whole (eigen-weights (1 + ε) λ / (λ + ε tr) lie in [0, 1])
     proj = jnp.where(ok[:, None, None], (1.0 + EXPLAIN_RIDGE) * rr @ jax.vmap(inv3)(reg), 0.0)
@@ -308,7 +309,7 @@ def evidence(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[A
     ok = n2 > 0
     safe = jnp.where(ok, n2, 1.0)
     share = jnp.clip(jnp.sum(r * explained(r, pairs), -1) / safe, 0.0, 1.0)
-    a = jnp.max(jnp.sqrt(jnp.sum(pairs * pairs, -1)), 0)  # (V,)
+    a = jnp.broadcast_to(jnp.max(jnp.sqrt(jnp.sum(pairs * pairs, -1)), 0), n2.shape)  # (V,) per input
     u = jnp.clip(1.0 - a / (EVIDENCE_SCALE * jnp.sqrt(safe)), 0.0, 1.0)
     return jnp.where(ok, share + u * (1.0 - share), 0.0)
 
@@ -348,12 +349,12 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
     e2, n2 = jnp.sum(misfit * misfit, -1), jnp.sum(x * x, -1)  # (K, V)
     total = jnp.sum(n2, -1)
     ok = total > 0
-    q = jnp.clip(1.0 - jnp.sum(e2, -1) / jnp.where(ok, total, 1.0), 0.0, 1.0) * ok
+    q = jnp.where(ok, jnp.clip(1.0 - jnp.sum(e2, -1) / jnp.where(ok, total, 1.0), 0.0, 1.0), 0.0)
     sm = _smooth(jnp.concatenate([e2, n2]).T, tuple(jnp.asarray(a) for a in adjacency), OWN_PASSES).T
     e2s, n2s = sm[: x.shape[0]], sm[x.shape[0]:]
     has = n2s > 0
     tau = jnp.where(has, jnp.clip(1.0 - e2s / jnp.where(has, n2s, 1.0), 0.0, 1.0), jnp.where(e2s > 0, 0.0, 1.0))
-    weight = (q[:, None] * tau) ** OWN_POWER
+    weight = (jnp.broadcast_to(q[:, None], tau.shape) * tau) ** OWN_POWER
     out = weight[..., None] * jnp.einsum("km,mvc->kvc", alpha, residual)
     return out.reshape(*k_shape, *r.shape[-2:])
 
@@ -365,7 +366,7 @@ def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[
     evidence rule or the own sculpts hold it). A :class:`GatedMap` without either: the share outside
     the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²`` (:func:`coverage`); a plain map: 0. The shapes
     an artist should look at first are those of highest risk."""
-    r = shapes - rest
+    r = shapes - jnp.broadcast_to(rest, shapes.shape)
     n2 = jnp.sum(r * r, -1)
     pairs = None
     if isinstance(a, GatedMap):  # the pairs' rough motion: the evidence rule's, or the own sculpts'
@@ -385,7 +386,8 @@ def _evidenced(r, low, high, w, ext):
     """The two maps' displacements under the evidence rule: ``r + w (A r − r)``, and the high map's also
     ``(1 − w) ext r`` (:func:`extension`: the gain every direction the pairs move the vertex in shows)."""
     w = w[..., None]
-    return r + w * (low - r), r + w * (high - r) + (1.0 - w) * ext[:, None] * r
+    ext = jnp.broadcast_to(ext[:, None], r.shape)
+    return r + w * (low - r), r + w * (high - r) + (1.0 - w) * ext * r
 
 
 def _gated(low: Float[Array, "*K V 3"], high: Float[Array, "*K V 3"], cov: Float[Array, "*K V"], threshold,
@@ -414,10 +416,10 @@ def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fi
         if confidence is not None:
             gm = gm._replace(confidence=jnp.asarray(confidence, rest.dtype))
         if settings.evidence:
-            gm = gm._replace(pairs=rough - rest)
+            gm = gm._replace(pairs=rough - rest[None])
         if settings.own_sculpts:  # each pair's residual under the map as it is (apply_map of its rough shape)
             gm = gm._replace(adjacency=adjacency)
-            gm = gm._replace(residual=(rough - rest, fine - apply_map(rest, rough, gm)))
+            gm = gm._replace(residual=(rough - rest[None], fine - apply_map(rest, rough, gm)))
         return gm
     stats = map_statistics(rest, rough, fine, adjacency, int(settings.smoothing))
     return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
@@ -486,7 +488,7 @@ def _folds(rest, rough, fine, seeds, local_per_fold):
         y = jnp.asarray(np.concatenate([f[h][2] for f in per_seed]))
         own = np.concatenate([np.arange(len(f[h][1])) != 1 for f in per_seed])  # input 1 of a draw: the mix
         dt = _rmse(x, y)
-        ok = np.asarray(dt > 1e-12 * max(float(jnp.max(jnp.abs(x - rest))), 1e-300))
+        ok = np.asarray(dt > 1e-12 * max(float(jnp.max(jnp.abs(x - rest[None]))), 1e-300))
         if ok.any():
             folds.append((keep, x[ok], y[ok], dt[ok], own[ok]))
     if not folds:
@@ -513,7 +515,8 @@ def _errors(rest, rough, fine, adjacency, folds, grid):
 def _scores(settings, err, dt, loss, worse_weight):
     """``[(score, mean ratio to DT, MapSettings)]`` per combination (grid order)."""
     losses = jax.vmap(_LOSSES[loss], in_axes=(0, None, None))(err, dt, worse_weight)
-    return [(float(v), float(r), s) for v, r, s in zip(np.asarray(losses), np.asarray(jnp.mean(err / dt, 1)), settings)]
+    ratios = np.asarray(jnp.mean(err / dt[None], 1))
+    return [(float(v), float(r), s) for v, r, s in zip(np.asarray(losses), ratios, settings)]
 
 
 #: the weight of the hinge on doing worse than DT in the learners' scores
@@ -614,7 +617,7 @@ def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones, w=None) -> Fl
     ``e = rest + low − y`` and ``h = high − low`` per vertex (the two maps' displacements), the squared
     error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``, so each threshold costs a few operations per
     vertex (the coverage computed once)."""
-    r = x - rest
+    r = x - rest[None]
     if w is None and gm.pairs is not None:
         w = evidence(r, gm.pairs)
     cov = coverage(rest, x, gm.rr)
@@ -624,7 +627,7 @@ def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones, w=None) -> Fl
         low, high = (jnp.einsum("vij,kvj->kvi", a, r) for a in (a_low, a_high))
         if w is not None:
             low, high = _evidenced(r, low, high, w, extension(a_high, gm.rr))
-        e, h = rest + low - y, high - low
+        e, h = rest[None] + low - y, high - low
         ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
 
         def at(t):
@@ -703,7 +706,7 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
         return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
 
     # the evidence rule: each fold's inputs' evidenced motion (kept pairs), once for every map scored
-    evidenced_inputs = [_EVIDENCE_JIT(x - rest, rough[keep] - rest) for keep, x, *_ in folds] if evidence else None
+    evidenced_inputs = [_EVIDENCE_JIT(x - rest[None], rough[keep] - rest[None]) for keep, x, *_ in folds] if evidence else None
     scores = []
     for low, high in proposals:
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones,
