@@ -706,7 +706,8 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
         return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
 
     # the evidence rule: each fold's inputs' evidenced motion (kept pairs), once for every map scored
-    evidenced_inputs = [_EVIDENCE_JIT(x - rest[None], rough[keep] - rest[None]) for keep, x, *_ in folds] if evidence else None
+    evidenced_inputs = ([_EVIDENCE_JIT(x - rest[None], rough[keep] - rest[None]) for keep, x, *_ in folds]
+                        if evidence else None)
     scores = []
     for low, high in proposals:
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones,
