@@ -30,6 +30,7 @@ from .displacement import (
     coverage,
     displacement_map,
     learn_default_map,
+    risk,
     vertex_adjacency,
 )
 
@@ -39,10 +40,13 @@ __all__ = ["DisplacementInfo", "DisplacementMethod", "checked_pairs", "displacem
 class DisplacementInfo(eqx.Module):
     """Per-call information of the default method: ``gate`` ``(K, V)`` in ``[0, 1]``, per input and
     vertex the share of the accurate map in the gated map (1 everywhere for a single map), and
-    ``confidence`` ``(V,)``, the share of the map's change to the rough input each vertex keeps."""
+    ``confidence`` ``(V,)``, the share of the map's change to the rough input each vertex keeps, and
+    ``risk`` ``(K,)``, per input the share of its motion the training pairs' own motion does not explain
+    (``ctjax._methods.displacement.risk``): the shapes an artist should check first are the riskiest."""
 
     gate: Float[Array, "K V"]
     confidence: Float[Array, " V"]
+    risk: Float[Array, " K"]
 
 
 def _info(rest, x, dmap) -> DisplacementInfo:
@@ -52,7 +56,7 @@ def _info(rest, x, dmap) -> DisplacementInfo:
         conf = jnp.ones(n_v, x.dtype) if dmap.confidence is None else dmap.confidence
     else:
         gate, conf = jnp.ones((k, n_v), x.dtype), jnp.ones(n_v, x.dtype)
-    return DisplacementInfo(gate=gate, confidence=conf)
+    return DisplacementInfo(gate=gate, confidence=conf, risk=risk(rest, x, dmap))
 
 
 @functools.partial(jax.jit, static_argnames="settings")
@@ -118,8 +122,13 @@ class DisplacementMethod(AbstractTransferMethod):
                                              self.confidence), (self.settings,))
 
     def amplify(self, shapes: Float[Array, "*K V 3"]) -> Float[Array, "*K V 3"]:
-        """``rest + A_v (shapes − rest)`` per vertex: the map applied (``ctjax.apply_map``)."""
-        return apply_map(self.rest, shapes, self.map)
+        """``rest + A_v (shapes − rest)`` per vertex: the map applied (``ctjax.apply_map``), without the
+        pairs' own sculpts (what the paper's mappings on top are fitted to: with them each amplified
+        training shape would be its fine one, and every mapping the identity)."""
+        dmap = self.map
+        if isinstance(dmap, GatedMap) and dmap.residual is not None:
+            dmap = dmap._replace(residual=None)
+        return apply_map(self.rest, shapes, dmap)
 
     def transfer(self, rough_inputs: Float[Array, "K V 3"]) -> tuple[Float[Array, "K V 3"], DisplacementInfo]:
         """The map applied to rough inputs ``(K, V, 3)``: ``(outputs (K, V, 3), DisplacementInfo)``.

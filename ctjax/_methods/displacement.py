@@ -20,6 +20,21 @@ in its weights, so a linear map of displacements is exact for mixes of expressio
 The three settings are chosen from the training pairs only by :func:`learn_map` (held-out training
 pairs, the tasks of :func:`ctjax._methods.heldout.held_out_data`), never from test shapes.
 
+**The evidence rule** (``GatedSettings(evidence=True)``, ``learn_default_map(evidence=True)``; off by
+default, see :func:`learn_default_map`). A map fitted to
+the pairs says what the character does with the motions the pairs show; applied to another motion at
+the same vertex (a sideways glance where the pairs only blink, a frown where they only raise the
+brows) it extrapolates, and the held-out folds cannot catch that, since no fold shows such an input.
+So per vertex and input the maps change only the motion the pairs give evidence for
+(:func:`evidenced`): the part the pairs' own motion at that vertex explains as a blendshape mix
+(:func:`explained`, non-negative weights), and, where the pairs hardly move the vertex, the whole
+motion (the map's value there comes from the neighbours, which the folds do test). The rest of the
+motion is DT, except for a gain that every direction the pairs move the vertex in shows
+(:func:`extension`: a gain is a property of the skin). **Own sculpts** (on in the default): an input
+that is the pairs' own motion gets back what the map misses of their fine sculpts
+(:func:`own_sculpts`), so a training pair's rough shape gives its fine shape. :func:`risk` says per
+input how much of its motion the pairs do not explain: the shapes an artist should check first.
+
 Every function of arrays is pure JAX (jit-able, differentiable in the shapes); the smoothing runs
 over a fixed one-ring adjacency (:func:`vertex_adjacency`, NumPy, from the triangle list).
 """
@@ -40,9 +55,10 @@ from .._base.errors import InputError
 from .._linalg.mat3 import inv3
 from .heldout import held_out_data, task_loss
 
-__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "learn_confidence",
-           "learn_default_map", "learn_gated_map", "learn_map", "map_statistics", "motion_loss", "sparse_change",
-           "tolerant_loss", "vertex_adjacency"]
+__all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "evidence",
+           "explained", "extension", "learn_confidence", "learn_default_map", "learn_gated_map", "learn_map",
+           "map_statistics", "motion_loss", "own_sculpts", "risk", "sparse_change", "tolerant_loss", "vertex_adjacency",
+           "worse_floor"]
 
 
 class MapSettings(NamedTuple):
@@ -126,7 +142,11 @@ class GatedSettings(NamedTuple):
     maps are then smoothed over ``field_passes`` one-ring averages (of the 3×3 fields). ``fallback``:
     ``"low"``, or ``"dt"`` for the identity in place of the low map (DT wherever the gate is shut; with
     an infinite threshold, DT everywhere; with ``-inf``, the high map everywhere). ``dead_zone`` δ ≥ 0:
-    each field's change to the identity is then shrunk by δ (:func:`sparse_change`; 0: as it is)."""
+    each field's change to the identity is then shrunk by δ (:func:`sparse_change`; 0: as it is).
+    ``evidence``: the maps change only the part of the input's motion that the pairs' own motion at
+    each vertex explains (:func:`explained`), the rest is DT; ``own_sculpts``: an input the pairs
+    explain gets their residuals back (:func:`own_sculpts`), so a training pair's rough shape gives its
+    fine shape. :func:`learn_default_map` turns both on; ``False``: the plain gated map."""
 
     low: MapSettings
     high: MapSettings
@@ -135,13 +155,18 @@ class GatedSettings(NamedTuple):
     field_passes: int = 0
     fallback: str = "low"
     dead_zone: float = 0.0
+    evidence: bool = False
+    own_sculpts: bool = False
 
 
 class GatedMap(NamedTuple):
     """The arrays of a :class:`GatedSettings` map: ``low``, ``high`` ``(V, 3, 3)``, ``rr`` ``(V, 3, 3)``,
     the smoothed ``Σ_m r_m r_mᵀ`` of the training pairs that measures coverage, and ``confidence``
     ``(V,)`` in ``[0, 1]`` (:func:`learn_confidence`; ``None``: 1 everywhere), how much of the map's
-    change to DT each vertex keeps."""
+    change to DT each vertex keeps. With the evidence rule, ``pairs`` ``(M, V, 3)``: the training pairs'
+    rough displacements (:func:`explained`); with the own sculpts, ``residual``: the pairs' rough
+    displacements and their residuals ``(M, V, 3)`` each (a pair's fine displacement less the map's
+    output for its rough one), and the one-ring ``adjacency`` (:func:`own_sculpts`)."""
 
     low: Array
     high: Array
@@ -149,6 +174,9 @@ class GatedMap(NamedTuple):
     threshold: Array
     width: Array
     confidence: Array | None = None
+    pairs: Array | None = None
+    residual: tuple | None = None
+    adjacency: tuple | None = None
 
 
 def _sparse_change_one(a: Float[Array, "3 3"], dead_zone) -> Float[Array, "3 3"]:
@@ -190,17 +218,176 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     ``rest + A_low r + c (A_high − A_low) r``, the gate ``c = clip((coverage − threshold) / width, 0, 1)``
     per vertex and input (:func:`coverage`): where the pairs say nothing about the input's motion,
     the safe map (which is the gain there, and the identity, DT, where no pair moves). With a
-    ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``."""
+    ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``.
+
+    With the evidence rule (``pairs``), each map's change is weighted per vertex and input by the
+    evidence the pairs' own motion gives for it (:func:`evidence`): ``r + w (A r − r)``, and the high
+    map's plus ``(1 − w)`` times the gain every direction the pairs show carries (:func:`extension`).
+    With ``residual``, :func:`own_sculpts` is added."""
     rest = jnp.broadcast_to(rest, shapes.shape)
     if not isinstance(a, GatedMap):
         return rest + jnp.einsum("vij,...vj->...vi", a, shapes - rest)
     r = shapes - rest
     low = jnp.einsum("vij,...vj->...vi", a.low, r)
     high = jnp.einsum("vij,...vj->...vi", a.high, r)
-    mapped = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width)
-    if a.confidence is None:
-        return rest + mapped
-    return rest + r + jnp.broadcast_to(a.confidence[:, None], r.shape) * (mapped - r)
+    if a.pairs is not None:
+        low, high = _evidenced(r, low, high, evidence(r, a.pairs), extension(a.high, a.rr))
+    change = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width) - r
+    if a.confidence is not None:
+        change = jnp.broadcast_to(a.confidence[:, None], change.shape) * change
+    out = shapes + change
+    if a.residual is not None:
+        out = out + own_sculpts(r, *a.residual, a.adjacency)
+    return out
+
+
+#: the evidence rule (:func:`explained`): the ridge, relative to the pairs' motion at a vertex, below
+#: which a direction counts as not shown; :func:`evidenced`: the share of the pairs' motion at a vertex
+#: (relative to the input's) from which an unexplained motion there is DT
+EXPLAIN_RIDGE = 0.02
+EVIDENCE_SCALE = 0.5
+
+
+def explained(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
+    """Per vertex, the part of each input displacement ``r`` in the span of the training pairs' own
+    rough displacements ``pairs`` at that vertex: ``(1 + ε) RR (RR + ε tr(RR) I)⁻¹ r`` with
+    ``RR = Σ_m r_m r_mᵀ`` (unsmoothed: this vertex's own motion) and ``ε = EXPLAIN_RIDGE``: a direction
+    the pairs move the vertex in with eigenvalue ``λ`` is kept by ``(1 + ε) λ / (λ + ε tr)`` (whole for
+    a vertex moved along one line, 0.98 for two equal directions, nothing across them; 0 where no pair
+    moves the vertex). Sign-blind: a linear map of the motion holds for its reverse too. Pure."""
+    rr = jnp.einsum("mvi,mvj->vij", pairs, pairs)
+    tr = jnp.trace(rr, axis1=-2, axis2=-1)
+    ok = tr > 0
+    eye = jnp.eye(3, dtype=r.dtype)
+    reg = rr + (EXPLAIN_RIDGE * jnp.where(ok, tr, 1.0))[:, None, None] * eye[None]
+    # symmetric (RR and its resolvent commute); times 1 + ε, so that a vertex the pairs move along one line
+    # keeps that motion whole (eigen-weights (1 + ε) λ / (λ + ε tr) lie in [0, 1])
+    proj = jnp.where(ok[:, None, None], (1.0 + EXPLAIN_RIDGE) * rr @ jax.vmap(inv3)(reg), 0.0)
+    return jnp.einsum("vij,...vj->...vi", proj, r)
+
+
+#: :func:`extension`: the share of the main direction's motion a second direction needs to count whole
+EXTEND_RATIO = 0.25
+
+
+def _extension_one(a: Float[Array, "3 3"], rr: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """:func:`extension` at one vertex."""
+    lam, vec = jnp.linalg.eigh(jax.lax.stop_gradient(rr))  # ascending; directions only (no gradient)
+    e1, e2 = vec[:, 2], vec[:, 1]
+    g1 = e1 @ a @ e1 - 1.0
+    ok = lam[2] > 0
+    w2 = jnp.where(ok, jnp.clip(lam[1] / (EXTEND_RATIO * jnp.where(ok, lam[2], 1.0)), 0.0, 1.0), 0.0)
+    g2 = w2 * (e2 @ a @ e2 - 1.0)
+    same = (g1 * g2 > 0) & ok
+    return jnp.where(same, jnp.sign(g1) * jnp.minimum(jnp.abs(g1), jnp.abs(g2)), 0.0)
+
+
+def extension(a: Float[Array, "V 3 3"], rr: Float[Array, "V 3 3"]) -> Float[Array, " V"]:
+    """Per vertex, the gain change ``g − 1`` that the map carries to a motion the pairs do not show
+    there (:func:`evidenced`'s rest): the map's gain along the two main directions of the pairs'
+    motion ``rr`` (eigenvectors of ``Σ r rᵀ``), the second shrunk toward 1 unless it holds at least
+    ``EXTEND_RATIO`` of the first's motion, and of the two the one closer to 1, or 1 (no change: DT)
+    if they differ in sign. A skin that moves 1.3× in every direction the pairs show moves so in the
+    others (a gain is a property of the skin); a vertex the pairs move in one direction only, or
+    stretched one way and shrunk the other, keeps DT across. Pure."""
+    return jax.vmap(_extension_one)(a, rr)
+
+
+def evidence(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V"]:
+    """Per input and vertex, the share ``w`` in ``[0, 1]`` of the map's change that the pairs' own
+    motion gives evidence for (:func:`apply_map`: ``x + w (map(x) − x)``, DT where ``w = 0``):
+    ``w = s + u (1 − s)``, with ``s = rᵀ P r / ‖r‖²`` the share of the input's motion in the span of the
+    pairs' motion at that vertex (:func:`explained`'s ``P``) and ``u = clip(1 − a / (EVIDENCE_SCALE ‖r‖),
+    0, 1)``, ``a`` the largest pair motion at the vertex. Where the pairs move a vertex half as far as
+    the input or more, a motion across theirs there is DT (the map has seen that vertex move, in other
+    directions only, and would extrapolate); where they hardly move it, the map's value comes from the
+    neighbours' motion, which the held-out folds test, and it applies. A share of the change, not a
+    split of the motion: per vertex the output lies between DT and the map's, so its error is at most
+    the larger of theirs (a map applied to part of the motion only is neither, and can be worse than
+    both where the map is anisotropic). 0 where ``r = 0``. Pure."""
+    n2 = jnp.sum(r * r, -1)
+    ok = n2 > 0
+    safe = jnp.where(ok, n2, 1.0)
+    share = jnp.clip(jnp.sum(r * explained(r, pairs), -1) / safe, 0.0, 1.0)
+    a = jnp.broadcast_to(jnp.max(jnp.sqrt(jnp.sum(pairs * pairs, -1)), 0), n2.shape)  # (V,) per input
+    u = jnp.clip(1.0 - a / (EVIDENCE_SCALE * jnp.sqrt(safe)), 0.0, 1.0)
+    return jnp.where(ok, share + u * (1.0 - share), 0.0)
+
+
+_EVIDENCE_JIT = jax.jit(evidence)
+
+
+#: :func:`own_sculpts`: the ridge of the pairs' weights (relative), the exponent of the explanation
+#: and the one-ring passes that smooth the local fit
+OWN_RIDGE = 1e-10
+OWN_POWER = 4.0
+OWN_PASSES = 2
+
+
+def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residual: Float[Array, "M V 3"],
+                adjacency) -> Float[Array, "*K V 3"]:
+    """The training pairs' residuals ``ρ_m = f_m − D(r_m)`` (what the map ``D`` misses of each fine
+    sculpt) added back where an input is the pairs' own motion: with ``α`` the least-squares weights
+    of the input displacement ``r`` on the pairs' rough displacements (over the whole mesh; a negative
+    one set to 0, as a blendshape mix weighs its shapes), ``Q`` the
+    fraction of ``‖r‖²`` they explain and ``τ_v`` the fraction they explain around vertex ``v``
+    (``OWN_PASSES`` one-ring averages of the squared misfit and of ``‖r‖²``; 1 where neither moves),
+    ``(Q τ_v)^OWN_POWER Σ_m α_m ρ_m(v)``. An input equal to a training pair's rough shape (or a mix of
+    them) has ``Q = τ = 1`` and gets its fine shape back; an input the pairs do not explain gets
+    nothing. Pure."""
+    k_shape = r.shape[:-2]
+    x = r.reshape(-1, *r.shape[-2:])
+    gram = jnp.einsum("mvc,nvc->mn", pairs, pairs)
+    n_m = gram.shape[0]
+    eye = jnp.eye(n_m, dtype=r.dtype)
+    ridge = OWN_RIDGE * jnp.trace(gram) / n_m
+    alpha = jnp.linalg.solve(gram + jnp.where(ridge > 0, ridge, 1.0) * eye, jnp.einsum("mvc,kvc->mk", pairs, x)).T
+    # a blendshape mix weighs its shapes non-negatively: a motion against a pair's (jawLeft for a trained
+    # jawRight) is not that pair's, and must not get its sculpt subtracted
+    alpha = jnp.maximum(alpha, 0.0)
+    misfit = x - jnp.einsum("km,mvc->kvc", alpha, pairs)
+    e2, n2 = jnp.sum(misfit * misfit, -1), jnp.sum(x * x, -1)  # (K, V)
+    total = jnp.sum(n2, -1)
+    ok = total > 0
+    q = jnp.where(ok, jnp.clip(1.0 - jnp.sum(e2, -1) / jnp.where(ok, total, 1.0), 0.0, 1.0), 0.0)
+    sm = _smooth(jnp.concatenate([e2, n2]).T, tuple(jnp.asarray(a) for a in adjacency), OWN_PASSES).T
+    e2s, n2s = sm[: x.shape[0]], sm[x.shape[0]:]
+    has = n2s > 0
+    tau = jnp.where(has, jnp.clip(1.0 - e2s / jnp.where(has, n2s, 1.0), 0.0, 1.0), jnp.where(e2s > 0, 0.0, 1.0))
+    weight = (jnp.broadcast_to(q[:, None], tau.shape) * tau) ** OWN_POWER
+    out = weight[..., None] * jnp.einsum("km,mvc->kvc", alpha, residual)
+    return out.reshape(*k_shape, *r.shape[-2:])
+
+
+def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[Array, " *K"]:
+    """Per input, how far it leaves what the training pairs cover: the fraction of its motion
+    ``Σ_v (‖r_v‖² − r_vᵀ P_v r_v) / Σ_v ‖r_v‖²`` in ``[0, 1]`` outside the span of the pairs' own motion
+    at each vertex (:func:`explained`; 0 for an input that does not move; the pairs' motion as the
+    evidence rule or the own sculpts hold it). A :class:`GatedMap` without either: the share outside
+    the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²`` (:func:`coverage`); a plain map: 0. The shapes
+    an artist should look at first are those of highest risk."""
+    r = shapes - jnp.broadcast_to(rest, shapes.shape)
+    n2 = jnp.sum(r * r, -1)
+    pairs = None
+    if isinstance(a, GatedMap):  # the pairs' rough motion: the evidence rule's, or the own sculpts'
+        pairs = a.pairs if a.pairs is not None else None if a.residual is None else a.residual[0]
+    if pairs is not None:
+        miss = n2 - jnp.sum(r * explained(r, pairs), -1)
+    elif isinstance(a, GatedMap):
+        miss = (1.0 - coverage(rest, shapes, a.rr)) * n2
+    else:
+        miss = jnp.zeros_like(n2)
+    total = jnp.sum(n2, -1)
+    ok = total > 0
+    return jnp.where(ok, jnp.sum(miss, -1) / jnp.where(ok, total, 1.0), 0.0)
+
+
+def _evidenced(r, low, high, w, ext):
+    """The two maps' displacements under the evidence rule: ``r + w (A r − r)``, and the high map's also
+    ``(1 − w) ext r`` (:func:`extension`: the gain every direction the pairs move the vertex in shows)."""
+    w = w[..., None]
+    ext = jnp.broadcast_to(ext[:, None], r.shape)
+    return r + w * (low - r), r + w * (high - r) + (1.0 - w) * ext * r
 
 
 def _gated(low: Float[Array, "*K V 3"], high: Float[Array, "*K V 3"], cov: Float[Array, "*K V"], threshold,
@@ -218,13 +405,22 @@ def displacement_map(rest: Float[Array, "V 3"], rough: Float[Array, "M V 3"], fi
                      adjacency, settings, confidence: Float[Array, " V"] | None = None):
     """The character's displacement map ``(V, 3, 3)`` from M training pairs (``adjacency``:
     :func:`vertex_adjacency`); a :class:`GatedMap` for :class:`GatedSettings` (with ``confidence``
-    ``(V,)``, :func:`learn_confidence`, if given). Pairs whose fine shape equals the rough one give
-    the identity."""
+    ``(V,)``, :func:`learn_confidence`, if given; with the pairs' rough displacements for the evidence
+    rule and their residuals for the own sculpts, as the settings say). Pairs whose fine shape equals
+    the rough one give the identity."""
     if isinstance(settings, GatedSettings):
         if settings.fallback not in ("low", "dt"):
             raise InputError(f"GatedSettings.fallback: expected 'low' or 'dt', got {settings.fallback!r}")
-        gm = _gated_map(rest, rough, fine, tuple(jnp.asarray(a) for a in adjacency), settings)
-        return gm if confidence is None else gm._replace(confidence=jnp.asarray(confidence, rest.dtype))
+        adjacency = tuple(jnp.asarray(a) for a in adjacency)
+        gm = _gated_map(rest, rough, fine, adjacency, settings)
+        if confidence is not None:
+            gm = gm._replace(confidence=jnp.asarray(confidence, rest.dtype))
+        if settings.evidence:
+            gm = gm._replace(pairs=rough - rest[None])
+        if settings.own_sculpts:  # each pair's residual under the map as it is (apply_map of its rough shape)
+            gm = gm._replace(adjacency=adjacency)
+            gm = gm._replace(residual=(rough - rest[None], fine - apply_map(rest, rough, gm)))
+        return gm
     stats = map_statistics(rest, rough, fine, adjacency, int(settings.smoothing))
     return map_from_statistics(jnp.sum(stats, 0), _training_s2(rest, rough), settings.gain_shrink, settings.map_shrink)
 
@@ -330,12 +526,24 @@ WORSE_TOLERANCE = 0.05
 SLIGHT_WEIGHT = 10.0
 #: :func:`learn_gated_map` keeps DT unless a map's score is below ``1 − MIN_GAIN`` (DT scores 1)
 MIN_GAIN = 0.02
+#: :func:`worse_floor`: an input counts as worse than DT only by more than this fraction of the rig's
+#: bounding-box diagonal too (1e-3 cm on the ICT face, whose diagonal is 25.47 cm)
+WORSE_FLOOR = 1e-3 / 25.47
 
 
-def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"],
-                  slight_weight: float = SLIGHT_WEIGHT) -> Float[Array, ""]:
+def worse_floor(rest) -> float:
+    """The error above DT's below which no input counts as worse, for a rig of ``rest``'s size:
+    ``WORSE_FLOOR`` times the diagonal of its bounding box (1e-3 cm on the ICT face)."""
+    rest = np.asarray(rest)
+    return float(WORSE_FLOOR * np.linalg.norm(rest.max(0) - rest.min(0))) if rest.size else 0.0
+
+
+def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"], slight_weight: float = SLIGHT_WEIGHT,
+                  floor=0.0) -> Float[Array, ""]:
     """``mean(r) + slight_weight · mean(max(r − 1, 0))`` over the ratios ``r = e / d`` to DT, and ``inf``
-    if any ``r > 1 + WORSE_TOLERANCE``: the score of :func:`learn_gated_map`'s choice. The promise
+    if any input is worse than DT by more than ``WORSE_TOLERANCE`` (5 %) **and** by more than ``floor``
+    (:func:`worse_floor`: 1e-3 cm on the ICT face; an input whose DT error is nil is not "worse" at 5 x a
+    nil error): the score of :func:`learn_gated_map`'s choice. The promise
     that no input is more than 5 % worse than DT is a constraint on the held-out inputs, not a
     weighted hinge, and below it doing worse costs ``slight_weight`` (10) per unit of ratio. The one
     hinge of 30 from DT on (the ``"ratio"`` loss) let held-out inputs a percent or two worse than DT
@@ -344,7 +552,8 @@ def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"],
     worse). Where the pairs share no style (each adds its own unrelated field), the maps that the
     folds score best still make some held-out input 5 % worse, and the constraint leaves DT."""
     r = err / dt
-    return jnp.where(jnp.any(r > 1.0 + WORSE_TOLERANCE), jnp.inf,
+    worse = (r > 1.0 + WORSE_TOLERANCE) & (err - dt > floor)
+    return jnp.where(jnp.any(worse), jnp.inf,
                      jnp.mean(r) + slight_weight * jnp.mean(jax.nn.relu(r - 1.0)))
 
 
@@ -401,16 +610,23 @@ def _arrays(rest, rough_train, fine_train, triangles):
 
 
 @jax.jit
-def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones) -> Float[Array, "D N K"]:
-    """RMSE ``(D, N, K)`` of the inputs ``x`` under the gated map ``gm`` (no confidence) with each of D
-    dead zones (:func:`sparse_change` of both fields) and N thresholds: with ``e = low − y`` and
-    ``h = high − low`` per vertex, the squared error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``,
-    so each threshold costs a few operations per vertex (the coverage computed once)."""
+def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones, w=None) -> Float[Array, "D N K"]:
+    """RMSE ``(D, N, K)`` of the inputs ``x`` under the gated map ``gm`` (no confidence, no own sculpts;
+    the evidence rule if ``gm.pairs`` or its weights ``w``, :func:`evidence`, given, computed once for
+    many maps) with each of D dead zones (:func:`sparse_change` of both fields) and N thresholds: with
+    ``e = rest + low − y`` and ``h = high − low`` per vertex (the two maps' displacements), the squared
+    error at gate ``c`` is ``‖e‖² + 2c ⟨e, h⟩ + c² ‖h‖²``, so each threshold costs a few operations per
+    vertex (the coverage computed once)."""
     r = x - rest[None]
+    if w is None and gm.pairs is not None:
+        w = evidence(r, gm.pairs)
     cov = coverage(rest, x, gm.rr)
 
     def one(dead_zone):
-        low, high = (jnp.einsum("vij,kvj->kvi", sparse_change(a, dead_zone), r) for a in (gm.low, gm.high))
+        a_low, a_high = sparse_change(gm.low, dead_zone), sparse_change(gm.high, dead_zone)
+        low, high = (jnp.einsum("vij,kvj->kvi", a, r) for a in (a_low, a_high))
+        if w is not None:
+            low, high = _evidenced(r, low, high, w, extension(a_high, gm.rr))
         e, h = rest[None] + low - y, high - low
         ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
 
@@ -435,7 +651,7 @@ DEAD_ZONES = (0.0, 0.01, 0.02, 0.05)
 def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRESHOLDS, field_passes=FIELD_PASSES,
                     dead_zones=DEAD_ZONES, seeds=tuple(range(5)), local_per_fold: int = 6,
                     worse_weight: float = WORSE_WEIGHT, gate_loss: str = "tolerant", safe_map: bool = False,
-                    return_scores: bool = False):
+                    evidence: bool = False, return_scores: bool = False):
     """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
 
     The held-out folds of :func:`learn_map` hold two kinds of input: the held-out pair alone (scaled,
@@ -462,12 +678,12 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, scores = _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones,
-                                     worse_weight, gate_loss, safe_map)
+                                     worse_weight, gate_loss, safe_map, evidence)
     return (settings, scores) if return_scores else settings
 
 
 def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones, worse_weight, gate_loss,
-                  safe_map):
+                  safe_map, evidence=False):
     """:func:`learn_gated_map` on its folds: ``(settings, scores)``."""
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
     dt = jnp.concatenate([f[3] for f in folds])
@@ -482,21 +698,30 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
         if (low, high) not in proposals:
             proposals.append((low, high))
 
+    floor = worse_floor(rest)
+
     def score(e):
+        if gate_loss == "tolerant":
+            return float(tolerant_loss(e[own], dt[own], floor=floor))
         return float(_LOSSES[gate_loss](e[own], dt[own], worse_weight))
 
+    # the evidence rule: each fold's inputs' evidenced motion (kept pairs), once for every map scored
+    evidenced_inputs = ([_EVIDENCE_JIT(x - rest[None], rough[keep] - rest[None]) for keep, x, *_ in folds]
+                        if evidence else None)
     scores = []
     for low, high in proposals:
         scores += _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones,
-                               score)
+                               score, evidenced_inputs)
     # DT (the gate shut, DT's fallback) unless a map wins by MIN_GAIN; ties (to 12 digits: the same
     # outputs, e.g. either fallback with the gate open) go to the first
     fair = [s for s in scores if s[0] <= 1.0 - MIN_GAIN or (s[1] == np.inf and s[3] == "dt")]
     _, threshold, passes, fallback, dead_zone, low, high = min(fair, key=lambda s: round(s[0], 12))
-    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone)), scores
+    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone), evidence=evidence,
+                         own_sculpts=True), scores
 
 
-def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score):
+def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score,
+                 evidence=None):
     """``[(score, threshold, field passes, fallback, dead zone, low, high)]`` of the gated maps of
     ``low`` and ``high`` on the held-out folds, ``score`` applied to the RMSE of all the folds' inputs
     (each fold's two maps computed once, then smoothed, cut and gated every way)."""
@@ -505,13 +730,14 @@ def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, fie
     dzs = jnp.asarray(dead_zones, rest.dtype)
     zero = jnp.asarray(0.0, rest.dtype)
     err = {}
-    for keep, x, y, *_ in folds:
+    for i, (keep, x, y, *_) in enumerate(folds):
+        p = None if evidence is None else evidence[i]
         raw = _raw_gated(rest, rough[keep], fine[keep], adjacency, low, high)
         for passes in field_passes:
             for fallback in ("low", "dt"):
                 gm = _finish_gated(*raw, adjacency, passes=int(passes), fallback=fallback, threshold=ts[0],
                                    width=jnp.asarray(0.2, rest.dtype), dead_zone=zero)
-                err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts, dzs))
+                err.setdefault((int(passes), fallback), []).append(_gate_errors(gm, rest, x, y, ts, dzs, p))
     return [(score(e), t, passes, fallback, dz, low, high) for (passes, fallback), errs in err.items()
             for per_dz, dz in zip(jnp.concatenate(errs, axis=-1), dead_zones) for e, t in zip(per_dz, thresholds)]
 
@@ -545,15 +771,18 @@ def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSe
 
 def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(range(5)),
                       local_per_fold: int = 6, safe_map: bool = False, dead_zones=DEAD_ZONES,
-                      gate_loss: str = "tolerant") -> tuple[GatedSettings, np.ndarray]:
+                      gate_loss: str = "tolerant", evidence: bool = False) -> tuple[GatedSettings, np.ndarray]:
     """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map``, ``dead_zones`` and
     ``gate_loss`` as there) and then :func:`learn_confidence` of its settings, on the same held-out
-    folds (built once). Returns ``(settings, confidence (V,))``."""
+    folds (built once), with the pairs' own sculpts (:func:`own_sculpts`). ``evidence``: the evidence
+    rule (:func:`evidence`), in the folds' scores too; off by default: on generated characters it gave
+    up most of the gain where a gain carries over to motions the pairs do not show (see
+    ``docs/default-method-results.md``). Returns ``(settings, confidence (V,))``."""
     _check_loss("learn_default_map", "gate_loss", gate_loss)
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, tuple(dead_zones),
-                                 WORSE_WEIGHT, gate_loss, safe_map)
+                                 WORSE_WEIGHT, gate_loss, safe_map, evidence)
     return settings, _confidence(rest, rough, fine, adjacency, folds, settings, CONFIDENCE_SMOOTHING,
                                  CONFIDENCE_PRIOR)
 

@@ -25,7 +25,7 @@ from .._methods.base import (
 )
 from .._methods.default import DisplacementMethod, cast_floats, checked_pairs
 from .._methods.paper import PaperMethod, fit_paper
-from .._pipelines.ct import unmapped_apply
+from .._pipelines.ct import CTInfo, unmapped_apply
 from .._solve.direct import surfaces_host_errors
 from .._solve.solve import check_solve, resolve_solver
 from .._solve.system import PoissonSystem
@@ -289,8 +289,10 @@ class CharacterTransfer(eqx.Module):
         paper = self.region_method
         if option.kind == "none":
             if self.method == "ctjax":  # the default method itself; the info of a solve with zero coefficients
-                out, _ = self._displacement_method().transfer(x)
-                return _unmapped_info(paper, out, fixed, weight)
+                out, dinfo = self._displacement_method().transfer(x)
+                out, info = _unmapped_info(paper, out, fixed, weight)
+                return out, DefaultInfo(**{f.name: getattr(info, f.name) for f in dataclasses.fields(info)},
+                                        risk=dinfo.risk)
             return paper.unmapped(x, anchors=fixed, anchor_weight=weight)
         if option.kind == "estimator":
             coef = option.value.coefficients(paper, x)
@@ -355,6 +357,14 @@ class CharacterTransfer(eqx.Module):
         check_solve(info.solve, "transfer")
         out = np.asarray(out)
         return (out[0] if single else out), info
+
+
+class DefaultInfo(CTInfo):
+    """:class:`CTInfo` of the default method (``method="ctjax"``, no mapping on top) with ``risk``
+    ``(K,)``: per input the share of its motion the training pairs' own motion does not explain
+    (``ctjax._methods.displacement.risk``); the shapes an artist should check first are the riskiest."""
+
+    risk: Float[Array, " K"] = None
 
 
 def _unmapped_info(paper: PaperMethod, out, fixed, weight):
