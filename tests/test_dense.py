@@ -101,7 +101,7 @@ def test_box_least_squares_has_no_lapack_call_and_matches_lineax_lu(monkeypatch)
     fn = lambda hh, gg: coef.region_coefficients(hh, gg, (0.0, 1.0))  # noqa: E731
     text = jax.jit(fn).lower(h, g).as_text()
     assert "lapack" not in text
-    loss = lambda hh, gg: jnp.sum(fn(hh, gg) ** 2 * jnp.arange(1.0, 5.0))  # noqa: E731
+    loss = lambda hh, gg: jnp.sum(fn(hh, gg) ** 2 * jnp.arange(1.0, 5.0)[None, None])  # noqa: E731
     w, grads = fn(h, g), jax.grad(loss, argnums=(0, 1))(h, g)
     monkeypatch.setattr(coef.dense, "PlainLU", lx.LU)
     monkeypatch.setattr(coef.dense, "solve", jnp.linalg.solve)

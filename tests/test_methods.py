@@ -174,8 +174,8 @@ def test_paper_method_fit_equals_the_model(paper, case):
 # ---------------------------------------------------------------- the paper's invariant, for every method
 
 #: the methods whose training inputs give their fine shapes (docs/method.md's invariant); the default
-#: method joins this list where it returns the artist's own sculpts
-INVARIANT_METHODS = ["paper"]
+#: method returns them too (its pairs' residuals added back where an input is their own motion)
+INVARIANT_METHODS = ["paper", "ctjax"]
 
 
 @pytest.mark.parametrize("method", INVARIANT_METHODS)

@@ -106,7 +106,7 @@ def test_jit_and_vmap_equal_eager(case):
     out, info = eqx.filter_jit(lambda m, a: m.transfer(a, return_info=True))(model, x)  # the model traced
     np.testing.assert_allclose(np.asarray(out), eager, atol=1e-12)
     assert info.coefficients.shape == (2, model.n_regions, model.n_examples)
-    c = jnp.full((3, 2, model.n_regions, model.n_examples), 0.5) * jnp.arange(1, 4)[:, None, None, None] / 3
+    c = jnp.full((3, 2, model.n_regions, model.n_examples), 0.5) * jnp.arange(1.0, 4.0)[:, None, None, None] / 3
     outs = jax.vmap(lambda cc: model.transfer(x, coefficients=cc))(c)
     for i in range(3):
         np.testing.assert_allclose(np.asarray(outs[i]), np.asarray(model.transfer(x, coefficients=c[i])), atol=1e-12)
@@ -128,7 +128,7 @@ def test_tree_at_on_a_source_changes_the_result(case):
     """No stale cache: a model with moved fine shapes transfers with the moved shapes (moved by more
     motion, not a translation, which leaves every deformation gradient as it was)."""
     t, model, _ = case
-    fine = model.fine_train + 0.1 * (model.fine_train - model.rest)
+    fine = model.fine_train + 0.1 * (model.fine_train - model.rest[None])
     moved = eqx.tree_at(lambda m: m.fine_train, model, fine)
     refit = ctjax.CharacterTransfer.fit(t.rest, t.tris, t.rough_train, np.asarray(fine),
                                         regions=model.regions, method="paper")

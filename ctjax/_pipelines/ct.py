@@ -146,7 +146,7 @@ def character_transfer(rest, triangles, rough_train, fine_train, rough_inputs, r
     arrays = [rest] + [jnp.asarray(a) for a in (rough_train, fine_train, rough_inputs)]
     if coefficients is not None:
         arrays.append(jnp.asarray(coefficients))
-    dtype = jnp.result_type(*arrays)
+    dtype = np.result_type(*(a.dtype for a in arrays))  # NumPy's lattice, whatever JAX's promotion mode
     if not jnp.issubdtype(dtype, jnp.floating):
         dtype = jnp.result_type(float)
     rest, rough_train, fine_train, rough_inputs = (a.astype(dtype) for a in arrays[:4])
