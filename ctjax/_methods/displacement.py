@@ -237,7 +237,8 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
         change = jnp.broadcast_to(a.confidence[:, None], change.shape) * change
     out = shapes + change
     if a.residual is not None:
-        out = out + own_sculpts(r, *a.residual, a.adjacency)
+        pairs, residual = a.residual
+        out = out + own_sculpts(r, pairs, residual, a.adjacency)
     return out
 
 

@@ -364,7 +364,7 @@ class DefaultInfo(CTInfo):
     ``(K,)``: per input the share of its motion the training pairs' own motion does not explain
     (``ctjax._methods.displacement.risk``); the shapes an artist should check first are the riskiest."""
 
-    risk: Float[Array, " K"] = None
+    risk: Float[Array, " K"] | None = None
 
 
 def _unmapped_info(paper: PaperMethod, out, fixed, weight):
