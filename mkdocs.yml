@@ -20,6 +20,7 @@ nav:
       - Files from others: files-from-others.md
       - Whole heads: heads.md
       - The two methods: methods.md
+      - The default method's results: default-method-results.md
       - Gradients: gradients.md
       - Scaling out: scale.md
   - Notebooks:

@@ -54,7 +54,7 @@ def soft_character(arrays) -> dict:
 
     keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights",
             "landmarks")
-    third = {k: arrays[k] for k in keys}
+    third = {k: arrays[k] for k in keys if k in arrays}
     third["fine_train"], third["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
     return third
 
@@ -77,7 +77,7 @@ def stretch_character(arrays) -> dict:
 
     keys = ("rest", "triangles", "rough_train", "rough_test", "test_names", "train_weights", "test_weights",
             "landmarks")
-    fifth = {k: arrays[k] for k in keys}
+    fifth = {k: arrays[k] for k in keys if k in arrays}
     fifth["fine_train"], fifth["fine_test"] = style(arrays["rough_train"]), style(arrays["rough_test"])
     return fifth
 

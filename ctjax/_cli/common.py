@@ -211,7 +211,7 @@ def chunked(fn: Callable[[np.ndarray], Any], data: np.ndarray, chunk: int, progr
         if m < k:
             part = np.concatenate([part, np.repeat(part[-1:], k - m, axis=0)])
         res = fn(part)
-        results.append(tuple(r[:m] for r in res) if isinstance(res, tuple) else res[:m])
+        results.append(tuple(None if r is None else r[:m] for r in res) if isinstance(res, tuple) else res[:m])
         progress.update(m)
     return results
 
