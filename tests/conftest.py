@@ -116,6 +116,15 @@ def smooth_field(rest: np.ndarray, rng: np.random.Generator, amp: float = 0.1) -
     return amp * window[:, None] * (basis @ rng.normal(size=(6, 3)))
 
 
+def turning_map(rest: np.ndarray, degrees: float, scale: float = 1.2) -> np.ndarray:
+    """``(V, 3, 3)``: per vertex a turn about z by ``degrees · tanh(2x)`` times ``scale`` (a character
+    whose motion turns more the further it is from the middle, the default method's test style)."""
+    ang = np.deg2rad(degrees) * np.tanh(2 * rest[:, 0])
+    c, s = np.cos(ang), np.sin(ang)
+    z, o = np.zeros_like(c), np.ones_like(c)
+    return scale * np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+
+
 def mutated_lines(data, lines: list[str], max_edits: int) -> list[str]:
     """A fuzzed copy of a text file's ``lines`` for the readers' fuzz tests: 1 to ``max_edits`` lines
     dropped, repeated, cut short or swapped, drawn from hypothesis' ``st.data()`` object ``data``."""

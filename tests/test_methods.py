@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import grid_mesh, smooth_field
+from conftest import grid_mesh, smooth_field, turning_map
 
 import ctjax
 from ctjax._methods.base import coefficient_option
@@ -33,10 +33,7 @@ class Case:
     def __init__(self, n=7, m=3, k=2, seed=3):
         rng = np.random.default_rng(seed)
         self.rest, self.tris = grid_mesh(n)
-        ang = np.deg2rad(20.0) * np.tanh(2 * self.rest[:, 0])
-        c, s = np.cos(ang), np.sin(ang)
-        z, o = np.zeros_like(c), np.ones_like(c)
-        a = 1.2 * np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+        a = turning_map(self.rest, 20.0)
         rough = np.stack([smooth_field(self.rest, rng, 0.1) for _ in range(m)])
         tests = np.stack([smooth_field(self.rest, rng, 0.1) for _ in range(k)])
         self.rough_train = self.rest + rough

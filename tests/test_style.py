@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import grid_mesh, smooth_field
+from conftest import grid_mesh, smooth_field, turning_map
 
 import ctjax
 from ctjax._methods import displacement as S
@@ -50,10 +50,7 @@ class Turning:
     def __init__(self, n=9, m=4, k=5, seed=0):
         rng = np.random.default_rng(seed)
         self.rest, self.tris = grid_mesh(n)
-        ang = np.deg2rad(25.0) * np.tanh(2 * self.rest[:, 0])
-        c, s = np.cos(ang), np.sin(ang)
-        z, o = np.zeros_like(c), np.ones_like(c)
-        self.a = 1.2 * np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+        self.a = turning_map(self.rest, 25.0)
         rough = np.stack([smooth_field(self.rest, rng, 0.1) for _ in range(m)])
         tests = np.stack([smooth_field(self.rest, rng, 0.1) for _ in range(k)])
         style = lambda d: np.einsum("vij,kvj->kvi", self.a, d)  # noqa: E731
