@@ -1,5 +1,6 @@
 """The factorised direct solve: a sparse LDLᵀ (qdldl) on the host, called back from JAX inside
-``lax.custom_linear_solve``; one symbolic analysis per mesh, one numeric factorisation per anchor pattern."""
+``lax.custom_linear_solve``; one symbolic analysis per mesh, one numeric factorisation per anchor pattern,
+kept for the next solve with that pattern (the adjoint solve of a gradient, the next step of a loop)."""
 
 from __future__ import annotations
 
@@ -51,7 +52,9 @@ class _LDL:
         return self
 
     def _check(self):
-        d = np.abs(self.solver.factors()[1])
+        lower, d, _ = self.solver.factors()
+        self.nbytes = 12 * lower.nnz + 64 * len(d)  # the factor's values and indices, and its work arrays
+        d = np.abs(d)
         if not np.all(np.isfinite(d)) or d.min() <= 1000 * np.finfo(np.float64).eps * d.max():
             raise _Singular()
 
@@ -69,24 +72,40 @@ def _factorise(u: sp.csc_matrix, reuse: _LDL | None = None) -> _LDL:
     return _LDL(u) if reuse is None else reuse.refactor(u)
 
 
+#: Memory for the per-pattern factorisations kept per matrix (bytes; estimated from each factor's
+#: non-zeros). The ICT head's factors take ~11 MB each (26,719 vertices), a 6.7K-vertex face's ~3 MB.
+POOL_BYTES = 768 * 2**20
+
+
 class _HostFactors:
     """The factorisations one matrix ``L`` needs: a gauge-fixed ``L + e_0 e_0ᵀ`` for single-anchor
-    inputs (kept), and one ``L + diag(a)`` per multi-anchor pattern, redone in place on one
-    workspace (same structure: only the diagonal changes), so memory stays at two factors however
-    many patterns a batch has. Access is serialised by a lock (``shard_map`` may call back from
-    several device threads at once)."""
+    inputs, and one ``L + diag(a)`` per multi-anchor pattern ``a``, all on one structure (only the
+    diagonal differs), so a new pattern is a numeric refactorisation of a kept workspace.
+
+    The pattern factors are kept (up to :data:`POOL_BYTES`), keyed by the pattern: the adjoint solve
+    of a gradient, which has the forward's patterns, and the next call of a loop over the same
+    inputs reuse them instead of refactorising. When the pool is full, a new pattern takes the slot of
+    the least recently used pattern, unless the current host call has used that one too (its batch has
+    more patterns than the pool holds), then the most recent one's: a batch that cycles through more
+    patterns than fit keeps all but one of them for the next call instead of none. Access is
+    serialised by a lock (``shard_map`` may call back from several device threads at once)."""
 
     def __init__(self, upper: sp.csc_matrix):
         self.upper = upper  # upper triangle of L, every diagonal entry stored (explicit zeros kept)
         self.diag_pos = upper.indptr[1:] - 1  # sorted columns: the diagonal is each column's last entry
         self._gauge = None
-        self._work = None
+        self._pool: OrderedDict[bytes, list] = OrderedDict()  # pattern -> [factor, call id], least recent first
+        self._call = 0
         self.lock = threading.Lock()
 
     def with_diagonal(self, a: np.ndarray) -> sp.csc_matrix:
         data = self.upper.data.copy()
         data[self.diag_pos] += a
         return sp.csc_matrix((data, self.upper.indices, self.upper.indptr), shape=self.upper.shape)
+
+    def new_call(self) -> None:
+        """Mark the start of one host solve (the pool's eviction rule tells calls apart)."""
+        self._call += 1
 
     @property
     def gauge(self) -> _LDL:
@@ -102,15 +121,32 @@ class _HostFactors:
                                   "connected components? anchor a vertex in each)") from e
         return self._gauge
 
+    def _capacity(self, nbytes: int) -> int:
+        return max(1, POOL_BYTES // max(nbytes, 1))
+
     def for_pattern(self, a: np.ndarray) -> _LDL:
-        """``L + diag(a)`` factorised (valid until the next call)."""
+        """``L + diag(a)`` factorised: the kept factor of this pattern, or a new one (which may take
+        another pattern's slot, see the class docstring)."""
+        key = a.tobytes()
+        hit = self._pool.get(key)
+        if hit is not None:
+            self._pool.move_to_end(key)
+            hit[1] = self._call
+            return hit[0]
+        reuse = None
+        if self._pool:
+            first = next(iter(self._pool.values()))[0]
+            if len(self._pool) >= self._capacity(first.nbytes):
+                lru_key = next(iter(self._pool))
+                victim = lru_key if self._pool[lru_key][1] != self._call else next(reversed(self._pool))
+                reuse = self._pool.pop(victim)[0]
         try:
-            self._work = _factorise(self.with_diagonal(a), self._work)
+            ldl = _factorise(self.with_diagonal(a), reuse)
         except _Singular as e:
-            self._work = None
             raise SolverError("direct solve: the anchored system is singular (a connected component of the "
                               "mesh without an anchor?)") from e
-        return self._work
+        self._pool[key] = [ldl, self._call]
+        return ldl
 
 
 _FACTOR_CACHE: OrderedDict[bytes, _HostFactors] = OrderedDict()
@@ -226,6 +262,8 @@ def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs):
     dtype = rhs.dtype
     rhs = np.asarray(rhs, np.float64)
     f = _host_factors(diag, offdiag, np.asarray(nbr))
+    with f.lock:
+        f.new_call()
     out = np.empty_like(rhs)
     n_anchor = (anchor_w != 0).sum(1)
     single = np.flatnonzero(n_anchor == 1)
