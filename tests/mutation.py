@@ -34,8 +34,10 @@ MUTANTS = {
         ["tests/test_blend.py", "-k", "scipy_reference or depends_on_the_order"]),
     "slerp_order_batched": (
         "ctjax/_stages/blend.py",
-        "                q = jax.lax.optimization_barrier(_quat_mul_soa(q, _quat_pow_soa(wm[m], rot_c[m], r2[m])))",
-        "                q = jax.lax.optimization_barrier(_quat_mul_soa(_quat_pow_soa(wm[m], rot_c[m], r2[m]), q))",
+        "                    q = jax.lax.optimization_barrier("
+        "_quat_mul_soa(q, _quat_pow_soa(wm[m], rot_c[m], r2[m], terms)))",
+        "                    q = jax.lax.optimization_barrier("
+        "_quat_mul_soa(_quat_pow_soa(wm[m], rot_c[m], r2[m], terms), q))",
         "slerp product order reversed (batched path)",
         ["tests/test_blend_batch.py", "-k", "equals_per_triangle_kernel and slerp"]),
     "anchor_threshold_x10": (

@@ -46,14 +46,15 @@ def test_batched_blend_equals_per_triangle_kernel(blend):
 def test_batched_slerp_beyond_the_polynomials_range():
     """Weights so large that some ``|w r|`` exceed π (hand-set coefficients; the polynomials of the
     slerp hold to π) take the cos/sin path, and agree with the kernel there too; at weights up to 2
-    (every ``|w r| ≤ π``) the polynomials agree to rounding."""
+    (every ``|w r| ≤ π``) the 16-term polynomials, and at weights up to 0.2 (every ``|w r| ≤ 1/2``)
+    the 8-term ones agree to rounding."""
     rng = np.random.default_rng(4)
     m, t = 3, 6
     basis = decompose(random_mappings(rng, m, t))
     big = float(np.max(np.linalg.norm(np.asarray(basis.rot_log), axis=-1)))
     assert big > 0.5  # so that weights of 7 push |w r| past π
     one = jax.vmap(lambda r, s, g, ww: blend_one(r, s, g, ww), in_axes=(1, 1, 1, 0))
-    for scale in (2.0, 7.0):
+    for scale in (0.2, 2.0, 7.0):  # every |w r| ≤ 1/2 (the 8-term series), ≤ π (16 terms), beyond π
         w = jnp.asarray(rng.uniform(-scale, scale, size=(1, t, m)))
         got = jax.jit(blend_every, static_argnums=4)(basis.rot_log, basis.stretch_log, basis.g, w, "slerp")
         want = jax.jit(jax.vmap(lambda ww: one(basis.rot_log, basis.stretch_log, basis.g, ww)))(w)
@@ -73,6 +74,55 @@ def test_batched_blend_gradient_matches_kernel():
     g_all, g_one = jax.jit(jax.grad(f_all))(w), jax.jit(jax.grad(f_one))(w)
     assert np.all(np.isfinite(np.asarray(g_all)))
     np.testing.assert_allclose(np.asarray(g_all), np.asarray(g_one), atol=1e-11)
+
+
+def test_slerp_gradient_on_the_short_series_matches_kernel():
+    """Small weights (every ``|w r| ≤ 1/2``: the 8-term series and its derivative's 7 terms): the
+    batched blend's gradient equals the kernel's, zero weights included."""
+    rng = np.random.default_rng(6)
+    basis = decompose(random_mappings(rng, 3, 5))
+    w = jnp.asarray(rng.uniform(0, 0.3, size=(5, 3))).at[0].set(0.0)
+    c = jnp.asarray(rng.normal(size=(5, 3, 3)))
+    f_all = lambda w: jnp.sum(blend_every(basis.rot_log, basis.stretch_log, basis.g, w) * c)  # noqa: E731
+    one = jax.vmap(lambda r, s, g, ww: blend_one(r, s, g, ww), in_axes=(1, 1, 1, 0))
+    f_one = lambda w: jnp.sum(one(basis.rot_log, basis.stretch_log, basis.g, w) * c)  # noqa: E731
+    g_all, g_one = jax.jit(jax.grad(f_all))(w), jax.jit(jax.grad(f_one))(w)
+    np.testing.assert_allclose(np.asarray(g_all), np.asarray(g_one), atol=1e-12)
+
+
+def test_component_sym_exp_derivative():
+    """The batched exp's written-out derivative (the Fréchet derivative of the Padé approximant and its
+    squarings) against the one-matrix kernel's derivative (autodiff of its Taylor loop) and against
+    central differences, forward and reverse mode, at the points that matter: zero, a repeated
+    eigenvalue (a multiple of the identity, and two equal of three), a reflection-like negative
+    eigenvalue, tiny norms and norms that need several squarings."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(24, 3, 3)) * np.logspace(-10, 1.1, 24)[:, None, None]
+    a = a + np.swapaxes(a, 1, 2)
+    a[0] = 0.0
+    a[1] = 0.3 * np.eye(3)
+    a[2] = np.diag([0.7, 0.7, -1.5])
+    a = jnp.asarray(a)
+    da = rng.normal(size=a.shape)
+    da = jnp.asarray(da + np.swapaxes(da, 1, 2))
+
+    def batched(x):
+        return soa.join(_sym_exp_soa(tuple(x[:, i, j] for i, j in _SYM)))
+
+    got_val, got = jax.jvp(batched, (a,), (da,))
+    _, want = jax.jvp(jax.vmap(sym_exp), (a,), (da,))
+    scale = np.maximum(1.0, np.abs(np.asarray(want)).max(axis=(1, 2)))[:, None, None]
+    np.testing.assert_allclose(np.asarray(got) / scale, np.asarray(want) / scale, atol=1e-12)
+    h = 1e-6
+    fd = (batched(a + h * da) - batched(a - h * da)) / (2 * h)
+    np.testing.assert_allclose(np.asarray(got) / scale, np.asarray(fd) / scale, atol=1e-7)
+    # reverse mode: ⟨ct, J da⟩ = ⟨Jᵀ ct, da⟩ (the cotangent read on the symmetric input)
+    ct = jnp.asarray(rng.normal(size=a.shape))
+    _, vjp = jax.vjp(batched, a)
+    (back,) = vjp(ct)
+    lhs, rhs = float(jnp.sum(ct * got)), float(jnp.sum(back * da))
+    assert abs(lhs - rhs) <= 1e-12 * abs(lhs)
+    assert np.all(np.isfinite(np.asarray(back))) and np.all(np.isfinite(np.asarray(got_val)))
 
 
 def test_component_sym_exp_equals_sym_exp():

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -83,12 +84,15 @@ def _quat_mul_soa(a, b):
 
 
 # cos t and sin(t)/t as polynomials in u = t² (their Taylor series, 16 terms: truncation below 1e-17
-# for u ≤ π², i.e. |t| ≤ π). XLA's CPU backend computes float64 cos and sin element by element through
-# library calls; these polynomials are a few vectorised multiply-adds and need no square root of u.
+# for u ≤ π², i.e. |t| ≤ π; 8 terms: below 1e-18 for u ≤ 1/4, |t| ≤ 1/2, where a face's blended rotations
+# usually are). XLA's CPU backend computes float64 cos and sin element by element through library calls;
+# these polynomials are a few vectorised multiply-adds and need no square root of u.
 _TRIG_TERMS = 16
 _COS = tuple((-1.0) ** k / math.factorial(2 * k) for k in range(_TRIG_TERMS))
 _SINC = tuple((-1.0) ** k / math.factorial(2 * k + 1) for k in range(_TRIG_TERMS))
 _TRIG_MAX_U = math.pi**2
+_SHORT_TERMS = 8
+_SHORT_MAX_U = 0.25
 
 
 def _horner(u, coeffs):
@@ -101,37 +105,37 @@ def _horner(u, coeffs):
 _DSINC = tuple(k * c for k, c in enumerate(_SINC))[1:]  # d/du of the sin(t)/t series
 
 
-def _quat_pow_soa(w, r, r2):
+def _quat_pow_soa(w, r, r2, terms=_TRIG_TERMS):
     """``q^w = quat_exp(w r)`` for the unit quaternion of half-angle axis vector ``r`` (components
     ``(..., T)``, ``r2 = |r|²``): ``(cos t, sin(t)/t · w r)``, ``t = |w r|``, by the polynomials in
-    ``u = w² |r|²`` (valid for ``u ≤ π²``)."""
-    return _quat_pow_poly(w, r[0], r[1], r[2], r2)
+    ``u = w² |r|²`` (``terms`` of each series: 16 valid for ``u ≤ π²``, 8 for ``u ≤ 1/4``)."""
+    return _quat_pow_poly(terms, w, r[0], r[1], r[2], r2)
 
 
-@jax.custom_jvp
-def _quat_pow_poly(w, rx, ry, rz, r2):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _quat_pow_poly(terms, w, rx, ry, rz, r2):
     u = (w * w) * r2
-    k = w * _horner(u, _SINC)
-    return _horner(u, _COS), k * rx, k * ry, k * rz
+    k = w * _horner(u, _SINC[:terms])
+    return _horner(u, _COS[:terms]), k * rx, k * ry, k * rz
 
 
 @_quat_pow_poly.defjvp
-def _quat_pow_poly_jvp(primals, tangents):
+def _quat_pow_poly_jvp(terms, primals, tangents):
     """Written out: ``d cos(√u)/du = −sinc/2`` and the series of ``d sinc/du``, so that the reverse pass
     keeps a few arrays instead of every Horner step."""
     with jax.numpy_rank_promotion("allow"):  # (T,) basis entries meet (..., T) weights (blend_components)
-        return _quat_pow_poly_tangents(primals, tangents)
+        return _quat_pow_poly_tangents(terms, primals, tangents)
 
 
-def _quat_pow_poly_tangents(primals, tangents):
+def _quat_pow_poly_tangents(terms, primals, tangents):
     w, rx, ry, rz, r2 = primals
     dw, drx, dry, drz, dr2 = tangents
     u = (w * w) * r2
-    sinc = _horner(u, _SINC)
+    sinc = _horner(u, _SINC[:terms])
     k = w * sinc
     du = 2.0 * w * r2 * dw + (w * w) * dr2
-    dk = sinc * dw + w * _horner(u, _DSINC) * du
-    out = (_horner(u, _COS), k * rx, k * ry, k * rz)
+    dk = sinc * dw + w * _horner(u, _DSINC[:terms - 1]) * du
+    out = (_horner(u, _COS[:terms]), k * rx, k * ry, k * rz)
     return out, (-0.5 * sinc * du, dk * rx + k * drx, dk * ry + k * dry, dk * rz + k * drz)
 
 
@@ -142,6 +146,7 @@ def _rotation_soa(rot_c, wm, blend, rot_stacked=None, rot_sq=None) -> soa.Mat3:
 
     Slerp: when every ``|w_m r_m| ≤ π`` (always with weights in ``[-2, 2]``: a rotation log's
     half angle is at most π/2), each ``q_m^{w_m}`` comes from the polynomials of :func:`_quat_pow_soa`
+    (their 8-term form when every ``|w_m r_m| ≤ 1/2``)
     and the product is written out, with its partial products materialised (an
     ``optimization_barrier``: XLA would otherwise fuse the chain into each of the rotation's 9
     entries and compute it 9 times). Otherwise ``cos``/``sin`` themselves, and the product as a loop
@@ -161,15 +166,18 @@ def _rotation_soa(rot_c, wm, blend, rot_stacked=None, rot_sq=None) -> soa.Mat3:
                 q, _ = jax.lax.scan(times, q, (jnp.stack(wm[1:]), rot))
             return q
 
-        def polynomial():
-            q = jax.lax.optimization_barrier(_quat_pow_soa(wm[0], rot_c[0], r2[0]))
-            for m in range(1, len(wm)):  # q ← q · q_m^{w_m}
-                q = jax.lax.optimization_barrier(_quat_mul_soa(q, _quat_pow_soa(wm[m], rot_c[m], r2[m])))
-            return q
+        def polynomial(terms):
+            def run():
+                q = jax.lax.optimization_barrier(_quat_pow_soa(wm[0], rot_c[0], r2[0], terms))
+                for m in range(1, len(wm)):  # q ← q · q_m^{w_m}
+                    q = jax.lax.optimization_barrier(_quat_mul_soa(q, _quat_pow_soa(wm[m], rot_c[m], r2[m], terms)))
+                return q
+            return run
 
         r2 = [r[0] * r[0] + r[1] * r[1] + r[2] * r[2] for r in rot_c] if rot_sq is None else rot_sq
-        u_max = jnp.max(jnp.stack([jnp.max((w * w) * s) for w, s in zip(wm, r2)]))
-        q = jax.lax.cond(jax.lax.stop_gradient(u_max) <= _TRIG_MAX_U, polynomial, exact)
+        u_max = jax.lax.stop_gradient(jnp.max(jnp.stack([jnp.max((w * w) * s) for w, s in zip(wm, r2)])))
+        branch = jnp.where(u_max <= _SHORT_MAX_U, 0, jnp.where(u_max <= _TRIG_MAX_U, 1, 2))
+        q = jax.lax.switch(branch, (polynomial(_SHORT_TERMS), polynomial(_TRIG_TERMS), exact))
     qw, qx, qy, qz = q
     inv = 1.0 / (qw * qw + qx * qx + qy * qy + qz * qz)
     return ((1 - 2 * (qy * qy + qz * qz) * inv, 2 * (qx * qy - qw * qz) * inv, 2 * (qx * qz + qw * qy) * inv),
@@ -210,31 +218,110 @@ def _sym_exp_soa(a, max_squarings: int = 10) -> soa.Mat3:
     the batch's largest ``s`` (a ``cond`` on an unbatched count skips the rest; under a caller's
     ``vmap`` it becomes a select, still correct). Every intermediate is materialised
     (``optimization_barrier``): XLA would otherwise fuse each one into its several consumers and
-    compute it again in each."""
+    compute it again in each.
+
+    Its derivative is written out (``custom_jvp``, :func:`_sym_exp_jvp`): one Fréchet derivative,
+    instead of the derivative of every step of the Padé inverse."""
+    shape = jnp.broadcast_shapes(*(jnp.shape(c) for c in a))
+    xx, yy, zz, xy, xz, yz = _sym_exp_6(tuple(jnp.broadcast_to(c, shape) for c in a), max_squarings)
+    return ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
+
+
+def _exp_scaling(a, max_squarings):
+    """The squarings ``s`` of each matrix and the batch's largest, ``n`` (no gradient)."""
     axx, ayy, azz, axy, axz, ayz = a
     nrm = jax.lax.stop_gradient(jnp.sqrt(axx**2 + ayy**2 + azz**2 + 2 * (axy**2 + axz**2 + ayz**2)))
     s = jnp.clip(jnp.ceil(jnp.log2(jnp.maximum(nrm, 1e-300) / 0.25)), 0, max_squarings)
-    scale = 2.0 ** (-s)
+    return s, jnp.max(s)
+
+
+def _pade_parts(b):
+    """``b²``, ``b⁴``, ``U``, ``V`` of the [5/5] Padé approximant at symmetric ``b`` (6-tuples)."""
     bar = jax.lax.optimization_barrier
-    b = bar(tuple(c * scale for c in a))
     b2 = bar(_sym_mul(b, b))
     b4 = bar(_sym_mul(b2, b2))
     eye = (1.0, 1.0, 1.0, 0.0, 0.0, 0.0)
-    u = bar(_sym_mul(b, tuple(_PADE[1] * e + _PADE[3] * y + _PADE[5] * z for e, y, z in zip(eye, b2, b4))))
+    p1 = tuple(_PADE[1] * e + _PADE[3] * y + _PADE[5] * z for e, y, z in zip(eye, b2, b4))
+    u = bar(_sym_mul(b, p1))
     v = tuple(_PADE[0] * e + _PADE[2] * y + _PADE[4] * z for e, y, z in zip(eye, b2, b4))
+    return b2, b4, p1, u, v
+
+
+def _squarings(e, s, n, max_squarings, tangent=None):
+    """``e`` squared ``s`` times (each matrix its own ``s``; the loop stops at the batch's ``n``); with
+    ``tangent`` ``t``, also its derivative along the way: ``t ← e t + t e`` before each ``e ← e²``."""
+
+    def step(carry, i):
+        def sq(carry):
+            e, t = carry
+            e2 = _sym_mul(e, e)
+            t2 = None if t is None else tuple(2.0 * c for c in _sym_part(_gen_mul(e, t)))
+            keep = i < s
+            e = tuple(jnp.where(keep, x2, x) for x2, x in zip(e2, e))
+            t = None if t is None else tuple(jnp.where(keep, x2, x) for x2, x in zip(t2, t))
+            return e, t
+        return jax.lax.cond(i < n, sq, lambda c: c, carry), None
+
+    (e, t), _ = jax.lax.scan(step, (e, tangent), jnp.arange(max_squarings).astype(s.dtype))
+    return e, t
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _sym_exp_6(a, max_squarings):
+    s, n = _exp_scaling(a, max_squarings)
+    scale = 2.0 ** (-s)
+    bar = jax.lax.optimization_barrier
+    b = bar(tuple(c * scale for c in a))
+    _, _, _, u, v = _pade_parts(b)
     den = bar(_sym_inv(tuple(x - y for x, y in zip(v, u))))
     e = bar(_sym_mul(den, tuple(x + y for x, y in zip(v, u))))
-    n = jnp.max(s)
+    return _squarings(e, s, n, max_squarings)[0]
 
-    def step(e, i):
-        def sq(e):
-            e2 = _sym_mul(e, e)
-            return tuple(jnp.where(i < s, x2, x) for x2, x in zip(e2, e))
-        return jax.lax.cond(i < n, sq, lambda e: e, e), None
 
-    e, _ = jax.lax.scan(step, e, jnp.arange(max_squarings).astype(s.dtype))
-    xx, yy, zz, xy, xz, yz = e
+@_sym_exp_6.defjvp
+def _sym_exp_jvp(max_squarings, primals, tangents):
+    """The derivative written out: the Fréchet derivative of the computed function (Al-Mohy & Higham
+    2009), the Padé approximant's at ``b = 2^-s A`` along ``2^-s dA``, then each squaring's
+    ``t ← e t + t e``. Its products are of non-commuting matrices, so they are general 3×3 products
+    whose symmetric part is kept (the result is symmetric)."""
+    (a,), (da,) = primals, tangents
+    with jax.numpy_rank_promotion("allow"):
+        s, n = _exp_scaling(a, max_squarings)
+        scale = 2.0 ** (-s)
+        bar = jax.lax.optimization_barrier
+        b = bar(tuple(x * scale for x in a))
+        c = tuple(x * scale for x in da)
+        b2, b4, p1, u, v = _pade_parts(b)
+        den = bar(_sym_inv(tuple(x - y for x, y in zip(v, u))))
+        r = bar(_sym_mul(den, tuple(x + y for x, y in zip(v, u))))
+        d2 = tuple(2.0 * x for x in _sym_part(_gen_mul(b, c)))  # d(b²) = b c + c b
+        d4 = tuple(2.0 * x for x in _sym_part(_gen_mul(b2, d2)))  # d(b⁴) = b² d2 + d2 b²
+        dp1 = tuple(_PADE[3] * y + _PADE[5] * z for y, z in zip(d2, d4))
+        du = tuple(x + y for x, y in zip(_sym_part(_gen_mul(c, p1)), _sym_part(_gen_mul(b, dp1))))
+        dv = tuple(_PADE[2] * y + _PADE[4] * z for y, z in zip(d2, d4))
+        dq_r = _gen_mul(tuple(x - y for x, y in zip(dv, du)), r)  # d(V − U) r
+        dp = _full(tuple(x + y for x, y in zip(dv, du)))
+        dr = _sym_part(_gen_mul(den, tuple(tuple(dp[i][j] - dq_r[i][j] for j in range(3)) for i in range(3))))
+        return _squarings(r, s, n, max_squarings, tangent=dr)
+
+
+def _full(x):
+    """A symmetric 6-tuple as a :data:`~ctjax._linalg.soa.Mat3`."""
+    xx, yy, zz, xy, xz, yz = x
     return ((xx, xy, xz), (xy, yy, yz), (xz, yz, zz))
+
+
+def _gen_mul(x, y):
+    """``x @ y`` of two matrices, each a symmetric 6-tuple or a :data:`~ctjax._linalg.soa.Mat3`."""
+    x = _full(x) if len(x) == 6 else x
+    y = _full(y) if len(y) == 6 else y
+    return soa.matmul(x, y)
+
+
+def _sym_part(m):
+    """``(m + mᵀ) / 2`` of a :data:`~ctjax._linalg.soa.Mat3` as a 6-tuple."""
+    return (m[0][0], m[1][1], m[2][2], 0.5 * (m[0][1] + m[1][0]), 0.5 * (m[0][2] + m[2][0]),
+            0.5 * (m[1][2] + m[2][1]))
 
 
 _SYM = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
