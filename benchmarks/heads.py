@@ -13,8 +13,9 @@ the RMS motion over all expressions.
 
 CT: a styled head made from the reference (each vertex's expression motion scaled by a gain that
 grows towards the jaw; a component's gain is its centroid's, so parts stay nearly rigid), 5
-training pairs, fitted on the DT outputs and transferring all 53, with ``method="paper"`` (and the
-warm time of each of its stages) and with the default method.
+training pairs, fitted on the DT outputs and transferring all 53, with ``method="paper"`` (warm: the
+same batch again, every anchor pattern's factorisation kept; a new batch: compiled, the factorisation
+cache cleared; and the warm time of each of its stages) and with the default method.
 
 Identities (``--identities``): the same DT onto several characters made from the ICT identity modes
 (``IDENTITIES``: the benchmark's, the 8-mode mix scaled 1.08, ±2 σ on modes 0-5, and 2 × N(0, 1) on
@@ -115,7 +116,8 @@ def aggregate(out, ref, deltas, vertex_part, n_parts):
 
 def stages(model, inputs):
     """Warm wall and CPU seconds of the paper's CT stages on a batch: the coefficients (normal
-    equations and box least squares), the blended right-hand side, the anchored vertex solve."""
+    equations and box least squares), the blended right-hand side, the anchored vertex solve (compiled,
+    with every factorisation made anew)."""
     import jax
 
     from ctjax._pipelines.ct import blended_rhs
@@ -140,8 +142,12 @@ def stages(model, inputs):
     r = jax.block_until_ready(fns["blended rhs"](c, x))
     args = {"coefficients": src, "blended rhs": (c, x), "solve": (r, x)}
     out = {}
+    from ctjax._solve import direct as _direct
+
     for name, fn in fns.items():
         jax.block_until_ready(fn(*args[name]))  # compiled
+        if name == "solve":  # every factorisation made anew, as SciPy's below
+            _direct._FACTOR_CACHE.clear()
         _, wall, cpu = timed(lambda: jax.block_until_ready(fn(*args[name])))  # noqa: B023
         out[name] = {"warm_s": wall, "warm_cpu_s": cpu}
     from ctjax._solve.parts import add_gauges
@@ -225,12 +231,17 @@ def run(args):
         model, wf, cf = timed(lambda: ctjax.CharacterTransfer.fit(tgt, tris, dt_out[idx], fine_all[idx],
                                                                   method="paper"))
         ct_out, wt0, ct0 = timed(lambda: np.asarray(model.transfer(dt_out)))
-        ct_out, wt, ct = timed(lambda: np.asarray(model.transfer(dt_out)))
+        from ctjax._solve import direct as _direct
+
+        _direct._FACTOR_CACHE.clear()  # compiled, but every factorisation made anew: a new batch
+        _, wn, cn = timed(lambda: np.asarray(model.transfer(dt_out)))
+        ct_out, wt, ct = timed(lambda: np.asarray(model.transfer(dt_out)))  # the same batch again
         from ctjax._base.metrics import part_rmse
 
         res["ct"] = {"method": "paper", "fit_s": wf, "transfer_cold_s": wt0, "transfer_warm_s": wt,
-                     "transfer_warm_cpu_s": ct,
-                     "ms_per_shape": 1000 * wt / len(dt_out), "regions": int(model.n_regions),
+                     "transfer_warm_cpu_s": ct, "transfer_new_batch_s": wn, "transfer_new_batch_cpu_s": cn,
+                     "ms_per_shape": 1000 * wt / len(dt_out), "ms_per_shape_new_batch": 1000 * wn / len(dt_out),
+                     "regions": int(model.n_regions),
                      "rmse_ct": part_rmse(ct_out, fine_all, vp, n_parts).tolist(),
                      "rmse_dt": part_rmse(dt_out, fine_all, vp, n_parts).tolist(), "train": list(TRAIN)}
         res["ct"]["eyeball_max_motion_cm"] = float(np.abs(ct_out[:, eyes] - tgt[eyes]).max())
@@ -304,7 +315,10 @@ def table(res) -> str:
     if "ct" in res:
         t = res["ct"]
         lines.append(f"| CT transfer 53, method='paper' ({t['regions']} regions) | {t['transfer_cold_s']:.1f} | "
-                     f"{t['transfer_warm_s']:.1f} | {t['transfer_warm_cpu_s']:.1f} |")
+                     f"{t['transfer_warm_s']:.2f} | {t['transfer_warm_cpu_s']:.2f} |")
+        if "transfer_new_batch_s" in t:
+            lines.append(f"| — the same, compiled, factorisation cache cleared (a new batch) | — | "
+                         f"{t['transfer_new_batch_s']:.2f} | {t['transfer_new_batch_cpu_s']:.2f} |")
         for stage, v in t["stages"].items():
             lines.append(f"| — its {stage} | — | {v['warm_s']:.2f} | {v['warm_cpu_s']:.2f} |")
         u = res["ct_default"]
@@ -313,8 +327,9 @@ def table(res) -> str:
                      f"{u['transfer_warm_s']:.2f} | {u['transfer_warm_cpu_s']:.2f} |")
         cg = f"CG − direct: {c['max_diff_to_direct_cm']:.1e} cm. " if c else ""
         lines += ["", f"CT fit {t['fit_s']:.1f} s ('paper'), {u['fit_s']:.1f} s ({u['method']!r}); transfer "
-                  f"{t['ms_per_shape']:.0f} ms ('paper'), {u['ms_per_shape']:.1f} ms ({u['method']!r}) per blendshape "
-                  "(warm, wall). "
+                  f"{t['ms_per_shape']:.0f} ms ('paper'"
+                  + (f"; {t['ms_per_shape_new_batch']:.0f} ms for a new batch" if "ms_per_shape_new_batch" in t else "")
+                  + f"), {u['ms_per_shape']:.1f} ms ({u['method']!r}) per blendshape (warm, wall). "
                   f"{cg}Peak RSS {res['peak_rss_gb']:.2f} GB (after DT: {res['peak_rss_gb_after_dt']:.2f}).", "",
                   f"CT against the styled head (5 pairs: {', '.join(t['train'])}), RMSE (cm) per part, mean over the "
                   f"{int(held.sum())} held-out expressions (the training pairs left out):", "",

@@ -18,7 +18,8 @@ a deterministic "style" for the fine shapes). Per mesh:
 - **fit**: ``CharacterTransfer.fit`` (mappings + 16-region segmentation + system assembly).
 - **transfer**: ``model.transfer`` of the 72 inputs, ``solver="direct"`` and ``"cg"``. For the direct
   solve "cold" clears ctjax's factorisation cache before each run (what a new batch costs), "warm"
-  keeps it (the same inputs again). Compile time = first call − the cold (resp. CG) median.
+  keeps it (the same inputs again: the gauge's and every anchor pattern's factor kept). Compile time
+  = first call − the cold (resp. CG) median.
 - **gradient**: ``jax.grad`` of ``Σ (out − target)²`` w.r.t. the coefficients ``(K, R, M)`` and the
   fine training shapes, through ``ctjax.character_transfer`` (jitted, mappings recomputed from the
   fine shapes inside), as a ratio to the same function's forward time.
@@ -53,9 +54,9 @@ from _common import RESULTS, add_save_option, output_dir  # noqa: E402
 QUICK_SIZES = ("scenario",)  # the committed table's target rows
 PAPER_SECONDS_PER_SHAPE = 13.0  # Kato et al.: ~13 s per blendshape, one core of an i7-2600, ~5K vertices
 TARGETS = {  # 2-core CPU, float64, ICT narrow face, 4 training pairs, batch of 72
-    "transfer_ms_per_shape": 10.0,
+    "transfer_ms_per_shape": 5.0,
     "compile_s": 20.0,
-    "grad_over_forward": 3.0,
+    "grad_over_forward": 2.5,
     "cg_over_direct": 5.0,
 }
 
@@ -382,19 +383,24 @@ def gradient(d, regions, coef, sel, solver, repeats, clear):
         return jnp.sum((out - target) ** 2)
 
     fwd = jax.jit(loss)
-    grd = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    grads = {"coef": jax.jit(jax.value_and_grad(loss, argnums=0)), "fine": jax.jit(jax.value_and_grad(loss, argnums=1))}
     holder = {}
     setup = clear if solver == "direct" else None
     f_first, f_med, _ = timed(lambda: holder.__setitem__("f", jax.block_until_ready(fwd(c0, f0, *args))), repeats,
                               setup=setup)
-    g_first, g_med, _ = timed(lambda: holder.__setitem__("g", jax.block_until_ready(grd(c0, f0, *args))), repeats,
-                              setup=setup)
-    _, (gc, gf) = holder["g"]
-    return {"inputs": int(len(sel)), "repeats": repeats, "forward_first_s": f_first, "forward_s": f_med,
-            "grad_first_s": g_first, "grad_s": g_med,
-            "grad_compile_s": max(g_first - g_med, 0.0), "forward_compile_s": max(f_first - f_med, 0.0),
-            "grad_over_forward": g_med / f_med, "finite": bool(np.all(np.isfinite(gc)) and np.all(np.isfinite(gf))),
-            "loss": float(holder["f"])}
+    out = {"inputs": int(len(sel)), "repeats": repeats, "forward_first_s": f_first, "forward_s": f_med,
+           "forward_compile_s": max(f_first - f_med, 0.0), "loss": float(holder["f"])}
+    finite = True
+    for name, grd in grads.items():
+        g_first, g_med, _ = timed(lambda: holder.__setitem__("g", jax.block_until_ready(grd(c0, f0, *args))),  # noqa: B023
+                                  repeats, setup=setup)
+        finite = finite and bool(np.all(np.isfinite(holder["g"][1])))
+        out.update({f"grad_{name}_s": g_med, f"grad_{name}_compile_s": max(g_first - g_med, 0.0),
+                    f"{name}_over_forward": g_med / f_med})
+    # the larger of the two: what the targets and the scaling fit use
+    out.update(grad_s=max(out["grad_coef_s"], out["grad_fine_s"]),
+               grad_over_forward=max(out["coef_over_forward"], out["fine_over_forward"]), finite=finite)
+    return out
 
 
 # ---------------------------------------------------------------- driver: subprocesses, tables, plot
@@ -560,17 +566,27 @@ def markdown(results, meta) -> str:
     if meta.get("backend") == "cpu":
         L += ["", "CG ran on this machine's CPU, like everything here: no accelerator was in this run, so there is "
                   "no GPU figure (`solver=\"auto\"` picks CG on a GPU)."]
-    L += ["", "Gradient of `Σ (out − target)²` w.r.t. the coefficients and the fine training shapes "
-          "(`jax.value_and_grad` of `ctjax.character_transfer`, jitted; mappings recomputed from the fine shapes):",
+    L += ["", "Gradient of `Σ (out − target)²` w.r.t. the coefficients, and apart w.r.t. the fine training shapes "
+          "(`jax.value_and_grad` of `ctjax.character_transfer`, jitted; mappings recomputed from the fine shapes; "
+          "for the direct solve every timed call starts with the factorisation cache cleared):",
           "",
-          "| mesh | solver | inputs | forward (s) | value and gradient (s) | gradient / forward "
-          "| gradient compile (s) | forward compile (s) | finite |", "|---|---|---:|---:|---:|---:|---:|---:|---|"]
+          "| mesh | solver | inputs | forward (s) | value and gradient w.r.t. coefficients (s) | / forward "
+          "| w.r.t. fine shapes (s) | / forward | gradient compiles (s) | forward compile (s) | finite |",
+          "|---|---|---:|---:|---:|---:|---:|---:|---|---:|---|"]
 
     def grad_rows(r):
-        return [f"| {r['mesh']} | {s} | {g['inputs']} | {g['forward_s']:.2f} | {g['grad_s']:.2f} | "
-                f"{g['grad_over_forward']:.2f} | {g['grad_compile_s']:.1f} | {g['forward_compile_s']:.1f} | "
-                f"{g['finite']} |"
-                for s, g in r["grad"].items()]
+        rows = []
+        for s, g in r["grad"].items():
+            if "grad_coef_s" not in g:  # a table saved before the two were timed apart
+                rows.append(f"| {r['mesh']} | {s} | {g['inputs']} | {g['forward_s']:.2f} | both: {g['grad_s']:.2f} | "
+                            f"{g['grad_over_forward']:.2f} | | | {g['grad_compile_s']:.1f} | "
+                            f"{g['forward_compile_s']:.1f} | {g['finite']} |")
+                continue
+            rows.append(f"| {r['mesh']} | {s} | {g['inputs']} | {g['forward_s']:.2f} | {g['grad_coef_s']:.2f} | "
+                        f"{g['coef_over_forward']:.2f} | {g['grad_fine_s']:.2f} | {g['fine_over_forward']:.2f} | "
+                        f"{g['grad_coef_compile_s']:.1f} / {g['grad_fine_compile_s']:.1f} | "
+                        f"{g['forward_compile_s']:.1f} | {g['finite']} |")
+        return rows
 
     L += _rows(results, grad_rows)
     L += ["", "Stages (each jitted alone; medians in seconds; the direct batch, CG on a few inputs):", "",
@@ -589,8 +605,8 @@ def markdown(results, meta) -> str:
 
     L += _rows(results, stage_row)
     L += ["", "Inside one `model.transfer(solver=\"direct\")` call (instrumented `_host_solve`/`_factorise`): cold = "
-          "factorisation cache cleared first, warm = the same call again (the gauge factorisation kept; each "
-          "multi-anchor pattern is refactorised in place either way):", "",
+          "factorisation cache cleared first, warm = the same call again (the gauge's and every anchor "
+          "pattern's factorisation kept from the cold call):", "",
           "| mesh | inputs | cold total (s) | host solve (s) | of which factorisations (s, count) "
           "| JAX and the rest (s) | warm total (s) | warm host solve (s) | warm factorisations (s, count) |",
           "|---|---:|---:|---:|---|---:|---:|---:|---|"]
@@ -635,14 +651,15 @@ def markdown(results, meta) -> str:
         target(f"transfer ≤ {TARGETS['transfer_ms_per_shape']:.0f} ms per blendshape (direct, cold)",
                None if cold is None else 1e3 * cold / nar["n_inputs"], TARGETS["transfer_ms_per_shape"], " ms")
         warm = get("direct", "warm_ms_per_shape")
-        target("the same, gauge factorisation cached (direct, warm)", warm, TARGETS["transfer_ms_per_shape"], " ms")
+        target("the same, factorisations kept (direct, warm)", warm, TARGETS["transfer_ms_per_shape"], " ms")
         fc, dc = get("fit", "compile_s"), get("direct", "compile_s")
         target(f"compile ≤ {TARGETS['compile_s']:.0f} s (fit + transfer)",
                None if fc is None or dc is None else fc + dc,
                TARGETS["compile_s"], " s")
         for s in ("direct", "cg"):
-            target(f"gradient ≤ {TARGETS['grad_over_forward']:.0f}× forward ({s})", get("grad", s, "grad_over_forward"),
-                   TARGETS["grad_over_forward"], "×")
+            for what, key in (("coefficients", "coef_over_forward"), ("fine shapes", "fine_over_forward")):
+                target(f"gradient w.r.t. the {what} ≤ {TARGETS['grad_over_forward']:g}× forward ({s})",
+                       get("grad", s, key), TARGETS["grad_over_forward"], "×")
         target(f"CG ≤ {TARGETS['cg_over_direct']:.0f}× direct", get("cg", "over_direct"), TARGETS["cg_over_direct"],
                "×")
     return "\n".join(L) + "\n"
