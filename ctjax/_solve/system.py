@@ -19,7 +19,8 @@ Two solvers, both differentiable with gradients from one more solve with the sam
   branches, far slower.)
 - ``"direct"``: a sparse ``LDLᵀ`` factorisation (qdldl) called back from JAX inside
   ``lax.custom_linear_solve(symmetric=True)``. All anchor patterns share ``L``'s structure, so one
-  symbolic analysis serves them and each pattern costs one numeric refactorisation. An input with
+  symbolic analysis serves them and each pattern costs one numeric refactorisation, kept for the
+  next solve with that pattern (the adjoint solve of a gradient, the next call). An input with
   a single anchor needs no factorisation of its own: its solution is the
   anchor-free least-squares solution translated so that the anchor lands (the constants span the
   null space of ``L``), solved with one gauge-fixed factorisation shared by all such inputs.

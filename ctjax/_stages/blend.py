@@ -255,11 +255,12 @@ def _squarings(e, s, n, max_squarings, tangent=None):
         def sq(carry):
             e, t = carry
             e2 = _sym_mul(e, e)
-            t2 = None if t is None else tuple(2.0 * c for c in _sym_part(_gen_mul(e, t)))
             keep = i < s
-            e = tuple(jnp.where(keep, x2, x) for x2, x in zip(e2, e))
-            t = None if t is None else tuple(jnp.where(keep, x2, x) for x2, x in zip(t2, t))
-            return e, t
+            e_next = tuple(jnp.where(keep, x2, x) for x2, x in zip(e2, e))
+            if t is None:
+                return e_next, None
+            t2 = tuple(2.0 * c for c in _sym_part(_gen_mul(e, t)))
+            return e_next, tuple(jnp.where(keep, x2, x) for x2, x in zip(t2, t))
         return jax.lax.cond(i < n, sq, lambda c: c, carry), None
 
     (e, t), _ = jax.lax.scan(step, (e, tangent), jnp.arange(max_squarings).astype(s.dtype))
