@@ -341,10 +341,13 @@ def test_wide_rows_gather_sum_equals_the_full_table():
     assert Wide.of(np.full(50, 6), 6).width == 6  # no long rows: the whole table
 
 
-def test_placement_through_a_chain_of_floating_parts():
-    """A cap attached to a tooth that is attached to the face (a chain of two levels): the per-component
-    translations of :func:`place_floating` equal the rule applied level by level to every vertex
-    (a NumPy transcription), for free and held components alike."""
+@pytest.mark.parametrize("riding", [True, False])
+def test_placement_through_a_chain_of_floating_parts(riding):
+    """A cap attached to a tooth that is attached to the face (a chain of two levels): the placement
+    of :func:`place_floating` equals the rule applied level by level to every vertex (a NumPy
+    transcription), for free and held components alike: each floating part's vertices moved by the
+    attachment translation (the attached-to vertices as their own part is placed) and by the
+    centroid's, blended by the riding weight (``riding=False``: the attachment's alone)."""
     import jax.numpy as jnp
 
     from ctjax._solve.parts import place_floating
@@ -352,18 +355,24 @@ def test_placement_through_a_chain_of_floating_parts():
     tooth, cap = np.array([2.0, 1.0, -0.45]), np.array([2.0, 1.0, -1.2])  # the cap is 0.75 below the tooth
     verts, tris, part = _head([tooth, cap])
     topo = Topology.build(tris, len(verts))
-    att = attachment(verts, topo)
+    att = attachment(verts, topo, riding=riding)
     labels = np.asarray(topo.components)
     assert len(att.p) == 2  # the cap hangs on the tooth, not the face
     assert set(labels[np.asarray(att.a[1])]) == {labels[part == 1][0]}
+    assert np.all(np.asarray(att.near) == 1.0)  # no part shares a position with another
     rng = np.random.default_rng(5)
-    x, x0 = rng.standard_normal((2, 3, len(verts), 3))
+    x = rng.standard_normal((3, len(verts), 3))
+    # the start: the tooth carried with the face's motion at its pairs (riding it), the cap sliding
+    x0 = verts + 0.3 * rng.standard_normal((3, len(verts), 3))
+    x0[:, part != 2] = verts[part != 2] + rng.standard_normal((3, 1, 3)) + 0.01 * rng.standard_normal(
+        (3, int((part != 2).sum()), 3))
     free = np.zeros((3, topo.n_components), bool)
     for k, parts_free in enumerate(([1, 2], [2], [0, 1, 2])):
         for i in parts_free:
             free[k, labels[part == i][0]] = True
     got = np.asarray(place_floating(jnp.asarray(x), jnp.asarray(x0), jnp.asarray(free), topo, att))
     want = x.copy()
+    rides = []
     for k in range(3):
         c = att.root
         if free[k, c]:
@@ -373,6 +382,12 @@ def test_placement_through_a_chain_of_floating_parts():
             for c in np.unique(comp):
                 if free[k, c]:
                     m = comp == c
-                    t = ((want[k, a[m]] - x0[k, a[m]]) - (want[k, p[m]] - x0[k, p[m]])).mean(0)
-                    want[k, labels == c] += t
+                    t = ((want[k, a[m]] - x0[k, a[m]]) - (x[k, p[m]] - x0[k, p[m]])).mean(0)
+                    slip = (((x0[k, p[m]] - x0[k, a[m]]) - (verts[p[m]] - verts[a[m]])) ** 2).sum()
+                    ride = float(np.clip(1 - slip / ((x0[k, p[m]] - verts[p[m]]) ** 2).sum(), 0, 1)) if riding else 1.0
+                    rides.append(ride)
+                    centroid = (x0[k, labels == c] - x[k, labels == c]).mean(0)
+                    want[k, labels == c] += ride * t + (1 - ride) * centroid
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+    if riding:  # the tooth rides the face (weight 1), the cap slides off the tooth (weight below 1)
+        assert rides[0] > 0.99 and min(rides) < 0.5
