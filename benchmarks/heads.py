@@ -18,9 +18,9 @@ warm time of each of its stages) and with the default method.
 
 Identities (``--identities``): the same DT onto several characters made from the ICT identity modes
 (``IDENTITIES``: the benchmark's, the 8-mode mix scaled 1.08, ±2 σ on modes 0-5, and 2 × N(0, 1) on
-20 modes, fixed before measuring), per part the ratio over all 53 expressions divided by the face's,
-and the error of the lid at each eye mesh's attachment relative to the mesh's own motion (what a
-mesh bound to the lid would have).
+20 modes, fixed before measuring), per part the ratio over all 53 expressions divided by the face's;
+for the floating parts also with every floating part translated by its attachment alone (the
+simpler rule: ``attachment(..., riding=False)``), beside the rule.
 
     python benchmarks/heads.py [--out DIR] [--save] [--picture] [--cg] [--no-ct] [--identities]
 
@@ -337,8 +337,8 @@ IDENTITIES = {
 
 
 def identities(args):
-    """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`), and the error of
-    the surface each floating part is attached to (:func:`attachment_error`)."""
+    """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`), with the rule and
+    with the simpler rule (:func:`translated_by_attachment`)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -352,34 +352,36 @@ def identities(args):
         char = (h["neutral"] + sum(w * d["identity_deltas"][k].astype(np.float64) for k, w in weights.items())) * scale
         poses, ref = h["neutral"] + h["deltas"], char + h["deltas"]
         out = ctjax.deformation_transfer(h["neutral"], poses, char, h["tris"], solver="direct")
+        simple = translated_by_attachment(h["neutral"], poses, char, h["tris"])
         row = {"ratio": aggregate(out, ref, h["deltas"], vp, n_parts).tolist(),
-               "attachment_error": attachment_error(h, char, out, ref).tolist()}
+               "ratio_translated": aggregate(simple, ref, h["deltas"], vp, n_parts).tolist()}
         res["identities"][name] = {"weights": {str(k): float(w) for k, w in weights.items()}, "scale": scale, **row}
         print(f"{name}: done", file=sys.stderr, flush=True)
     return res
 
 
-def attachment_error(h, char, out, ref):
-    """``(P,)`` per floating part: the RMSE over all 53 expressions of the vertices it is attached to
-    (the lid, for the eye meshes) divided by the part's own RMS motion over all 53. A part that keeps
-    to that surface as in the source (its motion relative to the attachment copied) has exactly this
-    error: the bound for every such rule. NaN for parts that are not attached (the face)."""
-    from ctjax._pipelines.ct import cached_topology
-    from ctjax._solve.parts import attachment
+def translated_by_attachment(source_rest, poses, target_rest, tris):
+    """DT as :func:`ctjax.deformation_transfer` (direct solver, default anchors), every floating part
+    translated by its attachment alone (``riding=False``: it moves away from the start as its
+    attachment vertices do, whether or not the source moves it with them)."""
+    import jax.numpy as jnp
 
-    topo = cached_topology(h["tris"], len(char))
-    att, labels = attachment(char, topo), np.asarray(topo.components)
-    vp, n_parts = h["vertex_part"], len(h["parts"])
-    out_b = np.full(n_parts, np.nan)
-    for k in range(n_parts):
-        comps = np.unique(labels[vp == k])
-        a = np.concatenate([np.asarray(a_l)[np.isin(np.asarray(c_l), comps)] for a_l, c_l in zip(att.a, att.comp)])
-        if not len(a):
-            continue
-        err = np.sqrt(((out[:, a] - ref[:, a]) ** 2).sum(-1).mean())
-        motion = np.sqrt((h["deltas"][:, vp == k] ** 2).sum(-1).mean())
-        out_b[k] = err / motion if motion > 0 else np.nan
-    return out_b
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._pipelines.dt import dt_apply
+    from ctjax._solve.parts import attachment
+    from ctjax._solve.system import PoissonSystem
+
+    topo = cached_topology(tris, len(target_rest))
+    system = PoissonSystem.assemble(jnp.asarray(target_rest), topo,
+                                    attachment=attachment(target_rest, topo, riding=False))
+    x, _ = dt_apply(system, jnp.asarray(source_rest), jnp.asarray(poses), jnp.asarray(target_rest), None,
+                    jnp.asarray(1.0, jnp.float64), "direct")
+    return np.asarray(x)
+
+
+#: The floating parts compared with the simpler rule in ``--identities``.
+FLOATING = ("eye_blend_left", "eye_blend_right", "eye_occlusion_left", "eye_occlusion_right", "lacrimal_fluid_left",
+            "lacrimal_fluid_right", "eyelashes_left", "eyelashes_right", "teeth")
 
 
 def identities_table(res) -> str:
@@ -394,14 +396,15 @@ def identities_table(res) -> str:
             continue
         lines.append(f"| {name} | " + " | ".join(f"{v['ratio'][p] / v['ratio'][face]:.2f}" for v in ids.values())
                      + " |")
-    lines += ["", "The error of the surface each eye mesh is attached to, relative to the mesh's own motion (the "
-              "same scale, / the face's ratio): a mesh that keeps to that surface as in the source (bound to the "
-              "lid) has exactly this error, whatever the rule.", "", "| part | " + " | ".join(ids) + " |",
-              "|---|" + "---:|" * len(ids)]
-    for name in ("eye_blend_left", "eye_blend_right", "eye_occlusion_left", "eye_occlusion_right"):
+    lines += ["", "The floating parts with the rule (each rides the surface it is attached to as much as the source "
+              "moves it with it) and translated by their attachment alone (the simpler rule), the same scale "
+              "(/ the face's ratio, which the two share):", "", "| part | placed by | " + " | ".join(ids) + " |",
+              "|---|---|" + "---:|" * len(ids)]
+    for name in FLOATING:
         p = parts.index(name)
-        lines.append(f"| {name} | " + " | ".join(f"{v['attachment_error'][p] / v['ratio'][face]:.2f}"
-                                                 for v in ids.values()) + " |")
+        for key, label in (("ratio", "the rule"), ("ratio_translated", "translated by attachment (the simpler rule)")):
+            lines.append(f"| {name} | {label} | " + " | ".join(f"{v[key][p] / v['ratio'][face]:.2f}"
+                                                              for v in ids.values()) + " |")
     return "\n".join(lines) + "\n"
 
 

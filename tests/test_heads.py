@@ -391,3 +391,139 @@ def test_placement_through_a_chain_of_floating_parts(riding):
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
     if riding:  # the tooth rides the face (weight 1), the cap slides off the tooth (weight below 1)
         assert rides[0] > 0.99 and min(rides) < 0.5
+
+
+def _plateau(verts, centre, d, inner=0.9, outer=1.6):
+    """Displacement ``d`` within ``inner`` of ``centre`` (xy), tapering (cos²) to zero at ``outer``."""
+    r = np.linalg.norm(verts[:, :2] - np.asarray(centre)[:2], axis=1)
+    s = np.clip((r - inner) / (outer - inner), 0.0, 1.0)
+    return (np.cos(0.5 * np.pi * s) ** 2)[:, None] * np.asarray(d)
+
+
+def _dt_translated(verts, pose, target, tris):
+    """DT with every floating part translated by its attachment alone (``riding=False``)."""
+    import jax.numpy as jnp
+
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._pipelines.dt import dt_apply
+    from ctjax._solve.system import PoissonSystem
+
+    topo = cached_topology(tris, len(verts))
+    system = PoissonSystem.assemble(jnp.asarray(target), topo, attachment=attachment(target, topo, riding=False))
+    x, _ = dt_apply(system, jnp.asarray(verts), jnp.asarray(pose)[None], jnp.asarray(target), None,
+                    jnp.asarray(1.0), "direct")
+    return np.asarray(x[0])
+
+
+def test_a_part_carried_with_the_surface_is_placed_by_its_attachment():
+    """A tooth that the source moves exactly with the lip over it (a translation, the lip's plateau
+    covering every attachment pair) rides it fully: placed as by its attachment alone, which on the
+    scaled target is exact (``S ×`` the pose), and rigid."""
+    tooth = np.array([2.0, 1.0, -0.45])
+    verts, tris, part = _head([tooth])
+    d = np.array([0.0, -0.4, 0.15])
+    pose = verts + _plateau(verts, tooth, d) * (part == 0)[:, None]
+    pose = _carry(pose, part, 1, np.eye(3), d, tooth)
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver="direct")
+    m = part == 1
+    assert np.abs(out - _dt_translated(verts, pose, S * verts, tris)).max() < 1e-12  # measured 0
+    assert np.abs(out[m] - S * pose[m]).max() < 1e-9  # measured 3e-13
+    assert _procrustes(S * verts[m], out[m])[1] < 1e-9
+
+
+def test_a_part_sliding_past_the_surface_keeps_its_own_motion():
+    """A part that the source moves by ``d`` while the lip over it moves the other way (the slip
+    larger than its own motion: the eye-blend meshes against the lids) does not ride the lip: it keeps
+    the source's motion (the start ``x0``) instead of taking the lip's correction, and stays rigid."""
+    tooth = np.array([2.0, 1.0, -0.45])
+    verts, tris, part = _head([tooth])
+    d, e = np.array([0.0, 0.2, 0.05]), np.array([0.0, -0.3, 0.1])
+    pose = verts + _plateau(verts, tooth, e) * (part == 0)[:, None]
+    pose = _carry(pose, part, 1, np.eye(3), d, tooth)
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver="direct")
+    m = part == 1
+    assert np.abs(out[m] - (S * verts[m] + d)).max() < 1e-9  # measured 2e-13
+    assert _procrustes(S * verts[m], out[m])[1] < 1e-9
+    # translated by the attachment alone it would take the lip's correction, (S - 1) e (measured 0.072)
+    simple = _dt_translated(verts, pose, S * verts, tris)
+    assert np.abs(simple[m] - (S * verts[m] + d) - (S - 1) * e).max() < 1e-9
+
+
+def _stitched_strip(base):
+    """A strip standing on the grid (6 columns × 4 rows, rows 0.15 apart in z) whose bottom row shares
+    the positions of the grid vertices ``base`` (separate vertices): ``(verts, tris)``, bottom row first."""
+    grid, _ = _grid()
+    rows = [grid[base] + [0.0, 0.0, 0.15 * i] for i in range(4)]
+    n = len(base)
+    i = np.arange(n - 1)
+    quads = [(r * n + i, r * n + i + 1, (r + 1) * n + i + 1, (r + 1) * n + i) for r in range(3)]
+    tris = np.concatenate([np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, dd], 1)]) for a, b, c, dd in quads])
+    return np.concatenate(rows), tris
+
+
+def test_a_part_stitched_to_the_surface_keeps_to_it():
+    """A strip whose bottom row shares the positions of a row of the surface (the lashes or occlusion
+    meshes on the lid margin), moved by the source with the surface under it: its shared vertices keep
+    to the surface's solved positions (contact kept), its farthest row keeps the source's motion; the
+    closeness weight is 1 on the shared row and 0 on the farthest, whatever the scale."""
+    grid, grid_tris = _grid()
+    base = 14 * 5 + np.arange(4, 10)  # row 5, columns 4-9
+    strip, strip_tris = _stitched_strip(base)
+    verts = np.concatenate([grid, strip])
+    tris = np.concatenate([grid_tris, strip_tris + len(grid)])
+    part = np.r_[np.zeros(len(grid), int), np.ones(len(strip), int)]
+    centre, d = grid[base].mean(0), np.array([0.1, -0.3, 0.2])
+    disp = _lip(verts[:len(grid)], centre, d, sigma=0.8)
+    pose = verts + np.concatenate([disp, np.tile(disp[base], (4, 1))])  # each column moved with its base
+    topo = Topology.build(tris, len(verts))
+    near = np.asarray(attachment(S * verts, topo).near)[len(grid):].reshape(4, len(base))
+    assert np.allclose(near[0], 1.0) and np.allclose(near[3], 0.0) and np.all(np.diff(near, axis=0) < 0)
+    assert np.allclose(near, np.asarray(attachment(verts, topo).near)[len(grid):].reshape(4, -1), rtol=0, atol=1e-12)
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver="direct")
+    shared = len(grid) + np.arange(len(base))
+    gap = np.abs(out[shared] - out[base]).max()
+    copy_gap = np.abs((S * verts + pose - verts)[shared] - out[base]).max()  # the source's motion copied
+    assert gap < 1e-3 * np.linalg.norm(d) and gap < 0.01 * copy_gap  # measured
+    top = len(grid) + 3 * len(base) + np.arange(len(base))
+    start = S * verts + (pose - verts)
+    shift = out[top] - start[top]  # the farthest row: the start's motion, up to the strip's own shape
+    assert np.abs(shift - shift.mean(0)).max() < 0.05 * np.linalg.norm(d)
+
+
+def test_riding_placement_gradients_match_finite_differences():
+    """The placement with riding weights strictly between 0 and 1 (a tooth that slides a little on
+    the face, a cap that slides on the tooth) is differentiable in the start ``x0`` and the solution:
+    directional derivatives match central differences, and are finite where a part rides fully."""
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax._solve.parts import place_floating, riding_weights
+
+    tooth, cap = np.array([2.0, 1.0, -0.45]), np.array([2.0, 1.0, -1.2])
+    verts, tris, part = _head([tooth, cap])
+    topo = Topology.build(tris, len(verts))
+    att = attachment(verts, topo)
+    labels = np.asarray(topo.components)
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(verts + 0.1 * rng.standard_normal((2, len(verts), 3)))
+    u = 0.2 * rng.standard_normal((2, 1, 3))
+    x0 = np.asarray(verts + u + 0.1 * rng.standard_normal((2, len(verts), 3)))
+    x0[1, part < 2] = verts[part < 2] + u[1]  # input 1: the tooth moved exactly with the face
+    x0[0, part == 2] += 0.15 * rng.standard_normal(3)  # the cap slides on the tooth
+    x0[1, part == 2] = verts[part == 2] + 2 * u[1]  # by as much as the tooth moves: weight 3/4
+    x0 = jnp.asarray(x0)
+    free = jnp.asarray(np.isin(np.arange(topo.n_components), labels[part > 0])[None].repeat(2, 0))
+    comps = [labels[part == 1][0], labels[part == 2][0]]
+    ride = np.asarray(riding_weights(x0, att, topo.n_components))[:, comps]
+    assert np.all((ride[0] > 0.05) & (ride[0] < 0.999)) and np.isclose(ride[1, 1], 0.75)  # inside
+    assert ride[1, 0] == 1.0
+    cot = jnp.asarray(rng.standard_normal(x.shape))
+    loss = lambda xx, s: jnp.sum(cot * place_floating(xx, s, free, topo, att))  # noqa: E731
+    gx, g0 = jax.grad(loss, argnums=(0, 1))(x, x0)
+    assert np.all(np.isfinite(gx)) and np.all(np.isfinite(g0))
+    h = 1e-6
+    for _ in range(3):
+        dx, d0 = (jnp.asarray(rng.standard_normal(x.shape)) for _ in range(2))
+        fd = (loss(x + h * dx, x0 + h * d0) - loss(x - h * dx, x0 - h * d0)) / (2 * h)
+        g = jnp.sum(gx * dx) + jnp.sum(g0 * d0)
+        assert abs(float(g - fd)) <= 1e-8 * max(abs(float(fd)), 1.0)
