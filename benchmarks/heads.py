@@ -85,13 +85,17 @@ def rigidity(src_rest, src_poses, tgt_rest, out, labels, teeth):
 
 
 def true_attachment(h, out, ref, labels):
-    """DT's output with every floating component (no static vertex in the source's expression)
-    translated by the mean error of its attachment vertices: the part as the attachment rule would
-    place it on a face without DT's error there (an upper bound for the rule)."""
+    """DT's output with every floating component (no static vertex in the source's expression) moved
+    by the mean error of its attachment vertices, per vertex weighted as the rule weights the
+    attachment (its riding weight × closeness): the part as the rule would place it on a face without
+    DT's error there (an upper bound for the rule)."""
+    import jax.numpy as jnp
+
     from ctjax._pipelines.ct import cached_topology
-    from ctjax._solve.parts import attachment
+    from ctjax._solve.parts import attachment, riding_weights
 
     att = attachment(h["char"], cached_topology(h["tris"], len(h["char"])))
+    w = np.asarray(riding_weights(jnp.asarray(ref), att, int(labels.max()) + 1))[:, labels] * np.asarray(att.near)
     n = np.linalg.norm(h["deltas"], axis=-1)
     static = n < 1e-6 * n.max(1, keepdims=True)  # as ctjax._solve.system.static_anchors
     up = out.copy()
@@ -100,7 +104,8 @@ def true_attachment(h, out, ref, labels):
         for c in np.unique(comp):
             m = labels == c
             free = ~static[:, m].any(1)
-            up[np.ix_(free, m)] += (ref[free][:, a[comp == c]] - out[free][:, a[comp == c]]).mean(1)[:, None]
+            err = (ref[free][:, a[comp == c]] - out[free][:, a[comp == c]]).mean(1)
+            up[np.ix_(free, m)] += w[np.ix_(free, m)][..., None] * err[:, None]
     return up
 
 

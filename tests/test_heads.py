@@ -464,14 +464,13 @@ def _stitched_strip(base):
 def test_a_part_stitched_to_the_surface_keeps_to_it():
     """A strip whose bottom row shares the positions of a row of the surface (the lashes or occlusion
     meshes on the lid margin), moved by the source with the surface under it: its shared vertices keep
-    to the surface's solved positions (contact kept), its farthest row keeps the source's motion; the
-    closeness weight is 1 on the shared row and 0 on the farthest, whatever the scale."""
+    to the surface's solved positions (contact kept), its farthest row keeps the source's motion on
+    average; the closeness weight is 1 on the shared row and 0 on the farthest, whatever the scale."""
     grid, grid_tris = _grid()
     base = 14 * 5 + np.arange(4, 10)  # row 5, columns 4-9
     strip, strip_tris = _stitched_strip(base)
     verts = np.concatenate([grid, strip])
     tris = np.concatenate([grid_tris, strip_tris + len(grid)])
-    part = np.r_[np.zeros(len(grid), int), np.ones(len(strip), int)]
     centre, d = grid[base].mean(0), np.array([0.1, -0.3, 0.2])
     disp = _lip(verts[:len(grid)], centre, d, sigma=0.8)
     pose = verts + np.concatenate([disp, np.tile(disp[base], (4, 1))])  # each column moved with its base
@@ -482,12 +481,15 @@ def test_a_part_stitched_to_the_surface_keeps_to_it():
     out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver="direct")
     shared = len(grid) + np.arange(len(base))
     gap = np.abs(out[shared] - out[base]).max()
-    copy_gap = np.abs((S * verts + pose - verts)[shared] - out[base]).max()  # the source's motion copied
-    assert gap < 1e-3 * np.linalg.norm(d) and gap < 0.01 * copy_gap  # measured
+    assert gap < 1e-9 * np.linalg.norm(d)  # measured 1e-11 |d|
     top = len(grid) + 3 * len(base) + np.arange(len(base))
     start = S * verts + (pose - verts)
-    shift = out[top] - start[top]  # the farthest row: the start's motion, up to the strip's own shape
-    assert np.abs(shift - shift.mean(0)).max() < 0.05 * np.linalg.norm(d)
+    # the farthest row keeps the source's motion on average (measured 8e-16 |d|); translated by the
+    # attachment alone the whole strip would take the surface's correction there (0.14 |d|)
+    assert np.linalg.norm((out[top] - start[top]).mean(0)) < 1e-9 * np.linalg.norm(d)
+    simple = _dt_translated(verts, pose, S * verts, tris)
+    assert np.abs(simple[shared] - simple[base]).max() < 1e-9 * np.linalg.norm(d)
+    assert np.linalg.norm((simple[top] - start[top]).mean(0)) > 0.1 * np.linalg.norm(d)
 
 
 def test_riding_placement_gradients_match_finite_differences():
