@@ -134,7 +134,9 @@ def jacobian(p):
 
 
 def angle(r):
-    return float(np.arccos(np.clip((np.trace(r) - 1) / 2, -1.0, 1.0)))
+    """The rotation angle of ``r``, from ``|r − I|`` (``2√2 sin(θ/2)``): well conditioned near 0, where
+    the arccos of the trace is not (a trace off by one rounding reads as 1e-8)."""
+    return float(2 * np.arcsin(min(np.linalg.norm(r - np.eye(3)) / (2 * np.sqrt(2)), 1.0)))
 
 
 @pytest.mark.parametrize("named", [True, False])
@@ -166,7 +168,8 @@ def test_parts_land_on_their_counterparts(heads, named):
 def test_dt_keeps_still_eyes_still_and_the_tooth_rigid(heads):
     """A pose that moves the skin, turns and moves the tooth, and leaves the eyes still: the target's
     eyes stay exactly still, the tooth turns by the source's rotation, rigidly, and moves by about
-    the warped translation (placed by its attachment)."""
+    the warped translation (placed by its attachment and, as it turns against the skin, by its own
+    motion)."""
     src, s_tris, s_names, tgt, t_tris, t_names = heads
     c = correspond(src, s_tris, tgt, t_tris, skin_markers(), source_parts=s_names, target_parts=t_names)
     pose = src.copy()
@@ -186,7 +189,7 @@ def test_dt_keeps_still_eyes_still_and_the_tooth_rigid(heads):
     assert residual < 1e-12  # seen 1.5e-15: every target triangle takes the source's rotation
     assert angle(r @ rot.T) < 1e-8
     want = jacobian(centre) @ d
-    assert np.linalg.norm(out[tv].mean(0) - tgt[tv].mean(0) - want) < 0.25 * np.linalg.norm(d)  # seen 0.14
+    assert np.linalg.norm(out[tv].mean(0) - tgt[tv].mean(0) - want) < 0.25 * np.linalg.norm(d)  # seen 0.075
     assert report.after.sum() == 0
 
 

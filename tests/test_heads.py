@@ -241,6 +241,36 @@ def test_ict_head_dt_in_a_fresh_process():
     assert got["teeth"] < 2 * got["face"] and got["gums"] < 2 * got["face"] and got["lashes"] < 2 * got["face"]
 
 
+@pytest.mark.slow  # DT of 53 expressions on the full head: ~20 s on the shared 2-core box
+def test_ict_eye_meshes_keep_within_twice_the_face_on_another_identity():
+    """DT of the 53 ICT expressions onto another identity (8 modes scaled 1.08: the character where
+    the eye meshes are farthest from the face when translated by their attachment): over all 53, every
+    eye mesh's RMSE / RMS source motion is within 2x the face's, the teeth within the face's."""
+    if not ICT_HEAD.exists():
+        pytest.skip(f"ICT head not found at {ICT_HEAD}")
+    d = np.load(ICT_HEAD)
+    x, tris = d["neutral"].astype(np.float64), d["triangles"]
+    weights = {0: 1.5, 1: -1.0, 2: 0.8, 3: 0.5, 4: 1.0, 5: -2.0, 6: 0.5, 7: 1.0}
+    char = 1.08 * (x + sum(w * d["identity_deltas"][k].astype(np.float64) for k, w in weights.items()))
+    deltas = d["expression_deltas"].astype(np.float64)
+    out = ctjax.deformation_transfer(x, x + deltas, char, tris)
+    parts, vp = [str(n) for n in d["part_names"]], d["vertex_part"]
+
+    def ratio(name):  # RMSE over all 53 / RMS motion over all 53
+        m = vp == parts.index(name)
+        return np.sqrt(((out[:, m] - char[m] - deltas[:, m]) ** 2).sum(-1).mean() / (deltas[:, m] ** 2).sum(-1).mean())
+
+    face = ratio("face")
+    assert face < 0.1  # measured 0.062
+    # measured / face: eye blend 0.03, occlusion 1.56 / 1.51, lacrimal 1.10 / 1.18, lashes 1.13 / 1.11;
+    # translated by their attachment alone: 4.12, 2.01 / 1.78, 1.57 / 1.71, 1.56 / 1.53
+    for side in ("left", "right"):
+        for name in ("eye_blend", "eye_occlusion", "lacrimal_fluid", "eyelashes"):
+            assert ratio(f"{name}_{side}") < 2 * face, name
+        assert ratio(f"eye_blend_{side}") < 0.2 * face
+    assert ratio("teeth") < face  # measured 0.30
+
+
 @pytest.mark.slow  # compiles a solve of its own: ~30 s on the shared 2-core box
 def test_example_based_rigging_on_a_head(lip_scene):
     """EBFR's solve on a head: with the exact example, the carried tooth stays rigid, rotated by the
@@ -258,8 +288,10 @@ def test_example_based_rigging_on_a_head(lip_scene):
 
 @pytest.mark.slow  # compiles the DT core and its derivative: minutes on the shared 2-core box
 def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
-    """The placement is linear in the solution and the start: the derivative of a loss on the carried
-    tooth with respect to the source pose matches central differences."""
+    """The placement is linear in the solution and the start for given riding weights, and the
+    weights are smooth in the start: the derivative of a loss on the carried tooth (rotated about
+    its centre, so it rides the lip with a weight below 1) with respect to the source pose matches
+    central differences."""
     import jax
     import jax.numpy as jnp
 
