@@ -391,7 +391,8 @@ def test_placement_through_a_chain_of_floating_parts(riding):
     labels = np.asarray(topo.components)
     assert len(att.p) == 2  # the cap hangs on the tooth, not the face
     assert set(labels[np.asarray(att.a[1])]) == {labels[part == 1][0]}
-    assert np.all(np.asarray(att.near) == 1.0)  # no part shares a position with another
+    assert np.all(np.asarray(att.near) == 1.0)  # no part shares a position with another: no stitch
+    assert all(v.shape[0] == 0 for v in att.stitch_v)
     rng = np.random.default_rng(5)
     x = rng.standard_normal((3, len(verts), 3))
     # the start: the tooth carried with the face's motion at its pairs (riding it), the cap sliding
@@ -493,11 +494,15 @@ def _stitched_strip(base):
     return np.concatenate(rows), tris
 
 
-def test_a_part_stitched_to_the_surface_keeps_to_it():
+@pytest.mark.parametrize("opening", [0.0, 0.08])
+def test_a_part_stitched_to_the_surface_keeps_to_it(opening):
     """A strip whose bottom row shares the positions of a row of the surface (the lashes or occlusion
-    meshes on the lid margin), moved by the source with the surface under it: its shared vertices keep
-    to the surface's solved positions (contact kept), its farthest row keeps the source's motion on
-    average; the closeness weight is 1 on the shared row and 0 on the farthest, whatever the scale."""
+    meshes on the lid margin), moved by the source with the surface under it (``opening``: and off
+    it, as a key opens a seam), onto a target stretched and bent (so that DT's strip and surface
+    disagree at the seam): its shared vertices keep exactly the source's relation to the surface's
+    solved positions (together, or opened by the source's amount), its farthest row keeps the
+    source's motion on average; the closeness weight is 1 on the shared row and 0 on the farthest,
+    whatever the scale."""
     grid, grid_tris = _grid()
     base = 14 * 5 + np.arange(4, 10)  # row 5, columns 4-9
     strip, strip_tris = _stitched_strip(base)
@@ -505,23 +510,26 @@ def test_a_part_stitched_to_the_surface_keeps_to_it():
     tris = np.concatenate([grid_tris, strip_tris + len(grid)])
     centre, d = grid[base].mean(0), np.array([0.1, -0.3, 0.2])
     disp = _lip(verts[:len(grid)], centre, d, sigma=0.8)
-    pose = verts + np.concatenate([disp, np.tile(disp[base], (4, 1))])  # each column moved with its base
+    opened = np.array([0.0, 0.5, -1.0]) * opening
+    pose = verts + np.concatenate([disp, np.tile(disp[base], (4, 1)) + opened])  # each column with its base
     topo = Topology.build(tris, len(verts))
     near = np.asarray(attachment(S * verts, topo).near)[len(grid):].reshape(4, len(base))
     assert np.allclose(near[0], 1.0) and np.allclose(near[3], 0.0) and np.all(np.diff(near, axis=0) < 0)
     assert np.allclose(near, np.asarray(attachment(verts, topo).near)[len(grid):].reshape(4, -1), rtol=0, atol=1e-12)
-    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver="direct")
+    target = verts * [1.0, 1.3, 1.0] + np.c_[np.zeros((len(verts), 2)), 0.15 * (verts[:, 0] - 2) ** 2]
+    out = ctjax.deformation_transfer(verts, pose, target, tris, solver="direct")
     shared = len(grid) + np.arange(len(base))
-    gap = np.abs(out[shared] - out[base]).max()
-    assert gap < 1e-9 * np.linalg.norm(d)  # measured 1e-11 |d|
+    gap = np.abs(out[shared] - out[base] - opened).max()
+    assert gap < 1e-12 * np.linalg.norm(d)  # measured 0
     top = len(grid) + 3 * len(base) + np.arange(len(base))
-    start = S * verts + (pose - verts)
-    # the farthest row keeps the source's motion on average (measured 8e-16 |d|); translated by the
-    # attachment alone the whole strip would take the surface's correction there (0.14 |d|)
+    start = target + (pose - verts)
+    # the farthest row keeps the source's motion on average (measured 5e-16 |d|)
     assert np.linalg.norm((out[top] - start[top]).mean(0)) < 1e-9 * np.linalg.norm(d)
-    simple = _dt_translated(verts, pose, S * verts, tris)
-    assert np.abs(simple[shared] - simple[base]).max() < 1e-9 * np.linalg.norm(d)
+    # translated as a whole by its attachment, the strip takes the surface's correction there too
+    # (0.13 |d|) and leaves its shared row off the surface by the strip's own DT shape (0.018 |d|)
+    simple = _dt_translated(verts, pose, target, tris)
     assert np.linalg.norm((simple[top] - start[top]).mean(0)) > 0.1 * np.linalg.norm(d)
+    assert np.abs(simple[shared] - simple[base] - opened).max() > 0.01 * np.linalg.norm(d)
 
 
 def test_riding_placement_gradients_match_finite_differences():

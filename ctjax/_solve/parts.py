@@ -14,11 +14,16 @@ vertex, held at the start ``x0``), and its translation is then set by :func:`pla
   there)², at least 0), ``near_v`` from the rest (1 for a part that shares no position with
   the surface; for one that does, falling linearly from 1 at the shared vertices to 0 at its vertex
   farthest from them). Component after component in the order of the attachment tree (the root,
-  the largest component, by its centroid as below);
+  the largest component, by its centroid as below). A part that shares positions with the surface
+  is then *stitched* to it: each of its vertices ``v`` is moved by ``near_v`` × how far its nearest
+  shared vertex ``p`` has drifted from the source's relation to the surface vertex ``a`` it shares
+  its rest position with, ``(x_a − x_p) − (x0_a − x0_p)``; so the shared vertices keep to the
+  surface exactly as the source keeps them (together, or opened as a key opens a seam);
 - without one: so that its centroid is the start's, ``t_c = mean_c x0 − mean_c x``.
 
-With ``w`` constant over a part only a translation is added, so a rigidly moved part stays rigid;
-the result is linear in ``x`` and ``x0`` for given weights.
+A part that shares no position with the surface has ``w`` constant over it and no stitch: only a
+translation is added, so a rigidly moved part stays rigid. The result is linear in ``x`` and ``x0``
+for given weights.
 """
 
 from __future__ import annotations
@@ -43,8 +48,11 @@ class Attachment(eqx.Module):
     ``(N, 3)`` the rest offsets ``rest_p − rest_a`` and ``rest_p[l]`` ``(N, 3)`` the rest positions of
     ``p[l]`` (for the riding weight). ``near`` ``(V,)``: each vertex's closeness to the positions its
     component shares with the surface it is attached to (module docstring; 1 where it shares none).
+    ``stitch_v[l]``, ``stitch_p[l]``, ``stitch_a[l]`` ``(M,)``: the vertices of the parts placed at
+    level ``l`` that share positions with the surface they are attached to, each with its nearest
+    shared vertex and the surface vertex that one shares its rest position with (empty where none).
     ``root`` is the tree's root component (placed by its centroid when it floats). ``riding=False``
-    places every floating part by the translation of its attachment alone (``w = 1``)."""
+    places every floating part by the translation of its attachment alone (``w = 1``, no stitch)."""
 
     p: tuple[Int[Array, " N"], ...]
     a: tuple[Int[Array, " N"], ...]
@@ -52,6 +60,9 @@ class Attachment(eqx.Module):
     offset: tuple[Float[Array, "N 3"], ...]
     rest_p: tuple[Float[Array, "N 3"], ...]
     near: Float[Array, " V"]
+    stitch_v: tuple[Int[Array, " M"], ...]
+    stitch_p: tuple[Int[Array, " M"], ...]
+    stitch_a: tuple[Int[Array, " M"], ...]
     root: int = eqx.field(static=True)
     riding: bool = eqx.field(static=True, default=True)
 
@@ -89,7 +100,8 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16, ri
     attached to that component: its ``n_pairs`` vertices nearest to it, each paired with its nearest
     vertex there. Two identical parts get a pair set each. A part's vertices within
     :data:`SHARED_TOLERANCE` of its size of that component share its positions; ``near`` falls from 1
-    at them to 0 at the part's vertex farthest from them."""
+    at them to 0 at the part's vertex farthest from them, and each of its vertices is stitched to the
+    surface through its nearest shared vertex."""
     n_c = topology.n_components
     if n_c == 1:
         return None
@@ -110,6 +122,7 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16, ri
     level = np.full(n_c, -1)
     level[root] = 0
     pairs: dict[int, list] = {}
+    stitches: dict[int, list] = {}
     for _ in range(n_c - 1):
         placed = level >= 0
         rel = np.where(placed[None, :] & ~placed[:, None], gap / sizes[:, None], np.inf)
@@ -120,17 +133,22 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16, ri
         pairs.setdefault(int(level[u]), []).append((members[u][nearest], members[j][idx[nearest]],
                                                     np.full(len(nearest), u)))
         shared = d <= SHARED_TOLERANCE * sizes[u]
-        if shared.any() and not shared.all():
-            far = cKDTree(rest[members[u][shared]]).query(rest[members[u]])[0]
-            near[members[u]] = 1.0 - far / far.max()
+        stitches.setdefault(int(level[u]), [])
+        if shared.any():
+            far, k = cKDTree(rest[members[u][shared]]).query(rest[members[u]])
+            near[members[u]] = 1.0 - far / far.max() if far.max() > 0 else 1.0
+            stitches[int(level[u])].append((members[u], members[u][shared][k], members[j][idx[shared]][k]))
     levels = sorted(pairs)
     cat = lambda lvl, i: np.concatenate([t[i] for t in pairs[lvl]])  # noqa: E731
     p, a = [cat(lv, 0) for lv in levels], [cat(lv, 1) for lv in levels]
     ints = lambda arrs: tuple(jnp.asarray(v, jnp.int32) for v in arrs)  # noqa: E731
+    stitch = [[np.concatenate([t[i] for t in stitches[lv]]) if stitches[lv] else np.zeros(0, np.int64)
+               for lv in levels] for i in range(3)]
     floats = lambda arrs: tuple(jnp.asarray(v.astype(dtype)) for v in arrs)  # noqa: E731
     return Attachment(p=ints(p), a=ints(a), comp=ints(cat(lv, 2) for lv in levels),
                       offset=floats(rest[pv] - rest[av] for pv, av in zip(p, a)), rest_p=floats(rest[pv] for pv in p),
-                      near=jnp.asarray(near.astype(dtype)), root=root, riding=riding)
+                      near=jnp.asarray(near.astype(dtype)), stitch_v=ints(stitch[0]), stitch_p=ints(stitch[1]),
+                      stitch_a=ints(stitch[2]), root=root, riding=riding)
 
 
 def floating(anchor_w: Float[Array, "K V"], topology: Topology) -> Bool[Array, "K C"]:
@@ -175,7 +193,8 @@ def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bo
                    topology: Topology, attach: Attachment | None) -> Float[Array, "K V 3"]:
     """Move every floating component of ``x`` (the gauge-anchored solution) into place (module
     docstring): by its attachment, blended per vertex with its centroid's placement by the riding
-    weight ``w = ride_c × near_v``, when ``attach`` is given; else (and for the root) by its centroid.
+    weight ``w = ride_c × near_v``, then stitched where it shares positions with the surface, when
+    ``attach`` is given; else (and for the root) by its centroid.
 
     The attachment translations ``(K, C, 3)`` are found level by level from the attachment pairs
     alone (a pair's attached-to vertex moved by its own component's placement there, found at a lower
@@ -199,4 +218,14 @@ def place_floating(x: Float[Array, "K V 3"], x0: Float[Array, "K V 3"], free: Bo
         t = jax.vmap(lambda dk: jax.ops.segment_sum(dk, comp, n_c))(d) / n[None, :, None]  # noqa: B023
         here = jnp.zeros(n_c, bool).at[comp].set(True)
         shift = shift + jnp.where((free & here[None])[:, :, None], t, 0.0)
-    return x + w[..., None] * shift[:, labels] + (1.0 - w[..., None]) * centroid[:, labels]
+    x = x + w[..., None] * shift[:, labels] + (1.0 - w[..., None]) * centroid[:, labels]
+    if not attach.riding:
+        return x
+    near = attach.near.astype(x.dtype)
+    for v, p, a in zip(attach.stitch_v, attach.stitch_p, attach.stitch_a):  # level by level: a placed first
+        if v.shape[0] == 0:
+            continue
+        drift = (x[:, a] - x[:, p]) - (x0[:, a] - x0[:, p])  # (K, M, 3)
+        on = free[:, labels[v]][..., None]  # (K, M, 1): only where the part floats
+        x = x.at[:, v].add(jnp.where(on, near[v][None, :, None] * drift, 0.0))
+    return x
