@@ -359,7 +359,9 @@ def identities(args):
         out = ctjax.deformation_transfer(h["neutral"], poses, char, h["tris"], solver="direct")
         simple = translated_by_attachment(h["neutral"], poses, char, h["tris"])
         row = {"ratio": aggregate(out, ref, h["deltas"], vp, n_parts).tolist(),
-               "ratio_translated": aggregate(simple, ref, h["deltas"], vp, n_parts).tolist()}
+               "ratio_translated": aggregate(simple, ref, h["deltas"], vp, n_parts).tolist(),
+               "stitch_drift_cm": stitch_drift(h, char, out, ref).tolist(),
+               "stitch_drift_translated_cm": stitch_drift(h, char, simple, ref).tolist()}
         res["identities"][name] = {"weights": {str(k): float(w) for k, w in weights.items()}, "scale": scale, **row}
         print(f"{name}: done", file=sys.stderr, flush=True)
     return res
@@ -382,6 +384,25 @@ def translated_by_attachment(source_rest, poses, target_rest, tris):
     x, _ = dt_apply(system, jnp.asarray(source_rest), jnp.asarray(poses), jnp.asarray(target_rest), None,
                     jnp.asarray(1.0, jnp.float64), "direct")
     return np.asarray(x)
+
+
+def stitch_drift(h, char, out, start):
+    """``(P,)`` per part: the largest distance, over the 53 expressions, between where a vertex that
+    shares its rest position with the surface its part is attached to lies relative to that surface
+    vertex and where the source puts it, ``|(x_a − x_p) − (x0_a − x0_p)|`` (cm; NaN for a part that
+    shares no position)."""
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._solve.parts import attachment
+
+    att = attachment(char, cached_topology(h["tris"], len(char)))
+    got = np.full(len(h["parts"]), np.nan)
+    for v, p, a in zip(att.stitch_v, att.stitch_p, att.stitch_a):
+        v, p, a = np.asarray(v), np.asarray(p), np.asarray(a)
+        p, a = p[v == p], a[v == p]  # the shared vertices themselves
+        drift = np.linalg.norm((out[:, a] - out[:, p]) - (start[:, a] - start[:, p]), axis=-1).max(0)
+        for k in np.unique(h["vertex_part"][p]):
+            got[k] = np.fmax(got[k], drift[h["vertex_part"][p] == k].max())
+    return got
 
 
 #: The floating parts compared with the simpler rule in ``--identities``.
@@ -410,6 +431,16 @@ def identities_table(res) -> str:
         for key, label in (("ratio", "the rule"), ("ratio_translated", "translated by attachment (the simpler rule)")):
             lines.append(f"| {name} | {label} | " + " | ".join(f"{v[key][p] / v['ratio'][face]:.2f}"
                                                               for v in ids.values()) + " |")
+    lines += ["", "At the stitch: the largest distance (cm, over the 53 expressions) between where a vertex that "
+              "shares its rest position with the lid lies relative to that lid vertex and where the source puts "
+              "it, with the rule / translated by attachment (the rule's remainder is in expressions where the part is "
+              "held by a vertex the source leaves still: a held part is not placed):", "",
+              "| part | " + " | ".join(ids) + " |", "|---|" + "---:|" * len(ids)]
+    for p, name in enumerate(parts):
+        if np.isfinite(ids[next(iter(ids))]["stitch_drift_cm"][p]):
+            lines.append(f"| {name} | " + " | ".join(f"{v['stitch_drift_cm'][p]:.1e} / "
+                                                     f"{v['stitch_drift_translated_cm'][p]:.3f}" for v in ids.values())
+                         + " |")
     return "\n".join(lines) + "\n"
 
 

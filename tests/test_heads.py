@@ -262,7 +262,7 @@ def test_ict_eye_meshes_keep_within_twice_the_face_on_another_identity():
 
     face = ratio("face")
     assert face < 0.1  # measured 0.062
-    # measured / face: eye blend 0.03, occlusion 1.56 / 1.51, lacrimal 1.10 / 1.18, lashes 1.13 / 1.11;
+    # measured / face: eye blend 0.03, occlusion 1.36 / 1.42, lacrimal 1.20 / 1.20, lashes 1.05 / 1.05;
     # translated by their attachment alone: 4.12, 2.01 / 1.78, 1.57 / 1.71, 1.56 / 1.53
     for side in ("left", "right"):
         for name in ("eye_blend", "eye_occlusion", "lacrimal_fluid", "eyelashes"):
