@@ -569,3 +569,34 @@ def test_riding_placement_gradients_match_finite_differences():
         fd = (loss(x + h * dx, x0 + h * d0) - loss(x - h * dx, x0 - h * d0)) / (2 * h)
         g = jnp.sum(gx * dx) + jnp.sum(g0 * d0)
         assert abs(float(g - fd)) <= 1e-8 * max(abs(float(fd)), 1.0)
+
+
+def test_stitched_placement_gradients_match_finite_differences():
+    """The stitch (a strip sharing a row of positions with the surface, riding it) is linear in the
+    solution and the start: directional derivatives of the placement match central differences."""
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax._solve.parts import place_floating
+
+    grid, grid_tris = _grid()
+    base = 14 * 5 + np.arange(4, 10)
+    strip, strip_tris = _stitched_strip(base)
+    verts = np.concatenate([grid, strip])
+    tris = np.concatenate([grid_tris, strip_tris + len(grid)])
+    topo = Topology.build(tris, len(verts))
+    att = attachment(verts, topo)
+    assert sum(v.shape[0] for v in att.stitch_v) == len(strip)  # every strip vertex is stitched
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(verts + 0.05 * rng.standard_normal((2, len(verts), 3)))
+    x0 = jnp.asarray(verts + 0.2 * rng.standard_normal((2, 1, 3)) + 0.03 * rng.standard_normal((2, len(verts), 3)))
+    assert np.asarray(topo.components)[len(grid)] == 1  # the strip: component 1, floating
+    free = jnp.asarray(np.array([[False, True]] * 2))
+    cot = jnp.asarray(rng.standard_normal(x.shape))
+    loss = lambda xx, s: jnp.sum(cot * place_floating(xx, s, free, topo, att))  # noqa: E731
+    gx, g0 = jax.grad(loss, argnums=(0, 1))(x, x0)
+    h = 1e-6
+    for _ in range(3):
+        dx, d0 = (jnp.asarray(rng.standard_normal(x.shape)) for _ in range(2))
+        fd = (loss(x + h * dx, x0 + h * d0) - loss(x - h * dx, x0 - h * d0)) / (2 * h)
+        assert abs(float(jnp.sum(gx * dx) + jnp.sum(g0 * d0) - fd)) <= 1e-8 * max(abs(float(fd)), 1.0)
