@@ -190,6 +190,28 @@ def test_save_load_render(tmp_path):
         Correspondence.load(tmp_path / "missing.npz")
 
 
+def test_load_refuses_hostile_files(tmp_path, monkeypatch):
+    """A correspondence file is read as any other: a regular file under the cap, no pickled objects,
+    each array's declared size checked first; each refusal is an InputError naming the file."""
+    rest, tris = grid_mesh(8)
+    c = correspond(rest, tris, rest + [0.0, 0.0, 0.05], tris, grid_markers(8), w_closest=(1.0, 100.0))
+    path = c.save(tmp_path / "c.npz")
+    monkeypatch.setenv("CTJAX_MAX_FILE_BYTES", str(path.stat().st_size - 1))
+    with pytest.raises(ctjax.InputError, match=r"c\.npz: cannot read a correspondence: .*over the cap"):
+        Correspondence.load(path)
+    monkeypatch.delenv("CTJAX_MAX_FILE_BYTES")
+    pickled = tmp_path / "pickled.npz"
+    np.savez(pickled, pairs=np.array([object()], dtype=object))
+    with pytest.raises(ctjax.InputError, match="pickled.npz: cannot read a correspondence"):
+        Correspondence.load(pickled)
+    (tmp_path / "dir.npz").mkdir()
+    with pytest.raises(ctjax.InputError, match="dir.npz: cannot read a correspondence: is a folder"):
+        Correspondence.load(tmp_path / "dir.npz")
+    (tmp_path / "junk.npz").write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(ctjax.InputError, match="junk.npz: cannot read a correspondence"):
+        Correspondence.load(tmp_path / "junk.npz")
+
+
 # ---------------------------------------------------------------- bad input
 
 

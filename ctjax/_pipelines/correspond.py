@@ -73,6 +73,7 @@ import io
 import json
 import time
 import types
+import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -86,7 +87,7 @@ from scipy.spatial import cKDTree
 
 from .._base import validate as check
 from .._base.errors import InputError
-from .._base.files import write_atomic
+from .._base.files import FileRuleError, max_file_bytes, npz_arrays, read_regular, write_atomic
 from .._base.precision import default_dtype, numpy_boundary
 from .._geometry.closest import closest_point_on_triangles, closest_valid_points  # noqa: F401  (re-exported)
 from .._geometry.closest import components as _components
@@ -235,10 +236,15 @@ class Correspondence:
 
     @classmethod
     def load(cls, path) -> "Correspondence":
+        """A correspondence written by :meth:`save`: a regular file of at most ``ctjax``'s file cap
+        (``CTJAX_MAX_FILE_BYTES``), each array's header checked before it is read (no pickles)."""
         try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except (OSError, ValueError) as e:
+            limit = max_file_bytes()
+            raw = read_regular(path, limit=limit)
+            data = npz_arrays(raw, limit=limit, spent=len(raw))
+        except FileRuleError as e:
+            raise InputError(f"{path}: cannot read a correspondence: {e}") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
             raise InputError(f"{path}: cannot read a correspondence ({e})") from None
         missing = [k for k in (*cls._ARRAYS, "meta") if k not in data]
         if missing:
