@@ -70,13 +70,16 @@ def correspondence_parts(path: str) -> dict[str, Any] | None:
     p = Path(path)
     if p.suffix.lower() != ".npz" or not p.is_file():
         return None
-    import numpy as np
+    import io
+    import zipfile
 
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            if not {"pairs", "meta", "markers"} <= set(z.files):
+    from .._base.files import FileRuleError, max_file_bytes, read_regular
+
+    try:  # the archive's member names only (bounded, regular file): the arrays are read by the loader
+        with zipfile.ZipFile(io.BytesIO(read_regular(p, limit=max_file_bytes()))) as z:
+            if not {"pairs.npy", "meta.npy", "markers.npy"} <= set(z.namelist()):
                 return None
-    except (OSError, ValueError):
+    except (FileRuleError, OSError, ValueError, zipfile.BadZipFile):
         return None
     from .._pipelines.correspond import Correspondence, parts_summary
 
