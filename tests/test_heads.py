@@ -241,6 +241,36 @@ def test_ict_head_dt_in_a_fresh_process():
     assert got["teeth"] < 2 * got["face"] and got["gums"] < 2 * got["face"] and got["lashes"] < 2 * got["face"]
 
 
+@pytest.mark.slow  # DT of 53 expressions on the full head: ~20 s on the shared 2-core box
+def test_ict_eye_meshes_keep_within_twice_the_face_on_another_identity():
+    """DT of the 53 ICT expressions onto another identity (8 modes scaled 1.08: the character where
+    the eye meshes are farthest from the face when translated by their attachment): over all 53, every
+    eye mesh's RMSE / RMS source motion is within 2x the face's, the teeth within the face's."""
+    if not ICT_HEAD.exists():
+        pytest.skip(f"ICT head not found at {ICT_HEAD}")
+    d = np.load(ICT_HEAD)
+    x, tris = d["neutral"].astype(np.float64), d["triangles"]
+    weights = {0: 1.5, 1: -1.0, 2: 0.8, 3: 0.5, 4: 1.0, 5: -2.0, 6: 0.5, 7: 1.0}
+    char = 1.08 * (x + sum(w * d["identity_deltas"][k].astype(np.float64) for k, w in weights.items()))
+    deltas = d["expression_deltas"].astype(np.float64)
+    out = ctjax.deformation_transfer(x, x + deltas, char, tris)
+    parts, vp = [str(n) for n in d["part_names"]], d["vertex_part"]
+
+    def ratio(name):  # RMSE over all 53 / RMS motion over all 53
+        m = vp == parts.index(name)
+        return np.sqrt(((out[:, m] - char[m] - deltas[:, m]) ** 2).sum(-1).mean() / (deltas[:, m] ** 2).sum(-1).mean())
+
+    face = ratio("face")
+    assert face < 0.1  # measured 0.062
+    # measured / face: eye blend 0.03, occlusion 1.36 / 1.42, lacrimal 1.20 / 1.20, lashes 1.05 / 1.05;
+    # translated by their attachment alone: 4.12, 2.01 / 1.78, 1.57 / 1.71, 1.56 / 1.53
+    for side in ("left", "right"):
+        for name in ("eye_blend", "eye_occlusion", "lacrimal_fluid", "eyelashes"):
+            assert ratio(f"{name}_{side}") < 2 * face, name
+        assert ratio(f"eye_blend_{side}") < 0.2 * face
+    assert ratio("teeth") < face  # measured 0.30
+
+
 @pytest.mark.slow  # compiles a solve of its own: ~30 s on the shared 2-core box
 def test_example_based_rigging_on_a_head(lip_scene):
     """EBFR's solve on a head: with the exact example, the carried tooth stays rigid, rotated by the
@@ -258,8 +288,10 @@ def test_example_based_rigging_on_a_head(lip_scene):
 
 @pytest.mark.slow  # compiles the DT core and its derivative: minutes on the shared 2-core box
 def test_gradient_through_a_floating_part_matches_finite_differences(lip_scene):
-    """The placement is linear in the solution and the start: the derivative of a loss on the carried
-    tooth with respect to the source pose matches central differences."""
+    """The placement is linear in the solution and the start for given riding weights, and the
+    weights are smooth in the start: the derivative of a loss on the carried tooth (rotated about
+    its centre, so it rides the lip with a weight below 1) with respect to the source pose matches
+    central differences."""
     import jax
     import jax.numpy as jnp
 
@@ -341,10 +373,13 @@ def test_wide_rows_gather_sum_equals_the_full_table():
     assert Wide.of(np.full(50, 6), 6).width == 6  # no long rows: the whole table
 
 
-def test_placement_through_a_chain_of_floating_parts():
-    """A cap attached to a tooth that is attached to the face (a chain of two levels): the per-component
-    translations of :func:`place_floating` equal the rule applied level by level to every vertex
-    (a NumPy transcription), for free and held components alike."""
+@pytest.mark.parametrize("riding", [True, False])
+def test_placement_through_a_chain_of_floating_parts(riding):
+    """A cap attached to a tooth that is attached to the face (a chain of two levels): the placement
+    of :func:`place_floating` equals the rule applied level by level to every vertex (a NumPy
+    transcription), for free and held components alike: each floating part's vertices moved by the
+    attachment translation (the attached-to vertices as their own part is placed) and by the
+    centroid's, blended by the riding weight (``riding=False``: the attachment's alone)."""
     import jax.numpy as jnp
 
     from ctjax._solve.parts import place_floating
@@ -352,18 +387,25 @@ def test_placement_through_a_chain_of_floating_parts():
     tooth, cap = np.array([2.0, 1.0, -0.45]), np.array([2.0, 1.0, -1.2])  # the cap is 0.75 below the tooth
     verts, tris, part = _head([tooth, cap])
     topo = Topology.build(tris, len(verts))
-    att = attachment(verts, topo)
+    att = attachment(verts, topo, riding=riding)
     labels = np.asarray(topo.components)
     assert len(att.p) == 2  # the cap hangs on the tooth, not the face
     assert set(labels[np.asarray(att.a[1])]) == {labels[part == 1][0]}
+    assert np.all(np.asarray(att.near) == 1.0)  # no part shares a position with another: no stitch
+    assert all(v.shape[0] == 0 for v in att.stitch_v)
     rng = np.random.default_rng(5)
-    x, x0 = rng.standard_normal((2, 3, len(verts), 3))
+    x = rng.standard_normal((3, len(verts), 3))
+    # the start: the tooth carried with the face's motion at its pairs (riding it), the cap sliding
+    x0 = verts + 0.3 * rng.standard_normal((3, len(verts), 3))
+    x0[:, part != 2] = verts[part != 2] + rng.standard_normal((3, 1, 3)) + 0.01 * rng.standard_normal(
+        (3, int((part != 2).sum()), 3))
     free = np.zeros((3, topo.n_components), bool)
     for k, parts_free in enumerate(([1, 2], [2], [0, 1, 2])):
         for i in parts_free:
             free[k, labels[part == i][0]] = True
     got = np.asarray(place_floating(jnp.asarray(x), jnp.asarray(x0), jnp.asarray(free), topo, att))
     want = x.copy()
+    rides = []
     for k in range(3):
         c = att.root
         if free[k, c]:
@@ -373,6 +415,188 @@ def test_placement_through_a_chain_of_floating_parts():
             for c in np.unique(comp):
                 if free[k, c]:
                     m = comp == c
-                    t = ((want[k, a[m]] - x0[k, a[m]]) - (want[k, p[m]] - x0[k, p[m]])).mean(0)
-                    want[k, labels == c] += t
+                    t = ((want[k, a[m]] - x0[k, a[m]]) - (x[k, p[m]] - x0[k, p[m]])).mean(0)
+                    slip = (((x0[k, p[m]] - x0[k, a[m]]) - (verts[p[m]] - verts[a[m]])) ** 2).sum()
+                    ride = float(np.clip(1 - slip / ((x0[k, p[m]] - verts[p[m]]) ** 2).sum(), 0, 1)) if riding else 1.0
+                    rides.append(ride)
+                    centroid = (x0[k, labels == c] - x[k, labels == c]).mean(0)
+                    want[k, labels == c] += ride * t + (1 - ride) * centroid
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+    if riding:  # the tooth rides the face (weight 1), the cap slides off the tooth (weight below 1)
+        assert rides[0] > 0.99 and min(rides) < 0.5
+
+
+def _plateau(verts, centre, d, inner=0.9, outer=1.6):
+    """Displacement ``d`` within ``inner`` of ``centre`` (xy), tapering (cos²) to zero at ``outer``."""
+    r = np.linalg.norm(verts[:, :2] - np.asarray(centre)[:2], axis=1)
+    s = np.clip((r - inner) / (outer - inner), 0.0, 1.0)
+    return (np.cos(0.5 * np.pi * s) ** 2)[:, None] * np.asarray(d)
+
+
+def _dt_translated(verts, pose, target, tris):
+    """DT with every floating part translated by its attachment alone (``riding=False``)."""
+    import jax.numpy as jnp
+
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._pipelines.dt import dt_apply
+    from ctjax._solve.system import PoissonSystem
+
+    topo = cached_topology(tris, len(verts))
+    system = PoissonSystem.assemble(jnp.asarray(target), topo, attachment=attachment(target, topo, riding=False))
+    x, _ = dt_apply(system, jnp.asarray(verts), jnp.asarray(pose)[None], jnp.asarray(target), None,
+                    jnp.asarray(1.0), "direct")
+    return np.asarray(x[0])
+
+
+def test_a_part_carried_with_the_surface_is_placed_by_its_attachment():
+    """A tooth that the source moves exactly with the lip over it (a translation, the lip's plateau
+    covering every attachment pair) rides it fully: placed as by its attachment alone, which on the
+    scaled target is exact (``S ×`` the pose), and rigid."""
+    tooth = np.array([2.0, 1.0, -0.45])
+    verts, tris, part = _head([tooth])
+    d = np.array([0.0, -0.4, 0.15])
+    pose = verts + _plateau(verts, tooth, d) * (part == 0)[:, None]
+    pose = _carry(pose, part, 1, np.eye(3), d, tooth)
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver="direct")
+    m = part == 1
+    assert np.abs(out - _dt_translated(verts, pose, S * verts, tris)).max() < 1e-12  # measured 0
+    assert np.abs(out[m] - S * pose[m]).max() < 1e-9  # measured 3e-13
+    assert _procrustes(S * verts[m], out[m])[1] < 1e-9
+
+
+def test_a_part_sliding_past_the_surface_keeps_its_own_motion():
+    """A part that the source moves by ``d`` while the lip over it moves the other way (the slip
+    larger than its own motion: the eye-blend meshes against the lids) does not ride the lip: it keeps
+    the source's motion (the start ``x0``) instead of taking the lip's correction, and stays rigid."""
+    tooth = np.array([2.0, 1.0, -0.45])
+    verts, tris, part = _head([tooth])
+    d, e = np.array([0.0, 0.2, 0.05]), np.array([0.0, -0.3, 0.1])
+    pose = verts + _plateau(verts, tooth, e) * (part == 0)[:, None]
+    pose = _carry(pose, part, 1, np.eye(3), d, tooth)
+    out = ctjax.deformation_transfer(verts, pose, S * verts, tris, solver="direct")
+    m = part == 1
+    assert np.abs(out[m] - (S * verts[m] + d)).max() < 1e-9  # measured 2e-13
+    assert _procrustes(S * verts[m], out[m])[1] < 1e-9
+    # translated by the attachment alone it would take the lip's correction, (S - 1) e (measured 0.072)
+    simple = _dt_translated(verts, pose, S * verts, tris)
+    assert np.abs(simple[m] - (S * verts[m] + d) - (S - 1) * e).max() < 1e-9
+
+
+def _stitched_strip(base):
+    """A strip standing on the grid (6 columns × 4 rows, rows 0.15 apart in z) whose bottom row shares
+    the positions of the grid vertices ``base`` (separate vertices): ``(verts, tris)``, bottom row first."""
+    grid, _ = _grid()
+    rows = [grid[base] + [0.0, 0.0, 0.15 * i] for i in range(4)]
+    n = len(base)
+    i = np.arange(n - 1)
+    quads = [(r * n + i, r * n + i + 1, (r + 1) * n + i + 1, (r + 1) * n + i) for r in range(3)]
+    tris = np.concatenate([np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, dd], 1)]) for a, b, c, dd in quads])
+    return np.concatenate(rows), tris
+
+
+@pytest.mark.parametrize("opening", [0.0, 0.08])
+def test_a_part_stitched_to_the_surface_keeps_to_it(opening):
+    """A strip whose bottom row shares the positions of a row of the surface (the lashes or occlusion
+    meshes on the lid margin), moved by the source with the surface under it (``opening``: and off
+    it, as a key opens a seam), onto a target stretched and bent (so that DT's strip and surface
+    disagree at the seam): its shared vertices keep exactly the source's relation to the surface's
+    solved positions (together, or opened by the source's amount), its farthest row keeps the
+    source's motion on average; the closeness weight is 1 on the shared row and 0 on the farthest,
+    whatever the scale."""
+    grid, grid_tris = _grid()
+    base = 14 * 5 + np.arange(4, 10)  # row 5, columns 4-9
+    strip, strip_tris = _stitched_strip(base)
+    verts = np.concatenate([grid, strip])
+    tris = np.concatenate([grid_tris, strip_tris + len(grid)])
+    centre, d = grid[base].mean(0), np.array([0.1, -0.3, 0.2])
+    disp = _lip(verts[:len(grid)], centre, d, sigma=0.8)
+    opened = np.array([0.0, 0.5, -1.0]) * opening
+    pose = verts + np.concatenate([disp, np.tile(disp[base], (4, 1)) + opened])  # each column with its base
+    topo = Topology.build(tris, len(verts))
+    near = np.asarray(attachment(S * verts, topo).near)[len(grid):].reshape(4, len(base))
+    assert np.allclose(near[0], 1.0) and np.allclose(near[3], 0.0) and np.all(np.diff(near, axis=0) < 0)
+    assert np.allclose(near, np.asarray(attachment(verts, topo).near)[len(grid):].reshape(4, -1), rtol=0, atol=1e-12)
+    target = verts * [1.0, 1.3, 1.0] + np.c_[np.zeros((len(verts), 2)), 0.15 * (verts[:, 0] - 2) ** 2]
+    out = ctjax.deformation_transfer(verts, pose, target, tris, solver="direct")
+    shared = len(grid) + np.arange(len(base))
+    gap = np.abs(out[shared] - out[base] - opened).max()
+    assert gap < 1e-12 * np.linalg.norm(d)  # measured 0
+    top = len(grid) + 3 * len(base) + np.arange(len(base))
+    start = target + (pose - verts)
+    # the farthest row keeps the source's motion on average (measured 5e-16 |d|)
+    assert np.linalg.norm((out[top] - start[top]).mean(0)) < 1e-9 * np.linalg.norm(d)
+    # translated as a whole by its attachment, the strip takes the surface's correction there too
+    # (0.13 |d|) and leaves its shared row off the surface by the strip's own DT shape (0.018 |d|)
+    simple = _dt_translated(verts, pose, target, tris)
+    assert np.linalg.norm((simple[top] - start[top]).mean(0)) > 0.1 * np.linalg.norm(d)
+    assert np.abs(simple[shared] - simple[base] - opened).max() > 0.01 * np.linalg.norm(d)
+
+
+def test_riding_placement_gradients_match_finite_differences():
+    """The placement with riding weights strictly between 0 and 1 (a tooth that slides a little on
+    the face, a cap that slides on the tooth) is differentiable in the start ``x0`` and the solution:
+    directional derivatives match central differences, and are finite where a part rides fully."""
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax._solve.parts import place_floating, riding_weights
+
+    tooth, cap = np.array([2.0, 1.0, -0.45]), np.array([2.0, 1.0, -1.2])
+    verts, tris, part = _head([tooth, cap])
+    topo = Topology.build(tris, len(verts))
+    att = attachment(verts, topo)
+    labels = np.asarray(topo.components)
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(verts + 0.1 * rng.standard_normal((2, len(verts), 3)))
+    u = 0.2 * rng.standard_normal((2, 1, 3))
+    x0 = np.asarray(verts + u + 0.1 * rng.standard_normal((2, len(verts), 3)))
+    x0[1, part < 2] = verts[part < 2] + u[1]  # input 1: the tooth moved exactly with the face
+    x0[0, part == 2] += 0.15 * rng.standard_normal(3)  # the cap slides on the tooth
+    x0[1, part == 2] = verts[part == 2] + 2 * u[1]  # by as much as the tooth moves: weight 3/4
+    x0 = jnp.asarray(x0)
+    free = jnp.asarray(np.isin(np.arange(topo.n_components), labels[part > 0])[None].repeat(2, 0))
+    comps = [labels[part == 1][0], labels[part == 2][0]]
+    ride = np.asarray(riding_weights(x0, att, topo.n_components))[:, comps]
+    assert np.all((ride[0] > 0.05) & (ride[0] < 0.999)) and np.isclose(ride[1, 1], 0.75)  # inside
+    assert ride[1, 0] == 1.0
+    cot = jnp.asarray(rng.standard_normal(x.shape))
+    loss = lambda xx, s: jnp.sum(cot * place_floating(xx, s, free, topo, att))  # noqa: E731
+    gx, g0 = jax.grad(loss, argnums=(0, 1))(x, x0)
+    assert np.all(np.isfinite(gx)) and np.all(np.isfinite(g0))
+    h = 1e-6
+    for _ in range(3):
+        dx, d0 = (jnp.asarray(rng.standard_normal(x.shape)) for _ in range(2))
+        fd = (loss(x + h * dx, x0 + h * d0) - loss(x - h * dx, x0 - h * d0)) / (2 * h)
+        g = jnp.sum(gx * dx) + jnp.sum(g0 * d0)
+        assert abs(float(g - fd)) <= 1e-8 * max(abs(float(fd)), 1.0)
+
+
+def test_stitched_placement_gradients_match_finite_differences():
+    """The stitch (a strip sharing a row of positions with the surface, riding it) is linear in the
+    solution and the start: directional derivatives of the placement match central differences."""
+    import jax
+    import jax.numpy as jnp
+
+    from ctjax._solve.parts import place_floating
+
+    grid, grid_tris = _grid()
+    base = 14 * 5 + np.arange(4, 10)
+    strip, strip_tris = _stitched_strip(base)
+    verts = np.concatenate([grid, strip])
+    tris = np.concatenate([grid_tris, strip_tris + len(grid)])
+    topo = Topology.build(tris, len(verts))
+    att = attachment(verts, topo)
+    assert sum(v.shape[0] for v in att.stitch_v) == len(strip)  # every strip vertex is stitched
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(verts + 0.05 * rng.standard_normal((2, len(verts), 3)))
+    x0 = jnp.asarray(verts + 0.2 * rng.standard_normal((2, 1, 3)) + 0.03 * rng.standard_normal((2, len(verts), 3)))
+    assert np.asarray(topo.components)[len(grid)] == 1  # the strip: component 1, floating
+    free = jnp.asarray(np.array([[False, True]] * 2))
+    cot = jnp.asarray(rng.standard_normal(x.shape))
+    loss = lambda xx, s: jnp.sum(cot * place_floating(xx, s, free, topo, att))  # noqa: E731
+    gx, g0 = jax.grad(loss, argnums=(0, 1))(x, x0)
+    h = 1e-6
+    for _ in range(3):
+        dx, d0 = (jnp.asarray(rng.standard_normal(x.shape)) for _ in range(2))
+        fd = (loss(x + h * dx, x0 + h * d0) - loss(x - h * dx, x0 - h * d0)) / (2 * h)
+        assert abs(float(jnp.sum(gx * dx) + jnp.sum(g0 * d0) - fd)) <= 1e-8 * max(abs(float(fd)), 1.0)
