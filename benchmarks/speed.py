@@ -172,10 +172,10 @@ class HostTimer:
         self.splu_calls = 0
         host, factorise = poisson._host_solve, poisson._factorise
 
-        def host_solve(*a):
+        def host_solve(*a, **kw):
             t0 = time.perf_counter()
             try:
-                return host(*a)
+                return host(*a, **kw)
             finally:
                 self.solve_s += time.perf_counter() - t0
 

@@ -1,9 +1,12 @@
 """The direct vertex solve (qdldl ``LDLᵀ`` on the host) against a dense solve of the same system:
 single-anchor inputs (the gauge shortcut), several multi-anchor patterns in one batch, a pattern met
-again after another one (its factor kept, not refactorised), the adjoint solve reusing the forward's
-factors, and a pool too small for the batch (still exact; all but one pattern kept for the next call)."""
+again after another one, the factors kept for patterns that recur (and not for a batch solved once,
+nor by a single gradient's adjoint solve), and a pool too small for the batch (still exact; all but one
+pattern kept for the next call)."""
 
 from __future__ import annotations
+
+import hashlib
 
 import jax
 import jax.numpy as jnp
@@ -40,13 +43,15 @@ def test_direct_solve_equals_dense_solve_for_every_anchor_pattern(monkeypatch):
     b = rng.normal(size=(8, n_v, 3))
     _direct._FACTOR_CACHE.clear()
     calls = count_factorisations(monkeypatch)
-    for _ in range(2):  # the second call finds every factor kept
+    for round_ in range(3):
         x, info = _direct.solve_direct(system, jnp.asarray(a), jnp.asarray(b))
         for k in range(8):
             want = np.linalg.solve(lmat + np.diag(a[k]), b[k])
             np.testing.assert_allclose(np.asarray(x[k]), want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
         assert float(np.max(info.residual)) < 1e-10
-        assert len(calls) == 4  # the gauge and the 3 patterns, each once
+    # first call: the gauge, then each pattern once in the workspace (a new one, refactorised twice in
+    # place); second call: each pattern recurs, so it gets a factor of its own; third: nothing
+    assert [c is None for c in calls] == [True, True, False, False, True, True, True]
     f = list(_direct._FACTOR_CACHE.values())[-1]
     assert f._gauge is not None and len(f._pool) == 3
 
@@ -66,9 +71,9 @@ def count_factorisations(monkeypatch) -> list:
 
 
 def test_a_pool_smaller_than_the_batch_stays_exact_and_keeps_all_but_one(monkeypatch):
-    """Five patterns through a pool of two factors: every solve still equals the dense one; the
-    second call finds the first pattern kept (the pool's slot rule) and refactorises the other four
-    in place, never building a new factor."""
+    """Five patterns through a pool of two factors, three calls: every solve still equals the dense
+    one; the second call keeps two (the others refactorise the evicted slot in place), the third finds
+    the first pattern kept (the slot rule keeps all but one of a cycling batch) and builds nothing."""
     rest, tris = grid_mesh(7)
     system = PoissonSystem.assemble(jnp.asarray(rest), cached_topology(tris, len(rest)))
     lmat = dense_matrix(system)
@@ -79,25 +84,26 @@ def test_a_pool_smaller_than_the_batch_stays_exact_and_keeps_all_but_one(monkeyp
         a[k, rng.choice(n_v, 2 + k, replace=False)] = 1.0
     b = rng.normal(size=(5, n_v, 3))
     _direct._FACTOR_CACHE.clear()
-    _direct._host_solve(*(np.asarray(v) for v in (system.diag, system.offdiag, system.topology.neighbours)),
-                        a[:1], b[:1])  # one factor built, to size the pool
+    host = (np.asarray(v) for v in (system.diag, system.offdiag, system.topology.neighbours))
+    _direct._host_solve(*host, a[:1], b[:1])  # one factor, to size the pool
     f = list(_direct._FACTOR_CACHE.values())[-1]
-    monkeypatch.setattr(_direct, "POOL_BYTES", 2 * f._pool[a[0].tobytes()][0].nbytes)
-    f._pool.clear()
+    monkeypatch.setattr(_direct, "POOL_BYTES", 2 * f._work.nbytes)
+    f._seen.clear()
     calls = count_factorisations(monkeypatch)
-    for round_ in range(2):
+    for round_ in range(3):
         x, _ = _direct.solve_direct(system, jnp.asarray(a), jnp.asarray(b))
         for k in range(5):
             want = np.linalg.solve(lmat + np.diag(a[k]), b[k])
             np.testing.assert_allclose(np.asarray(x[k]), want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
-        assert len(f._pool) == 2
-    assert [c is None for c in calls] == [True, True, False, False, False] + [False] * 4
-    assert a[0].tobytes() in f._pool
+    assert len(f._pool) == 2
+    assert [c is None for c in calls] == [False] * 5 + [True, True, False, False, False] + [False] * 4
+    assert hashlib.blake2b(a[0].tobytes(), digest_size=16).digest() in f._pool
 
 
-def test_the_adjoint_solve_reuses_the_forward_factors(monkeypatch):
-    """A gradient through the direct solve: the cotangent solve has the forward's anchor patterns and
-    factorises nothing more."""
+def test_the_adjoint_solve_keeps_no_factor_and_a_loop_factorises_once(monkeypatch):
+    """Gradients through the direct solve: the first one refactorises each pattern in the workspace for
+    its forward and its adjoint solve (as a single gradient needs); the next forward meets them again
+    and keeps a factor of each, which its adjoint solve reuses; a third gradient factorises nothing."""
     rest, tris = grid_mesh(6)
     system = PoissonSystem.assemble(jnp.asarray(rest), cached_topology(tris, len(rest)))
     n_v = len(rest)
@@ -106,26 +112,15 @@ def test_the_adjoint_solve_reuses_the_forward_factors(monkeypatch):
     for k in range(3):
         a[k, rng.choice(n_v, 3 + k, replace=False)] = 1.0
     c = jnp.asarray(rng.normal(size=(3, n_v, 3)))
+    lmat = dense_matrix(system)
     _direct._FACTOR_CACHE.clear()
     calls = count_factorisations(monkeypatch)
-    loss = lambda bb: jnp.sum(c * _direct.solve_direct(system, jnp.asarray(a), bb)[0] ** 2)  # noqa: E731
-    g = jax.grad(loss)(jnp.asarray(rng.normal(size=(3, n_v, 3))))
-    assert bool(jnp.all(jnp.isfinite(g)))
-    assert len(calls) == 3
-
-
-def test_direct_solve_gradient_is_the_transposed_solve():
-    rest, tris = grid_mesh(6)
-    system = PoissonSystem.assemble(jnp.asarray(rest), cached_topology(tris, len(rest)))
-    n_v = len(rest)
-    rng = np.random.default_rng(1)
-    a = np.zeros((2, n_v))
-    a[0, 3] = 1.0
-    a[1, [0, 5, 9]] = 2.0
-    c = jnp.asarray(rng.normal(size=(2, n_v, 3)))
-    lmat = dense_matrix(system)
-    loss = lambda bb: jnp.sum(c * _direct.solve_direct(system, jnp.asarray(a), bb)[0])  # noqa: E731
-    g = jax.grad(loss)(jnp.asarray(rng.normal(size=(2, n_v, 3))))
-    for k in range(2):
-        np.testing.assert_allclose(np.asarray(g[k]), np.linalg.solve(lmat + np.diag(a[k]), np.asarray(c[k])),
-                                   rtol=1e-9, atol=1e-10)
+    loss = jax.jit(jax.value_and_grad(lambda bb: jnp.sum(c * _direct.solve_direct(system, jnp.asarray(a), bb)[0] ** 2)))
+    bb = jnp.asarray(rng.normal(size=(3, n_v, 3)))
+    for round_ in range(3):
+        _, g = loss(bb)
+        for k in range(3):
+            m = lmat + np.diag(a[k])
+            want = np.linalg.solve(m, 2 * np.asarray(c[k]) * np.linalg.solve(m, np.asarray(bb[k])))
+            np.testing.assert_allclose(np.asarray(g[k]), want, rtol=1e-9, atol=1e-10 * np.abs(want).max())
+    assert [r is None for r in calls] == [True] + [False] * 5 + [True] * 3

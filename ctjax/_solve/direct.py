@@ -75,26 +75,32 @@ def _factorise(u: sp.csc_matrix, reuse: _LDL | None = None) -> _LDL:
 #: Memory for the per-pattern factorisations kept per matrix (bytes; estimated from each factor's
 #: non-zeros). The ICT head's factors take ~11 MB each (26,719 vertices), a 6.7K-vertex face's ~3 MB.
 POOL_BYTES = 768 * 2**20
+_SEEN_SIZE = 4096  # anchor patterns remembered per matrix (as 16-byte digests)
 
 
 class _HostFactors:
     """The factorisations one matrix ``L`` needs: a gauge-fixed ``L + e_0 e_0ᵀ`` for single-anchor
     inputs, and one ``L + diag(a)`` per multi-anchor pattern ``a``, all on one structure (only the
-    diagonal differs), so a new pattern is a numeric refactorisation of a kept workspace.
+    diagonal differs).
 
-    The pattern factors are kept (up to :data:`POOL_BYTES`), keyed by the pattern: the adjoint solve
-    of a gradient, which has the forward's patterns, and the next call of a loop over the same
-    inputs reuse them instead of refactorising. When the pool is full, a new pattern takes the slot of
-    the least recently used pattern, unless the current host call has used that one too (its batch has
-    more patterns than the pool holds), then the most recent one's: a batch that cycles through more
-    patterns than fit keeps all but one of them for the next call instead of none. Access is
-    serialised by a lock (``shard_map`` may call back from several device threads at once)."""
+    A pattern seen for the first time is factorised in a workspace, refactorised in place for the next
+    new pattern (one numeric refactorisation; nothing kept). A pattern that a forward solve meets again
+    in a later call (the next step of a loop over the same inputs, the same batch again) gets a factor
+    of its own, kept (up to :data:`POOL_BYTES`): from then on its solves, forward and adjoint, cost no
+    factorisation. A new factor costs ~2.5 refactorisations (qdldl orders and analyses anew), so it is
+    made only for a pattern that recurs: a batch solved once, and the adjoint solve of a single
+    gradient, refactorise as before. When the pool is full a kept pattern takes the slot of the least
+    recently used one, unless the current call used that one too (then the most recent one's): a
+    batch with more patterns than fit keeps all but one for the next call instead of thrashing.
+    Access is serialised by a lock (``shard_map`` may call back from several device threads at once)."""
 
     def __init__(self, upper: sp.csc_matrix):
         self.upper = upper  # upper triangle of L, every diagonal entry stored (explicit zeros kept)
         self.diag_pos = upper.indptr[1:] - 1  # sorted columns: the diagonal is each column's last entry
         self._gauge = None
-        self._pool: OrderedDict[bytes, list] = OrderedDict()  # pattern -> [factor, call id], least recent first
+        self._work = None  # the workspace of patterns not kept
+        self._pool: OrderedDict[bytes, list] = OrderedDict()  # digest -> [factor, call id], least recent first
+        self._seen: OrderedDict[bytes, int] = OrderedDict()  # digest -> the last forward call that met it
         self._call = 0
         self.lock = threading.Lock()
 
@@ -104,7 +110,7 @@ class _HostFactors:
         return sp.csc_matrix((data, self.upper.indices, self.upper.indptr), shape=self.upper.shape)
 
     def new_call(self) -> None:
-        """Mark the start of one host solve (the pool's eviction rule tells calls apart)."""
+        """Mark the start of one host solve (the pool's rules tell calls apart)."""
         self._call += 1
 
     @property
@@ -124,28 +130,42 @@ class _HostFactors:
     def _capacity(self, nbytes: int) -> int:
         return max(1, POOL_BYTES // max(nbytes, 1))
 
-    def for_pattern(self, a: np.ndarray) -> _LDL:
-        """``L + diag(a)`` factorised: the kept factor of this pattern, or a new one (which may take
-        another pattern's slot, see the class docstring)."""
-        key = a.tobytes()
+    def for_pattern(self, a: np.ndarray, adjoint: bool = False) -> _LDL:
+        """``L + diag(a)`` factorised (valid until the next call): the kept factor of this pattern, a
+        new kept one when a forward solve meets it again, else the workspace refactorised in place.
+        ``adjoint``: the call is a gradient's adjoint solve (it never makes a factor to keep)."""
+        key = hashlib.blake2b(a.tobytes(), digest_size=16).digest()
         hit = self._pool.get(key)
         if hit is not None:
             self._pool.move_to_end(key)
             hit[1] = self._call
             return hit[0]
-        reuse = None
-        if self._pool:
-            first = next(iter(self._pool.values()))[0]
-            if len(self._pool) >= self._capacity(first.nbytes):
-                lru_key = next(iter(self._pool))
-                victim = lru_key if self._pool[lru_key][1] != self._call else next(reversed(self._pool))
-                reuse = self._pool.pop(victim)[0]
+        seen = self._seen.get(key)
+        if not adjoint:
+            self._seen[key] = self._call
+            self._seen.move_to_end(key)
+            if len(self._seen) > _SEEN_SIZE:
+                self._seen.popitem(last=False)
+        keep = not adjoint and seen is not None and seen != self._call
+        if keep:
+            reuse = None
+            if self._pool:
+                first = next(iter(self._pool.values()))[0]
+                if len(self._pool) >= self._capacity(first.nbytes):
+                    lru_key = next(iter(self._pool))
+                    victim = lru_key if self._pool[lru_key][1] != self._call else next(reversed(self._pool))
+                    reuse = self._pool.pop(victim)[0]
+        else:
+            reuse, self._work = self._work, None
         try:
             ldl = _factorise(self.with_diagonal(a), reuse)
         except _Singular as e:
             raise SolverError("direct solve: the anchored system is singular (a connected component of the "
                               "mesh without an anchor?)") from e
-        self._pool[key] = [ldl, self._call]
+        if keep:
+            self._pool[key] = [ldl, self._call]
+        else:
+            self._work = ldl
         return ldl
 
 
@@ -237,16 +257,17 @@ def surfaces_host_errors(fn):
     return wrapper
 
 
-def _host_solve(diag, offdiag, nbr, anchor_w, rhs):
-    """``rhs``: (K, V, 3), ``anchor_w``: (K, V). NumPy in, NumPy out (float64 inside)."""
+def _host_solve(diag, offdiag, nbr, anchor_w, rhs, adjoint=False):
+    """``rhs``: (K, V, 3), ``anchor_w``: (K, V). NumPy in, NumPy out (float64 inside). ``adjoint``: a
+    gradient's adjoint solve (see :class:`_HostFactors`)."""
     try:
-        return _host_solve_np(diag, offdiag, nbr, anchor_w, rhs)
+        return _host_solve_np(diag, offdiag, nbr, anchor_w, rhs, adjoint)
     except SolverError as e:
         _HOST_ERROR.append(e)
         raise
 
 
-def _host_solve_into(ctx, out, diag, offdiag, nbr, anchor_w, rhs):
+def _host_solve_into(ctx, out, diag, offdiag, nbr, anchor_w, rhs, adjoint=False):
     """:func:`_host_solve` as a ``buffer_callback`` on CPU: XLA's buffers are read and written in place.
 
     Why not ``pure_callback`` there: it first ``device_put``s its arguments onto CPU device 0 and
@@ -254,10 +275,10 @@ def _host_solve_into(ctx, out, diag, offdiag, nbr, anchor_w, rhs):
     several CPU devices solving at once (``shard_map``) every pool thread can sit in such a wait for
     a copy that needs a pool thread, and the program hangs (the trace: docs/notes.md)."""
     del ctx
-    np.asarray(out)[...] = _host_solve(*(np.asarray(a) for a in (diag, offdiag, nbr, anchor_w, rhs)))
+    np.asarray(out)[...] = _host_solve(*(np.asarray(a) for a in (diag, offdiag, nbr, anchor_w, rhs)), adjoint)
 
 
-def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs):
+def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs, adjoint=False):
     diag, offdiag, anchor_w = (np.asarray(a, np.float64) for a in (diag, offdiag, anchor_w))
     dtype = rhs.dtype
     rhs = np.asarray(rhs, np.float64)
@@ -289,7 +310,7 @@ def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs):
         for ks in groups.values():
             b = rhs[ks].transpose(1, 0, 2).reshape(rhs.shape[1], -1)
             with f.lock:
-                x = f.for_pattern(anchor_w[ks[0]]).solve(b)
+                x = f.for_pattern(anchor_w[ks[0]], adjoint).solve(b)
             out[ks] = x.reshape(rhs.shape[1], len(ks), 3).transpose(1, 0, 2)
     return out.astype(dtype)
 
@@ -302,22 +323,28 @@ def solve_direct(system: PoissonSystem, anchor_w: Float[Array, "K V"],
     def matvec(x):
         return jax.vmap(system.matvec)(anchor_w, x)
 
-    def solve(_, b):
-        shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-        args = (system.diag, system.offdiag, nbr, anchor_w, b)
+    def solver(adjoint):
+        def solve(_, b):
+            shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
+            args = (system.diag, system.offdiag, nbr, anchor_w, b)
 
-        def on_accelerator(*a):  # the arguments come to the host through pure_callback's device_put
-            return jax.pure_callback(_host_solve, shape, *a, vmap_method="sequential")
+            def on_accelerator(*a):  # the arguments come to the host through pure_callback's device_put
+                return jax.pure_callback(functools.partial(_host_solve, adjoint=adjoint), shape, *a,
+                                         vmap_method="sequential")
 
-        if _buffer_callback is None:
-            return on_accelerator(*args)
+            if _buffer_callback is None:
+                return on_accelerator(*args)
 
-        def on_cpu(*a):  # the buffers are host memory already: read and written in place
-            return _buffer_callback(_host_solve_into, shape, vmap_method="sequential")(*a)
+            def on_cpu(*a):  # the buffers are host memory already: read and written in place
+                return _buffer_callback(functools.partial(_host_solve_into, adjoint=adjoint), shape,
+                                        vmap_method="sequential")(*a)
 
-        return jax.lax.platform_dependent(*args, cpu=on_cpu, default=on_accelerator)
+            return jax.lax.platform_dependent(*args, cpu=on_cpu, default=on_accelerator)
 
-    x = jax.lax.custom_linear_solve(matvec, rhs, solve, symmetric=True)
+        return solve
+
+    # the matrix is symmetric: the adjoint solve is the same solve, flagged so that it keeps no factor
+    x = jax.lax.custom_linear_solve(matvec, rhs, solver(False), transpose_solve=solver(True), symmetric=True)
     k = rhs.shape[0]
     info = SolveInfo(result=jnp.zeros((k, 3), jnp.int32), steps=jnp.zeros((k, 3), jnp.int32),
                      residual=_relative_residual(system, anchor_w, rhs, x))
