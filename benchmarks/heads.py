@@ -14,8 +14,8 @@ the RMS motion over all expressions.
 CT: a styled head made from the reference (each vertex's expression motion scaled by a gain that
 grows towards the jaw; a component's gain is its centroid's, so parts stay nearly rigid), 5
 training pairs, fitted on the DT outputs and transferring all 53, with ``method="paper"`` (warm: the
-same batch again, every anchor pattern's factorisation kept; a new batch: compiled, the factorisation
-cache cleared; and the warm time of each of its stages) and with the default method.
+same batch again, once its anchor patterns' factorisations are kept; a new batch: compiled, the
+factorisation cache cleared; and the warm time of each of its stages) and with the default method.
 
 Identities (``--identities``): the same DT onto several characters made from the ICT identity modes
 (``IDENTITIES``: the benchmark's, the 8-mode mix scaled 1.08, ±2 σ on modes 0-5, and 2 × N(0, 1) on
@@ -240,7 +240,8 @@ def run(args):
 
         _direct._FACTOR_CACHE.clear()  # compiled, but every factorisation made anew: a new batch
         _, wn, cn = timed(lambda: np.asarray(model.transfer(dt_out)))
-        ct_out, wt, ct = timed(lambda: np.asarray(model.transfer(dt_out)))  # the same batch again
+        np.asarray(model.transfer(dt_out))  # the same batch again: its anchor patterns' factors are kept
+        ct_out, wt, ct = timed(lambda: np.asarray(model.transfer(dt_out)))  # and used
         from ctjax._base.metrics import part_rmse
 
         res["ct"] = {"method": "paper", "fit_s": wf, "transfer_cold_s": wt0, "transfer_warm_s": wt,
