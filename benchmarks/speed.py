@@ -4,6 +4,7 @@
     python benchmarks/speed.py --quick         # the targets' configuration only (scenario), 2 repeats
     python benchmarks/speed.py --sizes narrow full --repeats 5 --out DIR
     python benchmarks/speed.py --save          # all sizes, written to benchmarks/results/ (the committed table)
+    python benchmarks/speed.py --scaling       # the four ICT meshes: baseline, fit, direct transfer only
 
 Each mesh runs in its own subprocess (so peak RSS, ``ru_maxrss``, is per mesh). Data: see
 ``benchmarks/_speeddata.py`` (rest = ICT neutral, 4 training pairs, 72 inputs from ICT expressions,
@@ -304,6 +305,9 @@ def worker(mesh: str, st: dict, save=None) -> dict:
         mark("transfer_cg")
 
     # ---- stages (each jitted alone; outside the pipeline)
+    if st.get("scaling_only"):
+        res["loadavg_end"] = os.getloadavg()
+        return res
     res["stages"] = stages(model, jnp.asarray(inputs), repeats, clear, st["stage_cg_inputs"])
     mark("stages")
 
@@ -555,7 +559,7 @@ def markdown(results, meta) -> str:
 
     def cg_row(r):
         if "cg" not in r:
-            return [f"| {r['mesh']} | not run (too slow for the time budget at this size) |"]
+            return [f"| {r['mesh']} | not run (too slow for the time budget at this size, or `--scaling`) |"]
         c = r["cg"]
         return [f"| {r['mesh']} | {c['inputs']} | {c['median_s']:.2f} | {c['ms_per_shape']:.1f} | "
                 f"{_x(c['ms_per_shape'] / 1e3, r['baseline']['per_shape_s'])} | {c['direct_cold_same_inputs_s']:.2f} | "
@@ -703,6 +707,9 @@ def compare(results: list, committed: list) -> str:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scaling", action="store_true",
+                   help="the scaling rows only: the four ICT meshes, baseline, fit and the direct transfer (no CG, "
+                        "stages or gradients; ~1/4 of the full run's time)")
     p.add_argument("--quick", action="store_true",
                    help=f"only {', '.join(QUICK_SIZES)} (the targets' configuration), 2 repeats, compared with the "
                         "committed table")
@@ -732,12 +739,14 @@ def main(argv=None):
         saved = json.loads(a.render.read_text())
         results, meta = saved["results"], saved["meta"]
     else:
-        sizes = list(QUICK_SIZES) if a.quick else (a.sizes or list(SIZES))
+        sizes = list(QUICK_SIZES) if a.quick else (a.sizes or list(SIZES[1:] if a.scaling else SIZES))
         repeats = 2 if a.quick else a.repeats
         command = "python benchmarks/speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
         results = []
         for mesh in sizes:
             settings = plan(mesh, repeats, a.quick)
+            if a.scaling:
+                settings.update(cg_inputs=0, scaling_only=True)
             print(f"== {mesh}: {settings}", flush=True)
             results.append(run_mesh(mesh, settings, a.timeout))
             ok = [r for r in results if "n_vertices" in r]
