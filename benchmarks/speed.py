@@ -19,7 +19,7 @@ a deterministic "style" for the fine shapes). Per mesh:
 - **fit**: ``CharacterTransfer.fit`` (mappings + 16-region segmentation + system assembly).
 - **transfer**: ``model.transfer`` of the 72 inputs, ``solver="direct"`` and ``"cg"``. For the direct
   solve "cold" clears ctjax's factorisation cache before each run (what a new batch costs), "warm"
-  keeps it (the same inputs again: the gauge's and every anchor pattern's factor kept). Compile time
+  keeps it (the same inputs again, after one call that keeps every anchor pattern's factor). Compile time
   = first call − the cold (resp. CG) median.
 - **gradient**: ``jax.grad`` of ``Σ (out − target)²`` w.r.t. the coefficients ``(K, R, M)`` and the
   fine training shapes, through ``ctjax.character_transfer`` (jitted, mappings recomputed from the
@@ -609,8 +609,9 @@ def markdown(results, meta) -> str:
 
     L += _rows(results, stage_row)
     L += ["", "Inside one `model.transfer(solver=\"direct\")` call (instrumented `_host_solve`/`_factorise`): cold = "
-          "factorisation cache cleared first, warm = the same call again (the gauge's and every anchor "
-          "pattern's factorisation kept from the cold call):", "",
+          "factorisation cache cleared first, warm = the same call again, the call that meets each multi-anchor "
+          "pattern a second time and so makes the factor kept for it (the calls after it factorise nothing: "
+          "the main table's warm column):", "",
           "| mesh | inputs | cold total (s) | host solve (s) | of which factorisations (s, count) "
           "| JAX and the rest (s) | warm total (s) | warm host solve (s) | warm factorisations (s, count) |",
           "|---|---:|---:|---:|---|---:|---:|---:|---|"]

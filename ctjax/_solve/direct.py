@@ -88,8 +88,8 @@ class _HostFactors:
     in a later call (the next step of a loop over the same inputs, the same batch again) gets a factor
     of its own, kept (up to :data:`POOL_BYTES`): from then on its solves, forward and adjoint, cost no
     factorisation. A new factor costs ~2.5 refactorisations (qdldl orders and analyses anew), so it is
-    made only for a pattern that recurs: a batch solved once, and the adjoint solve of a single
-    gradient, refactorise as before. When the pool is full a kept pattern takes the slot of the least
+    made only for a pattern that recurs: a batch solved once, and a single gradient (its forward and
+    its adjoint solve), use the workspace alone. When the pool is full a kept pattern takes the slot of the least
     recently used one, unless the current call used that one too (then the most recent one's): a
     batch with more patterns than fit keeps all but one for the next call instead of thrashing.
     Access is serialised by a lock (``shard_map`` may call back from several device threads at once)."""
