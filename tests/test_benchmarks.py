@@ -91,12 +91,18 @@ def test_benchmarks_write_to_out_unless_save(monkeypatch, tmp_path, capsys):
     committed = (BENCH / "results" / "speed.md").read_bytes()
     monkeypatch.setattr(_common, "OUT", tmp_path / "out")
     monkeypatch.setattr(_common, "RESULTS", tmp_path / "results")
+    saved = json.loads((BENCH / "results" / "speed.json").read_text())["results"]
     assert speed.main(["--render", str(BENCH / "results" / "speed.json")]) == 0
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["scaling.png", "speed.md"]
+    plotted = len(speed.scaling_series(saved)[0]) >= 2  # the scaling figure needs two ICT meshes
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["scaling.png"] * plotted + ["speed.md"]
     assert not (tmp_path / "results").exists()
     assert (BENCH / "results" / "speed.md").read_bytes() == committed
     printed = capsys.readouterr().out
-    assert "| scenario | direct, cold per shape (ms) | 8.34 | 8.34 | 1.00× |" in printed
+    cold = next(r for r in saved if r["mesh"] == "scenario")["direct"]["cold_ms_per_shape"]
+    assert f"| scenario | direct, cold per shape (ms) | {cold:.2f} | {cold:.2f} | 1.00× |" in printed
+    # the scaling rows' own run draws the figure
+    assert speed.main(["--render", str(BENCH / "results" / "speed_scaling.json")]) == 0
+    assert (tmp_path / "out" / "scaling.png").is_file()
     assert _common.output_dir(True) == tmp_path / "results" and (tmp_path / "results").is_dir()
 
 
