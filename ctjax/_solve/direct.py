@@ -275,7 +275,8 @@ def _host_solve_into(ctx, out, diag, offdiag, nbr, anchor_w, rhs, adjoint=False)
     several CPU devices solving at once (``shard_map``) every pool thread can sit in such a wait for
     a copy that needs a pool thread, and the program hangs (the trace: docs/notes.md)."""
     del ctx
-    np.asarray(out)[...] = _host_solve(*(np.asarray(a) for a in (diag, offdiag, nbr, anchor_w, rhs)), adjoint)
+    d, o, n, a, b = (np.asarray(x) for x in (diag, offdiag, nbr, anchor_w, rhs))
+    np.asarray(out)[...] = _host_solve(d, o, n, a, b, adjoint=adjoint)
 
 
 def _host_solve_np(diag, offdiag, nbr, anchor_w, rhs, adjoint=False):
