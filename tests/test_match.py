@@ -284,3 +284,92 @@ def test_flat_exports_whose_corners_do_not_line_up_are_not_welded_jointly(tmp_pa
     match = match_rigs(a, b)
     assert match is not None and match.how == "renumbered"
     np.testing.assert_allclose(match.second.rest, a.rest * 1.1, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------
+# Renumbered and welded otherwise
+
+
+def shuffled(verts, tris, seed: int = 2):
+    """The mesh as another tool numbers it: vertices permuted, triangles shuffled, corners rotated.
+    Returns ``(verts, tris, perm)``: its vertex ``i`` is vertex ``perm[i]`` of the mesh."""
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(verts))
+    out = np.argsort(perm)[tris][rng.permutation(len(tris))]
+    out = np.stack([np.roll(t, r) for t, r in zip(out, rng.integers(0, 3, len(out)))])
+    return verts[perm], out, perm
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_renumbered_and_welded_otherwise_is_matched(tmp_path, flat):
+    """The source keeps the touching rows apart (its key opens them); the character, another shape
+    without keys and numbered by another tool, welds them: matched by a joint weld through the
+    renumbering, each vertex of the character on the same vertex of the mesh as the source's."""
+    verts, tris, _, _ = lid_and_eye()
+    char_verts, char_tris, perm = shuffled(verts * [1.1, 0.9, 1.2], tris)
+    src = load_rig(export(tmp_path / "src.glb", verts, tris, {"blink": blink(verts)}, flat=flat))
+    char = load_rig(export(tmp_path / "char.glb", char_verts, char_tris, flat=flat))
+    assert (src.n_vertices, char.n_vertices) == (32, 28)
+    match = match_rigs(char, src)
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (4, 0)
+    assert match.first.n_vertices == 32
+    np.testing.assert_array_equal(match.second.triangles, match.first.triangles)
+    # the same vertex of the mesh in both: the character's position is the source's, scaled
+    np.testing.assert_allclose(match.first.rest, match.second.rest * [1.1, 0.9, 1.2], atol=1e-6)
+    moved = match.second["blink"] - match.second.rest
+    for v in range(32):  # each matched vertex's key offset is that of the mesh vertex at its position
+        k = np.flatnonzero(np.abs(verts - match.second.rest[v]).max(axis=1) < 1e-6)
+        assert any(np.abs(blink(verts)[i] - moved[v]).max() < 1e-6 for i in k)
+    line = match.describe("char.glb", "src.glb")
+    assert "welded jointly" in line and "its vertices renumbered" in line and "\n" not in line
+    back = match_rigs(src, char)  # the other way round: the character gains the 4 vertices
+    assert back is not None and back.how == "welded, renumbered" and back.welded == (0, 4)
+
+
+def test_renumbered_obj_against_a_glb_that_welds_more(tmp_path):
+    """An OBJ keeps every vertex of the mesh (its reader welds nothing); a glb without keys welds the
+    touching rows: the glb's vertices are split to the OBJ's, matched through the renumbering."""
+    verts, tris, _, _ = lid_and_eye()
+    obj_verts, obj_tris, perm = shuffled(verts * 1.1, tris, seed=4)
+    save_rig(Rig(obj_verts, obj_tris), tmp_path / "char.obj")
+    char = load_rig(tmp_path / "char.obj")
+    glb = load_rig(export(tmp_path / "head.glb", verts, tris))
+    assert (char.n_vertices, glb.n_vertices) == (32, 28)
+    match = match_rigs(char, glb)
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (0, 4)
+    np.testing.assert_array_equal(match.first.rest, char.rest)  # the OBJ itself, never split
+    np.testing.assert_allclose(match.second.rest, obj_verts / 1.1, atol=1e-6)  # each vertex on its own
+
+
+def test_renumbered_and_welded_otherwise_but_another_mesh_is_refused(tmp_path):
+    """One triangle less in the renumbered character: not matched, the object's counts said."""
+    verts, tris, _, _ = lid_and_eye()
+    char_verts, char_tris, _ = shuffled(verts * 1.1, tris)
+    src = load_rig(export(tmp_path / "src.glb", verts, tris, {"blink": blink(verts)}))
+    char = load_rig(export(tmp_path / "char.glb", char_verts, char_tris[1:]))
+    assert match_rigs(char, src) is None
+    line = mismatch_message(char, "char.glb", src, "src.glb")
+    assert "object 'eyes' has 32 vertices and 36 triangles in src.glb, 28 and 35 in char.glb" in line
+
+
+def test_info_and_dt_on_a_renumbered_pair_welded_otherwise(tmp_path, capsys):
+    """``ctjax info`` says both in one line; ``ctjax dt`` gives the DT of the mesh's arrays."""
+    from ctjax import deformation_transfer
+
+    verts, tris, _, _ = lid_and_eye()
+    char_verts, char_tris, perm = shuffled(verts * [1.1, 0.9, 1.2], tris)
+    src = export(tmp_path / "src.glb", verts, tris, {"blink": blink(verts)})
+    char = export(tmp_path / "char.glb", char_verts, char_tris)
+    assert cli(["info", str(char), str(src), "--json"]) == 0
+    match = json.loads(capsys.readouterr().out)["match"]
+    assert match["matches"] and match["how"] == "welded, renumbered" and match["renumbered"]
+    assert match["line"] == (f"{src} matches {char}: one mesh, welded jointly (a vertex pair is welded only where both "
+                             f"files weld it: 4 vertices more in {char}, 0 in {src}); its vertices renumbered to "
+                             f"those of {char} (the same triangles, numbered in another order); 32 vertices")
+    assert cli(["-q", "dt", str(src), str(char), "-o", str(tmp_path / "out.glb")]) == 0
+    out = load_rig(tmp_path / "out.glb")
+    # the arrays in the character's numbering: its vertex i is the mesh's vertex perm[i]
+    want = np.asarray(deformation_transfer(verts[perm], (verts + blink(verts))[perm][None], char_verts, char_tris))
+    assert out.n_vertices == 32
+    np.testing.assert_allclose(out.rest, char_verts, atol=1e-6)  # the character's file, in its own order
+    np.testing.assert_allclose(out["blink"], want[0], atol=1e-5)  # float32 files

@@ -233,7 +233,7 @@ def match_pair(args: argparse.Namespace, first, first_path: str, second, second_
     """
     import dataclasses
 
-    from .._rigs.match import joint_weld, match_rigs, mismatch_message
+    from .._rigs.match import joint_weld, match_rigs, mismatch_message, renumbered_joint_weld
     from .parts import restrict_pair
 
     welded = joint_weld(first, second)
@@ -243,6 +243,14 @@ def match_pair(args: argparse.Namespace, first, first_path: str, second, second_
         first, second = welded
     second_part, first_part, index = restrict_pair(args, second, second_path, first, first_path)
     match = match_rigs(first_part, second_part)
+    if match is None and welded is None and index is not None:  # parts selected: weld the whole files jointly
+        welded = renumbered_joint_weld(first, second)
+        if welded is not None:
+            gained = (welded[0].n_vertices - first.n_vertices, welded[1].n_vertices - second.n_vertices)
+            first, second = welded
+            quiet = argparse.Namespace(**{**vars(args), "quiet": True})  # the parts were said once
+            second_part, first_part, index = restrict_pair(quiet, second, second_path, first, first_path)
+            match = match_rigs(first_part, second_part)
     if match is None:
         raise CLIError(second_path, mismatch_message(first_part, first_path, second_part, second_path) + hint)
     if welded is not None:

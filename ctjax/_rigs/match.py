@@ -20,6 +20,15 @@ the correspondence, exactly and combinatorially (never by nearest positions):
    Weisfeiler-Lehman on the vertex graph), then grown from a seed triangle over the triangle
    adjacency, component by component. Where a mesh has symmetries (a sphere turns into itself), of
    its equally exact matches the one whose rest positions lie closest is taken.
+4. **A joint weld through a renumbering**: the files are numbered otherwise *and* welded otherwise
+   (one keeps apart a pair that a key moves apart, the other has no keys and welds it). Each rig
+   is welded by its own rest positions alone, every coincident pair made one; those coarse meshes,
+   where they are one mesh up to a renumbering (3), pair each triangle of one file with one of the
+   other, corner by corner, and the joint weld of 2 is taken on those corners. A glTF rig is split
+   into its file vertices where the other file keeps a pair apart; a rig of any other format (an
+   OBJ keeps every vertex of the mesh) is never split. Then renumbered as in 3
+   (:func:`renumbered_joint_weld`). Not matched where the coarse meshes differ: another identity
+   that makes other vertex pairs coincide, with the vertices numbered otherwise.
 
 Otherwise the rigs do not match, and :func:`mismatch_message` says where, object by object.
 """
@@ -38,7 +47,8 @@ from scipy.sparse.csgraph import connected_components
 from .gltf import GltfLayout, _map_polygons, _readonly, _stored_polygons
 from .rig import Rig
 
-__all__ = ["JOINT_WELD_LIMIT", "Match", "joint_weld", "match_rigs", "mismatch_message", "renumbering"]
+__all__ = ["JOINT_WELD_LIMIT", "Match", "joint_weld", "match_rigs", "mismatch_message", "renumbered_joint_weld",
+           "renumbering"]
 
 #: A joint weld is taken only where it has at most this fraction more vertices than the finer of the
 #: two rigs' own welds (the ICT head exported with keys and as another identity without: 2 more than
@@ -58,7 +68,7 @@ class Match:
         second: the second rig on the first's topology: the same triangles and vertex order (its
             positions and shapes renumbered; its layout kept only when it was not renumbered).
         how: ``"same"``, ``"reordered"`` (objects in another order), ``"welded"`` (a joint weld),
-            ``"renumbered"`` or ``"welded, renumbered"``.
+            ``"renumbered"`` or ``"welded, renumbered"`` (a joint weld, then renumbered; rules 2 or 4).
         welded: vertices each rig gained by the joint weld ``(first, second)``.
         order: ``(V,)`` int64 where ``how`` includes renumbered: ``second`` vertex ``v`` is vertex
             ``order[v]`` of the second rig as given; else ``None``.
@@ -104,6 +114,7 @@ def match_rigs(a: Rig, b: Rig) -> Match | None:
     """
     if same_topology(a, b):
         return Match(a, b, "same")
+    given_a, given_b = a, b
     welded = joint_weld(a, b)
     how, gained = "", (0, 0)
     if welded is not None:
@@ -118,9 +129,28 @@ def match_rigs(a: Rig, b: Rig) -> Match | None:
     if split is not None:
         return Match(a, on_topology(b, a), how or "retriangulated", gained, retriangulated=split)
     order = renumbering(a, b)
+    if order is None and welded is None:
+        rewelded = _renumbered_joint_weld(given_a, given_b)
+        if rewelded is not None:
+            a, b, order = rewelded
+            gained = (a.n_vertices - given_a.n_vertices, b.n_vertices - given_b.n_vertices)
+            if a.parts != b.parts and sorted(a.parts) == sorted(b.parts):
+                b, index = b.select_parts(a.parts)
+                order = None if order is None else np.argsort(index)[order]
+            if order is None or not _renumbers(a, b, order):
+                order = renumbering(a, b)
+            how = "welded"
     if order is None:
         return None
     return Match(a, renumbered(b, a, order), f"{how}, renumbered" if how else "renumbered", gained, order)
+
+
+def _renumbers(a: Rig, b: Rig, order: np.ndarray) -> bool:
+    """Whether ``order`` turns ``b``'s triangles into ``a``'s (as sets of vertex triples)."""
+    if a.n_vertices != b.n_vertices or len(a.triangles) != len(b.triangles):
+        return False
+    mapped, want = np.sort(order[a.triangles], axis=1), np.sort(b.triangles, axis=1)
+    return np.array_equal(mapped[np.lexsort(mapped.T[::-1])], want[np.lexsort(want.T[::-1])])
 
 
 def retriangulated(a: Rig, b: Rig) -> int | None:
@@ -232,7 +262,7 @@ def joint_weld(a: Rig, b: Rig) -> tuple[Rig, Rig] | None:
 
 
 def _joint_part(ta: Int[np.ndarray, "T 3"], ra: Int[np.ndarray, " F"], tb: Int[np.ndarray, "T 3"],
-                rb: Int[np.ndarray, " G"]) -> tuple[np.ndarray, np.ndarray] | None:
+                rb: Int[np.ndarray, " G"], aligned: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
     """The joint weld of one object: each file vertex's joint vertex, in file ``a`` and ``b``.
 
     Corner ``(t, k)`` of one file is corner ``(t, k)`` of the other, except where an exporter split a
@@ -241,11 +271,13 @@ def _joint_part(ta: Int[np.ndarray, "T 3"], ra: Int[np.ndarray, " F"], tb: Int[n
     of its ``a`` vertex *and* than another pair of its ``b`` vertex is such a crossed corner and is
     left out. The joint vertices are the remaining distinct pairs, each file vertex on one of them,
     numbered by their first file vertex in ``a``. ``None`` where a file vertex would fall on two
-    joint vertices, or a joint vertex has no file vertex in one file.
+    joint vertices, or a joint vertex has no file vertex in one file. ``aligned``: the corners are
+    known to pair exactly (put in line through a renumbering): no corner is taken as crossed.
     """
     if (ra[ta] < 0).any() or (rb[tb] < 0).any():
         return None
-    tb = _uncrossed(ra[ta], ta, rb[tb], tb)
+    if not aligned:
+        tb = _uncrossed(ra[ta], ta, rb[tb], tb)
     pa, pb = ra[ta.ravel()], rb[tb.ravel()]  # each corner's rig vertex
     pairs, pid, count = np.unique(np.stack([pa, pb], axis=1), axis=0, return_inverse=True, return_counts=True)
     pid = pid.ravel()
@@ -253,14 +285,14 @@ def _joint_part(ta: Int[np.ndarray, "T 3"], ra: Int[np.ndarray, " F"], tb: Int[n
     best_b = np.zeros(pb.max() + 1, dtype=np.int64)
     np.maximum.at(best_a, pairs[:, 0], count)
     np.maximum.at(best_b, pairs[:, 1], count)
-    kept = (count >= best_a[pairs[:, 0]]) | (count >= best_b[pairs[:, 1]])
-    aligned = kept[pid]
+    kept = (count >= best_a[pairs[:, 0]]) | (count >= best_b[pairs[:, 1]]) | aligned
+    sure = kept[pid]  # the corners not taken as crossed
     out = []
     for side, (tri, rig_map) in enumerate(((ta, ra), (tb, rb))):
         file_v = tri.ravel()
         per_file = np.full(len(rig_map), -1, dtype=np.int64)
-        per_file[file_v[aligned]] = pid[aligned]
-        if not np.array_equal(per_file[file_v[aligned]], pid[aligned]):  # a file vertex on two joint vertices
+        per_file[file_v[sure]] = pid[sure]
+        if not np.array_equal(per_file[file_v[sure]], pid[sure]):  # a file vertex on two joint vertices
             return None
         for f in np.unique(file_v[per_file[file_v] < 0]):  # only crossed corners: its rig vertex's one pair
             options = np.flatnonzero(kept & (pairs[:, side] == rig_map[f]))
@@ -276,6 +308,175 @@ def _joint_part(ta: Int[np.ndarray, "T 3"], ra: Int[np.ndarray, " F"], tb: Int[n
     rank = np.full(len(pairs), -1, dtype=np.int64)
     rank[used_a[np.argsort(first[used_a], kind="stable")]] = np.arange(len(used_a))
     return tuple(np.where(m >= 0, rank[np.maximum(m, 0)], -1) for m in out)  # type: ignore[return-value]
+
+
+def renumbered_joint_weld(a: Rig, b: Rig) -> tuple[Rig, Rig] | None:
+    """Both rigs rebuilt on their joint weld where their triangles are in another order (the module
+    docstring's rule 4), or ``None``.
+
+    The two rigs are first welded each by its own rest positions alone (every coincident pair of
+    vertices of an object made one, as a file without keys welds; surfaces that would then only
+    touch along an edge of three faces kept apart, as the readers do), and those coarse meshes
+    matched by a renumbering (:func:`renumbering`). That pairs each triangle of one file with one of
+    the other, corner by corner; the joint weld is then rule 2's, on those corners. A rig read from
+    glTF can be split into its file vertices; any other rig (OBJ, USD, ``.npz``, built in code)
+    is its own file: its vertices are never split.
+
+    ``None`` when neither rig was read from glTF, when the coarse meshes are not one mesh up to a
+    renumbering (another identity making other pairs coincide), when an object of one rig has no
+    partner in the other (by name; two rigs of one object each are paired whatever the names),
+    when a file vertex would split, when the joint weld has more than :data:`JOINT_WELD_LIMIT`
+    more vertices than the finer rig, or when it changes nothing.
+    """
+    welded = _renumbered_joint_weld(a, b)
+    return None if welded is None else welded[:2]
+
+
+def _renumbered_joint_weld(a: Rig, b: Rig) -> tuple[Rig, Rig, np.ndarray | None] | None:
+    """:func:`renumbered_joint_weld`, and the renumbering it found: ``a2``'s vertex ``v`` is ``b2``'s
+    vertex ``order[v]`` (``None`` where a vertex on no triangle leaves it open)."""
+    if not (isinstance(a.layout, GltfLayout) or isinstance(b.layout, GltfLayout)):
+        return None
+    if sorted(a.parts) == sorted(b.parts):
+        partner_part = [b.parts.index(name) for name in a.parts]
+    elif len(a.parts) == len(b.parts) == 1:
+        partner_part = [0]  # one object each, named otherwise (an OBJ without groups is 'mesh')
+    else:
+        return None
+    fa, fb = _file_corners(a), _file_corners(b)
+    la, lb = _coarse(a), _coarse(b)
+    if fa is None or fb is None or la is None or lb is None or la.max() != lb.max():
+        return None
+    if any((r[t] < 0).any() for t, r in [*fa, *fb]):
+        return None
+    ta = np.concatenate([la[r[t]] for t, r in fa])  # each file corner's coarse vertex
+    tb = np.concatenate([lb[r[t]] for t, r in fb])
+    if len(ta) != len(tb):
+        return None
+    n = int(la.max()) + 1
+    order = _renumbering(ta, _coarse_rest(a, la, n), tb, _coarse_rest(b, lb, n), n)
+    if order is None:
+        return None
+    mapped = order[ta]  # a's triangles in b's coarse numbering
+    ka, kb = np.sort(mapped, axis=1), np.sort(tb, axis=1)
+    ia, ib = np.lexsort(ka.T[::-1]), np.lexsort(kb.T[::-1])
+    if not np.array_equal(ka[ia], kb[ib]):
+        return None
+    partner = np.empty(len(ta), dtype=np.int64)
+    partner[ia] = ib  # a's file triangle t is b's file triangle partner[t]
+    col = np.take_along_axis(np.argsort(tb[partner], axis=1), np.argsort(np.argsort(mapped, axis=1), axis=1), axis=1)
+    if not np.array_equal(np.take_along_axis(tb[partner], col, axis=1), mapped):
+        return None  # two triangles on the same three coarse vertices, or a degenerate one
+    part_b = np.repeat(np.arange(len(fb)), [len(t) for t, _ in fb])
+    local_b = np.concatenate([t for t, _ in fb])
+    maps_a: list[np.ndarray | None] = [None] * len(a.parts)
+    maps_b: list[np.ndarray | None] = [None] * len(b.parts)
+    start = 0
+    for i, (t_a, r_a) in enumerate(fa):
+        rows = np.arange(start, start + len(t_a))
+        start += len(t_a)
+        j = partner_part[i]
+        if (part_b[partner[rows]] != j).any():
+            return None  # a triangle matched into another object
+        t_b = np.take_along_axis(local_b[partner[rows]], col[rows], axis=1)
+        joint = _joint_part(t_a, r_a, t_b, fb[j][1], aligned=True)
+        if joint is None:
+            return None
+        maps_a[i], maps_b[j] = joint
+    a2, b2 = _rebuilt(a, maps_a), _rebuilt(b, maps_b)
+    if a2 is None or b2 is None:
+        return None
+    finer = max(a.n_vertices, b.n_vertices)
+    if max(a2.n_vertices, b2.n_vertices) - finer > JOINT_WELD_LIMIT * finer:
+        return None
+    if same_topology(a, a2) and same_topology(b, b2):
+        return None
+    keys = [_joint_keys(r, maps, pairing) for r, maps, pairing in
+            ((a2, maps_a, range(len(a.parts))), (b2, maps_b, np.argsort(partner_part)))]
+    return a2, b2, _by_key(*keys)
+
+
+def _joint_keys(rig: Rig, maps: list[np.ndarray | None], pairing) -> np.ndarray | None:
+    """``(V,)`` each vertex of a rig rebuilt by :func:`_rebuilt` as ``pair * V + joint id`` (``pair``:
+    its object's index in the pairing, the same in both rigs), or ``None`` where one is on no triangle."""
+    keys = np.full(rig.n_vertices, -1, dtype=np.int64)
+    glb = isinstance(rig.layout, GltfLayout)
+    for k, joint in enumerate(maps):
+        ids = np.flatnonzero(rig.vertex_part == k)
+        if joint is None or len(ids) != (int(joint.max()) + 1 if glb else len(joint)):
+            return None
+        keys[ids] = int(pairing[k]) * rig.n_vertices + (np.arange(len(ids)) if glb else joint)
+    return None if (keys < 0).any() else keys
+
+
+def _by_key(ka: np.ndarray | None, kb: np.ndarray | None) -> np.ndarray | None:
+    """The vertex of ``b`` with each vertex of ``a``'s key, or ``None`` where they are not the same keys."""
+    if ka is None or kb is None or len(ka) != len(kb):
+        return None
+    sb = np.argsort(kb)
+    at = np.searchsorted(kb[sb], ka)
+    if (at >= len(kb)).any() or not np.array_equal(kb[sb[np.minimum(at, len(kb) - 1)]], ka):
+        return None
+    return sb[at]
+
+
+def _file_corners(rig: Rig) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """:func:`_corners` for a glTF rig; for any other, each part's own triangles (in part-local ids)
+    and its vertices (the rig is its own file)."""
+    corners = _corners(rig)
+    if corners is not None:
+        return corners
+    label = rig.vertex_part[rig.triangles]
+    if (label != label[:, :1]).any():
+        return None
+    out = []
+    for k in range(len(rig.parts)):
+        ids = np.flatnonzero(rig.vertex_part == k)
+        out.append((np.searchsorted(ids, rig.triangles[label[:, 0] == k]), ids))
+    return out
+
+
+def _coarse(rig: Rig) -> np.ndarray | None:
+    """``(V,)`` each rig vertex's coarse vertex: the vertices of an object welded by their rest
+    positions alone, then unwelded where that joins surfaces along an edge of three or more faces
+    (as the readers do); ``None`` where that collapses a triangle."""
+    from .weld import overshared_vertices, unweld, weld_map
+
+    label = np.full(rig.n_vertices, -1, dtype=np.int64)
+    start = 0
+    for k in range(len(rig.parts)):
+        ids = np.flatnonzero(rig.vertex_part == k)
+        if not len(ids):
+            continue
+        index, n = weld_map(rig.rest[ids], np.zeros((0, len(ids), 3)), np.ones(len(ids), dtype=bool))
+        label[ids] = index + start
+        start += n
+    for _ in range(4):
+        touching = overshared_vertices(label[rig.triangles])
+        if not touching.size:
+            break
+        label, _ = unweld(label, touching)
+    s = np.sort(label[rig.triangles], axis=1)
+    if (s[:, 1:] == s[:, :-1]).any():
+        return None
+    return label
+
+
+def _coarse_rest(rig: Rig, label: np.ndarray, n: int) -> np.ndarray:
+    rest = np.zeros((n, 3))
+    rest[label] = rig.rest
+    return rest
+
+
+def _rebuilt(rig: Rig, maps: list[np.ndarray | None]) -> Rig | None:
+    """A glTF rig rebuilt on the joint weld ``maps`` (:func:`_rewelded`); any other rig itself, where the
+    joint weld keeps its vertices (``None`` where it would split one)."""
+    if isinstance(rig.layout, GltfLayout):
+        return _rewelded(rig, maps)
+    for k, joint in enumerate(maps):
+        if joint is not None and int(joint.max()) + 1 != int((rig.vertex_part == k).sum()):
+            return None
+    return rig
 
 
 def _quad(t0: list[int], t1: list[int]) -> list[int] | None:
@@ -439,30 +640,37 @@ def renumbering(a: Rig, b: Rig) -> np.ndarray | None:
     Exact and combinatorial; among the equally exact matches of a symmetric component, the one whose
     rest positions lie closest (summed squared distance) is taken.
     """
-    n = a.n_vertices
-    if n != b.n_vertices or len(a.triangles) != len(b.triangles):
+    if a.n_vertices != b.n_vertices:
         return None
-    colours = _colours(a.triangles, b.triangles, n)
+    return _renumbering(a.triangles, a.rest, b.triangles, b.rest, a.n_vertices)
+
+
+def _renumbering(tris_a: Int[np.ndarray, "T 3"], rest_a: np.ndarray, tris_b: Int[np.ndarray, "T 3"],
+                 rest_b: np.ndarray, n: int) -> np.ndarray | None:
+    """:func:`renumbering` on arrays: two meshes of ``n`` vertices each."""
+    if len(tris_a) != len(tris_b):
+        return None
+    colours = _colours(tris_a, tris_b, n)
     if colours is None:
         return None
     ca, cb = colours
-    ma, mb = _Mesh(a.triangles, n), _Mesh(b.triangles, n)
+    ma, mb = _Mesh(tris_a, n), _Mesh(tris_b, n)
     frequency = np.bincount(ca)
-    ncomp, comp = _triangle_components(a.triangles)
+    ncomp, comp = _triangle_components(tris_a)
     sigma: dict[int, int] = {}
     taken: set[int] = set()
     for c in np.argsort(-np.bincount(comp, minlength=ncomp), kind="stable"):
         tris = np.flatnonzero(comp == c)
-        verts = np.unique(a.triangles[tris])
+        verts = np.unique(tris_a[tris])
         seed = int(verts[np.lexsort((verts, frequency[ca[verts]]))[0]])
         best, best_cost = None, np.inf
         ta = int(next(t for t in tris if seed in ma.tris[t]))
-        for tb, start in _seeds(ma, mb, ta, seed, ca, cb, sigma, taken, a.rest, b.rest):
+        for tb, start in _seeds(ma, mb, ta, seed, ca, cb, sigma, taken, rest_a, rest_b):
             grown = _grow(ma, mb, ta, tb, {**sigma, **start}, ca, cb, taken, len(tris))
             if grown is None:
                 continue
             va = np.fromiter((v for v in grown if v not in sigma), np.int64)
-            cost = float(((a.rest[va] - b.rest[[grown[v] for v in va]]) ** 2).sum())
+            cost = float(((rest_a[va] - rest_b[[grown[v] for v in va]]) ** 2).sum())
             if cost < best_cost:
                 best, best_cost = grown, cost
         if best is None:
@@ -475,8 +683,8 @@ def renumbering(a: Rig, b: Rig) -> np.ndarray | None:
         return None
     sigma.update(zip(unused_a, unused_b))
     order = np.array([sigma[v] for v in range(n)], dtype=np.int64)
-    mapped = np.sort(order[a.triangles], axis=1)  # a's triangles in b's numbering
-    want = np.sort(b.triangles, axis=1)
+    mapped = np.sort(order[tris_a], axis=1)  # a's triangles in b's numbering
+    want = np.sort(tris_b, axis=1)
     if not np.array_equal(mapped[np.lexsort(mapped.T[::-1])], want[np.lexsort(want.T[::-1])]):
         return None
     return order
