@@ -344,17 +344,15 @@ def _renumbered_joint_weld(a: Rig, b: Rig) -> tuple[Rig, Rig, np.ndarray | None]
     else:
         return None
     fa, fb = _file_corners(a), _file_corners(b)
-    la, lb = _coarse(a), _coarse(b)
-    if fa is None or fb is None or la is None or lb is None or la.max() != lb.max():
+    if fa is None or fb is None or any((r[t] < 0).any() for t, r in [*fa, *fb]):
         return None
-    if any((r[t] < 0).any() for t, r in [*fa, *fb]):
+    coarse_a, coarse_b = _coarse(a, fa), _coarse(b, fb)
+    if coarse_a is None or coarse_b is None or len(coarse_a[1]) != len(coarse_b[1]):
         return None
-    ta = np.concatenate([la[r[t]] for t, r in fa])  # each file corner's coarse vertex
-    tb = np.concatenate([lb[r[t]] for t, r in fb])
+    (ta, rest_a), (tb, rest_b) = coarse_a, coarse_b  # each file corner's coarse vertex, their positions
     if len(ta) != len(tb):
         return None
-    n = int(la.max()) + 1
-    order = _renumbering(ta, _coarse_rest(a, la, n), tb, _coarse_rest(b, lb, n), n)
+    order = _renumbering(ta, rest_a, tb, rest_b, len(rest_a))
     if order is None:
         return None
     mapped = order[ta]  # a's triangles in b's coarse numbering
@@ -426,46 +424,46 @@ def _file_corners(rig: Rig) -> list[tuple[np.ndarray, np.ndarray]] | None:
     corners = _corners(rig)
     if corners is not None:
         return corners
-    label = rig.vertex_part[rig.triangles]
+    part = np.asarray(rig.vertex_part)
+    label = part[rig.triangles]
     if (label != label[:, :1]).any():
         return None
     out = []
     for k in range(len(rig.parts)):
-        ids = np.flatnonzero(rig.vertex_part == k)
+        ids = np.flatnonzero(part == k)
         out.append((np.searchsorted(ids, rig.triangles[label[:, 0] == k]), ids))
     return out
 
 
-def _coarse(rig: Rig) -> np.ndarray | None:
-    """``(V,)`` each rig vertex's coarse vertex: the vertices of an object welded by their rest
-    positions alone, then unwelded where that joins surfaces along an edge of three or more faces
-    (as the readers do); ``None`` where that collapses a triangle."""
+def _coarse(rig: Rig, corners: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The rig's file as its reader would weld it without shapes: each object's file vertices welded
+    by their rest positions alone, then unwelded where that joins surfaces along an edge of three or
+    more faces (as the reader does). Returns ``(T, 3)`` each file corner's coarse vertex (the
+    objects' triangles one after the other) and ``(C, 3)`` the coarse vertices' positions; ``None``
+    where a triangle collapses."""
     from .weld import overshared_vertices, unweld, weld_map
 
-    label = np.full(rig.n_vertices, -1, dtype=np.int64)
-    start = 0
-    for k in range(len(rig.parts)):
-        ids = np.flatnonzero(rig.vertex_part == k)
-        if not len(ids):
-            continue
-        index, n = weld_map(rig.rest[ids], np.zeros((0, len(ids), 3)), np.ones(len(ids), dtype=bool))
-        label[ids] = index + start
+    tris, rests, start = [], [], 0
+    for t, to_rig in corners:
+        used = np.zeros(len(to_rig), dtype=bool)
+        used[t.ravel()] = True
+        rest = rig.rest[np.maximum(to_rig, 0)]
+        label, n = weld_map(rest, np.zeros((0, len(rest), 3)), used)
+        for _ in range(4):
+            touching = overshared_vertices(label[t])
+            if not touching.size:
+                break
+            label, n = unweld(label, touching)
+        first = np.flatnonzero(label >= 0)
+        first = first[np.unique(label[first], return_index=True)[1]]  # one file vertex per coarse vertex
+        tris.append(label[t] + start)
+        rests.append(rest[first])
         start += n
-    for _ in range(4):
-        touching = overshared_vertices(label[rig.triangles])
-        if not touching.size:
-            break
-        label, _ = unweld(label, touching)
-    s = np.sort(label[rig.triangles], axis=1)
+    tris_all = np.concatenate(tris)
+    s = np.sort(tris_all, axis=1)
     if (s[:, 1:] == s[:, :-1]).any():
         return None
-    return label
-
-
-def _coarse_rest(rig: Rig, label: np.ndarray, n: int) -> np.ndarray:
-    rest = np.zeros((n, 3))
-    rest[label] = rig.rest
-    return rest
+    return tris_all, np.concatenate(rests)
 
 
 def _rebuilt(rig: Rig, maps: list[np.ndarray | None]) -> Rig | None:
