@@ -145,7 +145,7 @@ def renumber(rig: Rig, seed: int = 1, objects=(2, 0, 1)):
     tris = inv[rig.triangles][rng.permutation(len(rig.triangles))]
     tris = np.stack([np.roll(t, r) for t, r in zip(tris, rng.integers(0, 3, len(tris)))])
     parts = tuple(rig.parts[k] for k in objects)
-    labels = np.repeat(np.arange(3), [int((rig.vertex_part == k).sum()) for k in objects])
+    labels = np.repeat(np.arange(len(objects)), [int((rig.vertex_part == k).sum()) for k in objects])
     return Rig(rig.rest[perm], tris, rig.names, rig.shapes[:, perm], parts=parts, vertex_part=labels), inv
 
 
@@ -373,3 +373,23 @@ def test_info_and_dt_on_a_renumbered_pair_welded_otherwise(tmp_path, capsys):
     assert out.n_vertices == 32
     np.testing.assert_allclose(out.rest, char_verts, atol=1e-6)  # the character's file, in its own order
     np.testing.assert_allclose(out["blink"], want[0], atol=1e-5)  # float32 files
+
+
+def test_identical_strands_are_matched_to_themselves_on_a_reshaped_character():
+    """Two strands of one mesh side by side in one object (lashes), on a character scaled by 1.15:
+    each strand lies nearer the other strand's place than its own, yet the affine map of the face
+    (matched first) brings the head onto the character, and each strand is matched to itself."""
+    fv, ft = grid(6, 3)
+    sv, st = grid(3, 7)
+    sv = 0.2 * sv
+    verts = np.vstack([fv, sv + [-3.0, 1.0, 0.0], sv + [-2.3, 1.0, 0.0]])
+    tris = np.vstack([ft, st + 36, st + 45])
+    part = np.repeat([0, 1], [36, 18])
+    a = Rig(verts, tris, parts=("face", "lashes"), vertex_part=part)
+    b, inv = renumber(Rig(verts * 1.15, tris, parts=("face", "lashes"), vertex_part=part), seed=6, objects=(1, 0))
+    near = np.abs(verts[36:45] - 1.15 * verts[45:]).max() < np.abs(verts[36:45] - 1.15 * verts[36:45]).max()
+    assert near  # by position alone, the first strand would go to the second
+    match = match_rigs(a, b)
+    assert match is not None and match.how == "renumbered"
+    np.testing.assert_array_equal(b.select_parts(a.parts)[1][match.order], inv)
+    np.testing.assert_allclose(match.second.rest, verts * 1.15, rtol=1e-15)

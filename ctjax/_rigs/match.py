@@ -19,7 +19,10 @@ the correspondence, exactly and combinatorially (never by nearest positions):
    order, corner rotation or winding, object order). Found by colour refinement (1-dimensional
    Weisfeiler-Lehman on the vertex graph), then grown from a seed triangle over the triangle
    adjacency, component by component. Where a mesh has symmetries (a sphere turns into itself), of
-   its equally exact matches the one whose rest positions lie closest is taken.
+   its equally exact matches the one whose rest positions lie closest is taken (pieces largest
+   first; from the second on, the first rig's positions moved by the affine map that best takes
+   the pieces matched so far onto the second's, so a character scaled or reshaped as a whole
+   keeps each of two identical strands on its own).
 4. **A joint weld through a renumbering**: the files are numbered otherwise *and* welded otherwise
    (one keeps apart a pair that a key moves apart, the other has no keys and welds it). Each rig
    is welded by its own rest positions alone, every coincident pair made one; those coarse meshes,
@@ -636,7 +639,8 @@ def renumbering(a: Rig, b: Rig) -> np.ndarray | None:
     ``(V,)`` int64 ``order`` with ``a``'s vertex ``v`` being ``b``'s vertex ``order[v]``, or ``None``.
 
     Exact and combinatorial; among the equally exact matches of a symmetric component, the one whose
-    rest positions lie closest (summed squared distance) is taken.
+    rest positions lie closest (summed squared distance, after the affine map of the pieces matched
+    before it) is taken.
     """
     if a.n_vertices != b.n_vertices:
         return None
@@ -657,24 +661,26 @@ def _renumbering(tris_a: Int[np.ndarray, "T 3"], rest_a: np.ndarray, tris_b: Int
     ncomp, comp = _triangle_components(tris_a)
     sigma: dict[int, int] = {}
     taken: set[int] = set()
+    placed = rest_a  # a's positions brought onto b's by the affine map of the pieces matched so far
     for c in np.argsort(-np.bincount(comp, minlength=ncomp), kind="stable"):
         tris = np.flatnonzero(comp == c)
         verts = np.unique(tris_a[tris])
         seed = int(verts[np.lexsort((verts, frequency[ca[verts]]))[0]])
         best, best_cost = None, np.inf
         ta = int(next(t for t in tris if seed in ma.tris[t]))
-        for tb, start in _seeds(ma, mb, ta, seed, ca, cb, sigma, taken, rest_a, rest_b):
+        for tb, start in _seeds(ma, mb, ta, seed, ca, cb, sigma, taken, placed, rest_b):
             grown = _grow(ma, mb, ta, tb, {**sigma, **start}, ca, cb, taken, len(tris))
             if grown is None:
                 continue
             va = np.fromiter((v for v in grown if v not in sigma), np.int64)
-            cost = float(((rest_a[va] - rest_b[[grown[v] for v in va]]) ** 2).sum())
+            cost = float(((placed[va] - rest_b[[grown[v] for v in va]]) ** 2).sum())
             if cost < best_cost:
                 best, best_cost = grown, cost
         if best is None:
             return None
         sigma = best
         taken = set(sigma.values())
+        placed = _placed(rest_a, rest_b, sigma)
     unused_a = [v for v in range(n) if v not in sigma]
     unused_b = [w for w in range(n) if w not in taken]
     if len(unused_a) != len(unused_b):
@@ -686,6 +692,20 @@ def _renumbering(tris_a: Int[np.ndarray, "T 3"], rest_a: np.ndarray, tris_b: Int
     if not np.array_equal(mapped[np.lexsort(mapped.T[::-1])], want[np.lexsort(want.T[::-1])]):
         return None
     return order
+
+
+def _placed(rest_a: np.ndarray, rest_b: np.ndarray, sigma: dict[int, int]) -> np.ndarray:
+    """``rest_a`` moved by the affine map that best takes the matched vertices (``sigma``: a's vertex ->
+    b's) onto b's positions (least squares), so that of the exact matches of a later, symmetric piece
+    (lash strands of one mesh side by side) the nearest is taken on a shape scaled or reshaped as a
+    whole; ``rest_a`` itself where the matched vertices span no volume."""
+    va = np.fromiter(sigma.keys(), np.int64)
+    vb = np.fromiter(sigma.values(), np.int64)
+    x = np.concatenate([rest_a[va], np.ones((len(va), 1))], axis=1)
+    if len(va) < 4 or np.linalg.matrix_rank(x) < 4:
+        return rest_a
+    fit = np.linalg.lstsq(x, rest_b[vb], rcond=None)[0]
+    return np.concatenate([rest_a, np.ones((len(rest_a), 1))], axis=1) @ fit
 
 
 def _grow(ma: _Mesh, mb: _Mesh, ta: int, tb: int, sigma: dict[int, int], ca, cb, taken: set[int],
