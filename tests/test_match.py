@@ -393,3 +393,38 @@ def test_identical_strands_are_matched_to_themselves_on_a_reshaped_character():
     assert match is not None and match.how == "renumbered"
     np.testing.assert_array_equal(b.select_parts(a.parts)[1][match.order], inv)
     np.testing.assert_allclose(match.second.rest, verts * 1.15, rtol=1e-15)
+
+
+def two_objects(path: Path, objects: dict, keys: bool) -> Path:
+    """A file of several objects ``name -> (verts, tris, key offsets)``, with or without the key."""
+    s = Scene()
+    for name, (verts, tris, key) in objects.items():
+        deltas = [key] if keys else []
+        s.node(name=name, mesh=s.mesh([s.prim(verts, tris, deltas)], ["blink"] if keys else None, name=name))
+    return s.save(path)
+
+
+@pytest.mark.slow  # a JAX compilation of the DT (6 s on 2 cores)
+def test_dt_on_objects_reordered_renumbered_and_welded_otherwise(tmp_path):
+    """The character lists the objects in another order, numbers their vertices otherwise and, without
+    keys, welds the touching rows: ``ctjax dt`` works on the shared objects, welds the whole files
+    jointly, and gives the API's DT of the matched arrays."""
+    from ctjax import deformation_transfer
+
+    verts, tris, _, _ = lid_and_eye()
+    fv, ft = grid(4, 5)
+    fv = fv + [0.0, 5.0, 0.0]
+    scale = np.array([1.1, 0.9, 1.2])
+    ev2, et2, _ = shuffled(verts * scale, tris, seed=7)
+    fv2, ft2, _ = shuffled(fv * scale, ft, seed=8)
+    src = two_objects(tmp_path / "src.glb", {"face": (fv, ft, 0.1 * fv), "eyes": (verts, tris, blink(verts))}, True)
+    char = two_objects(tmp_path / "char.glb", {"eyes": (ev2, et2, None), "face": (fv2, ft2, None)}, False)
+    assert cli(["-q", "dt", str(src), str(char), "-o", str(tmp_path / "out.glb")]) == 0
+    match = match_rigs(load_rig(char), load_rig(src))
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (4, 0)
+    want = np.asarray(deformation_transfer(match.second.rest, match.second.shapes, match.first.rest,
+                                           match.first.triangles))
+    out = load_rig(tmp_path / "out.glb")
+    assert out.parts == ("eyes", "face") and out.n_vertices == 48
+    np.testing.assert_allclose(out.rest, match.first.rest, atol=0)  # the character's vertices, in its order
+    np.testing.assert_allclose(out["blink"], want[0], atol=1e-5)  # float32 file
