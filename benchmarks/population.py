@@ -2,7 +2,7 @@
 not designed on.
 
     python benchmarks/population.py --show 101         # one character's draw (families, pairs, identity)
-    python benchmarks/population.py --verify           # regenerate both frozen sets and check their hashes
+    python benchmarks/population.py --verify           # regenerate the frozen sets and check their hashes
     python benchmarks/population.py --freeze           # write benchmarks/results/population_sets.json
 
 API (what a benchmark or a test imports; ``sys.path`` must hold ``benchmarks/``)::
@@ -11,6 +11,7 @@ API (what a benchmark or a test imports; ``sys.path`` must hold ``benchmarks/``)
     arrays = population.character(101)   # dict, the keys of the scenarios (see ../shared/data/scenarios)
     population.design_seeds()            # the design set: tune a method on these only
     population.validation_seeds()        # the validation set: run once, when the method is final
+    population.retired_seeds()           # a retired validation set: design material, not validation
     population.spec(101)                 # the character's draw alone (JSON-able), no arrays computed
     population.available()               # False when ../shared/data/ict_facekit/ict_narrow_face.npz is absent
 
@@ -90,7 +91,11 @@ FAMILIES = ("gain", "direction", "bulge", "wrinkle", "suppress", "stretch", "cou
 
 #: the design set (tune on these only) and the validation set (run once, when the method is final)
 DESIGN_SEEDS = tuple(range(1000, 1012))
-VALIDATION_SEEDS = tuple(range(5000, 5024))
+VALIDATION_SEEDS = tuple(range(6000, 6024))
+#: a validation set no longer used for validation (recorded in the frozen file, with the reason); a method
+#: may be designed on these like on the design set
+RETIRED_SETS = {"retired_validation_5000": (tuple(range(5000, 5024)),
+                                            "retired: the method changed after part of it was run")}
 
 N_MIXES = 20
 
@@ -182,6 +187,11 @@ def design_seeds() -> list[int]:
 def validation_seeds() -> list[int]:
     """The validation set's seeds (24 characters): run once, when the method is final."""
     return list(VALIDATION_SEEDS)
+
+
+def retired_seeds() -> list[int]:
+    """Seeds of retired validation sets (kept in the frozen file with their reason): design material."""
+    return [seed for seeds, _ in RETIRED_SETS.values() for seed in seeds]
 
 
 _ICT: dict = {}
@@ -598,18 +608,21 @@ def freeze(path: Path = SETS_FILE) -> dict:
     sets = {"version": VERSION, "generator": "benchmarks/population.py",
             "design": [summary(character(s)) for s in design_seeds()],
             "validation": [summary(character(s)) for s in validation_seeds()]}
+    for name, (seeds, reason) in RETIRED_SETS.items():
+        sets[name] = {"status": reason, "characters": [summary(character(s)) for s in seeds]}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(sets, indent=1) + "\n")
     tmp.replace(path)
     return sets
 
 
-def verify(path: Path = SETS_FILE, sets=("design", "validation")) -> list[int]:
+def verify(path: Path = SETS_FILE, sets=("design", "validation", *RETIRED_SETS)) -> list[int]:
     """Regenerate the frozen characters; returns the seeds that do not match (empty: all the same)."""
     stored = json.loads(path.read_text())
     bad = []
     for name in sets:
-        for entry in stored[name]:
+        entries = stored[name]["characters"] if name in RETIRED_SETS else stored[name]
+        for entry in entries:
             if not same_character(fingerprint(character(entry["seed"])), entry["fingerprint"]):
                 bad.append(entry["seed"])
     return bad

@@ -3,6 +3,7 @@
     python benchmarks/population_eval.py --set design [--jobs 2] [--save]
     python benchmarks/population_eval.py --set validation --final [--jobs 2] [--save]
     python benchmarks/population_eval.py --set design --seeds 1000 1003      # some characters only
+    python benchmarks/population_eval.py --set retired --seeds 5006          # a retired validation character
     python benchmarks/population_eval.py --set design --plot-only --save      # tables and plot from the cache
 
 Per character: ``CharacterTransfer.fit(...)`` with ``method="ctjax"`` (the default) and ``method="paper"``,
@@ -333,7 +334,8 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--set", choices=("design", "validation"), required=True)
+    p.add_argument("--set", choices=("design", "validation", "retired"), required=True,
+                   help="retired: the retired validation sets' characters, measured like design characters")
     p.add_argument("--final", action="store_true", help="required with --set validation: the method is final")
     p.add_argument("--seeds", type=int, nargs="+", help="only these characters of the set")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
@@ -348,8 +350,13 @@ def main(argv=None) -> int:
     if not population.available():
         print(f"skipped: {population.ICT_NARROW} not found")
         return 0
-    frozen = {c["seed"]: c for c in json.loads(population.SETS_FILE.read_text())[a.set]}
-    seeds = population.design_seeds() if a.set == "design" else population.validation_seeds()
+    stored = json.loads(population.SETS_FILE.read_text())
+    if a.set == "retired":
+        frozen = {c["seed"]: c for name in population.RETIRED_SETS for c in stored[name]["characters"]}
+        seeds = population.retired_seeds()
+    else:
+        frozen = {c["seed"]: c for c in stored[a.set]}
+        seeds = population.design_seeds() if a.set == "design" else population.validation_seeds()
     if a.seeds:
         unknown = sorted(set(a.seeds) - set(seeds))
         if unknown:

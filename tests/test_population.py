@@ -46,12 +46,22 @@ def test_draw_is_deterministic_and_seeds_differ():
     assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
     assert json.dumps(P.spec(1235), sort_keys=True) != json.dumps(a, sort_keys=True)
     assert not set(P.design_seeds()) & set(P.validation_seeds())
+    assert not set(P.retired_seeds()) & set(P.validation_seeds())
     assert len(P.design_seeds()) >= 12 and len(P.validation_seeds()) >= 24
+
+
+def test_frozen_file_lists_the_sets_and_the_retired_ones():
+    """The frozen file names every set's seeds; a retired set keeps its characters and its reason."""
+    stored = json.loads(P.SETS_FILE.read_text())
+    assert [c["seed"] for c in stored["design"]] == P.design_seeds()
+    assert [c["seed"] for c in stored["validation"]] == P.validation_seeds()
+    for name, (seeds, reason) in P.RETIRED_SETS.items():
+        assert stored[name]["status"] == reason and [c["seed"] for c in stored[name]["characters"]] == list(seeds)
 
 
 def test_draws_keep_their_stated_ranges():
     names = P._ict_names_static()
-    for seed in [*P.design_seeds(), *P.validation_seeds()]:
+    for seed in [*P.design_seeds(), *P.validation_seeds(), *P.retired_seeds()]:
         s = P.spec(seed)
         assert P.FAMILIES[seed % len(P.FAMILIES)] in s["families"] and 1 <= len(s["families"]) <= 3
         assert s["families"] != ["sparse"]
