@@ -1,7 +1,8 @@
 """The default method's evidence rule and own sculpts (``ctjax._methods.displacement``): per vertex the
-maps change only the part of an input's motion that the training pairs' own motion there explains
-(the rest is DT), an input equal to a training pair gets that pair's fine sculpt back, the risk
-score, and the tolerant loss's floor. Small generated meshes."""
+maps change only the share of an input's motion that the training pairs' own motion there shows (in
+their span, their way, and at least half as far; the rest is DT plus the gain the skin shows), an
+input equal to a training pair gets that pair's fine sculpt back and one the pairs explain only in
+part gets none, the risk score, and the tolerant loss's floor. Small generated meshes."""
 
 import jax
 import jax.numpy as jnp
@@ -50,14 +51,20 @@ def test_explained_is_the_span_of_the_pairs_motion_at_each_vertex():
     np.testing.assert_allclose(got[1, 0], 0.0, atol=1e-12)
 
 
-def test_evidence_is_dt_across_where_the_pairs_move_and_the_map_where_they_do_not():
-    pairs = np.array([[[0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.01, 0.0, 0.0]]])  # vertex 0 moved, 1 not, 2 a little
-    r = np.array([[[0.03, 0.04, 0.0], [0.0, 0.05, 0.0], [0.0, 0.05, 0.0]]])
+def test_evidence_counts_the_motion_the_pairs_show_their_way_and_half_as_far():
+    # vertex 0 moved along x, 1 not at all, 2 a little along x, 3 along +x (the input goes -x), 4 along +x by
+    # a fifth of the input's motion
+    pairs = np.array([[[0.1, 0.0, 0.0], [0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.1, 0.0, 0.0], [0.02, 0.0, 0.0]]])
+    r = np.array([[[0.03, 0.04, 0.0], [0.0, 0.05, 0.0], [0.0, 0.05, 0.0], [-0.05, 0.0, 0.0], [0.1, 0.0, 0.0]]])
     got = np.asarray(S.evidence(jnp.asarray(r), jnp.asarray(pairs)))
     share = 0.03**2 / 0.05**2  # the share of the motion along the pairs' (0.36): the rest is DT there
-    u = 1.0 - 0.01 / (S.EVIDENCE_SCALE * 0.05)  # moved a fifth as far as the input: that much of the map
-    np.testing.assert_allclose(got[0], [share, 1.0, u], rtol=0, atol=1e-14)
-    assert np.all(np.asarray(S.evidence(jnp.zeros((1, 3, 3)), jnp.asarray(pairs))) == 0.0)
+    reach = 0.02**2 / (S.EVIDENCE_REACH * 0.1**2)  # the pairs move it a fifth as far: 0.16 of the map
+    np.testing.assert_allclose(got[0], [share, 0.0, 0.0, 0.0, reach], rtol=0, atol=1e-14)
+    assert np.all(np.asarray(S.evidence(jnp.zeros((1, 5, 3)), jnp.asarray(pairs))) == 0.0)
+    # two pairs, one each way along x: both signs shown; half as far counts whole
+    two = np.array([[[0.1, 0.0, 0.0]], [[-0.05, 0.0, 0.0]]])
+    got = np.asarray(S.evidence(jnp.asarray(np.array([[[0.2, 0.0, 0.0]], [[-0.1, 0.0, 0.0]]])), jnp.asarray(two)))
+    np.testing.assert_allclose(got[:, 0], [1.0, 1.0], rtol=0, atol=1e-14)
 
 
 class Left:
@@ -88,15 +95,20 @@ def test_evidence_rule_gives_dt_where_no_pair_moves_a_vertex_that_way_and_the_ma
     plain = case.gated(SETTINGS)
     ruled = case.gated(SETTINGS._replace(evidence=True))
     across = case.rest + case.left * np.array([0.0, 0.04, 0.0])  # sideways at the left: no pair moves it so
-    opposite = case.rest - case.left * np.array([0.05, 0.0, 0.0])  # the pairs' motion reversed: in their span
-    along = case.rest + case.left * np.array([0.07, 0.0, 0.0])  # along the pairs' motion
+    opposite = case.rest - case.left * np.array([0.05, 0.0, 0.0])  # the pairs' motion reversed: not shown
+    along = case.rest + case.left * np.array([0.07, 0.0, 0.0])  # along the pairs' motion, as far as theirs
+    beyond = case.rest + case.left * np.array([0.5, 0.0, 0.0])  # along it, 5x as far as the larger pair
     assert np.abs(case.apply(plain, across) - across).max() > 1e-3  # the plain map changes what no pair shows
+    assert np.abs(case.apply(plain, opposite) - opposite).max() > 1e-3
     np.testing.assert_allclose(case.apply(ruled, across), across, rtol=0, atol=1e-15)
-    np.testing.assert_allclose(case.apply(ruled, opposite), case.apply(plain, opposite), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(case.apply(ruled, opposite), opposite, rtol=0, atol=1e-15)
     np.testing.assert_allclose(case.apply(ruled, along), case.apply(plain, along), rtol=0, atol=1e-12)
     assert np.abs(case.apply(ruled, along) - along).max() > 1e-2  # ... and there it is the map, not DT
+    reach = (0.1**2 + 0.06**2) / (S.EVIDENCE_REACH * 0.5**2)  # the pairs' motion that way, over the input's
+    np.testing.assert_allclose(case.apply(ruled, beyond), beyond + reach * (case.apply(plain, beyond) - beyond),
+                               rtol=0, atol=1e-12)
     right = case.rest + (case.rest[:, 0] > 0.05)[:, None] * np.array([0.05, 0.03, 0.0])  # where no pair moves
-    np.testing.assert_allclose(case.apply(ruled, right), case.apply(plain, right), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(case.apply(ruled, right), right, rtol=0, atol=1e-15)
     # a motion partly along the pairs': that share of the map's change (per vertex between DT and the map)
     both = case.rest + case.left * np.array([0.07, 0.04, 0.0])
     share = 0.07**2 / (0.07**2 + 0.04**2)
@@ -125,6 +137,15 @@ def test_own_sculpts_return_each_training_pair_and_nothing_the_pairs_do_not_expl
     x = rest + orth.reshape(r.shape)
     np.testing.assert_allclose(np.asarray(S.own_sculpts(jnp.asarray(x - rest), *gm.residual, gm.adjacency)), 0.0,
                                atol=1e-12)
+    # nor does one the pairs explain only in part (90 % of its motion: another expression sharing theirs)
+    o = orth.reshape(r.shape)
+    base = rough[0] - rest
+    part = base + o * np.sqrt(0.1 / 0.9 * np.sum(base**2) / np.sum(o**2))
+    got = np.asarray(S.own_sculpts(jnp.asarray(part[None]), *gm.residual, gm.adjacency))
+    np.testing.assert_allclose(got, 0.0, atol=1e-12)
+    # while a pair at half strength is the pairs' own motion: half its residual, wherever its motion is
+    half = np.asarray(S.own_sculpts(jnp.asarray(0.5 * base[None]), *gm.residual, gm.adjacency))
+    np.testing.assert_allclose(half[0], 0.5 * np.asarray(gm.residual[1][0]), rtol=0, atol=1e-9)
 
 
 def test_evidence_and_own_sculpts_are_differentiable_and_match_finite_differences():
@@ -155,15 +176,17 @@ def test_evidence_and_own_sculpts_are_differentiable_and_match_finite_difference
             assert float(np.asarray(g)[idx]) == pytest.approx(fd, rel=1e-5, abs=1e-8)
 
 
-def test_risk_is_the_share_of_the_motion_the_pairs_do_not_explain():
+def test_risk_is_the_share_of_the_motion_the_pairs_do_not_show():
     case = Left()
     gm = case.gated(SETTINGS._replace(evidence=True))
     along = case.rest + case.left * np.array([0.07, 0.0, 0.0])
     across = case.rest + case.left * np.array([0.0, 0.04, 0.0])
     both = case.rest + case.left * np.array([0.03, 0.04, 0.0])
+    opposite = case.rest - case.left * np.array([0.07, 0.0, 0.0])
     still = case.rest
-    got = np.asarray(S.risk(jnp.asarray(case.rest), jnp.asarray(np.stack([along, across, both, still])), gm))
-    np.testing.assert_allclose(got, [0.0, 1.0, 0.04**2 / (0.03**2 + 0.04**2), 0.0], rtol=0, atol=1e-12)
+    got = np.asarray(S.risk(jnp.asarray(case.rest), jnp.asarray(np.stack([along, across, both, opposite, still])),
+                            gm))
+    np.testing.assert_allclose(got, [0.0, 1.0, 0.04**2 / (0.03**2 + 0.04**2), 1.0, 0.0], rtol=0, atol=1e-12)
 
 
 def test_tolerant_loss_counts_worse_only_above_the_floor():
@@ -182,12 +205,20 @@ def test_extension_is_the_gain_every_seen_direction_shows_and_dt_otherwise():
     rr[0] = np.diag([1.0, 0.5, 0.0])  # two directions seen
     rr[1] = np.diag([1.0, 0.5, 0.0])
     rr[2] = np.diag([1.0, 0.0, 0.0])  # one direction seen
-    rr[3] = np.diag([1.0, 0.1, 0.0])  # a second direction seen a little: its gain counts in part
+    rr[3] = np.diag([1.0, 0.1, 0.0])  # a second direction seen a little: one direction for the extension
     a = np.stack([np.diag([1.3, 1.2, 1.0]), np.diag([1.25, 0.85, 1.0]), np.diag([1.3, 1.3, 1.3]),
                   np.diag([1.3, 1.3, 1.0]), np.eye(3)])  # vertex 4: nothing moves
+    # the isotropy of the two vertices that show two directions: 1 - 0.1 / 0.3 and 0 (opposite gains)
+    iso = (1.0 - 0.1 / 0.3 + 0.0) / 2.0
+    assert float(S.isotropy(jnp.asarray(a), jnp.asarray(rr))) == pytest.approx(iso, rel=1e-12)
     got = np.asarray(S.extension(jnp.asarray(a), jnp.asarray(rr)))
-    w = 0.1 / (S.EXTEND_RATIO * 1.0)
-    np.testing.assert_allclose(got, [0.2, 0.0, 0.0, 0.3 * w, 0.0], rtol=0, atol=1e-12)
+    one = iso**S.ISOTROPY_POWER * 0.3
+    np.testing.assert_allclose(got, [0.2, 0.0, one, one, 0.0], rtol=0, atol=1e-12)
+    # a map that is one gain wherever two directions show: isotropy 1, its gain carried across one direction
+    gain = np.stack([1.4 * np.eye(3)] * 4 + [np.eye(3)])
+    assert float(S.isotropy(jnp.asarray(gain), jnp.asarray(rr))) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(np.asarray(S.extension(jnp.asarray(gain), jnp.asarray(rr))), [0.4] * 4 + [0.0],
+                               rtol=0, atol=1e-12)
     # the evidenced rest of a motion gets that gain under the map: across the two seen directions
     case = Left()
     rough2 = np.concatenate([case.rough, case.rest[None] + case.left * np.array([[0.0, 0.08, 0.0]])])

@@ -349,9 +349,12 @@ def test_learn_gated_map_proposals_and_the_choice_on_own_inputs(turn):
 def test_learn_default_map_is_the_gated_choice_then_its_confidence(turn, safe_map):
     kw = dict(seeds=(0, 1), local_per_fold=2, safe_map=safe_map)
     settings, confidence = S.learn_default_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
-    assert settings == S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
+    # the folds and the confidence are scored without the evidence rule, which the settings then turn on
+    assert settings.evidence and settings.own_sculpts
+    plain = settings._replace(evidence=False)
+    assert plain == S.learn_gated_map(turn.rest, turn.rough_train, turn.fine_train, turn.tris, **kw)
     np.testing.assert_array_equal(confidence, S.learn_confidence(turn.rest, turn.rough_train, turn.fine_train,
-                                                                 turn.tris, settings, seeds=(0, 1), local_per_fold=2))
+                                                                 turn.tris, plain, seeds=(0, 1), local_per_fold=2))
 
 
 #: how far from DT the own sculpts may take the null test's inputs (not mixes of the pairs)

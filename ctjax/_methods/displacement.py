@@ -20,20 +20,21 @@ in its weights, so a linear map of displacements is exact for mixes of expressio
 The three settings are chosen from the training pairs only by :func:`learn_map` (held-out training
 pairs, the tasks of :func:`ctjax._methods.heldout.held_out_data`), never from test shapes.
 
-**The evidence rule** (``GatedSettings(evidence=True)``, ``learn_default_map(evidence=True)``; off by
-default, see :func:`learn_default_map`). A map fitted to
-the pairs says what the character does with the motions the pairs show; applied to another motion at
-the same vertex (a sideways glance where the pairs only blink, a frown where they only raise the
-brows) it extrapolates, and the held-out folds cannot catch that, since no fold shows such an input.
-So per vertex and input the maps change only the motion the pairs give evidence for
-(:func:`evidenced`): the part the pairs' own motion at that vertex explains as a blendshape mix
-(:func:`explained`, non-negative weights), and, where the pairs hardly move the vertex, the whole
-motion (the map's value there comes from the neighbours, which the folds do test). The rest of the
-motion is DT, except for a gain that every direction the pairs move the vertex in shows
-(:func:`extension`: a gain is a property of the skin). **Own sculpts** (on in the default): an input
-that is the pairs' own motion gets back what the map misses of their fine sculpts
-(:func:`own_sculpts`), so a training pair's rough shape gives its fine shape. :func:`risk` says per
-input how much of its motion the pairs do not explain: the shapes an artist should check first.
+**The evidence rule** (``GatedSettings(evidence=True)``; on in the default, ``learn_default_map``). A
+map fitted to the pairs says what the character does with the motions the pairs show; applied to
+another motion at the same vertex (a sideways glance where the pairs only blink, a jaw that opens
+where the pairs only puff the cheek outward) it extrapolates, and the held-out folds cannot catch
+that, since no fold shows such an input. So per vertex and input the maps change only the share of
+the motion the pairs give evidence for (:func:`evidence`): the part in the span of the pairs' own
+motion at that vertex, the same way they move it (a wrinkle or a bulge is not odd in the motion) and
+at least half as far. The rest of the motion is DT, except for a gain the skin shows
+(:func:`extension`): where the pairs move the vertex in two directions, the gain both show; where
+they show one, its gain scaled by how much the character's map is a gain wherever two directions
+show (:func:`isotropy`: 1 for a gain, 0 for a stretch). **Own sculpts** (on in the default): an
+input that is the pairs' own motion (their mix explains 98 % of it or more) gets back what the map
+misses of their fine sculpts (:func:`own_sculpts`), so a training pair's rough shape gives its fine
+shape. :func:`risk` says per input how much of its motion the pairs do not show: the shapes an
+artist should check first.
 
 Every function of arrays is pure JAX (jit-able, differentiable in the shapes); the smoothing runs
 over a fixed one-ring adjacency (:func:`vertex_adjacency`, NumPy, from the triangle list).
@@ -56,9 +57,9 @@ from .._linalg.mat3 import inv3
 from .heldout import held_out_data, task_loss
 
 __all__ = ["GatedMap", "GatedSettings", "MapSettings", "apply_map", "coverage", "displacement_map", "evidence",
-           "explained", "extension", "learn_confidence", "learn_default_map", "learn_gated_map", "learn_map",
-           "map_statistics", "motion_loss", "own_sculpts", "risk", "sparse_change", "tolerant_loss", "vertex_adjacency",
-           "worse_floor"]
+           "explained", "extension", "isotropy", "learn_confidence", "learn_default_map", "learn_gated_map",
+           "learn_map", "map_statistics", "motion_loss", "own_sculpts", "risk", "sparse_change", "tolerant_loss",
+           "vertex_adjacency", "worse_floor"]
 
 
 class MapSettings(NamedTuple):
@@ -144,9 +145,10 @@ class GatedSettings(NamedTuple):
     an infinite threshold, DT everywhere; with ``-inf``, the high map everywhere). ``dead_zone`` δ ≥ 0:
     each field's change to the identity is then shrunk by δ (:func:`sparse_change`; 0: as it is).
     ``evidence``: the maps change only the part of the input's motion that the pairs' own motion at
-    each vertex explains (:func:`explained`), the rest is DT; ``own_sculpts``: an input the pairs
-    explain gets their residuals back (:func:`own_sculpts`), so a training pair's rough shape gives its
-    fine shape. :func:`learn_default_map` turns both on; ``False``: the plain gated map."""
+    each vertex shows (:func:`evidence`), the rest is DT and the gain the skin shows; ``own_sculpts``:
+    an input the pairs explain gets their residuals back (:func:`own_sculpts`), so a training pair's
+    rough shape gives its fine shape. :func:`learn_default_map` turns both on; ``False``: the plain
+    gated map."""
 
     low: MapSettings
     high: MapSettings
@@ -221,8 +223,8 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     ``confidence`` ``w`` ``(V,)``: ``x + w_v (gated(x) − x)``, DT where ``w = 0``.
 
     With the evidence rule (``pairs``), each map's change is weighted per vertex and input by the
-    evidence the pairs' own motion gives for it (:func:`evidence`): ``r + w (A r − r)``, and the high
-    map's plus ``(1 − w)`` times the gain every direction the pairs show carries (:func:`extension`).
+    evidence the pairs' own motion gives for it (:func:`evidence`): ``r + w (A r − r)``, plus ``(1 − w)``
+    times the gain that map carries to a motion the pairs do not show (:func:`extension`).
     With ``residual``, :func:`own_sculpts` is added."""
     rest = jnp.broadcast_to(rest, shapes.shape)
     if not isinstance(a, GatedMap):
@@ -231,7 +233,7 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     low = jnp.einsum("vij,...vj->...vi", a.low, r)
     high = jnp.einsum("vij,...vj->...vi", a.high, r)
     if a.pairs is not None:
-        low, high = _evidenced(r, low, high, evidence(r, a.pairs), extension(a.high, a.rr))
+        low, high = _evidenced(r, low, high, evidence(r, a.pairs), extension(a.low, a.rr), extension(a.high, a.rr))
     change = _gated(low, high, coverage(rest, shapes, a.rr), a.threshold, a.width) - r
     if a.confidence is not None:
         change = jnp.broadcast_to(a.confidence[:, None], change.shape) * change
@@ -242,11 +244,12 @@ def apply_map(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> F
     return out
 
 
-#: the evidence rule (:func:`explained`): the ridge, relative to the pairs' motion at a vertex, below
-#: which a direction counts as not shown; :func:`evidenced`: the share of the pairs' motion at a vertex
-#: (relative to the input's) from which an unexplained motion there is DT
+#: the evidence rule (:func:`explained`, :func:`evidence`): the ridge, relative to the pairs' motion at a vertex, below
+#: which a direction counts as not shown; :func:`evidence`: along a direction the pairs move a vertex in,
+#: the pairs' motion with the input's sign over the input's, squared, from which the input's motion
+#: there counts whole (0.25: the pairs move the vertex at least half as far)
 EXPLAIN_RIDGE = 0.02
-EVIDENCE_SCALE = 0.5
+EVIDENCE_REACH = 0.25
 
 
 def explained(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V 3"]:
@@ -267,62 +270,107 @@ def explained(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[
     return jnp.einsum("vij,...vj->...vi", proj, r)
 
 
-#: :func:`extension`: the share of the main direction's motion a second direction needs to count whole
+#: :func:`extension`: the share of the main direction's motion a second direction needs to count whole;
+#: the least change of gain (``g − 1``) along the larger of the two for a vertex to measure the
+#: character's isotropy; the power of the isotropy that scales the gain carried across one direction
 EXTEND_RATIO = 0.25
+ISOTROPY_MIN_CHANGE = 0.02
+ISOTROPY_POWER = 1.0
 
 
-def _extension_one(a: Float[Array, "3 3"], rr: Float[Array, "3 3"]) -> Float[Array, ""]:
-    """:func:`extension` at one vertex."""
-    lam, vec = jnp.linalg.eigh(jax.lax.stop_gradient(rr))  # ascending; directions only (no gradient)
-    e1, e2 = vec[:, 2], vec[:, 1]
-    g1 = e1 @ a @ e1 - 1.0
-    ok = lam[2] > 0
-    w2 = jnp.where(ok, jnp.clip(lam[1] / (EXTEND_RATIO * jnp.where(ok, lam[2], 1.0)), 0.0, 1.0), 0.0)
-    g2 = w2 * (e2 @ a @ e2 - 1.0)
-    same = (g1 * g2 > 0) & ok
-    return jnp.where(same, jnp.sign(g1) * jnp.minimum(jnp.abs(g1), jnp.abs(g2)), 0.0)
+def _direction_gains(a: Float[Array, "V 3 3"], rr: Float[Array, "V 3 3"]):
+    """Per vertex: the map's gain changes ``g_1 − 1``, ``g_2 − 1`` along the two main directions of the
+    pairs' motion ``rr``, the second direction's weight ``w_2`` in ``[0, 1]`` and whether any pair moves
+    the vertex (directions from ``eigh``, without gradient)."""
+    lam, vec = jnp.linalg.eigh(jax.lax.stop_gradient(rr))  # ascending
+    e1, e2 = vec[..., :, 2], vec[..., :, 1]
+    g1 = jnp.einsum("vi,vij,vj->v", e1, a, e1) - 1.0
+    g2 = jnp.einsum("vi,vij,vj->v", e2, a, e2) - 1.0
+    ok = lam[:, 2] > 0
+    w2 = jnp.where(ok, jnp.clip(lam[:, 1] / (EXTEND_RATIO * jnp.where(ok, lam[:, 2], 1.0)), 0.0, 1.0), 0.0)
+    return g1, g2, w2, ok, lam[:, 2]
+
+
+def isotropy(a: Float[Array, "V 3 3"], rr: Float[Array, "V 3 3"]) -> Float[Array, ""]:
+    """How much the map is a gain where the pairs show two directions: over the vertices whose second
+    direction counts whole (:func:`extension`) and whose map changes the gain by
+    ``ISOTROPY_MIN_CHANGE`` or more along either, ``1 − |g_1 − g_2| / max(|g_1 − 1|, |g_2 − 1|)``
+    (clipped to ``[0, 1]``), averaged with the main direction's motion as the weight: 1 for a skin that
+    moves by one gain every way it is seen to move, 0 for one stretched one way only (and where no
+    vertex shows two directions). Pure."""
+    g1, g2, w2, ok, lam1 = _direction_gains(a, rr)
+    big = jnp.maximum(jnp.abs(g1), jnp.abs(g2))
+    sel = ok & (w2 >= 1.0) & (big > ISOTROPY_MIN_CHANGE)
+    iso = jnp.clip(1.0 - jnp.abs(g1 - g2) / jnp.where(big > 0, big, 1.0), 0.0, 1.0)
+    wt = jnp.where(sel, lam1, 0.0)
+    total = jnp.sum(wt)
+    return jnp.where(total > 0, jnp.sum(wt * iso) / jnp.where(total > 0, total, 1.0), 0.0)
 
 
 def extension(a: Float[Array, "V 3 3"], rr: Float[Array, "V 3 3"]) -> Float[Array, " V"]:
     """Per vertex, the gain change ``g − 1`` that the map carries to a motion the pairs do not show
-    there (:func:`evidenced`'s rest): the map's gain along the two main directions of the pairs'
-    motion ``rr`` (eigenvectors of ``Σ r rᵀ``), the second shrunk toward 1 unless it holds at least
-    ``EXTEND_RATIO`` of the first's motion, and of the two the one closer to 1, or 1 (no change: DT)
-    if they differ in sign. A skin that moves 1.3× in every direction the pairs show moves so in the
-    others (a gain is a property of the skin); a vertex the pairs move in one direction only, or
-    stretched one way and shrunk the other, keeps DT across. Pure."""
-    return jax.vmap(_extension_one)(a, rr)
+    there (:func:`evidence`'s rest), from the map's gains along the two main directions of the pairs'
+    motion ``rr`` (eigenvectors of ``Σ r rᵀ``). Where the second direction holds at least
+    ``EXTEND_RATIO`` of the first's motion: of the two gains the one closer to 1, or 1 (no change: DT)
+    if they differ in sign (a skin that moves 1.3× in every direction the pairs show moves so in the
+    others; one stretched one way and shrunk the other keeps DT across). Where the pairs show one
+    direction only, nothing at the vertex tells a gain from a stretch: the main direction's gain change
+    times the character's :func:`isotropy` to the power ``ISOTROPY_POWER`` (what the vertices that show
+    two directions say about the skin). Where no pair moves the vertex: the mean of the map's diagonal
+    less 1. Pure."""
+    g1, g2, w2, ok, _ = _direction_gains(a, rr)
+    g2 = w2 * g2
+    two = jnp.where((g1 * g2 > 0) & ok, jnp.sign(g1) * jnp.minimum(jnp.abs(g1), jnp.abs(g2)), 0.0)
+    one = isotropy(a, rr) ** ISOTROPY_POWER * g1
+    mean = jnp.trace(a, axis1=-2, axis2=-1) / 3.0 - 1.0
+    return jnp.where(ok, jnp.where(w2 >= 1.0, two, one), mean)
 
 
 def evidence(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"]) -> Float[Array, "*K V"]:
     """Per input and vertex, the share ``w`` in ``[0, 1]`` of the map's change that the pairs' own
-    motion gives evidence for (:func:`apply_map`: ``x + w (map(x) − x)``, DT where ``w = 0``):
-    ``w = s + u (1 − s)``, with ``s = rᵀ P r / ‖r‖²`` the share of the input's motion in the span of the
-    pairs' motion at that vertex (:func:`explained`'s ``P``) and ``u = clip(1 − a / (EVIDENCE_SCALE ‖r‖),
-    0, 1)``, ``a`` the largest pair motion at the vertex. Where the pairs move a vertex half as far as
-    the input or more, a motion across theirs there is DT (the map has seen that vertex move, in other
-    directions only, and would extrapolate); where they hardly move it, the map's value comes from the
-    neighbours' motion, which the held-out folds test, and it applies. A share of the change, not a
-    split of the motion: per vertex the output lies between DT and the map's, so its error is at most
-    the larger of theirs (a map applied to part of the motion only is neither, and can be worse than
-    both where the map is anisotropic). 0 where ``r = 0``. Pure."""
+    motion gives evidence for (:func:`apply_map`: ``x + w (map(x) − x)``, DT where ``w = 0``): the share
+    of the input's motion ``r`` that the pairs show at that vertex, direction by direction. Along each
+    main direction ``d_i`` of the pairs' motion there (eigenvectors of ``RR = Σ_m r_m r_mᵀ``, unsmoothed)
+    the input's component ``c_i = ⟨r, d_i⟩`` counts by ``min(ρ_i, clip(λ_i^± / (EVIDENCE_REACH c_i²), 0, 1))``:
+    ``ρ_i`` the span's weight of :func:`explained` (nothing across the pairs' motion), ``λ_i^±`` the
+    pairs' motion along ``d_i`` *with the input's sign* (``Σ_m max(±⟨r_m, d_i⟩, 0)²``). So a motion counts
+    as shown where the pairs move the vertex the same way and at least ``√EVIDENCE_REACH`` (half) as far;
+    a motion against theirs, or far beyond it, is not: skin that folds outward when the cheek puffs
+    need not fold inward when the jaw opens (a wrinkle or a bulge is not odd in the motion), and a map
+    learned from a small motion says little about a large one. ``w = Σ_i c_i² weight_i / ‖r‖²``; 0 where
+    ``r = 0`` or no pair moves the vertex. A share of the change, not a split of the motion: per vertex
+    the output lies between DT and the map's. Pure (the directions carry no gradient)."""
+    rr = jnp.einsum("mvi,mvj->vij", pairs, pairs)
+    _, vec = jnp.linalg.eigh(jax.lax.stop_gradient(rr))  # (V, 3, 3), columns: directions only (no gradient)
+    pc = jnp.einsum("vid,mvi->mvd", vec, pairs)  # the pairs' components along the directions (M, V, 3)
+    plus, minus = jnp.sum(jax.nn.relu(pc) ** 2, 0), jnp.sum(jax.nn.relu(-pc) ** 2, 0)  # (V, 3)
+    lam = plus + minus  # the eigenvalues of RR
+    tr = jnp.sum(lam, -1)
+    ok = tr > 0
+    span = jnp.where(ok[:, None], (1.0 + EXPLAIN_RIDGE) * lam / (lam + EXPLAIN_RIDGE * jnp.where(ok, tr, 1.0)[:, None]),
+                     0.0)
+    c = jnp.einsum("vid,...vi->...vd", vec, r)
+    c2 = c * c
+    moved = c2 > 0
+    plus, minus, span = (jnp.broadcast_to(a, c.shape) for a in (plus, minus, span))
+    same = jnp.where(c >= 0, plus, minus)
+    reach = jnp.where(moved, jnp.clip(same / (EVIDENCE_REACH * jnp.where(moved, c2, 1.0)), 0.0, 1.0), 1.0)
     n2 = jnp.sum(r * r, -1)
-    ok = n2 > 0
-    safe = jnp.where(ok, n2, 1.0)
-    share = jnp.clip(jnp.sum(r * explained(r, pairs), -1) / safe, 0.0, 1.0)
-    a = jnp.broadcast_to(jnp.max(jnp.sqrt(jnp.sum(pairs * pairs, -1)), 0), n2.shape)  # (V,) per input
-    u = jnp.clip(1.0 - a / (EVIDENCE_SCALE * jnp.sqrt(safe)), 0.0, 1.0)
-    return jnp.where(ok, share + u * (1.0 - share), 0.0)
+    okr = n2 > 0
+    share = jnp.sum(c2 * jnp.minimum(span, reach), -1) / jnp.where(okr, n2, 1.0)
+    return jnp.where(okr, jnp.clip(share, 0.0, 1.0), 0.0)
 
 
 _EVIDENCE_JIT = jax.jit(evidence)
 
 
-#: :func:`own_sculpts`: the ridge of the pairs' weights (relative), the exponent of the explanation
-#: and the one-ring passes that smooth the local fit
+#: :func:`own_sculpts`: the ridge of the pairs' weights (relative), the exponent of the explanation,
+#: the one-ring passes that smooth the local fit, and the share of the input's motion the pairs' mix
+#: must explain for any residual to come back (from there to 1 the residuals ramp in)
 OWN_RIDGE = 1e-10
 OWN_POWER = 4.0
 OWN_PASSES = 2
+OWN_EXPLAINED = 0.98
 
 
 def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residual: Float[Array, "M V 3"],
@@ -330,12 +378,14 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
     """The training pairs' residuals ``ρ_m = f_m − D(r_m)`` (what the map ``D`` misses of each fine
     sculpt) added back where an input is the pairs' own motion: with ``α`` the least-squares weights
     of the input displacement ``r`` on the pairs' rough displacements (over the whole mesh; a negative
-    one set to 0, as a blendshape mix weighs its shapes), ``Q`` the
-    fraction of ``‖r‖²`` they explain and ``τ_v`` the fraction they explain around vertex ``v``
-    (``OWN_PASSES`` one-ring averages of the squared misfit and of ``‖r‖²``; 1 where neither moves),
-    ``(Q τ_v)^OWN_POWER Σ_m α_m ρ_m(v)``. An input equal to a training pair's rough shape (or a mix of
-    them) has ``Q = τ = 1`` and gets its fine shape back; an input the pairs do not explain gets
-    nothing. Pure."""
+    one set to 0, as a blendshape mix weighs its shapes), ``Q`` the fraction of ``‖r‖²`` they explain,
+    ``q = clip((Q − OWN_EXPLAINED) / (1 − OWN_EXPLAINED), 0, 1)`` and ``τ_v`` the fraction they explain
+    around vertex ``v`` (``OWN_PASSES`` one-ring averages of the squared misfit and of ``‖r‖²``; 1 where
+    neither moves), ``(q τ_v)^OWN_POWER Σ_m α_m ρ_m(v)``. An input equal to a training pair's rough
+    shape (or a mix of them) has ``Q = τ = 1`` and gets its fine shape back; an input the pairs explain
+    only in part gets nothing: a residual can be anything the artist sculpted into that pose (a
+    squint carried by a smile), and another expression that shares 94 % of a pair's motion need not
+    share it. Pure."""
     k_shape = r.shape[:-2]
     x = r.reshape(-1, *r.shape[-2:])
     gram = jnp.einsum("mvc,nvc->mn", pairs, pairs)
@@ -351,6 +401,7 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
     total = jnp.sum(n2, -1)
     ok = total > 0
     q = jnp.where(ok, jnp.clip(1.0 - jnp.sum(e2, -1) / jnp.where(ok, total, 1.0), 0.0, 1.0), 0.0)
+    q = jnp.clip((q - OWN_EXPLAINED) / (1.0 - OWN_EXPLAINED), 0.0, 1.0)
     sm = _smooth(jnp.concatenate([e2, n2]).T, tuple(jnp.asarray(a) for a in adjacency), OWN_PASSES).T
     e2s, n2s = sm[: x.shape[0]], sm[x.shape[0]:]
     has = n2s > 0
@@ -361,19 +412,20 @@ def own_sculpts(r: Float[Array, "*K V 3"], pairs: Float[Array, "M V 3"], residua
 
 
 def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[Array, " *K"]:
-    """Per input, how far it leaves what the training pairs cover: the fraction of its motion
-    ``Σ_v (‖r_v‖² − r_vᵀ P_v r_v) / Σ_v ‖r_v‖²`` in ``[0, 1]`` outside the span of the pairs' own motion
-    at each vertex (:func:`explained`; 0 for an input that does not move; the pairs' motion as the
-    evidence rule or the own sculpts hold it). A :class:`GatedMap` without either: the share outside
-    the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²`` (:func:`coverage`); a plain map: 0. The shapes
-    an artist should look at first are those of highest risk."""
+    """Per input, how far it leaves what the training pairs show: the fraction of its motion
+    ``Σ_v ‖r_v‖² (1 − w_v) / Σ_v ‖r_v‖²`` in ``[0, 1]`` that the pairs' own motion does not show at each
+    vertex (:func:`evidence` ``w``: in their span, their way and half as far; 0 for an input that does
+    not move; the pairs' motion as the evidence rule or the own sculpts hold it). A :class:`GatedMap`
+    without either: the share outside the pairs' coverage, ``1 − Σ c_v ‖r_v‖² / Σ ‖r_v‖²``
+    (:func:`coverage`); a plain map: 0. The shapes an artist should look at first are those of
+    highest risk."""
     r = shapes - jnp.broadcast_to(rest, shapes.shape)
     n2 = jnp.sum(r * r, -1)
     pairs = None
     if isinstance(a, GatedMap):  # the pairs' rough motion: the evidence rule's, or the own sculpts'
         pairs = a.pairs if a.pairs is not None else None if a.residual is None else a.residual[0]
     if pairs is not None:
-        miss = n2 - jnp.sum(r * explained(r, pairs), -1)
+        miss = n2 * (1.0 - evidence(r, pairs))
     elif isinstance(a, GatedMap):
         miss = (1.0 - coverage(rest, shapes, a.rr)) * n2
     else:
@@ -383,12 +435,12 @@ def risk(rest: Float[Array, "V 3"], shapes: Float[Array, "*K V 3"], a) -> Float[
     return jnp.where(ok, jnp.sum(miss, -1) / jnp.where(ok, total, 1.0), 0.0)
 
 
-def _evidenced(r, low, high, w, ext):
-    """The two maps' displacements under the evidence rule: ``r + w (A r − r)``, and the high map's also
-    ``(1 − w) ext r`` (:func:`extension`: the gain every direction the pairs move the vertex in shows)."""
+def _evidenced(r, low, high, w, ext_low, ext_high):
+    """The two maps' displacements under the evidence rule: ``r + w (A r − r) + (1 − w) ext r`` each
+    (:func:`extension` of that map: the gain every direction the pairs move the vertex in shows)."""
     w = w[..., None]
-    ext = jnp.broadcast_to(ext[:, None], r.shape)
-    return r + w * (low - r), r + w * (high - r) + (1.0 - w) * ext * r
+    el, eh = (jnp.broadcast_to(e[:, None], r.shape) for e in (ext_low, ext_high))
+    return r + w * (low - r) + (1.0 - w) * el * r, r + w * (high - r) + (1.0 - w) * eh * r
 
 
 def _gated(low: Float[Array, "*K V 3"], high: Float[Array, "*K V 3"], cov: Float[Array, "*K V"], threshold,
@@ -627,7 +679,7 @@ def _gate_errors(gm: GatedMap, rest, x, y, thresholds, dead_zones, w=None) -> Fl
         a_low, a_high = sparse_change(gm.low, dead_zone), sparse_change(gm.high, dead_zone)
         low, high = (jnp.einsum("vij,kvj->kvi", a, r) for a in (a_low, a_high))
         if w is not None:
-            low, high = _evidenced(r, low, high, w, extension(a_high, gm.rr))
+            low, high = _evidenced(r, low, high, w, extension(a_low, gm.rr), extension(a_high, gm.rr))
         e, h = rest[None] + low - y, high - low
         ee, eh, hh = jnp.sum(e * e, -1), jnp.sum(e * h, -1), jnp.sum(h * h, -1)
 
@@ -684,8 +736,9 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
 
 
 def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes, dead_zones, worse_weight, gate_loss,
-                  safe_map, evidence=False):
-    """:func:`learn_gated_map` on its folds: ``(settings, scores)``."""
+                  safe_map, evidence=False, apply_evidence=None):
+    """:func:`learn_gated_map` on its folds: ``(settings, scores)``; ``evidence``: the folds scored under
+    the evidence rule, ``apply_evidence`` (default: the same): the settings' own."""
     settings, err = _errors(rest, rough, fine, adjacency, folds, GRID)
     dt = jnp.concatenate([f[3] for f in folds])
     own = np.concatenate([f[4] for f in folds])
@@ -717,8 +770,8 @@ def _gated_choice(rest, rough, fine, adjacency, folds, thresholds, field_passes,
     # outputs, e.g. either fallback with the gate open) go to the first
     fair = [s for s in scores if s[0] <= 1.0 - MIN_GAIN or (s[1] == np.inf and s[3] == "dt")]
     _, threshold, passes, fallback, dead_zone, low, high = min(fair, key=lambda s: round(s[0], 12))
-    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone), evidence=evidence,
-                         own_sculpts=True), scores
+    return GatedSettings(low, high, float(threshold), 0.2, passes, fallback, float(dead_zone),
+                         evidence=evidence if apply_evidence is None else apply_evidence, own_sculpts=True), scores
 
 
 def _gate_scores(rest, rough, fine, adjacency, folds, low, high, thresholds, field_passes, dead_zones, score,
@@ -772,20 +825,24 @@ def learn_confidence(rest, rough_train, fine_train, triangles, settings: GatedSe
 
 def learn_default_map(rest, rough_train, fine_train, triangles, *, seeds=tuple(range(5)),
                       local_per_fold: int = 6, safe_map: bool = False, dead_zones=DEAD_ZONES,
-                      gate_loss: str = "tolerant", evidence: bool = False) -> tuple[GatedSettings, np.ndarray]:
+                      gate_loss: str = "tolerant", evidence: bool = True) -> tuple[GatedSettings, np.ndarray]:
     """``fit(method="ctjax")``'s map: :func:`learn_gated_map` (``safe_map``, ``dead_zones`` and
     ``gate_loss`` as there) and then :func:`learn_confidence` of its settings, on the same held-out
-    folds (built once), with the pairs' own sculpts (:func:`own_sculpts`). ``evidence``: the evidence
-    rule (:func:`evidence`), in the folds' scores too; off by default: on generated characters it gave
-    up most of the gain where a gain carries over to motions the pairs do not show (see
-    ``docs/default-method-results.md``). Returns ``(settings, confidence (V,))``."""
+    folds (built once), with the pairs' own sculpts (:func:`own_sculpts`) and, with ``evidence`` (the
+    default), the evidence rule (:func:`evidence`) on the outputs. The folds score the maps without
+    the rule: their inputs are a held-out pair's own motion, which the kept pairs do not show by
+    construction, so under the rule nearly every fold input would be DT plus the gain and the folds
+    would say little about the maps; the rule then guards the outputs against what the folds cannot
+    see (a motion the pairs do not show at a vertex: across theirs, against it or far beyond it).
+    Returns ``(settings, confidence (V,))``."""
     _check_loss("learn_default_map", "gate_loss", gate_loss)
     rest, rough, fine, adjacency = _arrays(rest, rough_train, fine_train, triangles)
     folds = _folds(rest, rough, fine, seeds, local_per_fold)
     settings, _ = _gated_choice(rest, rough, fine, adjacency, folds, THRESHOLDS, FIELD_PASSES, tuple(dead_zones),
-                                 WORSE_WEIGHT, gate_loss, safe_map, evidence)
-    return settings, _confidence(rest, rough, fine, adjacency, folds, settings, CONFIDENCE_SMOOTHING,
-                                 CONFIDENCE_PRIOR)
+                                 WORSE_WEIGHT, gate_loss, safe_map, False, bool(evidence))
+    # the confidence on the same folds, scored like them (without the evidence rule)
+    return settings, _confidence(rest, rough, fine, adjacency, folds, settings._replace(evidence=False),
+                                 CONFIDENCE_SMOOTHING, CONFIDENCE_PRIOR)
 
 
 def _confidence(rest, rough, fine, adjacency, folds, settings, smoothing, prior) -> np.ndarray:
