@@ -131,10 +131,13 @@ def _mapped(arrays, settings, x, confidence=None):
     return np.asarray(S.apply_map(rest, jnp.asarray(x, jnp.float64), a))
 
 
-def configurations(bound: bool, estimators: bool = True):
+def configurations(bound: bool, estimators: bool = True, relearned: bool = True, quick: bool = False):
     """name -> callable(fit, arrays, x, y) -> (K, V, 3) outputs for the held-out rough inputs ``x``
     (the truth ``y`` is read by the upper bounds only)
-    (``fit(**kw)``: a cached ``CharacterTransfer.fit`` of the scenario)."""
+    (``fit(**kw)``: a cached ``CharacterTransfer.fit`` of the scenario). ``relearned=False`` leaves out
+    the ablations that learn their settings anew (one more learning each); ``quick``: DT, the default
+    and the default's ablations on its own settings only (:data:`QUICK_KEPT` names the rows a quick run
+    takes from a full one)."""
     from ctjax._methods import displacement as S
 
     def learned(**kw):
@@ -168,13 +171,19 @@ def configurations(bound: bool, estimators: bool = True):
             default_variant(lambda s: s._replace(fallback="dt" if s.fallback == "low" else "low"), True),
         "ablation: default + the paper's mappings on top (coefficients='lsq')":
             lambda fit, arrays, x, y: _transfer(fit(), x, "lsq"),
-        "ablation: the safe map may turn (3×3 safe map, learn_default_map(safe_map=True))": _relearned(safe_map=True),
-        "ablation: no dead zone (learn_default_map(dead_zones=(0.0,)))": _relearned(dead_zones=(0.0,)),
-        "ablation: the gate chosen by one hinge of 30 from DT on (learn_default_map(gate_loss='ratio'))":
-            _relearned(gate_loss="ratio"),
-        "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
-        "ablation: safe map, gain only (no 3x3 map)": learned(grid=dict(map_shrink=(None,))),
     }
+    if quick:
+        return {k: v for k, v in rows.items() if k not in QUICK_KEPT and "coefficients='lsq'" not in k}
+    if relearned:
+        rows.update({
+            "ablation: the safe map may turn (3×3 safe map, learn_default_map(safe_map=True))":
+                _relearned(safe_map=True),
+            "ablation: no dead zone (learn_default_map(dead_zones=(0.0,)))": _relearned(dead_zones=(0.0,)),
+            "ablation: the gate chosen by one hinge of 30 from DT on (learn_default_map(gate_loss='ratio'))":
+                _relearned(gate_loss="ratio"),
+            "ablation: safe map, no smoothing of its statistics": learned(grid=dict(smoothing=(0,))),
+            "ablation: safe map, gain only (no 3x3 map)": learned(grid=dict(map_shrink=(None,))),
+        })
     if estimators:  # minutes each on 2 cores
         rows["learned estimator (paper + learn_estimator(), coefficients='learned')"] = \
             lambda fit, arrays, x, y: _transfer(fit(method="paper").learn_estimator(), x, "learned")
@@ -185,6 +194,15 @@ def configurations(bound: bool, estimators: bool = True):
         rows["bound: per-region blending on the paper's model (per-test optimum)"] = _bound("paper")
         rows["bound: per-region blending on the default model (per-test optimum)"] = _bound("ctjax")
     return rows
+
+
+#: the rows of a full run that do not depend on the default method (``accuracy.py --held-out --quick`` keeps
+#: them from the saved full table instead of rerunning them)
+QUICK_KEPT = ("paper (method='paper')", "amplitude alone (paper + gain='learned', coefficients='none')",
+              "ablation: safe map, no smoothing of its statistics", "ablation: safe map, gain only (no 3x3 map)",
+              "learned estimator (paper + learn_estimator(), coefficients='learned')",
+              "amplitude + learned estimator (gain='learned', coefficients='learned')",
+              "bound: per-region blending on the paper's model (per-test optimum)")
 
 
 def _relearned(**kw):
@@ -220,7 +238,8 @@ def _bound(method):
     return run
 
 
-def evaluate(arrays, name: str, bound: bool = False, estimators: bool = True, log=print) -> dict:
+def evaluate(arrays, name: str, bound: bool = False, estimators: bool = True, log=print,
+             relearned: bool = True, quick: bool = False) -> dict:
     """Rows ``{config: {"ratio", "n_worse", "worst", "seconds"}}`` on the held-out tests of one scenario."""
     import ctjax
 
@@ -243,7 +262,7 @@ def evaluate(arrays, name: str, bound: bool = False, estimators: bool = True, lo
     dt = _rmse(x, y)
     floor = worse_floor_cm(arrays)
     rows = {}
-    for label, run in configurations(bound, estimators).items():
+    for label, run in configurations(bound, estimators, relearned, quick).items():
         t0 = time.perf_counter()
         e = _rmse(run(fit, arrays, x, y), y)  # y: only the bounds read it
         r = e / dt

@@ -3,7 +3,7 @@
     python benchmarks/accuracy.py                       # ../shared/data/scenarios/ict_style_v1.npz
     python benchmarks/accuracy.py SCENARIO.npz --out DIR
     python benchmarks/accuracy.py --demo [--resolution coarse] [--mixes 8]   # ctjax's procedural faces
-    python benchmarks/accuracy.py --held-out [--bound] [--save]   # every scenario, held-out tests
+    python benchmarks/accuracy.py --held-out [--bound] [--quick] [--save]   # every scenario, held-out tests
 
 A scenario is an ``.npz`` with the arrays of ``ict_style_v1.npz`` (see its README): ``rest``,
 ``triangles``, ``rough_train``/``fine_train`` (M, V, 3), ``rough_test``/``fine_test`` (K, V, 3),
@@ -309,6 +309,8 @@ def main(argv=None) -> dict:
     p.add_argument("--held-out", action="store_true", help="every scenario in ../shared/data/scenarios and the demo "
                    "face: method='ctjax', its ablations and the paper on the held-out tests (benchmarks/_heldout.py)")
     p.add_argument("--bound", action="store_true", help="with --held-out: also the per-test upper bounds (slow)")
+    p.add_argument("--quick", action="store_true", help="with --held-out: DT, the default and its ablations on its own "
+                   "settings; the rows that do not depend on the default are kept from the saved full table")
     a = p.parse_args(argv)
     if a.held_out:
         return held_out_main(a)
@@ -371,9 +373,18 @@ def held_out_main(a) -> dict:
     out = ROOT / "benchmarks" / ("results" if a.save else "out")
     out.mkdir(parents=True, exist_ok=True)
     results = []
+    saved_path = ROOT / "benchmarks" / "results" / "held_out.json"
+    saved = json.loads(saved_path.read_text()) if a.quick and saved_path.exists() else []
 
     def run(arrays, name, **kw):
-        results.append(_heldout.evaluate(arrays, name, bound=a.bound, **kw))
+        if a.quick:
+            kw.update(estimators=False, relearned=False, quick=True)
+        res = _heldout.evaluate(arrays, name, bound=a.bound, **kw)
+        if a.quick:  # the rows that do not depend on the default, from the saved full run
+            full = next((r for r in saved if r["scenario"] == name), {"rows": {}})
+            res["rows"].update({f"{k} (kept from the full run)": v for k, v in full["rows"].items()
+                                if k in _heldout.QUICK_KEPT})
+        results.append(res)
         md = _heldout.markdown(results)  # written after each character (a long run keeps what it measured)
         write_atomic(out / "held_out.md", md)
         write_atomic(out / "held_out.json", json.dumps(results, indent=1) + "\n")

@@ -176,6 +176,37 @@ def test_evidence_and_own_sculpts_are_differentiable_and_match_finite_difference
             assert float(np.asarray(g)[idx]) == pytest.approx(fd, rel=1e-5, abs=1e-8)
 
 
+def test_gradients_are_finite_and_match_finite_differences_at_the_identity_and_at_rest():
+    """A style that changes nothing (fine = rough: identity maps, zero residuals) and an input that does
+    not move (every evidence weight 0): the default's map is the identity there, its gradients finite
+    and equal to finite differences (the evidence rule's divisions by the input's and the pairs' motion
+    are guarded)."""
+    rng = np.random.default_rng(5)
+    rest, tris = grid_mesh(5)
+    rough = rest + np.stack([smooth_field(rest, rng, 0.1) for _ in range(2)])
+    adj = S.vertex_adjacency(tris, len(rest))
+    settings = SETTINGS._replace(evidence=True, own_sculpts=True)
+    w = jnp.asarray(rng.normal(size=rest.shape))
+
+    @jax.jit
+    def f(x, fine_train):
+        gm = S.displacement_map(jnp.asarray(rest), jnp.asarray(rough), fine_train, adj, settings)
+        return jnp.sum(w * S.apply_map(jnp.asarray(rest), x, gm))
+
+    grad = jax.jit(jax.grad(f, argnums=(0, 1)))
+    gx, gf0 = (np.asarray(g) for g in grad(jnp.asarray(rest), jnp.asarray(rough)))
+    np.testing.assert_allclose(gx, np.asarray(w), rtol=0, atol=1e-12)  # the identity: d out / d x = 1
+    assert np.all(np.isfinite(gf0))
+    x1 = rest + 0.5 * (rough[0] - rest) + smooth_field(rest, rng, 0.03)
+    gf = np.asarray(grad(jnp.asarray(x1), jnp.asarray(rough))[1])
+    assert np.all(np.isfinite(gf)) and np.abs(gf).max() > 1e-3
+    for idx in [(0, 7, 1), (1, 12, 0), (0, 3, 2)]:
+        e = np.zeros_like(rough)
+        e[idx] = 1e-6
+        hi, lo = (float(f(jnp.asarray(x1), jnp.asarray(rough + s * e))) for s in (1.0, -1.0))
+        assert float(gf[idx]) == pytest.approx((hi - lo) / 2e-6, rel=1e-5, abs=1e-8)
+
+
 def test_risk_is_the_share_of_the_motion_the_pairs_do_not_show():
     case = Left()
     gm = case.gated(SETTINGS._replace(evidence=True))
@@ -253,3 +284,26 @@ def test_the_default_model_returns_each_training_pairs_own_sculpt():
     r = smooth_field(rest, rng, 0.1).reshape(-1)
     across = rest + (r - mat @ np.linalg.lstsq(mat, r, rcond=None)[0]).reshape(rest.shape)
     assert float(model.transfer(across[None], return_info=True)[1].risk[0]) > 2 * float(np.max(info.risk))
+
+
+@pytest.mark.slow
+def test_the_default_method_is_dt_where_no_pair_moves_a_vertex_that_way_and_the_map_where_they_do():
+    """``DisplacementMethod.fit`` (what ``fit(method="ctjax")`` learns): its settings turn the evidence
+    rule on; an input moving the pairs' vertices sideways, or against the pairs' motion, comes out as
+    DT; one along the pairs' motion gets the map (the style's 1.5x gain and lift)."""
+    import ctjax
+
+    case = Left()
+    model = ctjax.DisplacementMethod.fit(case.rest, case.tris, case.rough, case.fine)
+    assert model.settings.evidence and model.settings.own_sculpts
+    assert not (model.settings.threshold == np.inf and model.settings.fallback == "dt")  # the map, not DT
+    across = case.rest + case.left * np.array([0.0, 0.04, 0.0])
+    opposite = case.rest - case.left * np.array([0.05, 0.0, 0.0])
+    along = case.rest + case.left * np.array([0.07, 0.0, 0.0])
+    out, info = model.transfer(jnp.asarray(np.stack([across, opposite, along])))
+    out = np.asarray(out)
+    np.testing.assert_allclose(out[0], across, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out[1], opposite, rtol=0, atol=1e-12)
+    truth = case.rest + 1.5 * (along - case.rest) + case.left * np.array([0.0, 0.0, 0.02]) * 0.7
+    assert np.abs(out[2] - truth).max() < 0.5 * np.abs(along - truth).max()  # most of the way from DT
+    np.testing.assert_allclose(np.asarray(info.risk), [1.0, 1.0, 0.0], rtol=0, atol=1e-12)
