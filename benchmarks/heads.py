@@ -18,9 +18,9 @@ warm time of each of its stages) and with the default method.
 
 Identities (``--identities``): the same DT onto several characters made from the ICT identity modes
 (``IDENTITIES``: the benchmark's, the 8-mode mix scaled 1.08, ±2 σ on modes 0-5, and 2 × N(0, 1) on
-20 modes, fixed before measuring), per part the ratio over all 53 expressions divided by the face's,
-and the error of the lid at each eye mesh's attachment relative to the mesh's own motion (what a
-mesh bound to the lid would have).
+20 modes, fixed before measuring), per part the ratio over all 53 expressions divided by the face's;
+for the floating parts also with every floating part translated by its attachment alone (the
+simpler rule: ``attachment(..., riding=False)``), beside the rule.
 
     python benchmarks/heads.py [--out DIR] [--save] [--picture] [--cg] [--no-ct] [--identities]
 
@@ -85,13 +85,17 @@ def rigidity(src_rest, src_poses, tgt_rest, out, labels, teeth):
 
 
 def true_attachment(h, out, ref, labels):
-    """DT's output with every floating component (no static vertex in the source's expression)
-    translated by the mean error of its attachment vertices: the part as the attachment rule would
-    place it on a face without DT's error there (an upper bound for the rule)."""
+    """DT's output with every floating component (no static vertex in the source's expression) moved
+    by the mean error of its attachment vertices, per vertex weighted as the rule weights the
+    attachment (its riding weight × closeness): the part as the rule would place it on a face without
+    DT's error there (an upper bound for the rule)."""
+    import jax.numpy as jnp
+
     from ctjax._pipelines.ct import cached_topology
-    from ctjax._solve.parts import attachment
+    from ctjax._solve.parts import attachment, riding_weights
 
     att = attachment(h["char"], cached_topology(h["tris"], len(h["char"])))
+    w = np.asarray(riding_weights(jnp.asarray(ref), att, int(labels.max()) + 1))[:, labels] * np.asarray(att.near)
     n = np.linalg.norm(h["deltas"], axis=-1)
     static = n < 1e-6 * n.max(1, keepdims=True)  # as ctjax._solve.system.static_anchors
     up = out.copy()
@@ -100,7 +104,8 @@ def true_attachment(h, out, ref, labels):
         for c in np.unique(comp):
             m = labels == c
             free = ~static[:, m].any(1)
-            up[np.ix_(free, m)] += (ref[free][:, a[comp == c]] - out[free][:, a[comp == c]]).mean(1)[:, None]
+            err = (ref[free][:, a[comp == c]] - out[free][:, a[comp == c]]).mean(1)
+            up[np.ix_(free, m)] += w[np.ix_(free, m)][..., None] * err[:, None]
     return up
 
 
@@ -337,8 +342,8 @@ IDENTITIES = {
 
 
 def identities(args):
-    """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`), and the error of
-    the surface each floating part is attached to (:func:`attachment_error`)."""
+    """Per identity and part: the ratio over all 53 expressions (:func:`aggregate`), with the rule and
+    with the simpler rule (:func:`translated_by_attachment`)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -352,34 +357,57 @@ def identities(args):
         char = (h["neutral"] + sum(w * d["identity_deltas"][k].astype(np.float64) for k, w in weights.items())) * scale
         poses, ref = h["neutral"] + h["deltas"], char + h["deltas"]
         out = ctjax.deformation_transfer(h["neutral"], poses, char, h["tris"], solver="direct")
+        simple = translated_by_attachment(h["neutral"], poses, char, h["tris"])
         row = {"ratio": aggregate(out, ref, h["deltas"], vp, n_parts).tolist(),
-               "attachment_error": attachment_error(h, char, out, ref).tolist()}
+               "ratio_translated": aggregate(simple, ref, h["deltas"], vp, n_parts).tolist(),
+               "stitch_drift_cm": stitch_drift(h, char, out, ref).tolist(),
+               "stitch_drift_translated_cm": stitch_drift(h, char, simple, ref).tolist()}
         res["identities"][name] = {"weights": {str(k): float(w) for k, w in weights.items()}, "scale": scale, **row}
         print(f"{name}: done", file=sys.stderr, flush=True)
     return res
 
 
-def attachment_error(h, char, out, ref):
-    """``(P,)`` per floating part: the RMSE over all 53 expressions of the vertices it is attached to
-    (the lid, for the eye meshes) divided by the part's own RMS motion over all 53. A part that keeps
-    to that surface as in the source (its motion relative to the attachment copied) has exactly this
-    error: the bound for every such rule. NaN for parts that are not attached (the face)."""
+def translated_by_attachment(source_rest, poses, target_rest, tris):
+    """DT as :func:`ctjax.deformation_transfer` (direct solver, default anchors), every floating part
+    translated by its attachment alone (``riding=False``: it moves away from the start as its
+    attachment vertices do, whether or not the source moves it with them)."""
+    import jax.numpy as jnp
+
+    from ctjax._pipelines.ct import cached_topology
+    from ctjax._pipelines.dt import dt_apply
+    from ctjax._solve.parts import attachment
+    from ctjax._solve.system import PoissonSystem
+
+    topo = cached_topology(tris, len(target_rest))
+    system = PoissonSystem.assemble(jnp.asarray(target_rest), topo,
+                                    attachment=attachment(target_rest, topo, riding=False))
+    x, _ = dt_apply(system, jnp.asarray(source_rest), jnp.asarray(poses), jnp.asarray(target_rest), None,
+                    jnp.asarray(1.0, jnp.float64), "direct")
+    return np.asarray(x)
+
+
+def stitch_drift(h, char, out, start):
+    """``(P,)`` per part: the largest distance, over the 53 expressions, between where a vertex that
+    shares its rest position with the surface its part is attached to lies relative to that surface
+    vertex and where the source puts it, ``|(x_a − x_p) − (x0_a − x0_p)|`` (cm; NaN for a part that
+    shares no position)."""
     from ctjax._pipelines.ct import cached_topology
     from ctjax._solve.parts import attachment
 
-    topo = cached_topology(h["tris"], len(char))
-    att, labels = attachment(char, topo), np.asarray(topo.components)
-    vp, n_parts = h["vertex_part"], len(h["parts"])
-    out_b = np.full(n_parts, np.nan)
-    for k in range(n_parts):
-        comps = np.unique(labels[vp == k])
-        a = np.concatenate([np.asarray(a_l)[np.isin(np.asarray(c_l), comps)] for a_l, c_l in zip(att.a, att.comp)])
-        if not len(a):
-            continue
-        err = np.sqrt(((out[:, a] - ref[:, a]) ** 2).sum(-1).mean())
-        motion = np.sqrt((h["deltas"][:, vp == k] ** 2).sum(-1).mean())
-        out_b[k] = err / motion if motion > 0 else np.nan
-    return out_b
+    att = attachment(char, cached_topology(h["tris"], len(char)))
+    got = np.full(len(h["parts"]), np.nan)
+    for v, p, a in zip(att.stitch_v, att.stitch_p, att.stitch_a):
+        v, p, a = np.asarray(v), np.asarray(p), np.asarray(a)
+        p, a = p[v == p], a[v == p]  # the shared vertices themselves
+        drift = np.linalg.norm((out[:, a] - out[:, p]) - (start[:, a] - start[:, p]), axis=-1).max(0)
+        for k in np.unique(h["vertex_part"][p]):
+            got[k] = np.fmax(got[k], drift[h["vertex_part"][p] == k].max())
+    return got
+
+
+#: The floating parts compared with the simpler rule in ``--identities``.
+FLOATING = ("eye_blend_left", "eye_blend_right", "eye_occlusion_left", "eye_occlusion_right", "lacrimal_fluid_left",
+            "lacrimal_fluid_right", "eyelashes_left", "eyelashes_right", "teeth")
 
 
 def identities_table(res) -> str:
@@ -394,14 +422,25 @@ def identities_table(res) -> str:
             continue
         lines.append(f"| {name} | " + " | ".join(f"{v['ratio'][p] / v['ratio'][face]:.2f}" for v in ids.values())
                      + " |")
-    lines += ["", "The error of the surface each eye mesh is attached to, relative to the mesh's own motion (the "
-              "same scale, / the face's ratio): a mesh that keeps to that surface as in the source (bound to the "
-              "lid) has exactly this error, whatever the rule.", "", "| part | " + " | ".join(ids) + " |",
-              "|---|" + "---:|" * len(ids)]
-    for name in ("eye_blend_left", "eye_blend_right", "eye_occlusion_left", "eye_occlusion_right"):
+    lines += ["", "The floating parts with the rule (each rides the surface it is attached to as much as the source "
+              "moves it with it) and translated by their attachment alone (the simpler rule), the same scale "
+              "(/ the face's ratio, which the two share):", "", "| part | placed by | " + " | ".join(ids) + " |",
+              "|---|---|" + "---:|" * len(ids)]
+    for name in FLOATING:
         p = parts.index(name)
-        lines.append(f"| {name} | " + " | ".join(f"{v['attachment_error'][p] / v['ratio'][face]:.2f}"
-                                                 for v in ids.values()) + " |")
+        for key, label in (("ratio", "the rule"), ("ratio_translated", "translated by attachment (the simpler rule)")):
+            lines.append(f"| {name} | {label} | " + " | ".join(f"{v[key][p] / v['ratio'][face]:.2f}"
+                                                              for v in ids.values()) + " |")
+    lines += ["", "At the stitch: the largest distance (cm, over the 53 expressions) between where a vertex that "
+              "shares its rest position with the lid lies relative to that lid vertex and where the source puts "
+              "it, with the rule / translated by attachment (the rule's remainder is in expressions where the part is "
+              "held by a vertex the source leaves still: a held part is not placed):", "",
+              "| part | " + " | ".join(ids) + " |", "|---|" + "---:|" * len(ids)]
+    for p, name in enumerate(parts):
+        if np.isfinite(ids[next(iter(ids))]["stitch_drift_cm"][p]):
+            lines.append(f"| {name} | " + " | ".join(f"{v['stitch_drift_cm'][p]:.1e} / "
+                                                     f"{v['stitch_drift_translated_cm'][p]:.3f}" for v in ids.values())
+                         + " |")
     return "\n".join(lines) + "\n"
 
 
