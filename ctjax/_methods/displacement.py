@@ -198,8 +198,7 @@ def sparse_change(a: Float[Array, "V 3 3"], dead_zone) -> Float[Array, "V 3 3"]:
     areas and leaves it as DT elsewhere. A map that changes the motion by less than δ is DT there: the
     few-percent changes that smoothing spreads from the styled areas, and that the pairs cannot tell
     from noise, are cut, while an input whose truth is DT (an expression the style leaves alone)
-    then gets DT. On ``ict_style_v1`` the accurate map alone makes ``eyeSquint_L`` (DT error 0.0015
-    cm) 1.45 × DT with a gain of only 1.05 at its lower lid; with δ = 0.02, 0.98 × DT."""
+    then gets DT (``docs/design-notes.md`` has the measurements)."""
     return jax.vmap(_sparse_change_one, in_axes=(0, None))(a, dead_zone)
 
 
@@ -598,12 +597,10 @@ def tolerant_loss(err: Float[Array, " K"], dt: Float[Array, " K"], slight_weight
     (:func:`worse_floor`: 1e-3 cm on the ICT face; an input whose DT error is nil is not "worse" at 5 x a
     nil error): the score of :func:`learn_gated_map`'s choice. The promise
     that no input is more than 5 % worse than DT is a constraint on the held-out inputs, not a
-    weighted hinge, and below it doing worse costs ``slight_weight`` (10) per unit of ratio. The one
-    hinge of 30 from DT on (the ``"ratio"`` loss) let held-out inputs a percent or two worse than DT
-    outweigh a mean gain of ten times that: on ``ict_style_v1`` it chose a gate that kept the accurate
-    map off most of the mouth (held-out tests 0.515 × DT, where the maps reach 0.36 with none 5 %
-    worse). Where the pairs share no style (each adds its own unrelated field), the maps that the
-    folds score best still make some held-out input 5 % worse, and the constraint leaves DT."""
+    weighted hinge (a hinge lets inputs a percent or two worse than DT outweigh a mean gain ten times
+    that), and below it doing worse costs ``slight_weight`` (10) per unit of ratio. Where the pairs
+    share no style (each adds its own unrelated field), the maps that the folds score best still make
+    some held-out input 5 % worse, and the constraint leaves DT."""
     r = err / dt
     worse = (r > 1.0 + WORSE_TOLERANCE) & (err - dt > floor)
     return jnp.where(jnp.any(worse), jnp.inf,
@@ -705,7 +702,8 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
                     dead_zones=DEAD_ZONES, seeds=tuple(range(5)), local_per_fold: int = 6,
                     worse_weight: float = WORSE_WEIGHT, gate_loss: str = "tolerant", safe_map: bool = False,
                     evidence: bool = False, return_scores: bool = False):
-    """The default map of ``fit(method="ctjax")``, learned from the training pairs only.
+    """The gated map that :func:`learn_default_map` (``fit(method="ctjax")``) starts from, learned
+    from the training pairs only.
 
     The held-out folds of :func:`learn_map` hold two kinds of input: the held-out pair alone (scaled,
     or a local piece of it: *own* inputs) and its mixes with the kept pairs, whose kept part is
@@ -715,10 +713,10 @@ def learn_gated_map(rest, rough_train, fine_train, triangles, *, thresholds=THRE
     ``loss="motion"``: accurate): one scored on every input, one on the own inputs only. The safe map
     is a gain (``map_shrink=None``; ``safe_map=True``: any setting, a 3×3 map too): a gain is a
     property of the skin, which carries over to expressions the pairs do not show, while a turn or a
-    bulge belongs to the expression that shows it. On ``ict_style_v2`` the 3×3 safe map (smoothed over
-    40 rings) carried the pucker's chin bulge onto ``jawForward`` (1.14 × DT; with the gain: 0.94).
-    Then the proposal, the gate's threshold (:func:`apply_map`; ``-inf``: the accurate map alone), the
-    fields' smoothing, the fallback (the low map or DT) and the dead zone (:func:`sparse_change`) are
+    bulge belongs to the expression that shows it (a 3×3 safe map carries one expression's bulge onto
+    another's motion: ``docs/design-notes.md``). Then the proposal, the gate's threshold
+    (:func:`apply_map`; ``-inf``: the accurate map alone), the fields' smoothing, the fallback (the
+    low map or DT) and the dead zone (:func:`sparse_change`) are
     chosen from ``proposals × field_passes × ("low", "dt") × dead_zones × thresholds`` on the own inputs
     only, with ``gate_loss`` (:func:`tolerant_loss`; ties: the first in that order). DT itself (an
     infinite threshold with the DT fallback; score 1) is one of the choices, and it is kept unless a
