@@ -1,5 +1,6 @@
 """One mesh in two files matches: a joint weld of two exports, objects reordered, quads split along the
-other diagonal, vertices renumbered; and a real mismatch named object by object."""
+other diagonal, vertices renumbered, renumbered and welded otherwise at once; and a real mismatch named
+object by object."""
 
 from __future__ import annotations
 
@@ -428,3 +429,35 @@ def test_dt_on_objects_reordered_renumbered_and_welded_otherwise(tmp_path):
     assert out.parts == ("eyes", "face") and out.n_vertices == 48
     np.testing.assert_allclose(out.rest, match.first.rest, atol=0)  # the character's vertices, in its order
     np.testing.assert_allclose(out["blink"], want[0], atol=1e-5)  # float32 file
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_blender_exports_renumbered_and_welded_otherwise(tmp_path, flat, capsys):
+    """The head with lids exported from Blender with keys (the blink opens the lids' rims), and the
+    character without keys after Blender's ``sort_elements`` put its vertices and faces in a random
+    order (it welds the rims): matched, every object as built, and ``ctjax info`` says so."""
+    bpy = pytest.importorskip("bpy")
+    from _blender import build_head, head_arrays
+
+    build_head(bpy, lids=True, triangles=True, flat=flat)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "src.glb"), export_format="GLB", export_morph=True)
+    build_head(bpy, lids=True, triangles=True, flat=flat, stretch=(1.2, 0.95, 1.1), keys=False)
+    for obj in bpy.context.scene.objects:
+        bpy.context.view_layer.objects.active = obj
+        obj.select_set(True)
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT", "FACE"}, seed=3)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        obj.select_set(False)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "char.glb"), export_format="GLB")
+    src, char = load_rig(tmp_path / "src.glb"), load_rig(tmp_path / "char.glb")
+    built = {name: len(p[0]) for name, p in head_arrays(lids=True).items()}
+    assert len(char.part_vertices("eyes")) < built["eyes"]  # alone it welds the rims
+    match = match_rigs(char, src)
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (12, 0)  # 2 rims of 6
+    assert {p: len(match.first.part_vertices(p)) for p in match.first.parts} == built
+    np.testing.assert_allclose(match.first.rest, match.second.rest * [1.2, 1.1, 0.95], atol=1e-6)  # glTF's Y-up
+    assert cli(["info", str(tmp_path / "char.glb"), str(tmp_path / "src.glb")]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "welded jointly" in line and "its vertices renumbered" in line
