@@ -74,7 +74,8 @@ class Match:
             ``"renumbered"`` or ``"welded, renumbered"`` (a joint weld, then renumbered; rules 2 or 4).
         welded: vertices each rig gained by the joint weld ``(first, second)``.
         order: ``(V,)`` int64 where ``how`` includes renumbered: ``second`` vertex ``v`` is vertex
-            ``order[v]`` of the second rig as given; else ``None``.
+            ``order[v]`` of the second rig as given (rebuilt on the joint weld where there was one);
+            else ``None``.
         retriangulated: triangles of quads the second file split along the other diagonal (the
             first's split is used for both).
     """
