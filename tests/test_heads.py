@@ -137,6 +137,28 @@ def test_two_identical_teeth_follow_their_own_lips(solver):
         assert _procrustes(S * verts[m], out[m])[1] < 1e-7  # translated only: rigid
 
 
+def test_dt_of_parts_of_as_many_vertices_does_not_depend_on_the_numbering():
+    """Two sheets of 16 vertices each, the second's first row on the first's last (touching, not
+    shared), each a component: which one roots the attachment tree, and which vertices pair, go by
+    geometry, so DT of the same mesh numbered otherwise is the same DT renumbered (to rounding)."""
+    g = np.stack(np.meshgrid(np.arange(4.0), np.arange(4.0), indexing="ij"), -1).reshape(-1, 2)
+    sheet = np.c_[g, 0.1 * np.sin(g[:, 0] + 2 * g[:, 1])]
+    idx = np.arange(16).reshape(4, 4)
+    tri = np.concatenate([np.stack([idx[:-1, :-1], idx[1:, :-1], idx[1:, 1:]], -1).reshape(-1, 3),
+                          np.stack([idx[:-1, :-1], idx[1:, 1:], idx[:-1, 1:]], -1).reshape(-1, 3)])
+    eye = sheet + [3.0, 0.0, 0.0]
+    eye[:4, 2] = sheet[12:, 2]
+    verts, tris = np.vstack([sheet, eye]), np.vstack([tri, tri + 16]).astype(np.int32)
+    rng = np.random.default_rng(0)
+    poses = verts[None] + rng.normal(0.0, 0.05, (2, 32, 3))
+    char = verts * [1.1, 0.9, 1.0] + 0.01 * verts[:, :1] * [0.0, 0.0, 1.0]
+    out = np.asarray(ctjax.deformation_transfer(verts, poses, char, tris))
+    for seed in range(3):
+        perm = np.random.default_rng(seed).permutation(32)
+        inv = np.argsort(perm)
+        got = np.asarray(ctjax.deformation_transfer(verts[perm], poses[:, perm], char[perm], inv[tris]))
+        assert np.abs(got[:, inv] - out).max() < 1e-10, seed  # measured 2e-14 (2e-2 with the tree by numbering)
+
 @pytest.mark.slow  # compiles a solve of its own: ~30 s on the shared 2-core box
 def test_through_a_correspondence(lip_scene):
     verts, tris, part, pose, rot, d = lip_scene

@@ -95,10 +95,11 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16, ri
                      ) -> Attachment | None:
     """The attachment tree of a rest mesh ``(V, 3)`` (NumPy, host side; ``None`` for one component).
 
-    Root: the component with the most vertices. Then, repeatedly, the unplaced component nearest to a
-    placed one, relative to its own size (gap between vertex sets / bounding-box diagonal), is
-    attached to that component: its ``n_pairs`` vertices nearest to it, each paired with its nearest
-    vertex there. Two identical parts get a pair set each. A part's vertices within
+    Root: the component with the most vertices (ties: the larger, then by position; never by the
+    numbering: the tree is the same whatever order the vertices come in). Then, repeatedly, the
+    unplaced component nearest to a placed one, relative to its own size (gap between vertex sets /
+    bounding-box diagonal), is attached to that component: its ``n_pairs`` vertices nearest to it,
+    each paired with its nearest vertex there. Two identical parts get a pair set each. A part's vertices within
     :data:`SHARED_TOLERANCE` of its size of that component share its positions; ``near`` falls from 1
     at them to 0 at the part's vertex farthest from them, and each of its vertices is stitched to the
     surface through its nearest shared vertex."""
@@ -117,7 +118,12 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16, ri
         for j in range(u + 1, n_c):
             small, big = (u, j) if len(members[u]) <= len(members[j]) else (j, u)
             gap[u, j] = gap[j, u] = trees[big].query(rest[members[small]])[0].min()
-    root = int(np.argmax([len(m) for m in members]))
+    # ties (two parts of as many vertices, two equally near) go by the parts' geometry, never by
+    # their numbering: count, size, then the bounding box's centre (all exact whatever the order)
+    boxes = [(rest[m].min(0) + rest[m].max(0)) / 2 for m in members]
+    rank = np.lexsort(tuple(np.array([b[i] for b in boxes]) for i in (2, 1, 0)) + (-sizes, -np.array(
+        [len(m) for m in members])))
+    root = int(rank[0])
     near = np.ones(len(rest))
     level = np.full(n_c, -1)
     level[root] = 0
@@ -126,9 +132,11 @@ def build_attachment(rest: np.ndarray, topology: Topology, n_pairs: int = 16, ri
     for _ in range(n_c - 1):
         placed = level >= 0
         rel = np.where(placed[None, :] & ~placed[:, None], gap / sizes[:, None], np.inf)
-        u, j = np.unravel_index(np.argmin(rel), rel.shape)
+        u, j = np.unravel_index(np.argmin(rel[np.ix_(rank, rank)]), rel.shape)
+        u, j = int(rank[u]), int(rank[j])
         d, idx = trees[j].query(rest[members[u]])
-        nearest = np.argsort(d, kind="stable")[:n_pairs]
+        pu = rest[members[u]]
+        nearest = np.lexsort((pu[:, 2], pu[:, 1], pu[:, 0], d))[:n_pairs]
         level[u] = level[j] + 1
         pairs.setdefault(int(level[u]), []).append((members[u][nearest], members[j][idx[nearest]],
                                                     np.full(len(nearest), u)))
