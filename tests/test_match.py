@@ -1,5 +1,6 @@
 """One mesh in two files matches: a joint weld of two exports, objects reordered, quads split along the
-other diagonal, vertices renumbered; and a real mismatch named object by object."""
+other diagonal, vertices renumbered, renumbered and welded otherwise at once; and a real mismatch named
+object by object."""
 
 from __future__ import annotations
 
@@ -145,7 +146,7 @@ def renumber(rig: Rig, seed: int = 1, objects=(2, 0, 1)):
     tris = inv[rig.triangles][rng.permutation(len(rig.triangles))]
     tris = np.stack([np.roll(t, r) for t, r in zip(tris, rng.integers(0, 3, len(tris)))])
     parts = tuple(rig.parts[k] for k in objects)
-    labels = np.repeat(np.arange(3), [int((rig.vertex_part == k).sum()) for k in objects])
+    labels = np.repeat(np.arange(len(objects)), [int((rig.vertex_part == k).sum()) for k in objects])
     return Rig(rig.rest[perm], tris, rig.names, rig.shapes[:, perm], parts=parts, vertex_part=labels), inv
 
 
@@ -284,3 +285,179 @@ def test_flat_exports_whose_corners_do_not_line_up_are_not_welded_jointly(tmp_pa
     match = match_rigs(a, b)
     assert match is not None and match.how == "renumbered"
     np.testing.assert_allclose(match.second.rest, a.rest * 1.1, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------
+# Renumbered and welded otherwise
+
+
+def shuffled(verts, tris, seed: int = 2):
+    """The mesh as another tool numbers it: vertices permuted, triangles shuffled, corners rotated.
+    Returns ``(verts, tris, perm)``: its vertex ``i`` is vertex ``perm[i]`` of the mesh."""
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(verts))
+    out = np.argsort(perm)[tris][rng.permutation(len(tris))]
+    out = np.stack([np.roll(t, r) for t, r in zip(out, rng.integers(0, 3, len(out)))])
+    return verts[perm], out, perm
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_renumbered_and_welded_otherwise_is_matched(tmp_path, flat):
+    """The source keeps the touching rows apart (its key opens them); the character, another shape
+    without keys and numbered by another tool, welds them: matched by a joint weld through the
+    renumbering, each vertex of the character on the same vertex of the mesh as the source's."""
+    verts, tris, _, _ = lid_and_eye()
+    char_verts, char_tris, perm = shuffled(verts * [1.1, 0.9, 1.2], tris)
+    src = load_rig(export(tmp_path / "src.glb", verts, tris, {"blink": blink(verts)}, flat=flat))
+    char = load_rig(export(tmp_path / "char.glb", char_verts, char_tris, flat=flat))
+    assert (src.n_vertices, char.n_vertices) == (32, 28)
+    match = match_rigs(char, src)
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (4, 0)
+    assert match.first.n_vertices == 32
+    np.testing.assert_array_equal(match.second.triangles, match.first.triangles)
+    # the same vertex of the mesh in both: the character's position is the source's, scaled
+    np.testing.assert_allclose(match.first.rest, match.second.rest * [1.1, 0.9, 1.2], atol=1e-6)
+    moved = match.second["blink"] - match.second.rest
+    for v in range(32):  # each matched vertex's key offset is that of the mesh vertex at its position
+        k = np.flatnonzero(np.abs(verts - match.second.rest[v]).max(axis=1) < 1e-6)
+        assert any(np.abs(blink(verts)[i] - moved[v]).max() < 1e-6 for i in k)
+    line = match.describe("char.glb", "src.glb")
+    assert "welded jointly" in line and "its vertices renumbered" in line and "\n" not in line
+    back = match_rigs(src, char)  # the other way round: the character gains the 4 vertices
+    assert back is not None and back.how == "welded, renumbered" and back.welded == (0, 4)
+
+
+def test_renumbered_obj_against_a_glb_that_welds_more(tmp_path):
+    """An OBJ keeps every vertex of the mesh (its reader welds nothing); a glb without keys welds the
+    touching rows: the glb's vertices are split to the OBJ's, matched through the renumbering."""
+    verts, tris, _, _ = lid_and_eye()
+    obj_verts, obj_tris, perm = shuffled(verts * 1.1, tris, seed=4)
+    save_rig(Rig(obj_verts, obj_tris), tmp_path / "char.obj")
+    char = load_rig(tmp_path / "char.obj")
+    glb = load_rig(export(tmp_path / "head.glb", verts, tris))
+    assert (char.n_vertices, glb.n_vertices) == (32, 28)
+    match = match_rigs(char, glb)
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (0, 4)
+    np.testing.assert_array_equal(match.first.rest, char.rest)  # the OBJ itself, never split
+    np.testing.assert_allclose(match.second.rest, obj_verts / 1.1, atol=1e-6)  # each vertex on its own
+
+
+def test_renumbered_and_welded_otherwise_but_another_mesh_is_refused(tmp_path):
+    """One triangle less in the renumbered character: not matched, the object's counts said."""
+    verts, tris, _, _ = lid_and_eye()
+    char_verts, char_tris, _ = shuffled(verts * 1.1, tris)
+    src = load_rig(export(tmp_path / "src.glb", verts, tris, {"blink": blink(verts)}))
+    char = load_rig(export(tmp_path / "char.glb", char_verts, char_tris[1:]))
+    assert match_rigs(char, src) is None
+    line = mismatch_message(char, "char.glb", src, "src.glb")
+    assert "object 'eyes' has 32 vertices and 36 triangles in src.glb, 28 and 35 in char.glb" in line
+
+
+def test_info_and_dt_on_a_renumbered_pair_welded_otherwise(tmp_path, capsys):
+    """``ctjax info`` says both in one line; ``ctjax dt`` gives the DT of the mesh's arrays."""
+    from ctjax import deformation_transfer
+
+    verts, tris, _, _ = lid_and_eye()
+    char_verts, char_tris, perm = shuffled(verts * [1.1, 0.9, 1.2], tris)
+    src = export(tmp_path / "src.glb", verts, tris, {"blink": blink(verts)})
+    char = export(tmp_path / "char.glb", char_verts, char_tris)
+    assert cli(["info", str(char), str(src), "--json"]) == 0
+    match = json.loads(capsys.readouterr().out)["match"]
+    assert match["matches"] and match["how"] == "welded, renumbered" and match["renumbered"]
+    assert match["line"] == (f"{src} matches {char}: one mesh, welded jointly (a vertex pair is welded only where both "
+                             f"files weld it: 4 vertices more in {char}, 0 in {src}); its vertices renumbered to "
+                             f"those of {char} (the same triangles, numbered in another order); 32 vertices")
+    assert cli(["-q", "dt", str(src), str(char), "-o", str(tmp_path / "out.glb")]) == 0
+    out = load_rig(tmp_path / "out.glb")
+    # the arrays in the character's numbering: its vertex i is the mesh's vertex perm[i]
+    want = np.asarray(deformation_transfer(verts[perm], (verts + blink(verts))[perm][None], char_verts, char_tris))
+    assert out.n_vertices == 32
+    np.testing.assert_allclose(out.rest, char_verts, atol=1e-6)  # the character's file, in its own order
+    np.testing.assert_allclose(out["blink"], want[0], atol=1e-5)  # float32 files
+
+
+def test_identical_strands_are_matched_to_themselves_on_a_reshaped_character():
+    """Two strands of one mesh side by side in one object (lashes), on a character scaled by 1.15:
+    each strand lies nearer the other strand's place than its own, yet the affine map of the face
+    (matched first) brings the head onto the character, and each strand is matched to itself."""
+    fv, ft = grid(6, 3)
+    sv, st = grid(3, 7)
+    sv = 0.2 * sv
+    verts = np.vstack([fv, sv + [-3.0, 1.0, 0.0], sv + [-2.3, 1.0, 0.0]])
+    tris = np.vstack([ft, st + 36, st + 45])
+    part = np.repeat([0, 1], [36, 18])
+    a = Rig(verts, tris, parts=("face", "lashes"), vertex_part=part)
+    b, inv = renumber(Rig(verts * 1.15, tris, parts=("face", "lashes"), vertex_part=part), seed=6, objects=(1, 0))
+    near = np.abs(verts[36:45] - 1.15 * verts[45:]).max() < np.abs(verts[36:45] - 1.15 * verts[36:45]).max()
+    assert near  # by position alone, the first strand would go to the second
+    match = match_rigs(a, b)
+    assert match is not None and match.how == "renumbered"
+    np.testing.assert_array_equal(b.select_parts(a.parts)[1][match.order], inv)
+    np.testing.assert_allclose(match.second.rest, verts * 1.15, rtol=1e-15)
+
+
+def two_objects(path: Path, objects: dict, keys: bool) -> Path:
+    """A file of several objects ``name -> (verts, tris, key offsets)``, with or without the key."""
+    s = Scene()
+    for name, (verts, tris, key) in objects.items():
+        deltas = [key] if keys else []
+        s.node(name=name, mesh=s.mesh([s.prim(verts, tris, deltas)], ["blink"] if keys else None, name=name))
+    return s.save(path)
+
+
+@pytest.mark.slow  # a JAX compilation of the DT (6 s on 2 cores)
+def test_dt_on_objects_reordered_renumbered_and_welded_otherwise(tmp_path):
+    """The character lists the objects in another order, numbers their vertices otherwise and, without
+    keys, welds the touching rows: ``ctjax dt`` works on the shared objects, welds the whole files
+    jointly, and gives the API's DT of the matched arrays."""
+    from ctjax import deformation_transfer
+
+    verts, tris, _, _ = lid_and_eye()
+    fv, ft = grid(4, 5)
+    fv = fv + [0.0, 5.0, 0.0]
+    scale = np.array([1.1, 0.9, 1.2])
+    ev2, et2, _ = shuffled(verts * scale, tris, seed=7)
+    fv2, ft2, _ = shuffled(fv * scale, ft, seed=8)
+    src = two_objects(tmp_path / "src.glb", {"face": (fv, ft, 0.1 * fv), "eyes": (verts, tris, blink(verts))}, True)
+    char = two_objects(tmp_path / "char.glb", {"eyes": (ev2, et2, None), "face": (fv2, ft2, None)}, False)
+    assert cli(["-q", "dt", str(src), str(char), "-o", str(tmp_path / "out.glb")]) == 0
+    match = match_rigs(load_rig(char), load_rig(src))
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (4, 0)
+    want = np.asarray(deformation_transfer(match.second.rest, match.second.shapes, match.first.rest,
+                                           match.first.triangles))
+    out = load_rig(tmp_path / "out.glb")
+    assert out.parts == ("eyes", "face") and out.n_vertices == 48
+    np.testing.assert_allclose(out.rest, match.first.rest, atol=0)  # the character's vertices, in its order
+    np.testing.assert_allclose(out["blink"], want[0], atol=1e-5)  # float32 file
+
+
+@pytest.mark.parametrize("flat", [False, True])
+def test_blender_exports_renumbered_and_welded_otherwise(tmp_path, flat, capsys):
+    """The head with lids exported from Blender with keys (the blink opens the lids' rims), and the
+    character without keys after Blender's ``sort_elements`` put its vertices and faces in a random
+    order (it welds the rims): matched, every object as built, and ``ctjax info`` says so."""
+    bpy = pytest.importorskip("bpy")
+    from _blender import build_head, head_arrays
+
+    build_head(bpy, lids=True, triangles=True, flat=flat)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "src.glb"), export_format="GLB", export_morph=True)
+    build_head(bpy, lids=True, triangles=True, flat=flat, stretch=(1.2, 0.95, 1.1), keys=False)
+    for obj in bpy.context.scene.objects:
+        bpy.context.view_layer.objects.active = obj
+        obj.select_set(True)
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT", "FACE"}, seed=3)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        obj.select_set(False)
+    bpy.ops.export_scene.gltf(filepath=str(tmp_path / "char.glb"), export_format="GLB")
+    src, char = load_rig(tmp_path / "src.glb"), load_rig(tmp_path / "char.glb")
+    built = {name: len(p[0]) for name, p in head_arrays(lids=True).items()}
+    assert len(char.part_vertices("eyes")) < built["eyes"]  # alone it welds the rims
+    match = match_rigs(char, src)
+    assert match is not None and match.how == "welded, renumbered" and match.welded == (12, 0)  # 2 rims of 6
+    assert {p: len(match.first.part_vertices(p)) for p in match.first.parts} == built
+    np.testing.assert_allclose(match.first.rest, match.second.rest * [1.2, 1.1, 0.95], atol=1e-6)  # glTF's Y-up
+    assert cli(["info", str(tmp_path / "char.glb"), str(tmp_path / "src.glb")]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "welded jointly" in line and "its vertices renumbered" in line
