@@ -4,7 +4,8 @@
     python benchmarks/speed.py --quick         # the targets' configuration only (scenario), 2 repeats
     python benchmarks/speed.py --sizes narrow full --repeats 5 --out DIR
     python benchmarks/speed.py --save          # all sizes, written to benchmarks/results/ (the committed table)
-    python benchmarks/speed.py --scaling       # the four ICT meshes: baseline, fit, direct transfer only
+    python benchmarks/speed.py --scaling --save  # the four ICT meshes: baseline, fit, direct transfer only
+                                               # (speed_scaling.md, .json and scaling.png)
 
 Each mesh runs in its own subprocess (so peak RSS, ``ru_maxrss``, is per mesh). Data: see
 ``benchmarks/_speeddata.py`` (rest = ICT neutral, 4 training pairs, 72 inputs from ICT expressions,
@@ -735,6 +736,8 @@ def main(argv=None):
         return 0
 
     a.out = output_dir(a) if a.out is None else a.out
+    # the scaling rows are their own table (speed_scaling.*), beside the whole one (speed.*)
+    stem = "speed_scaling" if a.scaling or (a.render is not None and a.render.stem == "speed_scaling") else "speed"
     a.out.mkdir(parents=True, exist_ok=True)
     if a.render:
         saved = json.loads(a.render.read_text())
@@ -755,15 +758,15 @@ def main(argv=None):
                     "machine": f"{os.cpu_count()} CPU cores (shared), load average at the end "
                     f"{', '.join(f'{x:.1f}' for x in os.getloadavg())}",
                     "jax": ok[0]["jax"] if ok else None, "backend": ok[0]["backend"] if ok else None}
-            (a.out / "speed.json").write_text(json.dumps({"meta": meta, "targets": TARGETS, "results": results},
+            (a.out / f"{stem}.json").write_text(json.dumps({"meta": meta, "targets": TARGETS, "results": results},
                                                          indent=1) + "\n")
     ok = [r for r in results if "n_vertices" in r]
     md = markdown(results, meta)
-    (a.out / "speed.md").write_text(md)
+    (a.out / f"{stem}.md").write_text(md)
     plot(results, a.out / "scaling.png")
     print()
     print(md)
-    print(f"wrote {a.out / 'speed.md'}, speed.json, scaling.png")
+    print(f"wrote {a.out / stem}.md, {stem}.json, scaling.png")
     committed = RESULTS / "speed.json"
     if committed.is_file() and a.out.resolve() != RESULTS.resolve():
         print()
