@@ -160,6 +160,19 @@ def build_head(bpy, *, flat: bool = False, uvs: bool = False, parented: bool = F
     bpy.context.view_layer.update()
 
 
+def shuffle_scene(bpy, seed: int = 3) -> None:
+    """Every object's vertices and faces put in a random order (``sort_elements`` RANDOMIZE), as
+    another exporter or an edit in Blender numbers them."""
+    for obj in bpy.context.scene.objects:
+        bpy.context.view_layer.objects.active = obj
+        obj.select_set(True)
+        bpy.ops.object.mode_set(mode="EDIT")
+        bpy.ops.mesh.select_all(action="SELECT")
+        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT", "FACE"}, seed=seed)
+        bpy.ops.object.mode_set(mode="OBJECT")
+        obj.select_set(False)
+
+
 def _add_uvs(mesh, verts: np.ndarray) -> None:
     """A spherical UV map, cut where the longitude wraps (a seam: vertices there get two UVs)."""
     layer = mesh.uv_layers.new(name="UVMap")

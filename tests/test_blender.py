@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _blender import KEYS, build_head, head_arrays, scene_state
+from _blender import KEYS, build_head, head_arrays, scene_state, shuffle_scene
 
 from ctjax import RigError, deformation_transfer, load_rig, save_rig
 
@@ -444,14 +444,7 @@ def test_dt_onto_a_renumbered_obj_export_equals_the_api(tmp_path, capfd):
     build_head(bpy, triangles=True)
     bpy.ops.export_scene.gltf(filepath=str(tmp_path / "src.glb"), export_format="GLB", export_morph=True)
     build_head(bpy, triangles=True, stretch=STRETCH, keys=False)
-    for obj in bpy.context.scene.objects:
-        bpy.context.view_layer.objects.active = obj
-        obj.select_set(True)
-        bpy.ops.object.mode_set(mode="EDIT")
-        bpy.ops.mesh.select_all(action="SELECT")
-        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT", "FACE"}, seed=3)
-        bpy.ops.object.mode_set(mode="OBJECT")
-        obj.select_set(False)
+    shuffle_scene(bpy)
     bpy.ops.wm.obj_export(filepath=str(tmp_path / "char.obj"), export_materials=False, export_uv=False,
                           export_normals=False)
     capfd.readouterr()

@@ -437,19 +437,12 @@ def test_blender_exports_renumbered_and_welded_otherwise(tmp_path, flat, capsys)
     character without keys after Blender's ``sort_elements`` put its vertices and faces in a random
     order (it welds the rims): matched, every object as built, and ``ctjax info`` says so."""
     bpy = pytest.importorskip("bpy")
-    from _blender import build_head, head_arrays
+    from _blender import build_head, head_arrays, shuffle_scene
 
     build_head(bpy, lids=True, triangles=True, flat=flat)
     bpy.ops.export_scene.gltf(filepath=str(tmp_path / "src.glb"), export_format="GLB", export_morph=True)
     build_head(bpy, lids=True, triangles=True, flat=flat, stretch=(1.2, 0.95, 1.1), keys=False)
-    for obj in bpy.context.scene.objects:
-        bpy.context.view_layer.objects.active = obj
-        obj.select_set(True)
-        bpy.ops.object.mode_set(mode="EDIT")
-        bpy.ops.mesh.select_all(action="SELECT")
-        bpy.ops.mesh.sort_elements(type="RANDOMIZE", elements={"VERT", "FACE"}, seed=3)
-        bpy.ops.object.mode_set(mode="OBJECT")
-        obj.select_set(False)
+    shuffle_scene(bpy)
     bpy.ops.export_scene.gltf(filepath=str(tmp_path / "char.glb"), export_format="GLB")
     src, char = load_rig(tmp_path / "src.glb"), load_rig(tmp_path / "char.glb")
     built = {name: len(p[0]) for name, p in head_arrays(lids=True).items()}
