@@ -23,6 +23,13 @@ def dense_matrix(system: PoissonSystem) -> np.ndarray:
     return np.stack([np.asarray(system.matvec(jnp.zeros(n_v), jnp.asarray(e))) for e in np.eye(n_v)], 1)
 
 
+def assert_dense_solution(x, lmat: np.ndarray, a: np.ndarray, b: np.ndarray) -> None:
+    """Each solved column ``x[k]`` equals the dense solve of ``(L + diag(a[k])) x = b[k]``."""
+    for k in range(len(x)):
+        want = np.linalg.solve(lmat + np.diag(a[k]), b[k])
+        np.testing.assert_allclose(np.asarray(x[k]), want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+
+
 def test_direct_solve_equals_dense_solve_for_every_anchor_pattern(monkeypatch):
     rest, tris = grid_mesh(9)
     rng = np.random.default_rng(5)
@@ -45,9 +52,7 @@ def test_direct_solve_equals_dense_solve_for_every_anchor_pattern(monkeypatch):
     calls = count_factorisations(monkeypatch)
     for round_ in range(3):
         x, info = _direct.solve_direct(system, jnp.asarray(a), jnp.asarray(b))
-        for k in range(8):
-            want = np.linalg.solve(lmat + np.diag(a[k]), b[k])
-            np.testing.assert_allclose(np.asarray(x[k]), want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+        assert_dense_solution(x, lmat, a, b)
         assert float(np.max(info.residual)) < 1e-10
     # first call: the gauge, then each pattern once in the workspace (a new one, refactorised twice in
     # place); second call: each pattern recurs, so it gets a factor of its own; third: nothing
@@ -92,9 +97,7 @@ def test_a_pool_smaller_than_the_batch_stays_exact_and_keeps_all_but_one(monkeyp
     calls = count_factorisations(monkeypatch)
     for round_ in range(3):
         x, _ = _direct.solve_direct(system, jnp.asarray(a), jnp.asarray(b))
-        for k in range(5):
-            want = np.linalg.solve(lmat + np.diag(a[k]), b[k])
-            np.testing.assert_allclose(np.asarray(x[k]), want, rtol=1e-9, atol=1e-9 * np.abs(want).max())
+        assert_dense_solution(x, lmat, a, b)
     assert len(f._pool) == 2
     assert [c is None for c in calls] == [False] * 5 + [True, True, False, False, False] + [False] * 4
     assert hashlib.blake2b(a[0].tobytes(), digest_size=16).digest() in f._pool
